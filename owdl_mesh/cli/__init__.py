@@ -1,0 +1,1 @@
+"""The ``owdl`` command: one entry point, subcommands as verbs on nouns."""
