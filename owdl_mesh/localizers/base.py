@@ -1,0 +1,173 @@
+"""What a teacher can be: the :class:`Localizer` protocol, DESIGN.md §2.5.
+
+Every localizer answers a batch of RRF vectors ``x`` (float32, shape ``(n, n_inputs)``) in
+one of the answer kinds it offers:
+
+=========  ==========================  ===============================================
+kind       dtype / shape               meaning
+=========  ==========================  ===============================================
+``probs``  float32 ``(n, n_classes)``  class probability map P(c|x), rows sum to 1
+``ranks``  int32 ``(n, rank_depth)``   class ids from most to least likely (top-r)
+``label``  int32 ``(n,)``              top-1 class id
+=========  ==========================  ===============================================
+
+Class ids are global place classes (``0 .. n_classes-1``, a :class:`~owdl_mesh.places.PlaceGrid`
+cell index). A neural teacher offers all three kinds; a retrieval engine offers ``ranks``
+and ``label``; a minimal teacher offers only ``label``.
+
+This module is numpy-only; torch lives in the concrete localizers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from owdl_mesh.errors import DataError, KindUnavailable
+
+__all__ = [
+    "DEFAULT_RANK_DEPTH", "Localizer", "answers_from_probs", "answers_from_ranking",
+    "top1", "validate_questions", "validate_answers", "ReplayBuffer",
+]
+
+DEFAULT_RANK_DEPTH = 10
+
+
+@runtime_checkable
+class Localizer(Protocol):
+    """Anything that can localize. ``answer`` must be safe to call from any thread."""
+
+    n_inputs: int
+    n_classes: int
+    kinds: frozenset[str]
+    rank_depth: int
+
+    def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
+        """Answers for questions ``x`` (validated float32 ``(n, n_inputs)``) in ``kind``."""
+        ...
+
+
+def validate_questions(x: object, n_inputs: int, *, field_name: str = "x",
+                       max_rows: int | None = None) -> np.ndarray:
+    """Questions as a float32 C-contiguous ``(n, n_inputs)`` array, or a clear DataError.
+
+    Accepts a single vector ``(n_inputs,)`` as one row. Rejects other ranks, wrong widths,
+    non-numeric dtypes, NaN/inf, and more than ``max_rows`` rows.
+    """
+    a = np.asarray(x)
+    if a.dtype == object or not (np.issubdtype(a.dtype, np.floating)
+                                 or np.issubdtype(a.dtype, np.integer)):
+        raise DataError(f"{field_name} must be a numeric array (got dtype {a.dtype})")
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != n_inputs:
+        raise DataError(f"{field_name} must have shape (n, {n_inputs}) (got {np.shape(x)})")
+    if max_rows is not None and a.shape[0] > max_rows:
+        raise DataError(f"{field_name} has {a.shape[0]} rows, more than the cap of {max_rows}")
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if not np.isfinite(a).all():
+        bad = int((~np.isfinite(a)).any(axis=1).sum())
+        raise DataError(f"{field_name} contains NaN or infinite values ({bad} row(s))")
+    return a
+
+
+def answers_from_probs(probs: np.ndarray, kind: str, rank_depth: int = DEFAULT_RANK_DEPTH) -> np.ndarray:
+    """Convert a probability map to the requested kind (ties: lower class id first)."""
+    p = np.asarray(probs, dtype=np.float32)
+    if kind == "probs":
+        return np.ascontiguousarray(p)
+    order = np.argsort(-p, axis=1, kind="stable")
+    if kind == "ranks":
+        return np.ascontiguousarray(order[:, :rank_depth].astype(np.int32))
+    if kind == "label":
+        return np.ascontiguousarray(order[:, 0].astype(np.int32))
+    raise KindUnavailable(f"unknown answer kind {kind!r} (expected probs, ranks or label)")
+
+
+def answers_from_ranking(ranking: np.ndarray, kind: str, rank_depth: int = DEFAULT_RANK_DEPTH) -> np.ndarray:
+    """Convert rankings ``(n, r)`` to ``ranks`` or ``label`` answers."""
+    r = np.asarray(ranking)
+    if kind == "ranks":
+        return np.ascontiguousarray(r[:, :rank_depth].astype(np.int32))
+    if kind == "label":
+        return np.ascontiguousarray(r[:, 0].astype(np.int32))
+    raise KindUnavailable(f"a ranking cannot answer kind {kind!r} (only ranks, label)")
+
+
+def top1(y: np.ndarray, kind: str) -> np.ndarray:
+    """The top-1 class of each answer row, int64 ``(n,)``."""
+    a = np.asarray(y)
+    if kind == "probs":
+        return np.argmax(a, axis=1).astype(np.int64)
+    if kind == "ranks":
+        return a[:, 0].astype(np.int64)
+    if kind == "label":
+        return a.astype(np.int64).reshape(-1)
+    raise KindUnavailable(f"unknown answer kind {kind!r}")
+
+
+def validate_answers(y: object, kind: str, n: int, n_classes: int, rank_depth: int) -> np.ndarray:
+    """Check answers of ``kind`` for ``n`` rows (what a localizer returned or a peer sent)."""
+    a = np.asarray(y)
+    if kind == "probs":
+        if a.shape != (n, n_classes) or not np.issubdtype(a.dtype, np.floating):
+            raise DataError(f"probs answers must be float ({n}, {n_classes}) (got {a.dtype} {a.shape})")
+        if not np.isfinite(a).all() or (a < 0).any():
+            raise DataError("probs answers must be finite and non-negative")
+        return np.ascontiguousarray(a, dtype=np.float32)
+    if kind == "ranks":
+        if a.ndim != 2 or a.shape[0] != n or not 1 <= a.shape[1] <= n_classes \
+                or not np.issubdtype(a.dtype, np.integer):
+            raise DataError(f"ranks answers must be int ({n}, r<= {n_classes}) (got {a.dtype} {a.shape})")
+    elif kind == "label":
+        if a.shape != (n,) or not np.issubdtype(a.dtype, np.integer):
+            raise DataError(f"label answers must be int ({n},) (got {a.dtype} {a.shape})")
+    else:
+        raise KindUnavailable(f"unknown answer kind {kind!r}")
+    if a.size and (a.min() < 0 or a.max() >= n_classes):
+        raise DataError(f"{kind} answers must be class ids in 0..{n_classes - 1}")
+    return np.ascontiguousarray(a, dtype=np.int32)
+
+
+@dataclass(frozen=True)
+class ReplayBuffer:
+    """R real training samples per class kept beside a model (non-data-free, DESIGN §2.5).
+
+    ``x`` float32 ``(m, n_inputs)``, ``cls`` int64 ``(m,)`` true classes. Entry ids are row
+    indices. Build one with :meth:`from_samples`.
+    """
+
+    x: np.ndarray
+    cls: np.ndarray
+    _by_class: dict[int, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.x.ndim != 2 or self.cls.shape != (self.x.shape[0],):
+            raise DataError(f"replay buffer needs x (m, N) and cls (m,) (got {self.x.shape}, {self.cls.shape})")
+        for c in np.unique(self.cls):
+            self._by_class[int(c)] = np.flatnonzero(self.cls == c)
+
+    @classmethod
+    def from_samples(cls, x: np.ndarray, labels: np.ndarray, per_class: int,
+                     seed: int = 0) -> "ReplayBuffer":
+        """Keep ``per_class`` samples of each class, chosen with a seeded generator."""
+        rng = np.random.default_rng(seed)
+        keep: list[np.ndarray] = []
+        labels = np.asarray(labels, dtype=np.int64)
+        for c in np.unique(labels):
+            idx = np.flatnonzero(labels == c)
+            keep.append(np.sort(rng.choice(idx, size=min(per_class, idx.size), replace=False)))
+        sel = np.concatenate(keep) if keep else np.zeros(0, dtype=np.int64)
+        return cls(np.ascontiguousarray(x[sel], dtype=np.float32), labels[sel])
+
+    @property
+    def classes(self) -> np.ndarray:
+        return np.array(sorted(self._by_class), dtype=np.int64)
+
+    def ids_of_class(self, c: int) -> np.ndarray:
+        return self._by_class.get(int(c), np.zeros(0, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])

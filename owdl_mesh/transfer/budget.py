@@ -1,0 +1,118 @@
+"""The transfer budget, DESIGN.md §3.2.
+
+A teacher publishes caps (a :class:`Budget` in its card); a student asks for a budget within
+them; the teacher grants ``requested.clamp(caps)`` or refuses. The teacher's side enforces
+every field of the granted budget — a questioner cannot exceed one by any trick:
+
+=====================  =======================================================  ============
+field                  meaning                                                  enforced by
+=====================  =======================================================  ============
+``max_questions``      T′: rows a questioner may ``ask`` in total               host record
+``max_per_class``      T: samples per class in the reply (history + replay)     host record
+``max_total``          samples in the reply, all classes                        host record
+``max_replay_per_class`` R: real replay samples per class it may read           host record
+``max_reply_bytes``    size of the encoded reply (``SampleSet.count_bytes``)    host record
+``kind``               answer kind the questioner sees: probs | ranks | label   host record
+``wall_time_s``        wall-clock time of the whole transfer                    runner
+``think_time_s``       the questioner's own CPU time (model time excluded)      runner
+``memory_mb``          address space of a sandboxed questioner                  sandbox
+=====================  =======================================================  ============
+
+KT cost is the number of samples that cross the channel (paper: T per class); bytes are
+counted too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from owdl_mesh.errors import BudgetRefused, ConfigError
+
+__all__ = ["KINDS", "KIND_RICHNESS", "Budget"]
+
+#: Answer kinds, richest first.
+KINDS: tuple[str, ...] = ("probs", "ranks", "label")
+#: Higher is richer: a teacher that offers probs can also answer ranks and labels.
+KIND_RICHNESS: dict[str, int] = {"probs": 2, "ranks": 1, "label": 0}
+
+_INT_FIELDS = ("max_questions", "max_per_class", "max_total", "max_replay_per_class",
+               "max_reply_bytes", "memory_mb")
+_FLOAT_FIELDS = ("wall_time_s", "think_time_s")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Budget:
+    """Caps of one transfer. Validated on construction; see the module docstring."""
+
+    max_questions: int = 10_000
+    max_per_class: int = 10
+    max_total: int = 1_000
+    max_replay_per_class: int = 0
+    max_reply_bytes: int = 8 * 1024 * 1024
+    kind: str = "probs"
+    wall_time_s: float = 60.0
+    think_time_s: float = 30.0
+    memory_mb: int = 1024
+
+    def __post_init__(self) -> None:
+        for name in _INT_FIELDS:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ConfigError(f"{name} must be an integer (got {v!r})")
+        for name in ("max_questions", "max_per_class", "max_total", "max_reply_bytes",
+                     "memory_mb"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be > 0 (got {getattr(self, name)})")
+        if self.max_replay_per_class < 0:
+            raise ConfigError(f"max_replay_per_class must be >= 0 (got {self.max_replay_per_class})")
+        for name in _FLOAT_FIELDS:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0 or v != v:
+                raise ConfigError(f"{name} must be a number > 0 (got {v!r})")
+            object.__setattr__(self, name, float(v))
+        if self.kind not in KINDS:
+            raise ConfigError(f"kind must be one of {', '.join(KINDS)} (got {self.kind!r})")
+
+    # -- negotiation -----------------------------------------------------------------
+    def clamp(self, caps: "Budget", offered_kinds: frozenset[str] | set[str] | None = None) -> "Budget":
+        """The budget a teacher grants for this request under its ``caps``.
+
+        Every numeric field becomes ``min(requested, cap)``. The answer kind is never
+        upgraded: a request for a kind the teacher does not offer (``offered_kinds``,
+        default ``{caps.kind}`` and every poorer kind) is refused with
+        :class:`BudgetRefused`.
+        """
+        offered = (set(offered_kinds) if offered_kinds is not None
+                   else {k for k in KINDS if KIND_RICHNESS[k] <= KIND_RICHNESS[caps.kind]})
+        if self.kind not in offered:
+            raise BudgetRefused(f"answer kind {self.kind!r} is not offered by this teacher "
+                                f"(offered: {', '.join(k for k in KINDS if k in offered)})")
+        fields: dict[str, Any] = {"kind": self.kind}
+        for name in _INT_FIELDS + _FLOAT_FIELDS:
+            fields[name] = min(getattr(self, name), getattr(caps, name))
+        if self.max_replay_per_class > 0 and caps.max_replay_per_class == 0:
+            raise BudgetRefused("replay samples were requested but this teacher offers no replay "
+                                f"(requested max_replay_per_class={self.max_replay_per_class})")
+        return Budget(**fields)
+
+    def replace(self, **changes: Any) -> "Budget":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    # -- wire ------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "Budget":
+        """Build from a decoded map; unknown keys are rejected with a message naming them."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"budget must be a map (got {type(d).__name__})")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(map(str, d)) - known)
+        if unknown:
+            raise ConfigError(f"unknown budget field(s): {', '.join(unknown)} "
+                              f"(known: {', '.join(sorted(known))})")
+        return cls(**d)
