@@ -1,0 +1,369 @@
+"""A durable, tamper-evident record of knowledge transfers (issue 5, DESIGN.md §3.2).
+
+Both peers of a transfer write one row each: the teacher when it has served (or refused) a
+request, the student when the reply has been received (or has failed). Rows are never
+updated or deleted.
+
+Storage
+-------
+One SQLite file in WAL mode with ``synchronous=FULL``: a row is either committed whole or
+absent, so a peer killed mid-write (SIGKILL, power cut after fsync) leaves a ledger whose
+chain still verifies. Several processes may append to one file (``BEGIN IMMEDIATE``
+serialises them); within a process a :class:`Ledger` is safe to share between threads.
+
+Chain rule
+----------
+Row ``i`` stores ``hash_i = sha256(hash_{i-1} || canonical_json(row_i))`` as hex, with
+``hash_0`` = 64 zeros and ``canonical_json`` = UTF-8 JSON with sorted keys, no spaces, of
+every column except ``seq`` and ``hash`` (``prev_hash`` included). Editing, deleting or
+reordering any committed row breaks the chain at that row, which :meth:`Ledger.verify`
+reports with :class:`~owdl_mesh.errors.LedgerTampered`. (Truncating the newest rows is not
+detectable from the file alone; :func:`reconcile` against the other side catches it.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from owdl_mesh.errors import LedgerError, LedgerTampered
+
+__all__ = ["LEDGER_SCHEMA_VERSION", "GENESIS", "LedgerEntry", "Ledger", "Reconciliation",
+           "reconcile"]
+
+LEDGER_SCHEMA_VERSION = 1
+GENESIS = "0" * 64
+ROLES = ("teacher", "student")
+OUTCOMES = ("ok", "error")
+
+_COLUMNS = (
+    "transfer_id", "time", "role", "robot_id", "teacher_id", "student_id", "questioner",
+    "questioner_sha256", "requested", "granted", "questions_used", "samples", "per_class",
+    "bytes", "layers", "outcome", "error_code", "error_message", "prev_hash",
+)
+_JSON_COLUMNS = ("requested", "granted", "per_class", "layers")
+
+_SCHEMA = f"""
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS transfers (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    transfer_id TEXT NOT NULL,
+    time REAL NOT NULL,
+    role TEXT NOT NULL CHECK (role IN ('teacher', 'student')),
+    robot_id TEXT NOT NULL,
+    teacher_id TEXT NOT NULL,
+    student_id TEXT NOT NULL,
+    questioner TEXT NOT NULL,
+    questioner_sha256 TEXT NOT NULL,
+    requested TEXT NOT NULL,
+    granted TEXT NOT NULL,
+    questions_used INTEGER NOT NULL,
+    samples INTEGER NOT NULL,
+    per_class TEXT NOT NULL,
+    bytes INTEGER NOT NULL,
+    layers TEXT NOT NULL,
+    outcome TEXT NOT NULL CHECK (outcome IN ('ok', 'error')),
+    error_code TEXT,
+    error_message TEXT,
+    prev_hash TEXT NOT NULL,
+    hash TEXT NOT NULL UNIQUE
+);
+CREATE INDEX IF NOT EXISTS transfers_tid ON transfers (transfer_id);
+INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', '{LEDGER_SCHEMA_VERSION}');
+"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class LedgerEntry:
+    """One side's record of one transfer.
+
+    ``robot_id`` is the robot that wrote the row (the teacher's id on the teacher's side).
+    ``requested``/``granted`` are :meth:`Budget.to_dict` maps (``{}`` when the request never
+    got that far); ``per_class`` maps class id → samples returned; ``bytes`` is the encoded
+    reply size (``SampleSet.count_bytes``, the same code that serialised it); ``layers`` the
+    isolation layers the questioner ran under (teacher side; the student copies what the
+    teacher reported).
+    """
+
+    transfer_id: str
+    role: str
+    robot_id: str
+    teacher_id: str
+    student_id: str
+    questioner: str
+    questioner_sha256: str
+    outcome: str
+    requested: dict[str, Any] = field(default_factory=dict)
+    granted: dict[str, Any] = field(default_factory=dict)
+    questions_used: int = 0
+    samples: int = 0
+    per_class: dict[int, int] = field(default_factory=dict)
+    bytes: int = 0
+    layers: tuple[str, ...] = ()
+    error_code: str | None = None
+    error_message: str | None = None
+    time: float = field(default_factory=time.time)
+    seq: int | None = None
+    hash: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.role not in ROLES:
+            raise LedgerError(f"ledger role must be one of {ROLES} (got {self.role!r})")
+        if self.outcome not in OUTCOMES:
+            raise LedgerError(f"ledger outcome must be one of {OUTCOMES} (got {self.outcome!r})")
+        if self.outcome == "error" and not self.error_code:
+            raise LedgerError("an error row needs an error_code")
+        object.__setattr__(self, "per_class", {int(k): int(v) for k, v in self.per_class.items()})
+        object.__setattr__(self, "layers", tuple(self.layers))
+
+    def _row(self, prev_hash: str) -> dict[str, Any]:
+        row = {c: getattr(self, c) for c in _COLUMNS if c != "prev_hash"}
+        row["prev_hash"] = prev_hash
+        row["per_class"] = {str(k): v for k, v in sorted(self.per_class.items())}
+        row["layers"] = list(self.layers)
+        return row
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["per_class"] = {str(k): v for k, v in sorted(self.per_class.items())}
+        d["layers"] = list(self.layers)
+        return d
+
+
+def _canonical(row: dict[str, Any]) -> bytes:
+    return json.dumps(row, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                      allow_nan=False).encode("utf-8")
+
+
+def chain_hash(prev_hash: str, row: dict[str, Any]) -> str:
+    """``sha256(prev_hash || canonical_json(row))`` as hex (the module's chain rule)."""
+    return hashlib.sha256(prev_hash.encode("ascii") + _canonical(row)).hexdigest()
+
+
+class Ledger:
+    """An append-only, hash-chained transfer ledger in one SQLite file.
+
+    Parameters
+    ----------
+    path:
+        The database file (created with its parent folder if missing).
+    readonly:
+        Open for reading only (``owdl audit``); appends raise :class:`LedgerError`.
+    """
+
+    def __init__(self, path: str | Path, *, readonly: bool = False) -> None:
+        self.path = Path(path)
+        self.readonly = readonly
+        self._lock = threading.Lock()
+        try:
+            if readonly:
+                if not self.path.is_file():
+                    raise LedgerError(f"ledger {self.path} does not exist")
+                self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True,
+                                           check_same_thread=False, timeout=30.0)
+            else:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=30.0,
+                                           isolation_level=None)
+                self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.execute("PRAGMA synchronous=FULL")
+                self._db.executescript(_SCHEMA)
+            version = self._db.execute(
+                "SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.Error as exc:
+            raise LedgerError(f"cannot open ledger {self.path}: {exc}") from None
+        if version is None or int(version[0]) != LEDGER_SCHEMA_VERSION:
+            raise LedgerError(f"ledger {self.path} has schema version "
+                              f"{version[0] if version else None!r} (expected {LEDGER_SCHEMA_VERSION})")
+
+    # -- lifecycle -------------------------------------------------------------------
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> "Ledger":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- writing ---------------------------------------------------------------------
+    def append(self, entry: LedgerEntry) -> LedgerEntry:
+        """Commit ``entry`` as the next row of the chain; returns it with ``seq`` and ``hash``.
+
+        The read of the previous hash and the insert are one ``BEGIN IMMEDIATE``
+        transaction, so concurrent writers (threads or processes) cannot fork the chain.
+        """
+        if self.readonly:
+            raise LedgerError(f"ledger {self.path} is open read-only")
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    last = self._db.execute(
+                        "SELECT hash FROM transfers ORDER BY seq DESC LIMIT 1").fetchone()
+                    prev = last[0] if last else GENESIS
+                    row = entry._row(prev)
+                    h = chain_hash(prev, row)
+                    values = [json.dumps(row[c], sort_keys=True, separators=(",", ":"))
+                              if c in _JSON_COLUMNS else row[c] for c in _COLUMNS]
+                    cur = self._db.execute(
+                        f"INSERT INTO transfers ({', '.join(_COLUMNS)}, hash) "
+                        f"VALUES ({', '.join('?' * (len(_COLUMNS) + 1))})", [*values, h])
+                    seq = cur.lastrowid
+                    self._db.execute("COMMIT")
+                except BaseException:
+                    self._db.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                raise LedgerError(f"cannot append to ledger {self.path}: {exc}") from None
+        return dataclasses.replace(entry, seq=seq, hash=h)
+
+    # -- reading ---------------------------------------------------------------------
+    def _rows(self) -> Iterator[tuple[dict[str, Any], int, str]]:
+        with self._lock:
+            try:
+                cur = self._db.execute(
+                    f"SELECT seq, {', '.join(_COLUMNS)}, hash FROM transfers ORDER BY seq")
+                rows = cur.fetchall()
+            except sqlite3.Error as exc:
+                raise LedgerError(f"cannot read ledger {self.path}: {exc}") from None
+        for r in rows:
+            seq, *vals, h = r
+            row = dict(zip(_COLUMNS, vals))
+            for c in _JSON_COLUMNS:
+                try:
+                    row[c] = json.loads(row[c])
+                except (TypeError, ValueError):
+                    raise LedgerTampered(f"ledger {self.path} row {seq}: column {c} is not JSON") from None
+            yield row, seq, h
+
+    def entries(self) -> list[LedgerEntry]:
+        """All rows, oldest first (not verified; call :meth:`verify` for that)."""
+        out = []
+        for row, seq, h in self._rows():
+            fields = {c: row[c] for c in _COLUMNS if c != "prev_hash"}
+            fields["per_class"] = {int(k): int(v) for k, v in row["per_class"].items()}
+            fields["layers"] = tuple(row["layers"])
+            out.append(LedgerEntry(**fields, seq=seq, hash=h))
+        return out
+
+    def verify(self) -> int:
+        """Check the whole chain; returns the number of rows.
+
+        Raises
+        ------
+        LedgerTampered
+            At the first row whose ``prev_hash`` or ``hash`` does not follow the chain rule,
+            naming the row's ``seq``.
+        """
+        prev = GENESIS
+        n = 0
+        for row, seq, h in self._rows():
+            if row["prev_hash"] != prev:
+                raise LedgerTampered(f"ledger {self.path} row {seq}: prev_hash does not match "
+                                     f"the previous row (expected {prev[:12]}…, got "
+                                     f"{str(row['prev_hash'])[:12]}…): a row was removed or reordered")
+            want = chain_hash(prev, row)
+            if want != h:
+                raise LedgerTampered(f"ledger {self.path} row {seq}: contents do not match "
+                                     f"its hash (expected {want[:12]}…, got {str(h)[:12]}…)")
+            prev = h
+            n += 1
+        return n
+
+    def totals(self) -> dict[str, Any]:
+        """Per-peer and per-class totals of successful transfers (failures counted apart).
+
+        Returns ``{"rows", "per_peer": {peer: {transfers, failed, samples, bytes,
+        questions}}, "per_class": {class: samples}}``, where *peer* is the other robot of
+        each row (the student on a teacher's ledger and vice versa).
+        """
+        per_peer: dict[str, dict[str, int]] = {}
+        per_class: dict[int, int] = {}
+        rows = 0
+        for e in self.entries():
+            rows += 1
+            peer = e.student_id if e.role == "teacher" else e.teacher_id
+            t = per_peer.setdefault(peer, {"transfers": 0, "failed": 0, "samples": 0,
+                                           "bytes": 0, "questions": 0})
+            if e.outcome == "ok":
+                t["transfers"] += 1
+                t["samples"] += e.samples
+                t["bytes"] += e.bytes
+                t["questions"] += e.questions_used
+                for c, n in e.per_class.items():
+                    per_class[c] = per_class.get(c, 0) + n
+            else:
+                t["failed"] += 1
+        return {"rows": rows, "per_peer": dict(sorted(per_peer.items())),
+                "per_class": {str(c): per_class[c] for c in sorted(per_class)}}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Reconciliation:
+    """Result of :func:`reconcile`. ``ok`` when both sides agree on every shared transfer
+    and neither has a successful transfer the other lacks."""
+
+    matched: int
+    only_teacher: tuple[str, ...]
+    only_student: tuple[str, ...]
+    mismatches: tuple[dict[str, Any], ...]
+
+    @property
+    def ok(self) -> bool:
+        return not (self.only_teacher or self.only_student or self.mismatches)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"ok": self.ok, "matched": self.matched, "only_teacher": list(self.only_teacher),
+                "only_student": list(self.only_student), "mismatches": list(self.mismatches)}
+
+
+_AGREE = ("teacher_id", "student_id", "questioner_sha256", "granted", "samples", "per_class",
+          "bytes", "outcome")
+
+
+def reconcile(teacher: Ledger, student: Ledger) -> Reconciliation:
+    """Match a teacher's ledger against a student's by ``transfer_id``.
+
+    Only rows between the two robots are compared (a teacher serves many students, a
+    student meets many teachers). Fields that must agree: :data:`_AGREE`. A failed
+    transfer the teacher never saw (e.g. a dead peer) is not a discrepancy; a successful
+    one is.
+    """
+    t_rows = [e for e in teacher.entries() if e.role == "teacher"]
+    s_rows = [e for e in student.entries() if e.role == "student"]
+    t_ids = {e.robot_id for e in t_rows}
+    s_ids = {e.robot_id for e in s_rows}
+    t_map = {e.transfer_id: e for e in t_rows if e.student_id in s_ids}
+    s_map = {e.transfer_id: e for e in s_rows if e.teacher_id in t_ids}
+    mismatches = []
+    matched = 0
+    for tid in sorted(set(t_map) & set(s_map)):
+        a, b = t_map[tid], s_map[tid]
+        diff = {f: {"teacher": _jsonable(getattr(a, f)), "student": _jsonable(getattr(b, f))}
+                for f in _AGREE if getattr(a, f) != getattr(b, f)}
+        if diff:
+            mismatches.append({"transfer_id": tid, "fields": diff})
+        else:
+            matched += 1
+    only_t = tuple(sorted(t for t in set(t_map) - set(s_map) if t_map[t].outcome == "ok"))
+    only_s = tuple(sorted(t for t in set(s_map) - set(t_map) if s_map[t].outcome == "ok"))
+    return Reconciliation(matched=matched, only_teacher=only_t, only_student=only_s,
+                          mismatches=tuple(mismatches))
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): v2 for k, v2 in v.items()}
+    if isinstance(v, tuple):
+        return list(v)
+    return v

@@ -1,0 +1,130 @@
+"""The audit ledger: chain verification, tamper detection, totals, reconciliation, crash safety."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from owdl_mesh.errors import LedgerError, LedgerTampered
+from owdl_mesh.ledger import Ledger, LedgerEntry, reconcile
+
+
+def _entry(tid: str, role: str = "teacher", **kw) -> LedgerEntry:
+    base = dict(transfer_id=tid, role=role, robot_id="t1" if role == "teacher" else "s1",
+                teacher_id="t1", student_id="s1", questioner="entropy", questioner_sha256="ab" * 32,
+                outcome="ok", requested={"max_per_class": 10}, granted={"max_per_class": 5},
+                questions_used=100, samples=10, per_class={3: 5, 7: 5}, bytes=4321,
+                layers=("seccomp", "rlimits"))
+    base.update(kw)
+    return LedgerEntry(**base)
+
+
+def test_append_verify_and_read_back(tmp_path):
+    with Ledger(tmp_path / "l.db") as led:
+        a = led.append(_entry("x1"))
+        b = led.append(_entry("x2", outcome="error", error_code="budget.refused", samples=0,
+                              per_class={}))
+        assert a.seq == 1 and b.seq == 2 and a.hash != b.hash
+        assert led.verify() == 2
+        back = led.entries()
+    assert back[0].per_class == {3: 5, 7: 5} and back[0].layers == ("seccomp", "rlimits")
+    assert back[1].error_code == "budget.refused"
+    assert back[1].hash == b.hash
+
+
+@pytest.mark.parametrize("sql", [
+    "UPDATE transfers SET samples = 99 WHERE seq = 1",
+    "UPDATE transfers SET per_class = '{\"3\":9}' WHERE seq = 2",
+    "DELETE FROM transfers WHERE seq = 2",
+])
+def test_tampering_is_detected(tmp_path, sql):
+    path = tmp_path / "l.db"
+    with Ledger(path) as led:
+        for i in range(3):
+            led.append(_entry(f"x{i}"))
+    db = sqlite3.connect(path)
+    db.execute(sql)
+    db.commit()
+    db.close()
+    with Ledger(path, readonly=True) as led, pytest.raises(LedgerTampered, match="row"):
+        led.verify()
+
+
+def test_readonly_refuses_append_and_missing_file(tmp_path):
+    path = tmp_path / "l.db"
+    Ledger(path).close()
+    with Ledger(path, readonly=True) as led, pytest.raises(LedgerError, match="read-only"):
+        led.append(_entry("x"))
+    with pytest.raises(LedgerError, match="does not exist"):
+        Ledger(tmp_path / "nope.db", readonly=True)
+
+
+def test_totals_per_peer_and_class(tmp_path):
+    with Ledger(tmp_path / "l.db") as led:
+        led.append(_entry("a"))
+        led.append(_entry("b", student_id="s2", per_class={3: 2}, samples=2))
+        led.append(_entry("c", outcome="error", error_code="mesh.busy"))
+        t = led.totals()
+    assert t["rows"] == 3
+    assert t["per_peer"]["s1"] == {"transfers": 1, "failed": 1, "samples": 10, "bytes": 4321,
+                                   "questions": 100}
+    assert t["per_class"] == {"3": 7, "7": 5}
+
+
+def test_reconcile_finds_agreement_gaps_and_mismatches(tmp_path):
+    with Ledger(tmp_path / "t.db") as t, Ledger(tmp_path / "s.db") as s:
+        for tid in ("a", "b", "c"):
+            t.append(_entry(tid))
+        s.append(_entry("a", role="student"))
+        s.append(_entry("b", role="student", samples=11))
+        s.append(_entry("d", role="student", outcome="error", error_code="mesh.unavailable"))
+        r = reconcile(t, s)
+    assert r.matched == 1 and not r.ok
+    assert r.only_teacher == ("c",) and r.only_student == ()
+    assert r.mismatches[0]["transfer_id"] == "b"
+    assert r.mismatches[0]["fields"]["samples"] == {"teacher": 10, "student": 11}
+
+
+def test_error_row_needs_code():
+    with pytest.raises(LedgerError, match="error_code"):
+        _entry("x", outcome="error")
+
+
+WRITER = textwrap.dedent("""
+    import sys
+    from owdl_mesh.ledger import Ledger, LedgerEntry
+    led = Ledger(sys.argv[1])
+    i = 0
+    while True:
+        led.append(LedgerEntry(transfer_id=f"w{i}", role="teacher", robot_id="t", teacher_id="t",
+                               student_id="s", questioner="rr", questioner_sha256="0" * 64,
+                               outcome="ok", per_class={i % 7: 1}, samples=1, bytes=10))
+        i += 1
+        if i == 20:
+            print("ready", flush=True)
+""")
+
+
+def test_writer_killed_mid_write_leaves_a_consistent_ledger(tmp_path):
+    path = tmp_path / "crash.db"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"  # readiness by the writer's own word
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.stdout.close()
+    with Ledger(path) as led:
+        n = led.verify()
+        assert n >= 20
+        led.append(_entry("after-crash"))  # the chain continues where the writer stopped
+        assert led.verify() == n + 1
