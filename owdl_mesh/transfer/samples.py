@@ -210,3 +210,7 @@ def _plain_decode(obj: dict[str, Any]) -> SampleSet:
 
 register_codec(Codec("plain", _plain_encode, _plain_decode, lossless=True,
                      description="msgpack; float32 x, answers as answered, int32 classes"))
+
+# The compact codecs register themselves here so every process that can decode a sample set
+# knows them (imported last: the module needs the names defined above).
+from owdl_mesh.transfer import codec_compact as _codec_compact  # noqa: E402,F401
