@@ -1,0 +1,151 @@
+"""Model files: weights plus metadata, written atomically, loaded without running code.
+
+Format: one file written by ``torch.save`` holding a plain dict
+``{"format": "owdl.model", "version": 1, "meta": <JSON text>, "state": {name: tensor}}``
+and read back with ``torch.load(weights_only=True)`` — the restricted unpickler that
+accepts only tensors and primitive containers, so a model file can never execute code.
+The metadata is JSON text (not a pickled object) and is validated on load with unknown
+keys rejected.
+
+Writes go to a temporary file in the same directory, are fsync'ed, then ``os.replace``d
+over the target (and the directory fsync'ed), so a crash leaves either the old file or
+the new one, never a torn one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from owdl_mesh.errors import ModelError
+
+__all__ = ["ModelMeta", "MODEL_FORMAT", "save_model_file", "load_model_file", "atomic_write"]
+
+MODEL_FORMAT = "owdl.model"
+_VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelMeta:
+    """What a model file says about its model.
+
+    ``kind`` the model family (``mlp``); ``classes`` the global class ids it was trained on
+    (its known classes); ``session`` the data session of its own training data, if any;
+    ``lineage`` the steps that made it, oldest first (e.g. ``("supervised",
+    "distil:teacher-7")``); ``n_inputs``/``n_classes``/``hidden``/``rank_depth`` its shape;
+    ``kinds`` the answer kinds it offers; ``extra`` free JSON-able notes.
+    """
+
+    kind: str
+    n_inputs: int
+    n_classes: int
+    kinds: tuple[str, ...]
+    hidden: int = 0
+    rank_depth: int = 10
+    classes: tuple[int, ...] = ()
+    session: str | None = None
+    lineage: tuple[str, ...] = ()
+    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def evolve(self, *, classes: tuple[int, ...] | None = None, session: str | None = None,
+               step: str | None = None) -> "ModelMeta":
+        """A copy with new known classes / session and ``step`` appended to the lineage."""
+        return dataclasses.replace(
+            self, classes=self.classes if classes is None else tuple(classes),
+            session=self.session if session is None else session,
+            lineage=self.lineage + ((step,) if step else ()))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["kinds"], d["classes"], d["lineage"] = list(self.kinds), list(self.classes), list(self.lineage)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "ModelMeta":
+        if not isinstance(d, dict):
+            raise ModelError(f"model metadata must be a map (got {type(d).__name__})")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ModelError(f"unknown model metadata key(s): {', '.join(unknown)}")
+        try:
+            return cls(**{**d, "kinds": tuple(d.get("kinds", ())),
+                          "classes": tuple(int(c) for c in d.get("classes", ())),
+                          "lineage": tuple(str(s) for s in d.get("lineage", ()))})
+        except TypeError as exc:
+            raise ModelError(f"model metadata is incomplete: {exc}") from None
+
+
+def atomic_write(path: str | os.PathLike[str], write: Any) -> Path:
+    """Call ``write(fileobj)`` on a temp file beside ``path``, fsync, ``os.replace`` it in."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    try:  # make the rename itself durable
+        dfd = os.open(target.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+    return target
+
+
+def save_model_file(path: str | os.PathLike[str], meta: ModelMeta,
+                    state: dict[str, torch.Tensor]) -> Path:
+    """Atomically write ``meta`` and the tensors of ``state`` (CPU, contiguous) to ``path``."""
+    payload = {"format": MODEL_FORMAT, "version": _VERSION,
+               "meta": json.dumps(meta.to_dict(), sort_keys=True),
+               "state": {k: v.detach().cpu().contiguous() for k, v in state.items()}}
+    return atomic_write(path, lambda f: torch.save(payload, f))
+
+
+def load_model_file(path: str | os.PathLike[str],
+                    expect_kind: str | None = None) -> tuple[ModelMeta, dict[str, torch.Tensor]]:
+    """Read a model file; raise :class:`ModelError` for anything that is not one of ours."""
+    p = Path(path)
+    try:
+        payload = torch.load(p, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ModelError(f"model file {p} does not exist") from None
+    except Exception as exc:  # the restricted unpickler refuses anything but tensors/containers
+        raise ModelError(f"{p} is not a loadable model file: {type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
+    if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT:
+        raise ModelError(f"{p} is not an owdl model file (expected format {MODEL_FORMAT!r})")
+    if payload.get("version") != _VERSION:
+        raise ModelError(f"{p}: unsupported model file version {payload.get('version')!r} "
+                         f"(expected {_VERSION})")
+    if set(payload) != {"format", "version", "meta", "state"}:
+        raise ModelError(f"{p}: unexpected fields {sorted(set(payload) - {'format', 'version', 'meta', 'state'})}")
+    try:
+        meta = ModelMeta.from_dict(json.loads(payload["meta"]))
+    except (TypeError, ValueError) as exc:
+        raise ModelError(f"{p}: metadata is not valid JSON: {exc}") from None
+    state = payload["state"]
+    if not isinstance(state, dict) or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise ModelError(f"{p}: state must map names to tensors")
+    if expect_kind is not None and meta.kind != expect_kind:
+        raise ModelError(f"{p} holds a {meta.kind!r} model, expected {expect_kind!r}")
+    return meta, state

@@ -1,0 +1,248 @@
+"""The teacher link: what a student talks to, network-free (the in-memory twin of the mesh).
+
+A student sees a teacher only through :class:`TeacherLink`::
+
+    card = link.card()                                   # what the teacher offers
+    kind = pick_kind(card, program)                      # best kind both support
+    result = link.transfer(program, budget.replace(kind=kind), seed=1, params=None, codec="plain")
+
+:class:`LocalTeacher` implements it in memory (experiments, the student's own previous
+model, unit tests); the Zenoh teacher of :mod:`owdl_mesh.mesh` implements it over the
+network and serves requests with the very same :func:`serve_transfer`, so the refusal
+rules and budget clamping live in one place:
+
+1. the requested answer kind must be offered by the card and accepted by the program,
+   else ``questioner.kind``;
+2. a program that uses replay needs a teacher with replay, else ``questioner.kind``;
+3. the codec must be one the card advertises, else ``budget.refused``;
+4. the request is clamped field by field to the teacher's caps
+   (:meth:`~owdl_mesh.transfer.budget.Budget.clamp`, refusals ``budget.refused``);
+5. the runner runs the program under the granted budget and never raises for the
+   questioner's failures.
+
+Refusals come back as a :class:`~owdl_mesh.transfer.runner.TransferResult` with
+``ok=False`` and the stable code, never as an exception.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+from owdl_mesh.errors import BudgetRefused, ConfigError, KindUnavailable, OwdlError
+from owdl_mesh.transfer.budget import KIND_RICHNESS, KINDS, Budget
+from owdl_mesh.transfer.questioner import QuestionerProgram
+from owdl_mesh.transfer.record import TeacherModel
+from owdl_mesh.transfer.runner import InProcessRunner, Runner, TransferResult
+from owdl_mesh.transfer.samples import CODECS
+
+__all__ = ["PROTOCOL_VERSION", "Card", "TeacherLink", "serve_transfer", "LocalTeacher",
+           "pick_kind", "choose_questioner", "refusal"]
+
+#: Version of the transfer protocol (card, budget, selection semantics).
+PROTOCOL_VERSION = 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class Card:
+    """What a teacher offers, published before any transfer (DESIGN.md §6 ``…/card``).
+
+    ``kinds`` answer kinds offered (richest first); ``caps`` the most it grants per
+    transfer; ``replay`` whether it keeps real samples to replay; ``n_inputs`` N,
+    ``n_classes`` C, ``rank_depth`` r of ``ranks`` answers, ``k`` of the k-hot RRF inputs it
+    was trained on; ``classes`` its advertised classes-in-charge (``None``: not disclosed);
+    ``codecs`` sample-set codecs it can encode.
+    """
+
+    robot_id: str
+    kinds: tuple[str, ...]
+    caps: Budget
+    replay: bool
+    n_inputs: int
+    n_classes: int
+    rank_depth: int = 10
+    k: int = 10
+    classes: tuple[int, ...] | None = None
+    codecs: tuple[str, ...] = ("plain",)
+    protocol_version: int = PROTOCOL_VERSION
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.robot_id, str) or not self.robot_id:
+            raise ConfigError(f"robot_id must be a non-empty string (got {self.robot_id!r})")
+        kinds = tuple(self.kinds)
+        if not kinds or any(k not in KINDS for k in kinds) or len(set(kinds)) != len(kinds):
+            raise ConfigError(f"kinds must be distinct answer kinds from {KINDS} (got {self.kinds!r})")
+        object.__setattr__(self, "kinds", tuple(sorted(kinds, key=lambda k: -KIND_RICHNESS[k])))
+        if not isinstance(self.caps, Budget):
+            raise ConfigError(f"caps must be a Budget (got {type(self.caps).__name__})")
+        for name in ("n_inputs", "n_classes", "rank_depth", "k", "protocol_version"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ConfigError(f"{name} must be an integer > 0 (got {v!r})")
+        if self.classes is not None:
+            cl = tuple(int(c) for c in self.classes)
+            if any(not 0 <= c < self.n_classes for c in cl):
+                raise ConfigError(f"classes must be ids in 0..{self.n_classes - 1}")
+            object.__setattr__(self, "classes", cl)
+        codecs = tuple(self.codecs)
+        if not codecs or not all(isinstance(c, str) and c for c in codecs):
+            raise ConfigError(f"codecs must list codec names (got {self.codecs!r})")
+        object.__setattr__(self, "codecs", codecs)
+        if not isinstance(self.replay, bool):
+            raise ConfigError(f"replay must be True or False (got {self.replay!r})")
+
+    @classmethod
+    def for_model(cls, robot_id: str, model: TeacherModel, caps: Budget, *, k: int = 10,
+                  classes: Sequence[int] | None = None,
+                  codecs: Sequence[str] | None = None) -> "Card":
+        """The card of a local model: its kinds, replay, shape; ``caps`` as given."""
+        loc = model.localizer
+        return cls(robot_id=robot_id, kinds=tuple(k_ for k_ in KINDS if k_ in loc.kinds), caps=caps,
+                   replay=model.replay is not None and len(model.replay) > 0 and caps.max_replay_per_class > 0,
+                   n_inputs=int(loc.n_inputs), n_classes=int(loc.n_classes),
+                   rank_depth=int(getattr(loc, "rank_depth", 10)), k=k,
+                   classes=None if classes is None else tuple(int(c) for c in classes),
+                   codecs=tuple(codecs) if codecs is not None else tuple(sorted(CODECS)))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["caps"] = self.caps.to_dict()
+        d["kinds"], d["codecs"] = list(self.kinds), list(self.codecs)
+        d["classes"] = None if self.classes is None else list(self.classes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "Card":
+        """Build from a decoded map; unknown or missing keys are rejected by name."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"a card must be a map (got {type(d).__name__})")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(map(str, d)) - known)
+        if unknown:
+            raise ConfigError(f"unknown card field(s): {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        required = {"robot_id", "kinds", "caps", "replay", "n_inputs", "n_classes"}
+        missing = sorted(required - set(d))
+        if missing:
+            raise ConfigError(f"card is missing field(s): {', '.join(missing)}")
+        fields = dict(d)
+        fields["caps"] = Budget.from_dict(d["caps"])
+        for name in ("kinds", "codecs"):
+            if name in fields:
+                if not isinstance(fields[name], (list, tuple)):
+                    raise ConfigError(f"card {name} must be a list (got {type(fields[name]).__name__})")
+                fields[name] = tuple(fields[name])
+        if fields.get("classes") is not None:
+            if not isinstance(fields["classes"], (list, tuple)) or not all(
+                    isinstance(c, int) and not isinstance(c, bool) for c in fields["classes"]):
+                raise ConfigError("card classes must be a list of integer class ids or null")
+            fields["classes"] = tuple(fields["classes"])
+        return cls(**fields)
+
+
+@runtime_checkable
+class TeacherLink(Protocol):
+    """A teacher as a student sees it: a card and a transfer call (network or memory)."""
+
+    @property
+    def robot_id(self) -> str: ...
+
+    def card(self) -> Card: ...
+
+    def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
+                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult: ...
+
+
+def pick_kind(card: Card, program: QuestionerProgram) -> str:
+    """The best answer kind that ``program`` accepts (its order) and ``card`` offers.
+
+    Raises :class:`KindUnavailable` (``questioner.kind``) naming both sides when there is
+    none, or when the program needs replay and the teacher offers none.
+    """
+    if program.uses_replay and not card.replay:
+        raise KindUnavailable(f"questioner {program.name!r} needs replay samples, but teacher "
+                              f"{card.robot_id!r} offers no replay")
+    return program.pick_kind(set(card.kinds))
+
+
+def choose_questioner(card: Card, candidates: Sequence[QuestionerProgram]) -> tuple[QuestionerProgram, str]:
+    """The first of ``candidates`` (in preference order) that this teacher can serve, and its kind."""
+    reasons = []
+    for prog in candidates:
+        try:
+            return prog, pick_kind(card, prog)
+        except KindUnavailable as exc:
+            reasons.append(str(exc))
+    raise KindUnavailable("no questioner fits this teacher: " + "; ".join(reasons or ["no candidates"]))
+
+
+def refusal(program: QuestionerProgram, budget: Budget, exc: OwdlError) -> TransferResult:
+    """A refused transfer as a result (nothing ran)."""
+    return TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
+                          budget=budget, error_code=exc.code, error_message=str(exc), layers=("refused",))
+
+
+def serve_transfer(model: TeacherModel, caps: Budget, card: Card, runner: Runner,
+                   program: QuestionerProgram, requested: Budget, *, seed: int = 0,
+                   params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
+    """Serve one transfer request on the teacher's side (see the module docstring).
+
+    Never raises for a refusal or a failing questioner; returns the result with the
+    *granted* budget (``requested`` clamped to ``caps``) in ``result.budget``.
+    """
+    try:
+        if requested.kind not in card.kinds:
+            raise KindUnavailable(f"teacher {card.robot_id!r} does not answer kind "
+                                  f"{requested.kind!r} (offers {', '.join(card.kinds)})")
+        if requested.kind not in program.accepts:
+            raise KindUnavailable(f"questioner {program.name!r} does not accept kind {requested.kind!r} "
+                                  f"(accepts {', '.join(program.accepts)})")
+        if program.uses_replay and not card.replay:
+            raise KindUnavailable(f"questioner {program.name!r} needs replay samples, but teacher "
+                                  f"{card.robot_id!r} offers no replay")
+        if codec not in card.codecs or codec not in CODECS:
+            raise BudgetRefused(f"codec {codec!r} is not offered by teacher {card.robot_id!r} "
+                                f"(offers {', '.join(c for c in card.codecs if c in CODECS)})")
+        granted = requested.clamp(caps, offered_kinds=set(card.kinds))
+        if program.uses_replay and granted.max_replay_per_class == 0:
+            raise KindUnavailable(f"questioner {program.name!r} needs replay samples but the request "
+                                  "grants max_replay_per_class=0 (ask for at least 1)")
+    except OwdlError as exc:
+        return refusal(program, requested, exc)
+    return runner.run(program, model, granted, seed=seed, params=params, k=card.k, codec=codec)
+
+
+class LocalTeacher:
+    """An in-memory teacher: a :class:`TeacherModel` behind :func:`serve_transfer`.
+
+    Parameters
+    ----------
+    robot_id: the teacher's name.
+    model: its localizer and optional replay buffer.
+    caps: the most it grants per transfer.
+    runner: how questioners run (default :class:`InProcessRunner`, i.e. trusted code).
+    k: k of the k-hot RRF inputs of its model.
+    classes: classes-in-charge to advertise on the card (``None``: undisclosed).
+    """
+
+    def __init__(self, robot_id: str, model: TeacherModel, caps: Budget, runner: Runner | None = None,
+                 k: int = 10, classes: Sequence[int] | None = None,
+                 codecs: Sequence[str] | None = None) -> None:
+        self._robot_id = robot_id
+        self.model = model
+        self.caps = caps
+        self.runner: Runner = runner if runner is not None else InProcessRunner()
+        self._card = Card.for_model(robot_id, model, caps, k=k, classes=classes, codecs=codecs)
+
+    @property
+    def robot_id(self) -> str:
+        return self._robot_id
+
+    def card(self) -> Card:
+        return self._card
+
+    def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
+                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
+        return serve_transfer(self.model, self.caps, self._card, self.runner, program, budget,
+                              seed=seed, params=params, codec=codec)
