@@ -13,7 +13,8 @@ import numpy as np
 from owdl_mesh.perception.rrf import khot_from_ranking, random_rr
 
 __all__ = ["random_rr", "khot_from_ranking", "entropy", "top1", "best_per_class",
-           "balanced_take"]
+           "balanced_take", "question_rankings", "local_moves", "promote",
+           "diverse_best_per_class"]
 
 
 def entropy(p: np.ndarray) -> np.ndarray:
@@ -55,3 +56,150 @@ def balanced_take(classes: np.ndarray, per_class: int, rng: np.random.Generator)
         idx = np.flatnonzero(classes == c)
         out.append(rng.choice(idx, size=min(per_class, idx.size), replace=False))
     return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
+
+
+# -- local moves in k-hot space (used by the confidence and adaptive questioners) ----------
+
+def question_rankings(x: np.ndarray, k: int) -> np.ndarray:
+    """The top-``k`` input ids of each question in rank order, int64 ``(n, k)``.
+
+    For a k-hot RRF question this is exactly the ranking it was built from
+    (``khot_from_ranking(question_rankings(x, k), N) == x``). Ties: lower id first.
+    """
+    a = np.asarray(x, dtype=np.float32)
+    return np.argsort(-a, axis=1, kind="stable")[:, :k].astype(np.int64)
+
+
+def _fresh_ids(rng: np.random.Generator, rankings: np.ndarray, n_inputs: int) -> np.ndarray:
+    """One random input id per row that the row's ranking does not contain, ``(n,)``."""
+    n = rankings.shape[0]
+    out = rng.integers(0, n_inputs, size=n)
+    bad = (rankings == out[:, None]).any(axis=1)
+    while bad.any():  # a k-of-N ranking leaves N-k free ids, so this ends fast for k << N
+        out[bad] = rng.integers(0, n_inputs, size=int(bad.sum()))
+        bad = (rankings == out[:, None]).any(axis=1)
+    return out
+
+
+def local_moves(rng: np.random.Generator, rankings: np.ndarray, n_inputs: int,
+                swap_prob: float = 0.5, tail_from: float = 0.5) -> np.ndarray:
+    """One random local move per ranking: a neighbour of each k-hot question.
+
+    With probability ``swap_prob`` two adjacent ranks swap places (positions ``i, i+1``,
+    ``i`` uniform); otherwise the id at a tail position (uniform in
+    ``[floor(tail_from·k), k)``) is replaced by an id the ranking does not hold. The head of
+    a question carries most of its weight (``1/rank``), so both moves change it a little.
+
+    Parameters
+    ----------
+    rankings: int ``(n, k)`` distinct input ids per row (``k >= 1``).
+    n_inputs: N, the question width (``N > k`` for substitutions).
+
+    Returns int64 ``(n, k)`` rankings (new array; rows keep distinct ids).
+    """
+    r = np.array(rankings, dtype=np.int64, copy=True)
+    n, k = r.shape
+    if n == 0:
+        return r
+    rows = np.arange(n)
+    swap = rng.random(n) < swap_prob if k > 1 else np.zeros(n, bool)
+    if n_inputs <= k:
+        swap[:] = k > 1
+    if swap.any():
+        i = rng.integers(0, k - 1, size=int(swap.sum()))
+        sr = rows[swap]
+        a, b = r[sr, i].copy(), r[sr, i + 1].copy()
+        r[sr, i], r[sr, i + 1] = b, a
+    sub = ~swap
+    if sub.any():
+        lo = min(int(tail_from * k), k - 1)
+        pos = rng.integers(lo, k, size=int(sub.sum()))
+        sr = rows[sub]
+        r[sr, pos] = _fresh_ids(rng, r[sr], n_inputs)
+    return r
+
+
+def promote(rankings: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Put ``ids[j]`` at rank 1 of ``rankings[j]``, the others shifted down one place.
+
+    An id already in the ranking moves up to the front (the ids behind it keep their
+    order); a new id pushes the last one out. int ``(n, k)`` and ``(n,)`` → int64 ``(n, k)``.
+    """
+    r = np.asarray(rankings, dtype=np.int64)
+    t = np.asarray(ids, dtype=np.int64).reshape(-1)
+    n, k = r.shape
+    out = np.empty_like(r)
+    out[:, 0] = t
+    keep = r != t[:, None]
+    # drop the promoted id where present, else the last one, then keep the order of the rest
+    absent = keep.all(axis=1)
+    keep[absent, k - 1] = False
+    out[:, 1:] = r[keep].reshape(n, k - 1)
+    return out
+
+
+def diverse_best_per_class(classes: np.ndarray, score: np.ndarray, rankings: np.ndarray,
+                           per_class: int, max_shared: int, lowest: bool = True) -> np.ndarray:
+    """Like :func:`best_per_class`, but near-duplicate questions do not fill a class.
+
+    Walking each class from its best score, a row is skipped while it shares more than
+    ``max_shared`` of the first ``m`` ranked ids (as a set; ``m`` = the width of
+    ``rankings``) with a row already taken; skipped rows fill the class afterwards if it is
+    still short. ``max_shared >= m`` gives exactly :func:`best_per_class`.
+
+    Returns sorted row ids (int64).
+    """
+    classes = np.asarray(classes)
+    s = np.asarray(score, dtype=np.float64)
+    r = np.asarray(rankings)
+    order = np.lexsort((np.arange(s.size), s if lowest else -s, classes))
+    out: list[int] = []
+    start = 0
+    while start < order.size:
+        c = classes[order[start]]
+        stop = start
+        while stop < order.size and classes[order[stop]] == c:
+            stop += 1
+        taken: list[int] = []
+        skipped: list[int] = []
+        for i in order[start:stop]:
+            if len(taken) >= per_class:
+                break
+            row = set(r[i].tolist())
+            if all(len(row.intersection(r[j].tolist())) <= max_shared for j in taken):
+                taken.append(int(i))
+            else:
+                skipped.append(int(i))
+        taken += skipped[: max(0, per_class - len(taken))]
+        out += taken
+        start = stop
+    return np.sort(np.asarray(out, dtype=np.int64))
+
+
+def rank_in_class(classes: np.ndarray, score: np.ndarray, lowest: bool = True) -> np.ndarray:
+    """Position of each row within its class when the class is sorted by ``score``, ``(n,)``.
+
+    0 = the best row of its class (lowest score first by default); ties keep row order.
+    """
+    classes = np.asarray(classes)
+    s = np.asarray(score, dtype=np.float64)
+    n = s.size
+    order = np.lexsort((np.arange(n), s if lowest else -s, classes))
+    cls_sorted = classes[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(cls_sorted)) + 1] if n else np.zeros(0, np.int64)
+    pos = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n])) if n else np.zeros(0, np.int64)
+    out = np.empty(n, np.int64)
+    out[order] = pos
+    return out
+
+
+def round_robin(classes: np.ndarray, score: np.ndarray, limit: int, lowest: bool = True) -> np.ndarray:
+    """Sorted ids of at most ``limit`` rows taken class by class in turns (best first).
+
+    Every class gives its best row before any class gives its second, so when a total cap
+    binds, popular classes are undersampled and rare ones are kept.
+    """
+    r = rank_in_class(classes, score, lowest)
+    s = np.asarray(score, dtype=np.float64)
+    order = np.lexsort((np.arange(r.size), s if lowest else -s, r))
+    return np.sort(order[:max(0, int(limit))])

@@ -1,11 +1,15 @@
 """Random reciprocal-rank questions (the paper's ``rr`` scheme).
 
 Asks ``candidates`` random k-hot RRF questions (default: all of T′, the granted
-``max_questions``) and keeps, for every class the teacher predicts, the first T answers
-(``max_per_class``) — no scoring. Works with any teacher: it needs only the top-1 class,
-so it accepts ``probs``, ``ranks`` and ``label`` answers alike.
+``max_questions``; ``k`` is the teacher's) and keeps, for every class the teacher
+predicts, the first T answers (``max_per_class``) — no scoring. Needs only the top-1
+class, so it accepts ``probs``, ``ranks`` and ``label`` answers alike.
 
-Parameters (``PARAMS``): ``candidates`` — questions to ask, 0 = the whole of T′.
+Budget use: exactly ``candidates`` questions (asked in batches of ``batch`` rows); at most
+T per predicted class and ``max_total`` samples (classes taken in turns when it binds).
+
+Parameters (``PARAMS``): ``candidates`` — questions to ask, 0 = the whole of T′;
+``batch`` — rows per ``ask``.
 """
 
 import numpy as np
@@ -15,17 +19,22 @@ from owdl_mesh import qkit
 NAME = "rr"
 ACCEPTS = ("probs", "ranks", "label")
 USES_REPLAY = False
-PARAMS = {"candidates": 0}
+PARAMS = {"candidates": 0, "batch": 4096}
 
 
 def run(teacher, rng):
     b = teacher.budget
-    n = teacher.params["candidates"] or teacher.questions_left
-    n = min(n, teacher.questions_left)
-    x = qkit.random_rr(rng, n, teacher.n_inputs, teacher.k)
-    y = teacher.ask(x)
-    cls = qkit.top1(y, teacher.kind)
-    ids = qkit.best_per_class(cls, np.arange(n), b.max_per_class, lowest=True)
+    n = min(teacher.params["candidates"] or teacher.questions_left, teacher.questions_left)
+    step = max(1, int(teacher.params["batch"]))
+    answers = []
+    for start in range(0, n, step):
+        x = qkit.random_rr(rng, min(step, n - start), teacher.n_inputs, teacher.k)
+        answers.append(qkit.top1(teacher.ask(x), teacher.kind))
+    if not answers:
+        return {"history": []}
+    cls = np.concatenate(answers)
+    order = np.arange(cls.size)
+    ids = qkit.best_per_class(cls, order, b.max_per_class, lowest=True)
     if ids.size > b.max_total:
-        ids = np.sort(rng.choice(ids, size=b.max_total, replace=False))
+        ids = ids[qkit.round_robin(cls[ids], order[ids], b.max_total)]
     return {"history": ids.tolist()}

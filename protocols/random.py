@@ -1,0 +1,39 @@
+"""Uniform noise in the input space (the paper's ``random`` scheme — the floor).
+
+Asks ``candidates`` questions drawn uniformly from ``[0, 1]^N`` (default: all of T′, the
+granted ``max_questions``) and keeps, for every class the teacher predicts, the first T
+(``max_per_class``). Such questions lie far from the k-hot RRF vectors every localizer is
+trained on, so the pseudo-samples carry little of the teacher's knowledge; the paper
+reports that the framework fails with them, and the experiment keeps the scheme as the
+floor. Needs only the top-1 class: accepts ``probs``, ``ranks`` and ``label``.
+
+Budget use: exactly ``candidates`` questions (asked in batches of ``batch`` rows); at most
+T per predicted class and ``max_total`` samples (classes taken in turns when it binds).
+"""
+
+import numpy as np
+
+from owdl_mesh import qkit
+
+NAME = "random"
+ACCEPTS = ("probs", "ranks", "label")
+USES_REPLAY = False
+PARAMS = {"candidates": 0, "batch": 4096}
+
+
+def run(teacher, rng):
+    b = teacher.budget
+    n = min(teacher.params["candidates"] or teacher.questions_left, teacher.questions_left)
+    step = max(1, int(teacher.params["batch"]))
+    answers = []
+    for start in range(0, n, step):
+        x = rng.random((min(step, n - start), teacher.n_inputs)).astype(np.float32)
+        answers.append(qkit.top1(teacher.ask(x), teacher.kind))
+    if not answers:
+        return {"history": []}
+    cls = np.concatenate(answers)
+    order = np.arange(cls.size)
+    ids = qkit.best_per_class(cls, order, b.max_per_class, lowest=True)
+    if ids.size > b.max_total:
+        ids = ids[qkit.round_robin(cls[ids], order[ids], b.max_total)]
+    return {"history": ids.tolist()}
