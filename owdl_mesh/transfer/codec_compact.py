@@ -157,7 +157,7 @@ def encode_compact(s: SampleSet, *, codec: str = "compact", top_m: int = DEFAULT
     obj: dict[str, Any] = {"format": SAMPLESET_FORMAT, "codec": codec, "v": 1, "kind": s.kind,
                            "n_classes": nc, "n": n, "n_inputs": big_n, "k": k,
                            "khot": _pack_bits(mask),
-                           "xidx": wire.pack_array(ranks.reshape(-1, k).astype(xdt)),
+                           "xidx": wire.pack_array(ranks.reshape(ranks.shape[0], k).astype(xdt)),
                            "xdense": wire.pack_array(s.x[~mask])}
     if s.kind == "probs":
         m = min(top_m, nc)
