@@ -1,1 +1,12 @@
-"""learning."""
+"""The continual-learning student (DESIGN.md §4): KD losses, pseudo-datasets, the learner loop.
+
+Network-free: teachers are :class:`~owdl_mesh.transfer.link.TeacherLink` objects.
+"""
+
+from owdl_mesh.learning.config import LearningConfig
+from owdl_mesh.learning.kd import PseudoDataset, balance, distil, kd_loss, soft_targets
+from owdl_mesh.learning.learner import (EVENTS, ContinualLearner, Evaluation, LearnerEvent, StageReport,
+                                        evaluate)
+
+__all__ = ["LearningConfig", "PseudoDataset", "balance", "distil", "kd_loss", "soft_targets",
+           "ContinualLearner", "Evaluation", "LearnerEvent", "StageReport", "EVENTS", "evaluate"]

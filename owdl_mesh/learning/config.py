@@ -1,0 +1,128 @@
+"""Settings of the continual-learning student (DESIGN.md §4), loadable from TOML."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from owdl_mesh.errors import ConfigError
+
+__all__ = ["LearningConfig"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class LearningConfig:
+    """How a student distils each stage's pseudo-dataset.
+
+    Parameters
+    ----------
+    tau:
+        KD temperature τ (paper: not given; default 2). Soft targets and the student's
+        soft predictions are both taken at τ.
+    alpha:
+        Weight α of the soft term: ``loss = α·τ²·KL(p_τ ‖ q_τ) + (1−α)·CE(q, pseudo label)``
+        (default 0.5). Rows without soft targets (label-only answers) use ``CE`` alone.
+    epochs:
+        Passes over the balanced pseudo-dataset per distillation.
+    batch_size:
+        Minibatch size of the KD optimisation (Adam).
+    lr:
+        Adam step size.
+    weight_decay:
+        Adam L2 coefficient.
+    hidden:
+        Hidden width of each new student MLP (paper: 4096).
+    self_replay_per_class:
+        T′ of the cost-free self-replay: samples per class the previous student knew and
+        the teacher does not cover (paper: 100).
+    self_replay_question_factor:
+        Questions asked of the previous student per sample wanted (the RR questioner keeps
+        the first ``self_replay_per_class`` answers per predicted class out of
+        ``factor × per_class × |classes|`` random RR questions).
+    self_replay_questioner:
+        Questioner reference used for self-replay (default the built-in ``rr``).
+    balance:
+        Oversample rarer classes to the count of the most frequent one (DESIGN §4 step 3).
+    max_steps:
+        Cap on optimisation steps per distillation (0 = none); keeps the experiment's
+        wall time bounded whatever T is.
+    seed:
+        Base seed; every stage derives its own seeds from it.
+    """
+
+    tau: float = 2.0
+    alpha: float = 0.5
+    epochs: int = 10
+    batch_size: int = 256
+    lr: float = 3e-3
+    weight_decay: float = 0.0
+    hidden: int = 4096
+    self_replay_per_class: int = 100
+    self_replay_question_factor: int = 10
+    self_replay_questioner: str = "rr"
+    balance: bool = True
+    max_steps: int = 0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def num(name: str, lo: float, hi: float | None = None, *, lo_open: bool = False) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
+                raise ConfigError(f"{name} must be a number (got {v!r})")
+            if (v <= lo if lo_open else v < lo) or (hi is not None and v > hi):
+                rng = f"{'>' if lo_open else '>='} {lo}" + (f" and <= {hi}" if hi is not None else "")
+                raise ConfigError(f"{name} must be {rng} (got {v!r})")
+            object.__setattr__(self, name, float(v))
+
+        def integer(name: str, lo: int) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"{name} must be an integer >= {lo} (got {v!r})")
+
+        num("tau", 0.0, lo_open=True)
+        num("alpha", 0.0, 1.0)
+        num("lr", 0.0, lo_open=True)
+        num("weight_decay", 0.0)
+        for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
+                         ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
+            integer(name, lo)
+        if not isinstance(self.balance, bool):
+            raise ConfigError(f"balance must be true or false (got {self.balance!r})")
+        if not isinstance(self.self_replay_questioner, str) or not self.self_replay_questioner:
+            raise ConfigError("self_replay_questioner must be a questioner reference")
+
+    def replace(self, **changes: Any) -> "LearningConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "LearningConfig":
+        """Build from a map; unknown keys are rejected by name."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"learning settings must be a table (got {type(d).__name__})")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(map(str, d)) - known)
+        if unknown:
+            raise ConfigError(f"unknown learning setting(s): {', '.join(unknown)} "
+                              f"(known: {', '.join(sorted(known))})")
+        return cls(**d)
+
+    @classmethod
+    def from_toml(cls, path: str | Path, table: str | None = "learning") -> "LearningConfig":
+        """Read ``[learning]`` (or the whole file when ``table`` is None) from a TOML file."""
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+        if table is not None:
+            if table not in data:
+                raise ConfigError(f"{path}: no [{table}] table")
+            data = data[table]
+        return cls.from_dict(data)

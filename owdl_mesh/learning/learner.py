@@ -1,0 +1,306 @@
+"""The continual-learning student (DESIGN.md §4): one loop, small hooks.
+
+:class:`ContinualLearner` meets teachers one after another. Each stage builds a new student
+from a pseudo-dataset made of what the teacher sold (costly, counted) and what the
+previous student remembers (free, local), so knowledge accumulates without the student
+ever seeing real data of a foreign place. The learner only knows teachers as
+:class:`~owdl_mesh.transfer.link.TeacherLink` — in memory here, over Zenoh in the mesh.
+
+Every hook takes arguments and returns values; none mutate shared state except
+:meth:`ContinualLearner.run`/``stage``, which replace ``self.student`` on success only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from owdl_mesh.errors import LearningError, OwdlError
+from owdl_mesh.learning.config import LearningConfig
+from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
+from owdl_mesh.localizers.mlp import MLPLocalizer
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.link import LocalTeacher, TeacherLink, pick_kind, refusal
+from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
+from owdl_mesh.transfer.record import TeacherModel
+from owdl_mesh.transfer.runner import TransferResult
+from owdl_mesh.transfer.samples import SampleSet
+
+__all__ = ["ContinualLearner", "LearnerEvent", "StageReport", "Evaluation", "EVENTS"]
+
+#: Event names emitted by :class:`ContinualLearner`, in loop order.
+EVENTS: tuple[str, ...] = ("stage_start", "transfer", "self_replay", "balance", "distil",
+                           "evaluate", "checkpoint", "stage_end")
+
+
+@dataclass(frozen=True)
+class LearnerEvent:
+    """A progress event: ``name`` (one of :data:`EVENTS` or ``transfer_failed``), the stage, details."""
+
+    name: str
+    stage: int
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Top-1 accuracy on a labelled set, with per-class counts for any class grouping."""
+
+    top1: float
+    n: int
+    correct: dict[int, int]
+    total: dict[int, int]
+
+    def accuracy_on(self, classes: Sequence[int]) -> float | None:
+        """Sample-weighted accuracy over the test rows of ``classes`` (None if it has none)."""
+        tot = sum(self.total.get(int(c), 0) for c in classes)
+        if tot == 0:
+            return None
+        return sum(self.correct.get(int(c), 0) for c in classes) / tot
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"top1": self.top1, "n": self.n,
+                "per_class": {str(c): [self.correct[c], self.total[c]] for c in sorted(self.total)}}
+
+
+@dataclass
+class StageReport:
+    """What one stage did. ``ok`` false: the transfer failed and the student was kept."""
+
+    stage: int
+    teacher: str
+    ok: bool
+    transfer: dict[str, Any]
+    error_code: str | None = None
+    error_message: str | None = None
+    bought: int = 0
+    self_replay: int = 0
+    train_size: int = 0
+    classes: tuple[int, ...] = ()
+    evaluation: Evaluation | None = None
+    checkpoint: str | None = None
+    losses: list[float] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def reply_bytes(self) -> int:
+        return int(self.transfer.get("reply_bytes", 0))
+
+    @property
+    def questions_used(self) -> int:
+        return int(self.transfer.get("questions_used", 0))
+
+
+class ContinualLearner:
+    """A student that learns from a sequence of teachers.
+
+    Parameters
+    ----------
+    student:
+        The current (stage-0) model; it knows ``student.meta.classes``.
+    questioner:
+        The scheme used with every teacher (a program or a reference for
+        :func:`~owdl_mesh.transfer.questioner.load_questioner`).
+    budget:
+        What the student asks for: ``max_per_class`` is T (KT cost per class),
+        ``max_questions`` T′. The answer kind is picked per teacher
+        (:func:`~owdl_mesh.transfer.link.pick_kind`); a program that uses replay gets
+        ``max_replay_per_class = max_per_class`` if the budget asks for none.
+    config:
+        KD and self-replay settings.
+    params:
+        Parameters for the questioner (its ``PARAMS``).
+    codec:
+        Sample-set codec asked of the teacher.
+    evaluation:
+        ``(x, cls)`` test set evaluated after every stage (None: skip).
+    checkpoint_dir:
+        Where each stage's student is written atomically (None: no checkpoints).
+    on_event:
+        Called with a :class:`LearnerEvent` at every step (progress bars, logs, tests).
+    """
+
+    def __init__(self, student: MLPLocalizer, questioner: QuestionerProgram | str, budget: Budget,
+                 config: LearningConfig | None = None, *, params: dict[str, Any] | None = None,
+                 codec: str = "plain", evaluation: tuple[np.ndarray, np.ndarray] | None = None,
+                 checkpoint_dir: str | Path | None = None,
+                 on_event: Callable[[LearnerEvent], None] | None = None) -> None:
+        self.student = student
+        self.program = load_questioner(questioner)
+        self.budget = budget
+        self.config = config or LearningConfig()
+        self.params = dict(params or {})
+        self.codec = codec
+        self.evaluation = evaluation
+        self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+        self.on_event = on_event
+        self.self_replay_program = load_questioner(self.config.self_replay_questioner)
+        self.reports: list[StageReport] = []
+
+    def _emit(self, name: str, stage: int, **data: Any) -> None:
+        if self.on_event is not None:
+            self.on_event(LearnerEvent(name, stage, data))
+
+    def _seeds(self, stage: int) -> list[int]:
+        return [int(s) for s in np.random.SeedSequence([self.config.seed, stage]).generate_state(4)]
+
+    # -- the loop ---------------------------------------------------------------------------
+    def run(self, teachers: Sequence[TeacherLink]) -> list[StageReport]:
+        """Meet ``teachers`` in order (stage i = 1, 2, … meets ``teachers[i-1]``).
+
+        Call tree of one stage (:meth:`stage`)::
+
+            stage(teacher, i)
+            ├── transfer_from(teacher, seed)          → TransferResult  (T per class, counted)
+            │     └── on failure: evaluate, keep the student, report ok=False, next stage
+            ├── self_replay(previous, classes, seed)  → SampleSet       (free: rr on the old student)
+            ├── PseudoDataset.from_samples ×2 → concat
+            ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
+            ├── distil(data, seed)                    → new MLPLocalizer (Hinton KD)
+            ├── evaluate(student)                     → Evaluation
+            └── checkpoint(student, i)                → path            (atomic)
+
+        Returns one :class:`StageReport` per teacher (also kept in ``self.reports``).
+        """
+        out = []
+        for i, teacher in enumerate(teachers, start=1):
+            out.append(self.stage(teacher, i))
+        return out
+
+    def stage(self, teacher: TeacherLink, stage: int) -> StageReport:
+        """One stage against one teacher (see :meth:`run`)."""
+        t0 = time.monotonic()
+        s_transfer, s_self, s_balance, s_distil = self._seeds(stage)
+        self._emit("stage_start", stage, teacher=teacher.robot_id)
+        result = self.transfer_from(teacher, seed=s_transfer)
+        self._emit("transfer", stage, **result.summary())
+        if not result.ok or result.samples is None:
+            self._emit("transfer_failed", stage, code=result.error_code, message=result.error_message)
+            report = StageReport(stage, teacher.robot_id, False, result.summary(),
+                                 error_code=result.error_code, error_message=result.error_message,
+                                 classes=tuple(self.student.meta.classes),
+                                 evaluation=self.evaluate(self.student))
+            report.wall_s = time.monotonic() - t0
+            self.reports.append(report)
+            self._emit("stage_end", stage, ok=False)
+            return report
+        bought = result.samples
+        covered = set(int(c) for c in np.unique(bought.cls))
+        card_classes = teacher.card().classes
+        if card_classes is not None:
+            covered |= set(card_classes)
+        keep = [c for c in self.student.meta.classes if c not in covered]
+        remembered = self.self_replay(self.student, keep, seed=s_self)
+        self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
+        parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER),
+                 PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
+        data = PseudoDataset.concat(parts)
+        if self.config.balance:
+            data = self.balance(data, seed=s_balance)
+        self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
+        new, losses = self.distil(data, seed=s_distil)
+        new.meta = new.meta.evolve(step=f"stage{stage}:{self.program.name}@{teacher.robot_id}")
+        self._emit("distil", stage, losses=losses)
+        ev = self.evaluate(new)
+        self._emit("evaluate", stage, top1=None if ev is None else ev.top1)
+        path = self.checkpoint(new, stage)
+        self._emit("checkpoint", stage, path=None if path is None else str(path))
+        self.student = new
+        report = StageReport(stage, teacher.robot_id, True, result.summary(), bought=len(bought),
+                             self_replay=len(remembered), train_size=len(data), classes=data.classes,
+                             evaluation=ev, checkpoint=None if path is None else str(path),
+                             losses=losses, wall_s=time.monotonic() - t0)
+        self.reports.append(report)
+        self._emit("stage_end", stage, ok=True)
+        return report
+
+    # -- hooks ------------------------------------------------------------------------------
+    def transfer_from(self, teacher: TeacherLink, *, seed: int) -> TransferResult:
+        """Ask ``teacher`` for samples with this learner's questioner and budget.
+
+        The answer kind is the best both sides support; a mismatch or any link error comes
+        back as a failed :class:`TransferResult`, never as an exception.
+        """
+        try:
+            card = teacher.card()
+            kind = pick_kind(card, self.program)
+            budget = self.budget.replace(kind=kind)
+            if self.program.uses_replay and budget.max_replay_per_class == 0:
+                budget = budget.replace(max_replay_per_class=budget.max_per_class)
+            if not self.program.uses_replay and budget.max_replay_per_class:
+                budget = budget.replace(max_replay_per_class=0)
+        except OwdlError as exc:
+            return refusal(self.program, self.budget, exc)
+        try:
+            return teacher.transfer(self.program, budget, seed=seed, params=self.params or None,
+                                    codec=self.codec)
+        except OwdlError as exc:  # a networked link may raise (timeouts, busy peers)
+            return refusal(self.program, budget, exc)
+
+    def self_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
+        """Cost-free RR samples of ``classes`` from the previous student (DESIGN §4 step 2).
+
+        Runs the self-replay questioner (default ``rr``) in-process on ``previous``
+        through a :class:`LocalTeacher`, asking ``factor × per_class × |classes|`` random RR
+        questions and keeping up to ``self_replay_per_class`` answers per predicted class;
+        rows predicted outside ``classes`` are dropped. Answers are ``probs``.
+        """
+        per = self.config.self_replay_per_class
+        if not classes or per == 0:
+            return SampleSet.empty("probs", previous.n_inputs, previous.n_classes, previous.rank_depth)
+        q = self.config.self_replay_question_factor * per * len(classes)
+        caps = Budget(max_questions=q, max_per_class=per, max_total=per * previous.n_classes,
+                      kind="probs", wall_time_s=600.0, think_time_s=600.0)
+        link = LocalTeacher("previous-student", TeacherModel(previous), caps)
+        result = link.transfer(self.self_replay_program, caps, seed=seed)
+        if not result.ok or result.samples is None:
+            raise LearningError(f"self-replay on the previous student failed "
+                                f"[{result.error_code}]: {result.error_message}")
+        s = result.samples
+        return s.select(np.flatnonzero(np.isin(s.cls, np.asarray(list(classes), np.int64))))
+
+    def balance(self, data: PseudoDataset, *, seed: int) -> PseudoDataset:
+        """Class-balanced oversampling (:func:`owdl_mesh.learning.kd.balance`)."""
+        return balance(data, np.random.default_rng(seed))
+
+    def distil(self, data: PseudoDataset, *, seed: int) -> tuple[MLPLocalizer, list[float]]:
+        """A new student distilled from ``data`` (:func:`owdl_mesh.learning.kd.distil`)."""
+        new, losses = distil(data, self.config, n_inputs=self.student.n_inputs,
+                             n_classes=self.student.n_classes, seed=seed)
+        new.meta = dataclasses.replace(new.meta, session=self.student.meta.session,
+                                       lineage=self.student.meta.lineage + new.meta.lineage)
+        return new, losses
+
+    def evaluate(self, student: MLPLocalizer) -> Evaluation | None:
+        """Top-1 on the learner's test set (None when it has none)."""
+        if self.evaluation is None:
+            return None
+        return evaluate(student, *self.evaluation)
+
+    def checkpoint(self, student: MLPLocalizer, stage: int) -> Path | None:
+        """Write ``student`` atomically as ``stage-<i>.pt`` under ``checkpoint_dir``."""
+        if self.checkpoint_dir is None:
+            return None
+        path = self.checkpoint_dir / f"stage-{stage}.pt"
+        student.save(path)
+        return path
+
+
+def evaluate(model: Any, x: np.ndarray, cls: np.ndarray) -> Evaluation:
+    """Top-1 accuracy of ``model`` (anything with ``answer(x, 'label')``) on ``(x, cls)``."""
+    c = np.asarray(cls, np.int64)
+    if len(c) == 0:
+        return Evaluation(0.0, 0, {}, {})
+    pred = np.asarray(model.answer(np.asarray(x, np.float32), "label"), np.int64)
+    hit = pred == c
+    u, inv = np.unique(c, return_inverse=True)
+    tot = np.bincount(inv)
+    cor = np.bincount(inv, weights=hit.astype(np.float64)).astype(np.int64)
+    return Evaluation(float(hit.mean()), int(c.size), {int(a): int(b) for a, b in zip(u, cor)},
+                      {int(a): int(b) for a, b in zip(u, tot)})
