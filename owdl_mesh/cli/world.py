@@ -1,9 +1,116 @@
-"""`owdl` subcommands of this area (not built yet)."""
+"""``owdl world build`` and ``owdl world info``: the synthetic campus (or NCLT data) as datasets.
+
+Which world: ``--preset`` (default / quick / tiny), optionally a ``--config`` TOML file
+(keys of :class:`owdl_mesh.world.WorldConfig`, unknown keys rejected) and overrides
+``--seed``, ``--difficulty``, ``--views-per-class``; or ``--nclt ROOT`` for NCLT-format data.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import sys
+
+from owdl_mesh.errors import WorldError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's subcommands to ``sub``."""
+    """Add ``world build`` and ``world info`` to ``sub``."""
+    p = sub.add_parser("world", help="build and inspect the world datasets (synthetic campus or NCLT)",
+                       description="Build and inspect the per-session datasets the pipeline learns from.")
+    wsub = p.add_subparsers(dest="world_command", metavar="VERB")
+    b = wsub.add_parser("build", help="render views, build scene graphs, train the embedding GCN, cache",
+                        description="Build the world (or load it if it is cached already).")
+    _selection(b)
+    b.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument("--format", choices=("text", "json"), default="text")
+    b.set_defaults(func=_build)
+    i = wsub.add_parser("info", help="sessions, classes, sizes and the GCN's accuracy per session",
+                        description="Describe a built world (it must be in the cache).")
+    _selection(i)
+    i.add_argument("--format", choices=("text", "json"), default="text")
+    i.set_defaults(func=_info)
+    p.set_defaults(func=lambda args: (p.print_help(sys.stderr), 2)[1])
+
+
+def _selection(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=("default", "quick", "tiny"), default="default")
+    p.add_argument("-c", "--config", metavar="TOML", help="world settings file (WorldConfig keys)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--difficulty", type=float)
+    p.add_argument("--views-per-class", type=int)
+    p.add_argument("--cache-dir", help="default: $OWDL_CACHE or ~/.cache/owdl_mesh")
+    p.add_argument("--nclt", metavar="ROOT", help="read NCLT-format data under ROOT instead")
+    p.add_argument("--camera", default="Cam1", help="NCLT camera folder that looks forward")
+
+
+def _config(args: argparse.Namespace):
+    from owdl_mesh.world import WorldConfig
+
+    if args.config:
+        cfg = WorldConfig.from_toml(args.config)
+    else:
+        cfg = getattr(WorldConfig, args.preset)()
+    changes = {k: v for k, v in (("seed", args.seed), ("difficulty", args.difficulty),
+                                 ("views_per_class", args.views_per_class)) if v is not None}
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
+def _open(args: argparse.Namespace, build: bool, workers: int | None = None, progress: bool = True):
+    if args.nclt:
+        from owdl_mesh.world.nclt import NCLTConfig, load_nclt
+
+        return load_nclt(args.nclt, NCLTConfig(camera=args.camera), cache_dir=args.cache_dir,
+                         progress=progress)
+    from owdl_mesh.world import cached_world, load_world
+
+    cfg = _config(args)
+    if build:
+        return load_world(cfg, cache_dir=args.cache_dir, progress=progress, workers=workers)
+    w = cached_world(cfg, cache_dir=args.cache_dir)
+    if w is None:
+        raise WorldError(f"world {cfg.cache_key()} is not built yet (run `owdl world build` "
+                         "with the same options)")
+    return w
+
+
+def _print(info: dict, fmt: str) -> None:
+    if fmt == "json":
+        print(json.dumps(info, indent=1))
+        return
+    g = info["grid"]
+    print(f"world      {info['path']}  ({info['source']}, key {info['cache_key']})")
+    print(f"classes    {info['n_classes']} ({g['rows']}×{g['cols']} grid over "
+          f"x {g['x_min']:.1f}..{g['x_max']:.1f} m, y {g['y_min']:.1f}..{g['y_max']:.1f} m); "
+          f"k-hot RRF k={info['k']}")
+    print(f"embedding  {info['embedding_session']}    test {info['test_session']}    "
+          f"training sessions {len(info['training_sessions'])}")
+    t = info.get("timings_s") or {}
+    if t:
+        print("build      " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()))
+    print()
+    print(f"{'session':<12} {'role':<10} {'views':>7} {'classes':>7} {'GCN top-1':>9}")
+    for s in info["sessions"]:
+        role = ("embedding" if s == info["embedding_session"] else "test"
+                if s == info["test_session"] else f"train {info['training_sessions'].index(s)}"
+                if s in info["training_sessions"] else "")
+        acc = info["gcn_accuracy"].get(s, float("nan"))
+        print(f"{s:<12} {role:<10} {info['views'][s]:>7} "
+              f"{info['populated_classes'].get(s, 0):>7} {100 * acc:>8.1f}%")
+    for s, sk in (info.get("skipped") or {}).items():
+        if any(sk.values()):
+            print(f"skipped    {s}: " + ", ".join(f"{k} {v}" for k, v in sk.items()), file=sys.stderr)
+
+
+def _build(args: argparse.Namespace) -> int:
+    w = _open(args, build=True, workers=args.workers, progress=not args.no_progress)
+    _print(w.info(), args.format)
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    w = _open(args, build=False)
+    _print(w.info(), args.format)
+    return 0

@@ -1,0 +1,441 @@
+"""Per-session feature datasets, the world cache and :func:`load_world`.
+
+Build pipeline (``owdl world build``)::
+
+    load_world(config)
+    ├── cache hit?  → World over <cache>/world-<config.cache_key()>/      (seconds)
+    └── build
+        ├── render + scene graphs, per (session, block of classes), in spawn workers
+        │     synthetic.render_views → perception.scene_graph.build_scene_graphs
+        ├── train the embedding GCN on the embedding session (as soon as it is rendered)
+        ├── P(c | view) for every view of every session → accuracy per session
+        └── write <cache>/world-<key>/ atomically (a temp dir, then rename)
+
+Cache layout: ``meta.json`` (config, sessions, accuracy, timings), ``gcn.pt`` (state dict
+and hyper-parameters), ``sessions/<name>.npz`` with ``cls`` int64 (n,), ``pose`` float32
+(n, 3), ``probs`` float32 (n, N) and the packed scene graphs. The k-hot RRF ``x`` is derived
+from ``probs`` on load (:func:`owdl_mesh.perception.rrf.khot_rrf`), so it can never disagree.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from owdl_mesh.errors import DataError, WorldError
+from owdl_mesh.perception.rrf import khot_rrf
+from owdl_mesh.perception.scene_graph import PackedGraphs, SceneGraph
+from owdl_mesh.places import PlaceGrid
+from owdl_mesh.world.config import FORMAT_VERSION, WorldConfig
+from owdl_mesh.world.sessions import EMBEDDING_SESSION, TEST_SESSION, TRAINING_SESSIONS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from owdl_mesh.perception.gcn import GCN
+
+__all__ = ["FeatureSet", "World", "load_world", "cached_world", "default_cache_dir", "tiny_world"]
+
+
+def default_cache_dir() -> Path:
+    """``$OWDL_CACHE`` if set, else ``~/.cache/owdl_mesh``."""
+    env = os.environ.get("OWDL_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "owdl_mesh"
+
+
+# ---------------------------------------------------------------------------------------
+# FeatureSet
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FeatureSet:
+    """Views of one session as localizer inputs.
+
+    ``x`` float32 (n, N): k-hot RRF of ``probs``; ``probs`` float32 (n, N): the embedding
+    GCN's ``P(c | view)``; ``cls`` int64 (n,): true place class; ``pose`` float32 (n, 3):
+    ``(x, y, yaw)`` in metres and radians.
+    """
+
+    x: np.ndarray
+    probs: np.ndarray
+    cls: np.ndarray
+    pose: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.cls)
+        if not (len(self.x) == len(self.probs) == len(self.pose) == n):
+            raise DataError(
+                f"FeatureSet arrays must have one row per view (got x {len(self.x)}, "
+                f"probs {len(self.probs)}, cls {n}, pose {len(self.pose)})")
+
+    def __len__(self) -> int:
+        return int(len(self.cls))
+
+    def select(self, mask_or_index: np.ndarray) -> FeatureSet:
+        """Rows by boolean mask (n,) or integer index."""
+        m = np.asarray(mask_or_index)
+        if m.dtype == np.bool_ and m.shape != (len(self),):
+            raise DataError(f"mask must have shape ({len(self)},) (got {m.shape})")
+        return FeatureSet(self.x[m], self.probs[m], self.cls[m], self.pose[m])
+
+    def of_classes(self, classes: np.ndarray | list[int]) -> FeatureSet:
+        """The rows whose class is in ``classes``, in their original order."""
+        return self.select(np.isin(self.cls, np.asarray(classes, dtype=np.int64)))
+
+    def per_class(self, limit: int, seed: int = 0) -> FeatureSet:
+        """At most ``limit`` rows per class, drawn without replacement (seeded), original order."""
+        if limit < 1:
+            raise DataError(f"limit must be >= 1 (got {limit})")
+        rng = np.random.default_rng(seed)
+        keep = []
+        for c in np.unique(self.cls):
+            idx = np.flatnonzero(self.cls == c)
+            keep.append(idx if len(idx) <= limit else rng.choice(idx, limit, replace=False))
+        return self.select(np.sort(np.concatenate(keep)) if keep else np.zeros(0, np.int64))
+
+
+# ---------------------------------------------------------------------------------------
+# World
+# ---------------------------------------------------------------------------------------
+class World:
+    """A built world: grid, sessions and per-session datasets (read lazily from ``path``).
+
+    Attributes
+    ----------
+    config: the :class:`WorldConfig` (or NCLT settings) it was built from.
+    grid: the :class:`~owdl_mesh.places.PlaceGrid`.
+    sessions: all session names, date order.
+    test_session, embedding_session: DESIGN.md §5.
+    training_sessions: the training sessions in DESIGN.md §5 order (present ones).
+    gcn_accuracy: top-1 accuracy of the embedding GCN per session.
+    path: the cache directory it reads from.
+    """
+
+    def __init__(self, path: Path, config: Any) -> None:
+        self.path = Path(path)
+        try:
+            meta = json.loads((self.path / "meta.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise WorldError(f"world cache {self.path} is unreadable: {exc}") from None
+        if meta.get("format") != FORMAT_VERSION:
+            raise WorldError(f"world cache {self.path} has format {meta.get('format')} "
+                             f"(expected {FORMAT_VERSION}); delete it to rebuild")
+        self.meta = meta
+        self.config = config
+        g = meta["grid"]
+        self.grid = PlaceGrid(**g)
+        self.sessions: list[str] = list(meta["sessions"])
+        self.test_session: str = meta["test_session"]
+        self.embedding_session: str = meta["embedding_session"]
+        self.training_sessions: list[str] = list(meta["training_sessions"])
+        self.gcn_accuracy: dict[str, float] = {k: float(v) for k, v in meta["gcn_accuracy"].items()}
+        self.k: int = int(meta["k"])
+        self._cache: dict[str, dict[str, np.ndarray]] = {}
+
+    @property
+    def n_classes(self) -> int:
+        return self.grid.n_classes
+
+    def __repr__(self) -> str:
+        return (f"World({len(self.sessions)} sessions, {self.n_classes} classes, "
+                f"path={str(self.path)!r})")
+
+    def _arrays(self, session: str) -> dict[str, np.ndarray]:
+        if session not in self.sessions:
+            raise WorldError(f"unknown session {session!r} (have {', '.join(self.sessions)})")
+        if session not in self._cache:
+            f = self.path / "sessions" / f"{session}.npz"
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    self._cache[session] = {k: z[k] for k in z.files}
+            except (OSError, ValueError) as exc:
+                raise WorldError(f"cannot read {f}: {exc}") from None
+        return self._cache[session]
+
+    def features(self, session: str) -> FeatureSet:
+        """The session's :class:`FeatureSet` (x = k-hot RRF with ``k`` of the config)."""
+        a = self._arrays(session)
+        if "x" not in a:
+            a["x"] = khot_rrf(a["probs"], self.k) if len(a["probs"]) else np.zeros_like(a["probs"])
+        return FeatureSet(a["x"], a["probs"], a["cls"], a["pose"])
+
+    def packed_graphs(self, session: str) -> tuple[PackedGraphs, np.ndarray]:
+        a = self._arrays(session)
+        return (PackedGraphs(a["node_codes"], a["node_ptr"], a["edges"], a["edge_ptr"]), a["cls"])
+
+    def graphs(self, session: str) -> tuple[list[SceneGraph], np.ndarray]:
+        """The session's scene graphs and their classes (for the per-robot-GCN route)."""
+        pg, cls = self.packed_graphs(session)
+        return pg.to_list(), cls
+
+    def gcn(self) -> GCN:
+        """The frozen embedding GCN (imports torch)."""
+        import torch
+
+        from owdl_mesh.perception.gcn import GCN
+
+        blob = torch.load(self.path / "gcn.pt", weights_only=True)
+        model = GCN(**blob["hparams"])
+        model.load_state_dict(blob["state"])
+        model.eval()
+        return model
+
+    def info(self) -> dict:
+        """Sessions, classes, sizes and accuracy, as plain data (``owdl world info``)."""
+        sizes = self.meta.get("sizes", {})
+        return {
+            "path": str(self.path), "source": self.meta.get("source", "synthetic"),
+            "cache_key": self.meta.get("cache_key"),
+            "n_classes": self.n_classes, "grid": self.meta["grid"], "k": self.k,
+            "sessions": self.sessions, "test_session": self.test_session,
+            "embedding_session": self.embedding_session,
+            "training_sessions": self.training_sessions,
+            "views": {s: int(sizes.get(s, 0)) for s in self.sessions},
+            "populated_classes": {s: int(v) for s, v in self.meta.get("populated", {}).items()},
+            "gcn_accuracy": self.gcn_accuracy,
+            "timings_s": self.meta.get("timings_s", {}),
+            "skipped": self.meta.get("skipped", {}),
+        }
+
+
+# ---------------------------------------------------------------------------------------
+# Building
+# ---------------------------------------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(config_dict: dict) -> None:
+    from owdl_mesh.world.synthetic import Campus
+
+    cfg = WorldConfig.from_dict(config_dict)
+    _WORKER["campus"] = Campus(cfg)
+    _WORKER["ground"] = {}
+
+
+def _render_task(session: str, classes: list[int]) -> tuple[PackedGraphs, np.ndarray, np.ndarray]:
+    """Render and build graphs for ``views_per_class`` views of each class (in a worker)."""
+    from owdl_mesh.perception.scene_graph import build_scene_graphs
+    from owdl_mesh.world.synthetic import render_views, sample_poses, session_scene
+
+    campus = _WORKER["campus"]
+    views = np.arange(campus.config.views_per_class)
+    parts, poses, cls = [], [], []
+    for c in classes:
+        scene = session_scene(campus, session, c, _WORKER["ground"])
+        pose, pitch, rngs = sample_poses(campus, session, c, views)
+        maps = render_views(campus, scene, pose, pitch, rngs)
+        parts.append(build_scene_graphs(maps, checked=True))
+        poses.append(pose.astype(np.float32))
+        cls.append(np.full(len(views), c, dtype=np.int64))
+    return PackedGraphs.concatenate(parts), np.concatenate(poses), np.concatenate(cls)
+
+
+def _run_tasks(config: WorldConfig, tasks: list[tuple[str, list[int]]], workers: int,
+               progress: bool, on_session_done: Any) -> dict[str, list]:
+    """Run render tasks; call ``on_session_done(session, results)`` when a session completes."""
+    from tqdm import tqdm
+
+    results: dict[str, list] = {}
+    per_session: dict[str, dict[int, Any]] = {s: {} for s, _ in tasks}
+    n_of: dict[str, int] = {}
+    for s, _ in tasks:
+        n_of[s] = n_of.get(s, 0) + 1
+    total_views = sum(len(c) for _, c in tasks) * config.views_per_class
+    bar = tqdm(total=total_views, desc="render + scene graphs", unit="view", unit_scale=True,
+               file=sys.stderr, disable=not progress, leave=False)
+
+    def finish(i: int, res: Any) -> None:
+        s = tasks[i][0]
+        per_session[s][i] = res
+        bar.update(len(res[2]))
+        if len(per_session[s]) == n_of[s]:
+            results[s] = [per_session[s][j] for j in sorted(per_session[s])]
+            on_session_done(s, results[s])
+
+    try:
+        if workers <= 1:
+            _worker_init(config.to_dict())
+            for i, (s, cl) in enumerate(tasks):
+                finish(i, _render_task(s, cl))
+        else:
+            ctx = get_context("spawn")  # never fork: zenoh may be loaded in this process
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                     initializer=_worker_init,
+                                     initargs=(config.to_dict(),)) as pool:
+                futs: list[Future] = [pool.submit(_render_task, s, cl) for s, cl in tasks]
+                # Consume in submission order: the embedding session is first, so its GCN
+                # trains here while the workers render the other sessions.
+                try:
+                    for i, fu in enumerate(futs):
+                        finish(i, fu.result())
+                except BrokenProcessPool as exc:
+                    raise WorldError(
+                        "a world-building worker died (out of memory, or the calling script "
+                        "lacks an `if __name__ == '__main__':` guard, which the spawn start "
+                        f"method needs): {exc}") from None
+                except BaseException:
+                    for fu in futs:
+                        fu.cancel()
+                    raise
+    finally:
+        bar.close()
+    return results
+
+
+def _merge(parts: list) -> tuple[PackedGraphs, np.ndarray, np.ndarray]:
+    return (PackedGraphs.concatenate([p[0] for p in parts]),
+            np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts]))
+
+
+def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
+                    workers: int | None = None) -> None:
+    """Build the synthetic world into directory ``out`` (must not exist)."""
+    import torch
+
+    from owdl_mesh.world.synthetic import Campus
+
+    t0 = time.perf_counter()
+    n_workers = max(1, min(workers or (os.cpu_count() or 1), 16))
+    campus = Campus(config)
+    classes = list(range(config.n_classes))
+    block = max(1, min(10, -(-config.n_classes // (4 * n_workers))))
+    order = [EMBEDDING_SESSION] + [s for s in config.sessions if s != EMBEDDING_SESSION]
+    tasks = [(s, classes[i:i + block]) for s in order for i in range(0, len(classes), block)]
+    state: dict[str, Any] = {}
+
+    def on_done(session: str, parts: list) -> None:
+        if session != EMBEDDING_SESSION:
+            return
+        pg, _, cls = _merge(parts)
+        t1 = time.perf_counter()
+        threads = torch.get_num_threads()
+        if n_workers > 1:
+            torch.set_num_threads(1)  # the workers have the other cores
+        try:
+            state["model"] = train_embedding(config, pg, cls, config.n_classes)
+        finally:
+            torch.set_num_threads(threads)
+        state["train_s"] = time.perf_counter() - t1
+
+    results = _run_tasks(config, tasks, n_workers, progress, on_done)
+    t_render = time.perf_counter() - t0
+    data = {s: _merge(results[s]) for s in config.sessions}
+    g = campus.grid
+    write_world(out, data, state["model"], g, config.k, source="synthetic",
+                cache_key=config.cache_key(), config=config.to_dict(),
+                test_session=TEST_SESSION if TEST_SESSION in config.sessions else config.sessions[-1],
+                embedding_session=EMBEDDING_SESSION,
+                training_sessions=[s for s in TRAINING_SESSIONS if s in config.sessions],
+                timings={"render_graphs_train": t_render, "train_gcn": state["train_s"]},
+                extra={"workers": n_workers}, t0=t0)
+
+
+def train_embedding(config: Any, graphs: PackedGraphs, cls: np.ndarray, n_classes: int) -> GCN:
+    """Train the embedding GCN with the ``gcn_*`` settings of a world or NCLT config."""
+    from owdl_mesh.perception.gcn import train_gcn
+
+    return train_gcn(graphs, cls, n_classes, epochs=config.gcn_epochs, width=config.gcn_width,
+                     layers=config.gcn_layers, self_loops=config.gcn_self_loops,
+                     lr=config.gcn_lr, batch_size=config.gcn_batch_size, seed=config.gcn_seed)
+
+
+def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.ndarray]],
+                model: GCN, grid: PlaceGrid, k: int, *, source: str, cache_key: str,
+                config: dict, test_session: str, embedding_session: str,
+                training_sessions: list[str], timings: dict[str, float],
+                extra: dict | None = None, t0: float | None = None) -> None:
+    """Predict ``P(c | view)`` for every session and write the cache layout into ``out``.
+
+    ``data[session] = (graphs, pose (n, 3), cls (n,))``.
+    """
+    import torch
+
+    from owdl_mesh.perception.gcn import predict_probs
+
+    (out / "sessions").mkdir(parents=True)
+    acc, sizes, populated = {}, {}, {}
+    t2 = time.perf_counter()
+    for s, (pg, pose, cls) in data.items():
+        probs = predict_probs(model, pg) if len(cls) else np.zeros((0, grid.n_classes), np.float32)
+        acc[s] = float((probs.argmax(1) == cls).mean()) if len(cls) else float("nan")
+        sizes[s], populated[s] = int(len(cls)), int(len(np.unique(cls)))
+        np.savez(out / "sessions" / f"{s}.npz", cls=cls.astype(np.int64),
+                 pose=pose.astype(np.float32), probs=probs, node_codes=pg.node_codes,
+                 node_ptr=pg.node_ptr, edges=pg.edges, edge_ptr=pg.edge_ptr)
+    times = {key: round(v, 2) for key, v in timings.items()}
+    times["predict"] = round(time.perf_counter() - t2, 2)
+    if t0 is not None:
+        times["total"] = round(time.perf_counter() - t0, 2)
+    torch.save({"hparams": model.hparams(), "state": model.state_dict()}, out / "gcn.pt")
+    meta = {
+        "format": FORMAT_VERSION, "source": source, "cache_key": cache_key, "config": config,
+        "grid": {"x_min": grid.x_min, "y_min": grid.y_min, "x_max": grid.x_max,
+                 "y_max": grid.y_max, "rows": grid.rows, "cols": grid.cols},
+        "sessions": sorted(data), "test_session": test_session,
+        "embedding_session": embedding_session, "training_sessions": training_sessions,
+        "k": k, "gcn_accuracy": acc, "sizes": sizes, "populated": populated,
+        "timings_s": times, **(extra or {}),
+    }
+    (out / "meta.json").write_text(json.dumps(meta, indent=1))
+
+
+def publish_dir(tmp: Path, final: Path) -> None:
+    """Rename a finished temp dir into place; if another process won the race, keep theirs."""
+    try:
+        os.replace(tmp, final)
+    except OSError:
+        if (final / "meta.json").exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            raise WorldError(f"cannot move the built world to {final}") from None
+
+
+def load_world(config: WorldConfig | None = None, cache_dir: str | Path | None = None,
+               progress: bool = True, workers: int | None = None) -> World:
+    """The synthetic world for ``config``: loaded from the cache, built first if missing.
+
+    Parameters
+    ----------
+    config: default :meth:`WorldConfig.default`.
+    cache_dir: default :func:`default_cache_dir` (``$OWDL_CACHE`` or ``~/.cache/owdl_mesh``).
+    progress: a tqdm bar on stderr while building.
+    workers: processes for rendering (spawn context); default all cores.
+    """
+    cfg = config or WorldConfig.default()
+    if not isinstance(cfg, WorldConfig):
+        raise WorldError(f"config must be a WorldConfig (got {type(cfg).__name__})")
+    root = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    final = root / f"world-{cfg.cache_key()}"
+    if not (final / "meta.json").exists():
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise WorldError(f"cannot create cache directory {root}: {exc}") from None
+        tmp = root / f".world-{cfg.cache_key()}.tmp-{os.getpid()}-{time.time_ns()}"
+        try:
+            build_world_dir(cfg, tmp, progress=progress, workers=workers)
+            publish_dir(tmp, final)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+    return World(final, cfg)
+
+
+def cached_world(config: WorldConfig, cache_dir: str | Path | None = None) -> World | None:
+    """The world for ``config`` if it is in the cache, else ``None`` (never builds)."""
+    root = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    final = root / f"world-{config.cache_key()}"
+    return World(final, config) if (final / "meta.json").exists() else None
+
+
+def tiny_world(cache_dir: str | Path | None = None) -> World:
+    """The :meth:`WorldConfig.tiny` world (built in-process in a few seconds; for tests)."""
+    return load_world(WorldConfig.tiny(), cache_dir=cache_dir, progress=False, workers=1)
