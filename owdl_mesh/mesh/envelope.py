@@ -1,0 +1,287 @@
+"""The mesh wire format: versioned msgpack envelopes, validated with pydantic.
+
+``docs/protocol.md`` is the normative spec; this module is its implementation. In short:
+
+* A **request** is one msgpack map sent as the payload of a Zenoh ``get`` on
+  ``owdl/<fleet>/<teacher>/<op>`` (or ``…/<op>/<requester>``, which binds the requester id
+  to the key so that an ACL can authorise it, see :mod:`owdl_mesh.mesh.keys`)::
+
+      {"proto": "owdl", "v": 1, "op": "localize"|"transfer"|"card",
+       "request_id": str, "requester": str, "body": {...}}
+
+* A **reply stream** is a sequence of Zenoh replies, each one msgpack map (a *frame*):
+  ``data`` frames carry consecutive slices of one msgpack *result document*; an ``end``
+  frame closes a successful stream with the part count, byte count and sha256 of the
+  document; an ``error`` frame (sent with ``reply_err``) closes a failed one with a stable
+  code from :mod:`owdl_mesh.errors`. A stream with neither is never success: no replies at
+  all is :class:`~owdl_mesh.errors.PeerUnavailable`, a stream cut by the deadline is
+  :class:`~owdl_mesh.errors.MeshTimeout`.
+
+Decoding order on both sides: size cap on the raw payload, strict msgpack
+(:func:`owdl_mesh.wire.unpackb`), ``proto``/``v`` (so a newer peer gets
+:class:`~owdl_mesh.errors.VersionError`, not a schema error), then the pydantic schema
+with unknown keys rejected, then arrays (:func:`owdl_mesh.wire.unpack_array`: dtype,
+shape, NaN) by the handler that knows the expected width.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from owdl_mesh import wire
+from owdl_mesh.errors import ConfigError, DecodeError, OwdlError, VersionError
+from owdl_mesh.transfer.budget import KINDS, Budget
+
+__all__ = [
+    "PROTO", "PROTOCOL_VERSION", "OPS", "ID_PATTERN", "MAX_REQUEST_BYTES", "CHUNK_BYTES",
+    "LocalizeBody", "TransferBody", "CardBody", "Request", "DataFrame", "EndFrame",
+    "ErrorFrame", "decode_request", "encode_request", "encode_result", "error_frame",
+    "decode_frame", "Assembler",
+]
+
+PROTO = "owdl"
+PROTOCOL_VERSION = 1
+OPS: tuple[str, ...] = ("localize", "transfer", "card")
+#: Robot, fleet, requester and request ids: one Zenoh key chunk, no wildcards or separators.
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
+#: Default cap on one request payload on the teacher (a 1024×100 float32 batch is 400 KiB;
+#: a questioner source is at most 256 KiB).
+MAX_REQUEST_BYTES = 8 * 1024 * 1024
+#: Bytes of the result document per ``data`` frame.
+CHUNK_BYTES = 1024 * 1024
+
+_Id = Annotated[str, Field(pattern=ID_PATTERN)]
+_STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, arbitrary_types_allowed=True)
+
+
+class LocalizeBody(BaseModel):
+    """``x``: an array map (float32 ``(n, N)``, checked by the handler); ``kind`` to answer in."""
+
+    model_config = _STRICT
+    x: dict[str, Any]
+    kind: Literal["probs", "ranks", "label"]
+
+
+class TransferBody(BaseModel):
+    """A questioner program, the requested budget and the run's parameters.
+
+    ``transfer_id`` is chosen by the student and recorded by both ledgers (the join key of
+    reconciliation). ``budget`` is a full or partial :class:`Budget` map; missing fields take
+    Budget's defaults, then the teacher clamps.
+    """
+
+    model_config = _STRICT
+    transfer_id: _Id
+    questioner_source: Annotated[str, Field(max_length=256 * 1024)]
+    budget: Budget
+    seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    params: Annotated[dict[str, int | float | str | bool], Field(max_length=64)] = {}
+    codec: Annotated[str, Field(max_length=32)] = "plain"
+
+    @field_validator("budget", mode="before")
+    @classmethod
+    def _budget(cls, v: Any) -> Budget:
+        if isinstance(v, Budget):
+            return v
+        try:
+            return Budget.from_dict(v)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+
+
+class CardBody(BaseModel):
+    model_config = _STRICT
+
+
+_BODIES: dict[str, type[BaseModel]] = {"localize": LocalizeBody, "transfer": TransferBody,
+                                       "card": CardBody}
+
+
+class Request(BaseModel):
+    """A decoded, validated request (see the module docstring)."""
+
+    model_config = _STRICT
+    proto: Literal["owdl"]
+    v: Literal[1]
+    op: Literal["localize", "transfer", "card"]
+    request_id: _Id
+    requester: _Id
+    body: LocalizeBody | TransferBody | CardBody
+
+    def body_dict(self) -> dict[str, Any]:
+        d = self.body.model_dump()
+        if isinstance(self.body, TransferBody):
+            d["budget"] = self.body.budget.to_dict()
+        return d
+
+
+def _pydantic_message(exc: ValidationError, what: str) -> str:
+    parts = []
+    for err in exc.errors()[:4]:
+        loc = ".".join(str(p) for p in err.get("loc", ())) or "(root)"
+        parts.append(f"{loc}: {err.get('msg')}")
+    more = f" (+{exc.error_count() - 4} more)" if exc.error_count() > 4 else ""
+    return f"{what} does not match the schema: {'; '.join(parts)}{more}"
+
+
+def _check_version(obj: Any, what: str) -> dict[str, Any]:
+    if not isinstance(obj, dict):
+        raise DecodeError(f"{what} must be a msgpack map (got {type(obj).__name__})")
+    if obj.get("proto") != PROTO:
+        raise DecodeError(f"{what}: proto must be {PROTO!r} (got {obj.get('proto')!r})")
+    v = obj.get("v")
+    if v != PROTOCOL_VERSION or isinstance(v, bool):
+        raise VersionError(f"{what}: protocol version {v!r} is not supported "
+                           f"(this peer speaks v{PROTOCOL_VERSION})")
+    return obj
+
+
+def decode_request(payload: bytes | None, *, max_bytes: int = MAX_REQUEST_BYTES) -> Request:
+    """Decode and validate a request payload; raises a :class:`WireError` subclass."""
+    if not payload:
+        raise DecodeError("request has no payload (expected an owdl request envelope)")
+    obj = _check_version(wire.unpackb(payload, max_bytes=max_bytes, what="request"), "request")
+    op = obj.get("op")
+    if op not in _BODIES:
+        raise DecodeError(f"request op must be one of {', '.join(OPS)} (got {op!r})")
+    try:
+        body = _BODIES[op].model_validate(obj.get("body", {}))
+        return Request.model_validate({**obj, "body": body})
+    except ValidationError as exc:
+        raise DecodeError(_pydantic_message(exc, f"{op} request")) from None
+
+
+def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, Any]) -> bytes:
+    """Build and validate a request payload (the student side of :func:`decode_request`)."""
+    obj = {"proto": PROTO, "v": PROTOCOL_VERSION, "op": op, "request_id": request_id,
+           "requester": requester, "body": body}
+    payload = wire.packb(obj)
+    decode_request(payload, max_bytes=max(MAX_REQUEST_BYTES, len(payload)))  # fail here, not remotely
+    return payload
+
+
+# -- reply frames -----------------------------------------------------------------------
+
+class DataFrame(BaseModel):
+    model_config = _STRICT
+    proto: Literal["owdl"]
+    v: Literal[1]
+    request_id: _Id
+    type: Literal["data"]
+    seq: Annotated[int, Field(ge=0)]
+    data: bytes
+
+
+class EndFrame(BaseModel):
+    model_config = _STRICT
+    proto: Literal["owdl"]
+    v: Literal[1]
+    request_id: _Id
+    type: Literal["end"]
+    parts: Annotated[int, Field(ge=0)]
+    nbytes: Annotated[int, Field(ge=0)]
+    sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
+class ErrorFrame(BaseModel):
+    model_config = _STRICT
+    proto: Literal["owdl"]
+    v: Literal[1]
+    request_id: str
+    type: Literal["error"]
+    code: Annotated[str, Field(max_length=64)]
+    message: Annotated[str, Field(max_length=4096)]
+    detail: dict[str, Any] = {}
+
+
+_FRAMES: dict[str, type[BaseModel]] = {"data": DataFrame, "end": EndFrame, "error": ErrorFrame}
+
+
+def encode_result(request_id: str, doc: Any, *, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+    """The frames of a successful reply: ``data`` slices of ``packb(doc)``, then ``end``."""
+    blob = wire.packb(doc)
+    head = {"proto": PROTO, "v": PROTOCOL_VERSION, "request_id": request_id}
+    parts = 0
+    for off in range(0, len(blob), chunk_bytes):
+        yield wire.packb({**head, "type": "data", "seq": parts, "data": blob[off:off + chunk_bytes]})
+        parts += 1
+    yield wire.packb({**head, "type": "end", "parts": parts, "nbytes": len(blob),
+                      "sha256": hashlib.sha256(blob).hexdigest()})
+
+
+def error_frame(request_id: str, exc: OwdlError, detail: dict[str, Any] | None = None) -> bytes:
+    """An ``error`` frame for ``exc`` (its stable code and message)."""
+    return wire.packb({"proto": PROTO, "v": PROTOCOL_VERSION, "request_id": request_id or "-",
+                       "type": "error", "code": exc.code, "message": str(exc)[:4096],
+                       "detail": detail or {}})
+
+
+def decode_frame(payload: bytes, *, max_bytes: int) -> DataFrame | EndFrame | ErrorFrame:
+    """Decode one reply frame; raises a :class:`WireError` subclass."""
+    obj = _check_version(wire.unpackb(payload, max_bytes=max_bytes, what="reply frame"),
+                         "reply frame")
+    kind = obj.get("type")
+    if kind not in _FRAMES:
+        raise DecodeError(f"reply frame type must be data, end or error (got {kind!r})")
+    try:
+        return _FRAMES[kind].model_validate(obj)  # type: ignore[return-value]
+    except ValidationError as exc:
+        raise DecodeError(_pydantic_message(exc, f"{kind} frame")) from None
+
+
+class Assembler:
+    """Reassembles one reply stream; :meth:`result` says how the stream ended.
+
+    Parameters
+    ----------
+    request_id: the id the frames must carry (frames of other requests are an error).
+    max_bytes: cap on the whole result document (checked as data arrives).
+    """
+
+    def __init__(self, request_id: str, *, max_bytes: int) -> None:
+        self.request_id = request_id
+        self.max_bytes = max_bytes
+        self._parts: dict[int, bytes] = {}
+        self._size = 0
+        self.end: EndFrame | None = None
+        self.error: ErrorFrame | None = None
+        self.frames = 0
+
+    def add(self, frame: DataFrame | EndFrame | ErrorFrame) -> None:
+        self.frames += 1
+        if frame.request_id != self.request_id and not isinstance(frame, ErrorFrame):
+            raise DecodeError(f"frame for request {frame.request_id!r} in the stream of "
+                              f"{self.request_id!r}")
+        if self.end is not None or self.error is not None:
+            raise DecodeError("frame after the end of the stream")
+        if isinstance(frame, ErrorFrame):
+            self.error = frame
+        elif isinstance(frame, EndFrame):
+            self.end = frame
+        else:
+            if frame.seq in self._parts:
+                raise DecodeError(f"data frame {frame.seq} arrived twice")
+            self._size += len(frame.data)
+            if self._size > self.max_bytes:
+                from owdl_mesh.errors import OversizeError
+
+                raise OversizeError(f"reply exceeds the cap of {self.max_bytes} bytes")
+            self._parts[frame.seq] = frame.data
+
+    def document(self) -> Any:
+        """The decoded result document of a stream closed by ``end`` (checked whole)."""
+        end = self.end
+        if end is None:
+            raise DecodeError("stream has no end frame")
+        if sorted(self._parts) != list(range(end.parts)):
+            raise DecodeError(f"stream has data frames {sorted(self._parts)[:8]}, end frame "
+                              f"says {end.parts}")
+        blob = b"".join(self._parts[i] for i in range(end.parts))
+        if len(blob) != end.nbytes or hashlib.sha256(blob).hexdigest() != end.sha256:
+            raise DecodeError(f"reassembled reply of {len(blob)} bytes does not match the end "
+                              f"frame ({end.nbytes} bytes, sha256 {end.sha256[:12]}…)")
+        return wire.unpackb(blob, max_bytes=self.max_bytes, what="result document")

@@ -1,0 +1,76 @@
+"""Zenoh key expressions of the mesh (DESIGN.md §6; normative text in docs/protocol.md).
+
+===========================================  ===============================================
+key                                          what
+===========================================  ===============================================
+``owdl/<fleet>/<robot>/localize[/<req>]``    queryable: a batch of x → answers
+``owdl/<fleet>/<robot>/transfer[/<req>]``    queryable: questioner + budget → sample set
+``owdl/<fleet>/<robot>/card[/<req>]``        queryable: what the teacher offers
+``owdl/<fleet>/<robot>/alive``               liveliness token of a serving teacher
+===========================================  ===============================================
+
+The optional last chunk ``<req>`` is the requester id. When present it must equal the
+envelope's ``requester``; a Zenoh ACL keyed on the TLS certificate's common name can then
+allow each student only keys ending in its own id, which binds the id the teacher's budget
+policy sees to the authenticated transport identity. Without it the id is only claimed.
+"""
+
+from __future__ import annotations
+
+import re
+
+from owdl_mesh.errors import ConfigError
+from owdl_mesh.mesh.envelope import ID_PATTERN
+
+__all__ = ["ROOT", "check_id", "op_key", "queryable_key", "alive_key", "alive_pattern",
+           "robot_of_alive", "requester_of_key"]
+
+ROOT = "owdl"
+_ID = re.compile(ID_PATTERN)
+
+
+def check_id(value: str, what: str) -> str:
+    """``value`` if it is a valid id (one key chunk, no wildcards), else ConfigError."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ConfigError(f"{what} must match {ID_PATTERN} (got {value!r})")
+    return value
+
+
+def op_key(fleet: str, robot: str, op: str, requester: str | None = None) -> str:
+    base = f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/{op}"
+    return base if requester is None else f"{base}/{check_id(requester, 'requester id')}"
+
+
+def queryable_key(fleet: str, robot: str, op: str) -> str:
+    """What a teacher declares: ``…/<op>`` and ``…/<op>/<anything>`` (``**`` matches zero chunks)."""
+    return f"{op_key(fleet, robot, op)}/**"
+
+
+def alive_key(fleet: str, robot: str) -> str:
+    return f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/alive"
+
+
+def alive_pattern(fleet: str) -> str:
+    return f"{ROOT}/{check_id(fleet, 'fleet')}/*/alive"
+
+
+def robot_of_alive(key: str) -> str | None:
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "alive" and _ID.match(parts[2]):
+        return parts[2]
+    return None
+
+
+def requester_of_key(key: str, fleet: str, robot: str, op: str) -> str | None:
+    """The requester chunk of a query's key (``None`` for the bare ``…/<op>`` key).
+
+    Raises ConfigError for keys with more than one extra chunk or an invalid id.
+    """
+    base = op_key(fleet, robot, op)
+    k = str(key)
+    if k == base:
+        return None
+    rest = k[len(base) + 1:] if k.startswith(base + "/") else None
+    if rest is None or "/" in rest or not _ID.match(rest):
+        raise ConfigError(f"query key {k!r} is not {base} or {base}/<requester id>")
+    return rest

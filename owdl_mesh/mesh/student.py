@@ -1,0 +1,338 @@
+"""The student side of the mesh: discovery, a request/reply client, and :class:`ZenohTeacher`.
+
+:class:`ZenohTeacher` implements :class:`~owdl_mesh.transfer.link.TeacherLink` over Zenoh,
+so the continual-learning manager drives a remote teacher exactly like a
+:class:`~owdl_mesh.transfer.link.LocalTeacher`. Like it, ``transfer`` never raises for a
+failed transfer: the outcome (refusal, dead peer, timeout, bad reply) is in the returned
+:class:`~owdl_mesh.transfer.runner.TransferResult` with its stable code, and is written to
+the student's ledger.
+
+How a reply stream ends (DESIGN.md §6; docs/protocol.md §5) and what the client makes of it:
+
+=============================================  ===========================================
+stream                                          result
+=============================================  ===========================================
+data… end (counts and sha256 agree)            the result document
+error frame                                    the remote code's exception (``error_for_code``)
+no reply at all, before the deadline           :class:`PeerUnavailable` (dead, ACL, oversize)
+frames but no end marker, deadline reached     :class:`MeshTimeout`
+frames but no end marker, stream closed        :class:`PeerUnavailable`
+undecodable frame                              :class:`DecodeError` / ``wire.*``
+=============================================  ===========================================
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from owdl_mesh import wire
+from owdl_mesh.errors import (
+    DecodeError, MeshError, MeshTimeout, OwdlError, PeerUnavailable, WireError, error_for_code,
+)
+from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.mesh import keys
+from owdl_mesh.mesh.envelope import Assembler, ErrorFrame, decode_frame, encode_request
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.link import Card
+from owdl_mesh.transfer.questioner import QuestionerProgram
+from owdl_mesh.transfer.runner import TransferResult
+from owdl_mesh.transfer.samples import SampleSet
+
+__all__ = ["Discovery", "MeshClient", "ZenohTeacher", "alive_robots"]
+
+#: Result documents other than sample sets are small; this caps them on the student.
+MAX_SMALL_RESULT = 64 * 1024 * 1024
+#: Encoding overhead allowed on top of a granted ``max_reply_bytes`` (metadata, framing).
+REPLY_SLACK = 64 * 1024
+
+
+class Discovery:
+    """Teachers of ``fleet`` currently alive, from their liveliness tokens.
+
+    Declares a liveliness subscriber with history, so tokens declared before it are seen
+    too. :meth:`wait_for` blocks on a condition (no polling) until robots appear.
+    """
+
+    def __init__(self, session: Any, fleet: str) -> None:
+        self.fleet = keys.check_id(fleet, "fleet")
+        self._alive: set[str] = set()
+        self._cv = threading.Condition()
+        self._sub = session.liveliness().declare_subscriber(
+            keys.alive_pattern(self.fleet), self._on_token, history=True)
+
+    def _on_token(self, sample: Any) -> None:
+        robot = keys.robot_of_alive(str(sample.key_expr))
+        if robot is None:
+            return
+        import zenoh
+
+        with self._cv:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(robot)
+            else:
+                self._alive.discard(robot)
+            self._cv.notify_all()
+
+    @property
+    def alive(self) -> frozenset[str]:
+        with self._cv:
+            return frozenset(self._alive)
+
+    def wait_for(self, robots: Iterable[str] = (), *, count: int = 1, timeout: float = 30.0,
+                 gone: bool = False) -> frozenset[str]:
+        """Wait until every robot in ``robots`` (or at least ``count`` robots) is alive.
+
+        With ``gone=True`` wait until every robot in ``robots`` has disappeared instead.
+        Raises :class:`PeerUnavailable` on timeout, naming what is missing.
+        """
+        want = set(robots)
+
+        def done() -> bool:
+            if gone:
+                return not (want & self._alive)
+            return want <= self._alive if want else len(self._alive) >= count
+
+        with self._cv:
+            if not self._cv.wait_for(done, timeout=timeout):
+                if gone:
+                    raise PeerUnavailable(f"robots {sorted(want & self._alive)} still alive after {timeout} s")
+                missing = sorted(want - self._alive) if want else f"{count - len(self._alive)} more"
+                raise PeerUnavailable(f"no liveliness token from {missing} in fleet "
+                                      f"{self.fleet!r} within {timeout} s (alive: {sorted(self._alive)})")
+            return frozenset(self._alive)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+    def __enter__(self) -> "Discovery":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def alive_robots(session: Any, fleet: str, timeout: float = 2.0) -> list[str]:
+    """One-shot liveliness query: the robots of ``fleet`` alive now, sorted."""
+    out = set()
+    for reply in session.liveliness().get(keys.alive_pattern(fleet), timeout=timeout):
+        if reply.ok is not None:
+            robot = keys.robot_of_alive(str(reply.ok.key_expr))
+            if robot:
+                out.add(robot)
+    return sorted(out)
+
+
+class MeshClient:
+    """Send one request and read its reply stream (the table in the module docstring).
+
+    Parameters
+    ----------
+    session: an open ``zenoh.Session``.
+    fleet: the fleet namespace.
+    requester: this robot's id, sent in every request.
+    timeout: default deadline of one request in seconds.
+    bind_requester: put the requester id in the key (``…/<op>/<requester>``) so an ACL on
+        the TLS identity can authorise it.
+    """
+
+    def __init__(self, session: Any, fleet: str, requester: str, *, timeout: float = 30.0,
+                 bind_requester: bool = True) -> None:
+        self.session = session
+        self.fleet = keys.check_id(fleet, "fleet")
+        self.requester = keys.check_id(requester, "requester id")
+        self.timeout = float(timeout)
+        self.bind_requester = bind_requester
+
+    def request(self, robot: str, op: str, body: dict[str, Any], *, timeout: float | None = None,
+                max_bytes: int = MAX_SMALL_RESULT) -> Any:
+        """The result document of ``op`` on ``robot``, or the error as an exception."""
+        import zenoh
+
+        rid = uuid.uuid4().hex
+        payload = encode_request(op, request_id=rid, requester=self.requester, body=body)
+        key = keys.op_key(self.fleet, robot, op, self.requester if self.bind_requester else None)
+        deadline = self.timeout if timeout is None else float(timeout)
+        asm = Assembler(rid, max_bytes=max_bytes)
+        timed_out = False
+        other: list[str] = []
+        frame_cap = max_bytes + REPLY_SLACK
+        t0 = time.monotonic()
+        for reply in self.session.get(key, payload=payload, timeout=deadline,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is not None:
+                asm.add(decode_frame(reply.ok.payload.to_bytes(), max_bytes=frame_cap))
+                continue
+            raw = reply.err.payload.to_bytes()
+            try:
+                frame = decode_frame(raw, max_bytes=frame_cap)
+            except WireError:
+                # zenoh's own errors are plain strings; "Timeout" is the deadline
+                text = raw.decode("utf-8", "replace")[:200]
+                if text == "Timeout":
+                    timed_out = True
+                else:
+                    other.append(text)
+                continue
+            if not isinstance(frame, ErrorFrame):
+                raise DecodeError(f"a {frame.type} frame came as an error reply from {key}")
+            asm.add(frame)
+        if asm.error is not None:
+            exc = error_for_code(asm.error.code, f"{robot}: {asm.error.message}")
+            exc.detail = dict(asm.error.detail)  # type: ignore[attr-defined]
+            raise exc
+        if asm.end is not None:
+            return asm.document()
+        waited = time.monotonic() - t0
+        if timed_out:
+            raise MeshTimeout(f"no end of reply from {key} within {deadline:g} s "
+                              f"({asm.frames} frame(s) received)")
+        if asm.frames == 0:
+            raise PeerUnavailable(
+                f"no reply from {key} after {waited:.2f} s: the teacher is gone, an ACL denied "
+                f"the query, or the reply was too large{' (' + '; '.join(other) + ')' if other else ''}")
+        raise PeerUnavailable(f"reply stream from {key} ended without an end marker "
+                              f"({asm.frames} frame(s)); the teacher died mid-reply?")
+
+
+class ZenohTeacher:
+    """A remote teacher as a :class:`~owdl_mesh.transfer.link.TeacherLink`.
+
+    Parameters
+    ----------
+    session: an open ``zenoh.Session``.
+    fleet, robot_id: the teacher's namespace and id.
+    requester: this (student) robot's id.
+    timeout: deadline for card/localize requests, and the slack added to a transfer's
+        granted ``wall_time_s`` for its deadline (seconds).
+    ledger: the student's ledger; every transfer attempt is appended.
+    """
+
+    def __init__(self, session: Any, fleet: str, robot_id: str, *, requester: str,
+                 timeout: float = 30.0, ledger: Ledger | None = None,
+                 bind_requester: bool = True) -> None:
+        self._robot_id = keys.check_id(robot_id, "robot id")
+        self.client = MeshClient(session, fleet, requester, timeout=timeout,
+                                 bind_requester=bind_requester)
+        self.timeout = float(timeout)
+        self.ledger = ledger
+        self._card: Card | None = None
+
+    @property
+    def robot_id(self) -> str:
+        return self._robot_id
+
+    def card(self, *, refresh: bool = False) -> Card:
+        """The teacher's card (fetched once, then cached). Raises MeshError / WireError."""
+        if self._card is None or refresh:
+            doc = self.client.request(self._robot_id, "card", {})
+            try:
+                card = Card.from_dict(doc)
+            except OwdlError as exc:
+                raise DecodeError(f"card from {self._robot_id}: {exc}") from None
+            if card.robot_id != self._robot_id:
+                raise DecodeError(f"card from {self._robot_id} names robot {card.robot_id!r}")
+            self._card = card
+        return self._card
+
+    def localize(self, x: np.ndarray, kind: str = "probs") -> np.ndarray:
+        """The teacher's answers for ``x`` (float32 ``(n, N)``). Raises on any failure."""
+        card = self.card()
+        q = np.ascontiguousarray(x, dtype=np.float32)
+        if q.ndim == 1:
+            q = q[None, :]
+        doc = self.client.request(self._robot_id, "localize",
+                                  {"x": wire.pack_array(q), "kind": kind})
+        if not isinstance(doc, dict) or set(doc) != {"kind", "y"} or doc["kind"] != kind:
+            raise DecodeError(f"localize reply from {self._robot_id} must be {{kind, y}} of kind {kind}")
+        from owdl_mesh.localizers.base import validate_answers
+
+        y = wire.unpack_array(doc["y"], "y", dtypes={"<f4", "<i4"})
+        try:
+            return validate_answers(y, kind, q.shape[0], card.n_classes, card.rank_depth)
+        except OwdlError as exc:
+            raise DecodeError(f"localize reply from {self._robot_id}: {exc}") from None
+
+    def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
+                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
+        """Run ``program`` on the teacher under ``budget``; never raises for its failure."""
+        tid = uuid.uuid4().hex
+        body = {"transfer_id": tid, "questioner_source": program.source,
+                "budget": budget.to_dict(), "seed": int(seed), "params": dict(params or {}),
+                "codec": codec}
+        t0 = time.monotonic()
+        result = TransferResult(ok=False, questioner=program.name,
+                                questioner_sha256=program.sha256, budget=budget)
+        try:
+            doc = self.client.request(self._robot_id, "transfer", body,
+                                      timeout=budget.wall_time_s + self.timeout,
+                                      max_bytes=budget.max_reply_bytes + REPLY_SLACK)
+            result = self._result(doc, program, budget, tid)
+        except (MeshError, WireError, OwdlError) as exc:
+            result.error_code = exc.code
+            result.error_message = str(exc)
+            result.wall_s = time.monotonic() - t0
+        if self.ledger is not None:
+            s = result.samples
+            self.ledger.append(LedgerEntry(
+                transfer_id=tid, role="student", robot_id=self.client.requester,
+                teacher_id=self._robot_id, student_id=self.client.requester,
+                questioner=result.questioner, questioner_sha256=result.questioner_sha256,
+                outcome="ok" if result.ok else "error", requested=budget.to_dict(),
+                granted=result.budget.to_dict() if result.ok or result.extra.get("granted") else {},
+                questions_used=result.questions_used, samples=len(s) if s is not None else 0,
+                per_class=s.per_class_counts() if s is not None else {}, bytes=result.reply_bytes,
+                layers=result.layers, error_code=result.error_code,
+                error_message=result.error_message))
+        result.extra["transfer_id"] = tid
+        return result
+
+    def _result(self, doc: Any, program: QuestionerProgram, requested: Budget,
+                tid: str) -> TransferResult:
+        want = {"transfer_id", "teacher", "ok", "questioner", "sha256", "requested", "granted",
+                "error_code", "error_message", "questions_used", "reply_bytes", "wall_s",
+                "think_s", "model_s", "layers", "per_class", "codec", "samples"}
+        if not isinstance(doc, dict) or set(doc) != want:
+            raise DecodeError(f"transfer reply from {self._robot_id} must have fields {sorted(want)}")
+        if doc["transfer_id"] != tid or doc["teacher"] != self._robot_id:
+            raise DecodeError(f"transfer reply is for {doc['transfer_id']!r} from {doc['teacher']!r}, "
+                              f"expected {tid!r} from {self._robot_id!r}")
+        try:
+            granted = Budget.from_dict(doc["granted"])
+        except OwdlError as exc:
+            raise DecodeError(f"granted budget from {self._robot_id}: {exc}") from None
+        r = TransferResult(ok=bool(doc["ok"]), questioner=str(doc["questioner"]),
+                           questioner_sha256=str(doc["sha256"]), budget=granted,
+                           error_code=doc["error_code"], error_message=doc["error_message"],
+                           questions_used=int(doc["questions_used"]),
+                           reply_bytes=int(doc["reply_bytes"]), wall_s=float(doc["wall_s"]),
+                           think_s=float(doc["think_s"]), model_s=float(doc["model_s"]),
+                           layers=tuple(str(x) for x in doc["layers"]))
+        r.extra["granted"] = True
+        if not r.ok:
+            if not r.error_code:
+                raise DecodeError(f"failed transfer from {self._robot_id} carries no error code")
+            return r
+        if r.questioner_sha256 != program.sha256:
+            raise DecodeError(f"teacher {self._robot_id} ran questioner {r.questioner_sha256[:12]}…, "
+                              f"not the one sent ({program.sha256[:12]}…)")
+        blob = doc["samples"]
+        if not isinstance(blob, bytes) or len(blob) != r.reply_bytes:
+            raise DecodeError(f"sample set from {self._robot_id} is {len(blob) if isinstance(blob, bytes) else None} "
+                              f"bytes, the teacher reported {r.reply_bytes}")
+        card = self.card()
+        samples = SampleSet.decode(blob, max_bytes=granted.max_reply_bytes, n_inputs=card.n_inputs)
+        if samples.kind != granted.kind:
+            raise DecodeError(f"samples of kind {samples.kind!r}, granted {granted.kind!r}")
+        counts = samples.per_class_counts()
+        if {str(c): n for c, n in counts.items()} != doc["per_class"]:
+            raise DecodeError(f"per-class counts from {self._robot_id} do not match its samples")
+        if len(samples) > granted.max_total or any(n > granted.max_per_class for n in counts.values()):
+            raise DecodeError(f"teacher {self._robot_id} sent more samples than it granted")
+        r.samples = samples
+        return r

@@ -1,0 +1,375 @@
+"""The teacher peer: a localizer and its questioner runner served on the Zenoh mesh.
+
+Threads and queues (DESIGN.md §6: a Zenoh callback must never block)::
+
+    zenoh callback thread ── size cap, decode envelope, key/requester check ── card: answer inline
+          │ (cheap, bounded)                                                  else: FairQueue.put
+          ▼                                                                       │ full → mesh.busy
+    FairQueue per op (localize | transfer): one FIFO per requester, served round-robin,
+          │  at most ``queue_size`` waiting in all and ``per_requester`` per requester
+          ▼
+    worker threads (``localize_workers`` / ``transfer_workers``) ── policy middleware ──
+          handler ── reply frames (data…, end | error) ── query.drop() in ``finally``
+
+Round-robin across requesters is what makes service fair: a student that floods the
+teacher waits behind its own requests, not in front of everyone else's.
+
+Every request that reaches a transfer handler (served, refused by policy or failed) is
+written to the teacher's ledger; requests that cannot even be decoded are not (they have
+no transfer id) and get a ``wire.*`` error frame.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from owdl_mesh import wire
+from owdl_mesh.errors import (
+    AccessDenied, Busy, ConfigError, DecodeError, KindUnavailable, OversizeError, OwdlError,
+)
+from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.mesh import keys
+from owdl_mesh.mesh.envelope import (
+    CHUNK_BYTES, MAX_REQUEST_BYTES, LocalizeBody, Request, TransferBody, decode_request,
+    encode_result, error_frame,
+)
+from owdl_mesh.mesh.policy import Context, Handler, Middleware, Reply, Usage, compose
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.link import Card, serve_transfer
+from owdl_mesh.transfer.questioner import QuestionerProgram
+from owdl_mesh.transfer.record import TeacherModel
+from owdl_mesh.transfer.runner import Runner, TransferResult
+
+__all__ = ["FairQueue", "TeacherPeer"]
+
+
+class FairQueue:
+    """A bounded multi-requester queue served round-robin. Thread-safe.
+
+    ``put`` never blocks: it returns False when the queue holds ``capacity`` items or the
+    requester already has ``per_requester`` waiting (the caller then answers busy).
+    """
+
+    def __init__(self, capacity: int, per_requester: int) -> None:
+        if capacity <= 0 or per_requester <= 0:
+            raise ConfigError(f"queue capacity and per-requester limit must be > 0 "
+                              f"(got {capacity}, {per_requester})")
+        self.capacity = capacity
+        self.per_requester = per_requester
+        self._queues: dict[str, deque[Any]] = {}
+        self._order: deque[str] = deque()
+        self._size = 0
+        self._closed = False
+        self._cv = threading.Condition()
+
+    def put(self, requester: str, item: Any) -> bool:
+        with self._cv:
+            q = self._queues.get(requester)
+            if self._closed or self._size >= self.capacity or (q is not None and len(q) >= self.per_requester):
+                return False
+            if q is None:
+                q = self._queues[requester] = deque()
+                self._order.append(requester)
+            q.append(item)
+            self._size += 1
+            self._cv.notify()
+            return True
+
+    def get(self) -> Any | None:
+        """The next item, round-robin by requester; ``None`` once closed and drained."""
+        with self._cv:
+            while self._size == 0 and not self._closed:
+                self._cv.wait()
+            if self._size == 0:
+                return None
+            who = self._order.popleft()
+            q = self._queues[who]
+            item = q.popleft()
+            self._size -= 1
+            if q:
+                self._order.append(who)
+            else:
+                del self._queues[who]
+            return item
+
+    def close(self) -> list[Any]:
+        """Stop accepting; return what was still waiting (the caller answers it)."""
+        with self._cv:
+            self._closed = True
+            left = [item for q in self._queues.values() for item in q]
+            self._queues.clear()
+            self._order.clear()
+            self._size = 0
+            self._cv.notify_all()
+            return left
+
+
+class TeacherPeer:
+    """Serve ``model`` as robot ``robot_id`` of ``fleet`` on an open Zenoh ``session``.
+
+    Parameters
+    ----------
+    session: an open ``zenoh.Session`` (owned by the caller, closed after this peer).
+    fleet, robot_id: key namespace ``owdl/<fleet>/<robot_id>/…`` (see :mod:`.keys`).
+    model: the localizer (and optional replay buffer) lent to transfers.
+    caps: the most one transfer is granted (published on the card).
+    runner: runs questioners; a foreign robot's code belongs in the sandbox runner.
+    k, classes: published on the card (``classes=None``: classes-in-charge undisclosed).
+    middlewares: policy around the handlers, outermost first (e.g. a :class:`BudgetPolicy`).
+    ledger: where every transfer is recorded (``None``: not recorded; tests only).
+    localize_workers, transfer_workers: threads per op.
+    queue_size, per_requester: bounds of each op's :class:`FairQueue`.
+    max_request_bytes: requests larger than this are refused before decoding.
+    chunk_bytes: bytes of the result document per data frame.
+
+    Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
+    """
+
+    def __init__(self, session: Any, *, fleet: str, robot_id: str, model: TeacherModel,
+                 caps: Budget, runner: Runner, k: int = 10, classes: Sequence[int] | None = None,
+                 middlewares: Sequence[Middleware] = (), ledger: Ledger | None = None,
+                 localize_workers: int = 2, transfer_workers: int = 1, queue_size: int = 16,
+                 per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
+                 chunk_bytes: int = CHUNK_BYTES) -> None:
+        self.session = session
+        self.fleet = keys.check_id(fleet, "fleet")
+        self.robot_id = keys.check_id(robot_id, "robot id")
+        self.model = model
+        self.caps = caps
+        self.runner = runner
+        self.card = Card.for_model(robot_id, model, caps, k=k, classes=classes)
+        self.ledger = ledger
+        self.max_request_bytes = max_request_bytes
+        self.chunk_bytes = chunk_bytes
+        self._handlers: dict[str, Handler] = {
+            op: compose(_refusing(h), middlewares) for op, h in
+            (("card", self._card), ("localize", self._localize), ("transfer", self._transfer))}
+        self._queues = {"localize": FairQueue(queue_size, per_requester),
+                        "transfer": FairQueue(queue_size, per_requester)}
+        self._n_workers = {"localize": localize_workers, "transfer": transfer_workers}
+        self._threads: list[threading.Thread] = []
+        self._decls: list[Any] = []
+        self._token: Any = None
+        self._lock = threading.Lock()
+        self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0}
+
+    # -- lifecycle -------------------------------------------------------------------
+    def start(self) -> "TeacherPeer":
+        for op, n in self._n_workers.items():
+            for i in range(n):
+                t = threading.Thread(target=self._work, args=(op,), daemon=True,
+                                     name=f"owdl-{self.robot_id}-{op}-{i}")
+                t.start()
+                self._threads.append(t)
+        for op in ("card", "localize", "transfer"):
+            self._decls.append(self.session.declare_queryable(
+                keys.queryable_key(self.fleet, self.robot_id, op),
+                (lambda o: (lambda q: self._on_query(o, q)))(op)))
+        # The token goes last: whoever sees it can already reach every queryable.
+        self._token = self.session.liveliness().declare_token(keys.alive_key(self.fleet, self.robot_id))
+        return self
+
+    def close(self) -> None:
+        """Withdraw the token and queryables, refuse what waits, stop the workers."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for d in self._decls:
+            d.undeclare()
+        self._decls.clear()
+        for q in self._queues.values():
+            for query, request, _ in q.close():
+                self._send_error(query, request.request_id, Busy(f"teacher {self.robot_id!r} is shutting down"))
+        for t in self._threads:
+            t.join(timeout=60)
+        self._threads.clear()
+
+    def __enter__(self) -> "TeacherPeer":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- the zenoh callback: cheap work only -------------------------------------------
+    def _on_query(self, op: str, query: Any) -> None:
+        request_id = "-"
+        try:
+            payload = query.payload
+            size = len(payload) if payload is not None else 0
+            if size > self.max_request_bytes:
+                raise OversizeError(f"request of {size} bytes exceeds the cap of "
+                                    f"{self.max_request_bytes} bytes")
+            request = decode_request(payload.to_bytes() if payload is not None else None,
+                                     max_bytes=self.max_request_bytes)
+            request_id = request.request_id
+            if request.op != op:
+                raise DecodeError(f"request op {request.op!r} sent to the {op} key")
+            ctx = self._context(str(query.key_expr), op, request)
+            if op == "card":
+                self._answer(query, request, self._handlers["card"](request, ctx))
+                query.drop()
+                return
+            if not self._queues[op].put(request.requester, (query, request, ctx)):
+                self._count("busy")
+                raise Busy(f"teacher {self.robot_id!r} has no room for another {op} request "
+                           f"(queue {self._queues[op].capacity}, "
+                           f"{self._queues[op].per_requester} per requester); retry later")
+            return  # the worker finishes the query
+        except OwdlError as exc:
+            if exc.code.startswith("wire") or isinstance(exc, AccessDenied):
+                self._count("bad")
+            self._send_error(query, request_id, exc)
+        except Exception as exc:  # a bug here must not kill the session's callback thread
+            self._send_error(query, request_id, OwdlError(f"teacher internal error: "
+                                                          f"{type(exc).__name__}: {exc}"))
+
+    def _context(self, key: str, op: str, request: Request) -> Context:
+        bound = False
+        if "*" not in key:
+            try:
+                chunk = keys.requester_of_key(key, self.fleet, self.robot_id, op)
+            except ConfigError as exc:
+                raise DecodeError(str(exc)) from None
+            if chunk is not None:
+                if chunk != request.requester:
+                    raise AccessDenied(f"the key names requester {chunk!r} but the request "
+                                       f"says {request.requester!r}")
+                bound = True
+        return Context(teacher_id=self.robot_id, requester=request.requester, bound=bound)
+
+    # -- workers -----------------------------------------------------------------------
+    def _work(self, op: str) -> None:
+        q = self._queues[op]
+        while True:
+            item = q.get()
+            if item is None:
+                return
+            query, request, ctx = item
+            try:
+                reply = self._handlers[op](request, ctx)
+                if op == "transfer" and not reply.ok:
+                    self._ledger_refusal(request, ctx, reply.error)
+                self._answer(query, request, reply)
+            except Exception as exc:  # keep serving whatever one request did
+                self._send_error(query, request.request_id,
+                                 OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))
+            finally:
+                query.drop()
+
+    def _answer(self, query: Any, request: Request, reply: Reply) -> None:
+        if not reply.ok:
+            self._count("refused")
+            self._send_error(query, request.request_id, reply.error, reply.detail)  # type: ignore[arg-type]
+            return
+        self._count("served")
+        key = self._reply_key(query, request.op)
+        for frame in encode_result(request.request_id, reply.doc, chunk_bytes=self.chunk_bytes):
+            query.reply(key, frame)
+
+    def _reply_key(self, query: Any, op: str) -> str:
+        k = str(query.key_expr)
+        return k if "*" not in k else keys.op_key(self.fleet, self.robot_id, op)
+
+    def _send_error(self, query: Any, request_id: str, exc: OwdlError,
+                    detail: dict[str, Any] | None = None) -> None:
+        try:
+            query.reply_err(error_frame(request_id, exc, detail))
+        finally:
+            query.drop()
+
+    def _count(self, what: str) -> None:
+        with self._lock:
+            self.stats[what] += 1
+
+    # -- handlers ----------------------------------------------------------------------
+    def _card(self, request: Request, ctx: Context) -> Reply:
+        return Reply(doc=self.card.to_dict())
+
+    def _localize(self, request: Request, ctx: Context) -> Reply:
+        body = request.body
+        assert isinstance(body, LocalizeBody)
+        loc = self.model.localizer
+        x = wire.unpack_array(body.x, "x", dtypes={"<f4"}, shape=(None, self.card.n_inputs),
+                              finite=True, max_elements=self.max_request_bytes // 4)
+        if body.kind not in loc.kinds:
+            raise KindUnavailable(f"teacher {self.robot_id!r} does not answer kind {body.kind!r} "
+                                  f"(offers {', '.join(self.card.kinds)})")
+        if x.shape[0] == 0:
+            raise DecodeError("x has no rows (send at least one question)")
+        y = np.asarray(loc.answer(x, body.kind))
+        return Reply(doc={"kind": body.kind, "y": wire.pack_array(y)},
+                     usage=Usage(questions=int(x.shape[0])))
+
+    def _transfer(self, request: Request, ctx: Context) -> Reply:
+        body = request.body
+        assert isinstance(body, TransferBody)
+        try:
+            program = QuestionerProgram.from_source(body.questioner_source,
+                                                    origin=f"remote:{ctx.requester}")
+        except OwdlError as exc:
+            result = TransferResult(ok=False, questioner="?", questioner_sha256=_sha(body.questioner_source),
+                                    budget=body.budget, error_code=exc.code, error_message=str(exc),
+                                    layers=("refused",))
+        else:
+            result = serve_transfer(self.model, self.caps, self.card, self.runner, program,
+                                    body.budget, seed=body.seed, params=dict(body.params),
+                                    codec=body.codec)
+        samples = result.samples.encode(body.codec) if result.ok and result.samples is not None else None
+        summary = result.summary()
+        doc = {"transfer_id": body.transfer_id, "teacher": self.robot_id, "ok": result.ok,
+               "questioner": result.questioner, "sha256": result.questioner_sha256,
+               "requested": body.budget.to_dict(), "granted": result.budget.to_dict(),
+               "error_code": result.error_code, "error_message": result.error_message,
+               "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
+               "wall_s": result.wall_s, "think_s": result.think_s, "model_s": result.model_s,
+               "layers": list(result.layers),
+               "per_class": {str(c): n for c, n in summary["per_class"].items()},
+               "codec": body.codec, "samples": samples}
+        if self.ledger is not None:
+            self.ledger.append(LedgerEntry(
+                transfer_id=body.transfer_id, role="teacher", robot_id=self.robot_id,
+                teacher_id=self.robot_id, student_id=ctx.requester, questioner=result.questioner,
+                questioner_sha256=result.questioner_sha256, outcome="ok" if result.ok else "error",
+                requested=body.budget.to_dict(), granted=result.budget.to_dict(),
+                questions_used=result.questions_used, samples=summary["samples"],
+                per_class=summary["per_class"], bytes=result.reply_bytes, layers=result.layers,
+                error_code=result.error_code, error_message=result.error_message))
+        n = summary["samples"]
+        return Reply(doc=doc, usage=Usage(questions=result.questions_used, samples=n,
+                                          bytes=result.reply_bytes))
+
+    def _ledger_refusal(self, request: Request, ctx: Context, exc: OwdlError | None) -> None:
+        body = request.body
+        if self.ledger is None or exc is None or not isinstance(body, TransferBody):
+            return
+        self.ledger.append(LedgerEntry(
+            transfer_id=body.transfer_id, role="teacher", robot_id=self.robot_id,
+            teacher_id=self.robot_id, student_id=ctx.requester, questioner="?",
+            questioner_sha256=_sha(body.questioner_source), outcome="error",
+            requested=body.budget.to_dict(), error_code=exc.code, error_message=str(exc),
+            layers=("refused",)))
+
+
+def _refusing(handler: Handler) -> Handler:
+    """A handler whose deliberate errors become refusals (so middlewares see a Reply)."""
+
+    def run(request: Request, ctx: Context) -> Reply:
+        try:
+            return handler(request, ctx)
+        except OwdlError as exc:
+            return Reply.refuse(exc)
+
+    return run
+
+
+def _sha(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+

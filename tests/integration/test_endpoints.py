@@ -1,0 +1,264 @@
+"""The teacher's three endpoints against a real Zenoh peer: answers, refusals, bad input."""
+
+from __future__ import annotations
+
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from owdl_mesh import wire
+from owdl_mesh.errors import BudgetExceeded, Busy, KindUnavailable, MeshTimeout, PeerUnavailable
+from owdl_mesh.ledger import Ledger, reconcile
+from owdl_mesh.mesh import BudgetPolicy, Discovery, MeshClient, PolicyConfig, TeacherPeer, ZenohTeacher
+from owdl_mesh.mesh.envelope import decode_frame, encode_request
+from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.questioner import load_questioner
+from owdl_mesh.transfer.runner import InProcessRunner
+
+from mesh_peers import CAPS, FLEET, endpoint, free_port, prototype_model, session
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+
+@pytest.fixture(scope="module")
+def mesh(tmp_path_factory):
+    """One teacher peer ``t1`` and one student session connected to it, shared by the module."""
+    tmp = tmp_path_factory.mktemp("mesh")
+    port = free_port()
+    model = prototype_model()
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss, \
+            Ledger(tmp / "t1.db") as tled, Ledger(tmp / "s1.db") as sled:
+        policy = BudgetPolicy(PolicyConfig.model_validate(
+            {"requesters": {"greedy": {"questions_per_window": 150}}}))
+        with TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
+                         runner=InProcessRunner(), middlewares=[policy], ledger=tled,
+                         classes=(3, 7, 11, 19)) as peer, Discovery(ss, FLEET) as disc:
+            disc.wait_for(["t1"], timeout=20)
+            yield {"teacher_session": ts, "student_session": ss, "peer": peer, "model": model,
+                   "teacher_ledger": tled, "student_ledger": sled, "port": port}
+
+
+def _raw(ss, key: str, payload: bytes):
+    """Send raw bytes; return (ok frames, error frames) decoded."""
+    oks, errs = [], []
+    for r in ss.get(key, payload=payload, timeout=10, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            oks.append(decode_frame(r.ok.payload.to_bytes(), max_bytes=1 << 26))
+        else:
+            errs.append(decode_frame(r.err.payload.to_bytes(), max_bytes=1 << 26))
+    return oks, errs
+
+
+def test_card(mesh):
+    link = ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1", timeout=10)
+    card = link.card()
+    assert card.robot_id == "t1" and card.replay and card.caps == CAPS
+    assert card.kinds == ("probs", "ranks", "label") and card.classes == (3, 7, 11, 19)
+
+
+@pytest.mark.parametrize("n", [1, 1024])
+@pytest.mark.parametrize("kind", ["probs", "ranks", "label"])
+def test_localize_matches_the_model(mesh, n, kind):
+    link = ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1", timeout=10)
+    x = random_rr(np.random.default_rng(n), n, 100, 10)
+    got = link.localize(x, kind)
+    want = mesh["model"].localizer.answer(x, kind)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_transfer_and_both_ledgers_agree(mesh):
+    link = ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1", timeout=10,
+                        ledger=mesh["student_ledger"])
+    prog = load_questioner("rr")
+    res = link.transfer(prog, Budget(max_questions=400, max_per_class=5, kind="label"), seed=3)
+    assert res.ok, res.error_message
+    assert res.questions_used <= 400 and 0 < len(res.samples) <= 20
+    assert max(res.samples.per_class_counts().values()) <= 5
+    assert set(res.samples.per_class_counts()) <= {3, 7, 11, 19}
+    assert res.budget.max_per_class == 5 and res.layers == ("in-process",)
+    # A refusal travels as a result too (a codec the card does not offer).
+    bad = link.transfer(load_questioner("rr"), Budget(kind="label"), codec="bogus")
+    assert not bad.ok and bad.error_code == "budget.refused"
+    r = reconcile(mesh["teacher_ledger"], mesh["student_ledger"])
+    assert r.ok, r.to_dict()
+    assert r.matched >= 2
+    assert mesh["teacher_ledger"].verify() >= 2 and mesh["student_ledger"].verify() >= 2
+
+
+BAD_PAYLOADS = {
+    "empty": b"",
+    "not msgpack": b"\xc1\xc1\xc1",
+    "truncated": encode_request("card", request_id="r1", requester="s1", body={})[:-3],
+    "not a map": msgpack.packb([1, 2, 3]),
+    "wrong version": msgpack.packb({"proto": "owdl", "v": 2, "op": "card", "request_id": "r",
+                                    "requester": "s1", "body": {}}),
+    "unknown field": msgpack.packb({"proto": "owdl", "v": 1, "op": "card", "request_id": "r",
+                                    "requester": "s1", "body": {}, "extra": 1}),
+    "bad requester": msgpack.packb({"proto": "owdl", "v": 1, "op": "card", "request_id": "r",
+                                    "requester": "a/b*", "body": {}}),
+}
+
+
+@pytest.mark.parametrize("op", ["card", "localize", "transfer"])
+@pytest.mark.parametrize("what", sorted(BAD_PAYLOADS))
+def test_bad_payloads_get_error_replies_and_service_goes_on(mesh, op, what):
+    payload = BAD_PAYLOADS[what]
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/{op}", payload)
+    assert not oks and len(errs) == 1
+    want = "wire.version" if what == "wrong version" else "wire.decode"
+    assert errs[0].code == want, errs[0].message
+    # still serving
+    assert ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1").card().robot_id == "t1"
+
+
+def _localize_payload(x: np.ndarray) -> bytes:
+    return msgpack.packb({"proto": "owdl", "v": 1, "op": "localize", "request_id": "r1",
+                          "requester": "s1", "body": {"x": wire.pack_array(x), "kind": "probs"}})
+
+
+@pytest.mark.parametrize("case,code", [
+    ("nan", "wire.decode"), ("inf", "wire.decode"), ("width", "wire.decode"),
+    ("float64", "wire.decode"), ("lying shape", "wire.decode"), ("oversize", "wire.oversize"),
+    ("too many rows", "budget.refused"),
+])
+def test_bad_localize_vectors(mesh, case, code):
+    x = np.zeros((4, 100), np.float32)
+    if case == "nan":
+        x[1, 3] = np.nan
+        payload = _localize_payload(x)
+    elif case == "inf":
+        x[0, 0] = np.inf
+        payload = _localize_payload(x)
+    elif case == "width":
+        payload = _localize_payload(np.zeros((4, 99), np.float32))
+    elif case == "float64":
+        payload = _localize_payload(np.zeros((4, 100), np.float64))
+    elif case == "lying shape":
+        arr = wire.pack_array(x)
+        arr["shape"] = [400, 100]
+        payload = msgpack.packb({"proto": "owdl", "v": 1, "op": "localize", "request_id": "r1",
+                                 "requester": "s1", "body": {"x": arr, "kind": "probs"}})
+    elif case == "oversize":
+        payload = b"\x00" * (9 * 1024 * 1024)
+    else:
+        payload = _localize_payload(np.zeros((5000, 100), np.float32))
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/localize", payload)
+    assert not oks and [e.code for e in errs] == [code], errs
+    assert ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1").card()
+
+
+@pytest.mark.parametrize("budget,code", [
+    ({"max_questions": -1}, "wire.decode"),
+    ({"wall_time_s": float("nan")}, "wire.decode"),
+    ({"bogus": 1}, "wire.decode"),
+])
+def test_bad_transfer_requests(mesh, budget, code):
+    payload = msgpack.packb({"proto": "owdl", "v": 1, "op": "transfer", "request_id": "r1",
+                             "requester": "s1", "body": {"transfer_id": "x1",
+                                                         "questioner_source": "x", "budget": budget}})
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/transfer", payload)
+    assert not oks and [e.code for e in errs] == [code]
+
+
+def test_hostile_source_is_refused_as_a_result(mesh):
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+
+    prog = QuestionerProgram(name="evil", source="import os\ndef run(teacher, rng):\n    return {}\n",
+                             accepts=("label",), uses_replay=False)
+    link = ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1")
+    res = link.transfer(prog, Budget(kind="label"))
+    assert not res.ok and res.error_code == "questioner.check"
+
+
+def test_requester_in_key_must_match_the_envelope(mesh):
+    payload = encode_request("card", request_id="r1", requester="s1", body={})
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/card/someone-else", payload)
+    assert not oks and [e.code for e in errs] == ["mesh.denied"]
+
+
+def test_window_budget_is_exhausted_with_a_stable_code(mesh):
+    link = ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="greedy", timeout=10)
+    x = random_rr(np.random.default_rng(0), 100, 100, 10)
+    link.localize(x)
+    with pytest.raises(BudgetExceeded, match="50 of 150 questions left"):
+        link.localize(x)
+    res = link.transfer(load_questioner("rr"), Budget(max_questions=500, kind="label"))
+    assert res.ok and res.questions_used <= 50  # clamped to what is left of the window
+    res = link.transfer(load_questioner("rr"), Budget(max_questions=500, kind="label"))
+    assert not res.ok and res.error_code == "budget.exceeded"
+    # others are unaffected
+    ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1").localize(x)
+
+
+def test_unknown_robot_is_unavailable_not_success(mesh):
+    with pytest.raises(PeerUnavailable, match="no reply"):
+        MeshClient(mesh["student_session"], FLEET, "s1", timeout=2).request("nobody", "card", {})
+
+
+def test_kind_not_offered(tmp_path):
+    port = free_port()
+    model = prototype_model()
+    model.localizer.kinds = frozenset({"label"})
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
+        with TeacherPeer(ts, fleet=FLEET, robot_id="lab", model=model, caps=CAPS.replace(kind="label"),
+                         runner=InProcessRunner()), Discovery(ss, FLEET) as d:
+            d.wait_for(["lab"])
+            link = ZenohTeacher(ss, FLEET, "lab", requester="s1")
+            assert link.card().kinds == ("label",)
+            with pytest.raises(KindUnavailable):
+                link.localize(np.zeros((1, 100), np.float32), "probs")
+
+
+class _GatedLocalizer:
+    """A real localizer that answers only once ``gate`` is set (a slow or hung teacher)."""
+
+    def __init__(self, inner, gate: threading.Event, entered: threading.Event) -> None:
+        self.inner, self.gate, self.entered = inner, gate, entered
+        self.n_inputs, self.n_classes = inner.n_inputs, inner.n_classes
+        self.kinds, self.rank_depth = inner.kinds, inner.rank_depth
+
+    def answer(self, x, kind):
+        self.entered.set()
+        self.gate.wait(60)
+        return self.inner.answer(x, kind)
+
+
+def test_hung_teacher_times_out_and_full_pool_answers_busy():
+    from owdl_mesh.transfer.record import TeacherModel
+
+    gate, entered = threading.Event(), threading.Event()
+    base = prototype_model(replay=False)
+    model = TeacherModel(_GatedLocalizer(base.localizer, gate, entered))
+    port = free_port()
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
+        peer = TeacherPeer(ts, fleet=FLEET, robot_id="slow", model=model, caps=CAPS,
+                           runner=InProcessRunner(), localize_workers=1, queue_size=1,
+                           per_requester=1)
+        try:
+            peer.start()
+            with Discovery(ss, FLEET) as d:
+                d.wait_for(["slow"])
+            x = np.zeros((1, 100), np.float32)
+            link = ZenohTeacher(ss, FLEET, "slow", requester="a", timeout=1.0)
+            link.card()
+            with pytest.raises(MeshTimeout):
+                link.localize(x)  # the worker is now stuck in answer()
+            assert entered.wait(10)
+            # one more waits in the queue (and times out); the next is refused at once
+            waiting = threading.Thread(target=lambda: pytest.raises(
+                MeshTimeout, ZenohTeacher(ss, FLEET, "slow", requester="b", timeout=1.0).localize, x))
+            waiting.start()
+            with pytest.raises(Busy):
+                for _ in range(50):  # until the waiting request is queued (it arrives async)
+                    try:
+                        ZenohTeacher(ss, FLEET, "slow", requester="c", timeout=1.0).localize(x)
+                    except MeshTimeout:
+                        continue
+            waiting.join()
+        finally:
+            gate.set()
+            peer.close()
