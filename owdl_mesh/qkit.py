@@ -14,7 +14,7 @@ from owdl_mesh.perception.rrf import khot_from_ranking, random_rr
 
 __all__ = ["random_rr", "khot_from_ranking", "entropy", "top1", "best_per_class",
            "balanced_take", "question_rankings", "local_moves", "promote",
-           "diverse_best_per_class"]
+           "diverse_best_per_class", "consistency"]
 
 
 def entropy(p: np.ndarray) -> np.ndarray:
@@ -203,3 +203,29 @@ def round_robin(classes: np.ndarray, score: np.ndarray, limit: int, lowest: bool
     s = np.asarray(score, dtype=np.float64)
     order = np.lexsort((np.arange(r.size), s if lowest else -s, r))
     return np.sort(order[:max(0, int(limit))])
+
+
+def consistency(x: np.ndarray, y: np.ndarray, kind: str) -> np.ndarray:
+    """How far the teacher's answer agrees with the question's own ranking, in [0, 1], ``(n,)``.
+
+    Meaningful where the question space is the class space (RRF inputs, N = C): a real
+    feature of place c ranks c (and its look-alikes) first, and the teacher, localizing the
+    same place, answers with a similar ranking — so a question the teacher answers "in its
+    own order" looks like real data. With ``w_j = 1/(j+1)`` the RRF weight of rank j:
+
+    - ``label``: ``x[ℓ]``, the question's weight on the answered class;
+    - ``ranks``: ``Σ_j w_j·x[a_j] / Σ_j w_j²`` over the first ``min(r, k)`` answered classes
+      ``a_j`` (1 when the question's ranking starts like the answer);
+    - ``probs``: ``Σ_c P(c|x)·x[c]``.
+    """
+    q = np.asarray(x, dtype=np.float64)
+    a = np.asarray(y)
+    n = q.shape[0]
+    if kind == "probs":
+        return (a.astype(np.float64) * q).sum(axis=1)
+    if kind == "label":
+        return q[np.arange(n), a.astype(np.int64).reshape(-1)]
+    k = int(np.count_nonzero(q, axis=1).max()) if n else 1
+    m = max(1, min(a.shape[1], k))
+    w = 1.0 / np.arange(1, m + 1)
+    return (np.take_along_axis(q, a[:, :m].astype(np.int64), axis=1) * w).sum(axis=1) / (w * w).sum()

@@ -13,7 +13,10 @@ Idea, with T′ = ``max_questions`` and T = ``max_per_class``:
 2. Shortlist up to ``shortlist·T`` candidates per class — round-robin over classes, so a rare
    class gets its candidates probed before a popular class gets its third (class balancing).
    Within a class the order is the teacher's own confidence where it has one (lowest
-   entropy first for ``probs``), the order of asking otherwise.
+   entropy first for ``probs``); for ``ranks``/``label`` answers to RRF questions (N = C)
+   it is ``qkit.consistency`` — how far the answer agrees with the question's own ranking
+   (a real feature of place c ranks c first, and a teacher that localizes it answers c) —
+   and the order of asking otherwise.
 3. Ask ``probes`` perturbed copies of each shortlisted question (``moves`` chained
    ``qkit.local_moves``: a swap of two adjacent ranks, or a tail class replaced by an unused
    one — one move alone rarely flips any answer, so it measures little), spending the rest of
@@ -25,7 +28,8 @@ Idea, with T′ = ``max_questions`` and T = ``max_per_class``:
        ranks:  s_i = mean_j 1 / rank_j(c_i)              (0 where c_i left the ranking)
        label:  s_i = mean_j 1(top1_j = c_i)
 
-   Ties break on the base answer's own confidence (``probs``: lower entropy) then on order.
+   The selection score is ``s_i`` plus the shortlist prior: for ``probs`` the entropy breaks
+   ties only; for ``ranks``/``label`` (N = C) ``consistency·qkit.consistency`` is added.
 5. Per class keep the T most stable candidates, skipping near-duplicate questions (more than
    ``max_shared`` of the k classes in common with one already kept) while others remain. A
    class with fewer than T candidates is topped up with probes that landed in it (the least
@@ -38,6 +42,8 @@ Parameters (``PARAMS``):
 - ``probes`` (4): perturbed copies per candidate (at least; see ``max_probes``).
 - ``max_probes`` (16): cap on probes per candidate when the budget allows more.
 - ``moves`` (4): local moves chained into one probe (the size of the perturbation).
+- ``consistency`` (1.0): weight of the question/answer agreement for ``ranks``/``label``
+  (N = C only; 0 = stability alone).
 - ``swap_prob`` (0.5): share of moves that are adjacent-rank swaps (the rest substitute).
 - ``tail_from`` (0.5): substitutions replace a class at rank ≥ ``tail_from·k``.
 - ``max_shared`` (8): diversity of the kept questions (k = 10: at most 8 classes shared).
@@ -52,7 +58,7 @@ from owdl_mesh import qkit
 NAME = "confidence"
 ACCEPTS = ("probs", "ranks", "label")
 USES_REPLAY = False
-PARAMS = {"probe_frac": 0.5, "shortlist": 3, "probes": 4, "max_probes": 16, "moves": 4,
+PARAMS = {"probe_frac": 0.5, "shortlist": 3, "probes": 4, "max_probes": 16, "moves": 4, "consistency": 1.0,
           "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 8}
 
 
@@ -79,7 +85,14 @@ def run(teacher, rng):
     xb = qkit.random_rr(rng, n_base, n_in, k)
     yb = teacher.ask(xb)
     cb = qkit.top1(yb, kind)
-    prior = qkit.entropy(yb) if kind == "probs" else np.zeros(n_base)
+    # the teacher's own confidence where it gives one; else, for RRF inputs (N = C), how far
+    # its answer agrees with the question's own ranking (qkit.consistency). Lower is better.
+    if kind == "probs":
+        prior = qkit.entropy(yb)
+    elif n_in == teacher.n_classes:
+        prior = -p["consistency"] * qkit.consistency(xb, yb, kind)
+    else:
+        prior = np.zeros(n_base)
 
     # round-robin shortlist: position within the class first, so every class gets probed
     order = np.lexsort((np.arange(n_base), prior, cb))
@@ -101,8 +114,7 @@ def run(teacher, rng):
     stab = np.full(n_base, -1.0)  # unprobed base questions rank below every probed one
     if n_cand:
         rb = qkit.question_rankings(xb[cand], k)
-        rep = np.repeat(rb, probes, axis=0)
-        moved = rep
+        moved = np.repeat(rb, probes, axis=0)
         for _ in range(max(1, int(p["moves"]))):
             moved = qkit.local_moves(rng, moved, n_in, p["swap_prob"], p["tail_from"])
         yp = teacher.ask(qkit.khot_from_ranking(moved, n_in))
@@ -111,7 +123,7 @@ def run(teacher, rng):
         stab[cand] = agree.reshape(n_cand, probes).mean(axis=1)
 
     # score: stability first, then the base answer's own confidence (entropy is < 1e3 nats)
-    score = stab * 1e3 - prior
+    score = stab * (1e3 if kind == "probs" else 1.0) - prior
     ids = qkit.diverse_best_per_class(cb, score, qkit.question_rankings(xb, k), per_class,
                                       int(p["max_shared"]), lowest=False)
 

@@ -48,7 +48,7 @@ def test_metadata_passes_the_static_check():
     prog = load_questioner("confidence")
     assert prog.name == "confidence" and prog.accepts == KINDS and not prog.uses_replay
     assert set(prog.params) == {"probe_frac", "shortlist", "probes", "max_probes", "moves",
-                                "swap_prob", "tail_from", "max_shared"}
+                                "consistency", "swap_prob", "tail_from", "max_shared"}
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -102,3 +102,14 @@ def test_same_seed_same_selection():
     a = transfer("confidence", loc, "ranks", seed=7).samples
     b = transfer("confidence", loc, "ranks", seed=7).samples
     np.testing.assert_array_equal(a.x, b.x)
+
+
+def test_consistency_measures_agreement_of_answer_and_question():
+    x = khot_from_ranking(np.array([[3, 1, 2]]), 5)
+    assert qkit.consistency(x, np.array([3]), "label")[0] == 1.0
+    assert qkit.consistency(x, np.array([2]), "label")[0] == pytest.approx(1 / 3)
+    assert qkit.consistency(x, np.array([4]), "label")[0] == 0.0
+    assert qkit.consistency(x, np.array([[3, 1, 2]]), "ranks")[0] == pytest.approx(1.0)
+    assert qkit.consistency(x, np.array([[4, 0, 3]]), "ranks")[0] == pytest.approx((1 / 3) / (1 + 1 / 4 + 1 / 9))
+    p = np.array([[0, 0, 0, 0.5, 0.5]])
+    assert qkit.consistency(x, p, "probs")[0] == pytest.approx(0.5)
