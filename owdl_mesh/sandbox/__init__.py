@@ -1,1 +1,39 @@
-"""sandbox."""
+"""The questioner sandbox (DESIGN.md §7): run a stranger's questioner against your model.
+
+Public API::
+
+    SandboxRunner(*, pool_size=0, pool=None, config=None, allow_unconfined=False)
+        .run(program, teacher, budget, *, seed=0, params=None, k=10, codec="plain")
+            -> TransferResult          (drop-in for transfer.runner.InProcessRunner)
+    SandboxPool(size, *, config=None, allow_unconfined=False)   pre-started children
+    SandboxConfig(memory_mb=1024, cpu_s=600, start_timeout_s=30, stderr_bytes=8192, …)
+    LAYERS                                                       every layer name
+
+Modules: :mod:`.runner` (the host's conversation with a child), :mod:`.host` (child
+processes, the pool), :mod:`.child` (the program the child runs), :mod:`.lockdown` and
+:mod:`.seccomp` (what the child installs on itself), :mod:`.frames` (the framing).
+
+Exports are resolved lazily: the child imports :mod:`.lockdown` and :mod:`.frames` from
+this package and must not pay for (or be handed) the host's subprocess and thread machinery.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["SandboxRunner", "SandboxPool", "SandboxConfig", "LAYERS"]
+
+_EXPORTS = {
+    "SandboxRunner": "owdl_mesh.sandbox.runner",
+    "SandboxPool": "owdl_mesh.sandbox.host",
+    "SandboxConfig": "owdl_mesh.sandbox.host",
+    "LAYERS": "owdl_mesh.sandbox.lockdown",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'owdl_mesh.sandbox' has no attribute {name!r}")

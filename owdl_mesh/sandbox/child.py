@@ -1,0 +1,250 @@
+"""The questioner child: started by the host as ``python -I -S -B child.py CONFIG``.
+
+Life of a child (one transfer, never reused)::
+
+    main(CONFIG)                     CONFIG: JSON in argv (paths, limits; no secrets)
+    ├── sys.path += CONFIG.paths     -S disabled site-packages; the host names the exact dirs
+    ├── import numpy, math, msgpack, owdl_mesh.qkit, … (everything it will ever use)
+    ├── lock_down()                  rlimits, no_new_privs, uid, namespaces, seccomp
+    ├── → ready {layers, notes}
+    ├── ← start {source, params, seed, budget, …}   (only now does foreign code arrive)
+    ├── exec(source); run(ChildTeacher, rng)
+    │     ask()/replay() → frames to the host ← answers from the host's record
+    ├── → result {selection as id arrays}   or   → error {code, message}
+    └── block on stdin until the host kills it (the child never exits on its own)
+
+After lockdown the only system calls that work are those of
+:mod:`owdl_mesh.sandbox.seccomp`, so everything here after ``lock_down`` uses ``os.read``
+on fd 0 and ``os.write`` on fds 1/2 directly, formats tracebacks without ``linecache``
+(which would open files), and leaves with ``os._exit`` (interpreter shutdown would call
+``close``).
+
+Nothing the child sends is trusted: the host validates every frame, counts the budget
+itself and builds the reply from its own record.
+"""
+
+from __future__ import annotations
+
+import builtins
+import json
+import os
+import sys
+
+
+def _read_exact(n: int) -> bytes:
+    parts = []
+    while n:
+        chunk = os.read(0, min(n, 1 << 22))
+        if not chunk:
+            os._exit(3)  # host went away
+        parts.append(chunk)
+        n -= len(chunk)
+    return b"".join(parts)
+
+
+def _write_all(data: bytes) -> None:
+    mv = memoryview(data)
+    while mv:
+        n = os.write(1, mv)
+        mv = mv[n:]
+
+
+def main() -> None:
+    cfg = json.loads(sys.argv[1])
+    for p in cfg["paths"]:
+        if p not in sys.path:
+            sys.path.append(p)
+    # Everything the questioner or this runtime will ever import, imported now: after
+    # lockdown an import that has to open a file kills the child.
+    import math  # noqa: F401
+    import numpy as np
+    import numpy.fft  # noqa: F401
+    import numpy.linalg  # noqa: F401
+    import numpy.random  # noqa: F401
+
+    from owdl_mesh import errors, qkit, wire  # noqa: F401
+    from owdl_mesh.localizers.base import validate_questions
+    from owdl_mesh.sandbox import frames, lockdown
+    from owdl_mesh.transfer.budget import Budget
+
+    # Let OpenBLAS and numpy's lazy parts allocate buffers and import their submodules
+    # now, not after lockdown (np.unique imports numpy.ma on first use, BLAS maps a buffer).
+    _a = np.arange(16.0).reshape(4, 4) + np.eye(4)
+    np.linalg.inv(_a @ _a.T)
+    np.linalg.svd(_a)
+    np.fft.fft(_a)
+    np.einsum("ij,jk->ik", _a, _a)
+    _r = np.random.default_rng(0).random(64)
+    np.unique(_r.argsort()), np.median(_r), np.percentile(_r, 5), np.histogram(_r)
+    np.polyfit(_r[:8], _r[8:16], 1), repr(_a), str(np.float32(1.5))
+    del _a, _r
+
+    # print() in a questioner goes to the bounded stderr capture, never into the frames.
+    sys.stdout = sys.stderr
+
+    def send(obj: dict) -> None:
+        _write_all(frames.encode(obj))
+
+    def recv() -> dict:
+        n = frames.payload_length(_read_exact(frames.HEADER.size))
+        if n > frames.MAX_CHILD_FRAME:
+            os._exit(4)
+        obj = wire.unpackb(_read_exact(n), max_bytes=frames.MAX_CHILD_FRAME, what="host frame")
+        if not isinstance(obj, dict):
+            os._exit(4)
+        return obj
+
+    layers, notes = lockdown.lock_down(memory_mb=int(cfg["memory_mb"]), cpu_s=int(cfg["cpu_s"]),
+                                       skip=tuple(cfg.get("skip", ())))
+    send({"t": "ready", "layers": layers, "notes": notes, "pid": os.getpid()})
+    start = recv()
+    if start.get("t") != "start":
+        os._exit(5)
+    if "seccomp" not in layers and not cfg.get("allow_unconfined", False):
+        os._exit(6)  # second lock: the host refuses too; never run foreign code unconfined
+
+    # the host's allow-list (transfer.questioner.ALLOWED_IMPORTS), limited to what is loaded
+    allowed_modules = {n: sys.modules[n] for n in start.get("allowed", ()) if n in sys.modules}
+    real_import = builtins.__import__
+
+    def guarded_import(name, globals=None, locals=None, fromlist=(), level=0):
+        # Friendly early error only (the static check's twin); seccomp is the boundary.
+        ok = level == 0 and (
+            name in allowed_modules
+            # numpy submodules that are already loaded (loading one would open files)
+            or (name.startswith("numpy.") and name in sys.modules)
+            or (name == "owdl_mesh" and fromlist
+                and all(f"owdl_mesh.{f}" in allowed_modules for f in fromlist)))
+        if ok:
+            return real_import(name, globals, locals, fromlist, level)
+        raise ImportError(f"import of {name!r} is not allowed in a questioner "
+                          f"(allowed: {', '.join(sorted(allowed_modules))})")
+
+    budget = Budget.from_dict(start["budget"])
+    source: str = start["source"]
+    origin: str = start["origin"]
+    name: str = start["name"]
+    n_inputs = int(start["n_inputs"])
+
+    class ChildTeacher:
+        """The sandbox twin of :class:`owdl_mesh.transfer.runner.TeacherHandle`."""
+
+        def __init__(self) -> None:
+            self.params = dict(start["params"])
+            self.k = int(start["k"])
+            self.budget = budget
+            self.kind = budget.kind
+            self.n_inputs = n_inputs
+            self.n_classes = int(start["n_classes"])
+            self.rank_depth = int(start["rank_depth"])
+            self.questions_left = int(start["questions_left"])
+            self._x: list = []
+            self._y: list = []
+
+        def _call(self, obj: dict) -> dict:
+            send(obj)
+            reply = recv()
+            if reply.get("t") == "refused":
+                raise errors.error_for_code(str(reply.get("code")), str(reply.get("message")))
+            return reply
+
+        def ask(self, x):
+            q = validate_questions(x, n_inputs, field_name="questions")
+            m = q.shape[0]
+            if m == 0:
+                raise errors.DataError("ask() needs at least one question row")
+            if m > self.questions_left:  # the host refuses too; this keeps the frame small
+                used = budget.max_questions - self.questions_left
+                raise errors.BudgetExceeded(
+                    f"asking {m} question(s) would exceed max_questions={budget.max_questions} "
+                    f"({used} used, {self.questions_left} left)")
+            reply = self._call({"t": "ask", "x": wire.pack_array(q)})
+            y = wire.unpack_array(reply["y"], "answers", ndim=None)
+            self.questions_left = int(reply["left"])
+            q.setflags(write=False)
+            self._x.append(q)
+            self._y.append(y)
+            return y
+
+        def history(self):
+            if not self._x:
+                yshape = {"probs": (0, self.n_classes), "ranks": (0, self.rank_depth),
+                          "label": (0,)}[self.kind]
+                return (np.zeros((0, n_inputs), np.float32),
+                        np.zeros(yshape, np.float32 if self.kind == "probs" else np.int32))
+            if len(self._x) > 1:
+                self._x = [np.concatenate(self._x)]
+                self._y = [np.concatenate(self._y)]
+            return self._x[0], self._y[0]
+
+        def replay(self, cls, n):
+            if not isinstance(cls, (int, np.integer)) or not isinstance(n, (int, np.integer)) \
+                    or isinstance(cls, bool) or isinstance(n, bool) or n < 0:
+                raise errors.SelectionError(
+                    f"replay(cls, n) needs integer class and n >= 0 (got {cls!r}, {n!r})")
+            reply = self._call({"t": "replay", "cls": int(cls), "n": int(n)})
+            return (wire.unpack_array(reply["ids"], "replay.ids"),
+                    wire.unpack_array(reply["x"], "replay.x"),
+                    wire.unpack_array(reply["y"], "replay.y"))
+
+    def describe(exc: BaseException) -> str:
+        # No linecache: it would open source files. Questioner lines come from its source.
+        lines = source.splitlines()
+        where = []
+        tb = exc.__traceback__
+        while tb is not None:
+            co = tb.tb_frame.f_code
+            if co.co_filename == origin:
+                ln = tb.tb_lineno
+                text = lines[ln - 1].strip() if 0 < ln <= len(lines) else ""
+                where.append(f"  {origin}:{ln} in {co.co_name}: {text}")
+            tb = tb.tb_next
+        try:
+            msg = str(exc)
+        except Exception:
+            msg = "<unprintable>"
+        head = f"questioner {name!r} raised {type(exc).__name__}: {msg}"[:4000]
+        return head + ("\n" + "\n".join(where[-8:]) if where else "")
+
+    def fail(code: str, message: str) -> None:
+        send({"t": "error", "code": code, "message": message[:4000]})
+
+    try:
+        builtins_ns = dict(vars(builtins))
+        builtins_ns["__import__"] = guarded_import
+        namespace = {"__name__": f"questioner_{name}", "__builtins__": builtins_ns}
+        exec(compile(source, origin, "exec"), namespace)
+        rng = np.random.default_rng(int(start["seed"]))
+        selection = namespace["run"](ChildTeacher(), rng)
+        packed = {}
+        if not isinstance(selection, dict):
+            fail("questioner.selection", "a selection must be a dict with keys 'history' and/or "
+                 f"'replay' (got {type(selection).__name__})")
+        else:
+            for key, value in selection.items():
+                if not isinstance(key, str):
+                    raise errors.SelectionError(f"selection keys must be strings (got {key!r})")
+                try:
+                    arr = np.asarray(value)
+                    packed[key] = wire.pack_array(arr)
+                except Exception:
+                    raise errors.SelectionError(
+                        f"selection[{key!r}] must be a list of integer ids") from None
+            send({"t": "result", "selection": packed})
+    except MemoryError:
+        fail("sandbox.memory", f"questioner {name!r} ran out of memory "
+             f"(memory_mb={budget.memory_mb})")
+    except errors.OwdlError as exc:
+        fail(exc.code, str(exc))
+    except BaseException as exc:  # the questioner's own bug (or hostility)
+        fail("questioner.crashed", describe(exc))
+    # Wait to be killed: exiting would run interpreter shutdown (close(), file access).
+    while True:
+        os.read(0, 1 << 16) or os._exit(0)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except BaseException:  # never let the default excepthook open source files
+        os._exit(9)

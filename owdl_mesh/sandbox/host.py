@@ -1,0 +1,571 @@
+"""Host side of one questioner child: start it, talk frames to it, watch it, kill it.
+
+A :class:`ChildProcess` is a fresh ``python -I -S -B owdl_mesh/sandbox/child.py`` started
+with :mod:`subprocess` (a new interpreter, never a fork of this process: a process with a
+Zenoh session must not fork), an empty environment but for thread counts, ``close_fds``,
+its own session, and three pipes: requests (its fd 0), frames (its fd 1), stderr (its fd 2).
+
+Every wait is one ``epoll`` over the child's frame pipe, its stderr pipe and its
+**pidfd** (readable when it dies), bounded by the wall deadline and by the questioner's
+think-time watchdog, so a child that blocks, sleeps, spins or dies is noticed without
+polling. Frame lengths are checked against the cap before the payload buffer exists.
+stderr is kept as a bounded tail.
+
+:class:`SandboxPool` keeps ``size`` children started and locked down ahead of time; a
+child is handed out once and killed after its transfer, never reused.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import logging
+import math
+import os
+import resource
+import selectors
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from owdl_mesh import wire
+from owdl_mesh.errors import (
+    ConfigError, DecodeError, OversizeError, SandboxError, SandboxProtocolError, SandboxTimeout,
+    SandboxUnavailable,
+)
+from owdl_mesh.sandbox import frames
+
+__all__ = ["SandboxConfig", "ChildProcess", "ChildDied", "SandboxPool", "child_paths"]
+
+log = logging.getLogger("owdl_mesh.sandbox")
+
+CHILD_SCRIPT = Path(__file__).with_name("child.py")
+#: The child's whole environment: no variables but these, so numpy's BLAS and OpenMP
+#: never start threads (a thread started before lockdown would escape a per-thread filter,
+#: and after lockdown ``clone`` kills).
+CHILD_ENV: dict[str, str] = {
+    "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+    "BLIS_NUM_THREADS": "1", "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1",
+    "LC_ALL": "C.UTF-8",
+}
+_F_SETPIPE_SZ = 1031
+_PIPE_BYTES = 1 << 20
+
+
+@dataclass(frozen=True, kw_only=True)
+class SandboxConfig:
+    """Limits of the sandbox itself (the budget adds per-transfer limits on top).
+
+    Parameters
+    ----------
+    memory_mb: the most address space (RLIMIT_AS, MiB) any child gets; a transfer gets
+        ``min(memory_mb, budget.memory_mb)``. numpy alone maps ~100 MiB.
+    cpu_s: RLIMIT_CPU ceiling (CPU seconds) for children started ahead of a transfer;
+        lowered to the granted ``think_time_s`` (+ start-up CPU + 1 s) when one is assigned.
+    start_timeout_s: how long a child may take to import and lock down (wall seconds).
+    stderr_bytes: how much of a child's stderr is kept (the tail).
+    max_frame_bytes: hard cap on one frame from a child (a transfer's own cap is lower:
+        room for ``max_questions`` questions).
+    uid, gid: the unprivileged ids a child drops to when the host runs as root.
+    """
+
+    memory_mb: int = 1024
+    cpu_s: int = 600
+    start_timeout_s: float = 30.0
+    stderr_bytes: int = 8192
+    max_frame_bytes: int = 64 * 1024 * 1024
+    uid: int = 65534
+    gid: int = 65534
+
+    def __post_init__(self) -> None:
+        for name in ("memory_mb", "cpu_s", "stderr_bytes", "max_frame_bytes"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ConfigError(f"sandbox {name} must be a positive integer (got {v!r})")
+        if self.memory_mb < 64:
+            raise ConfigError(f"sandbox memory_mb must be >= 64: numpy needs ~100 MiB "
+                              f"of address space (got {self.memory_mb})")
+        v = self.start_timeout_s
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
+            raise ConfigError(f"sandbox start_timeout_s must be a number > 0 (got {v!r})")
+        for name in ("uid", "gid"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not 0 < v < 2**32 - 1:
+                raise ConfigError(f"sandbox {name} must be an unprivileged id > 0 (got {v!r})")
+
+
+def child_paths() -> list[str]:
+    """The exact ``sys.path`` entries the child needs (numpy, msgpack, owdl_mesh).
+
+    The child runs with ``-S`` (no site-packages, no ``.pth`` files, so no editable-install
+    hooks) and ``-I`` (no environment, no script dir), so it is told these explicitly.
+    """
+    import msgpack
+    import numpy
+
+    import owdl_mesh
+
+    out: list[str] = []
+    for mod in (numpy, msgpack, owdl_mesh):
+        p = str(Path(mod.__file__).resolve().parent.parent)  # type: ignore[arg-type]
+        if p not in out:
+            out.append(p)
+    return out
+
+
+class ChildDied(SandboxError):
+    """Internal: the child died while the host was waiting on it (mapped by the runner)."""
+
+    def __init__(self, returncode: int, stage: str) -> None:
+        self.returncode = returncode
+        self.stage = stage
+        sig = -returncode if returncode < 0 else 0
+        what = f"signal {signal.Signals(sig).name}" if sig and sig in signal.Signals._value2member_map_ \
+            else f"exit status {returncode}"
+        super().__init__(f"questioner child died ({what}) while {stage}")
+
+    @property
+    def signal(self) -> int:
+        return -self.returncode if self.returncode < 0 else 0
+
+
+class ChildProcess:
+    """One questioner child, from start to kill. Not thread-safe; one owner at a time."""
+
+    def __init__(self, config: SandboxConfig, *, memory_mb: int | None = None,
+                 cpu_s: int | None = None, allow_unconfined: bool = False,
+                 skip: tuple[str, ...] = ()) -> None:
+        self.config = config
+        self.memory_mb = min(config.memory_mb, memory_mb or config.memory_mb)
+        self.rlimit_cpu_s = min(config.cpu_s, cpu_s or config.cpu_s)
+        cfg = {"paths": child_paths(), "memory_mb": self.memory_mb,
+               "cpu_s": self.rlimit_cpu_s, "allow_unconfined": bool(allow_unconfined),
+               "skip": list(skip), "uid": config.uid, "gid": config.gid}
+        self.started_at = time.monotonic()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-I", "-S", "-B", str(CHILD_SCRIPT), json.dumps(cfg)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            env=dict(CHILD_ENV), close_fds=True, start_new_session=True, cwd="/", bufsize=0)
+        self.pid = self.proc.pid
+        self.pidfd = os.pidfd_open(self.pid)
+        self._in = self.proc.stdin.fileno()    # type: ignore[union-attr]
+        self._out = self.proc.stdout.fileno()  # type: ignore[union-attr]
+        self._err = self.proc.stderr.fileno()  # type: ignore[union-attr]
+        for fd in (self._in, self._out, self._err):
+            os.set_blocking(fd, False)
+        for fd in (self._in, self._out):
+            try:  # bigger pipes: a 1024 × 100 float32 ask fits in one write
+                fcntl.fcntl(fd, _F_SETPIPE_SZ, _PIPE_BYTES)
+            except OSError:
+                pass
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(self.pidfd, selectors.EVENT_READ, "pid")
+        self._sel.register(self._err, selectors.EVENT_READ, "err")
+        self._out_registered = False
+        self._stat_fd: int | None = None
+        self.stderr_tail = bytearray()
+        self.stderr_total = 0
+        self.layers: tuple[str, ...] = ()
+        self.notes: dict[str, str] = {}
+        self.ready_s = 0.0
+        self.returncode: int | None = None
+        self.killed_by_host = False
+        self.frame_cap = config.max_frame_bytes
+        # think-time watchdog state (see recv)
+        self.think_limit: float | None = None
+        self.think_time_s = 0.0
+        self._cpu_last = 0.0
+        self._cpu_at = 0.0
+
+    # -- start-up ----------------------------------------------------------------------
+    def wait_ready(self, allow_unconfined: bool) -> None:
+        """Wait for the child's ``ready`` frame and check its layers (fail closed).
+
+        Raises SandboxUnavailable if seccomp is missing (unless ``allow_unconfined``), if
+        the kernel's view (``/proc/<pid>/status``) contradicts the child's report, or if
+        the child does not come up within ``start_timeout_s``.
+        """
+        deadline = self.started_at + self.config.start_timeout_s
+        try:
+            msg = self.recv(deadline, stage="starting up")
+        except SandboxTimeout:
+            raise SandboxUnavailable(
+                f"questioner child did not start within {self.config.start_timeout_s} s") from None
+        except (ChildDied, SandboxProtocolError) as exc:
+            raise SandboxUnavailable(f"questioner child failed to start: {exc}; stderr: "
+                                     f"{self.stderr_text()[-500:]}") from None
+        layers, notes = msg.get("layers"), msg.get("notes")
+        if msg.get("t") != "ready" or not isinstance(layers, list) \
+                or not all(isinstance(x, str) for x in layers) or not isinstance(notes, dict):
+            raise SandboxUnavailable(f"questioner child sent no valid ready frame (got {msg.get('t')!r})")
+        seen = self._kernel_view()
+        claimed = set(layers)
+        if seen.get("seccomp") is not None and seen["seccomp"] != ("seccomp" in claimed):
+            raise SandboxUnavailable("the kernel's seccomp status of the child contradicts its report")
+        if seen.get("no_new_privs") is not None and seen["no_new_privs"] != ("no_new_privs" in claimed):
+            raise SandboxUnavailable("the kernel's no_new_privs status of the child contradicts its report")
+        self.layers = tuple(layers)
+        self.notes = {str(k): str(v) for k, v in notes.items()}
+        self.ready_s = time.monotonic() - self.started_at
+        if "seccomp" not in claimed:
+            why = self.notes.get("seccomp", "unknown reason")
+            if not allow_unconfined:
+                raise SandboxUnavailable(
+                    f"seccomp filter could not be installed in the questioner child ({why}); "
+                    "refusing to run foreign code (SandboxRunner(allow_unconfined=True) "
+                    "runs it without the filter, loudly)")
+            log.warning("RUNNING QUESTIONER CODE WITHOUT SECCOMP (allow_unconfined=True): %s; "
+                        "layers: %s", why, ", ".join(self.layers))
+
+    def _kernel_view(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        try:
+            with open(f"/proc/{self.pid}/status", "rb") as f:
+                text = f.read().decode("ascii", "replace")
+        except OSError:
+            return out
+        for line in text.splitlines():
+            key, _, val = line.partition(":")
+            if key == "Seccomp":
+                out["seccomp"] = val.strip() == "2"
+            elif key == "NoNewPrivs":
+                out["no_new_privs"] = val.strip() == "1"
+        return out
+
+    def lower_limits(self, *, memory_mb: int, think_time_s: float) -> dict[str, Any]:
+        """Try to lower the address-space and CPU rlimits of a child for one transfer.
+
+        ``prlimit`` on another process needs the same uid or CAP_SYS_RESOURCE; a host that
+        runs as root *without* CAP_SYS_RESOURCE (containers) cannot lower a child that
+        already dropped to nobody. Then the child keeps the limits it locked down with —
+        :class:`SandboxConfig`'s, which the teacher sets to its caps, so never more than
+        the teacher allows. Only ever lowers. Returns the limits in force (for the report).
+        """
+        mem = min(memory_mb, self.memory_mb)
+        out: dict[str, Any] = {"memory_mb": self.memory_mb, "rlimit_cpu_s": self.rlimit_cpu_s}
+        try:
+            cur_soft, cur_hard = resource.prlimit(self.pid, resource.RLIMIT_CPU)
+            soft = int(math.ceil(self.cpu_s() + think_time_s + 1.0))
+            if cur_soft != resource.RLIM_INFINITY:
+                soft = min(soft, cur_soft)
+            hard = soft + 1 if cur_hard == resource.RLIM_INFINITY else min(soft + 1, cur_hard)
+            resource.prlimit(self.pid, resource.RLIMIT_CPU, (soft, hard))
+            resource.prlimit(self.pid, resource.RLIMIT_AS, (mem * 1024 * 1024,) * 2)
+            out.update(memory_mb=mem, rlimit_cpu_s=soft)
+        except OSError as exc:
+            if mem < self.memory_mb or think_time_s + 1 < self.rlimit_cpu_s:
+                out["lowered"] = f"no ({exc.strerror or exc}); lockdown limits hold"
+        return out
+
+    # -- measurements ------------------------------------------------------------------
+    def cpu_s(self) -> float:
+        """CPU time the child has used (s), from ``/proc/<pid>/schedstat`` (ns resolution).
+
+        The child is single-threaded (it cannot clone), so its main task is all of it.
+        The model's answer time is spent in the host and never shows up here.
+        """
+        try:
+            if self._stat_fd is None:
+                self._stat_fd = os.open(f"/proc/{self.pid}/schedstat", os.O_RDONLY)
+            return int(os.pread(self._stat_fd, 128, 0).split()[0]) / 1e9
+        except (OSError, ValueError, IndexError):
+            try:
+                with open(f"/proc/{self.pid}/stat", "rb") as f:
+                    fields = f.read().rsplit(b")", 1)[1].split()
+                return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            except (OSError, ValueError, IndexError):
+                return self._cpu_last  # the process is gone; the pidfd tells the rest
+
+    def start_watch(self, think_time_s: float) -> float:
+        """Arm the think-time watchdog from now; returns the CPU baseline (s)."""
+        c0 = self.cpu_s()
+        self._cpu_last, self._cpu_at = c0, time.monotonic()
+        self.think_limit = c0 + think_time_s
+        self.think_time_s = think_time_s
+        return c0
+
+    def _think_timeout(self, now: float) -> float | None:
+        """Seconds until the watchdog could possibly fire (CPU time ≤ wall time)."""
+        if self.think_limit is None:
+            return None
+        bound = self.think_limit - self._cpu_last - (now - self._cpu_at)
+        if bound <= 0:
+            self._cpu_last, self._cpu_at = self.cpu_s(), now
+            if self._cpu_last > self.think_limit:
+                raise SandboxTimeout(
+                    f"questioner used more than think_time_s={self.think_time_s:g} s of CPU "
+                    f"time ({self._cpu_last - self.think_limit + self.think_time_s:.2f} s)")
+            bound = self.think_limit - self._cpu_last
+        return max(bound, 0.0005)
+
+    # -- the event loop ----------------------------------------------------------------
+    def _wait(self, deadline: float, stage: str) -> list[str]:
+        now = time.monotonic()
+        left = deadline - now
+        if left <= 0:
+            raise SandboxTimeout(f"wall time ran out while {stage}")
+        think = self._think_timeout(now)
+        timeout = left if think is None else min(left, think)
+        events = self._sel.select(timeout)
+        tags = [key.data for key, _ in events]
+        if "err" in tags:
+            self._drain_stderr()
+        if "pid" in tags:
+            self._drain_stderr()
+            self.returncode = self.proc.wait()
+            raise ChildDied(self.returncode, stage)
+        return tags
+
+    def _drain_stderr(self) -> None:
+        while True:
+            try:
+                chunk = os.read(self._err, 65536)
+            except BlockingIOError:
+                return
+            except OSError:
+                chunk = b""
+            if not chunk:
+                try:
+                    self._sel.unregister(self._err)
+                except (KeyError, ValueError):
+                    pass
+                return
+            self.stderr_total += len(chunk)
+            self.stderr_tail += chunk
+            if len(self.stderr_tail) > self.config.stderr_bytes:
+                del self.stderr_tail[: len(self.stderr_tail) - self.config.stderr_bytes]
+
+    def _want_out(self, on: bool) -> None:
+        if on and not self._out_registered:
+            self._sel.register(self._out, selectors.EVENT_READ, "out")
+        elif not on and self._out_registered:
+            self._sel.unregister(self._out)
+        self._out_registered = on
+
+    def _read_into(self, buf: memoryview, deadline: float, stage: str) -> None:
+        pos = 0
+        while pos < len(buf):
+            try:
+                n = os.readv(self._out, [buf[pos:]])
+            except BlockingIOError:
+                self._want_out(True)
+                self._wait(deadline, stage)
+                continue
+            if n == 0:  # EOF on the frame pipe: the child is dying; let the pidfd say how
+                self._want_out(False)
+                while True:
+                    self._wait(deadline, stage)
+            pos += n
+
+    def recv(self, deadline: float, *, stage: str = "waiting for the questioner") -> dict[str, Any]:
+        """The next frame from the child, decoded (a dict with a string ``t``).
+
+        Raises SandboxProtocolError (oversize/garbage), SandboxTimeout (wall/think),
+        ChildDied.
+        """
+        header = bytearray(frames.HEADER.size)
+        self._read_into(memoryview(header), deadline, stage)
+        n = frames.payload_length(header)
+        if n > self.frame_cap:
+            raise SandboxProtocolError(f"child announced a frame of {n} bytes, more than the cap "
+                                       f"of {self.frame_cap} bytes")
+        payload = bytearray(n)
+        self._read_into(memoryview(payload), deadline, stage)
+        try:
+            obj = wire.unpackb(payload, max_bytes=self.frame_cap, what="child frame")
+        except (DecodeError, OversizeError) as exc:
+            raise SandboxProtocolError(f"garbage frame from the child: {exc}") from None
+        if not isinstance(obj, dict) or not isinstance(obj.get("t"), str):
+            raise SandboxProtocolError("child frame is not a map with a string 't' field")
+        return obj
+
+    def send(self, obj: dict[str, Any], deadline: float, *, stage: str = "answering") -> None:
+        """Write one frame to the child without ever blocking past the deadline."""
+        mv = memoryview(frames.encode(obj))
+        registered = False
+        try:
+            while mv:
+                try:
+                    n = os.write(self._in, mv)
+                    mv = mv[n:]
+                    continue
+                except BlockingIOError:
+                    pass
+                except BrokenPipeError:
+                    # the child is gone or closed its end; its death says why
+                    mv = mv[:0]
+                    while True:
+                        self._wait(deadline, stage)
+                if not registered:
+                    self._sel.register(self._in, selectors.EVENT_WRITE, "in")
+                    registered = True
+                self._wait(deadline, stage)
+        finally:
+            if registered:
+                self._sel.unregister(self._in)
+
+    def stderr_text(self) -> str:
+        return self.stderr_tail.decode("utf-8", "replace")
+
+    def alive(self) -> bool:
+        """False once the child has died (checks the pidfd without blocking)."""
+        if self.returncode is not None:
+            return False
+        return not any(key.data == "pid" for key, _ in self._sel.select(0))
+
+    # -- the end -----------------------------------------------------------------------
+    def kill(self) -> int:
+        """Kill (SIGKILL through the pidfd) and reap; close everything. Idempotent."""
+        if self.returncode is None:
+            try:
+                signal.pidfd_send_signal(self.pidfd, signal.SIGKILL)
+                self.killed_by_host = True
+            except ProcessLookupError:
+                pass
+            except OSError as exc:
+                if exc.errno != errno.ESRCH:
+                    raise
+            self.returncode = self.proc.wait()
+        try:
+            self._drain_stderr()
+        except (OSError, ValueError):
+            pass
+        self._sel.close()
+        for f in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
+            try:
+                f.close()  # type: ignore[union-attr]
+            except OSError:
+                pass
+        if self._stat_fd is not None:
+            os.close(self._stat_fd)
+            self._stat_fd = None
+        if self.pidfd >= 0:
+            os.close(self.pidfd)
+            self.pidfd = -1
+        return self.returncode
+
+
+class SandboxPool:
+    """``size`` questioner children started and locked down ahead of time.
+
+    :meth:`acquire` hands out a ready child (or starts one when none is ready) and a
+    background thread replaces it; every child serves exactly one transfer. Close the
+    pool (or use it as a context manager) to kill the idle children.
+    """
+
+    def __init__(self, size: int, *, config: SandboxConfig | None = None,
+                 allow_unconfined: bool = False, skip: tuple[str, ...] = ()) -> None:
+        if not isinstance(size, int) or isinstance(size, bool) or size < 0:
+            raise ConfigError(f"pool size must be an integer >= 0 (got {size!r})")
+        self.size = size
+        self.config = config or SandboxConfig()
+        self.allow_unconfined = allow_unconfined
+        self.skip = tuple(skip)
+        self._ready: list[ChildProcess] = []
+        self._lock = threading.Condition()
+        self._closed = False
+        self.started = 0
+        self.failures = 0
+        self.last_error: str | None = None
+        self._thread: threading.Thread | None = None
+        if size:
+            self._thread = threading.Thread(target=self._fill, name="owdl-sandbox-pool", daemon=True)
+            self._thread.start()
+
+    def start_child(self, *, memory_mb: int | None = None, cpu_s: int | None = None) -> ChildProcess:
+        """Start one child and wait until it is locked down (raises SandboxUnavailable).
+
+        ``memory_mb``/``cpu_s`` lower the child's lockdown limits below the config's
+        (a cold start for a known budget gets exactly that budget's limits).
+        """
+        child = ChildProcess(self.config, memory_mb=memory_mb, cpu_s=cpu_s,
+                             allow_unconfined=self.allow_unconfined, skip=self.skip)
+        try:
+            child.wait_ready(self.allow_unconfined)
+        except BaseException:
+            child.kill()
+            raise
+        return child
+
+    def _fill(self) -> None:
+        while True:
+            with self._lock:
+                while not self._closed and len(self._ready) >= self.size:
+                    self._lock.wait()
+                if self._closed:
+                    return
+            try:
+                child = self.start_child()
+            except SandboxError as exc:
+                with self._lock:
+                    self.failures += 1
+                    self.last_error = str(exc)
+                    # a sandbox that cannot start will not start next time either: stop
+                    # filling and let acquire() report the error on its own cold start
+                    if self.failures >= 3:
+                        return
+                continue
+            with self._lock:
+                if self._closed:
+                    child.kill()
+                    return
+                self.started += 1
+                self._ready.append(child)
+                self._lock.notify_all()
+
+    def acquire(self, *, memory_mb: int | None = None,
+                think_time_s: float | None = None) -> tuple[ChildProcess, bool]:
+        """A locked-down child for one transfer, and whether it came warm from the pool.
+
+        A cold start (empty pool) locks down with ``memory_mb`` and a CPU limit of
+        ``think_time_s`` + 1 s of its own; a warm child has the config's and is lowered by
+        :meth:`ChildProcess.lower_limits` where the host may.
+        """
+        with self._lock:
+            while self._ready:
+                child = self._ready.pop(0)
+                self._lock.notify_all()
+                if child.alive():
+                    return child, True
+                child.kill()
+        cpu = None if think_time_s is None else int(math.ceil(think_time_s + 1.0))
+        return self.start_child(memory_mb=memory_mb, cpu_s=cpu), False
+
+    def wait_full(self, timeout: float) -> bool:
+        """Block until ``size`` children are ready (for benchmarks and tests)."""
+        end = time.monotonic() + timeout
+        with self._lock:
+            while len(self._ready) < self.size and not self._closed:
+                left = end - time.monotonic()
+                if left <= 0 or self.failures >= 3:
+                    return False
+                self._lock.wait(left)
+            return len(self._ready) >= self.size
+
+    @property
+    def ready(self) -> int:
+        with self._lock:
+            return len(self._ready)
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            idle, self._ready = self._ready, []
+            self._lock.notify_all()
+        for child in idle:
+            child.kill()
+        if self._thread is not None:
+            self._thread.join(timeout=self.config.start_timeout_s + 5)
+            self._thread = None
+
+    def __enter__(self) -> "SandboxPool":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

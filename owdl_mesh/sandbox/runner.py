@@ -1,0 +1,281 @@
+"""SandboxRunner: the drop-in for InProcessRunner that runs a *foreign* questioner safely.
+
+::
+
+    SandboxRunner.run(program, teacher, budget, seed=, params=, k=, codec=) -> TransferResult
+    ├── QuestionRecord(teacher, budget)         the host's authoritative record
+    ├── child = pool.acquire() | cold start     locked down before it sees any code
+    ├── child.lower_limits(budget)              prlimit: address space, CPU backstop
+    ├── → start {source, params, seed, …}; arm the think-time watchdog
+    ├── loop over the child's frames
+    │     ask x      → validate (dtype, shape, NaN) → record.ask(x) → answer y | refused
+    │     replay c,n → record.replay(c, n)       → replay ids, x, y | refused
+    │     result     → selection of ids          → record.build_reply(selection)
+    │     error      → the child's own report (its code is believed only from a short list)
+    └── kill the child (always), reap it, keep the stderr tail
+
+It never raises for anything the questioner does: every outcome is a
+:class:`~owdl_mesh.transfer.runner.TransferResult` with a stable ``error_code``:
+
+=========================  ==============================================================
+code                       when
+=========================  ==============================================================
+``sandbox.violation``      killed by seccomp (a forbidden system call: files, sockets,
+                           processes, …) or by a signal the host did not send
+``sandbox.timeout``        think time (the child's own CPU time) or wall time ran out
+``sandbox.memory``         the address-space cap was hit (MemoryError in the child)
+``sandbox.protocol``       garbage, oversize or out-of-turn frames, or the child exited
+``sandbox.unavailable``    seccomp (or the child) could not be set up: fail closed
+``budget.exceeded``        asked past ``max_questions`` / reply over ``max_reply_bytes``
+``questioner.selection``   unknown/duplicate ids, NaN, wrong shape, too many per class
+``questioner.crashed``     the questioner raised (traceback in ``error_message``)
+``data``                   a malformed ``ask`` (NaN, wrong width) caught in the child
+=========================  ==============================================================
+
+Times: ``wall_s`` is the whole call (start-up included); ``wall_time_s`` of the budget is
+enforced from the moment the program is sent. ``think_s`` is the child's CPU time after
+it received the program (the model's time is spent in the host and not counted);
+``model_s`` is the host's time in the localizer. ``extra`` has the start kind
+(``warm``/``cold``), the start-up time, the child's pid and exit status, and notes on
+layers that did not take.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from typing import Any
+
+import numpy as np
+
+from owdl_mesh import wire
+from owdl_mesh.errors import (
+    BudgetExceeded, ConfigError, DataError, DecodeError, KindUnavailable, OversizeError,
+    OwdlError, QuestionerCrashed, SandboxMemory, SandboxProtocolError, SandboxTimeout,
+    SandboxViolation, SelectionError, error_for_code,
+)
+from owdl_mesh.sandbox.host import ChildDied, ChildProcess, SandboxConfig, SandboxPool
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram
+from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
+from owdl_mesh.transfer.runner import TransferResult
+
+__all__ = ["SandboxRunner", "CHILD_CODES"]
+
+log = logging.getLogger("owdl_mesh.sandbox")
+
+#: Error codes a child may report about itself; anything else becomes questioner.crashed.
+CHILD_CODES: frozenset[str] = frozenset({
+    "questioner.crashed", "questioner.selection", "questioner.kind", "questioner.check",
+    "sandbox.memory", "budget.exceeded", "data",
+})
+_SELECTION_DTYPES = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<i8", "<u8",
+                               "<f2", "<f4", "<f8", "|b1"})
+
+
+class SandboxRunner:
+    """Runs a questioner in a locked-down child process; same ``run`` as InProcessRunner.
+
+    Parameters
+    ----------
+    pool_size: children to keep started and locked down ahead of transfers (0 = start
+        one per transfer; a started child costs ~0.1–0.2 s, mostly importing numpy).
+    pool: share an existing :class:`SandboxPool` instead (``pool_size`` is then ignored).
+    config: the sandbox's own limits (:class:`SandboxConfig`).
+    allow_unconfined: run even where seccomp cannot be installed — loudly (a warning on
+        every run) and with ``"seccomp"`` missing from ``TransferResult.layers``. Off by
+        default: without seccomp the runner refuses with ``sandbox.unavailable``.
+
+    Thread-safe: concurrent ``run`` calls each get their own child.
+    """
+
+    def __init__(self, *, pool_size: int = 0, pool: SandboxPool | None = None,
+                 config: SandboxConfig | None = None, allow_unconfined: bool = False,
+                 _skip_layers: tuple[str, ...] = ()) -> None:
+        if pool is not None and config is not None and pool.config != config:
+            raise ConfigError("give either pool= or config=, not both with different limits")
+        self.allow_unconfined = bool(allow_unconfined)
+        if self.allow_unconfined:
+            log.warning("SandboxRunner(allow_unconfined=True): foreign questioners will run "
+                        "even where the seccomp filter cannot be installed")
+        self._own_pool = pool is None
+        self.pool = pool or SandboxPool(pool_size, config=config,
+                                        allow_unconfined=self.allow_unconfined,
+                                        skip=tuple(_skip_layers))
+        self.config = self.pool.config
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def close(self) -> None:
+        """Kill the idle pre-started children of this runner's own pool."""
+        if self._own_pool:
+            self.pool.close()
+
+    def __enter__(self) -> "SandboxRunner":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def layers(self) -> tuple[str, ...]:
+        """Layers a child gets here (starts and kills one child to find out)."""
+        child = self.pool.start_child()
+        try:
+            return child.layers
+        finally:
+            child.kill()
+
+    # -- one transfer ------------------------------------------------------------------
+    def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
+            seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
+            codec: str = "plain") -> TransferResult:
+        t0 = time.monotonic()
+        result = TransferResult(ok=False, questioner=program.name,
+                                questioner_sha256=program.sha256, budget=budget)
+        record: QuestionRecord | None = None
+        child: ChildProcess | None = None
+        cpu0 = 0.0
+        try:
+            record = QuestionRecord(teacher, budget, codec=codec)
+            resolved = program.resolve_params(params)
+            child, warm = self.pool.acquire(memory_mb=budget.memory_mb,
+                                            think_time_s=budget.think_time_s)
+            result.layers = child.layers
+            result.extra.update(start="warm" if warm else "cold", pid=child.pid,
+                                startup_s=round(child.ready_s, 6),
+                                acquire_s=round(time.monotonic() - t0, 6))
+            if child.notes:
+                result.extra["layer_notes"] = dict(child.notes)
+            if "seccomp" not in child.layers:
+                log.warning("questioner %r runs WITHOUT seccomp (allow_unconfined=True)",
+                            program.name)
+            result.extra["limits"] = child.lower_limits(memory_mb=budget.memory_mb,
+                                                        think_time_s=budget.think_time_s)
+            # room for every question the budget allows in one frame, and no more
+            child.frame_cap = min(self.config.max_frame_bytes,
+                                  max(1 << 20, budget.max_questions * record.n_inputs * 4 + (64 << 10)))
+            deadline = time.monotonic() + budget.wall_time_s
+            child.send({"t": "start", "source": program.source, "origin": program.origin,
+                        "name": program.name, "seed": int(seed), "params": resolved, "k": int(k),
+                        "budget": budget.to_dict(), "n_inputs": record.n_inputs,
+                        "n_classes": record.n_classes, "rank_depth": record.rank_depth,
+                        "questions_left": record.questions_left,
+                        "allowed": sorted(ALLOWED_IMPORTS)}, deadline, stage="sending the program")
+            cpu0 = child.start_watch(budget.think_time_s)
+            selection = self._serve(child, record, deadline)
+            result.think_s = max(0.0, child.cpu_s() - cpu0)
+            child.kill()
+            samples = record.build_reply(selection)
+            result.ok = True
+            result.samples = samples
+            result.reply_bytes = samples.count_bytes(codec)
+        except ChildDied as died:
+            exc = self._death(died, child)
+            result.error_code, result.error_message = exc.code, str(exc)
+        except OwdlError as exc:
+            result.error_code, result.error_message = exc.code, str(exc)
+        finally:
+            if child is not None:
+                if result.think_s == 0.0 and child.returncode is None:
+                    result.think_s = max(0.0, child.cpu_s() - cpu0) if cpu0 else 0.0
+                child.kill()
+                result.stderr = child.stderr_text()
+                result.extra.update(exit=child.returncode, stderr_bytes=child.stderr_total)
+            result.wall_s = time.monotonic() - t0
+            if record is not None:
+                result.questions_used = record.questions_used
+                result.model_s = record.model_time_s
+        return result
+
+    # -- the conversation --------------------------------------------------------------
+    def _serve(self, child: ChildProcess, record: QuestionRecord, deadline: float) -> dict[str, Any]:
+        """Answer the child's frames until it sends a result; return the decoded selection."""
+        n_inputs = record.n_inputs
+        while True:
+            msg = child.recv(deadline)
+            t = msg["t"]
+            if t == "ask":
+                _keys(msg, {"t", "x"})
+                x = _array(msg["x"], "ask.x", dtypes={"<f4"}, shape=(None, n_inputs),
+                           max_elements=max(1, record.questions_left) * n_inputs)
+                try:
+                    y = record.ask(x)
+                except (BudgetExceeded, DataError) as exc:
+                    child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
+                    continue
+                child.send({"t": "answer", "y": wire.pack_array(y), "left": record.questions_left},
+                           deadline)
+            elif t == "replay":
+                _keys(msg, {"t", "cls", "n"})
+                try:
+                    ids, x, y = record.replay(msg["cls"], msg["n"])
+                except (KindUnavailable, SelectionError) as exc:
+                    child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
+                    continue
+                child.send({"t": "replay", "ids": wire.pack_array(ids), "x": wire.pack_array(x),
+                            "y": wire.pack_array(y)}, deadline)
+            elif t == "result":
+                _keys(msg, {"t", "selection"})
+                return _selection(msg["selection"], record)
+            elif t == "error":
+                _keys(msg, {"t", "code", "message"})
+                code, message = msg["code"], msg["message"]
+                if not isinstance(code, str) or not isinstance(message, str):
+                    raise SandboxProtocolError("error frame needs string code and message")
+                message = message[:4000]
+                if code == "sandbox.memory":
+                    raise SandboxMemory(message)
+                if code not in CHILD_CODES:
+                    raise QuestionerCrashed(f"questioner reported an unknown error code "
+                                            f"{code[:64]!r}: {message}")
+                raise error_for_code(code, message)
+            else:
+                raise SandboxProtocolError(f"unexpected frame type {t[:32]!r} from the child "
+                                           "(expected ask, replay, result or error)")
+
+    def _death(self, died: ChildDied, child: ChildProcess | None) -> OwdlError:
+        sig = died.signal
+        tail = child.stderr_text()[-300:].strip() if child is not None else ""
+        hint = f"; stderr: {tail}" if tail else ""
+        if sig == signal.SIGSYS:
+            return SandboxViolation(f"questioner was killed by the seccomp filter "
+                                    f"(a forbidden system call) while {died.stage}{hint}")
+        if sig in (signal.SIGXCPU, signal.SIGKILL):
+            return SandboxTimeout(f"questioner hit its CPU time limit (signal "
+                                  f"{signal.Signals(sig).name}) while {died.stage}")
+        if sig == signal.SIGXFSZ:
+            return SandboxViolation(f"questioner tried to write a file while {died.stage}")
+        if sig:
+            return SandboxViolation(f"questioner child died from signal "
+                                    f"{signal.Signals(sig).name} while {died.stage}{hint}")
+        return SandboxProtocolError(f"questioner child exited (status {died.returncode}) "
+                                    f"without a result while {died.stage}{hint}")
+
+
+def _keys(msg: dict[str, Any], keys: set[str]) -> None:
+    if set(msg) != keys:
+        raise SandboxProtocolError(f"{msg['t'][:32]!r} frame must have fields {sorted(keys)} "
+                                   f"(got {sorted(map(str, msg))[:10]})")
+
+
+def _array(obj: Any, field: str, **kw: Any) -> np.ndarray:
+    try:
+        return wire.unpack_array(obj, field, **kw)
+    except (DecodeError, OversizeError) as exc:
+        raise SandboxProtocolError(f"bad array from the child: {exc}") from None
+
+
+def _selection(obj: Any, record: QuestionRecord) -> dict[str, Any]:
+    """The child's selection as arrays for ``record.build_reply`` (which judges it)."""
+    if not isinstance(obj, dict) or len(obj) > 8:
+        raise SelectionError("a selection must be a dict with keys 'history' and/or 'replay'")
+    out: dict[str, Any] = {}
+    cap = record.questions_used + (len(record.teacher.replay) if record.teacher.replay else 0) + 1
+    for key, value in obj.items():
+        try:
+            out[key] = wire.unpack_array(value, f"selection[{key!r}]", dtypes=_SELECTION_DTYPES,
+                                         finite=False, max_elements=max(cap, 1024))
+        except (DecodeError, OversizeError) as exc:
+            raise SelectionError(f"invalid selection: {exc}") from None
+    return out

@@ -1,0 +1,207 @@
+"""The seccomp BPF filter of a questioner child — the real boundary of the sandbox.
+
+Built and installed with :mod:`ctypes` only (no libseccomp), in the child, after it has
+imported everything it will ever use and before it receives any questioner code.
+
+The filter, in order (classic BPF over ``struct seccomp_data``)::
+
+    arch != this machine's AUDIT_ARCH          → kill      (no syscall-table confusion)
+    x86_64: nr has the x32 bit (0x40000000)    → kill
+    read(fd, …)          fd == 0 (the host's request pipe)          → allow, else kill
+    write(fd, …)         fd ∈ {1, 2} (frames to the host, stderr)   → allow, else kill
+    mmap / mprotect      prot without PROT_EXEC                     → allow, else kill
+    munmap brk mremap madvise futex clock_gettime clock_nanosleep gettimeofday
+    rt_sigaction rt_sigprocmask rt_sigreturn sigaltstack getpid gettid exit exit_group
+                                                                     → allow
+    anything else                              → kill the process (SIGSYS)
+
+That list was measured: ``strace -f`` of a child running every protocol in ``protocols/``
+after lockdown shows only these calls (see docs/security.md). ``open``, ``socket``,
+``clone``, ``execve``, ``ptrace``, ``kill``, ``ioctl``, ``close`` … all kill the child; the
+host maps a death by SIGSYS to ``sandbox.violation``.
+
+Killing rather than returning an errno is deliberate: a questioner that tries a forbidden
+call is hostile or broken, and a dead process cannot retry or probe the policy.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import platform
+import struct
+
+__all__ = ["ALLOWED", "REFUSED", "ARCHES", "build_filter", "install_filter", "machine", "pack"]
+
+# seccomp_data offsets: int nr; u32 arch; u64 ip; u64 args[6]
+_OFF_NR = 0
+_OFF_ARCH = 4
+_OFF_ARGS = 16
+
+# classic BPF opcodes
+_LD_W_ABS = 0x20    # BPF_LD | BPF_W | BPF_ABS
+_JEQ_K = 0x15       # BPF_JMP | BPF_JEQ | BPF_K
+_JGE_K = 0x35       # BPF_JMP | BPF_JGE | BPF_K
+_JSET_K = 0x45      # BPF_JMP | BPF_JSET | BPF_K
+_RET_K = 0x06       # BPF_RET | BPF_K
+
+RET_KILL_PROCESS = 0x80000000
+RET_KILL_THREAD = 0x00000000
+RET_ALLOW = 0x7FFF0000
+
+_PROT_EXEC = 0x4
+_X32_SYSCALL_BIT = 0x40000000
+
+#: machine() name → (AUDIT_ARCH value, syscall numbers by name)
+ARCHES: dict[str, tuple[int, dict[str, int]]] = {
+    "x86_64": (0xC000003E, {
+        "read": 0, "write": 1, "mmap": 9, "mprotect": 10, "munmap": 11, "brk": 12,
+        "rt_sigaction": 13, "rt_sigprocmask": 14, "rt_sigreturn": 15, "mremap": 25,
+        "madvise": 28, "getpid": 39, "exit": 60, "gettimeofday": 96, "sigaltstack": 131,
+        "gettid": 186, "futex": 202, "clock_gettime": 228, "clock_nanosleep": 230,
+        "exit_group": 231, "mbind": 237, "seccomp": 317,
+    }),
+    "aarch64": (0xC00000B7, {  # asm-generic/unistd.h
+        "read": 63, "write": 64, "exit": 93, "exit_group": 94, "futex": 98,
+        "clock_gettime": 113, "clock_nanosleep": 115, "sigaltstack": 132, "rt_sigaction": 134,
+        "rt_sigprocmask": 135, "rt_sigreturn": 139, "gettimeofday": 169, "getpid": 172,
+        "gettid": 178, "brk": 214, "munmap": 215, "mremap": 216, "mmap": 222,
+        "mprotect": 226, "madvise": 233, "mbind": 235, "seccomp": 277,
+    }),
+}
+
+#: The allow-list: syscall → argument rule (None = any arguments).
+#: ``("fd", {…})``: arg 0 must be one of the fds; ``("noexec", i)``: arg i lacks PROT_EXEC.
+ALLOWED: dict[str, tuple[str, object] | None] = {
+    "read": ("fd", (0,)),
+    "write": ("fd", (1, 2)),
+    "mmap": ("noexec", 2),
+    "mprotect": ("noexec", 2),
+    "munmap": None, "brk": None, "mremap": None, "madvise": None,
+    "futex": None,
+    "clock_gettime": None, "clock_nanosleep": None, "gettimeofday": None,
+    "rt_sigaction": None, "rt_sigprocmask": None, "rt_sigreturn": None, "sigaltstack": None,
+    "getpid": None, "gettid": None,
+    "exit": None, "exit_group": None,
+}
+
+#: Calls answered with an error instead of a kill: harmless ones that libraries make and
+#: whose failure they tolerate (OpenBLAS sets a NUMA policy on its buffers and ignores the
+#: result). errno 1 = EPERM.
+REFUSED: dict[str, int] = {"mbind": 1}
+RET_ERRNO = 0x00050000
+
+
+def machine() -> str:
+    """This machine's architecture name as used in :data:`ARCHES`."""
+    m = platform.machine().lower()
+    return {"amd64": "x86_64", "arm64": "aarch64"}.get(m, m)
+
+
+def build_filter(arch: str | None = None, *, kill: int = RET_KILL_PROCESS) -> list[tuple[int, int, int, int]]:
+    """The filter program as ``(code, jt, jf, k)`` instructions for ``arch``.
+
+    Each allowed syscall is a ``jeq`` followed by a self-contained body that ends in a
+    ``ret``, so every jump is a short forward offset and no labels are needed.
+    Raises ``OSError`` for an architecture without a syscall table here.
+    """
+    arch = arch or machine()
+    if arch not in ARCHES:
+        raise OSError(f"no seccomp syscall table for architecture {arch!r} "
+                      f"(known: {', '.join(sorted(ARCHES))})")
+    audit_arch, nrs = ARCHES[arch]
+    prog: list[tuple[int, int, int, int]] = [
+        (_LD_W_ABS, 0, 0, _OFF_ARCH),
+        (_JEQ_K, 1, 0, audit_arch),
+        (_RET_K, 0, 0, kill),
+        (_LD_W_ABS, 0, 0, _OFF_NR),
+    ]
+    if arch == "x86_64":
+        prog += [(_JGE_K, 0, 1, _X32_SYSCALL_BIT), (_RET_K, 0, 0, kill)]
+    for name, rule in ALLOWED.items():
+        body = _body(rule, kill)
+        prog.append((_JEQ_K, 0, len(body), nrs[name]))
+        prog += body
+    for name, err in REFUSED.items():
+        prog += [(_JEQ_K, 0, 1, nrs[name]), (_RET_K, 0, 0, RET_ERRNO | (err & 0xFFFF))]
+    prog.append((_RET_K, 0, 0, kill))
+    if len(prog) > 4096:  # BPF_MAXINSNS
+        raise OSError(f"seccomp filter too long ({len(prog)} instructions)")
+    return prog
+
+
+def _body(rule: tuple[str, object] | None, kill: int) -> list[tuple[int, int, int, int]]:
+    if rule is None:
+        return [(_RET_K, 0, 0, RET_ALLOW)]
+    what, arg = rule
+    if what == "fd":
+        fds = tuple(arg)  # type: ignore[arg-type]
+        n = len(fds)
+        body = [(_LD_W_ABS, 0, 0, _OFF_ARGS + 4),      # high word of arg 0 must be 0
+                (_JEQ_K, 0, n + 1, 0),
+                (_LD_W_ABS, 0, 0, _OFF_ARGS)]
+        for i, fd in enumerate(fds):
+            body.append((_JEQ_K, n - i, 0, fd))
+        return body + [(_RET_K, 0, 0, kill), (_RET_K, 0, 0, RET_ALLOW)]
+    if what == "noexec":
+        idx = int(arg)  # type: ignore[arg-type]
+        return [(_LD_W_ABS, 0, 0, _OFF_ARGS + 8 * idx),
+                (_JSET_K, 0, 1, _PROT_EXEC),
+                (_RET_K, 0, 0, kill),
+                (_RET_K, 0, 0, RET_ALLOW)]
+    raise ValueError(f"unknown seccomp rule {rule!r}")
+
+
+class _SockFilter(ctypes.Structure):
+    _fields_ = [("code", ctypes.c_ushort), ("jt", ctypes.c_ubyte), ("jf", ctypes.c_ubyte),
+                ("k", ctypes.c_uint)]
+
+
+class _SockFprog(ctypes.Structure):
+    _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.POINTER(_SockFilter))]
+
+
+_PR_SET_SECCOMP = 22
+_SECCOMP_MODE_FILTER = 2
+_SECCOMP_SET_MODE_FILTER = 1
+_SECCOMP_FILTER_FLAG_TSYNC = 1
+
+
+def install_filter(arch: str | None = None) -> str:
+    """Install the filter on every thread of this process; return how (for the report).
+
+    Requires ``no_new_privs`` (or CAP_SYS_ADMIN). Uses the ``seccomp`` syscall with
+    ``SECCOMP_FILTER_FLAG_TSYNC`` so no thread is left unfiltered; falls back to
+    ``prctl(PR_SET_SECCOMP)`` only when this process has exactly one thread. Raises
+    ``OSError`` when the kernel refuses (the caller fails closed).
+    """
+    arch = arch or machine()
+    _audit, nrs = ARCHES.get(arch, (0, {}))
+    if not nrs:
+        raise OSError(f"no seccomp syscall table for architecture {arch!r}")
+    libc = ctypes.CDLL(None, use_errno=True)
+    for kill, label in ((RET_KILL_PROCESS, "kill-process"), (RET_KILL_THREAD, "kill-thread")):
+        prog = build_filter(arch, kill=kill)
+        arr = (_SockFilter * len(prog))(*[_SockFilter(*ins) for ins in prog])
+        fprog = _SockFprog(len(prog), ctypes.cast(arr, ctypes.POINTER(_SockFilter)))
+        rc = libc.syscall(ctypes.c_long(nrs["seccomp"]), ctypes.c_ulong(_SECCOMP_SET_MODE_FILTER),
+                          ctypes.c_ulong(_SECCOMP_FILTER_FLAG_TSYNC), ctypes.byref(fprog))
+        if rc == 0:
+            return f"seccomp(TSYNC, {label}, {len(prog)} insns)"
+        err = ctypes.get_errno()
+        if rc > 0:
+            raise OSError(f"seccomp TSYNC failed: thread {rc} could not be synchronised")
+        if err == 22 and kill == RET_KILL_PROCESS:  # EINVAL: kernel < 4.14 lacks KILL_PROCESS
+            continue
+        if err in (22, 38) and len(os.listdir("/proc/self/task")) == 1:  # no seccomp() syscall
+            rc = libc.prctl(_PR_SET_SECCOMP, _SECCOMP_MODE_FILTER, ctypes.byref(fprog), 0, 0)
+            if rc == 0:
+                return f"prctl(PR_SET_SECCOMP, {label}, {len(prog)} insns)"
+            err = ctypes.get_errno()
+        raise OSError(err, f"seccomp filter refused: {os.strerror(err)}")
+    raise OSError("seccomp filter refused by the kernel")
+
+
+def pack(prog: list[tuple[int, int, int, int]]) -> bytes:
+    """The program as raw ``struct sock_filter`` bytes (for inspection and tests)."""
+    return b"".join(struct.pack("=HBBI", *ins) for ins in prog)
