@@ -1,9 +1,71 @@
-"""`owdl` subcommands of this area (not built yet)."""
+"""``owdl audit LEDGER [--against OTHER]``: verify a ledger's hash chain, print totals, reconcile.
+
+Exit codes: 0 verified (and reconciled, with ``--against``); 2 tampered, unreadable, or the
+two ledgers disagree (the error line names the first problem).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's subcommands to ``sub``."""
+    """Add ``audit`` to ``sub``."""
+    p = sub.add_parser("audit", help="verify a transfer ledger, print per-peer/per-class totals, "
+                       "reconcile a teacher's ledger against a student's")
+    p.add_argument("ledger", help="ledger file (SQLite)")
+    p.add_argument("--against", metavar="LEDGER",
+                   help="the other side's ledger: reconcile the two by transfer id")
+    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.set_defaults(func=cmd_audit)
+
+
+def audit(path: str, against: str | None = None) -> dict:
+    """The audit report of ``path`` (and of its reconciliation with ``against``) as a dict.
+
+    Raises :class:`~owdl_mesh.errors.LedgerTampered` / :class:`LedgerError` when a chain
+    does not verify or a file cannot be read.
+    """
+    from owdl_mesh.ledger import Ledger, reconcile
+
+    with Ledger(path, readonly=True) as led:
+        rows = led.verify()
+        entries = led.entries()
+        out = {"ledger": path, "verified": True, "rows": rows,
+               "robots": sorted({e.robot_id for e in entries}),
+               "roles": sorted({e.role for e in entries}), **led.totals()}
+        if against is not None:
+            with Ledger(against, readonly=True) as other:
+                out["against"] = {"ledger": against, "rows": other.verify()}
+                roles = {e.role for e in entries}
+                t, s = (led, other) if "teacher" in roles else (other, led)
+                out["reconciliation"] = reconcile(t, s).to_dict()
+    return out
+
+
+def cmd_audit(args: argparse.Namespace) -> int:
+    from owdl_mesh.errors import LedgerError
+
+    report = audit(args.ledger, args.against)
+    rec = report.get("reconciliation")
+    if args.format == "json":
+        print(json.dumps(report))
+    else:
+        print(f"{args.ledger}: chain verified, {report['rows']} rows "
+              f"({', '.join(report['roles']) or 'empty'}; robot {', '.join(report['robots']) or '-'})")
+        print(f"{'peer':<20} {'transfers':>9} {'failed':>6} {'samples':>8} {'questions':>10} {'bytes':>10}")
+        for peer, t in report["per_peer"].items():
+            print(f"{peer:<20} {t['transfers']:>9} {t['failed']:>6} {t['samples']:>8} "
+                  f"{t['questions']:>10} {t['bytes']:>10}")
+        if report["per_class"]:
+            print("samples per class: " + ", ".join(f"{c}:{n}" for c, n in report["per_class"].items()))
+        if rec is not None:
+            print(f"reconciled with {args.against}: {rec['matched']} transfers agree"
+                  + ("" if rec["ok"] else f"; only here/there: {rec['only_teacher']} / "
+                     f"{rec['only_student']}; mismatches: {len(rec['mismatches'])}"))
+    if rec is not None and not rec["ok"]:
+        raise LedgerError(f"ledgers {args.ledger} and {args.against} disagree: "
+                          f"{len(rec['mismatches'])} mismatching, {len(rec['only_teacher'])} only on "
+                          f"the teacher, {len(rec['only_student'])} only on the student")
+    return 0

@@ -1,9 +1,418 @@
-"""`owdl` subcommands of this area (not built yet)."""
+"""``owdl peer teacher|student``, ``owdl router``, ``owdl peers``, ``owdl transfer``: the mesh verbs.
+
+All take Zenoh's own session flags (``-m -e -l -c --cfg --no-multicast-scouting``, see
+:mod:`owdl_mesh.mesh.config`). Long-running peers print one JSON ``{"event": "ready", …}``
+line on stdout once they serve (scripts wait for it), log to stderr, and shut down cleanly
+on SIGINT/SIGTERM (token withdrawn, queued requests answered busy, session closed).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from owdl_mesh.errors import ConfigError
+
+DEFAULT_FLEET = "default"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's subcommands to ``sub``."""
+    """Add ``peer``, ``router``, ``peers`` and ``transfer`` to ``sub``."""
+    from owdl_mesh.mesh.config import add_zenoh_arguments
+
+    peer = sub.add_parser("peer", help="run a robot as a mesh peer (teacher or student)")
+    roles = peer.add_subparsers(dest="role", metavar="ROLE")
+
+    t = roles.add_parser("teacher", help="serve a localizer: card, localize and transfer endpoints")
+    _common(t)
+    t.add_argument("--model", required=True,
+                   help="model file (owdl MLP), or prototype:SEED:C1,C2,… for a small numpy teacher")
+    t.add_argument("--replay-per-class", type=int, default=0,
+                   help="offer R real replay samples per class (needs --replay-data)")
+    t.add_argument("--replay-data", help=".npz with x (n, N) float32 and cls (n,) for replay")
+    t.add_argument("--max-questions", type=int, default=20_000, help="cap T′ per transfer")
+    t.add_argument("--max-per-class", type=int, default=50, help="cap T per class per transfer")
+    t.add_argument("--max-total", type=int, default=2_000, help="cap on samples per transfer")
+    t.add_argument("--max-reply-bytes", type=int, default=16 * 1024 * 1024)
+    t.add_argument("--wall-time", type=float, default=120.0, help="seconds per transfer")
+    t.add_argument("--think-time", type=float, default=60.0, help="questioner CPU seconds")
+    t.add_argument("--memory-mb", type=int, default=1024)
+    t.add_argument("--hide-classes", action="store_true",
+                   help="do not advertise classes-in-charge on the card")
+    t.add_argument("--policy", help="TOML file with a [policy] table (per-requester limits)")
+    t.add_argument("--unsandboxed", action="store_true",
+                   help="run questioners in this process (trusted code only; default: sandbox)")
+    t.add_argument("--transfer-workers", type=int, default=1)
+    t.add_argument("--localize-workers", type=int, default=2)
+    add_zenoh_arguments(t)
+    t.set_defaults(func=cmd_teacher)
+
+    s = roles.add_parser("student", help="learn from teachers on the mesh (continual learning)")
+    _common(s)
+    s.add_argument("--model", required=True, help="the stage-0 student model file (owdl MLP)")
+    s.add_argument("--teachers", help="comma-separated teacher ids, met in this order "
+                   "(default: every teacher discovered, sorted)")
+    s.add_argument("--discover", type=int, default=1, metavar="N",
+                   help="without --teachers: wait for at least N teachers")
+    s.add_argument("--questioner", default="entropy", help="built-in name, file or module:attr")
+    s.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")
+    s.add_argument("--max-questions", type=int, default=10_000, help="T′: questions per transfer")
+    s.add_argument("--test", help=".npz with x and cls to evaluate each stage on")
+    s.add_argument("--checkpoints", help="folder for stage-<i>.pt (atomic writes)")
+    s.add_argument("--epochs", type=int, default=None, help="distillation epochs (default: config)")
+    s.add_argument("--hidden", type=int, default=None, help="student hidden width")
+    s.add_argument("--timeout", type=float, default=30.0, help="seconds of slack per request")
+    s.add_argument("--wait", type=float, default=60.0, help="seconds to wait for teachers")
+    add_zenoh_arguments(s)
+    s.set_defaults(func=cmd_student)
+
+    r = sub.add_parser("router", help="run a Zenoh router (a Python session in router mode)")
+    add_zenoh_arguments(r)
+    r.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("peers", help="list the teachers alive in a fleet and their cards")
+    p.add_argument("--fleet", default=DEFAULT_FLEET)
+    p.add_argument("--robot", default="owdl-cli", help="requester id for the card queries")
+    p.add_argument("--timeout", type=float, default=3.0)
+    p.add_argument("--format", choices=("table", "json"), default="table")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_peers)
+
+    x = sub.add_parser("transfer", help="run one transfer from a teacher and save the samples")
+    x.add_argument("--from", dest="teacher", required=True, metavar="ROBOT")
+    x.add_argument("--questioner", required=True, metavar="NAME|FILE")
+    x.add_argument("--fleet", default=DEFAULT_FLEET)
+    x.add_argument("--robot", default="owdl-cli", help="this (requesting) robot's id")
+    x.add_argument("--kind", default=None, help="answer kind (default: best both support)")
+    x.add_argument("--max-per-class", type=int, default=10)
+    x.add_argument("--max-questions", type=int, default=10_000)
+    x.add_argument("--max-total", type=int, default=1_000)
+    x.add_argument("--replay-per-class", type=int, default=0)
+    x.add_argument("--seed", type=int, default=0)
+    x.add_argument("--param", action="append", metavar="NAME=VALUE", help="questioner parameter")
+    x.add_argument("--codec", default="plain")
+    x.add_argument("--out", help="write the sample set here (owdl sample-set bytes)")
+    x.add_argument("--ledger", help="append this transfer to a ledger (SQLite)")
+    x.add_argument("--timeout", type=float, default=30.0)
+    x.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the teacher")
+    x.add_argument("--format", choices=("table", "json"), default="table")
+    add_zenoh_arguments(x)
+    x.set_defaults(func=cmd_transfer)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", required=True, help="this robot's id (a key chunk)")
+    p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet namespace (owdl/<fleet>/…)")
+    p.add_argument("--ledger", help="ledger file (default: <robot>.ledger.db in the cwd)")
+    p.add_argument("--format", choices=("table", "json"), default="table")
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _stop_event() -> threading.Event:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _ready(**info: Any) -> None:
+    print(json.dumps({"event": "ready", **info}), flush=True)
+
+
+# -- teacher ----------------------------------------------------------------------------
+
+def _load_model(spec: str) -> tuple[Any, tuple[int, ...] | None]:
+    """(localizer, classes-in-charge) from a model file or a ``prototype:SEED:CLASSES`` spec."""
+    if spec.startswith("prototype:"):
+        import numpy as np
+
+        from owdl_mesh.localizers import PrototypeLocalizer
+
+        try:
+            _, seed, classes = spec.split(":", 2)
+            cl = tuple(int(c) for c in classes.split(",") if c)
+            loc = PrototypeLocalizer.random(np.asarray(cl), n_classes=100, seed=int(seed))
+        except ValueError:
+            raise ConfigError(f"--model prototype spec is prototype:SEED:C1,C2,… (got {spec!r})") from None
+        return loc, cl
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+
+    if not Path(spec).is_file():
+        raise ConfigError(f"model file {spec!r} does not exist")
+    loc = MLPLocalizer.load(spec)
+    return loc, tuple(loc.meta.classes) or None
+
+
+def _runner(unsandboxed: bool) -> Any:
+    if unsandboxed:
+        from owdl_mesh.transfer.runner import InProcessRunner
+
+        _log("owdl: warning: questioners run unsandboxed in this process (--unsandboxed)")
+        return InProcessRunner()
+    try:
+        from owdl_mesh.sandbox import SandboxRunner  # type: ignore[attr-defined]
+    except ImportError:
+        raise ConfigError("the sandboxed runner is not available in this build; pass "
+                          "--unsandboxed to run questioners in-process (trusted code only)") from None
+    return SandboxRunner()
+
+
+def cmd_teacher(args: argparse.Namespace) -> int:
+    from owdl_mesh.ledger import Ledger
+    from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy, open_session
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.record import TeacherModel
+
+    import logging
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"owdl[{args.robot}] %(levelname)s %(message)s")
+    loc, classes = _load_model(args.model)
+    replay = None
+    if args.replay_per_class:
+        if not args.replay_data:
+            raise ConfigError("--replay-per-class needs --replay-data FILE.npz")
+        import numpy as np
+
+        from owdl_mesh.localizers import ReplayBuffer
+
+        with np.load(args.replay_data) as z:
+            replay = ReplayBuffer.from_samples(z["x"], z["cls"], args.replay_per_class)
+    caps = Budget(max_questions=args.max_questions, max_per_class=args.max_per_class,
+                  max_total=args.max_total, max_replay_per_class=args.replay_per_class,
+                  max_reply_bytes=args.max_reply_bytes, kind=sorted(loc.kinds, key=_rich)[0],
+                  wall_time_s=args.wall_time, think_time_s=args.think_time, memory_mb=args.memory_mb)
+    policy = BudgetPolicy(load_policy(args.policy) if args.policy else None)
+    runner = _runner(args.unsandboxed)
+    stop = _stop_event()
+    ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
+    session = open_session(ZenohOptions.from_args(args))
+    try:
+        peer = TeacherPeer(session, fleet=args.fleet, robot_id=args.robot,
+                           model=TeacherModel(loc, replay), caps=caps, runner=runner,
+                           classes=None if args.hide_classes else classes, middlewares=[policy],
+                           ledger=ledger, transfer_workers=args.transfer_workers,
+                           localize_workers=args.localize_workers)
+        with peer:
+            _ready(role="teacher", robot=args.robot, fleet=args.fleet, zid=str(session.info.zid()),
+                   kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())))
+            _log(f"owdl: teacher {args.robot} serving owdl/{args.fleet}/{args.robot}/* "
+                 f"(Ctrl-C to stop)")
+            stop.wait()
+            _log(f"owdl: teacher {args.robot} stopping ({peer.stats})")
+    finally:
+        session.close()
+        ledger.close()
+        close = getattr(runner, "close", None)
+        if close is not None:
+            close()
+    return 0
+
+
+def _rich(kind: str) -> int:
+    from owdl_mesh.transfer.budget import KIND_RICHNESS
+
+    return -KIND_RICHNESS[kind]
+
+
+# -- student ----------------------------------------------------------------------------
+
+def cmd_student(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from owdl_mesh.learning import ContinualLearner, LearningConfig
+    from owdl_mesh.ledger import Ledger
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
+    from owdl_mesh.transfer.budget import Budget
+
+    if not Path(args.model).is_file():
+        raise ConfigError(f"model file {args.model!r} does not exist")
+    student = MLPLocalizer.load(args.model)
+    evaluation = None
+    if args.test:
+        with np.load(args.test) as z:
+            evaluation = (z["x"].astype(np.float32), z["cls"].astype(np.int64))
+    overrides: dict[str, Any] = {}
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    overrides["hidden"] = args.hidden if args.hidden is not None else student.hidden
+    config = LearningConfig(**overrides)
+    budget = Budget(max_questions=args.max_questions, max_per_class=args.max_per_class,
+                    max_total=args.max_per_class * student.n_classes,
+                    wall_time_s=600.0, think_time_s=300.0)
+    ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
+    session = open_session(ZenohOptions.from_args(args))
+    try:
+        with Discovery(session, args.fleet) as disc:
+            if args.teachers:
+                order = [t for t in args.teachers.split(",") if t]
+                disc.wait_for(order, timeout=args.wait)
+            else:
+                order = sorted(disc.wait_for(count=args.discover, timeout=args.wait) - {args.robot})
+            _log(f"owdl: student {args.robot} found teachers {', '.join(order)}")
+            links = [ZenohTeacher(session, args.fleet, t, requester=args.robot,
+                                  timeout=args.timeout, ledger=ledger) for t in order]
+
+            def progress(ev: Any) -> None:
+                if ev.name == "stage_start":
+                    _log(f"[stage {ev.stage}] meeting {ev.data['teacher']}: transfer with "
+                         f"{args.questioner}, T={args.max_per_class}")
+                elif ev.name == "transfer":
+                    _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
+                         f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
+                         f"{'' if ev.data.get('ok') else ' FAILED ' + str(ev.data.get('error_code'))}")
+                elif ev.name == "self_replay":
+                    _log(f"[stage {ev.stage}]   self-replay: {ev.data['samples']} samples of "
+                         f"{ev.data['classes']} remembered classes")
+                elif ev.name == "distil":
+                    losses = ev.data.get("losses") or [float("nan")]
+                    _log(f"[stage {ev.stage}]   distilled ({len(losses)} epochs, loss {losses[-1]:.3f})")
+                elif ev.name == "evaluate" and ev.data.get("top1") is not None:
+                    _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}")
+
+            learner = ContinualLearner(student, args.questioner, budget, config,
+                                       evaluation=evaluation, checkpoint_dir=args.checkpoints,
+                                       on_event=progress)
+            stage0 = learner.evaluate(student)
+            reports = learner.run(links)
+    finally:
+        session.close()
+        ledger.close()
+    out = {"robot": args.robot, "questioner": args.questioner, "T": args.max_per_class,
+           "stage0": None if stage0 is None else stage0.top1,
+           "stages": [{"stage": r.stage, "teacher": r.teacher, "ok": r.ok,
+                       "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,
+                       "bought": r.bought, "self_replay": r.self_replay,
+                       "questions": r.questions_used, "bytes": r.reply_bytes,
+                       "checkpoint": r.checkpoint, "wall_s": round(r.wall_s, 3)} for r in reports]}
+    if args.format == "json":
+        print(json.dumps(out))
+    else:
+        print(f"stage 0 (own data): top-1 {out['stage0'] if out['stage0'] is None else round(out['stage0'], 3)}")
+        for st in out["stages"]:
+            acc = "-" if st["top1"] is None else f"{st['top1']:.3f}"
+            print(f"stage {st['stage']} ({st['teacher']}): {'ok' if st['ok'] else st['error_code']}, "
+                  f"top-1 {acc}, {st['bought']} samples bought, {st['bytes']} B")
+    return 0
+
+
+# -- router / peers / transfer ------------------------------------------------------------
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from owdl_mesh.mesh import ZenohOptions, open_session
+
+    opts = ZenohOptions.from_args(args)
+    if opts.mode is None:
+        opts = ZenohOptions(mode="router", connect=opts.connect, listen=opts.listen,
+                            config_file=opts.config_file, cfg=opts.cfg,
+                            multicast_scouting=opts.multicast_scouting)
+    stop = _stop_event()
+    session = open_session(opts)
+    try:
+        _ready(role="router", zid=str(session.info.zid()), listen=list(opts.listen))
+        _log("owdl: router running (Ctrl-C to stop)")
+        stop.wait()
+    finally:
+        session.close()
+    return 0
+
+
+def cmd_peers(args: argparse.Namespace) -> int:
+    from owdl_mesh.errors import OwdlError
+    from owdl_mesh.mesh import ZenohOptions, ZenohTeacher, alive_robots, open_session
+
+    session = open_session(ZenohOptions.from_args(args))
+    try:
+        robots = alive_robots(session, args.fleet, timeout=args.timeout)
+        rows = []
+        for r in robots:
+            try:
+                card = ZenohTeacher(session, args.fleet, r, requester=args.robot,
+                                    timeout=args.timeout).card()
+                rows.append({"robot": r, "card": card.to_dict()})
+            except OwdlError as exc:
+                rows.append({"robot": r, "error": f"[{exc.code}] {exc}"})
+    finally:
+        session.close()
+    if args.format == "json":
+        print(json.dumps({"fleet": args.fleet, "peers": rows}))
+        return 0
+    if not rows:
+        print(f"no teachers alive in fleet {args.fleet!r}")
+    for row in rows:
+        c = row.get("card")
+        if c is None:
+            print(f"{row['robot']}: {row['error']}")
+            continue
+        caps = c["caps"]
+        print(f"{row['robot']}: kinds {','.join(c['kinds'])}; replay {'yes' if c['replay'] else 'no'}; "
+              f"caps T'={caps['max_questions']} T={caps['max_per_class']} total={caps['max_total']}; "
+              f"classes {c['classes'] if c['classes'] is not None else 'undisclosed'}; "
+              f"protocol v{c['protocol_version']}")
+    return 0
+
+
+def cmd_transfer(args: argparse.Namespace) -> int:
+    from owdl_mesh.ledger import Ledger
+    from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.link import pick_kind
+    from owdl_mesh.transfer.questioner import load_questioner
+
+    program = load_questioner(args.questioner)
+    params: dict[str, Any] = {}
+    for item in args.param or ():
+        name, eq, value = item.partition("=")
+        if not eq:
+            raise ConfigError(f"--param takes NAME=VALUE (got {item!r})")
+        params[name] = _scalar(value)
+    ledger = Ledger(args.ledger) if args.ledger else None
+    session = open_session(ZenohOptions.from_args(args))
+    try:
+        with Discovery(session, args.fleet) as disc:
+            disc.wait_for([args.teacher], timeout=args.wait)
+        link = ZenohTeacher(session, args.fleet, args.teacher, requester=args.robot,
+                            timeout=args.timeout, ledger=ledger)
+        kind = args.kind or pick_kind(link.card(), program)
+        budget = Budget(max_questions=args.max_questions, max_per_class=args.max_per_class,
+                        max_total=args.max_total, max_replay_per_class=args.replay_per_class,
+                        kind=kind)
+        result = link.transfer(program, budget, seed=args.seed, params=params or None,
+                               codec=args.codec)
+    finally:
+        session.close()
+        if ledger is not None:
+            ledger.close()
+    summary = result.summary()
+    summary["transfer_id"] = result.extra.get("transfer_id")
+    if result.ok and args.out and result.samples is not None:
+        Path(args.out).write_bytes(result.samples.encode(args.codec))
+        summary["out"] = args.out
+    if args.format == "json":
+        print(json.dumps(summary))
+    elif result.ok:
+        print(f"{args.teacher}: {summary['samples']} samples of {len(summary['per_class'])} classes, "
+              f"{summary['questions_used']} questions, {summary['reply_bytes']} bytes "
+              f"(layers: {', '.join(summary['layers'])})" + (f" → {args.out}" if args.out else ""))
+    if not result.ok:
+        print(f"owdl: error [{result.error_code}]: {result.error_message}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _scalar(text: str) -> Any:
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)

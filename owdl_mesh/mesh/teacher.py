@@ -21,6 +21,7 @@ no transfer id) and get a ``wire.*`` error frame.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import deque
 from collections.abc import Sequence
@@ -46,6 +47,8 @@ from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import Runner, TransferResult
 
 __all__ = ["FairQueue", "TeacherPeer"]
+
+log = logging.getLogger("owdl_mesh.mesh.teacher")
 
 
 class FairQueue:
@@ -251,7 +254,12 @@ class TeacherPeer:
                 return
             query, request, ctx = item
             try:
+                if op == "transfer":
+                    log.info("transfer %s from %s started", request.body.transfer_id, ctx.requester)  # type: ignore[union-attr]
                 reply = self._handlers[op](request, ctx)
+                if op == "transfer":
+                    log.info("transfer %s from %s finished: %s", request.body.transfer_id,  # type: ignore[union-attr]
+                             ctx.requester, "sent" if reply.ok else reply.error.code)  # type: ignore[union-attr]
                 if op == "transfer" and not reply.ok:
                     self._ledger_refusal(request, ctx, reply.error)
                 self._answer(query, request, reply)

@@ -6,7 +6,14 @@ Sessions are closed in ``finally`` blocks; readiness is waited for by liveliness
 
 from __future__ import annotations
 
+import json
+import queue
+import signal
 import socket
+import subprocess
+import sys
+import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -54,3 +61,101 @@ def prototype_model(classes=(3, 7, 11, 19), seed: int = 0, replay: bool = True) 
 
 CAPS = Budget(max_questions=5000, max_per_class=10, max_total=200, max_replay_per_class=2,
               wall_time_s=30.0)
+
+
+class TeacherProcess:
+    """``owdl peer teacher`` as a real child process; ``start`` returns once it says ready.
+
+    Readiness is the peer's own ``{"event": "ready"}`` line on stdout; its stderr is read
+    line by line through :meth:`wait_log` (e.g. for "transfer … started").
+    """
+
+    def __init__(self, robot: str, port: int, ledger, *, model: str = "prototype:0:3,7,11,19",
+                 fleet: str = FLEET, extra: tuple[str, ...] = ()) -> None:
+        self.robot, self.port, self.ledger = robot, port, ledger
+        self.cmd = [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "teacher", "--robot", robot,
+                    "--fleet", fleet, "--model", model, "--ledger", str(ledger), "--unsandboxed",
+                    "-l", endpoint(port), "--no-multicast-scouting", *extra]
+        self.proc: subprocess.Popen | None = None
+        self.lines: queue.Queue[str] = queue.Queue()
+
+    def start(self) -> "TeacherProcess":
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+        threading.Thread(target=self._pump, args=(self.proc.stderr,), daemon=True).start()
+        line = self.proc.stdout.readline()
+        if not line.startswith("{"):
+            self.stop()
+            raise RuntimeError(f"teacher {self.robot} did not start: {line!r} {self._drain()}")
+        self.ready = json.loads(line)
+        return self
+
+    def _pump(self, stream) -> None:
+        with stream:
+            for line in stream:
+                self.lines.put(line.rstrip("\n"))
+
+    def _drain(self) -> list[str]:
+        out = []
+        while not self.lines.empty():
+            out.append(self.lines.get_nowait())
+        return out
+
+    def wait_log(self, needle: str, timeout: float = 30.0) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"teacher {self.robot} never logged {needle!r}")
+            try:
+                line = self.lines.get(timeout=left)
+            except queue.Empty:
+                continue
+            if needle in line:
+                return line
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=30)
+
+    def stop(self) -> int:
+        """SIGTERM (a clean shutdown) and the exit code."""
+        if self.proc is None:
+            return 0
+        try:
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGTERM)
+                try:
+                    self.proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait(timeout=30)
+            return self.proc.returncode
+        finally:
+            if not self.proc.stdout.closed:
+                self.proc.stdout.close()
+
+    def __enter__(self) -> "TeacherProcess":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+SLOW_QUESTIONER = '''
+"""Asks one question at a time, many times: a transfer that lasts long enough to be cut."""
+import numpy as np
+
+NAME = "slow"
+ACCEPTS = ("label", "probs", "ranks")
+USES_REPLAY = False
+
+
+def run(teacher, rng):
+    for _ in range(teacher.questions_left):
+        x = np.zeros((1, teacher.n_inputs), np.float32)
+        x[0, rng.integers(teacher.n_inputs)] = 1.0
+        teacher.ask(x)
+    return {"history": [0]}
+'''

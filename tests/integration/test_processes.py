@@ -1,0 +1,87 @@
+"""Teachers as separate processes: killed mid-transfer, restarted and rediscovered, two students."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from owdl_mesh.ledger import Ledger, reconcile
+from owdl_mesh.mesh import Discovery, ZenohTeacher
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
+
+from mesh_peers import FLEET, SLOW_QUESTIONER, TeacherProcess, endpoint, free_port, session
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+
+@pytest.mark.slow
+def test_teacher_killed_mid_transfer_then_restarted_and_rediscovered(tmp_path):
+    pa, pb = free_port(), free_port()
+    slow = QuestionerProgram.from_source(SLOW_QUESTIONER, origin="slow.py")
+    a = TeacherProcess("ta", pa, tmp_path / "ta.db", extra=("--max-questions", "10000000"))
+    b = TeacherProcess("tb", pb, tmp_path / "tb.db", model="prototype:1:5,9")
+    with a, b, session(connect=[endpoint(pa), endpoint(pb)]) as ss, \
+            Ledger(tmp_path / "s.db") as sled, Discovery(ss, FLEET) as disc:
+        disc.wait_for(["ta", "tb"], timeout=30)
+        link_a = ZenohTeacher(ss, FLEET, "ta", requester="s", timeout=5, ledger=sled)
+        link_a.card()
+        out = {}
+        t = threading.Thread(target=lambda: out.setdefault(
+            "r", link_a.transfer(slow, Budget(max_questions=5_000_000, kind="label", wall_time_s=60))))
+        t.start()
+        a.wait_log("transfer")  # the teacher has begun serving it
+        a.kill()
+        t.join(timeout=120)
+        res = out["r"]
+        assert not res.ok and res.error_code in ("mesh.unavailable", "mesh.timeout"), res.error_message
+        disc.wait_for(["ta"], gone=True, timeout=30)
+        # the student's ledger is intact and records the failure; it moves on to another teacher
+        assert sled.verify() == 1 and sled.entries()[-1].error_code == res.error_code
+        ok_b = ZenohTeacher(ss, FLEET, "tb", requester="s", timeout=10, ledger=sled).transfer(
+            load_questioner("rr"), Budget(max_questions=300, kind="label"))
+        assert ok_b.ok and set(ok_b.samples.per_class_counts()) <= {5, 9}
+        # the killed teacher's ledger never saw a finished row, and still verifies
+        with Ledger(tmp_path / "ta.db", readonly=True) as tl:
+            assert tl.verify() == 0
+        # restarted on the same endpoint: rediscovered by liveliness and serving again
+        with TeacherProcess("ta", pa, tmp_path / "ta.db"):
+            disc.wait_for(["ta"], timeout=30)
+            again = ZenohTeacher(ss, FLEET, "ta", requester="s", timeout=10, ledger=sled).transfer(
+                load_questioner("rr"), Budget(max_questions=300, kind="label"))
+            assert again.ok
+        assert sled.verify() == 3
+    with Ledger(tmp_path / "tb.db", readonly=True) as tl, Ledger(tmp_path / "s.db", readonly=True) as sl:
+        assert reconcile(tl, sl).ok
+
+
+def test_two_students_at_once_are_both_served(tmp_path):
+    port = free_port()
+    with TeacherProcess("tc", port, tmp_path / "tc.db") as tc, \
+            session(connect=[endpoint(port)]) as s1, session(connect=[endpoint(port)]) as s2, \
+            Ledger(tmp_path / "s1.db") as l1, Ledger(tmp_path / "s2.db") as l2:
+        for s in (s1, s2):
+            with Discovery(s, FLEET) as d:
+                d.wait_for(["tc"], timeout=30)
+        results = {}
+
+        def go(name, s, led):
+            link = ZenohTeacher(s, FLEET, "tc", requester=name, timeout=20, ledger=led)
+            results[name] = [link.transfer(load_questioner("rr"), Budget(max_questions=500, kind="label"),
+                                           seed=i) for i in range(3)]
+
+        ts = [threading.Thread(target=go, args=a) for a in (("s1", s1, l1), ("s2", s2, l2))]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join(timeout=120)
+        assert all(r.ok for rs in results.values() for r in rs), \
+            [(r.error_code, r.error_message) for rs in results.values() for r in rs]
+        assert tc.stop() == 0  # clean shutdown on SIGTERM
+    with Ledger(tmp_path / "tc.db", readonly=True) as tl:
+        assert tl.totals()["per_peer"].keys() == {"s1", "s2"}
+        for sp in ("s1.db", "s2.db"):
+            with Ledger(tmp_path / sp, readonly=True) as sl:
+                r = reconcile(tl, sl)
+                assert r.ok and r.matched == 3
