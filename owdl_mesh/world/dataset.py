@@ -298,8 +298,6 @@ def _merge(parts: list) -> tuple[PackedGraphs, np.ndarray, np.ndarray]:
 def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
                     workers: int | None = None) -> None:
     """Build the synthetic world into directory ``out`` (must not exist)."""
-    import torch
-
     from owdl_mesh.world.synthetic import Campus
 
     t0 = time.perf_counter()
@@ -316,13 +314,7 @@ def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
             return
         pg, _, cls = _merge(parts)
         t1 = time.perf_counter()
-        threads = torch.get_num_threads()
-        if n_workers > 1:
-            torch.set_num_threads(1)  # the workers have the other cores
-        try:
-            state["model"] = train_embedding(config, pg, cls, config.n_classes)
-        finally:
-            torch.set_num_threads(threads)
+        state["model"] = train_embedding(config, pg, cls, config.n_classes)
         state["train_s"] = time.perf_counter() - t1
 
     results = _run_tasks(config, tasks, n_workers, progress, on_done)
@@ -339,12 +331,24 @@ def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
 
 
 def train_embedding(config: Any, graphs: PackedGraphs, cls: np.ndarray, n_classes: int) -> GCN:
-    """Train the embedding GCN with the ``gcn_*`` settings of a world or NCLT config."""
+    """Train the embedding GCN with the ``gcn_*`` settings of a world or NCLT config.
+
+    On one torch thread: the render workers have the other cores, and the weights must not
+    depend on the machine's thread count.
+    """
+    import torch
+
     from owdl_mesh.perception.gcn import train_gcn
 
-    return train_gcn(graphs, cls, n_classes, epochs=config.gcn_epochs, width=config.gcn_width,
-                     layers=config.gcn_layers, self_loops=config.gcn_self_loops,
-                     lr=config.gcn_lr, batch_size=config.gcn_batch_size, seed=config.gcn_seed)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return train_gcn(graphs, cls, n_classes, epochs=config.gcn_epochs,
+                         width=config.gcn_width, layers=config.gcn_layers,
+                         self_loops=config.gcn_self_loops, lr=config.gcn_lr,
+                         batch_size=config.gcn_batch_size, seed=config.gcn_seed)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.ndarray]],
@@ -358,18 +362,15 @@ def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.nd
     """
     import torch
 
-    from owdl_mesh.perception.gcn import predict_probs
-
     (out / "sessions").mkdir(parents=True)
     acc, sizes, populated = {}, {}, {}
     t2 = time.perf_counter()
-    for s, (pg, pose, cls) in data.items():
-        probs = predict_probs(model, pg) if len(cls) else np.zeros((0, grid.n_classes), np.float32)
-        acc[s] = float((probs.argmax(1) == cls).mean()) if len(cls) else float("nan")
-        sizes[s], populated[s] = int(len(cls)), int(len(np.unique(cls)))
-        np.savez(out / "sessions" / f"{s}.npz", cls=cls.astype(np.int64),
-                 pose=pose.astype(np.float32), probs=probs, node_codes=pg.node_codes,
-                 node_ptr=pg.node_ptr, edges=pg.edges, edge_ptr=pg.edge_ptr)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # same numbers whatever the machine's thread count
+    try:
+        _predict_all(out, data, model, grid, acc, sizes, populated)
+    finally:
+        torch.set_num_threads(threads)
     times = {key: round(v, 2) for key, v in timings.items()}
     times["predict"] = round(time.perf_counter() - t2, 2)
     if t0 is not None:
@@ -385,6 +386,19 @@ def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.nd
         "timings_s": times, **(extra or {}),
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
+
+
+def _predict_all(out: Path, data: dict, model: GCN, grid: PlaceGrid, acc: dict, sizes: dict,
+                 populated: dict) -> None:
+    from owdl_mesh.perception.gcn import predict_probs
+
+    for s, (pg, pose, cls) in data.items():
+        probs = predict_probs(model, pg) if len(cls) else np.zeros((0, grid.n_classes), np.float32)
+        acc[s] = float((probs.argmax(1) == cls).mean()) if len(cls) else float("nan")
+        sizes[s], populated[s] = int(len(cls)), int(len(np.unique(cls)))
+        np.savez(out / "sessions" / f"{s}.npz", cls=cls.astype(np.int64),
+                 pose=pose.astype(np.float32), probs=probs, node_codes=pg.node_codes,
+                 node_ptr=pg.node_ptr, edges=pg.edges, edge_ptr=pg.edge_ptr)
 
 
 def publish_dir(tmp: Path, final: Path) -> None:
