@@ -1,0 +1,179 @@
+"""Settings of the paper's experiment (DESIGN.md §5), loadable from TOML."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from owdl_mesh.errors import ConfigError
+from owdl_mesh.learning.config import LearningConfig
+from owdl_mesh.localizers.mlp import SupervisedConfig
+from owdl_mesh.world.config import WorldConfig
+
+__all__ = ["ExperimentConfig", "TEACHER_TYPES", "INIT_ROUTES", "PAPER_SCHEMES"]
+
+TEACHER_TYPES = ("mlp", "retrieval", "label")
+INIT_ROUTES = ("supervised", "gcn")
+PAPER_SCHEMES = ("random", "rr", "entropy", "mixup", "replay")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExperimentConfig:
+    """The recursive teacher-to-student scenario.
+
+    Parameters
+    ----------
+    world:
+        The synthetic world (default :meth:`WorldConfig.default`).
+    cache_dir:
+        World cache directory (None: ``$OWDL_CACHE`` or ``~/.cache/owdl_mesh``).
+    students:
+        Training-session indices s of the students (paper: 0..5).
+    stages:
+        Teachers met per student; teacher i trains on session ``(6i + s) mod 25``.
+    classes_per_robot:
+        Classes-in-charge of every robot (drawn seeded from its session's populated classes).
+    samples_per_class:
+        Supervised views per class of a robot's own training data (paper: 100).
+    schemes:
+        Questioner references (built-in names, files, ``module:attr``, entry points).
+    t_values:
+        The KT-cost sweep: T samples per class bought from each teacher.
+    questions:
+        T′, the questions a questioner may ask per transfer.
+    teacher_type:
+        ``mlp`` (probs), ``retrieval`` (ranks only) or ``label`` (an MLP answering labels only).
+    codec:
+        Sample-set codec of the replies (bytes are recorded per transfer with it).
+    replay_per_class:
+        Real samples per class each teacher keeps in its replay buffer.
+    init_route:
+        How every robot's initial MLP is made: ``supervised`` on its RRF features, or
+        ``gcn`` — a per-robot GCN trained on its session's scene graphs, distilled into the MLP.
+    compare_routes:
+        Also train the other route's stage-0 students and report both accuracies.
+    upper_bound:
+        Train the supervised upper bound (all four robots' real data) per student.
+    forgetting_t:
+        T of the forgetting plot (nearest value of the sweep).
+    seed:
+        Seed of every draw (classes-in-charge, subsets, inits, questioners).
+    workers:
+        Processes (spawn) over the work units; 1 runs in this process.
+    learning / supervised:
+        KD and supervised training settings.
+    """
+
+    world: WorldConfig = field(default_factory=WorldConfig.default)
+    cache_dir: str | None = None
+    students: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    stages: int = 3
+    classes_per_robot: int = 10
+    samples_per_class: int = 100
+    schemes: tuple[str, ...] = PAPER_SCHEMES
+    t_values: tuple[int, ...] = (1, 2, 5, 10, 20, 50, 100)
+    questions: int = 10_000
+    teacher_type: str = "mlp"
+    codec: str = "plain"
+    replay_per_class: int = 100
+    init_route: str = "supervised"
+    compare_routes: bool = False
+    upper_bound: bool = True
+    forgetting_t: int = 10
+    seed: int = 0
+    workers: int = 2
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
+
+    def __post_init__(self) -> None:
+        def ints(name: str, lo: int) -> tuple[int, ...]:
+            v = tuple(getattr(self, name))
+            if not v or any(isinstance(a, bool) or not isinstance(a, int) or a < lo for a in v):
+                raise ConfigError(f"{name} must be a non-empty list of integers >= {lo} (got {v!r})")
+            if len(set(v)) != len(v):
+                raise ConfigError(f"{name} has duplicates (got {v!r})")
+            object.__setattr__(self, name, v)
+            return v
+
+        ints("students", 0)
+        ints("t_values", 1)
+        for name, lo in (("stages", 1), ("classes_per_robot", 1), ("samples_per_class", 1),
+                         ("questions", 1), ("replay_per_class", 0), ("forgetting_t", 1),
+                         ("seed", 0), ("workers", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"{name} must be an integer >= {lo} (got {v!r})")
+        schemes = tuple(self.schemes)
+        if not schemes or not all(isinstance(s, str) and s for s in schemes) or len(set(schemes)) != len(schemes):
+            raise ConfigError(f"schemes must be distinct questioner references (got {self.schemes!r})")
+        object.__setattr__(self, "schemes", schemes)
+        if self.teacher_type not in TEACHER_TYPES:
+            raise ConfigError(f"teacher_type must be one of {', '.join(TEACHER_TYPES)} (got {self.teacher_type!r})")
+        if self.init_route not in INIT_ROUTES:
+            raise ConfigError(f"init_route must be one of {', '.join(INIT_ROUTES)} (got {self.init_route!r})")
+        for name, typ in (("world", WorldConfig), ("learning", LearningConfig),
+                          ("supervised", SupervisedConfig)):
+            if not isinstance(getattr(self, name), typ):
+                raise ConfigError(f"{name} must be a {typ.__name__} (got {type(getattr(self, name)).__name__})")
+
+    @classmethod
+    def quick(cls, **changes: Any) -> "ExperimentConfig":
+        """``owdl experiment --quick``: the quick world, 2 students, 3 T values (~1–2 min on 2 cores)."""
+        base = cls(world=WorldConfig.quick(), students=(0, 1), t_values=(1, 10, 50),
+                   questions=5_000, forgetting_t=10)
+        return dataclasses.replace(base, **changes)
+
+    def replace(self, **changes: Any) -> "ExperimentConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["world"] = self.world.to_dict()
+        d["learning"] = self.learning.to_dict()
+        d["supervised"] = dataclasses.asdict(self.supervised)
+        for k in ("students", "schemes", "t_values"):
+            d[k] = list(d[k])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "ExperimentConfig":
+        """Build from a map (TOML tables ``world``, ``learning``, ``supervised`` nest); unknown keys rejected."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"experiment settings must be a table (got {type(d).__name__})")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(map(str, d)) - known)
+        if unknown:
+            raise ConfigError(f"unknown experiment setting(s): {', '.join(unknown)} "
+                              f"(known: {', '.join(sorted(known))})")
+        fields = dict(d)
+        if "world" in fields and isinstance(fields["world"], dict):
+            fields["world"] = WorldConfig.from_dict(fields["world"])
+        if "learning" in fields and isinstance(fields["learning"], dict):
+            fields["learning"] = LearningConfig.from_dict(fields["learning"])
+        if "supervised" in fields and isinstance(fields["supervised"], dict):
+            s = fields["supervised"]
+            sk = {f.name for f in dataclasses.fields(SupervisedConfig)}
+            bad = sorted(set(s) - sk)
+            if bad:
+                raise ConfigError(f"unknown supervised setting(s): {', '.join(bad)} (known: {', '.join(sorted(sk))})")
+            fields["supervised"] = SupervisedConfig(**s)
+        for k in ("students", "schemes", "t_values"):
+            if k in fields:
+                if not isinstance(fields[k], (list, tuple)):
+                    raise ConfigError(f"{k} must be a list (got {type(fields[k]).__name__})")
+                fields[k] = tuple(fields[k])
+        return cls(**fields)
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "ExperimentConfig":
+        """Read an ``[experiment]`` table (or the whole file if it has none)."""
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+        return cls.from_dict(data.get("experiment", data))

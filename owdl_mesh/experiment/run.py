@@ -1,0 +1,206 @@
+"""Running the experiment: work units over a spawn process pool, results gathered in order.
+
+Work is split in two phases so both cores stay busy and every unit is reproducible on
+its own from the seed:
+
+1. ``prepare`` (one unit per student): train the student's and its teachers' initial
+   MLPs and the upper bound, evaluate the stage-0 floor, write the models atomically to
+   the run's work directory;
+2. ``chain`` (one unit per student × scheme × T): load those models, run the
+   :class:`~owdl_mesh.learning.ContinualLearner` through all stages, evaluate each.
+
+Units never share state; each seeds itself from (seed, student, T), so the schemes of one
+(student, T) see the same random draws. Worker processes use one torch thread each.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from owdl_mesh.experiment.config import ExperimentConfig
+from owdl_mesh.experiment.results import ExperimentResults
+from owdl_mesh.experiment import scenario
+
+__all__ = ["run_experiment"]
+
+_WORLD: dict[str, Any] = {}
+
+
+def _world(config: ExperimentConfig):
+    key = config.world.cache_key() + str(config.cache_dir)
+    if key not in _WORLD:
+        from owdl_mesh.world import load_world
+
+        _WORLD.clear()
+        _WORLD[key] = load_world(config.world, cache_dir=config.cache_dir, progress=False)
+    return _WORLD[key]
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # two workers on two cores; more threads only contend
+
+
+def _model_path(workdir: str, student: int, name: str) -> Path:
+    return Path(workdir) / f"student-{student}" / f"{name}.pt"
+
+
+def _prepare(config: ExperimentConfig, student: int, workdir: str) -> dict[str, Any]:
+    from owdl_mesh.learning.learner import evaluate
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+
+    t0 = time.monotonic()
+    world = _world(config)
+    robots = scenario.robots_of(world, config, student)
+    xt, ct = scenario.test_set(world, robots)
+    groups = scenario.stage_groups(robots)
+    out: dict[str, Any] = {"student": student, "robots": [
+        {"name": r.name, "session": r.session, "classes": list(r.classes)} for r in robots],
+        "test_size": int(len(ct)), "groups": {str(k): list(v) for k, v in groups.items()}}
+    for j, r in enumerate(robots):
+        m = scenario.train_initial(world, config, r, config.init_route)
+        m.save(_model_path(workdir, student, "student" if j == 0 else f"teacher-{j}"))
+        if j == 0:
+            ev = evaluate(m, xt, ct)
+            out["floor"] = _eval_row(ev, groups)
+        else:
+            own = np.isin(ct, r.classes)
+            out.setdefault("teacher_top1_own", []).append(
+                float((m.predict(xt[own]) == ct[own]).mean()) if own.any() else None)
+    if config.compare_routes:
+        other = "gcn" if config.init_route == "supervised" else "supervised"
+        m = scenario.train_initial(world, config, robots[0], other)
+        out["routes"] = {config.init_route: out["floor"]["top1"],
+                         other: float(evaluate(m, xt, ct).top1)}
+    if config.upper_bound:
+        x, c = scenario.all_real_data(world, robots)
+        seed = int(np.random.SeedSequence([config.seed, 4, student]).generate_state(1)[0])
+        ub = MLPLocalizer(x.shape[1], world.n_classes, config.learning.hidden, seed=seed)
+        ub.train_supervised(x, c, config.supervised, seed=seed)
+        out["upper"] = _eval_row(evaluate(ub, xt, ct), groups)
+    out["wall_s"] = time.monotonic() - t0
+    return out
+
+
+def _eval_row(ev, groups: dict[int, tuple[int, ...]]) -> dict[str, Any]:
+    row: dict[str, Any] = {"top1": float(ev.top1)}
+    for g, classes in groups.items():
+        row[f"acc_s{g}"] = ev.accuracy_on(classes)
+    return row
+
+
+def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str) -> list[dict[str, Any]]:
+    from owdl_mesh.learning.learner import ContinualLearner
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.transfer.budget import KINDS, Budget
+    from owdl_mesh.transfer.link import LocalTeacher
+    from owdl_mesh.transfer.record import TeacherModel
+
+    world = _world(config)
+    robots = scenario.robots_of(world, config, student)
+    xt, ct = scenario.test_set(world, robots)
+    groups = scenario.stage_groups(robots)
+    n_cls = world.n_classes
+    t_max = max(config.t_values)
+    teachers = []
+    for j, r in enumerate(robots[1:], start=1):
+        mlp = MLPLocalizer.load(_model_path(workdir, student, f"teacher-{j}"))
+        loc, replay = scenario.teacher_localizer(mlp, world, config, r)
+        richest = next(k for k in KINDS if k in loc.kinds)
+        caps = Budget(max_questions=config.questions, max_per_class=t_max, max_total=t_max * n_cls,
+                      max_replay_per_class=config.replay_per_class if replay is not None else 0,
+                      kind=richest, wall_time_s=3600.0, think_time_s=3600.0,
+                      max_reply_bytes=1 << 30)
+        teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
+                                     classes=r.classes, codecs=(config.codec,)))
+    seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
+    learner = ContinualLearner(
+        MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
+        Budget(max_questions=config.questions, max_per_class=t, max_total=t * n_cls,
+               wall_time_s=3600.0, think_time_s=3600.0, max_reply_bytes=1 << 30),
+        config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct))
+    rows = []
+    for rep in learner.run(teachers):
+        row = {"student": student, "scheme": scheme, "T": t, "stage": rep.stage, "teacher": rep.teacher,
+               "ok": rep.ok, "error_code": rep.error_code, "bought": rep.bought,
+               "self_replay": rep.self_replay, "train_size": rep.train_size,
+               "reply_bytes": rep.reply_bytes, "questions_used": rep.questions_used,
+               "wall_s": round(rep.wall_s, 3)}
+        row.update(_eval_row(rep.evaluation, groups))
+        rows.append(row)
+    return rows
+
+
+def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = None,
+                   progress: bool | Callable[[int, int], None] = False) -> ExperimentResults:
+    """Run the scenario of ``config`` and return its results (nothing printed or written).
+
+    ``workdir`` keeps the initial models (default: a temporary directory, removed after).
+    ``progress``: True for a tqdm bar on stderr, or a callable ``(done, total)``.
+    """
+    t0 = time.monotonic()
+    _world(config)  # build the world (if needed) once, before any worker starts
+    tmp = None
+    if workdir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="owdl-experiment-")
+        workdir = tmp.name
+    workdir = str(workdir)
+    os.makedirs(workdir, exist_ok=True)
+    chains = [(s, sc, t) for s in config.students for sc in config.schemes for t in config.t_values]
+    total = len(config.students) + len(chains)
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="experiment", unit="unit", leave=False)
+
+    done = 0
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        if bar is not None:
+            bar.update(1)
+        elif callable(progress):
+            progress(done, total)
+
+    prepared: dict[int, dict[str, Any]] = {}
+    rows: dict[tuple[int, str, int], list[dict[str, Any]]] = {}
+    try:
+        if config.workers == 1:
+            for s in config.students:
+                prepared[s] = _prepare(config, s, workdir)
+                tick()
+            for s, sc, t in chains:
+                rows[(s, sc, t)] = _chain(config, s, sc, t, workdir)
+                tick()
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx,
+                                     initializer=_init_worker) as pool:
+                futs = {pool.submit(_prepare, config, s, workdir): s for s in config.students}
+                for f in as_completed(futs):
+                    prepared[futs[f]] = f.result()
+                    tick()
+                cfuts = {pool.submit(_chain, config, s, sc, t, workdir): (s, sc, t) for s, sc, t in chains}
+                for f in as_completed(cfuts):
+                    rows[cfuts[f]] = f.result()
+                    tick()
+    finally:
+        if bar is not None:
+            bar.close()
+        if tmp is not None:
+            tmp.cleanup()
+    ordered = [r for key in chains for r in rows[key]]
+    return ExperimentResults(config=config.to_dict(), prepared=[prepared[s] for s in config.students],
+                             rows=ordered, wall_s=time.monotonic() - t0)

@@ -1,0 +1,141 @@
+"""The robots of the paper's scenario and their initial models (DESIGN.md §5).
+
+Student ``s`` trains on training session ``s``; its teacher ``i`` (i = 1..stages) on
+session ``(6i + s) mod 25`` (mod the number of training sessions present). Every robot
+draws its classes-in-charge from the classes populated in both its own session and the
+test session, seeded by (experiment seed, session index), so one robot is the same robot
+in every run; it keeps ``samples_per_class`` supervised views per class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from owdl_mesh.errors import ConfigError
+from owdl_mesh.experiment.config import ExperimentConfig
+from owdl_mesh.learning.kd import ORIGIN_TEACHER, PseudoDataset, distil, soft_targets
+from owdl_mesh.localizers.base import ReplayBuffer
+from owdl_mesh.localizers.mlp import MLPLocalizer
+from owdl_mesh.localizers.retrieval import LabelOnlyLocalizer, RetrievalLocalizer
+from owdl_mesh.places import draw_classes_in_charge
+from owdl_mesh.transfer.samples import SampleSet
+
+__all__ = ["Robot", "robots_of", "session_of_teacher", "train_initial", "teacher_localizer",
+           "test_set", "stage_groups"]
+
+
+@dataclass(frozen=True)
+class Robot:
+    """One robot: its session, classes-in-charge and the rows of its own training views."""
+
+    name: str
+    session_index: int
+    session: str
+    classes: tuple[int, ...]
+    rows: np.ndarray  # indices into world.features(session)
+
+
+def session_of_teacher(student: int, i: int, n_sessions: int) -> int:
+    """Training-session index of student ``student``'s teacher ``i``: ``(6i + s) mod n``."""
+    return (6 * i + student) % n_sessions
+
+
+def _robot(world, config: ExperimentConfig, session_index: int) -> Robot:
+    sessions = world.training_sessions
+    session = sessions[session_index]
+    f = world.features(session)
+    test_cls = np.unique(world.features(world.test_session).cls)
+    pool = np.intersect1d(np.unique(f.cls), test_cls)
+    if len(pool) < config.classes_per_robot:
+        raise ConfigError(f"session {session} has only {len(pool)} classes with test views; "
+                          f"classes_per_robot={config.classes_per_robot} is too many")
+    ss = np.random.SeedSequence([config.seed, 1, session_index])
+    classes = draw_classes_in_charge(pool, config.classes_per_robot, seed=ss)
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, 2, session_index]))
+    rows = []
+    for c in classes:
+        idx = np.flatnonzero(f.cls == c)
+        rows.append(idx if len(idx) <= config.samples_per_class
+                    else rng.choice(idx, config.samples_per_class, replace=False))
+    return Robot(f"robot-{session_index:02d}", session_index, session,
+                 tuple(int(c) for c in classes), np.sort(np.concatenate(rows)))
+
+
+def robots_of(world, config: ExperimentConfig, student: int) -> list[Robot]:
+    """``[student robot, teacher 1, …, teacher stages]`` for student index ``student``."""
+    n = len(world.training_sessions)
+    if student >= n:
+        raise ConfigError(f"student {student} has no training session (the world has {n})")
+    idx = [student] + [session_of_teacher(student, i, n) for i in range(1, config.stages + 1)]
+    return [_robot(world, config, j) for j in idx]
+
+
+def _data(world, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    f = world.features(robot.session)
+    return np.ascontiguousarray(f.x[robot.rows], np.float32), f.cls[robot.rows].astype(np.int64)
+
+
+def train_initial(world, config: ExperimentConfig, robot: Robot, route: str) -> MLPLocalizer:
+    """A robot's initial MLP over the global class space (see :class:`ExperimentConfig.init_route`)."""
+    x, cls = _data(world, robot)
+    seed = int(np.random.SeedSequence([config.seed, 3, robot.session_index]).generate_state(1)[0])
+    n_in, n_cls = x.shape[1], world.n_classes
+    if route == "supervised":
+        m = MLPLocalizer(n_in, n_cls, config.learning.hidden, seed=seed)
+        m.train_supervised(x, cls, config.supervised, seed=seed, session=robot.session)
+        return m
+    if route == "gcn":  # the paper's route: a per-robot GCN on its own scene graphs → MLP
+        from owdl_mesh.perception.gcn import predict_probs, train_gcn
+
+        graphs, gcls = world.graphs(robot.session)
+        sub = [graphs[i] for i in robot.rows]
+        gcn = train_gcn(sub, gcls[robot.rows], n_cls, epochs=config.world.gcn_epochs,
+                        width=config.world.gcn_width, seed=seed)
+        probs = predict_probs(gcn, sub)
+        samples = SampleSet(x, probs, cls, np.zeros(len(cls), np.uint8), "probs", n_cls)
+        soft, has = soft_targets(samples, config.learning.tau)
+        data = PseudoDataset(x, cls, soft, has, np.full(len(cls), ORIGIN_TEACHER, np.uint8))
+        m, _ = distil(data, config.learning.replace(epochs=config.supervised.epochs), n_inputs=n_in,
+                      n_classes=n_cls, seed=seed)
+        m.meta = m.meta.evolve(session=robot.session, step="gcn-distil")
+        return m
+    raise ConfigError(f"unknown init route {route!r}")
+
+
+def teacher_localizer(mlp: MLPLocalizer, world, config: ExperimentConfig, robot: Robot):
+    """The teacher's localizer for ``config.teacher_type`` and its replay buffer."""
+    x, cls = _data(world, robot)
+    replay = ReplayBuffer.from_samples(x, cls, config.replay_per_class, seed=robot.session_index) \
+        if config.replay_per_class > 0 else None
+    if config.teacher_type == "mlp":
+        return mlp, replay
+    if config.teacher_type == "retrieval":
+        return RetrievalLocalizer(x, cls, world.n_classes), replay
+    return LabelOnlyLocalizer(mlp), replay
+
+
+def all_real_data(world, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
+    """The upper bound's training set: every robot's own supervised views."""
+    parts = [_data(world, r) for r in robots]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def test_set(world, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
+    """Test-session views of the union of the robots' classes-in-charge."""
+    f = world.features(world.test_session)
+    union = sorted(set().union(*[r.classes for r in robots]))
+    sel = np.flatnonzero(np.isin(f.cls, union))
+    return np.ascontiguousarray(f.x[sel], np.float32), f.cls[sel].astype(np.int64)
+
+
+def stage_groups(robots: list[Robot]) -> dict[int, tuple[int, ...]]:
+    """Classes by the stage that first brought them (0: the student's own)."""
+    seen: set[int] = set()
+    out = {}
+    for i, r in enumerate(robots):
+        new = tuple(c for c in r.classes if c not in seen)
+        seen.update(new)
+        out[i] = new
+    return out
