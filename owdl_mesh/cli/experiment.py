@@ -1,9 +1,111 @@
-"""`owdl` subcommands of this area (not built yet)."""
+"""``owdl experiment``: the paper's recursive teacher-to-student scenario (DESIGN.md §5).
+
+Prints the table (mean ± std over students), writes ``results.json``, ``results.csv`` and
+the plots under ``--out``; ``--format json`` prints the JSON document instead of the table.
+Progress goes to stderr.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers (got {text!r})") from None
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in text.split(",") if v.strip())
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's subcommands to ``sub``."""
+    """Add ``owdl experiment``."""
+    p = sub.add_parser("experiment", help="run the paper's experiment (accuracy vs KT cost)",
+                       description="Students on sessions s, teachers on (6i+s) mod 25, schemes × T sweep, "
+                                   "three stages; prints mean ± std over students.")
+    p.add_argument("--quick", action="store_true",
+                   help="small run: the quick world, 2 students, T in 1,10,50 (~1–2 min on 2 cores)")
+    p.add_argument("--world", choices=("default", "quick", "tiny"), default=None,
+                   help="world preset (default: 'quick' with --quick, else 'default')")
+    p.add_argument("--config", type=Path, default=None,
+                   help="TOML file with an [experiment] table (flags override it)")
+    p.add_argument("--schemes", type=_names, default=None,
+                   help="comma-separated questioner references: built-in names, files, module:attr, entry points")
+    p.add_argument("--t", "--T", dest="t_values", type=_ints, default=None, help="T sweep, e.g. 1,2,5,10")
+    p.add_argument("--students", type=_ints, default=None, help="student session indices, e.g. 0,1,2")
+    p.add_argument("--stages", type=int, default=None, help="teachers per student (default 3)")
+    p.add_argument("--questions", type=int, default=None, help="T′: questions per transfer")
+    p.add_argument("--teacher-type", choices=("mlp", "retrieval", "label"), default=None,
+                   help="mlp (probs), retrieval (ranks only) or label (label only)")
+    p.add_argument("--codec", default=None, help="sample-set codec of the replies (default plain)")
+    p.add_argument("--init-route", choices=("supervised", "gcn"), default=None,
+                   help="initial models: supervised MLP, or per-robot GCN distilled into the MLP")
+    p.add_argument("--compare-routes", action="store_true", help="also report the other route's stage-0 accuracy")
+    p.add_argument("--no-upper-bound", action="store_true", help="skip the supervised upper bound")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None, help="processes (default 2)")
+    p.add_argument("--out", type=Path, default=Path("experiment-results"),
+                   help="directory for results.json, results.csv and the plots")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--format", choices=("text", "json"), default="text")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=run)
+
+
+def build_config(args: argparse.Namespace):
+    from owdl_mesh.experiment import ExperimentConfig
+    from owdl_mesh.world import WorldConfig
+
+    if args.config is not None:
+        cfg = ExperimentConfig.from_toml(args.config)
+    elif args.quick:
+        cfg = ExperimentConfig.quick()
+    else:
+        cfg = ExperimentConfig()
+    changes: dict = {}
+    if args.world is not None:
+        changes["world"] = getattr(WorldConfig, args.world)()
+    for name in ("schemes", "t_values", "students", "stages", "questions", "codec", "seed", "workers"):
+        v = getattr(args, name)
+        if v is not None:
+            changes[name] = v
+    if args.teacher_type is not None:
+        changes["teacher_type"] = args.teacher_type
+    if args.init_route is not None:
+        changes["init_route"] = args.init_route
+    if args.compare_routes:
+        changes["compare_routes"] = True
+    if args.no_upper_bound:
+        changes["upper_bound"] = False
+    return cfg.replace(**changes) if changes else cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    from owdl_mesh.errors import ConfigError
+    from owdl_mesh.experiment import run_experiment
+    from owdl_mesh.transfer.questioner import load_questioner
+    from owdl_mesh.transfer.samples import CODECS
+
+    cfg = build_config(args)
+    for ref in cfg.schemes:  # fail before hours of work, with the loader's message
+        load_questioner(ref)
+    if cfg.codec not in CODECS:
+        raise ConfigError(f"unknown codec {cfg.codec!r} (known: {', '.join(sorted(CODECS))})")
+    res = run_experiment(cfg, progress=not args.no_progress)
+    args.out.mkdir(parents=True, exist_ok=True)
+    written = [res.write_json(args.out / "results.json"), res.write_csv(args.out / "results.csv")]
+    if not args.no_plots:
+        written += res.plot(args.out)
+    if args.format == "json":
+        json.dump(res.to_dict(), sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        print(res.table())
+        print("wrote " + ", ".join(str(p) for p in written))
+    return 0
