@@ -209,6 +209,7 @@ def main() -> None:
     def fail(code: str, message: str) -> None:
         send({"t": "error", "code": code, "message": message[:4000]})
 
+    outcome: tuple[str, str] | None = None
     try:
         builtins_ns = dict(vars(builtins))
         builtins_ns["__import__"] = guarded_import
@@ -216,28 +217,33 @@ def main() -> None:
         exec(compile(source, origin, "exec"), namespace)
         rng = np.random.default_rng(int(start["seed"]))
         selection = namespace["run"](ChildTeacher(), rng)
+        del namespace, rng
         packed = {}
         if not isinstance(selection, dict):
-            fail("questioner.selection", "a selection must be a dict with keys 'history' and/or "
-                 f"'replay' (got {type(selection).__name__})")
+            outcome = ("questioner.selection", "a selection must be a dict with keys 'history' "
+                       f"and/or 'replay' (got {type(selection).__name__})")
         else:
             for key, value in selection.items():
                 if not isinstance(key, str):
                     raise errors.SelectionError(f"selection keys must be strings (got {key!r})")
                 try:
-                    arr = np.asarray(value)
-                    packed[key] = wire.pack_array(arr)
+                    packed[key] = wire.pack_array(np.asarray(value))
                 except Exception:
                     raise errors.SelectionError(
                         f"selection[{key!r}] must be a list of integer ids") from None
+            del selection
             send({"t": "result", "selection": packed})
     except MemoryError:
-        fail("sandbox.memory", f"questioner {name!r} ran out of memory "
-             f"(memory_mb={budget.memory_mb})")
+        # reported after the handler: the traceback pins the questioner's frames (and the
+        # memory they hold) until the except block ends
+        outcome = ("sandbox.memory", f"questioner {name!r} ran out of memory "
+                   f"(memory_mb={budget.memory_mb})")
     except errors.OwdlError as exc:
-        fail(exc.code, str(exc))
+        outcome = (exc.code, str(exc))
     except BaseException as exc:  # the questioner's own bug (or hostility)
-        fail("questioner.crashed", describe(exc))
+        outcome = ("questioner.crashed", describe(exc))
+    if outcome is not None:
+        fail(*outcome)
     # Wait to be killed: exiting would run interpreter shutdown (close(), file access).
     while True:
         os.read(0, 1 << 16) or os._exit(0)

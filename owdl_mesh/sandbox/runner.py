@@ -197,8 +197,9 @@ class SandboxRunner:
             t = msg["t"]
             if t == "ask":
                 _keys(msg, {"t", "x"})
-                x = _array(msg["x"], "ask.x", dtypes={"<f4"}, shape=(None, n_inputs),
-                           max_elements=max(1, record.questions_left) * n_inputs)
+                # no element cap beyond the frame's: past-budget asks are refused by the
+                # record (budget.exceeded), the frame cap already bounds the allocation
+                x = _array(msg["x"], "ask.x", dtypes={"<f4"}, shape=(None, n_inputs))
                 try:
                     y = record.ask(x)
                 except (BudgetExceeded, DataError) as exc:
