@@ -1,0 +1,265 @@
+"""The sandboxed runner: parity with in-process, layers, fail-closed, pool, watchdogs.
+
+Real child processes, no mocks. Hostile questioners live in tests/attacks/.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from owdl_mesh.errors import ConfigError
+from owdl_mesh.localizers.base import ReplayBuffer
+from owdl_mesh.localizers.prototype import PrototypeLocalizer
+from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.sandbox import LAYERS, SandboxConfig, SandboxPool, SandboxRunner
+from owdl_mesh.sandbox import seccomp
+from owdl_mesh.sandbox.host import ChildProcess
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.questioner import QuestionerProgram, builtin_questioners, load_questioner
+from owdl_mesh.transfer.record import TeacherModel
+from owdl_mesh.transfer.runner import InProcessRunner
+
+pytestmark = pytest.mark.timeout(120)
+
+BUDGET = Budget(max_questions=2000, max_per_class=4, max_total=200, max_replay_per_class=2,
+                wall_time_s=30.0, think_time_s=20.0, memory_mb=1024)
+ROOT = os.geteuid() == 0
+
+
+@pytest.fixture(scope="module")
+def teacher() -> TeacherModel:
+    loc = PrototypeLocalizer.random(np.arange(0, 20, 2), n_classes=100, n_inputs=100, k=10, seed=4)
+    x = random_rr(np.random.default_rng(8), 300, 100, 10)
+    return TeacherModel(loc, ReplayBuffer.from_samples(x, loc.answer(x, "label"), 3))
+
+
+@pytest.fixture(scope="module")
+def runner() -> SandboxRunner:
+    r = SandboxRunner(pool_size=1)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def _program(body: str, name: str = "t") -> QuestionerProgram:
+    src = (f'"""test questioner"""\nimport numpy as np\nfrom owdl_mesh import qkit\n\nNAME = "{name}"\n'
+           f'ACCEPTS = ("probs", "ranks", "label")\n\n\ndef run(teacher, rng):\n'
+           + "\n".join("    " + ln for ln in body.strip("\n").splitlines()) + "\n")
+    return QuestionerProgram.from_source(src, origin=f"test:{name}")
+
+
+def _cases() -> list[tuple[str, str]]:
+    out = []
+    for name in builtin_questioners():
+        for kind in load_questioner(name).accepts:
+            out.append((name, kind))
+    return out
+
+
+# -- parity: every protocol gives the same reply in the sandbox as in-process ----------------
+@pytest.mark.parametrize(("name", "kind"), _cases(), ids=[f"{n}-{k}" for n, k in _cases()])
+def test_protocol_same_result_as_in_process(name, kind, runner, teacher):
+    program = load_questioner(name)
+    budget = BUDGET.replace(kind=kind)
+    a = runner.run(program, teacher, budget, seed=5)
+    b = InProcessRunner().run(program, teacher, budget, seed=5)
+    assert b.ok, (b.error_code, b.error_message)
+    assert a.ok, (a.error_code, a.error_message, a.stderr[-500:])
+    assert a.questions_used == b.questions_used
+    for field in ("x", "y", "cls", "source"):
+        np.testing.assert_array_equal(getattr(a.samples, field), getattr(b.samples, field))
+    assert a.reply_bytes == b.reply_bytes
+
+
+# -- layers and fail-closed ----------------------------------------------------------------
+def test_layers_reported_and_seen_by_the_kernel():
+    with SandboxPool(0) as pool:
+        child = pool.start_child()
+        try:
+            assert {"process", "rlimits", "no_new_privs", "seccomp"} <= set(child.layers)
+            if ROOT:
+                assert "uid" in child.layers
+            with open(f"/proc/{child.pid}/status") as f:
+                status = dict(line.split(":", 1) for line in f.read().splitlines() if ":" in line)
+            assert status["Seccomp"].strip() == "2"
+            assert status["NoNewPrivs"].strip() == "1"
+            if "uid" in child.layers:
+                assert status["Uid"].split()[:3] == ["65534"] * 3
+            assert sorted(os.listdir(f"/proc/{child.pid}/fd")) == ["0", "1", "2"]
+            if "netns" in child.layers:
+                assert os.readlink(f"/proc/{child.pid}/ns/net") != os.readlink("/proc/self/ns/net")
+            assert set(child.layers) <= set(LAYERS)
+        finally:
+            child.kill()
+
+
+def test_result_lists_layers(runner, teacher):
+    res = runner.run(load_questioner("rr"), teacher, BUDGET)
+    assert res.ok
+    assert res.layers[0] == "process" and res.layers[-1] == "seccomp"
+    assert res.summary()["layers"] == list(res.layers)
+
+
+def test_fails_closed_without_seccomp(teacher, tmp_path):
+    out = tmp_path / "ran.txt"
+    prog = _program(f"open({str(out)!r}, 'w').write('x')\nreturn {{}}")
+    with SandboxRunner(_skip_layers=("seccomp",)) as r:
+        res = r.run(prog, teacher, BUDGET)
+    assert res.error_code == "sandbox.unavailable"
+    assert "seccomp" in (res.error_message or "")
+    assert not out.exists()
+
+
+def test_unconfined_opt_in_is_loud(teacher, caplog):
+    with caplog.at_level(logging.WARNING, logger="owdl_mesh.sandbox"):
+        with SandboxRunner(allow_unconfined=True, _skip_layers=("seccomp",)) as r:
+            res = r.run(load_questioner("rr"), teacher, BUDGET)
+    assert res.ok, (res.error_code, res.error_message)
+    assert "seccomp" not in res.layers and "no_new_privs" in res.layers
+    assert any("WITHOUT seccomp" in rec.getMessage() for rec in caplog.records)
+
+
+# -- the pool ------------------------------------------------------------------------------
+def test_pool_children_are_warm_and_never_reused(teacher):
+    with SandboxRunner(pool_size=2) as r:
+        assert r.pool.wait_full(60)
+        pids, starts = [], []
+        for _ in range(3):
+            res = r.run(load_questioner("rr"), teacher, BUDGET)
+            assert res.ok
+            pids.append(res.extra["pid"])
+            starts.append(res.extra["start"])
+        assert starts[0] == "warm"
+        assert len(set(pids)) == 3
+        for pid in pids:
+            assert not os.path.exists(f"/proc/{pid}/status") or \
+                "zombie" not in open(f"/proc/{pid}/status").read()
+
+
+def test_concurrent_runs(runner, teacher):
+    results = []
+
+    def go(seed):
+        results.append(runner.run(load_questioner("rr"), teacher, BUDGET, seed=seed))
+
+    threads = [threading.Thread(target=go, args=(s,)) for s in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert [r.ok for r in results] == [True] * 3
+    assert len({r.extra["pid"] for r in results}) == 3
+
+
+# -- watchdogs, output, errors -------------------------------------------------------------
+class SlowLocalizer(PrototypeLocalizer):
+    """Spends 0.3 s of host time per answer: model time must not count as thinking."""
+
+    def answer(self, x, kind):
+        time.sleep(0.3)
+        return super().answer(x, kind)
+
+
+def test_model_time_is_not_thinking_time(teacher):
+    loc = teacher.localizer
+    slow = TeacherModel(SlowLocalizer(loc.prototypes, loc.classes, loc.n_classes))
+    prog = _program("for _ in range(5):\n    teacher.ask(np.zeros((1, teacher.n_inputs), np.float32))\n"
+                    "return {}")
+    with SandboxRunner() as r:
+        res = r.run(prog, slow, BUDGET.replace(think_time_s=0.5, wall_time_s=20.0))
+    assert res.ok, (res.error_code, res.error_message)
+    assert res.model_s >= 1.5
+    assert res.think_s < 0.5
+
+
+def test_stderr_is_bounded_and_print_does_not_break_frames(runner, teacher):
+    prog = _program("for i in range(200):\n    print('line', i, 'x' * 100)\n"
+                    "y = teacher.ask(np.eye(teacher.n_inputs, dtype=np.float32)[:3])\nreturn {'history': [0]}")
+    res = runner.run(prog, teacher, BUDGET)
+    assert res.ok, (res.error_code, res.error_message)
+    assert len(res.stderr) <= runner.config.stderr_bytes
+    assert res.extra["stderr_bytes"] > runner.config.stderr_bytes
+    assert "line 199" in res.stderr
+
+
+def test_crash_reports_questioner_line(runner, teacher):
+    prog = _program("a = 1\nb = 0\nreturn {'history': [a // b]}", name="crash")
+    res = runner.run(prog, teacher, BUDGET)
+    assert res.error_code == "questioner.crashed"
+    assert "ZeroDivisionError" in res.error_message
+    assert "test:crash:12" in res.error_message  # the line of `a // b` in the source
+
+
+def test_budget_refusal_has_the_in_process_code(runner, teacher):
+    prog = _program("teacher.ask(np.zeros((teacher.questions_left + 1, teacher.n_inputs), np.float32))\n"
+                    "return {}")
+    a = runner.run(prog, teacher, BUDGET)
+    b = InProcessRunner().run(prog, teacher, BUDGET)
+    assert a.error_code == b.error_code == "budget.exceeded"
+
+
+def test_history_and_replay_mirror_in_process(runner, teacher):
+    prog = _program(
+        "x = qkit.random_rr(rng, 50, teacher.n_inputs, teacher.k)\n"
+        "teacher.ask(x[:20]); teacher.ask(x[20:])\nX, Y = teacher.history()\n"
+        "assert X.shape == (50, teacher.n_inputs) and len(Y) == 50\n"
+        "ids, rx, ry = teacher.replay(0, 5)\n"
+        "assert len(ids) == 2 and teacher.questions_left == teacher.budget.max_questions - 50\n"
+        "return {'history': [0, 1], 'replay': ids}")
+    a = runner.run(prog, teacher, BUDGET, seed=3)
+    b = InProcessRunner().run(prog, teacher, BUDGET, seed=3)
+    assert a.ok and b.ok, (a.error_message, b.error_message)
+    np.testing.assert_array_equal(a.samples.y, b.samples.y)
+    np.testing.assert_array_equal(a.samples.source, b.samples.source)
+
+
+def test_guarded_import_gives_a_friendly_error(runner, teacher):
+    prog = QuestionerProgram(name="imp", source="NAME='imp'\nACCEPTS=('probs',)\n"
+                             "def run(teacher, rng):\n    import os\n    return {}\n",
+                             accepts=("probs",), uses_replay=False)
+    res = runner.run(prog, teacher, BUDGET)
+    assert res.error_code == "questioner.crashed"
+    assert "import of 'os' is not allowed" in res.error_message
+
+
+# -- the filter and the config -------------------------------------------------------------
+def test_filter_program_is_well_formed():
+    for arch in seccomp.ARCHES:
+        prog = seccomp.build_filter(arch)
+        assert prog[0] == (0x20, 0, 0, 4)                      # load arch
+        assert prog[1][3] == seccomp.ARCHES[arch][0]            # compare with AUDIT_ARCH
+        assert prog[2] == (0x06, 0, 0, seccomp.RET_KILL_PROCESS)
+        assert prog[-1] == (0x06, 0, 0, seccomp.RET_KILL_PROCESS)  # default: kill
+        for i, (code, jt, jf, _k) in enumerate(prog):
+            if code & 0x07 == 0x05:                              # a jump stays inside
+                assert i + 1 + max(jt, jf) < len(prog)
+        allowed = {k for (c, _jt, _jf, k) in prog if c == 0x15}
+        nrs = seccomp.ARCHES[arch][1]
+        assert {nrs[n] for n in seccomp.ALLOWED} <= allowed
+        assert nrs["seccomp"] not in allowed
+        assert len(seccomp.pack(prog)) == 8 * len(prog)
+    with pytest.raises(OSError):
+        seccomp.build_filter("sparc")
+
+
+@pytest.mark.parametrize("kw", [{"memory_mb": 10}, {"cpu_s": 0}, {"start_timeout_s": -1},
+                                {"uid": 0}, {"stderr_bytes": True}])
+def test_config_rejects_bad_values(kw):
+    with pytest.raises(ConfigError):
+        SandboxConfig(**kw)
+
+
+def test_child_process_kill_is_idempotent_and_closes_fds():
+    before = len(os.listdir("/proc/self/fd"))
+    child = ChildProcess(SandboxConfig())
+    child.wait_ready(False)
+    child.kill()
+    assert child.kill() == child.returncode
+    assert len(os.listdir("/proc/self/fd")) == before
