@@ -1,9 +1,267 @@
-"""`owdl` subcommands of this area (not built yet)."""
+"""``owdl demo``: the paper's recursive scenario over a real mesh, on one machine.
+
+What it does (each step prints progress on stderr)::
+
+    1. world     load (or build, cached) the synthetic campus world       (WorldConfig.quick())
+    2. robots    student s=0 and teachers i=1..3 (session (6i+s) mod 25), each with its
+                 classes-in-charge; train their MLPs on their own sessions; write the test set
+                 (test session, union of everyone's classes)
+    3. mesh      spawn 3 `owdl peer teacher` processes (fresh interpreters, listen on free
+                 loopback ports, multicast scouting off), wait for each one's ready line
+    4. learn     spawn `owdl peer student`: connects to the three endpoints, discovers the
+                 teachers by liveliness, meets them in order with the sandboxed entropy
+                 questioner, distils, evaluates, checkpoints
+    5. audit     stop the teachers, verify every ledger's chain and reconcile each teacher's
+                 ledger against the student's; print accuracy per stage and budget per teacher
+
+Everything lands in ``--workdir`` (default ``./owdl-demo``): models, ledgers, checkpoints.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from owdl_mesh.errors import ConfigError, OwdlError, PeerUnavailable
+
+FLEET = "demo"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add this module's subcommands to ``sub``."""
+    """Add ``demo`` to ``sub``."""
+    p = sub.add_parser("demo", help="3 teacher peers + 1 student peer on loopback: the paper's "
+                       "recursive scenario over the mesh, then the budget audit")
+    p.add_argument("--world", choices=("quick", "tiny", "default"), default="quick",
+                   help="synthetic world preset (default: quick)")
+    p.add_argument("--questioner", default="entropy", help="questioner the student sends")
+    p.add_argument("--T", type=int, default=10, dest="T", help="samples per class bought (KT cost)")
+    p.add_argument("--questions", type=int, default=10_000, help="T′: questions per transfer")
+    p.add_argument("--teachers", type=int, default=3)
+    p.add_argument("--classes", type=int, default=10, help="classes-in-charge per robot")
+    p.add_argument("--student-session", type=int, default=0, help="s, the student's session index")
+    p.add_argument("--hidden", type=int, default=1024,
+                   help="MLP hidden width (the paper's 4096 works too, slower on CPUs)")
+    p.add_argument("--epochs", type=int, default=30, help="supervised epochs of each robot's own model")
+    p.add_argument("--kd-epochs", type=int, default=10, help="distillation epochs per stage")
+    p.add_argument("--workdir", default="owdl-demo")
+    p.add_argument("--unsandboxed", action="store_true",
+                   help="teachers run questioners in-process (only if the sandbox cannot run here)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.set_defaults(func=cmd_demo)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def prepare(args: argparse.Namespace, work: Path) -> dict[str, Any]:
+    """Steps 1–2: the world, the robots' models and the test set, written under ``work``."""
+    import numpy as np
+
+    from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
+    from owdl_mesh.places import draw_classes_in_charge
+    from owdl_mesh.world import WorldConfig, load_world
+
+    cfg = {"quick": WorldConfig.quick, "tiny": WorldConfig.tiny, "default": WorldConfig.default}[args.world]()
+    t0 = time.monotonic()
+    _log(f"[1/5] world: synthetic campus ({args.world}); built once, then cached")
+    world = load_world(cfg)
+    _log(f"      {world!r} ready in {time.monotonic() - t0:.1f} s")
+    sessions = world.training_sessions
+    s = args.student_session
+    robots = [("student", sessions[s % len(sessions)])]
+    robots += [(f"teacher-{i}", sessions[(6 * i + s) % len(sessions)]) for i in range(1, args.teachers + 1)]
+    _log(f"[2/5] robots: training {len(robots)} models on their own sessions "
+         f"({args.classes} classes-in-charge each, hidden {args.hidden})")
+    out: dict[str, Any] = {"robots": {}}
+    union: set[int] = set()
+    for j, (name, session) in enumerate(robots):
+        feats = world.features(session)
+        populated = np.unique(feats.cls)
+        n = min(args.classes, len(populated))
+        classes = draw_classes_in_charge(populated, n, seed=np.random.SeedSequence([args.seed, j]))
+        own = feats.of_classes(classes).per_class(100, seed=args.seed + j)
+        model = MLPLocalizer(n_inputs=own.x.shape[1], n_classes=world.n_classes, hidden=args.hidden,
+                             seed=args.seed + j)
+        model.train_supervised(own.x, own.cls, SupervisedConfig(epochs=args.epochs),
+                               seed=args.seed + j, session=session)
+        path = work / f"{name}.pt"
+        model.save(path)
+        union |= {int(c) for c in classes}
+        out["robots"][name] = {"session": session, "classes": sorted(int(c) for c in classes),
+                               "model": str(path), "train": len(own)}
+        _log(f"      {name:<10} session {session}  classes {sorted(int(c) for c in classes)}  "
+             f"({len(own)} samples)")
+    test = world.features(world.test_session).of_classes(sorted(union))
+    np.savez(work / "test.npz", x=test.x, cls=test.cls)
+    out["test"] = {"session": world.test_session, "n": len(test), "classes": len(union)}
+    return out
+
+
+class _Child:
+    """A peer process; its stderr is forwarded (prefixed) so progress shows as it happens."""
+
+    def __init__(self, name: str, cmd: list[str], log: Path) -> None:
+        self.name = name
+        self.log = log.open("w")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self._fwd = threading.Thread(target=self._forward, daemon=True)
+        self._fwd.start()
+
+    def _forward(self) -> None:
+        assert self.proc.stderr is not None
+        with self.proc.stderr:
+            for line in self.proc.stderr:
+                self.log.write(line)
+                self.log.flush()
+                if self.name == "student" or " WARNING" in line or "error" in line:
+                    print(f"      {line.rstrip()}", file=sys.stderr, flush=True)
+
+    def ready(self) -> dict[str, Any]:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line.startswith("{"):
+            self.proc.wait(timeout=30)
+            self._fwd.join(timeout=5)
+            raise PeerUnavailable(f"{self.name} exited before it was ready (code "
+                                  f"{self.proc.returncode}); see {self.log.name}")
+        return json.loads(line)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=30)
+        self._fwd.join(timeout=5)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self.log.close()
+
+
+def _sandbox_available() -> bool:
+    try:
+        from owdl_mesh.sandbox import SandboxRunner  # type: ignore[attr-defined]  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from owdl_mesh.cli.audit import audit
+
+    work = Path(args.workdir).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    for old in work.glob("*.db*"):
+        old.unlink()  # a rerun starts fresh ledgers (chains are per run)
+    unsandboxed = args.unsandboxed
+    if not unsandboxed and not _sandbox_available():
+        _log("owdl demo: warning: the sandboxed runner is not available in this build; "
+             "teachers run the questioner in-process")
+        unsandboxed = True
+    t_start = time.monotonic()
+    plan = prepare(args, work)
+    py = [sys.executable, "-m", "owdl_mesh.cli.main"]
+    teachers = [n for n in plan["robots"] if n != "student"]
+    ports = {n: _free_port() for n in teachers}
+    _log(f"[3/5] mesh: starting {len(teachers)} teacher peers on 127.0.0.1 "
+         f"(ports {', '.join(str(p) for p in ports.values())}, multicast scouting off)")
+    children: list[_Child] = []
+    student_out: dict[str, Any] | None = None
+    try:
+        for n in teachers:
+            cmd = [*py, "peer", "teacher", "--robot", n, "--fleet", FLEET,
+                   "--model", plan["robots"][n]["model"], "--ledger", str(work / f"{n}.db"),
+                   "--max-questions", str(max(args.questions, 1)), "--max-per-class", str(args.T),
+                   "--max-total", str(args.T * 100), "-l", f"tcp/127.0.0.1:{ports[n]}",
+                   "--no-multicast-scouting"] + (["--unsandboxed"] if unsandboxed else [])
+            children.append(_Child(n, cmd, work / f"{n}.log"))
+        for c in children:
+            info = c.ready()
+            _log(f"      {c.name} ready (kinds {','.join(info['kinds'])}; questioner runs under "
+                 f"{'+'.join(info['layers']) or '?'})")
+        _log(f"[4/5] learn: student peer meets {', '.join(teachers)} in turn "
+             f"({args.questioner}, T={args.T}, T′={args.questions})")
+        cmd = [*py, "peer", "student", "--robot", "student", "--fleet", FLEET,
+               "--model", plan["robots"]["student"]["model"], "--teachers", ",".join(teachers),
+               "--questioner", args.questioner, "--max-per-class", str(args.T),
+               "--max-questions", str(args.questions), "--test", str(work / "test.npz"),
+               "--checkpoints", str(work / "checkpoints"), "--ledger", str(work / "student.db"),
+               "--epochs", str(args.kd_epochs), "--hidden", str(args.hidden), "--format", "json",
+               "--no-multicast-scouting"]
+        for n in teachers:
+            cmd += ["-e", f"tcp/127.0.0.1:{ports[n]}"]
+        student = _Child("student", cmd, work / "student.log")
+        children.append(student)
+        assert student.proc.stdout is not None
+        text = student.proc.stdout.read()
+        student.proc.wait()
+        if student.proc.returncode != 0 or not text.strip():
+            raise OwdlError(f"the student peer failed (exit {student.proc.returncode}); see "
+                            f"{work / 'student.log'}")
+        student_out = json.loads(text.strip().splitlines()[-1])
+    finally:
+        for c in reversed(children):
+            c.stop()
+    _log("[5/5] audit: verifying ledger chains and reconciling each teacher with the student")
+    audits = {n: audit(str(work / f"{n}.db"), str(work / "student.db")) for n in teachers}
+    s_audit = audit(str(work / "student.db"))
+    report = {"world": args.world, "questioner": args.questioner, "T": args.T,
+              "sandboxed": not unsandboxed, "plan": plan, "student": student_out,
+              "audit": {n: {"verified": a["verified"], "rows": a["rows"],
+                            "reconciled": a["reconciliation"]["ok"],
+                            **a["per_peer"].get("student", {"transfers": 0, "failed": 0, "samples": 0,
+                                                             "bytes": 0, "questions": 0})}
+                        for n, a in audits.items()},
+              "student_ledger_rows": s_audit["rows"], "wall_s": round(time.monotonic() - t_start, 1),
+              "workdir": str(work)}
+    if args.format == "json":
+        print(json.dumps(report))
+    else:
+        _print_report(report)
+    bad = [n for n, a in report["audit"].items() if not a["reconciled"]]
+    if bad:
+        raise ConfigError(f"ledgers of {', '.join(bad)} do not reconcile with the student's")
+    return 0
+
+
+def _print_report(r: dict[str, Any]) -> None:
+    st = r["student"]
+    test = r["plan"]["test"]
+    print(f"\nowdl demo — {r['questioner']} questioner, T={r['T']} samples/class, "
+          f"{'sandboxed' if r['sandboxed'] else 'UNSANDBOXED'} on the teachers; "
+          f"test: {test['n']} views of {test['classes']} classes ({test['session']})")
+    print(f"{'stage':<6} {'teacher':<11} {'top-1':>6} {'bought':>7} {'self-replay':>11}  outcome")
+    acc0 = st["stage0"]
+    print(f"{0:<6} {'(own data)':<11} {acc0 if acc0 is None else format(acc0, '.3f'):>6} "
+          f"{'-':>7} {'-':>11}  own classes only")
+    for s in st["stages"]:
+        acc = "-" if s["top1"] is None else f"{s['top1']:.3f}"
+        print(f"{s['stage']:<6} {s['teacher']:<11} {acc:>6} {s['bought']:>7} {s['self_replay']:>11}  "
+              f"{'ok' if s['ok'] else s['error_code']}")
+    print(f"\nbudget audit (teachers' ledgers, hash chains verified, reconciled with the student's):")
+    print(f"{'teacher':<11} {'transfers':>9} {'samples':>8} {'questions':>10} {'bytes':>9}  ledger")
+    for n, a in r["audit"].items():
+        print(f"{n:<11} {a['transfers']:>9} {a['samples']:>8} {a['questions']:>10} {a['bytes']:>9}  "
+              f"{a['rows']} rows, {'verified+reconciled' if a['reconciled'] else 'MISMATCH'}")
+    print(f"\ndone in {r['wall_s']:.0f} s; models, ledgers and logs in {r['workdir']}")

@@ -1,0 +1,134 @@
+"""The examples and `owdl demo`, run as subprocesses exactly as their READMEs say."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+OWDL = [sys.executable, "-m", "owdl_mesh.cli.main"]
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _sandbox_flags() -> list[str]:
+    try:
+        from owdl_mesh.sandbox import SandboxRunner  # type: ignore[attr-defined]  # noqa: F401
+    except ImportError:
+        return ["--unsandboxed"]
+    return []
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Teacher:
+    def __init__(self, tmp: Path, port: int, env: dict | None = None) -> None:
+        self.proc = subprocess.Popen(
+            [*OWDL, "peer", "teacher", "--robot", "t1", "--fleet", "lab", "--model",
+             "prototype:0:3,7,11,19", "--ledger", str(tmp / "t1.db"), "-l", f"tcp/127.0.0.1:{port}",
+             "--no-multicast-scouting", *_sandbox_flags()],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+
+    def __enter__(self):
+        line = self.proc.stdout.readline()
+        assert json.loads(line)["event"] == "ready", line
+        return self
+
+    def __exit__(self, *exc):
+        self.proc.terminate()
+        self.proc.wait(timeout=30)
+        self.proc.stdout.close()
+
+
+def _run(args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([*OWDL, *args], capture_output=True, text=True, timeout=120, **kw)
+
+
+def test_two_terminals(tmp_path):
+    port = _port()
+    ep = ["-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]
+    with _Teacher(tmp_path, port):
+        peers = _run(["peers", "--fleet", "lab", "--format", "json", *ep])
+        assert peers.returncode == 0, peers.stderr
+        (row,) = json.loads(peers.stdout)["peers"]
+        assert row["robot"] == "t1" and row["card"]["classes"] == [3, 7, 11, 19]
+        tr = _run(["transfer", "--from", "t1", "--fleet", "lab", "--robot", "s1", "--questioner", "rr",
+                   "--max-per-class", "5", "--ledger", str(tmp_path / "s1.db"), "--out",
+                   str(tmp_path / "samples.owdl"), "--format", "json", *ep])
+        assert tr.returncode == 0, tr.stderr
+        summary = json.loads(tr.stdout)
+        assert summary["ok"] and 0 < summary["samples"] <= 20
+    from owdl_mesh.transfer.samples import SampleSet
+
+    s = SampleSet.decode((tmp_path / "samples.owdl").read_bytes())
+    assert len(s) == summary["samples"]
+    audit = _run(["audit", str(tmp_path / "t1.db"), "--against", str(tmp_path / "s1.db"),
+                  "--format", "json"])
+    assert audit.returncode == 0, audit.stderr
+    rep = json.loads(audit.stdout)
+    assert rep["verified"] and rep["reconciliation"]["ok"] and rep["reconciliation"]["matched"] == 1
+    assert rep["per_peer"]["s1"]["samples"] == summary["samples"]
+
+
+def test_audit_detects_tampering(tmp_path):
+    import sqlite3
+
+    from owdl_mesh.ledger import Ledger, LedgerEntry
+
+    with Ledger(tmp_path / "l.db") as led:
+        led.append(LedgerEntry(transfer_id="a", role="teacher", robot_id="t", teacher_id="t",
+                               student_id="s", questioner="rr", questioner_sha256="0" * 64,
+                               outcome="ok", samples=3, per_class={1: 3}))
+    db = sqlite3.connect(tmp_path / "l.db")
+    db.execute("UPDATE transfers SET samples = 1")
+    db.commit()
+    db.close()
+    r = _run(["audit", str(tmp_path / "l.db")])
+    assert r.returncode == 2 and "[ledger.tampered]" in r.stderr
+
+
+@pytest.mark.slow
+def test_questioner_plugin_by_entry_point(tmp_path):
+    site = tmp_path / "site"
+    pip = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                          "--no-build-isolation", "--target", str(site),
+                          str(ROOT / "examples" / "questioner_plugin")],
+                         capture_output=True, text=True, timeout=240)
+    assert pip.returncode == 0, pip.stderr
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    port = _port()
+    with _Teacher(tmp_path, port):
+        tr = _run(["transfer", "--from", "t1", "--fleet", "lab", "--robot", "s1", "--questioner",
+                   "farthest", "--max-per-class", "3", "--max-questions", "2000", "--format", "json",
+                   "-e", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"], env=env)
+    assert tr.returncode == 0, tr.stderr
+    out = json.loads(tr.stdout)
+    assert out["ok"] and out["questioner"] == "farthest" and out["questions_used"] == 2000
+    assert max(out["per_class"].values()) <= 3
+
+
+@pytest.mark.slow
+def test_demo_on_the_tiny_world(tmp_path):
+    r = _run(["demo", "--world", "tiny", "--hidden", "64", "--epochs", "5", "--kd-epochs", "2",
+              "--classes", "4", "--questions", "2000", "--T", "5", "--workdir", str(tmp_path / "d"),
+              "--format", "json"], env={**os.environ, "OWDL_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(r.stdout)
+    stages = rep["student"]["stages"]
+    assert [s["teacher"] for s in stages] == ["teacher-1", "teacher-2", "teacher-3"]
+    assert all(s["ok"] for s in stages), stages
+    assert all(0 < s["bought"] <= 5 * 16 for s in stages), stages  # T per predicted class
+    for name, a in rep["audit"].items():
+        assert a["verified"] and a["reconciled"] and a["transfers"] == 1, (name, a)
+    assert rep["student_ledger_rows"] == 3
+    assert "[4/5] learn" in r.stderr and "top-1 accuracy" in r.stderr
