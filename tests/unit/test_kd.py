@@ -1,0 +1,66 @@
+"""Hinton KD loss (golden values), soft targets per answer kind, balancing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from owdl_mesh.learning.kd import PseudoDataset, balance, kd_loss, soft_targets
+from owdl_mesh.transfer.samples import SampleSet
+
+
+def test_kd_loss_golden_value():
+    # Worked by hand (τ = 2, α = 0.5):
+    # row 0: log q_τ = [0.5, 0, -0.5] - ln(e^.5 + 1 + e^-.5) = [-0.680270, -1.180270, -1.680270]
+    #        KL = Σ p ln p - Σ p ln q = -0.801819 + 0.880270 = 0.078451
+    #        CE = ln(e + 1 + 1/e) - 1 = 0.407606 → 0.5·4·0.078451 + 0.5·0.407606 = 0.360705
+    # row 1: no soft target → CE only = ln(2e^.5 + 1) - 0 = 1.458020
+    z = torch.tensor([[1.0, 0.0, -1.0], [0.5, 0.5, 0.0]])
+    p = torch.tensor([[0.7, 0.2, 0.1], [0.0, 0.0, 0.0]])
+    loss = kd_loss(z, p, torch.tensor([True, False]), torch.tensor([0, 2]), tau=2.0, alpha=0.5)
+    assert loss.item() == pytest.approx((0.360705 + 1.458020) / 2, abs=2e-6)
+
+
+def test_kd_loss_alpha_zero_is_cross_entropy_and_zero_kl_when_matched():
+    z = torch.tensor([[2.0, -1.0, 0.3]])
+    y = torch.tensor([1])
+    ce = torch.nn.functional.cross_entropy(z, y).item()
+    p = torch.softmax(z / 3.0, dim=1)
+    assert kd_loss(z, p, torch.tensor([True]), y, tau=3.0, alpha=0.0).item() == pytest.approx(ce, rel=1e-6)
+    # α = 1 and the teacher equal to the student at τ: KL = 0
+    assert kd_loss(z, p, torch.tensor([True]), y, tau=3.0, alpha=1.0).item() == pytest.approx(0.0, abs=1e-6)
+
+
+def _set(kind, y, n_classes=4):
+    n = len(y)
+    return SampleSet(np.zeros((n, 3), np.float32), np.asarray(y), np.zeros(n, np.int64),
+                     np.zeros(n, np.uint8), kind, n_classes)
+
+
+def test_soft_targets_per_kind():
+    probs = _set("probs", np.array([[0.64, 0.16, 0.16, 0.04]], np.float32))
+    soft, has = soft_targets(probs, tau=2.0)
+    # p^(1/2) = [.8, .4, .4, .2], sum 1.8
+    assert has.tolist() == [True]
+    np.testing.assert_allclose(soft[0], np.array([0.8, 0.4, 0.4, 0.2]) / 1.8, rtol=1e-6)
+    ranks = _set("ranks", np.array([[2, 0]], np.int32))
+    soft, has = soft_targets(ranks, tau=1.0)
+    # reciprocal ranks: class 2 → 1, class 0 → 1/2; normalised by 1.5
+    np.testing.assert_allclose(soft[0], [1 / 3, 0, 2 / 3, 0], rtol=1e-6)
+    assert has.tolist() == [True]
+    soft, has = soft_targets(_set("label", np.array([3], np.int32)), tau=2.0)
+    assert has.tolist() == [False] and not soft.any()
+
+
+def test_balance_oversamples_to_the_largest_class_and_keeps_every_row():
+    cls = np.array([0] * 5 + [1] * 2 + [2])
+    n = cls.size
+    data = PseudoDataset(np.arange(n, dtype=np.float32)[:, None], cls, np.zeros((n, 3), np.float32),
+                         np.zeros(n, bool), np.zeros(n, np.uint8))
+    out = balance(data, np.random.default_rng(0))
+    assert out.per_class_counts() == {0: 5, 1: 5, 2: 5}
+    assert set(out.x[:, 0].tolist()) == set(range(n))
+    assert math.isclose(len(out), 15)

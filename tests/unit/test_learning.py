@@ -1,0 +1,127 @@
+"""The continual-learning loop: every hook fires, failures keep the student, checkpoints, config."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from owdl_mesh.errors import ConfigError
+from owdl_mesh.learning import EVENTS, ContinualLearner, LearningConfig, evaluate
+from owdl_mesh.localizers import PrototypeLocalizer, ReplayBuffer
+from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
+from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.link import LocalTeacher
+from owdl_mesh.transfer.record import TeacherModel
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    # Tiny nets on a shared 2-core box: intra-op threads only spin against each other.
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+CFG = LearningConfig(hidden=64, epochs=4, batch_size=64, self_replay_per_class=20,
+                     self_replay_question_factor=5)
+
+
+def _world():
+    rng = np.random.default_rng(0)
+    protos = random_rr(rng, 12)
+
+    def data(classes, n):
+        c = np.repeat(classes, n)
+        return np.clip(protos[c] + 0.02 * rng.random((len(c), 100)), 0, 1).astype(np.float32), c
+
+    x0, c0 = data(np.arange(0, 4), 20)
+    student = MLPLocalizer(hidden=64, seed=0)
+    student.train_supervised(x0, c0, SupervisedConfig(epochs=10, batch_size=16), session="s0")
+    teachers = []
+    for i, cl in enumerate((np.arange(4, 8), np.arange(8, 12)), start=1):
+        loc = PrototypeLocalizer(protos[cl], cl, 100, temperature=0.3)
+        x, c = data(cl, 10)
+        teachers.append(LocalTeacher(f"t{i}", TeacherModel(loc, ReplayBuffer.from_samples(x, c, 5)),
+                                     Budget(max_questions=3000, max_per_class=20, max_total=500,
+                                            max_replay_per_class=5), classes=cl))
+    xt, ct = data(np.arange(12), 10)
+    return student, teachers, (xt, ct)
+
+
+def test_every_hook_of_the_loop_fires_in_order(tmp_path):
+    student, teachers, test = _world()
+    events = []
+    learner = ContinualLearner(student, "entropy", Budget(max_questions=1000, max_per_class=5, max_total=500),
+                               CFG, evaluation=test, checkpoint_dir=tmp_path, on_event=events.append)
+    reports = learner.run(teachers)
+    assert [r.ok for r in reports] == [True, True]
+    for stage in (1, 2):
+        assert [e.name for e in events if e.stage == stage] == list(EVENTS)
+    # stage 2 replays what the stage-1 student knew and the teacher does not cover
+    # (RR self-replay may miss a class the old student rarely predicts: that class is forgotten)
+    assert set(range(4, 8)) <= set(reports[0].classes) <= set(range(8))
+    assert set(range(8, 12)) <= set(reports[1].classes) <= set(range(12))
+    sr = [e for e in events if e.name == "self_replay"]
+    assert [e.data["classes"] for e in sr] == [4, 8] and all(e.data["samples"] > 0 for e in sr)
+    assert reports[1].bought == 20 and reports[1].reply_bytes > 0 and reports[1].questions_used == 1000
+    back = MLPLocalizer.load(tmp_path / "stage-2.pt")
+    assert back.meta.classes == reports[1].classes
+    assert back.meta.lineage[0] == "supervised" and back.meta.lineage[-1].startswith("stage2:entropy@t2")
+    np.testing.assert_array_equal(back.answer(test[0], "label"), learner.student.answer(test[0], "label"))
+    assert evaluate(learner.student, *test).top1 == reports[1].evaluation.top1
+
+
+def test_a_failed_transfer_keeps_the_previous_student(tmp_path):
+    student, teachers, test = _world()
+    events = []
+    # entropy needs probs and this teacher answers ranks only: refused, nothing trained
+    learner = ContinualLearner(student, "entropy", Budget(max_questions=100, kind="label"), CFG,
+                               evaluation=test, checkpoint_dir=tmp_path, on_event=events.append)
+    ranks_only = LocalTeacher("ranky", TeacherModel(_RanksOnly(teachers[0].model.localizer)),
+                              Budget(kind="ranks"))
+    rep = learner.stage(ranks_only, 1)
+    assert not rep.ok and rep.error_code == "questioner.kind"
+    assert learner.student is student
+    assert [e.name for e in events] == ["stage_start", "transfer", "transfer_failed", "stage_end"]
+    assert not list(tmp_path.iterdir())
+    assert rep.evaluation.top1 == evaluate(student, *test).top1
+
+
+class _RanksOnly:
+    """A real localizer restricted to rankings (a retrieval-like teacher)."""
+
+    kinds = frozenset({"ranks", "label"})
+
+    def __init__(self, inner):
+        self.inner, self.n_inputs, self.n_classes, self.rank_depth = inner, inner.n_inputs, inner.n_classes, 10
+
+    def answer(self, x, kind):
+        return self.inner.answer(x, kind)
+
+
+def test_label_answers_fall_back_to_hard_labels():
+    student, teachers, test = _world()
+    from owdl_mesh.localizers import LabelOnlyLocalizer
+
+    t = teachers[0]
+    lab = LocalTeacher("lab", TeacherModel(LabelOnlyLocalizer(t.model.localizer)), Budget(kind="label"))
+    learner = ContinualLearner(student, "rr", Budget(max_questions=1000, max_per_class=5), CFG, evaluation=test)
+    rep = learner.stage(lab, 1)
+    assert rep.ok and rep.transfer["per_class"] and learner.student is not student
+
+
+def test_learning_config_validates_and_loads_toml(tmp_path):
+    with pytest.raises(ConfigError, match="alpha"):
+        LearningConfig(alpha=1.5)
+    with pytest.raises(ConfigError, match="tau"):
+        LearningConfig(tau=0)
+    p = tmp_path / "l.toml"
+    p.write_text("[learning]\ntau = 4.0\nalpha = 0.25\nepochs = 3\n")
+    cfg = LearningConfig.from_toml(p)
+    assert (cfg.tau, cfg.alpha, cfg.epochs) == (4.0, 0.25, 3)
+    p.write_text("[learning]\ntemperature = 4.0\n")
+    with pytest.raises(ConfigError, match="unknown learning setting.*temperature"):
+        LearningConfig.from_toml(p)
