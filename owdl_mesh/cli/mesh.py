@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--policy", help="TOML file with a [policy] table (per-requester limits)")
     t.add_argument("--unsandboxed", action="store_true",
                    help="run questioners in this process (trusted code only; default: sandbox)")
+    t.add_argument("--sandbox-pool", type=int, default=1, metavar="N",
+                   help="sandbox children kept started, so a transfer skips the cold start")
     t.add_argument("--transfer-workers", type=int, default=1)
     t.add_argument("--localize-workers", type=int, default=2)
     add_zenoh_arguments(t)
@@ -151,7 +153,7 @@ def _load_model(spec: str) -> tuple[Any, tuple[int, ...] | None]:
     return loc, tuple(loc.meta.classes) or None
 
 
-def _runner(unsandboxed: bool) -> Any:
+def _runner(unsandboxed: bool, pool_size: int = 0) -> Any:
     if unsandboxed:
         from owdl_mesh.transfer.runner import InProcessRunner
 
@@ -162,7 +164,7 @@ def _runner(unsandboxed: bool) -> Any:
     except ImportError:
         raise ConfigError("the sandboxed runner is not available in this build; pass "
                           "--unsandboxed to run questioners in-process (trusted code only)") from None
-    return SandboxRunner()
+    return SandboxRunner(pool_size=pool_size)
 
 
 def cmd_teacher(args: argparse.Namespace) -> int:
@@ -191,7 +193,7 @@ def cmd_teacher(args: argparse.Namespace) -> int:
                   max_reply_bytes=args.max_reply_bytes, kind=sorted(loc.kinds, key=_rich)[0],
                   wall_time_s=args.wall_time, think_time_s=args.think_time, memory_mb=args.memory_mb)
     policy = BudgetPolicy(load_policy(args.policy) if args.policy else None)
-    runner = _runner(args.unsandboxed)
+    runner = _runner(args.unsandboxed, args.sandbox_pool)
     stop = _stop_event()
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     session = open_session(ZenohOptions.from_args(args))
