@@ -11,11 +11,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from owdl_mesh.errors import ConfigError
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    tomllib = None  # type: ignore[assignment]
 from owdl_mesh.world.sessions import ALL_SESSIONS
 
 __all__ = ["WorldConfig", "FORMAT_VERSION"]
@@ -117,8 +121,13 @@ class WorldConfig:
 
     @classmethod
     def quick(cls) -> WorldConfig:
-        """All 27 sessions and 100 classes, 20 views per class: builds in well under a minute."""
-        return cls(views_per_class=20, gcn_epochs=40)
+        """All 27 sessions and 100 classes, 20 views per class (54,000 views).
+
+        For ``owdl experiment --quick``: builds in well under a minute on 2 idle cores. With
+        5× fewer embedding views its GCN is weaker than the default's (about 40 % top-1 on
+        the test session against about 58 %).
+        """
+        return cls(views_per_class=20, gcn_epochs=25)
 
     @classmethod
     def tiny(cls) -> WorldConfig:
@@ -155,6 +164,8 @@ class WorldConfig:
     def from_toml(cls, path: str | Path) -> WorldConfig:
         """Read a TOML file: keys at top level or under a ``[world]`` table; unknown keys rejected."""
         p = Path(path)
+        if tomllib is None:
+            raise ConfigError("reading TOML needs Python >= 3.11 (tomllib)")
         try:
             data = tomllib.loads(p.read_text(encoding="utf-8"))
         except FileNotFoundError:

@@ -55,13 +55,15 @@ def default_cache_dir() -> Path:
 # ---------------------------------------------------------------------------------------
 # FeatureSet
 # ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FeatureSet:
     """Views of one session as localizer inputs.
 
     ``x`` float32 (n, N): k-hot RRF of ``probs``; ``probs`` float32 (n, N): the embedding
     GCN's ``P(c | view)``; ``cls`` int64 (n,): true place class; ``pose`` float32 (n, 3):
     ``(x, y, yaw)`` in metres and radians.
+
+    ``World.features`` hands out the world's own arrays (no copy): copy before modifying.
     """
 
     x: np.ndarray
@@ -258,7 +260,12 @@ def _run_tasks(config: WorldConfig, tasks: list[tuple[str, list[int]]], workers:
         bar.update(len(res[2]))
         if len(per_session[s]) == n_of[s]:
             results[s] = [per_session[s][j] for j in sorted(per_session[s])]
+            if s == EMBEDDING_SESSION:
+                # Training blocks this loop (not the workers): say so rather than look stuck.
+                bar.set_description_str(f"training the GCN on {s}; rendering goes on")
+                bar.refresh()
             on_session_done(s, results[s])
+            bar.set_description_str("render + scene graphs")
 
     try:
         if workers <= 1:
