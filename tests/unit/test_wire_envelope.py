@@ -1,0 +1,123 @@
+"""Mesh envelopes and reply streams, no network: round trips, strictness, reassembly checks."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from owdl_mesh import wire
+from owdl_mesh.errors import DecodeError, OversizeError, VersionError
+from owdl_mesh.mesh import keys
+from owdl_mesh.mesh.envelope import (
+    Assembler, TransferBody, decode_frame, decode_request, encode_request, encode_result, error_frame,
+)
+
+
+def test_request_round_trip_per_op():
+    x = np.ones((2, 100), np.float32)
+    r = decode_request(encode_request("localize", request_id="r1", requester="s1",
+                                      body={"x": wire.pack_array(x), "kind": "ranks"}))
+    assert r.op == "localize" and r.body.kind == "ranks"
+    r = decode_request(encode_request("transfer", request_id="r2", requester="s1",
+                                      body={"transfer_id": "t", "questioner_source": "src",
+                                            "budget": {"max_per_class": 3}, "params": {"a": 1.5}}))
+    assert isinstance(r.body, TransferBody) and r.body.budget.max_per_class == 3
+    assert r.body.budget.max_questions == 10_000 and r.body.params == {"a": 1.5}
+
+
+@pytest.mark.parametrize("mutate,exc,match", [
+    (lambda o: o.update(v=2), VersionError, "version 2"),
+    (lambda o: o.update(v=True), VersionError, "version"),
+    (lambda o: o.update(proto="x"), DecodeError, "proto"),
+    (lambda o: o.update(op="delete"), DecodeError, "op must be"),
+    (lambda o: o.update(extra=1), DecodeError, "extra"),
+    (lambda o: o.update(requester="a/b"), DecodeError, "requester"),
+    (lambda o: o.update(request_id=""), DecodeError, "request_id"),
+    (lambda o: o.update(request_id=7), DecodeError, "request_id"),
+    (lambda o: o["body"].update(budget={"kind": "smell"}), DecodeError, "kind"),
+    (lambda o: o["body"].update(budget={"max_total": 0}), DecodeError, "max_total"),
+    (lambda o: o["body"].update(seed=-1), DecodeError, "seed"),
+    (lambda o: o["body"].update(params={"p": [1, 2]}), DecodeError, "params"),
+    (lambda o: o["body"].pop("questioner_source"), DecodeError, "questioner_source"),
+])
+def test_request_strictness(mutate, exc, match):
+    obj = {"proto": "owdl", "v": 1, "op": "transfer", "request_id": "r", "requester": "s",
+           "body": {"transfer_id": "t", "questioner_source": "x", "budget": {}}}
+    mutate(obj)
+    with pytest.raises(exc, match=match):
+        decode_request(msgpack.packb(obj))
+
+
+def test_request_size_cap_before_parsing():
+    with pytest.raises(OversizeError):
+        decode_request(b"\x90" * 100, max_bytes=10)
+    with pytest.raises(DecodeError, match="no payload"):
+        decode_request(None)
+
+
+def _frames(doc, chunk):
+    return [decode_frame(f, max_bytes=1 << 20) for f in encode_result("r1", doc, chunk_bytes=chunk)]
+
+
+def test_stream_reassembles_in_any_order():
+    doc = {"blob": bytes(range(256)) * 40}
+    frames = _frames(doc, 1000)
+    assert len(frames) > 5 and frames[-1].type == "end"
+    asm = Assembler("r1", max_bytes=1 << 20)
+    for f in [*reversed(frames[:-1]), frames[-1]]:
+        asm.add(f)
+    assert asm.document() == doc
+
+
+def test_stream_faults_are_detected():
+    frames = _frames({"blob": b"x" * 5000}, 1000)
+    asm = Assembler("r1", max_bytes=1 << 20)
+    for f in frames[1:]:
+        asm.add(f)  # first slice lost
+    with pytest.raises(DecodeError, match="data frames"):
+        asm.document()
+    asm = Assembler("r1", max_bytes=1 << 20)
+    asm.add(frames[0])
+    with pytest.raises(DecodeError, match="twice"):
+        asm.add(frames[0])
+    asm = Assembler("r1", max_bytes=2000)
+    with pytest.raises(OversizeError):
+        for f in frames:
+            asm.add(f)
+    with pytest.raises(DecodeError, match="request"):
+        Assembler("other", max_bytes=1 << 20).add(frames[0])
+    asm = Assembler("r1", max_bytes=1 << 20)
+    with pytest.raises(DecodeError, match="no end"):
+        asm.document()
+
+
+def test_tampered_slice_fails_the_checksum():
+    frames = _frames({"blob": b"x" * 3000}, 1000)
+    bad = frames[1].model_copy(update={"data": b"y" * 1000})
+    asm = Assembler("r1", max_bytes=1 << 20)
+    for f in [frames[0], bad, *frames[2:]]:
+        asm.add(f)
+    with pytest.raises(DecodeError, match="sha256"):
+        asm.document()
+
+
+def test_error_frame_round_trip():
+    f = decode_frame(error_frame("r1", VersionError("nope")), max_bytes=4096)
+    assert f.type == "error" and f.code == "wire.version" and f.message == "nope"
+
+
+def test_keys():
+    assert keys.op_key("f", "t1", "card") == "owdl/f/t1/card"
+    assert keys.op_key("f", "t1", "card", "s1") == "owdl/f/t1/card/s1"
+    assert keys.queryable_key("f", "t1", "transfer") == "owdl/f/t1/transfer/**"
+    assert keys.robot_of_alive("owdl/f/t9/alive") == "t9"
+    assert keys.robot_of_alive("owdl/f/t9/card") is None
+    assert keys.requester_of_key("owdl/f/t1/card/s1", "f", "t1", "card") == "s1"
+    assert keys.requester_of_key("owdl/f/t1/card", "f", "t1", "card") is None
+    from owdl_mesh.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        keys.requester_of_key("owdl/f/t1/card/a/b", "f", "t1", "card")
+    with pytest.raises(ConfigError):
+        keys.op_key("f", "t*", "card")
