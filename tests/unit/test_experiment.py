@@ -1,0 +1,121 @@
+"""The experiment on the tiny world: shape of the results, reproducibility, files, CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from owdl_mesh.errors import ConfigError
+from owdl_mesh.experiment import ExperimentConfig, ExperimentResults, run_experiment
+from owdl_mesh.learning import LearningConfig
+from owdl_mesh.localizers.mlp import SupervisedConfig
+from owdl_mesh.world import WorldConfig
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _cfg(**kw):
+    base = ExperimentConfig(world=WorldConfig.tiny(), students=(0,), classes_per_robot=4, stages=2,
+                            samples_per_class=8, schemes=("rr", "entropy", "replay"), t_values=(1, 3),
+                            questions=400, replay_per_class=4, workers=1,
+                            learning=LearningConfig(hidden=32, epochs=2, self_replay_per_class=10,
+                                                    self_replay_question_factor=3),
+                            supervised=SupervisedConfig(epochs=3))
+    return base.replace(**kw)
+
+
+@pytest.fixture(scope="module")
+def results():
+    return run_experiment(_cfg())
+
+
+def test_results_cover_every_scheme_t_and_stage(results):
+    keys = {(r["scheme"], r["T"], r["stage"]) for r in results.rows}
+    assert keys == {(s, t, i) for s in ("rr", "entropy", "replay") for t in (1, 3) for i in (1, 2)}
+    assert all(r["ok"] for r in results.rows)
+    for r in results.rows:
+        assert 0.0 <= r["top1"] <= 1.0 and r["reply_bytes"] > 0
+        assert r["bought"] <= r["T"] * 4 * 2  # at most T per class of what the teacher predicts
+    replay = [r for r in results.rows if r["scheme"] == "replay"]
+    assert all(r["questions_used"] == 0 for r in replay)
+    assert all(r["questions_used"] == 400 for r in results.rows if r["scheme"] != "replay")
+    prep = results.prepared[0]
+    assert [rb["session"] for rb in prep["robots"]] == ["2012-03-25", "2012-08-20", "2012-12-01"]  # s, 6+s, 12+s
+    assert 0 < results.reference("floor")["top1_mean"] <= 1
+
+
+def test_same_seed_same_numbers(results):
+    again = run_experiment(_cfg(schemes=("entropy",), t_values=(3,)))
+    a = [(r["stage"], r["top1"], r["reply_bytes"]) for r in results.rows if r["scheme"] == "entropy" and r["T"] == 3]
+    b = [(r["stage"], r["top1"], r["reply_bytes"]) for r in again.rows]
+    assert a == b
+
+
+def test_table_files_and_plots(results, tmp_path):
+    text = results.table()
+    for s in ("rr", "entropy", "replay", "stage-0 floor", "upper bound", "forgetting"):
+        assert s in text
+    j = results.write_json(tmp_path / "r.json")
+    back = ExperimentResults.read_json(j)
+    assert back.rows == json.loads(json.dumps(results.rows))
+    c = results.write_csv(tmp_path / "r.csv")
+    with c.open() as f:
+        assert len(list(csv.DictReader(f))) == len(results.rows)
+    pngs = results.plot(tmp_path)
+    assert [p.name for p in pngs] == ["top1_vs_T.png", "forgetting.png", "top1_vs_bytes.png"]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+def test_a_ranks_only_teacher_fails_probs_schemes_but_not_rr():
+    res = run_experiment(_cfg(teacher_type="retrieval", schemes=("rr", "entropy"), t_values=(2,),
+                              upper_bound=False))
+    by = {(r["scheme"], r["stage"]): r for r in res.rows}
+    assert by[("rr", 1)]["ok"] and by[("rr", 2)]["ok"]
+    assert not by[("entropy", 1)]["ok"] and by[("entropy", 1)]["error_code"] == "questioner.kind"
+    # the failed stage keeps the stage-0 student, so it scores the floor
+    assert by[("entropy", 1)]["top1"] == res.prepared[0]["floor"]["top1"]
+
+
+def test_config_rejects_unknown_and_bad_settings(tmp_path):
+    with pytest.raises(ConfigError, match="teacher_type"):
+        _cfg(teacher_type="oracle")
+    p = tmp_path / "e.toml"
+    p.write_text("[experiment]\nstudents = [0]\nlerning = {}\n")
+    with pytest.raises(ConfigError, match="unknown experiment setting.*lerning"):
+        ExperimentConfig.from_toml(p)
+    p.write_text("[experiment]\nstudents = [0, 1]\nt_values = [2]\n[experiment.learning]\ntau = 3.0\n")
+    cfg = ExperimentConfig.from_toml(p)
+    assert cfg.students == (0, 1) and cfg.t_values == (2,) and cfg.learning.tau == 3.0
+
+
+@pytest.mark.slow
+def test_cli_runs_and_prints_json(tmp_path, capsys):
+    from owdl_mesh.cli.main import main
+
+    toml = tmp_path / "e.toml"
+    toml.write_text("[experiment]\nstudents = [0]\nclasses_per_robot = 4\nstages = 1\nsamples_per_class = 8\n"
+                    "t_values = [2]\nquestions = 200\nreplay_per_class = 2\nworkers = 1\n"
+                    "schemes = ['random', 'mixup']\n"
+                    "[experiment.world]\nrows = 4\ncols = 4\nviews_per_class = 8\nresolution = [32, 24]\n"
+                    "k = 5\ngcn_width = 32\ngcn_epochs = 5\n"
+                    "[experiment.learning]\nhidden = 32\nepochs = 2\nself_replay_per_class = 5\n"
+                    "[experiment.supervised]\nepochs = 2\n")
+    rc = main(["experiment", "--config", str(toml), "--format", "json", "--no-progress",
+               "--out", str(tmp_path / "out")])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == "owdl.experiment" and {r["scheme"] for r in doc["rows"]} == {"random", "mixup"}
+    assert (tmp_path / "out" / "forgetting.png").exists()
+    rc = main(["experiment", "--config", str(toml), "--schemes", "no-such-scheme", "--no-progress"])
+    assert rc == 2
+    assert "questioner.load" in capsys.readouterr().err
