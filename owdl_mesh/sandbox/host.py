@@ -386,26 +386,35 @@ class ChildProcess:
         return obj
 
     def send(self, obj: dict[str, Any], deadline: float, *, stage: str = "answering") -> None:
-        """Write one frame to the child without ever blocking past the deadline."""
-        mv = memoryview(frames.encode(obj))
+        """Write one frame to the child without ever blocking past the deadline.
+
+        Header and body go out with one ``writev`` (no 400 KB concatenation per answer).
+        """
+        body = wire.packb(obj)
+        bufs = [memoryview(frames.HEADER.pack(len(body))), memoryview(body)]
         registered = False
         try:
-            while mv:
+            while bufs:
                 try:
-                    n = os.write(self._in, mv)
-                    mv = mv[n:]
-                    continue
+                    n = os.writev(self._in, bufs)
                 except BlockingIOError:
-                    pass
+                    if not registered:
+                        self._sel.register(self._in, selectors.EVENT_WRITE, "in")
+                        registered = True
+                    self._wait(deadline, stage)
+                    continue
                 except BrokenPipeError:
                     # the child is gone or closed its end; its death says why
-                    mv = mv[:0]
+                    bufs = []
                     while True:
                         self._wait(deadline, stage)
-                if not registered:
-                    self._sel.register(self._in, selectors.EVENT_WRITE, "in")
-                    registered = True
-                self._wait(deadline, stage)
+                while n and bufs:
+                    if n >= len(bufs[0]):
+                        n -= len(bufs[0])
+                        bufs.pop(0)
+                    else:
+                        bufs[0] = bufs[0][n:]
+                        n = 0
         finally:
             if registered:
                 self._sel.unregister(self._in)

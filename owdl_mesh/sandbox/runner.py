@@ -36,8 +36,9 @@ Times: ``wall_s`` is the whole call (start-up included); ``wall_time_s`` of the 
 enforced from the moment the program is sent. ``think_s`` is the child's CPU time after
 it received the program (the model's time is spent in the host and not counted);
 ``model_s`` is the host's time in the localizer. ``extra`` has the start kind
-(``warm``/``cold``), the start-up time, the child's pid and exit status, and notes on
-layers that did not take.
+(``warm``/``cold``), the start-up time, the child's pid and exit status, notes on layers
+that did not take, the limits in force, and ``serve_s`` / ``asks`` / ``frames``: the time
+from handing over the program to receiving the selection, and what was exchanged.
 """
 
 from __future__ import annotations
@@ -163,7 +164,9 @@ class SandboxRunner:
                         "questions_left": record.questions_left,
                         "allowed": sorted(ALLOWED_IMPORTS)}, deadline, stage="sending the program")
             cpu0 = child.start_watch(budget.think_time_s)
-            selection = self._serve(child, record, deadline)
+            t_serve = time.perf_counter()
+            selection = self._serve(child, record, deadline, result.extra)
+            result.extra["serve_s"] = round(time.perf_counter() - t_serve, 6)
             result.think_s = max(0.0, child.cpu_s() - cpu0)
             child.kill()
             samples = record.build_reply(selection)
@@ -189,13 +192,20 @@ class SandboxRunner:
         return result
 
     # -- the conversation --------------------------------------------------------------
-    def _serve(self, child: ChildProcess, record: QuestionRecord, deadline: float) -> dict[str, Any]:
-        """Answer the child's frames until it sends a result; return the decoded selection."""
+    def _serve(self, child: ChildProcess, record: QuestionRecord, deadline: float,
+               stats: dict[str, Any]) -> dict[str, Any]:
+        """Answer the child's frames until it sends a result; return the decoded selection.
+
+        ``stats`` gets ``asks`` and ``frames`` (counts), for ledgers and benchmarks.
+        """
         n_inputs = record.n_inputs
+        stats["asks"] = stats["frames"] = 0
         while True:
             msg = child.recv(deadline)
+            stats["frames"] += 1
             t = msg["t"]
             if t == "ask":
+                stats["asks"] += 1
                 _keys(msg, {"t", "x"})
                 # no element cap beyond the frame's: past-budget asks are refused by the
                 # record (budget.exceeded), the frame cap already bounds the allocation
