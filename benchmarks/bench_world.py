@@ -89,20 +89,24 @@ def main() -> None:
         w2.features(s)
     load_s = time.perf_counter() - t0
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"owdl_mesh world benchmark — {cfg.resolution[0]}×{cfg.resolution[1]} label maps, "
-          f"{os.cpu_count()} cores, {args.workers} workers")
-    print(f"{'measure':<46} {'value':>12}")
-    print(f"{'views/s rendered, per core':<46} {one_render:>12.0f}")
-    print(f"{'graphs/s built, per core':<46} {one_graph:>12.0f}")
-    print(f"{'views/s rendered + graphs built, per core':<46} {one_both:>12.0f}")
-    print(f"{'views/s rendered, all cores (share of wall)':<46} {all_render:>12.0f}")
-    print(f"{'graphs/s built, all cores (share of wall)':<46} {all_graph:>12.0f}")
-    print(f"{'views/s rendered + graphs built, all cores':<46} {all_both:>12.0f}")
+          f"{os.cpu_count()} cores, {args.workers} workers, load average {load:.1f} at the end")
+    print(f"{'measure':<56} {'value':>12}")
+    print(f"{'views/s rendered, per core':<56} {one_render:>12.0f}")
+    print(f"{'graphs/s built, per core':<56} {one_graph:>12.0f}")
+    print(f"{'views/s rendered + graphs built, per core':<56} {one_both:>12.0f}")
+    print(f"{'views/s rendered, all cores (share of wall)':<56} {all_render:>12.0f}")
+    print(f"{'graphs/s built, all cores (share of wall)':<56} {all_graph:>12.0f}")
+    print(f"{'views/s rendered + graphs built, all cores':<56} {all_both:>12.0f}")
     n_views = len(w.sessions) * w.n_classes * cfg.views_per_class
-    print(f"{f'default world build, {n_views:,} views (s, {build_note})':<46} {build_s:>12.1f}")
+    print(f"{f'default world build, {n_views:,} views (s, {build_note})':<56} {build_s:>12.1f}")
+    names = {"render_graphs_train": "render + graphs (GCN trains meanwhile)",
+             "train_gcn": "train the GCN (1 thread)", "predict": "P(c|view) + write cache"}
     for k, v in w.meta["timings_s"].items():
-        print(f"{'  of which ' + k + ' (s)':<46} {v:>12.1f}")
-    print(f"{'default world load from cache, all sessions (s)':<46} {load_s:>12.2f}")
+        if k in names:
+            print(f"{'  ' + names[k] + ' (s)':<56} {v:>12.1f}")
+    print(f"{'default world load from cache, all sessions (s)':<56} {load_s:>12.2f}")
     print()
     print(f"{'session':<12} {'role':<10} {'GCN top-1':>9}")
     for s in w.sessions:

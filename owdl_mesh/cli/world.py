@@ -104,13 +104,21 @@ def _print(info: dict, fmt: str) -> None:
             print(f"skipped    {s}: " + ", ".join(f"{k} {v}" for k, v in sk.items()), file=sys.stderr)
 
 
+def _emit(info: dict, fmt: str) -> int:
+    try:
+        _print(info, fmt)
+        sys.stdout.flush()
+    except BrokenPipeError:  # `owdl world info | head`: the reader left, that is fine
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0
+
+
 def _build(args: argparse.Namespace) -> int:
     w = _open(args, build=True, workers=args.workers, progress=not args.no_progress)
-    _print(w.info(), args.format)
-    return 0
+    return _emit(w.info(), args.format)
 
 
 def _info(args: argparse.Namespace) -> int:
-    w = _open(args, build=False)
-    _print(w.info(), args.format)
-    return 0
+    return _emit(_open(args, build=False).info(), args.format)
