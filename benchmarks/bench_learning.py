@@ -85,16 +85,19 @@ def main() -> None:
     rows.append(("transfer rr, T'=10,000, in-process (s)", f"{tr:.3f}", "bare answer() of 10,000",
                  f"{ref:.3f}", f"{tr / ref:.2f}"))
 
+    # The full run's settings (hidden 4096, T' = 10,000) on the chosen world: a stage's cost
+    # is set by the pseudo-dataset size (100 self-replay samples per known class + T per
+    # teacher class, balanced), which does not depend on the world's views per class.
     wcfg = WorldConfig.quick() if args.world == "quick" else WorldConfig.default()
-    cfg = (ExperimentConfig.quick() if args.world == "quick" else ExperimentConfig()).replace(workers=1)
+    cfg = ExperimentConfig(world=wcfg, workers=1)
     with tempfile.TemporaryDirectory() as wd:
         t0 = time.perf_counter()
-        exp_run._prepare(cfg.replace(world=wcfg), 0, wd)
+        exp_run._prepare(cfg, 0, wd)
         t_prep = time.perf_counter() - t0
         chain_t = {}
         for scheme in cfg.schemes:
             t0 = time.perf_counter()
-            out = exp_run._chain(cfg.replace(world=wcfg), 0, scheme, 10, wd)
+            out = exp_run._chain(cfg, 0, scheme, 10, wd)
             chain_t[scheme] = time.perf_counter() - t0
         stage_s = np.mean([r["wall_s"] for r in out])
         size = out[-1]["train_size"]
@@ -112,7 +115,9 @@ def main() -> None:
     full = ExperimentConfig()
     n_chain = len(full.students) * len(full.schemes) * len(full.t_values)
     mean_chain = float(np.mean(list(chain_t.values())))
-    est = (len(full.students) * t_prep + n_chain * mean_chain) / full.workers
+    # prepare trains on views_per_class samples per class: scale it to the default world's 100
+    prep_scale = WorldConfig.default().views_per_class / wcfg.views_per_class
+    est = (len(full.students) * t_prep * prep_scale + n_chain * mean_chain) / full.workers
     rows.append((f"full default run, estimated from {args.world}-world units (s)", f"{est:,.0f}",
                  "aim (30 min)", "1,800", f"{est / 1800:.2f}"))
 

@@ -121,9 +121,15 @@ class ExperimentConfig:
 
     @classmethod
     def quick(cls, **changes: Any) -> "ExperimentConfig":
-        """``owdl experiment --quick``: the quick world, 2 students, 3 T values (~1–2 min on 2 cores)."""
-        base = cls(world=WorldConfig.quick(), students=(0, 1), t_values=(1, 10, 50),
-                   questions=5_000, forgetting_t=10)
+        """``owdl experiment --quick``: a smoke run of the whole pipeline (~1–2 min on 2 free cores).
+
+        The quick world (20 views per class), students 0 and 1, T in {2, 20}, T′ = 5,000, and
+        a narrower student/teacher MLP (hidden 1024 instead of the paper's 4096) with 20
+        supervised epochs — a smoke test of the pipeline, not the paper's numbers.
+        """
+        base = cls(world=WorldConfig.quick(), students=(0, 1), t_values=(2, 20), questions=5_000,
+                   forgetting_t=20, learning=LearningConfig(hidden=1024),
+                   supervised=SupervisedConfig(epochs=20))
         return dataclasses.replace(base, **changes)
 
     def replace(self, **changes: Any) -> "ExperimentConfig":
