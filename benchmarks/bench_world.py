@@ -99,7 +99,7 @@ def main() -> None:
     print(f"{'views/s rendered, all cores (share of wall)':<56} {all_render:>12.0f}")
     print(f"{'graphs/s built, all cores (share of wall)':<56} {all_graph:>12.0f}")
     print(f"{'views/s rendered + graphs built, all cores':<56} {all_both:>12.0f}")
-    n_views = len(w.sessions) * w.n_classes * cfg.views_per_class
+    n_views = sum(w.info()["views"].values())
     print(f"{f'default world build, {n_views:,} views (s, {build_note})':<56} {build_s:>12.1f}")
     names = {"render_graphs_train": "render + graphs (GCN trains meanwhile)",
              "train_gcn": "train the GCN (1 thread)", "predict": "P(c|view) + write cache"}

@@ -40,6 +40,10 @@ class WorldConfig:
         The place grid (``rows × cols`` classes).
     views_per_class:
         Views rendered per class and session.
+    embedding_views_per_class:
+        Views per class of the embedding session, which trains the GCN (default: the same
+        as ``views_per_class``). :meth:`quick` renders 100 there so its GCN is the default
+        world's exact GCN.
     difficulty:
         0..1. Scales viewpoint jitter, segmentation noise and how strongly the date changes
         the campus (foliage, snow, cars, construction, lighting). At the default the GCN
@@ -63,6 +67,7 @@ class WorldConfig:
     rows: int = 10
     cols: int = 10
     views_per_class: int = 100
+    embedding_views_per_class: int | None = None
     difficulty: float = 0.25
     resolution: tuple[int, int] = (64, 48)
     k: int = 10
@@ -91,6 +96,9 @@ class WorldConfig:
         for name in ("rows", "cols", "views_per_class", "gcn_layers", "gcn_width",
                      "gcn_batch_size", "gcn_epochs"):
             need(getattr(self, name) >= 1, f"{name} must be >= 1 (got {getattr(self, name)})")
+        e = self.embedding_views_per_class
+        need(e is None or (isinstance(e, int) and not isinstance(e, bool) and e >= 1),
+             f"embedding_views_per_class must be an integer >= 1 or unset (got {e!r})")
         need(1 <= self.k <= self.rows * self.cols,
              f"k must be in 1..{self.rows * self.cols} (got {self.k})")
         need(isinstance(self.difficulty, (int, float)) and 0.0 <= self.difficulty <= 1.0,
@@ -121,13 +129,14 @@ class WorldConfig:
 
     @classmethod
     def quick(cls) -> WorldConfig:
-        """All 27 sessions and 100 classes, 20 views per class (54,000 views).
+        """All 27 sessions and 100 classes, 20 views per class; 100 in the embedding session.
 
-        For ``owdl experiment --quick``: builds in well under a minute on 2 idle cores. With
-        5× fewer embedding views its GCN is weaker than the default's (about 40 % top-1 on
-        the test session against about 58 %).
+        For ``owdl experiment --quick`` (62,000 views, about a minute on 2 idle cores). Its
+        embedding session and GCN settings equal the default world's, so its GCN is the
+        default's exact GCN and every view it has is byte-identical to the default world's
+        view of the same (session, class, view).
         """
-        return cls(views_per_class=20, gcn_epochs=25)
+        return cls(views_per_class=20, embedding_views_per_class=100)
 
     @classmethod
     def tiny(cls) -> WorldConfig:
@@ -181,9 +190,22 @@ class WorldConfig:
 
     def cache_key(self) -> str:
         """Hex digest of every setting and the format version (16 characters)."""
-        blob = json.dumps({"format": FORMAT_VERSION, "world": self.to_dict()}, sort_keys=True)
+        d = self.to_dict()
+        # Settings added after format 1 enter the key only when set, so existing caches
+        # of worlds that do not use them stay valid.
+        if d["embedding_views_per_class"] is None:
+            del d["embedding_views_per_class"]
+        blob = json.dumps({"format": FORMAT_VERSION, "world": d}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     @property
     def n_classes(self) -> int:
         return self.rows * self.cols
+
+    def views_in(self, session: str) -> int:
+        """Views per class rendered in ``session``."""
+        from owdl_mesh.world.sessions import EMBEDDING_SESSION
+
+        if session == EMBEDDING_SESSION and self.embedding_views_per_class is not None:
+            return self.embedding_views_per_class
+        return self.views_per_class

@@ -223,12 +223,12 @@ def _worker_init(config_dict: dict) -> None:
 
 
 def _render_task(session: str, classes: list[int]) -> tuple[PackedGraphs, np.ndarray, np.ndarray]:
-    """Render and build graphs for ``views_per_class`` views of each class (in a worker)."""
+    """Render and build graphs for the session's views of each class (in a worker)."""
     from owdl_mesh.perception.scene_graph import build_scene_graphs
     from owdl_mesh.world.synthetic import render_views, sample_poses, session_scene
 
     campus = _WORKER["campus"]
-    views = np.arange(campus.config.views_per_class)
+    views = np.arange(campus.config.views_in(session))
     parts, poses, cls = [], [], []
     for c in classes:
         scene = session_scene(campus, session, c, _WORKER["ground"])
@@ -250,7 +250,7 @@ def _run_tasks(config: WorldConfig, tasks: list[tuple[str, list[int]]], workers:
     n_of: dict[str, int] = {}
     for s, _ in tasks:
         n_of[s] = n_of.get(s, 0) + 1
-    total_views = sum(len(c) for _, c in tasks) * config.views_per_class
+    total_views = sum(len(c) * config.views_in(s) for s, c in tasks)
     bar = tqdm(total=total_views, desc="render + scene graphs", unit="view", unit_scale=True,
                file=sys.stderr, disable=not progress, leave=False)
 

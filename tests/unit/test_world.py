@@ -46,6 +46,9 @@ def test_config_validates_and_keys_change_with_every_setting(tmp_path):
         keys.add(dataclasses.replace(base, **change).cache_key())
     assert len(keys) == 6
     assert WorldConfig().cache_key() == base.cache_key()
+    # Pinned: the default world's cache stays valid unless its data really changes.
+    assert base.cache_key() == "120a459be1e64905"
+    assert dataclasses.replace(base, embedding_views_per_class=100).cache_key() not in keys
     with pytest.raises(ConfigError, match="difficulty must be in 0..1"):
         WorldConfig(difficulty=1.5)
     with pytest.raises(ConfigError, match="unknown sessions"):
@@ -145,8 +148,9 @@ def test_second_load_comes_from_cache(world, cache):
 
 
 def test_workers_do_not_change_the_data(tmp_path):
-    cfg = WorldConfig(rows=2, cols=2, views_per_class=6, resolution=(32, 24), k=2,
-                      sessions=("2012-04-29", "2012-08-04"), gcn_width=16, gcn_epochs=2)
+    cfg = WorldConfig(rows=2, cols=2, views_per_class=6, embedding_views_per_class=9,
+                      resolution=(32, 24), k=2, sessions=("2012-04-29", "2012-08-04"),
+                      gcn_width=16, gcn_epochs=2)
     w1 = load_world(cfg, cache_dir=tmp_path / "a", progress=False, workers=1)
     w2 = load_world(cfg, cache_dir=tmp_path / "b", progress=False, workers=2)
     for s in w1.sessions:
@@ -154,6 +158,14 @@ def test_workers_do_not_change_the_data(tmp_path):
             assert np.array_equal(a, b)
         assert np.array_equal(w1.features(s).probs, w2.features(s).probs)
     assert w1.sessions == ["2012-04-29", "2012-08-04"] and w1.training_sessions == []
+    assert len(w1.features("2012-04-29")) == 36 and len(w1.features("2012-08-04")) == 24
+    # The views a world shares with a bigger one are the same bytes.
+    small = dataclasses.replace(cfg, views_per_class=3, embedding_views_per_class=None)
+    w3 = load_world(small, cache_dir=tmp_path / "a", progress=False, workers=1)
+    p3, c3 = w3.packed_graphs("2012-08-04")
+    p1, c1 = w1.packed_graphs("2012-08-04")
+    first3 = np.flatnonzero(np.tile(np.arange(6) < 3, 4))
+    assert [p3.graph(i) for i in range(len(p3))] == [p1.graph(int(i)) for i in first3]
 
 
 def test_feature_set_selection(world):
