@@ -6,11 +6,15 @@ Rows (medians over ``--repeat`` runs):
   rlimits, namespaces, uid, seccomp). Reference: a bare ``python -I -S -B -c "import numpy"``.
 - warm start: taking a ready child from a full :class:`SandboxPool` and handing it the
   program — a whole transfer that asks nothing. Reference: the same transfer in-process.
-- ask round trip, 1 and 1024 vectors: per ``ask`` of a questioner that asks ``--asks``
-  times — the runner's ``serve_s`` (program handed over → selection received) minus an
-  empty questioner's, divided by the asks — against a table-lookup model that costs
-  ≈ nothing, so the row is the sandbox's own cost (framing, pipes, validation both ways,
-  the host's record). Reference: the same asks through the in-process ``TeacherHandle``.
+- ask round trip, 1 and 1024 vectors, of a questioner that asks ``--asks`` times in a
+  loop, against a table-lookup model that costs ≈ nothing, so the row is the sandbox's own
+  cost (framing, pipes, validation both ways, the host's record). *median*: the runner's
+  ``ask_cycle_s`` (answer written → next answer written); *mean*: the runner's
+  ``serve_s`` minus an empty questioner's, over the asks — on a shared box the mean carries
+  the scheduling stalls of other processes. Reference: each ``ask`` through the
+  in-process ``TeacherHandle``, timed one by one.
+- pipe floor: the same bytes bounced off a bare Python echo process over a pipe — what
+  the operating system alone costs on this machine (scheduling two processes per trip).
 - entropy transfer: ``protocols/entropy.py`` with T′ = 10,000 questions, T = 10, against a
   10-class teacher (probs), warm pool. Reference: the same in-process.
 
@@ -22,9 +26,11 @@ Pool refills happen between timed runs, never inside one. Run: ``.venv/bin/pytho
 from __future__ import annotations
 
 import argparse
+import fcntl
 import os
 import platform
 import statistics
+import struct
 import subprocess
 import sys
 import time
@@ -55,6 +61,51 @@ def run(teacher, rng):
         teacher.ask(x)
     return {"history": []}
 '''
+
+
+ECHO = r"""
+import os, struct
+def rd(n):
+    b = b""
+    while len(b) < n:
+        c = os.read(0, n - len(b))
+        if not c:
+            os._exit(0)
+        b += c
+    return b
+while True:
+    n = struct.unpack("!I", rd(4))[0]
+    body = rd(n)
+    os.write(1, struct.pack("!I", n) + body)
+"""
+
+
+def _pipe_floor(nbytes: int, trips: int) -> float:
+    """Seconds per round trip of ``nbytes`` each way between two bare Python processes."""
+    p = subprocess.Popen([sys.executable, "-I", "-S", "-c", ECHO], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, bufsize=0)
+    try:
+        for fd in (p.stdin.fileno(), p.stdout.fileno()):
+            fcntl.fcntl(fd, 1031, 1 << 20)  # F_SETPIPE_SZ, as the sandbox does
+        msg = struct.pack("!I", nbytes) + bytes(nbytes)
+        out, inp = p.stdin.fileno(), p.stdout.fileno()
+
+        def trip() -> None:
+            os.write(out, msg)
+            got = 0
+            while got < len(msg):
+                got += len(os.read(inp, len(msg) - got))
+
+        trip()
+        t0 = time.perf_counter()
+        for _ in range(trips):
+            trip()
+        return (time.perf_counter() - t0) / trips
+    finally:
+        p.kill()
+        p.wait()
+        p.stdin.close()
+        p.stdout.close()
 
 
 def _median(fn, repeat: int, setup=None) -> float:
@@ -134,29 +185,43 @@ def main() -> None:
 
         echo = TeacherModel(EchoLocalizer(1024))
 
-        def serve_s(params) -> float:
+        def sandbox_asks(rows_: int) -> tuple[float, float]:
+            """(median ask cycle, mean per ask from serve_s minus an empty questioner's)."""
             full()
-            res = sb.run(asker, echo, budget, params=params)
+            empty = sb.run(asker, echo, budget, params={"asks": 0})
+            full()
+            res = sb.run(asker, echo, budget, params={"asks": a.asks, "rows": rows_})
+            _ok(empty)
             _ok(res)
-            return res.extra["serve_s"]
+            return (res.extra["ask_cycle_s"]["median"],
+                    (res.extra["serve_s"] - empty.extra["serve_s"]) / a.asks)
 
-        def handle_asks(rows: int) -> float:
+        def handle_asks(rows_: int) -> tuple[float, float]:
             rec = QuestionRecord(echo, budget)
             h = TeacherHandle(rec, {}, 10)
-            x = random_rr(np.random.default_rng(0), rows, 100, 10)
-            t0 = time.perf_counter()
+            x = random_rr(np.random.default_rng(0), rows_, 100, 10)
+            times = []
             for _ in range(a.asks):
+                t0 = time.perf_counter()
                 h.ask(x)
-            return (time.perf_counter() - t0) / a.asks
+                times.append(time.perf_counter() - t0)
+            return statistics.median(times), statistics.mean(times)
 
         rows.append(("warm start + empty transfer", _median(warm(asker, {"asks": 0}, who=echo), a.repeat, full),
                      _median(here(asker, {"asks": 0}, who=echo), a.repeat), "in-process, same transfer"))
-        empty = statistics.median(serve_s({"asks": 0}) for _ in range(a.repeat))
         for n in (1, 1024):
-            per = statistics.median(serve_s({"asks": a.asks, "rows": n}) for _ in range(a.repeat))
-            ref = statistics.median(handle_asks(n) for _ in range(a.repeat))
-            rows.append((f"ask round trip, {n} vector{'s' if n > 1 else ''}", (per - empty) / a.asks,
-                         ref, "in-process TeacherHandle.ask, same table model"))
+            sbm = [sandbox_asks(n) for _ in range(a.repeat)]
+            ipm = [handle_asks(n) for _ in range(a.repeat)]
+            label = f"{n} vector{'s' if n > 1 else ''}"
+            med = statistics.median(m for m, _ in sbm)
+            rows.append((f"ask round trip, {label}, median", med,
+                         statistics.median(m for m, _ in ipm), "in-process TeacherHandle.ask, same table model"))
+            rows.append((f"ask round trip, {label}, mean", statistics.median(m for _, m in sbm),
+                         statistics.median(m for _, m in ipm), "same; the mean carries the box's scheduling stalls"))
+            nbytes = n * 100 * 4 + 64
+            floor = statistics.median(_pipe_floor(nbytes, a.asks) for _ in range(a.repeat))
+            rows.append((f"  pipe floor, {nbytes} B each way", med, floor,
+                         "bare Python echo over a pipe (the OS's share)"))
         eb = budget.replace(max_questions=10_000, max_per_class=10)
         ent_i = _median(here(entropy, None, eb), a.repeat)
         rows.append(("entropy transfer T'=10,000 T=10, warm",

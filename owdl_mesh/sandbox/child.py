@@ -78,6 +78,10 @@ def main() -> None:
     np.unique(_r.argsort()), np.median(_r), np.percentile(_r, 5), np.histogram(_r)
     np.polyfit(_r[:8], _r[8:16], 1), repr(_a), str(np.float32(1.5))
     del _a, _r
+    # Pre-fault a working heap (freed memory stays: GLIBC_TUNABLES from the host) so a
+    # transfer's first arrays do not pay for page faults.
+    _heap = np.ones(int(cfg.get("prefault_mb", 0)) * 131072)
+    del _heap
 
     # print() in a questioner goes to the bounded stderr capture, never into the frames.
     sys.stdout = sys.stderr

@@ -53,6 +53,9 @@ CHILD_ENV: dict[str, str] = {
     "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
     "BLIS_NUM_THREADS": "1", "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1",
     "LC_ALL": "C.UTF-8",
+    # Keep freed memory in the heap (no trim, no per-array mmap) so the pages the child
+    # pre-faults before lockdown serve the questioner's arrays without page faults.
+    "GLIBC_TUNABLES": "glibc.malloc.mmap_threshold=67108864:glibc.malloc.trim_threshold=1073741824",
 }
 _F_SETPIPE_SZ = 1031
 _PIPE_BYTES = 1 << 20
@@ -73,6 +76,8 @@ class SandboxConfig:
     max_frame_bytes: hard cap on one frame from a child (a transfer's own cap is lower:
         room for ``max_questions`` questions).
     uid, gid: the unprivileged ids a child drops to when the host runs as root.
+    prefault_mb: heap the child touches before lockdown and keeps (MiB of resident memory
+        per idle child), so a transfer's first arrays skip page faults; 0 = none.
     """
 
     memory_mb: int = 1024
@@ -82,8 +87,11 @@ class SandboxConfig:
     max_frame_bytes: int = 64 * 1024 * 1024
     uid: int = 65534
     gid: int = 65534
+    prefault_mb: int = 48
 
     def __post_init__(self) -> None:
+        if not isinstance(self.prefault_mb, int) or not 0 <= self.prefault_mb <= self.memory_mb // 4:
+            raise ConfigError(f"sandbox prefault_mb must be in 0..memory_mb/4 (got {self.prefault_mb!r})")
         for name in ("memory_mb", "cpu_s", "stderr_bytes", "max_frame_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
@@ -146,7 +154,8 @@ class ChildProcess:
         self.rlimit_cpu_s = min(config.cpu_s, cpu_s or config.cpu_s)
         cfg = {"paths": child_paths(), "memory_mb": self.memory_mb,
                "cpu_s": self.rlimit_cpu_s, "allow_unconfined": bool(allow_unconfined),
-               "skip": list(skip), "uid": config.uid, "gid": config.gid}
+               "skip": list(skip), "uid": config.uid, "gid": config.gid,
+               "prefault_mb": config.prefault_mb}
         self.started_at = time.monotonic()
         self.proc = subprocess.Popen(
             [sys.executable, "-I", "-S", "-B", str(CHILD_SCRIPT), json.dumps(cfg)],

@@ -196,54 +196,82 @@ class SandboxRunner:
                stats: dict[str, Any]) -> dict[str, Any]:
         """Answer the child's frames until it sends a result; return the decoded selection.
 
-        ``stats`` gets ``asks`` and ``frames`` (counts), for ledgers and benchmarks.
+        ``stats`` gets ``asks`` and ``frames`` (counts) and ``ask_cycle_s`` (median, p90,
+        mean of the time from one answer written to the next: the questioner's round trip
+        plus whatever it computes between asks), for ledgers and benchmarks.
         """
         n_inputs = record.n_inputs
         stats["asks"] = stats["frames"] = 0
-        while True:
-            msg = child.recv(deadline)
-            stats["frames"] += 1
-            t = msg["t"]
-            if t == "ask":
-                stats["asks"] += 1
-                _keys(msg, {"t", "x"})
-                # no element cap beyond the frame's: past-budget asks are refused by the
-                # record (budget.exceeded), the frame cap already bounds the allocation
-                x = _array(msg["x"], "ask.x", dtypes={"<f4"}, shape=(None, n_inputs))
-                try:
-                    y = record.ask(x)
-                except (BudgetExceeded, DataError) as exc:
-                    child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
-                    continue
-                child.send({"t": "answer", "y": wire.pack_array(y), "left": record.questions_left},
-                           deadline)
-            elif t == "replay":
-                _keys(msg, {"t", "cls", "n"})
-                try:
-                    ids, x, y = record.replay(msg["cls"], msg["n"])
-                except (KindUnavailable, SelectionError) as exc:
-                    child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
-                    continue
-                child.send({"t": "replay", "ids": wire.pack_array(ids), "x": wire.pack_array(x),
-                            "y": wire.pack_array(y)}, deadline)
-            elif t == "result":
-                _keys(msg, {"t", "selection"})
-                return _selection(msg["selection"], record)
-            elif t == "error":
-                _keys(msg, {"t", "code", "message"})
-                code, message = msg["code"], msg["message"]
-                if not isinstance(code, str) or not isinstance(message, str):
-                    raise SandboxProtocolError("error frame needs string code and message")
-                message = message[:4000]
-                if code == "sandbox.memory":
-                    raise SandboxMemory(message)
-                if code not in CHILD_CODES:
-                    raise QuestionerCrashed(f"questioner reported an unknown error code "
-                                            f"{code[:64]!r}: {message}")
-                raise error_for_code(code, message)
-            else:
-                raise SandboxProtocolError(f"unexpected frame type {t[:32]!r} from the child "
-                                           "(expected ask, replay, result or error)")
+        cycles: list[float] = []
+        last_answer: float | None = None
+        try:
+            while True:
+                msg = child.recv(deadline)
+                stats["frames"] += 1
+                if msg["t"] == "ask":
+                    stats["asks"] += 1
+                    result = self._frame(child, record, msg, n_inputs, deadline)
+                    now = time.perf_counter()
+                    if last_answer is not None:
+                        cycles.append(now - last_answer)
+                    last_answer = now
+                else:
+                    result = self._frame(child, record, msg, n_inputs, deadline)
+                    last_answer = None
+                if result is not None:
+                    return result
+        finally:
+            if cycles:
+                cycles.sort()
+                stats["ask_cycle_s"] = {"median": round(cycles[len(cycles) // 2], 7),
+                                        "p90": round(cycles[int(len(cycles) * 0.9)], 7),
+                                        "mean": round(sum(cycles) / len(cycles), 7)}
+
+    def _frame(self, child: ChildProcess, record: QuestionRecord, msg: dict[str, Any],
+               n_inputs: int, deadline: float) -> dict[str, Any] | None:
+        """Handle one frame; the decoded selection when it was the result, else None."""
+        t = msg["t"]
+        if t == "ask":
+            _keys(msg, {"t", "x"})
+            # no element cap beyond the frame's: past-budget asks are refused by the
+            # record (budget.exceeded), the frame cap already bounds the allocation
+            x = _array(msg["x"], "ask.x", dtypes={"<f4"}, shape=(None, n_inputs))
+            try:
+                y = record.ask(x)
+            except (BudgetExceeded, DataError) as exc:
+                child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
+                return None
+            child.send({"t": "answer", "y": wire.pack_array(y), "left": record.questions_left},
+                       deadline)
+            return None
+        if t == "replay":
+            _keys(msg, {"t", "cls", "n"})
+            try:
+                ids, x, y = record.replay(msg["cls"], msg["n"])
+            except (KindUnavailable, SelectionError) as exc:
+                child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
+                return None
+            child.send({"t": "replay", "ids": wire.pack_array(ids), "x": wire.pack_array(x),
+                        "y": wire.pack_array(y)}, deadline)
+            return None
+        if t == "result":
+            _keys(msg, {"t", "selection"})
+            return _selection(msg["selection"], record)
+        if t == "error":
+            _keys(msg, {"t", "code", "message"})
+            code, message = msg["code"], msg["message"]
+            if not isinstance(code, str) or not isinstance(message, str):
+                raise SandboxProtocolError("error frame needs string code and message")
+            message = message[:4000]
+            if code == "sandbox.memory":
+                raise SandboxMemory(message)
+            if code not in CHILD_CODES:
+                raise QuestionerCrashed(f"questioner reported an unknown error code "
+                                        f"{code[:64]!r}: {message}")
+            raise error_for_code(code, message)
+        else:
+            raise SandboxProtocolError(f"unexpected frame type {t[:32]!r} from the child "
+                                       "(expected ask, replay, result or error)")
 
     def _death(self, died: ChildDied, child: ChildProcess | None) -> OwdlError:
         sig = died.signal
