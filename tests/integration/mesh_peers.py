@@ -41,8 +41,9 @@ def endpoint(port: int) -> str:
 
 
 @contextmanager
-def session(*, listen: list[str] = (), connect: list[str] = ()) -> Iterator[Any]:  # type: ignore[assignment]
-    s = open_session(ZenohOptions.loopback(listen=list(listen), connect=list(connect)))
+def session(*, listen: list[str] = (), connect: list[str] = (),  # type: ignore[assignment]
+            mode: str = "peer") -> Iterator[Any]:
+    s = open_session(ZenohOptions.loopback(listen=list(listen), connect=list(connect), mode=mode))
     try:
         yield s
     finally:
@@ -71,11 +72,11 @@ class TeacherProcess:
     """
 
     def __init__(self, robot: str, port: int, ledger, *, model: str = "prototype:0:3,7,11,19",
-                 fleet: str = FLEET, extra: tuple[str, ...] = ()) -> None:
+                 fleet: str = FLEET, extra: tuple[str, ...] = (), listen: bool = True) -> None:
         self.robot, self.port, self.ledger = robot, port, ledger
         self.cmd = [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "teacher", "--robot", robot,
                     "--fleet", fleet, "--model", model, "--ledger", str(ledger), "--unsandboxed",
-                    "-l", endpoint(port), "--no-multicast-scouting", *extra]
+                    *(["-l", endpoint(port)] if listen else []), "--no-multicast-scouting", *extra]
         self.proc: subprocess.Popen | None = None
         self.lines: queue.Queue[str] = queue.Queue()
 

@@ -262,3 +262,22 @@ def test_hung_teacher_times_out_and_full_pool_answers_busy():
         finally:
             gate.set()
             peer.close()
+
+
+def test_sandboxed_transfer_over_the_mesh(tmp_path):
+    """The teacher's default runner: the questioner runs in the sandbox, layers are reported."""
+    from owdl_mesh.sandbox import SandboxRunner
+
+    port = free_port()
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss, \
+            SandboxRunner() as runner, Ledger(tmp_path / "t.db") as tl, Ledger(tmp_path / "s.db") as sl:
+        with TeacherPeer(ts, fleet=FLEET, robot_id="boxed", model=prototype_model(), caps=CAPS,
+                         runner=runner, ledger=tl), Discovery(ss, FLEET) as d:
+            d.wait_for(["boxed"])
+            link = ZenohTeacher(ss, FLEET, "boxed", requester="s1", timeout=30, ledger=sl)
+            res = link.transfer(load_questioner("entropy"),
+                                Budget(max_questions=2000, max_per_class=5, kind="probs"))
+            assert res.ok, res.error_message
+            assert "process" in res.layers and res.questions_used == 2000
+            assert tl.entries()[0].layers == res.layers
+            assert reconcile(tl, sl).ok

@@ -85,3 +85,31 @@ def test_two_students_at_once_are_both_served(tmp_path):
             with Ledger(tmp_path / sp, readonly=True) as sl:
                 r = reconcile(tl, sl)
                 assert r.ok and r.matched == 3
+
+
+def test_through_a_router(tmp_path):
+    """Robots that cannot reach each other directly meet through `owdl router`."""
+    import json
+    import subprocess
+    import sys
+
+    rport, tport = free_port(), free_port()
+    router = subprocess.Popen([sys.executable, "-m", "owdl_mesh.cli.main", "router", "-l",
+                               endpoint(rport), "--no-multicast-scouting"],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert json.loads(router.stdout.readline())["role"] == "router"
+        # Both dial the router as Zenoh *clients*: two peers behind a router in its default
+        # peer_to_peer routing expect to reach each other directly, and do not hear of each
+        # other's declarations through it (docs/deployment.md).
+        with TeacherProcess("tr", tport, tmp_path / "tr.db", listen=False,
+                            extra=("-m", "client", "-e", endpoint(rport))), \
+                session(connect=[endpoint(rport)], mode="client") as ss, Discovery(ss, FLEET) as disc:
+            disc.wait_for(["tr"], timeout=30)
+            res = ZenohTeacher(ss, FLEET, "tr", requester="s", timeout=10).transfer(
+                load_questioner("rr"), Budget(max_questions=200, kind="label"))
+            assert res.ok, res.error_message
+    finally:
+        router.terminate()
+        assert router.wait(timeout=30) == 0
+        router.stdout.close()
