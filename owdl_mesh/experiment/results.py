@@ -130,6 +130,10 @@ class ExperimentResults:
             out.append("initial-model routes (stage-0 top-1): " + ", ".join(
                 f"{k} {_fmt(v['top1_mean'], v['top1_std'])} %" for k, v in routes.items()))
         out.append(self.forgetting_table())
+        claims = self.claims_text()
+        if claims:
+            out.append("paper's claims on this run:")
+            out.append(claims)
         out.append(f"wall time: {self.wall_s:.1f} s")
         return "\n".join(out)
 
@@ -151,11 +155,111 @@ class ExperimentResults:
             lines.append(scheme.ljust(10) + "".join(f"{_fmt(r[g + '_mean'], r[g + '_std']):>16}" for g in groups))
         return "\n".join(lines)
 
+    # -- the paper's claims -----------------------------------------------------------------
+    def forgetting(self, scheme: str, t: int) -> float | None:
+        """Mean over groups g < stages of acc_g(stage g) − acc_g(final stage), over students.
+
+        Group g holds the classes first brought at stage g; group 0 (the student's own) is
+        measured from the stage-0 floor. In accuracy units (0.05 = 5 points); 0 = nothing
+        forgotten, negative = improved later.
+        """
+        last = self.stages
+        vals = []
+        for p in self.prepared:
+            s = p["student"]
+            rows = {r["stage"]: r for r in self.rows if r["student"] == s and r["scheme"] == scheme and r["T"] == t}
+            if last not in rows:
+                continue
+            for g in range(last):
+                before = p["floor"].get(f"acc_s{g}") if g == 0 else rows.get(g, {}).get(f"acc_s{g}")
+                after = rows[last].get(f"acc_s{g}")
+                if before is not None and after is not None:
+                    vals.append(before - after)
+        return float(np.mean(vals)) if vals else None
+
+    def claims(self) -> list[dict[str, Any]]:
+        """The paper's claims, each judged on this run by a rule fixed before looking (see docs/results.md).
+
+        All on the final stage's top-1 (mean over students). Returns ``[{claim, rule, holds,
+        numbers}]``; ``holds`` is None when a scheme the claim needs was not run.
+        """
+        last = self.stages
+        summ = {(r["scheme"], r["T"]): r for r in self.summary() if r["stage"] == last}
+        ts = list(self.config["t_values"])
+        have = set(self.config["schemes"])
+
+        def acc(s: str, t: int) -> float:
+            return summ[(s, t)]["top1_mean"]
+
+        def mean_over_t(s: str) -> float:
+            return float(np.mean([acc(s, t) for t in ts]))
+
+        out: list[dict[str, Any]] = []
+
+        def need(*schemes: str) -> bool:
+            return set(schemes) <= have
+
+        order = ["replay", "mixup", "entropy", "rr"]
+        if need(*order):
+            means = {s: mean_over_t(s) for s in order}
+            per_t = sum(acc("replay", t) > acc("mixup", t) > acc("entropy", t) > acc("rr", t) for t in ts)
+            out.append({"claim": "replay > mixup > entropy > rr",
+                        "rule": "strict order of stage-final top-1 averaged over the T sweep",
+                        "holds": means["replay"] > means["mixup"] > means["entropy"] > means["rr"],
+                        "numbers": {**{s: round(100 * v, 1) for s, v in means.items()},
+                                    "T values where the full order holds": f"{per_t}/{len(ts)}"}})
+        if need("entropy", "rr"):
+            gaps = {t: acc("entropy", t) - acc("rr", t) for t in ts}
+            k = max(1, len(ts) // 3)
+            small, large = float(np.mean([gaps[t] for t in ts[:k]])), float(np.mean([gaps[t] for t in ts[-k:]]))
+            out.append({"claim": "entropy >= rr at every T",
+                        "rule": "entropy's top-1 >= rr's at each T (0.5-point tolerance)",
+                        "holds": all(g >= -0.005 for g in gaps.values()),
+                        "numbers": {f"T={t}": round(100 * g, 1) for t, g in gaps.items()}})
+            out.append({"claim": "entropy much better than rr at small T",
+                        "rule": f"mean gap over the {k} smallest T > 0 and > mean gap over the {k} largest T",
+                        "holds": small > 0 and small > large,
+                        "numbers": {"gap small T (points)": round(100 * small, 1),
+                                    "gap large T (points)": round(100 * large, 1)}})
+        if need("random"):
+            floor = self.reference("floor")["top1_mean"]
+            best = max(acc("random", t) for t in ts)
+            out.append({"claim": "random fails",
+                        "rule": "random's best top-1 over T is within 2 points of the stage-0 floor (or below)",
+                        "holds": best <= floor + 0.02,
+                        "numbers": {"random best": round(100 * best, 1), "floor": round(100 * floor, 1)}})
+        t = self.forgetting_t()
+        if need("replay"):
+            r = self.forgetting("replay", t)
+            out.append({"claim": "replay barely forgets",
+                        "rule": f"forgetting (top-1 on old classes right after learning them − at stage {last}, "
+                                f"mean over groups), T={t}, <= 5 points",
+                        "holds": None if r is None else r <= 0.05,
+                        "numbers": {"replay forgetting (points)": None if r is None else round(100 * r, 1)}})
+        rest = [s for s in ("entropy", "rr", "random") if s in have]
+        if need("mixup") and rest:
+            fg = {s: self.forgetting(s, t) for s in ["mixup"] + rest}
+            ok = all(v is not None for v in fg.values())
+            out.append({"claim": "mixup forgets least of the rest",
+                        "rule": f"mixup's forgetting (T={t}) < that of " + ", ".join(rest),
+                        "holds": (all(fg["mixup"] < fg[s] for s in rest) if ok else None),
+                        "numbers": {f"{s} forgetting (points)": None if v is None else round(100 * v, 1)
+                                    for s, v in fg.items()}})
+        return out
+
+    def claims_text(self) -> str:
+        lines = []
+        for c in self.claims():
+            mark = {True: "holds", False: "does not hold", None: "n/a"}[c["holds"]]
+            nums = ", ".join(f"{k} {v}" for k, v in c["numbers"].items())
+            lines.append(f"- {c['claim']}: **{mark}** ({nums}; rule: {c['rule']})")
+        return "\n".join(lines)
+
     # -- files ------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return {"format": "owdl.experiment", "version": 1, "config": self.config,
                 "wall_s": self.wall_s, "floor": self.reference("floor"), "upper": self.reference("upper"),
-                "routes": self.routes(), "summary": self.summary(), "prepared": self.prepared,
+                "routes": self.routes(), "claims": self.claims(), "summary": self.summary(), "prepared": self.prepared,
                 "rows": self.rows}
 
     def write_json(self, path: str | Path) -> Path:

@@ -119,3 +119,29 @@ def test_cli_runs_and_prints_json(tmp_path, capsys):
     rc = main(["experiment", "--config", str(toml), "--schemes", "no-such-scheme", "--no-progress"])
     assert rc == 2
     assert "questioner.load" in capsys.readouterr().err
+
+
+def _handmade(order_ok: bool) -> ExperimentResults:
+    acc = {"replay": 0.8, "mixup": 0.6, "entropy": 0.5, "rr": 0.3, "random": 0.2}
+    if not order_ok:
+        acc["mixup"], acc["replay"] = acc["replay"], acc["mixup"]
+    rows = []
+    for s, a in acc.items():
+        for t in (1, 10):
+            for st in (1, 2):
+                rows.append({"student": 0, "scheme": s, "T": t, "stage": st, "ok": True, "error_code": None, "top1": a - (0.1 if t == 1 and s == "rr" else 0),
+                             "acc_s0": a, "acc_s1": a, "acc_s2": a, "reply_bytes": 1, "bought": 1})
+    cfg = {"schemes": list(acc), "t_values": [1, 10], "stages": 2, "forgetting_t": 10}
+    prepared = [{"student": 0, "floor": {"top1": 0.2, "acc_s0": 0.8, "acc_s1": 0.0, "acc_s2": 0.0}}]
+    return ExperimentResults(config=cfg, prepared=prepared, rows=rows, wall_s=0.0)
+
+
+def test_claims_are_judged_by_their_rules():
+    c = {x["claim"]: x["holds"] for x in _handmade(True).claims()}
+    assert c["replay > mixup > entropy > rr"] is True
+    assert c["entropy >= rr at every T"] is True
+    assert c["entropy much better than rr at small T"] is True   # gap 0.3 at T=1 vs 0.2 at T=10
+    assert c["random fails"] is True                              # 0.2 = the floor
+    assert c["replay barely forgets"] is True                     # acc_s0 0.8 → 0.8
+    assert c["mixup forgets least of the rest"] is True           # drops 0.1 on average, entropy 0.15
+    assert {x["claim"]: x["holds"] for x in _handmade(False).claims()}["replay > mixup > entropy > rr"] is False
