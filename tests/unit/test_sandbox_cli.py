@@ -48,3 +48,16 @@ def test_list_shows_builtins():
     assert p.returncode == 0, p.stderr
     names = {r["name"] for r in json.loads(p.stdout)}
     assert {"rr", "entropy"} <= names
+
+
+def test_worked_example_in_the_docs_passes_the_check(tmp_path):
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "questioners.md").read_text(encoding="utf-8")
+    start = doc.index('"""Margin:')
+    f = tmp_path / "margin.py"
+    f.write_text(doc[start:doc.index("```", start)])
+    p = _owdl("questioner", "check", str(f), "--questions", "2000", "--per-class", "5", "--format", "json")
+    assert p.returncode == 0, p.stdout + p.stderr
+    d = json.loads(p.stdout)["dry_run"]
+    assert d["samples"] == 50 and d["questions_used"] == 2000
