@@ -413,8 +413,9 @@ class ChildProcess:
                     self._wait(deadline, stage)
                     continue
                 except BrokenPipeError:
-                    # the child is gone or closed its end; its death says why
+                    # the child is gone or closed its end; its death (pidfd) says why
                     bufs = []
+                    self._want_out(False)
                     while True:
                         self._wait(deadline, stage)
                 while n and bufs:
@@ -502,8 +503,11 @@ class SandboxPool:
         ``memory_mb``/``cpu_s`` lower the child's lockdown limits below the config's
         (a cold start for a known budget gets exactly that budget's limits).
         """
-        child = ChildProcess(self.config, memory_mb=memory_mb, cpu_s=cpu_s,
-                             allow_unconfined=self.allow_unconfined, skip=self.skip)
+        try:
+            child = ChildProcess(self.config, memory_mb=memory_mb, cpu_s=cpu_s,
+                                 allow_unconfined=self.allow_unconfined, skip=self.skip)
+        except OSError as exc:  # no fds, no memory, no interpreter: the host's trouble
+            raise SandboxUnavailable(f"cannot start a questioner child: {exc}") from None
         try:
             child.wait_ready(self.allow_unconfined)
         except BaseException:

@@ -281,8 +281,10 @@ class SandboxRunner:
             return SandboxViolation(f"questioner was killed by the seccomp filter "
                                     f"(a forbidden system call) while {died.stage}{hint}")
         if sig in (signal.SIGXCPU, signal.SIGKILL):
+            # SIGXCPU: RLIMIT_CPU's soft limit; SIGKILL not sent by the host: its hard
+            # limit (the questioner ignored SIGXCPU) or the kernel's OOM killer
             return SandboxTimeout(f"questioner hit its CPU time limit (signal "
-                                  f"{signal.Signals(sig).name}) while {died.stage}")
+                                  f"{signal.Signals(sig).name}; or the OOM killer) while {died.stage}")
         if sig == signal.SIGXFSZ:
             return SandboxViolation(f"questioner tried to write a file while {died.stage}")
         if sig:
