@@ -141,6 +141,7 @@ class World:
         self.gcn_accuracy: dict[str, float] = {k: float(v) for k, v in meta["gcn_accuracy"].items()}
         self.k: int = int(meta["k"])
         self._cache: dict[str, dict[str, np.ndarray]] = {}
+        self._campus: Any = None
 
     @property
     def n_classes(self) -> int:
@@ -177,6 +178,27 @@ class World:
         """The session's scene graphs and their classes (for the per-robot-GCN route)."""
         pg, cls = self.packed_graphs(session)
         return pg.to_list(), cls
+
+    def label_map(self, session: str, index: int) -> np.ndarray:
+        """Re-render view ``index`` of a synthetic session: ``(H, W)`` uint8 trainIds.
+
+        Views are stored as scene graphs only; the label map is rendered again from the
+        seeds (byte-identical to the one the graph was built from).
+        """
+        from owdl_mesh.world.synthetic import render_view
+
+        if not isinstance(self.config, WorldConfig):
+            raise WorldError("label maps of NCLT worlds are the PNG files under the NCLT root")
+        a = self._arrays(session)
+        n_views = self.config.views_in(session)
+        if not 0 <= index < len(a["cls"]):
+            raise WorldError(f"view index must be in 0..{len(a['cls']) - 1} (got {index})")
+        c, v = divmod(int(index), n_views)
+        if self._campus is None:
+            from owdl_mesh.world.synthetic import Campus
+
+            self._campus = Campus(self.config)
+        return render_view(self.config, session, c, v, self._campus)[0]
 
     def gcn(self) -> GCN:
         """The frozen embedding GCN (imports torch)."""

@@ -126,6 +126,14 @@ def test_world_interface(world):
         world.features("2011-01-01")
 
 
+def test_label_maps_rerender_to_the_stored_graphs(world):
+    pg, cls = world.packed_graphs("2012-02-12")
+    for i in (0, 37, len(cls) - 1):
+        assert build_scene_graph(world.label_map("2012-02-12", i)) == pg.graph(i)
+    with pytest.raises(WorldError, match="view index"):
+        world.label_map("2012-02-12", len(cls))
+
+
 def test_gcn_reloads_and_reproduces_probs(world):
     from owdl_mesh.perception.gcn import predict_probs
 
