@@ -61,7 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default: every teacher discovered, sorted)")
     s.add_argument("--discover", type=int, default=1, metavar="N",
                    help="without --teachers: wait for at least N teachers")
-    s.add_argument("--questioner", default="entropy", help="built-in name, file or module:attr")
+    s.add_argument("--questioner", default="entropy,rr",
+                   help="questioners in order of preference (comma-separated built-in names, "
+                   "files or module:attr); each teacher gets the first its card can serve")
     s.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")
     s.add_argument("--max-questions", type=int, default=10_000, help="T′: questions per transfer")
     s.add_argument("--test", help=".npz with x and cls to evaluate each stage on")
@@ -233,8 +235,11 @@ def cmd_student(args: argparse.Namespace) -> int:
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.errors import OwdlError
     from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
     from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.link import choose_questioner
+    from owdl_mesh.transfer.questioner import load_questioner
 
     if not Path(args.model).is_file():
         raise ConfigError(f"model file {args.model!r} does not exist")
@@ -266,8 +271,8 @@ def cmd_student(args: argparse.Namespace) -> int:
 
             def progress(ev: Any) -> None:
                 if ev.name == "stage_start":
-                    _log(f"[stage {ev.stage}] meeting {ev.data['teacher']}: transfer with "
-                         f"{args.questioner}, T={args.max_per_class}")
+                    _log(f"[stage {ev.stage}] meeting {ev.data['teacher']}: transfer, "
+                         f"T={args.max_per_class}")
                 elif ev.name == "transfer":
                     _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
                          f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
@@ -281,15 +286,29 @@ def cmd_student(args: argparse.Namespace) -> int:
                 elif ev.name == "evaluate" and ev.data.get("top1") is not None:
                     _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}")
 
-            learner = ContinualLearner(student, args.questioner, budget, config,
+            candidates = [load_questioner(q) for q in args.questioner.split(",") if q]
+            if not candidates:
+                raise ConfigError("--questioner needs at least one questioner")
+            learner = ContinualLearner(student, candidates[0], budget, config,
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
                                        on_event=progress)
             stage0 = learner.evaluate(student)
-            reports = learner.run(links)
+            reports = []
+            for i, link in enumerate(links, start=1):
+                # the learner's own loop is run() over one questioner; here each teacher's
+                # card picks from the preference list first, then one stage runs as usual
+                try:
+                    learner.program, kind = choose_questioner(link.card(), candidates)
+                    _log(f"[stage {i}] {link.robot_id} gets {learner.program.name} ({kind} answers)")
+                except OwdlError as exc:
+                    _log(f"[stage {i}] {link.robot_id}: no usable questioner or card "
+                         f"[{exc.code}] {exc}; the stage will fail and the student is kept")
+                reports.append(learner.stage(link, i))
     finally:
         session.close()
         ledger.close()
     out = {"robot": args.robot, "questioner": args.questioner, "T": args.max_per_class,
+           "questioners": [r.transfer.get("questioner") for r in reports],
            "stage0": None if stage0 is None else stage0.top1,
            "stages": [{"stage": r.stage, "teacher": r.teacher, "ok": r.ok,
                        "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,

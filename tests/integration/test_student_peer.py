@@ -1,0 +1,58 @@
+"""`owdl peer student` end to end: a teacher that refuses, then one that teaches."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from owdl_mesh.ledger import Ledger
+from owdl_mesh.localizers.mlp import MLPLocalizer
+
+from mesh_peers import TeacherProcess, endpoint, free_port
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+
+@pytest.mark.slow
+def test_student_moves_on_past_a_refusing_teacher(tmp_path):
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 200, 100, 10), np.repeat([3, 7], 100), seed=0)
+    student.save(tmp_path / "s0.pt")
+    np.savez(tmp_path / "test.npz", x=random_rr(rng, 50, 100, 10), cls=rng.choice([3, 7, 11], 50))
+    # ta shows its card but has no samples to give anyone this window
+    (tmp_path / "deny.toml").write_text("[policy.default]\nsamples_per_window = 0\n")
+    pa, pb = free_port(), free_port()
+    with TeacherProcess("ta", pa, tmp_path / "ta.db", extra=("--policy", str(tmp_path / "deny.toml"))), \
+            TeacherProcess("tb", pb, tmp_path / "tb.db", model="prototype:2:11,19"):
+        r = subprocess.run(
+            [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+             "itest", "--model", str(tmp_path / "s0.pt"), "--teachers", "ta,tb", "--questioner",
+             "entropy,rr", "--max-per-class", "5", "--max-questions", "2000", "--test",
+             str(tmp_path / "test.npz"), "--checkpoints", str(tmp_path / "ckpt"), "--ledger",
+             str(tmp_path / "s.db"), "--epochs", "2", "--format", "json", "-e", endpoint(pa),
+             "-e", endpoint(pb), "--no-multicast-scouting"],
+            capture_output=True, text=True, timeout=200)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    s1, s2 = out["stages"]
+    assert (s1["teacher"], s1["ok"], s1["error_code"]) == ("ta", False, "budget.exceeded")
+    assert s1["checkpoint"] is None
+    assert s2["teacher"] == "tb" and s2["ok"] and 0 < s2["bought"] <= 10
+    assert (tmp_path / "ckpt" / "stage-2.pt").is_file() and not (tmp_path / "ckpt" / "stage-1.pt").exists()
+    assert MLPLocalizer.load(tmp_path / "ckpt" / "stage-2.pt").meta.classes  # a loadable model
+    with Ledger(tmp_path / "s.db", readonly=True) as led:
+        assert led.verify() == 2
+        codes = [e.error_code for e in led.entries()]
+    assert codes == ["budget.exceeded", None]
+    from owdl_mesh.ledger import reconcile
+
+    with Ledger(tmp_path / "ta.db", readonly=True) as ta, Ledger(tmp_path / "s.db", readonly=True) as sl:
+        assert [e.error_code for e in ta.entries()] == ["budget.exceeded"]  # on both books
+        assert reconcile(ta, sl).ok
