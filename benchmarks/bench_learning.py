@@ -39,6 +39,8 @@ def _rate(fn, n_rows: int, min_s: float = 1.0) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--with-quick", action="store_true", help="also time `owdl experiment --quick` end to end")
+    ap.add_argument("--teacher-only", action="store_true",
+                    help="only the in-process teacher rows (seconds; no world needed)")
     ap.add_argument("--world", choices=("quick", "default"), default="quick",
                     help="world for the stage and full-run estimate (default: quick; 'default' needs it built)")
     args = ap.parse_args()
@@ -88,6 +90,9 @@ def main() -> None:
     # The full run's settings (hidden 4096, T' = 10,000) on the chosen world: a stage's cost
     # is set by the pseudo-dataset size (100 self-replay samples per known class + T per
     # teacher class, balanced), which does not depend on the world's views per class.
+    if args.teacher_only:
+        _print(rows)
+        return
     wcfg = WorldConfig.quick() if args.world == "quick" else WorldConfig.default()
     cfg = ExperimentConfig(world=wcfg, workers=1)
     with tempfile.TemporaryDirectory() as wd:
@@ -131,14 +136,18 @@ def main() -> None:
                      f"{tq / 120:.2f}"))
         rows.append(("  (work units in --quick)", str(units), "", "", ""))
 
+    _print(rows)
+    print(f"(prepare one student: {t_prep:.1f} s; chain of {cfg.stages} stages per scheme: "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in chain_t.items()) + ")")
+
+
+def _print(rows: list[tuple[str, str, str, str, str]]) -> None:
     head = ("measurement", "ours", "reference", "ref value", "ours/ref")
     w = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
     print("  ".join(h.ljust(w[i]) for i, h in enumerate(head)))
     print("  ".join("-" * x for x in w))
     for r in rows:
         print("  ".join(c.ljust(w[i]) if i in (0, 2) else c.rjust(w[i]) for i, c in enumerate(r)))
-    print(f"(prepare one student: {t_prep:.1f} s; chain of {cfg.stages} stages per scheme: "
-          + ", ".join(f"{k} {v:.1f} s" for k, v in chain_t.items()) + ")")
 
 
 if __name__ == "__main__":

@@ -145,3 +145,12 @@ def test_claims_are_judged_by_their_rules():
     assert c["replay barely forgets"] is True                     # acc_s0 0.8 → 0.8
     assert c["mixup forgets least of the rest"] is True           # drops 0.1 on average, entropy 0.15
     assert {x["claim"]: x["holds"] for x in _handmade(False).claims()}["replay > mixup > entropy > rr"] is False
+
+
+def test_gcn_route_runs_and_is_compared_with_the_supervised_route():
+    res = run_experiment(_cfg(schemes=("rr",), t_values=(1,), stages=1, init_route="gcn",
+                              compare_routes=True, upper_bound=False))
+    routes = res.routes()
+    assert set(routes) == {"gcn", "supervised"}
+    assert all(0.0 <= v["top1_mean"] <= 1.0 for v in routes.values())
+    assert "initial-model routes" in res.table()
