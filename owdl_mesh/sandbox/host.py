@@ -41,7 +41,7 @@ from owdl_mesh.errors import (
 )
 from owdl_mesh.sandbox import frames
 
-__all__ = ["SandboxConfig", "ChildProcess", "ChildDied", "SandboxPool", "child_paths"]
+__all__ = ["SandboxConfig", "ChildProcess", "ChildDied", "SandboxPool", "REAPER", "child_paths"]
 
 log = logging.getLogger("owdl_mesh.sandbox")
 
@@ -185,6 +185,7 @@ class ChildProcess:
         self.ready_s = 0.0
         self.returncode: int | None = None
         self.killed_by_host = False
+        self._state = "live"  # live → (reaping →) closed
         self.frame_cap = config.max_frame_bytes
         # think-time watchdog state (see recv)
         self.think_limit: float | None = None
@@ -439,8 +440,16 @@ class ChildProcess:
         return not any(key.data == "pid" for key, _ in self._sel.select(0))
 
     # -- the end -----------------------------------------------------------------------
-    def kill(self) -> int:
-        """Kill (SIGKILL through the pidfd) and reap; close everything. Idempotent."""
+    def kill(self, *, wait: bool = True) -> int | None:
+        """SIGKILL the child (through the pidfd), reap it, close everything. Idempotent.
+
+        ``wait=False`` sends the SIGKILL now — the child can do nothing more — and leaves
+        reaping and closing to the background reaper (a dying process with a few hundred
+        MiB mapped takes milliseconds to tear down; a transfer's result need not wait).
+        Returns the exit status, or None when the reaper has it.
+        """
+        if self._state != "live":
+            return self.returncode
         if self.returncode is None:
             try:
                 signal.pidfd_send_signal(self.pidfd, signal.SIGKILL)
@@ -450,11 +459,24 @@ class ChildProcess:
             except OSError as exc:
                 if exc.errno != errno.ESRCH:
                     raise
+            if not wait:
+                try:
+                    self._drain_stderr()
+                except (OSError, ValueError):
+                    pass
+                self._state = "reaping"
+                REAPER.add(self)
+                return None
             self.returncode = self.proc.wait()
-        try:
-            self._drain_stderr()
-        except (OSError, ValueError):
-            pass
+        self._close()
+        return self.returncode
+
+    def _close(self, drain: bool = True) -> None:
+        if drain:  # the reaper does not: the runner may be reading the tail right now
+            try:
+                self._drain_stderr()
+            except (OSError, ValueError):
+                pass
         self._sel.close()
         for f in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
             try:
@@ -467,7 +489,55 @@ class ChildProcess:
         if self.pidfd >= 0:
             os.close(self.pidfd)
             self.pidfd = -1
-        return self.returncode
+        self._state = "closed"
+
+
+class _Reaper:
+    """Reaps children killed with ``kill(wait=False)`` on one daemon thread."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._queue: list[ChildProcess] = []
+        self._busy = 0
+        self._thread: threading.Thread | None = None
+
+    def add(self, child: ChildProcess) -> None:
+        with self._cond:
+            self._queue.append(child)
+            self._busy += 1
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._loop, name="owdl-sandbox-reaper",
+                                                daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue:
+                    self._cond.wait()
+                child = self._queue.pop(0)
+            try:
+                child.returncode = child.proc.wait()
+                child._close(drain=False)
+            finally:
+                with self._cond:
+                    self._busy -= 1
+                    self._cond.notify_all()
+
+    def drain(self, timeout: float) -> bool:
+        """Wait until every child handed over so far is reaped and closed."""
+        end = time.monotonic() + timeout
+        with self._cond:
+            while self._busy:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+
+REAPER = _Reaper()
 
 
 class SandboxPool:
@@ -560,8 +630,13 @@ class SandboxPool:
         return self.start_child(memory_mb=memory_mb, cpu_s=cpu), False
 
     def wait_full(self, timeout: float) -> bool:
-        """Block until ``size`` children are ready (for benchmarks and tests)."""
+        """Block until ``size`` children are ready and every used child is reaped.
+
+        For benchmarks and tests: afterwards the host holds a steady set of processes/fds.
+        """
         end = time.monotonic() + timeout
+        if not REAPER.drain(timeout):
+            return False
         with self._lock:
             while len(self._ready) < self.size and not self._closed:
                 left = end - time.monotonic()

@@ -168,7 +168,7 @@ class SandboxRunner:
             selection = self._serve(child, record, deadline, result.extra)
             result.extra["serve_s"] = round(time.perf_counter() - t_serve, 6)
             result.think_s = max(0.0, child.cpu_s() - cpu0)
-            child.kill()
+            child.kill(wait=False)  # dead now; the reaper tears it down off this path
             samples = record.build_reply(selection)
             result.ok = True
             result.samples = samples
@@ -182,9 +182,10 @@ class SandboxRunner:
             if child is not None:
                 if result.think_s == 0.0 and child.returncode is None:
                     result.think_s = max(0.0, child.cpu_s() - cpu0) if cpu0 else 0.0
-                child.kill()
+                child.kill()  # no-op when already handed to the reaper
                 result.stderr = child.stderr_text()
-                result.extra.update(exit=child.returncode, stderr_bytes=child.stderr_total)
+                result.extra.update(exit="killed after the result" if child.returncode is None
+                                    else child.returncode, stderr_bytes=child.stderr_total)
             result.wall_s = time.monotonic() - t0
             if record is not None:
                 result.questions_used = record.questions_used

@@ -19,7 +19,7 @@ from owdl_mesh.localizers.prototype import PrototypeLocalizer
 from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import LAYERS, SandboxConfig, SandboxPool, SandboxRunner
 from owdl_mesh.sandbox import seccomp
-from owdl_mesh.sandbox.host import ChildProcess
+from owdl_mesh.sandbox.host import REAPER, ChildProcess
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, builtin_questioners, load_questioner
 from owdl_mesh.transfer.record import TeacherModel
@@ -138,9 +138,9 @@ def test_pool_children_are_warm_and_never_reused(teacher):
             starts.append(res.extra["start"])
         assert starts[0] == "warm"
         assert len(set(pids)) == 3
+        assert REAPER.drain(30)  # used children are killed at once and reaped off the path
         for pid in pids:
-            assert not os.path.exists(f"/proc/{pid}/status") or \
-                "zombie" not in open(f"/proc/{pid}/status").read()
+            assert not os.path.exists(f"/proc/{pid}")  # dead and reaped, no zombies
 
 
 def test_concurrent_runs(runner, teacher):
