@@ -47,6 +47,8 @@ Parameters (``PARAMS``):
   refinement probe a pool of 3·``elite`` candidates per class, not only the first ones.
 - ``moves`` (4): ranks/label only — local moves chained into one child, so that a child
   is a perturbation big enough to probe its parent's stability.
+- ``crossover`` (0.0): share of the refinement children that are crossovers of two elites
+  of one class (the ranking of their summed RRF).
 - ``consistency`` (1.0): ranks/label only, weight of ``qkit.consistency`` (N = C only).
 - ``swap_prob`` (0.5), ``tail_from`` (0.5): local moves, as in ``qkit.local_moves``.
 - ``max_shared`` (8): diversity of the kept questions.
@@ -64,7 +66,8 @@ NAME = "adaptive"
 ACCEPTS = ("probs", "ranks", "label")
 USES_REPLAY = False
 PARAMS = {"init_frac": 0.4, "rounds": 10, "explore": 0.3, "cover": 2.0, "seed_frac": 0.5,
-          "elite": 0, "bonus": 0.5, "moves": 4, "consistency": 1.0, "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 8}
+          "elite": 0, "bonus": 0.5, "moves": 4, "crossover": 0.0, "consistency": 1.0,
+          "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 8}
 
 
 def _agreement(kind, y_child, y_parent, c_parent):
@@ -202,6 +205,18 @@ def _refinement(state, rng, budget, per_class, p, n_in, k):
     # probes of their parent's stability, and a single move almost never flips an answer
     for _ in range(1 if state.kind == "probs" else max(1, int(p["moves"]))):
         moved = qkit.local_moves(rng, moved, n_in, p["swap_prob"], p["tail_from"])
+    n_cross = int(round(p["crossover"] * budget))
+    if n_cross and ids.size > 1:
+        # crossover: a child ranks the summed RRF of two elites of one class (ties broken
+        # by noise), a step towards the class's "centre" that single moves cannot take
+        a = np.resize(ids, n_cross)
+        same = [np.flatnonzero(state.cls[ids] == state.cls[i]) for i in a]
+        b = np.array([ids[rng.choice(j)] for j in same])
+        xa = qkit.khot_from_ranking(state.R[a], n_in)
+        xb = qkit.khot_from_ranking(state.R[b], n_in)
+        mix = xa + xb + 1e-3 * rng.random(xa.shape)
+        moved[:n_cross] = qkit.question_rankings(mix, k)
+        parents[:n_cross] = -1
     return moved, parents
 
 
