@@ -16,12 +16,7 @@ from owdl_mesh.localizers.base import ReplayBuffer
 from owdl_mesh.localizers.prototype import PrototypeLocalizer
 from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import SandboxConfig, SandboxRunner
-from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.record import TeacherModel
-
-#: Small caps so hostile loops end fast: 0.75 s of thinking, 2 s of wall time.
-ATTACK_BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_replay_per_class=2,
-                       wall_time_s=2.0, think_time_s=0.75, memory_mb=512)
 
 
 @pytest.fixture(scope="session")

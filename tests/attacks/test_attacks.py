@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from attack_catalogue import ATTACKS, Attack, markdown_table
+from attack_catalogue import ATTACK_BUDGET, ATTACKS, Attack, markdown_table
 
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
-from conftest import ATTACK_BUDGET
 
 pytestmark = pytest.mark.timeout(60)
 
