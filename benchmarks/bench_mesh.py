@@ -154,7 +154,6 @@ def main() -> None:
         rows.append((f"transfer T'={a.questions}", "s", t_mesh, t_local, "lower is better"))
 
         xb = random_rr(rng, 1024, 100, 10)
-        ref1 = _rate(lambda: model.answer(xb, "probs"), 1024, a.seconds)
         for k in (1, 4, 16):
             while len(sessions) < k:
                 sessions.append(open_session(opts))
@@ -191,6 +190,8 @@ def main() -> None:
             dt = time.perf_counter() - t0
             total = sum(counts) * 1024 / dt
             fair = min(counts) / max(max(counts), 1)
+            # the reference right after, so both see the same background load
+            ref1 = _rate(lambda: model.answer(xb, "probs"), 1024, a.seconds)
             rows.append((f"students x{k}", "vectors/s", total, ref1,
                          f"min/max per student {fair:.2f}, busy {sum(busy)}"))
     finally:
