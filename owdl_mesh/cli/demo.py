@@ -14,7 +14,7 @@ What it does (each step prints progress on stderr)::
     5. audit     stop the teachers, verify every ledger's chain and reconcile each teacher's
                  ledger against the student's; print accuracy per stage and budget per teacher
 
-Everything lands in ``--workdir`` (default ``./owdl-demo``): models, ledgers, checkpoints.
+Everything lands in ``--workdir`` (default ``./runs/demo``, git-ignored): models, ledgers, checkpoints.
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="MLP hidden width (the paper's 4096 works too, slower on CPUs)")
     p.add_argument("--epochs", type=int, default=30, help="supervised epochs of each robot's own model")
     p.add_argument("--kd-epochs", type=int, default=10, help="distillation epochs per stage")
-    p.add_argument("--workdir", default="owdl-demo")
+    p.add_argument("--workdir", default="runs/demo",
+                   help="where models, ledgers, checkpoints and logs go (default: runs/demo)")
     p.add_argument("--unsandboxed", action="store_true",
                    help="teachers run questioners in-process (only if the sandbox cannot run here)")
     p.add_argument("--seed", type=int, default=0)
