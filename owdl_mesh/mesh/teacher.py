@@ -309,7 +309,9 @@ class TeacherPeer:
                                   f"(offers {', '.join(self.card.kinds)})")
         if x.shape[0] == 0:
             raise DecodeError("x has no rows (send at least one question)")
-        y = np.asarray(loc.answer(x, body.kind))
+        # a private writable copy: the decoded view aliases the request buffer, and some
+        # localizers (torch) warn on or keep read-only inputs
+        y = np.asarray(loc.answer(np.array(x), body.kind))
         return Reply(doc={"kind": body.kind, "y": wire.pack_array(y)},
                      usage=Usage(questions=int(x.shape[0])))
 
