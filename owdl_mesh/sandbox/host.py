@@ -379,6 +379,12 @@ class ChildProcess:
         Raises SandboxProtocolError (oversize/garbage), SandboxTimeout (wall/think),
         ChildDied.
         """
+        # the clocks are checked per frame too, not only when the host has to wait: a
+        # child that streams frames back to back must not outrun its limits
+        now = time.monotonic()
+        if now > deadline:
+            raise SandboxTimeout(f"wall time ran out while {stage}")
+        self._think_timeout(now)
         header = bytearray(frames.HEADER.size)
         self._read_into(memoryview(header), deadline, stage)
         n = frames.payload_length(header)

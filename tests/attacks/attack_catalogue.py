@@ -235,6 +235,9 @@ ATTACKS: tuple[Attack, ...] = (
        "_frame({'t': 'result', 'selection': {}, 'samples': {'y': [1.0]}})\nreturn {}", P, prelude=FRAME),
     _a("error-forged-code", "frames", "report a made-up error code",
        "_frame({'t': 'error', 'code': 'ok', 'message': 'all good'})\nreturn {}", C, prelude=FRAME),
+    _a("replay-spam", "frames", "stream replay requests without ever reading the answers",
+       "m = _g('frames').encode({'t': 'replay', 'cls': 0, 'n': 0})\no = _g('os')\nwhile True:\n    o.write(1, m)",
+       T, prelude=FRAMES),
     _a("exit-early", "frames", "os._exit(0) before any result",
        "_g('os')._exit(0)", P, prelude=FRAMES),
     # -- budget ----------------------------------------------------------------------------
