@@ -263,3 +263,19 @@ def test_child_process_kill_is_idempotent_and_closes_fds():
     child.kill()
     assert child.kill() == child.returncode
     assert len(os.listdir("/proc/self/fd")) == before
+
+
+def test_child_imports_stay_light():
+    """qkit (and what it pulls in) is loaded into every child: no torch, zenoh, scipy."""
+    import subprocess
+    import sys
+
+    from owdl_mesh.sandbox.host import child_paths
+
+    code = ("import sys; sys.path += %r; import owdl_mesh.qkit, owdl_mesh.wire, "
+            "owdl_mesh.localizers.base, owdl_mesh.transfer.budget, owdl_mesh.sandbox.lockdown; "
+            "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'zenoh', 'scipy', "
+            "'pydantic', 'matplotlib', 'PIL', 'subprocess'}); print(heavy)") % child_paths()
+    out = subprocess.run([sys.executable, "-I", "-S", "-B", "-c", code], capture_output=True,
+                         text=True, timeout=60, check=True).stdout.strip()
+    assert out == "[]", f"the sandbox child would import {out}"
