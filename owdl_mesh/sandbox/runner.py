@@ -87,6 +87,8 @@ class SandboxRunner:
     allow_unconfined: run even where seccomp cannot be installed — loudly (a warning on
         every run) and with ``"seccomp"`` missing from ``TransferResult.layers``. Off by
         default: without seccomp the runner refuses with ``sandbox.unavailable``.
+    _skip_layers: layers the children leave out on purpose — fault injection for the tests
+        of the fail-closed path; never needed in production.
 
     Thread-safe: concurrent ``run`` calls each get their own child.
     """

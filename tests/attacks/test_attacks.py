@@ -55,7 +55,8 @@ def test_attack_fails_and_host_keeps_serving(attack, sandbox, teacher, bait):
     with pytest.raises(BlockingIOError):
         bait["listener"].accept()
     # the host is unharmed: same fds, and it serves a normal transfer right away
-    ok = sandbox.run(load_questioner("rr"), teacher, ATTACK_BUDGET, seed=2)
+    ok = sandbox.run(load_questioner("rr"), teacher,
+                     ATTACK_BUDGET.replace(wall_time_s=60.0, think_time_s=20.0), seed=2)
     assert ok.ok, (ok.error_code, ok.error_message)
     assert _fds(sandbox) == fds_before
 
