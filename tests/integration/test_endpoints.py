@@ -248,17 +248,25 @@ def test_hung_teacher_times_out_and_full_pool_answers_busy():
             with pytest.raises(MeshTimeout):
                 link.localize(x)  # the worker is now stuck in answer()
             assert entered.wait(10)
-            # one more waits in the queue (and times out); the next is refused at once
-            waiting = threading.Thread(target=lambda: pytest.raises(
-                MeshTimeout, ZenohTeacher(ss, FLEET, "slow", requester="b", timeout=1.0).localize, x))
+            # one more waits in the queue (and times out); the one after is refused at once.
+            # Which of the two arrives first is up to the network, so record both outcomes.
+            outcomes: list[str] = []
+
+            def other(name: str) -> None:
+                try:
+                    ZenohTeacher(ss, FLEET, "slow", requester=name, timeout=1.0).localize(x)
+                    outcomes.append("answered")
+                except (MeshTimeout, Busy) as exc:
+                    outcomes.append(type(exc).__name__)
+
+            waiting = threading.Thread(target=other, args=("b",))
             waiting.start()
-            with pytest.raises(Busy):
-                for _ in range(50):  # until the waiting request is queued (it arrives async)
-                    try:
-                        ZenohTeacher(ss, FLEET, "slow", requester="c", timeout=1.0).localize(x)
-                    except MeshTimeout:
-                        continue
+            for i in range(50):  # until one request is refused busy
+                other(f"c{i}")
+                if "Busy" in outcomes:
+                    break
             waiting.join()
+            assert "Busy" in outcomes and "MeshTimeout" in outcomes and "answered" not in outcomes
         finally:
             gate.set()
             peer.close()

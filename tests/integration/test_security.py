@@ -100,6 +100,18 @@ def _student(certs: Path, port: int, name: str, ca: Path | None = None):
     )))
 
 
+def _link_up(session, timeout: float = 20) -> bool:
+    """Whether a transport to another peer opens within ``timeout`` (event, not polling)."""
+    import threading
+
+    up = threading.Event()
+    listener = session.info.declare_transport_events_listener(lambda ev: up.set(), history=True)
+    try:
+        return up.wait(timeout)
+    finally:
+        listener.undeclare()
+
+
 def test_student_with_the_right_certificate_is_served(certs, secure_teacher):
     s = _student(certs, secure_teacher, "student-a")
     try:
@@ -124,7 +136,7 @@ def test_student_with_the_right_certificate_is_served(certs, secure_teacher):
 def test_student_outside_the_acl_cannot_query(certs, secure_teacher):
     s = _student(certs, secure_teacher, "student-b")  # a valid certificate, not in the ACL
     try:
-        assert list(s.info.peers_zid()), "the TLS link itself must be up (only the ACL denies)"
+        assert _link_up(s), "the TLS link itself must be up (only the ACL denies)"
         link = ZenohTeacher(s, "lab", "teacher-1", requester="student-b", timeout=3)
         with pytest.raises(PeerUnavailable):
             link.localize(np.zeros((1, 100), np.float32))
@@ -135,7 +147,7 @@ def test_student_outside_the_acl_cannot_query(certs, secure_teacher):
 def test_impostor_certificate_cannot_connect(certs, secure_teacher):
     s = _student(certs, secure_teacher, "impostor", ca=certs / "ca.pem")  # signed by rogue-ca
     try:
-        assert not list(s.info.peers_zid())
+        assert not _link_up(s, timeout=3)
         with Discovery(s, "lab") as d, pytest.raises(PeerUnavailable, match="no liveliness"):
             d.wait_for(["teacher-1"], timeout=3)
         with pytest.raises(PeerUnavailable):
