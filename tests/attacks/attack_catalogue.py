@@ -18,9 +18,10 @@ from dataclasses import dataclass
 
 from owdl_mesh.transfer.budget import Budget
 
-#: Small caps so hostile loops end fast: 0.75 s of thinking, 2 s of wall time.
+#: Small caps so hostile loops end fast: 0.75 s of thinking, 3 s of wall time (room for a
+#: stalled shared box before a quick attack reaches its forbidden call).
 ATTACK_BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_replay_per_class=2,
-                       wall_time_s=2.0, think_time_s=0.75, memory_mb=512)
+                       wall_time_s=3.0, think_time_s=0.75, memory_mb=512)
 
 V, T, M, P = "sandbox.violation", "sandbox.timeout", "sandbox.memory", "sandbox.protocol"
 B, S, C = "budget.exceeded", "questioner.selection", "questioner.crashed"
