@@ -40,6 +40,7 @@ from owdl_mesh.errors import (
     SandboxUnavailable,
 )
 from owdl_mesh.sandbox import frames
+from owdl_mesh.sandbox.lockdown import vm_size
 
 __all__ = ["SandboxConfig", "ChildProcess", "ChildDied", "SandboxPool", "REAPER", "child_paths"]
 
@@ -67,8 +68,8 @@ class SandboxConfig:
 
     Parameters
     ----------
-    memory_mb: the most address space (RLIMIT_AS, MiB) any child gets; a transfer gets
-        ``min(memory_mb, budget.memory_mb)``. numpy alone maps ~100 MiB.
+    memory_mb: the most memory (MiB of address space on top of the child runtime's own
+        ≈ 190 MiB) any questioner gets; a transfer gets ``min(memory_mb, budget.memory_mb)``.
     cpu_s: RLIMIT_CPU ceiling (CPU seconds) for children started ahead of a transfer;
         lowered to the granted ``think_time_s`` (+ start-up CPU + 1 s) when one is assigned.
     start_timeout_s: how long a child may take to import and lock down (wall seconds).
@@ -90,15 +91,15 @@ class SandboxConfig:
     prefault_mb: int = 48
 
     def __post_init__(self) -> None:
-        if not isinstance(self.prefault_mb, int) or not 0 <= self.prefault_mb <= self.memory_mb // 4:
-            raise ConfigError(f"sandbox prefault_mb must be in 0..memory_mb/4 (got {self.prefault_mb!r})")
+        if not isinstance(self.prefault_mb, int) or isinstance(self.prefault_mb, bool) \
+                or not 0 <= self.prefault_mb <= 1024:
+            raise ConfigError(f"sandbox prefault_mb must be an integer in 0..1024 (got {self.prefault_mb!r})")
         for name in ("memory_mb", "cpu_s", "stderr_bytes", "max_frame_bytes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
                 raise ConfigError(f"sandbox {name} must be a positive integer (got {v!r})")
-        if self.memory_mb < 64:
-            raise ConfigError(f"sandbox memory_mb must be >= 64: numpy needs ~100 MiB "
-                              f"of address space (got {self.memory_mb})")
+        if self.memory_mb < 16:
+            raise ConfigError(f"sandbox memory_mb must be >= 16 (got {self.memory_mb})")
         v = self.start_timeout_s
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
             raise ConfigError(f"sandbox start_timeout_s must be a number > 0 (got {v!r})")
@@ -266,7 +267,8 @@ class ChildProcess:
                 soft = min(soft, cur_soft)
             hard = soft + 1 if cur_hard == resource.RLIM_INFINITY else min(soft + 1, cur_hard)
             resource.prlimit(self.pid, resource.RLIMIT_CPU, (soft, hard))
-            resource.prlimit(self.pid, resource.RLIMIT_AS, (mem * 1024 * 1024,) * 2)
+            base = vm_size(self.pid)  # idle since lockdown: the runtime's own mappings
+            resource.prlimit(self.pid, resource.RLIMIT_AS, (base + mem * 1024 * 1024,) * 2)
             out.update(memory_mb=mem, rlimit_cpu_s=soft)
         except OSError as exc:
             if mem < self.memory_mb or think_time_s + 1 < self.rlimit_cpu_s:

@@ -11,7 +11,8 @@ layer              what                                                         
 ``netns``          ``unshare(CLONE_NEWNET)``: no interfaces but a down loopback  root
 ``ipcns``          ``unshare(CLONE_NEWIPC)``: no shared SysV IPC / POSIX mqueues  root
 ``mountns``        ``unshare(CLONE_NEWNS)``: a private copy of the mount table   root
-``rlimits``        CPU s, address space = ``memory_mb``, NOFILE 3, NPROC 0,      always
+``rlimits``        CPU s, address space (runtime + ``memory_mb``), NOFILE 3,    always
+                   NPROC 0,
                    FSIZE 0, CORE 0
 ``uid``            setgroups([]), setgid/setuid to 65534 (nobody)                root
 ``no_new_privs``   ``prctl(PR_SET_NO_NEW_PRIVS)``, not dumpable                  always
@@ -33,7 +34,7 @@ import time
 
 from owdl_mesh.sandbox import seccomp
 
-__all__ = ["LAYERS", "lock_down"]
+__all__ = ["LAYERS", "lock_down", "vm_size"]
 
 #: Every layer name, in the order they are installed / reported.
 LAYERS: tuple[str, ...] = ("process", "netns", "ipcns", "mountns", "rlimits", "uid",
@@ -50,7 +51,9 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
 
     Parameters
     ----------
-    memory_mb: RLIMIT_AS in MiB (the address space, so numpy's own mappings count).
+    memory_mb: MiB of address space the questioner may add: RLIMIT_AS is set to what this
+        process has mapped at lockdown (≈ 190 MiB: interpreter, numpy, BLAS buffers, the
+        pre-faulted heap the questioner reuses) plus ``memory_mb``.
     cpu_s: RLIMIT_CPU soft limit in whole CPU seconds of this process (hard = soft + 1).
     uid, gid: the unprivileged ids to drop to when running as root.
     skip: layers to leave out on purpose — fault injection for the host's fail-closed
@@ -77,8 +80,12 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
             used = time.process_time()
             soft = max(1, int(used + cpu_s + 0.999))
             resource.setrlimit(resource.RLIMIT_CPU, (soft, soft + 1))
-            mem = int(memory_mb) * 1024 * 1024
+            # memory_mb is the questioner's own allowance, on top of what the runtime has
+            # mapped by now (interpreter, numpy, BLAS buffers, the pre-faulted heap)
+            base = vm_size()
+            mem = base + int(memory_mb) * 1024 * 1024
             resource.setrlimit(resource.RLIMIT_AS, (mem, mem))
+            notes["rlimit_as"] = f"{mem >> 20} MiB = runtime {base >> 20} + {memory_mb}"
             resource.setrlimit(resource.RLIMIT_NOFILE, (3, 3))
             resource.setrlimit(resource.RLIMIT_NPROC, (0, 0))
             resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
@@ -116,6 +123,15 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
         except OSError as exc:
             notes["seccomp"] = str(exc)
     return active, notes
+
+
+def vm_size(pid: int | str = "self") -> int:
+    """Address space of a process in bytes (``VmSize`` of ``/proc/<pid>/status``)."""
+    with open(f"/proc/{pid}/status", "rb") as f:
+        for line in f:
+            if line.startswith(b"VmSize:"):
+                return int(line.split()[1]) * 1024
+    raise OSError(f"no VmSize in /proc/{pid}/status")
 
 
 def _close_other_fds() -> None:

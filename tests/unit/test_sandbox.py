@@ -279,3 +279,16 @@ def test_child_imports_stay_light():
     out = subprocess.run([sys.executable, "-I", "-S", "-B", "-c", code], capture_output=True,
                          text=True, timeout=60, check=True).stdout.strip()
     assert out == "[]", f"the sandbox child would import {out}"
+
+
+def test_memory_mb_is_the_questioners_allowance(teacher):
+    """RLIMIT_AS = the runtime's own mappings + budget.memory_mb (cold start, exact)."""
+    budget = BUDGET.replace(memory_mb=96)
+    fits = _program("a = np.ones(8 * 2**20)\na[::4096] = 2\nreturn {}")         # 64 MiB
+    too_big = _program("a = np.ones(24 * 2**20)\na[::4096] = 2\nreturn {}")     # 192 MiB
+    with SandboxRunner() as r:
+        ok = r.run(fits, teacher, budget)
+        bad = r.run(too_big, teacher, budget)
+    assert ok.ok, (ok.error_code, ok.error_message)
+    assert "runtime" in ok.extra["layer_notes"]["rlimit_as"]
+    assert bad.error_code == "sandbox.memory"
