@@ -181,16 +181,38 @@ class ContinualLearner:
         result = self.transfer_from(teacher, seed=s_transfer)
         self._emit("transfer", stage, **result.summary())
         if not result.ok or result.samples is None:
-            self._emit("transfer_failed", stage, code=result.error_code, message=result.error_message)
-            report = StageReport(stage, teacher.robot_id, False, result.summary(),
-                                 error_code=result.error_code, error_message=result.error_message,
-                                 classes=tuple(self.student.meta.classes),
-                                 evaluation=self.evaluate(self.student))
-            report.wall_s = time.monotonic() - t0
-            self.reports.append(report)
-            self._emit("stage_end", stage, ok=False)
-            return report
+            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
         bought = result.samples
+        try:
+            new, data, remembered, losses, ev, path = self._learn(teacher, stage, bought,
+                                                                   (s_self, s_balance, s_distil))
+        except LearningError as exc:  # nothing to distil / diverged: keep the student
+            return self._failed(stage, teacher, result, exc.code, str(exc), t0)
+        self.student = new
+        report = StageReport(stage, teacher.robot_id, True, result.summary(), bought=len(bought),
+                             self_replay=len(remembered), train_size=len(data), classes=data.classes,
+                             evaluation=ev, checkpoint=None if path is None else str(path),
+                             losses=losses, wall_s=time.monotonic() - t0)
+        self.reports.append(report)
+        self._emit("stage_end", stage, ok=True)
+        return report
+
+    def _failed(self, stage: int, teacher: TeacherLink, result: TransferResult, code: str | None,
+                message: str | None, t0: float) -> StageReport:
+        """Report a stage that changed nothing: the previous student stays and is evaluated."""
+        self._emit("transfer_failed", stage, code=code, message=message)
+        report = StageReport(stage, teacher.robot_id, False, result.summary(), error_code=code,
+                             error_message=message,
+                             bought=len(result.samples) if result.samples is not None else 0,
+                             classes=tuple(self.student.meta.classes), evaluation=self.evaluate(self.student),
+                             wall_s=time.monotonic() - t0)
+        self.reports.append(report)
+        self._emit("stage_end", stage, ok=False)
+        return report
+
+    def _learn(self, teacher: TeacherLink, stage: int, bought: SampleSet,
+               seeds: tuple[int, int, int]) -> tuple[Any, ...]:
+        s_self, s_balance, s_distil = seeds
         covered = set(int(c) for c in np.unique(bought.cls))
         card_classes = teacher.card().classes
         if card_classes is not None:
@@ -211,14 +233,7 @@ class ContinualLearner:
         self._emit("evaluate", stage, top1=None if ev is None else ev.top1)
         path = self.checkpoint(new, stage)
         self._emit("checkpoint", stage, path=None if path is None else str(path))
-        self.student = new
-        report = StageReport(stage, teacher.robot_id, True, result.summary(), bought=len(bought),
-                             self_replay=len(remembered), train_size=len(data), classes=data.classes,
-                             evaluation=ev, checkpoint=None if path is None else str(path),
-                             losses=losses, wall_s=time.monotonic() - t0)
-        self.reports.append(report)
-        self._emit("stage_end", stage, ok=True)
-        return report
+        return new, data, remembered, losses, ev, path
 
     # -- hooks ------------------------------------------------------------------------------
     def transfer_from(self, teacher: TeacherLink, *, seed: int) -> TransferResult:

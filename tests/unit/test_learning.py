@@ -125,3 +125,18 @@ def test_learning_config_validates_and_loads_toml(tmp_path):
     p.write_text("[learning]\ntemperature = 4.0\n")
     with pytest.raises(ConfigError, match="unknown learning setting.*temperature"):
         LearningConfig.from_toml(p)
+
+
+def test_nothing_to_distil_is_a_failed_stage_not_a_crash():
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+
+    student, teachers, test = _world()
+    # a questioner that selects nothing: the transfer succeeds with 0 samples, and with
+    # self-replay off there is nothing to learn from
+    lazy = QuestionerProgram.from_source("NAME = 'lazy'\nACCEPTS = ('label',)\n"
+                                         "def run(teacher, rng):\n    return {'history': []}\n")
+    learner = ContinualLearner(student, lazy, Budget(max_per_class=3), CFG.replace(self_replay_per_class=0),
+                               evaluation=test)
+    rep = learner.stage(teachers[0], 1)
+    assert rep.transfer["ok"] and not rep.ok and rep.error_code == "learning"
+    assert learner.student is student
