@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-upper-bound", action="store_true", help="skip the supervised upper bound")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=None, help="processes (default 2)")
-    p.add_argument("--out", type=Path, default=Path("experiment-results"),
+    p.add_argument("--out", type=Path, default=Path("results/experiment"),
                    help="directory for results.json, results.csv and the plots")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--format", choices=("text", "json"), default="text")
