@@ -310,6 +310,9 @@ class ExperimentResults:
         if ub["top1_mean"] is not None:
             ax.axhline(100 * ub["top1_mean"], color="black", ls="--", label="upper bound")
         ax.set_xscale("log")
+        ts = list(self.config["t_values"])
+        ax.set_xticks(ts, [str(t) for t in ts])
+        ax.minorticks_off()
         ax.set_xlabel("T (samples per class bought from each teacher)")
         ax.set_ylabel(f"top-1 accuracy after stage {last} (%)")
         ax.set_title(f"Top-1 vs KT cost (mean ± std over {len(self.prepared)} students)")
