@@ -236,7 +236,13 @@ def main() -> None:
                     raise errors.SelectionError(
                         f"selection[{key!r}] must be a list of integer ids") from None
             del selection
-            send({"t": "result", "selection": packed})
+            frame = frames.encode({"t": "result", "selection": packed})
+            if len(frame) > int(start.get("frame_cap", frames.MAX_CHILD_FRAME)):
+                # the host would refuse the frame (sandbox.protocol); say what is wrong
+                raise errors.SelectionError(
+                    f"selection of {sum(len(v['data']) for v in packed.values())} bytes of ids "
+                    "is larger than any valid selection")
+            _write_all(frame)
     except MemoryError:
         # reported after the handler: the traceback pins the questioner's frames (and the
         # memory they hold) until the except block ends

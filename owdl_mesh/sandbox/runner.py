@@ -164,7 +164,8 @@ class SandboxRunner:
                         "budget": budget.to_dict(), "n_inputs": record.n_inputs,
                         "n_classes": record.n_classes, "rank_depth": record.rank_depth,
                         "questions_left": record.questions_left,
-                        "allowed": sorted(ALLOWED_IMPORTS)}, deadline, stage="sending the program")
+                        "allowed": sorted(ALLOWED_IMPORTS), "frame_cap": child.frame_cap},
+                       deadline, stage="sending the program")
             cpu0 = child.start_watch(budget.think_time_s)
             t_serve = time.perf_counter()
             selection = self._serve(child, record, deadline, result.extra)
