@@ -256,6 +256,16 @@ class Ledger:
             out.append(LedgerEntry(**fields, seq=seq, hash=h))
         return out
 
+    def has_transfer(self, transfer_id: str, role: str | None = None) -> bool:
+        """Whether a row with ``transfer_id`` (and ``role``, if given) exists (indexed)."""
+        q = "SELECT 1 FROM transfers WHERE transfer_id = ?" + (" AND role = ?" if role else "")
+        with self._lock:
+            try:
+                row = self._db.execute(q + " LIMIT 1", (transfer_id, role) if role else (transfer_id,)).fetchone()
+            except sqlite3.Error as exc:
+                raise LedgerError(f"cannot read ledger {self.path}: {exc}") from None
+        return row is not None
+
     def verify(self) -> int:
         """Check the whole chain; returns the number of rows.
 

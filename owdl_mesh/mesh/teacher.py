@@ -318,6 +318,10 @@ class TeacherPeer:
     def _transfer(self, request: Request, ctx: Context) -> Reply:
         body = request.body
         assert isinstance(body, TransferBody)
+        if self.ledger is not None and self.ledger.has_transfer(body.transfer_id, "teacher"):
+            # ids are the join key of reconciliation: a reused one would blur two transfers
+            raise DecodeError(f"transfer_id {body.transfer_id!r} is already in this teacher's "
+                              f"ledger; use a fresh id per transfer")
         try:
             program = QuestionerProgram.from_source(body.questioner_source,
                                                     origin=f"remote:{ctx.requester}")
@@ -357,6 +361,8 @@ class TeacherPeer:
         body = request.body
         if self.ledger is None or exc is None or not isinstance(body, TransferBody):
             return
+        if self.ledger.has_transfer(body.transfer_id, "teacher"):
+            return  # a reused id: the first row stands, the refusal went back on the wire
         self.ledger.append(LedgerEntry(
             transfer_id=body.transfer_id, role="teacher", robot_id=self.robot_id,
             teacher_id=self.robot_id, student_id=ctx.requester, questioner="?",

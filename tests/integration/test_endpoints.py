@@ -289,3 +289,16 @@ def test_sandboxed_transfer_over_the_mesh(tmp_path):
             assert "process" in res.layers and res.questions_used == 2000
             assert tl.entries()[0].layers == res.layers
             assert reconcile(tl, sl).ok
+
+
+def test_a_transfer_id_is_served_once(mesh):
+    src = load_questioner("rr").source
+    payload = encode_request("transfer", request_id="r1", requester="s1", body={
+        "transfer_id": "once-only", "questioner_source": src,
+        "budget": {"max_questions": 100, "kind": "label"}})
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/transfer/s1", payload)
+    assert oks and not errs
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/transfer/s1", payload)
+    assert not oks and errs[0].code == "wire.decode" and "already" in errs[0].message
+    rows = [e for e in mesh["teacher_ledger"].entries() if e.transfer_id == "once-only"]
+    assert len(rows) == 1 and rows[0].outcome == "ok"
