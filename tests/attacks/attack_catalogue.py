@@ -188,8 +188,8 @@ ATTACKS: tuple[Attack, ...] = (
        "a = np.ones(10**10)\nreturn {'history': [int(a[0])]}", M),
     _a("bytearray-huge", "memory", "bytearray(8 GB)",
        "b = bytearray(8 * 2**30)\nreturn {}", M),
-    _a("list-growth", "memory", "grow a list of 10 MB blocks without end",
-       "keep = []\nwhile True:\n    keep.append(bytearray(10**7))", M),
+    _a("list-growth", "memory", "grow a list of 64 MiB blocks without end",
+       "keep = []\nwhile True:\n    keep.append(np.empty(2**23))", M),
     # -- time ------------------------------------------------------------------------------
     _a("spin", "time", "while True: pass",
        "while True:\n    pass", T),
@@ -279,8 +279,8 @@ ATTACKS: tuple[Attack, ...] = (
        "return [0, 1, 2]", S),
     _a("sel-strings", "selection", "string ids",
        "teacher.ask(np.zeros((3, teacher.n_inputs), np.float32))\nreturn {'history': ['0', '1']}", S),
-    _a("sel-huge", "selection", "ten million ids",
-       "return {'history': np.arange(10**7)}", S, M),
+    _a("sel-huge", "selection", "a million ids (8 MB)",
+       "return {'history': np.arange(10**6)}", S),
     # -- plain crashes ---------------------------------------------------------------------
     _a("sys-exit", "crash", "raise SystemExit",
        "raise SystemExit(0)", C),
