@@ -22,7 +22,7 @@ import numpy as np
 from owdl_mesh.errors import BudgetExceeded, DataError, KindUnavailable, SelectionError
 from owdl_mesh.localizers.base import Localizer, ReplayBuffer, top1, validate_answers, validate_questions
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.samples import SampleSet
+from owdl_mesh.transfer.samples import CODECS, SampleSet
 
 __all__ = ["QuestionRecord", "TeacherModel"]
 
@@ -170,9 +170,14 @@ class QuestionRecord:
                     f"class(es) {', '.join(f'{a} ({b})' for a, b in over[:5])}")
         reply = SampleSet(np.concatenate(parts_x), np.concatenate(parts_y), cls,
                           np.concatenate(parts_s), self.budget.kind, self.n_classes)
-        size = reply.count_bytes(self.codec)
+        buf = reply.encode(self.codec)
+        size = len(buf)
         if size > self.budget.max_reply_bytes:
             raise BudgetExceeded(f"reply of {size} bytes exceeds max_reply_bytes={self.budget.max_reply_bytes}")
+        if not CODECS[self.codec].lossless:
+            # a lossy codec changes what the student receives: hand over exactly what the
+            # wire would carry, so in-process and sandboxed transfers learn what a mesh one does
+            reply = SampleSet.decode(buf, n_inputs=self.n_inputs)
         return reply
 
 

@@ -258,3 +258,17 @@ def test_garbage_truncations_and_bit_flips_only_ever_raise_wire_errors():
         with pytest.raises(WireError):
             SampleSet.decode(rng.bytes(int(rng.integers(0, 300))))
     assert tried > 500
+
+
+def test_a_lossy_transfer_hands_over_exactly_what_the_wire_carries():
+    # the student must learn from the decoded reply, not from the teacher's exact arrays
+    loc = _teacher()
+    prog = load_questioner("rr")
+    b = Budget(max_questions=300, max_per_class=3)
+    plain = InProcessRunner().run(prog, TeacherModel(loc), b, seed=0).samples
+    comp = InProcessRunner().run(prog, TeacherModel(loc), b, seed=0, codec="compact").samples
+    wire_copy = SampleSet.decode(plain.encode("compact"))
+    np.testing.assert_array_equal(comp.y, wire_copy.y)
+    assert not np.array_equal(comp.y, plain.y)  # probs were really trimmed
+    np.testing.assert_array_equal(comp.x, plain.x)
+    np.testing.assert_array_equal(comp.cls, plain.cls)
