@@ -58,8 +58,8 @@ from owdl_mesh import qkit
 NAME = "confidence"
 ACCEPTS = ("probs", "ranks", "label")
 USES_REPLAY = False
-PARAMS = {"probe_frac": 0.5, "shortlist": 3, "probes": 4, "max_probes": 16, "moves": 4, "consistency": 1.0,
-          "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 8}
+PARAMS = {"probe_frac": 0.5, "shortlist": 3, "probes": 4, "max_probes": 16, "moves": 4,
+          "consistency": 1.0, "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 8}
 
 
 def _agreement(kind, y_probe, y_base, c_base):
@@ -72,6 +72,7 @@ def _agreement(kind, y_probe, y_base, c_base):
         pos = np.argmax(hit, axis=1)
         return np.where(hit.any(axis=1), 1.0 / (pos + 1.0), 0.0)
     return (qkit.top1(y_probe, kind) == c_base).astype(np.float64)
+
 
 def run(teacher, rng):
     p = teacher.params
