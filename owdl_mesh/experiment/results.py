@@ -339,7 +339,7 @@ class ExperimentResults:
             ax.bar(xs, vals, width, yerr=errs, capsize=2, label=f"classes of stage {g[-1]}")
         ax.set_xticks(np.arange(len(schemes)), schemes)
         ax.set_ylabel(f"top-1 at stage {last} (%)")
-        ax.set_title(f"Forgetting: stage-{last} accuracy by the stage that taught the class (T = {t})")
+        ax.set_title(f"Forgetting: stage-{last} top-1 by the stage that brought the class (T = {t})", fontsize=10)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=8)
         fig.tight_layout()
