@@ -125,3 +125,28 @@ def test_label_only_teacher_serves_rr_and_random():
     for name in ("rr", "random"):
         r = _transfer(t, name)
         assert r.ok and r.samples.kind == "label"
+
+
+@pytest.mark.parametrize("name", ["random", "rr", "entropy", "mixup", "replay"])
+def test_schemes_run_unchanged_in_the_sandbox(name):
+    from owdl_mesh.sandbox import SandboxRunner
+    from owdl_mesh.transfer.runner import InProcessRunner
+
+    prog = load_questioner(name)
+    got = []
+    for runner in (InProcessRunner(), SandboxRunner()):
+        t = _teacher()
+        t.runner = runner
+        kind = pick_kind(t.card(), prog)
+        r = t.transfer(prog, Budget(max_questions=300, max_per_class=3, max_total=100, kind=kind,
+                                    max_replay_per_class=3 if prog.uses_replay else 0), seed=4)
+        if r.error_code == "sandbox.unavailable":
+            pytest.skip(f"no sandbox on this machine: {r.error_message}")
+        assert r.ok, (r.error_code, r.error_message)
+        got.append(r)
+    a, b = got
+    assert "seccomp" in b.layers
+    np.testing.assert_array_equal(a.samples.x, b.samples.x)
+    np.testing.assert_array_equal(a.samples.y, b.samples.y)
+    np.testing.assert_array_equal(a.samples.cls, b.samples.cls)
+    assert a.questions_used == b.questions_used
