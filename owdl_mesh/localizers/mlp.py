@@ -122,6 +122,10 @@ class MLPLocalizer:
     def logits(self, x: Any, batch_size: int = 8192) -> np.ndarray:
         """Raw logits, float32 ``(n, n_classes)``; ``x`` is validated first."""
         q = validate_questions(x, self.n_inputs)
+        if not q.flags.writeable:
+            # Questions decoded off the wire are read-only views of the payload; torch
+            # cannot share non-writable memory, so give it a private copy.
+            q = q.copy()
         out = np.empty((q.shape[0], self.n_classes), np.float32)
         with self._lock, torch.no_grad():
             for i in range(0, q.shape[0], batch_size):

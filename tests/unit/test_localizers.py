@@ -136,3 +136,15 @@ def test_label_only_wrapper_hides_richer_kinds(trained):
     np.testing.assert_array_equal(lo.answer(x, "label"), m.answer(x, "label"))
     with pytest.raises(KindUnavailable):
         lo.answer(x, "probs")
+
+
+def test_mlp_answers_read_only_questions_as_decoded_off_the_wire(trained):
+    # Arrays from owdl_mesh.wire are read-only views of the payload (sandbox frames, Zenoh
+    # envelopes); the MLP must answer them without torch's non-writable warning (an error here).
+    from owdl_mesh import wire
+
+    m, _, _ = trained
+    x = random_rr(np.random.default_rng(5), 8, 100, 10)
+    ro = wire.unpack_array(wire.pack_array(x), "x")
+    assert not ro.flags.writeable
+    np.testing.assert_array_equal(m.answer(ro, "probs"), m.answer(x.copy(), "probs"))
