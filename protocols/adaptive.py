@@ -37,7 +37,7 @@ same T′ (``max_questions``):
 Parameters (``PARAMS``):
 
 - ``init_frac`` (0.4): share of T′ spent on the initial random questions.
-- ``rounds`` (10): refinement rounds.
+- ``rounds`` (20): refinement rounds.
 - ``explore`` (0.3): share of a round spent on coverage.
 - ``cover`` (2.0): a class is "covered" with ``cover·T`` samples.
 - ``seed_frac`` (0.5): share of the initial questions that are seeded, and at least one
@@ -51,7 +51,9 @@ Parameters (``PARAMS``):
   of one class (the ranking of their summed RRF).
 - ``consistency`` (1.0): ranks/label only, weight of ``qkit.consistency`` (N = C only).
 - ``swap_prob`` (0.5), ``tail_from`` (0.5): local moves, as in ``qkit.local_moves``.
-- ``max_shared`` (8): diversity of the kept questions.
+- ``max_shared`` (1): diversity of the kept questions — a class's kept samples share at
+  most one of their k classes while other candidates remain, so T = 2 buys two different
+  regions rather than an elite and its refined child (validation: +4 points at T = 2).
 
 ACCEPTS all three kinds; with ``probs`` it optimises entropy, otherwise stability.
 """
@@ -65,9 +67,9 @@ from owdl_mesh import qkit
 NAME = "adaptive"
 ACCEPTS = ("probs", "ranks", "label")
 USES_REPLAY = False
-PARAMS = {"init_frac": 0.4, "rounds": 10, "explore": 0.3, "cover": 2.0, "seed_frac": 0.5,
+PARAMS = {"init_frac": 0.4, "rounds": 20, "explore": 0.3, "cover": 2.0, "seed_frac": 0.5,
           "elite": 0, "bonus": 0.5, "moves": 4, "crossover": 0.0, "consistency": 1.0,
-          "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 8}
+          "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 1}
 
 
 def _agreement(kind, y_child, y_parent, c_parent):

@@ -44,7 +44,8 @@ def test_improves_elites_beyond_the_lowest_entropy_of_random_questions():
     gaps = []
     for seed in range(4):
         loc = aligned_teacher(seed, "probs")
-        ad = transfer("adaptive", loc, "probs", Tq=1000, seed=seed).samples
+        # diversity off: this measures the elites the refinement reaches, not the T-th pick
+        ad = transfer("adaptive", loc, "probs", Tq=1000, seed=seed, params={"max_shared": 10}).samples
         en = transfer("entropy", loc, "probs", Tq=1000, seed=seed).samples
         gaps.append(qkit.entropy(ad.y).mean() - qkit.entropy(en.y).mean())
     assert max(gaps) < 0 and np.mean(gaps) < -0.05, gaps
@@ -83,3 +84,22 @@ def test_max_total_takes_classes_in_turns():
 def test_tiny_budgets(tq):
     r = transfer("adaptive", aligned_teacher(4, "probs"), "probs", Tq=tq)
     assert r.questions_used == tq and len(r.samples) >= 1
+
+
+def test_kept_samples_of_a_class_are_different_questions():
+    # default max_shared = 1: the T samples of a class share at most one class where the
+    # history allows, instead of an elite and its near-identical refined child
+    s = transfer("adaptive", aligned_teacher(6, "probs"), "probs", T=2, Tq=1000).samples
+    r = qkit.question_rankings(s.x, 10)
+    shared = []
+    for c in np.unique(s.cls):
+        a, b = r[s.cls == c][:2] if (s.cls == c).sum() >= 2 else (None, None)
+        if a is not None:
+            shared.append(len(set(a.tolist()) & set(b.tolist())))
+    assert shared and max(shared) <= 1, shared
+    tight = transfer("adaptive", aligned_teacher(6, "probs"), "probs", T=2, Tq=1000,
+                     params={"max_shared": 10}).samples
+    rt = qkit.question_rankings(tight.x, 10)
+    overlap = [len(set(rt[tight.cls == c][0].tolist()) & set(rt[tight.cls == c][1].tolist()))
+               for c in np.unique(tight.cls) if (tight.cls == c).sum() >= 2]
+    assert np.mean(overlap) > 3, overlap  # without the rule, elites and children pair up
