@@ -260,7 +260,7 @@ def _print_report(r: dict[str, Any]) -> None:
         acc = "-" if s["top1"] is None else f"{s['top1']:.3f}"
         print(f"{s['stage']:<6} {s['teacher']:<11} {acc:>6} {s['bought']:>7} {s['self_replay']:>11}  "
               f"{'ok' if s['ok'] else s['error_code']}")
-    print(f"\nbudget audit (teachers' ledgers, hash chains verified, reconciled with the student's):")
+    print("\nbudget audit (teachers' ledgers, hash chains verified, reconciled with the student's):")
     print(f"{'teacher':<11} {'transfers':>9} {'samples':>8} {'questions':>10} {'bytes':>9}  ledger")
     for n, a in r["audit"].items():
         print(f"{n:<11} {a['transfers']:>9} {a['samples']:>8} {a['questions']:>10} {a['bytes']:>9}  "

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.localizers.mlp import SupervisedConfig
@@ -147,25 +147,14 @@ class ExperimentConfig:
     @classmethod
     def from_dict(cls, d: Any) -> "ExperimentConfig":
         """Build from a map (TOML tables ``world``, ``learning``, ``supervised`` nest); unknown keys rejected."""
-        if not isinstance(d, dict):
-            raise ConfigError(f"experiment settings must be a table (got {type(d).__name__})")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(map(str, d)) - known)
-        if unknown:
-            raise ConfigError(f"unknown experiment setting(s): {', '.join(unknown)} "
-                              f"(known: {', '.join(sorted(known))})")
-        fields = dict(d)
+        fields = known_fields(cls, d, "experiment setting")
         if "world" in fields and isinstance(fields["world"], dict):
             fields["world"] = WorldConfig.from_dict(fields["world"])
         if "learning" in fields and isinstance(fields["learning"], dict):
             fields["learning"] = LearningConfig.from_dict(fields["learning"])
         if "supervised" in fields and isinstance(fields["supervised"], dict):
-            s = fields["supervised"]
-            sk = {f.name for f in dataclasses.fields(SupervisedConfig)}
-            bad = sorted(set(s) - sk)
-            if bad:
-                raise ConfigError(f"unknown supervised setting(s): {', '.join(bad)} (known: {', '.join(sorted(sk))})")
-            fields["supervised"] = SupervisedConfig(**s)
+            fields["supervised"] = SupervisedConfig(
+                **known_fields(SupervisedConfig, fields["supervised"], "supervised setting"))
         for k in ("students", "schemes", "t_values"):
             if k in fields:
                 if not isinstance(fields[k], (list, tuple)):
@@ -176,10 +165,5 @@ class ExperimentConfig:
     @classmethod
     def from_toml(cls, path: str | Path) -> "ExperimentConfig":
         """Read an ``[experiment]`` table (or the whole file if it has none)."""
-        try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+        data = read_toml(path, "experiment config")
         return cls.from_dict(data.get("experiment", data))

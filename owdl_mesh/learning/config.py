@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
 
 __all__ = ["LearningConfig"]
@@ -103,24 +103,12 @@ class LearningConfig:
     @classmethod
     def from_dict(cls, d: Any) -> "LearningConfig":
         """Build from a map; unknown keys are rejected by name."""
-        if not isinstance(d, dict):
-            raise ConfigError(f"learning settings must be a table (got {type(d).__name__})")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(map(str, d)) - known)
-        if unknown:
-            raise ConfigError(f"unknown learning setting(s): {', '.join(unknown)} "
-                              f"(known: {', '.join(sorted(known))})")
-        return cls(**d)
+        return cls(**known_fields(cls, d, "learning setting"))
 
     @classmethod
     def from_toml(cls, path: str | Path, table: str | None = "learning") -> "LearningConfig":
         """Read ``[learning]`` (or the whole file when ``table`` is None) from a TOML file."""
-        try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+        data = read_toml(path, "learning config")
         if table is not None:
             if table not in data:
                 raise ConfigError(f"{path}: no [{table}] table")

@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 
+from owdl_mesh.config import known_fields
 from owdl_mesh.errors import ModelError
 
 __all__ = ["ModelMeta", "MODEL_FORMAT", "save_model_file", "load_model_file", "atomic_write"]
@@ -69,12 +70,7 @@ class ModelMeta:
 
     @classmethod
     def from_dict(cls, d: Any) -> "ModelMeta":
-        if not isinstance(d, dict):
-            raise ModelError(f"model metadata must be a map (got {type(d).__name__})")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ModelError(f"unknown model metadata key(s): {', '.join(unknown)}")
+        known_fields(cls, d, "model metadata key", error=ModelError)
         try:
             return cls(**{**d, "kinds": tuple(d.get("kinds", ())),
                           "classes": tuple(int(c) for c in d.get("classes", ())),

@@ -34,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from owdl_mesh import wire
 from owdl_mesh.errors import ConfigError, DecodeError, OwdlError, VersionError
-from owdl_mesh.transfer.budget import KINDS, Budget
+from owdl_mesh.transfer.budget import Budget
 
 __all__ = [
     "PROTO", "PROTOCOL_VERSION", "OPS", "ID_PATTERN", "MAX_REQUEST_BYTES", "CHUNK_BYTES",

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import threading
 import time
-import tomllib
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -46,6 +45,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from owdl_mesh.config import read_toml
 from owdl_mesh.errors import AccessDenied, BudgetExceeded, BudgetRefused, ConfigError, OwdlError
 from owdl_mesh.mesh.envelope import LocalizeBody, Request, TransferBody
 from owdl_mesh.transfer.budget import Budget
@@ -161,12 +161,7 @@ class PolicyConfig(BaseModel):
 
 def load_policy(path: str | Path) -> PolicyConfig:
     """Read ``[policy]`` from a TOML file (the whole file may be just that table)."""
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"cannot read policy file {path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"policy file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "policy file")
     unknown = sorted(set(data) - {"policy"})
     if unknown:
         raise ConfigError(f"policy file {path}: unknown table(s) {', '.join(unknown)} (expected [policy])")

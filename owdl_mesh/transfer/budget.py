@@ -28,6 +28,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from owdl_mesh.config import known_fields
 from owdl_mesh.errors import BudgetRefused, ConfigError
 
 __all__ = ["KINDS", "KIND_RICHNESS", "Budget"]
@@ -108,11 +109,4 @@ class Budget:
     @classmethod
     def from_dict(cls, d: Any) -> "Budget":
         """Build from a decoded map; unknown keys are rejected with a message naming them."""
-        if not isinstance(d, dict):
-            raise ConfigError(f"budget must be a map (got {type(d).__name__})")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(map(str, d)) - known)
-        if unknown:
-            raise ConfigError(f"unknown budget field(s): {', '.join(unknown)} "
-                              f"(known: {', '.join(sorted(known))})")
-        return cls(**d)
+        return cls(**known_fields(cls, d, "budget field"))

@@ -31,6 +31,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
+from owdl_mesh.config import known_fields
 from owdl_mesh.errors import BudgetRefused, ConfigError, KindUnavailable, OwdlError
 from owdl_mesh.transfer.budget import KIND_RICHNESS, KINDS, Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
@@ -116,12 +117,7 @@ class Card:
     @classmethod
     def from_dict(cls, d: Any) -> "Card":
         """Build from a decoded map; unknown or missing keys are rejected by name."""
-        if not isinstance(d, dict):
-            raise ConfigError(f"a card must be a map (got {type(d).__name__})")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(map(str, d)) - known)
-        if unknown:
-            raise ConfigError(f"unknown card field(s): {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+        known_fields(cls, d, "card field")
         required = {"robot_id", "kinds", "caps", "replay", "n_inputs", "n_classes"}
         missing = sorted(required - set(d))
         if missing:

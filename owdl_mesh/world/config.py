@@ -14,12 +14,9 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    tomllib = None  # type: ignore[assignment]
 from owdl_mesh.world.sessions import ALL_SESSIONS
 
 __all__ = ["WorldConfig", "FORMAT_VERSION"]
@@ -156,11 +153,7 @@ class WorldConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> WorldConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ConfigError(f"unknown world settings {unknown} (known: {sorted(names)})")
-        kw = dict(data)
+        kw = known_fields(cls, data, "world setting")
         for key in ("resolution", "sessions"):
             if key in kw and isinstance(kw[key], list):
                 kw[key] = tuple(kw[key])
@@ -173,14 +166,7 @@ class WorldConfig:
     def from_toml(cls, path: str | Path) -> WorldConfig:
         """Read a TOML file: keys at top level or under a ``[world]`` table; unknown keys rejected."""
         p = Path(path)
-        if tomllib is None:
-            raise ConfigError("reading TOML needs Python >= 3.11 (tomllib)")
-        try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"world config file not found: {p}") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"bad TOML in {p}: {exc}") from None
+        data = read_toml(p, "world config file")
         if "world" in data and isinstance(data["world"], dict):
             extra = sorted(set(data) - {"world"})
             if extra:

@@ -19,7 +19,6 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
-import pytest
 
 from owdl_mesh.localizers import PrototypeLocalizer, ReplayBuffer
 from owdl_mesh.mesh import ZenohOptions, open_session

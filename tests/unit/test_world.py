@@ -65,10 +65,10 @@ def test_from_toml_reads_and_rejects_unknown_keys(tmp_path):
     cfg = WorldConfig.from_toml(p)
     assert (cfg.seed, cfg.resolution, cfg.difficulty) == (4, (80, 60), 0.4)
     p.write_text("seed = 4\ncolour = 'red'\n")
-    with pytest.raises(ConfigError, match=r"unknown world settings \['colour'\]"):
+    with pytest.raises(ConfigError, match=r"unknown world setting\(s\): colour"):
         WorldConfig.from_toml(p)
     p.write_text("seed = [\n")
-    with pytest.raises(ConfigError, match="bad TOML"):
+    with pytest.raises(ConfigError, match="not valid TOML"):
         WorldConfig.from_toml(p)
 
 
