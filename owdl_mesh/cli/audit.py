@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("ledger", help="ledger file (SQLite)")
     p.add_argument("--against", metavar="LEDGER",
                    help="the other side's ledger: reconcile the two by transfer id")
-    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     p.set_defaults(func=cmd_audit)
 
 

@@ -56,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--unsandboxed", action="store_true",
                    help="teachers run questioners in-process (only if the sandbox cannot run here)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     p.set_defaults(func=cmd_demo)
 
 

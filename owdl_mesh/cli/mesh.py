@@ -82,8 +82,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("peers", help="list the teachers alive in a fleet and their cards")
     p.add_argument("--fleet", default=DEFAULT_FLEET)
     p.add_argument("--robot", default="owdl-cli", help="requester id for the card queries")
-    p.add_argument("--timeout", type=float, default=3.0)
-    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.add_argument("--timeout", type=float, default=3.0,
+                   help="seconds to wait for liveliness tokens and cards (default 3)")
+    p.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_peers)
 
@@ -102,9 +104,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     x.add_argument("--codec", default="plain")
     x.add_argument("--out", help="write the sample set here (owdl sample-set bytes)")
     x.add_argument("--ledger", help="append this transfer to a ledger (SQLite)")
-    x.add_argument("--timeout", type=float, default=30.0)
+    x.add_argument("--timeout", type=float, default=30.0,
+                   help="seconds the transfer may take end to end beyond its wall-time budget (default 30)")
     x.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the teacher")
-    x.add_argument("--format", choices=("table", "json"), default="table")
+    x.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     add_zenoh_arguments(x)
     x.set_defaults(func=cmd_transfer)
 
@@ -113,7 +117,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", required=True, help="this robot's id (a key chunk)")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet namespace (owdl/<fleet>/…)")
     p.add_argument("--ledger", help="ledger file (default: <robot>.ledger.db in the cwd)")
-    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
 
 
 def _log(msg: str) -> None:
