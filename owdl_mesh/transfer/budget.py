@@ -15,7 +15,8 @@ field                  meaning                                                  
 ``kind``               answer kind the questioner sees: probs | ranks | label   host record
 ``wall_time_s``        wall-clock time of the whole transfer                    runner
 ``think_time_s``       the questioner's own CPU time (model time excluded)      runner
-``memory_mb``          address space of a sandboxed questioner                  sandbox
+``memory_mb``          a sandboxed questioner's own memory (MiB, on top of the  sandbox
+                       child runtime's ~190 MiB; see docs/security.md)
 =====================  =======================================================  ============
 
 KT cost is the number of samples that cross the channel (paper: T per class); bytes are
