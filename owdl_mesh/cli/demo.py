@@ -42,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--world", choices=("quick", "tiny", "default"), default="quick",
                    help="synthetic world preset (default: quick)")
     p.add_argument("--questioner", default="entropy", help="questioner the student sends")
+    p.add_argument("--codec", default="plain",
+                   help="sample-set codec the student asks for (plain, compact, compact8)")
     p.add_argument("--T", type=int, default=10, dest="T", help="samples per class bought (KT cost)")
     p.add_argument("--questions", type=int, default=10_000, help="T′: questions per transfer")
     p.add_argument("--teachers", type=int, default=3)
@@ -206,7 +208,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
              f"({args.questioner}, T={args.T}, T′={args.questions})")
         cmd = [*py, "peer", "student", "--robot", "student", "--fleet", FLEET,
                "--model", plan["robots"]["student"]["model"], "--teachers", ",".join(teachers),
-               "--questioner", args.questioner, "--max-per-class", str(args.T),
+               "--questioner", args.questioner, "--codec", args.codec,
+               "--max-per-class", str(args.T),
                "--max-questions", str(args.questions), "--test", str(work / "test.npz"),
                "--checkpoints", str(work / "checkpoints"), "--ledger", str(work / "student.db"),
                "--epochs", str(args.kd_epochs), "--hidden", str(args.hidden), "--format", "json",
@@ -228,7 +231,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _log("[5/5] audit: verifying ledger chains and reconciling each teacher with the student")
     audits = {n: audit(str(work / f"{n}.db"), str(work / "student.db")) for n in teachers}
     s_audit = audit(str(work / "student.db"))
-    report = {"world": args.world, "questioner": args.questioner, "T": args.T,
+    report = {"world": args.world, "questioner": args.questioner, "codec": args.codec, "T": args.T,
               "sandboxed": not unsandboxed, "plan": plan, "student": student_out,
               "audit": {n: {"verified": a["verified"], "rows": a["rows"],
                             "reconciled": a["reconciliation"]["ok"],
@@ -250,7 +253,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _print_report(r: dict[str, Any]) -> None:
     st = r["student"]
     test = r["plan"]["test"]
-    print(f"\nowdl demo — {r['questioner']} questioner, T={r['T']} samples/class, "
+    print(f"\nowdl demo — {r['questioner']} questioner, {r['codec']} codec, T={r['T']} samples/class, "
           f"{'sandboxed' if r['sandboxed'] else 'UNSANDBOXED'} on the teachers; "
           f"test: {test['n']} views of {test['classes']} classes ({test['session']})")
     print(f"{'stage':<6} {'teacher':<11} {'top-1':>6} {'bought':>7} {'self-replay':>11}  outcome")

@@ -66,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "files or module:attr); each teacher gets the first its card can serve")
     s.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")
     s.add_argument("--max-questions", type=int, default=10_000, help="T′: questions per transfer")
+    s.add_argument("--codec", default="plain",
+                   help="sample-set codecs in order of preference (comma-separated, e.g. "
+                   "compact,plain); each teacher gets the first its card offers")
     s.add_argument("--test", help=".npz with x and cls to evaluate each stage on")
     s.add_argument("--checkpoints", help="folder for stage-<i>.pt (atomic writes)")
     s.add_argument("--epochs", type=int, default=None, help="distillation epochs (default: config)")
@@ -234,6 +237,26 @@ def _rich(kind: str) -> int:
 
 # -- student ----------------------------------------------------------------------------
 
+def _codec_preferences(text: str) -> list[str]:
+    """Parse ``--codec a,b``; every name must be a codec this installation can decode."""
+    from owdl_mesh.transfer.samples import CODECS
+
+    names = [c for c in text.split(",") if c]
+    unknown = [c for c in names if c not in CODECS]
+    if not names or unknown:
+        raise ConfigError(f"--codec must list known sample-set codecs (known: "
+                          f"{', '.join(sorted(CODECS))}; got {text!r})")
+    return names
+
+
+def _pick_codec(card: Any, preferences: list[str]) -> str:
+    """The first preferred codec the teacher's card offers; ``plain`` every teacher speaks."""
+    for c in preferences:
+        if c in card.codecs:
+            return c
+    return "plain"
+
+
 def cmd_student(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -294,26 +317,33 @@ def cmd_student(args: argparse.Namespace) -> int:
             candidates = [load_questioner(q) for q in args.questioner.split(",") if q]
             if not candidates:
                 raise ConfigError("--questioner needs at least one questioner")
+            codecs = _codec_preferences(args.codec)
             learner = ContinualLearner(student, candidates[0], budget, config,
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
                                        on_event=progress)
             stage0 = learner.evaluate(student)
             reports = []
+            stage_codecs: list[str] = []
             for i, link in enumerate(links, start=1):
                 # the learner's own loop is run() over one questioner; here each teacher's
                 # card picks from the preference list first, then one stage runs as usual
                 try:
-                    learner.program, kind = choose_questioner(link.card(), candidates)
-                    _log(f"[stage {i}] {link.robot_id} gets {learner.program.name} ({kind} answers)")
+                    card = link.card()
+                    learner.program, kind = choose_questioner(card, candidates)
+                    learner.codec = _pick_codec(card, codecs)
+                    _log(f"[stage {i}] {link.robot_id} gets {learner.program.name} ({kind} answers, "
+                         f"{learner.codec} codec)")
                 except OwdlError as exc:
                     _log(f"[stage {i}] {link.robot_id}: no usable questioner or card "
                          f"[{exc.code}] {exc}; the stage will fail and the student is kept")
+                stage_codecs.append(learner.codec)
                 reports.append(learner.stage(link, i))
     finally:
         session.close()
         ledger.close()
     out = {"robot": args.robot, "questioner": args.questioner, "T": args.max_per_class,
            "questioners": [r.transfer.get("questioner") for r in reports],
+           "codecs": stage_codecs,
            "stage0": None if stage0 is None else stage0.top1,
            "stages": [{"stage": r.stage, "teacher": r.teacher, "ok": r.ok,
                        "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,

@@ -118,10 +118,12 @@ def test_questioner_plugin_by_entry_point(tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_on_the_tiny_world(tmp_path):
+@pytest.mark.parametrize("codec", ["plain", "compact"])
+def test_demo_on_the_tiny_world(tmp_path, codec):
     r = _run(["demo", "--world", "tiny", "--hidden", "64", "--epochs", "5", "--kd-epochs", "2",
               "--classes", "4", "--questions", "2000", "--T", "5", "--workdir", str(tmp_path / "d"),
-              "--format", "json"], env={**os.environ, "OWDL_CACHE": str(tmp_path / "cache")})
+              "--codec", codec, "--format", "json"],
+             env={**os.environ, "OWDL_CACHE": str(tmp_path / "cache")})
     assert r.returncode == 0, r.stderr[-3000:]
     rep = json.loads(r.stdout)
     stages = rep["student"]["stages"]
@@ -131,4 +133,10 @@ def test_demo_on_the_tiny_world(tmp_path):
     for name, a in rep["audit"].items():
         assert a["verified"] and a["reconciled"] and a["transfers"] == 1, (name, a)
     assert rep["student_ledger_rows"] == 3
+    assert rep["codec"] == codec and rep["student"]["codecs"] == [codec] * 3
+    # the tiny world has 16 classes: float32 x + float32 probs is 128 B a sample; compact
+    # sends k-hot questions as class ids and the top probabilities as float16
+    per_sample = [a["bytes"] / a["samples"] for a in rep["audit"].values()]
+    ref = 2 * 4 * 16
+    assert all((b < ref / 2) if codec == "compact" else (b > ref) for b in per_sample), per_sample
     assert "[4/5] learn" in r.stderr and "top-1 accuracy" in r.stderr
