@@ -25,6 +25,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from owdl_mesh import qkit
 from owdl_mesh.errors import DataError, KindUnavailable
 
 __all__ = [
@@ -97,15 +98,11 @@ def answers_from_ranking(ranking: np.ndarray, kind: str, rank_depth: int = DEFAU
 
 
 def top1(y: np.ndarray, kind: str) -> np.ndarray:
-    """The top-1 class of each answer row, int64 ``(n,)``."""
-    a = np.asarray(y)
-    if kind == "probs":
-        return np.argmax(a, axis=1).astype(np.int64)
-    if kind == "ranks":
-        return a[:, 0].astype(np.int64)
-    if kind == "label":
-        return a.astype(np.int64).reshape(-1)
-    raise KindUnavailable(f"unknown answer kind {kind!r}")
+    """The top-1 class of each answer row, int64 ``(n,)`` (:func:`owdl_mesh.qkit.top1`, which
+    questioners use too, with the kind checked)."""
+    if kind not in ("probs", "ranks", "label"):
+        raise KindUnavailable(f"unknown answer kind {kind!r}")
+    return qkit.top1(y, kind)
 
 
 def validate_answers(y: object, kind: str, n: int, n_classes: int, rank_depth: int) -> np.ndarray:
