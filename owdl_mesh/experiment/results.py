@@ -316,12 +316,7 @@ class ExperimentResults:
         ax.set_xlabel("T (samples per class bought from each teacher)")
         ax.set_ylabel(f"top-1 accuracy after stage {last} (%)")
         ax.set_title(f"Top-1 vs KT cost (mean ± std over {len(self.prepared)} students)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        paths.append(out / "top1_vs_T.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        paths.append(_finish(fig, ax, out / "top1_vs_T.png"))
 
         t = self.forgetting_t()
         groups = self._groups()
@@ -340,12 +335,7 @@ class ExperimentResults:
         ax.set_xticks(np.arange(len(schemes)), schemes)
         ax.set_ylabel(f"top-1 at stage {last} (%)")
         ax.set_title(f"Forgetting: stage-{last} top-1 by the stage that brought the class (T = {t})", fontsize=10)
-        ax.grid(alpha=0.3, axis="y")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        paths.append(out / "forgetting.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        paths.append(_finish(fig, ax, out / "forgetting.png", grid_axis="y"))
 
         fig, ax = plt.subplots(figsize=(6.4, 4.4))
         for scheme in self.config["schemes"]:
@@ -357,10 +347,17 @@ class ExperimentResults:
         ax.set_xscale("log")
         ax.set_xlabel(f"reply bytes per transfer (codec {self.config.get('codec', 'plain')})")
         ax.set_ylabel(f"top-1 after stage {last} (%)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        paths.append(out / "top1_vs_bytes.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        paths.append(_finish(fig, ax, out / "top1_vs_bytes.png"))
         return paths
+
+
+def _finish(fig: Any, ax: Any, path: Path, grid_axis: str = "both") -> Path:
+    """The common tail of every plot: light grid, small legend, tight layout, PNG, close."""
+    import matplotlib.pyplot as plt
+
+    ax.grid(alpha=0.3, axis=grid_axis)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
