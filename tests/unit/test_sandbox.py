@@ -78,6 +78,29 @@ def test_protocol_same_result_as_in_process(name, kind, runner, teacher):
     assert a.reply_bytes == b.reply_bytes
 
 
+@pytest.mark.parametrize("kind", ["probs", "ranks"])
+def test_lookalike_with_a_view_prior_same_result_as_in_process(kind, runner, teacher):
+    # the prior is a few KB of text in the parameters: decoded the same way in the child
+    from owdl_mesh.learning.prior import ViewPrior
+
+    rng = np.random.default_rng(3)
+    x = random_rr(rng, 400, 100, 10)
+    prior = ViewPrior.from_views(x, np.argmax(x, axis=1), 10).encode()
+    program = load_questioner("lookalike")
+    budget = BUDGET.replace(kind=kind)
+    a = runner.run(program, teacher, budget, seed=2, params={"prior": prior})
+    b = InProcessRunner().run(program, teacher, budget, seed=2, params={"prior": prior})
+    assert a.ok and b.ok, (a.error_message, b.error_message, a.stderr[-500:])
+    for field in ("x", "y", "cls", "source"):
+        np.testing.assert_array_equal(getattr(a.samples, field), getattr(b.samples, field))
+
+
+def test_malformed_view_prior_fails_the_transfer_cleanly(runner, teacher):
+    r = runner.run(load_questioner("lookalike"), teacher, BUDGET, seed=0, params={"prior": "v1;1;1;zz"})
+    assert not r.ok and r.error_code == "questioner.crashed"
+    assert "prior" in (r.error_message or "") or "hex" in (r.error_message or "")
+
+
 # -- layers and fail-closed ----------------------------------------------------------------
 def test_layers_reported_and_seen_by_the_kernel():
     with SandboxPool(0) as pool:
