@@ -108,6 +108,8 @@ def prepare(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                                seed=args.seed + j, session=session)
         path = work / f"{name}.pt"
         model.save(path)
+        if j == 0:  # the student's own views: its view prior for questioners that take one
+            np.savez(work / "student-views.npz", x=own.x, cls=own.cls)
         union |= {int(c) for c in classes}
         out["robots"][name] = {"session": session, "classes": sorted(int(c) for c in classes),
                                "model": str(path), "train": len(own)}
@@ -211,6 +213,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                "--questioner", args.questioner, "--codec", args.codec,
                "--max-per-class", str(args.T),
                "--max-questions", str(args.questions), "--test", str(work / "test.npz"),
+               "--views", str(work / "student-views.npz"),
                "--checkpoints", str(work / "checkpoints"), "--ledger", str(work / "student.db"),
                "--epochs", str(args.kd_epochs), "--hidden", str(args.hidden), "--format", "json",
                "--no-multicast-scouting"]

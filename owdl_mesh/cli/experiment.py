@@ -8,6 +8,7 @@ Progress goes to stderr.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -48,6 +49,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="initial models: supervised MLP, or per-robot GCN distilled into the MLP")
     p.add_argument("--compare-routes", action="store_true", help="also report the other route's stage-0 accuracy")
     p.add_argument("--no-upper-bound", action="store_true", help="skip the supervised upper bound")
+    p.add_argument("--eval-session", default=None,
+                   help="views scored: test (default; for reported results), validation (a training "
+                        "session no robot uses; tune here) or a session name")
+    p.add_argument("--world-seed", type=int, default=None,
+                   help="seed of the synthetic world (a different campus; built and cached on first use)")
+    p.add_argument("--paper-protocol", action="store_true",
+                   help="self-replay through random RR questions with the earlier distillation "
+                        "settings (LearningConfig.paper), as the paper's protocol ran before issue 9")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=int, default=None, help="processes (default 2)")
     p.add_argument("--out", type=Path, default=Path("results/experiment"),
@@ -71,6 +80,14 @@ def build_config(args: argparse.Namespace):
     changes: dict = {}
     if args.world is not None:
         changes["world"] = getattr(WorldConfig, args.world)()
+    if args.world_seed is not None:
+        changes["world"] = dataclasses.replace(changes.get("world") or cfg.world, seed=args.world_seed)
+    if args.paper_protocol:
+        base = changes.get("learning") or cfg.learning
+        changes["learning"] = type(base).paper(hidden=base.hidden, epochs=base.epochs,
+                                               seed=base.seed)
+    if args.eval_session is not None:
+        changes["eval_session"] = args.eval_session
     for name in ("schemes", "t_values", "students", "stages", "questions", "codec", "seed", "workers"):
         v = getattr(args, name)
         if v is not None:

@@ -70,6 +70,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="sample-set codecs in order of preference (comma-separated, e.g. "
                    "compact,plain); each teacher gets the first its card offers")
     s.add_argument("--test", help=".npz with x and cls to evaluate each stage on")
+    s.add_argument("--views", help=".npz with x and cls: the student's own labelled views; they "
+                                   "never leave the student, their view prior travels to questioners "
+                                   "that declare a 'prior' parameter (lookalike)")
     s.add_argument("--checkpoints", help="folder for stage-<i>.pt (atomic writes)")
     s.add_argument("--epochs", type=int, default=None, help="distillation epochs (default: config)")
     s.add_argument("--hidden", type=int, default=None, help="student hidden width")
@@ -257,6 +260,27 @@ def _pick_codec(card: Any, preferences: list[str]) -> str:
     return "plain"
 
 
+def _load_views(path: str, n_inputs: int) -> tuple[Any, Any]:
+    """``(x, cls)`` from an .npz of labelled views, checked: ConfigError names what is wrong."""
+    import numpy as np
+
+    if not Path(path).is_file():
+        raise ConfigError(f"views file {path!r} does not exist")
+    try:
+        with np.load(path) as z:
+            x, c = np.asarray(z["x"], np.float32), np.asarray(z["cls"]).reshape(-1)
+    except KeyError as exc:
+        raise ConfigError(f"views file {path!r} needs arrays 'x' and 'cls' (missing {exc})") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"views file {path!r} is not a readable .npz: {exc}") from None
+    if x.ndim != 2 or x.shape[1] != n_inputs or x.shape[0] != c.size or c.size == 0:
+        raise ConfigError(f"views file {path!r}: x must be (n, {n_inputs}) and cls (n,) "
+                          f"(got {x.shape} and {c.shape})")
+    if not np.isfinite(x).all() or not np.issubdtype(c.dtype, np.integer):
+        raise ConfigError(f"views file {path!r}: x must be finite and cls integer class ids")
+    return x, c.astype(np.int64)
+
+
 def cmd_student(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -276,6 +300,9 @@ def cmd_student(args: argparse.Namespace) -> int:
     if args.test:
         with np.load(args.test) as z:
             evaluation = (z["x"].astype(np.float32), z["cls"].astype(np.int64))
+    own_views = None
+    if args.views:
+        own_views = _load_views(args.views, student.n_inputs)
     overrides: dict[str, Any] = {}
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
@@ -320,7 +347,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             codecs = _codec_preferences(args.codec)
             learner = ContinualLearner(student, candidates[0], budget, config,
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
-                                       on_event=progress)
+                                       on_event=progress, own_views=own_views)
             stage0 = learner.evaluate(student)
             reports = []
             stage_codecs: list[str] = []

@@ -13,11 +13,13 @@ from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.localizers.mlp import SupervisedConfig
 from owdl_mesh.world.config import WorldConfig
 
-__all__ = ["ExperimentConfig", "TEACHER_TYPES", "INIT_ROUTES", "PAPER_SCHEMES"]
+__all__ = ["ExperimentConfig", "TEACHER_TYPES", "INIT_ROUTES", "PAPER_SCHEMES", "DEFAULT_SCHEMES"]
 
 TEACHER_TYPES = ("mlp", "retrieval", "label")
 INIT_ROUTES = ("supervised", "gcn")
 PAPER_SCHEMES = ("random", "rr", "entropy", "mixup", "replay")
+#: The default sweep: the paper's five schemes and the project's data-free ``lookalike``.
+DEFAULT_SCHEMES = PAPER_SCHEMES + ("lookalike",)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,6 +61,12 @@ class ExperimentConfig:
         Train the supervised upper bound (all four robots' real data) per student.
     forgetting_t:
         T of the forgetting plot (nearest value of the sweep).
+    eval_session:
+        Which views every stage is scored on: ``test`` (the test session 2012-08-04, for
+        reported results), ``validation`` (the last training session that no robot of the
+        run uses — 2012-03-17 with the default 6 students and 3 stages — for tuning and
+        ablations), or a session name. Tune on ``validation`` or other world seeds, never
+        on ``test``.
     seed:
         Seed of every draw (classes-in-charge, subsets, inits, questioners).
     workers:
@@ -73,7 +81,7 @@ class ExperimentConfig:
     stages: int = 3
     classes_per_robot: int = 10
     samples_per_class: int = 100
-    schemes: tuple[str, ...] = PAPER_SCHEMES
+    schemes: tuple[str, ...] = DEFAULT_SCHEMES
     t_values: tuple[int, ...] = (1, 2, 5, 10, 20, 50, 100)
     questions: int = 10_000
     teacher_type: str = "mlp"
@@ -83,6 +91,7 @@ class ExperimentConfig:
     compare_routes: bool = False
     upper_bound: bool = True
     forgetting_t: int = 10
+    eval_session: str = "test"
     seed: int = 0
     workers: int = 2
     learning: LearningConfig = field(default_factory=LearningConfig)
@@ -112,6 +121,9 @@ class ExperimentConfig:
         object.__setattr__(self, "schemes", schemes)
         if self.teacher_type not in TEACHER_TYPES:
             raise ConfigError(f"teacher_type must be one of {', '.join(TEACHER_TYPES)} (got {self.teacher_type!r})")
+        if not isinstance(self.eval_session, str) or not self.eval_session:
+            raise ConfigError(f"eval_session must be 'test', 'validation' or a session name "
+                              f"(got {self.eval_session!r})")
         if self.init_route not in INIT_ROUTES:
             raise ConfigError(f"init_route must be one of {', '.join(INIT_ROUTES)} (got {self.init_route!r})")
         for name, typ in (("world", WorldConfig), ("learning", LearningConfig),

@@ -4,7 +4,9 @@ Row fields (one per student × scheme × T × stage): ``student scheme T stage t
 error_code top1 acc_s0 … acc_s<stages> bought self_replay train_size reply_bytes
 questions_used wall_s``. ``acc_s<g>`` is the stage-g accuracy on the test views of the
 classes first brought at stage g (0 = the student's own), the forgetting analysis;
-``reply_bytes`` is ``SampleSet.count_bytes`` of the reply with the run's codec. Standard
+``reply_bytes`` is ``SampleSet.count_bytes`` of the reply with the run's codec;
+``params_bytes`` the questioner parameters sent with the request (the ``lookalike`` view
+prior), msgpack-encoded as on the wire. Standard
 deviations are population std (ddof = 0) over students.
 """
 
@@ -23,7 +25,8 @@ import numpy as np
 __all__ = ["ExperimentResults"]
 
 _CSV_FIELDS_HEAD = ["student", "scheme", "T", "stage", "teacher", "ok", "error_code", "top1"]
-_CSV_FIELDS_TAIL = ["bought", "self_replay", "train_size", "reply_bytes", "questions_used", "wall_s"]
+_CSV_FIELDS_TAIL = ["bought", "self_replay", "train_size", "reply_bytes", "params_bytes",
+                    "questions_used", "wall_s"]
 
 
 def _ms(values: list[float | None]) -> tuple[float | None, float | None, int]:
@@ -68,6 +71,7 @@ class ExperimentResults:
                                            "top1_std": s, "n": n, "failed": sum(not r["ok"] for r in sel),
                                            "error_codes": sorted({r["error_code"] for r in sel if r["error_code"]}),
                                            "reply_bytes_mean": _ms([r["reply_bytes"] for r in sel])[0],
+                                           "params_bytes_mean": _ms([r.get("params_bytes", 0) for r in sel])[0],
                                            "bought_mean": _ms([r["bought"] for r in sel])[0]}
                     for g in self._groups():
                         gm, gs, _ = _ms([r.get(g) for r in sel])
@@ -134,6 +138,10 @@ class ExperimentResults:
         if claims:
             out.append("paper's claims on this run:")
             out.append(claims)
+        targets = self.targets_text()
+        if targets:
+            out.append("quality targets (issue 9) on this run:")
+            out.append(targets)
         out.append(f"wall time: {self.wall_s:.1f} s")
         return "\n".join(out)
 
@@ -247,19 +255,87 @@ class ExperimentResults:
                                     for s, v in fg.items()}})
         return out
 
+    def group_drift(self, scheme: str, t: int) -> dict[int, float] | None:
+        """Per class group g < stages: acc_g right after stage g − acc_g at the final stage
+        (mean over students; group 0 from the stage-0 floor), in accuracy units."""
+        last = self.stages
+        out: dict[int, list[float]] = {}
+        for p in self.prepared:
+            rows = {r["stage"]: r for r in self.rows
+                    if r["student"] == p["student"] and r["scheme"] == scheme and r["T"] == t}
+            if last not in rows:
+                continue
+            for g in range(last):
+                before = p["floor"].get(f"acc_s{g}") if g == 0 else rows.get(g, {}).get(f"acc_s{g}")
+                after = rows[last].get(f"acc_s{g}")
+                if before is not None and after is not None:
+                    out.setdefault(g, []).append(before - after)
+        return {g: float(np.mean(v)) for g, v in sorted(out.items())} if out else None
+
+    #: Data-free schemes the quality targets are judged for (issue 9), when run.
+    TARGET_SCHEMES = ("lookalike",)
+
+    def targets(self) -> list[dict[str, Any]]:
+        """The quality targets of a data-free scheme (issue 9), by rules fixed before the final run.
+
+        On the final stage's top-1, mean over students: (1) ≥ 0.75 × the upper bound at
+        T = 1; (2) ≥ 0.95 × the upper bound at T = 10; (3) ≥ replay at every T ≥ 2 of the
+        sweep (no tolerance); (4) at T = 10 the student's own classes within 5 points of
+        their stage-0 accuracy and every teacher's classes within 10 points of their
+        accuracy right after the stage that brought them. A rule whose inputs were not run
+        is left out.
+        """
+        last = self.stages
+        summ = {(r["scheme"], r["T"]): r for r in self.summary() if r["stage"] == last}
+        ts = list(self.config["t_values"])
+        ub = self.reference("upper")["top1_mean"]
+        out: list[dict[str, Any]] = []
+        for s in self.TARGET_SCHEMES:
+            if s not in self.config["schemes"]:
+                continue
+            for t, frac in ((1, 0.75), (10, 0.95)):
+                if ub is not None and (s, t) in summ:
+                    a = summ[(s, t)]["top1_mean"]
+                    out.append({"scheme": s, "target": f">= {frac:.2f} x upper bound at T={t}",
+                                "holds": a >= frac * ub,
+                                "numbers": {"top-1": round(100 * a, 1), "x UB": round(a / ub, 3),
+                                            "needed": round(100 * frac * ub, 1)}})
+            if "replay" in self.config["schemes"]:
+                gaps = {t: summ[(s, t)]["top1_mean"] - summ[("replay", t)]["top1_mean"]
+                        for t in ts if t >= 2 and (s, t) in summ and ("replay", t) in summ}
+                if gaps:
+                    out.append({"scheme": s, "target": ">= replay at every T >= 2",
+                                "holds": all(g >= 0 for g in gaps.values()),
+                                "numbers": {f"T={t}": round(100 * g, 1) for t, g in gaps.items()}})
+            drift = self.group_drift(s, 10) if 10 in ts else None
+            if drift:
+                ok = all(d <= (0.05 if g == 0 else 0.10) for g, d in drift.items())
+                out.append({"scheme": s, "target": "T=10: own classes within 5 points, teachers' within 10",
+                            "holds": ok, "numbers": {f"group {g} drop": round(100 * d, 1)
+                                                     for g, d in drift.items()}})
+        return out
+
+    def targets_text(self) -> str:
+        lines = []
+        for c in self.targets():
+            mark = "met" if c["holds"] else "missed"
+            nums = ", ".join(f"{k} {v}" for k, v in c["numbers"].items())
+            lines.append(f"- {c['scheme']} {c['target']}: {mark} ({nums})")
+        return "\n".join(lines)
+
     def claims_text(self) -> str:
         lines = []
         for c in self.claims():
             mark = {True: "holds", False: "does not hold", None: "n/a"}[c["holds"]]
             nums = ", ".join(f"{k} {v}" for k, v in c["numbers"].items())
-            lines.append(f"- {c['claim']}: **{mark}** ({nums}; rule: {c['rule']})")
+            lines.append(f"- {c['claim']}: {mark} ({nums}; rule: {c['rule']})")
         return "\n".join(lines)
 
     # -- files ------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return {"format": "owdl.experiment", "version": 1, "config": self.config,
                 "wall_s": self.wall_s, "floor": self.reference("floor"), "upper": self.reference("upper"),
-                "routes": self.routes(), "claims": self.claims(), "summary": self.summary(), "prepared": self.prepared,
+                "routes": self.routes(), "claims": self.claims(), "targets": self.targets(), "summary": self.summary(), "prepared": self.prepared,
                 "rows": self.rows}
 
     def write_json(self, path: str | Path) -> Path:

@@ -62,7 +62,7 @@ def _prepare(config: ExperimentConfig, student: int, workdir: str) -> dict[str, 
     t0 = time.monotonic()
     world = _world(config)
     robots = scenario.robots_of(world, config, student)
-    xt, ct = scenario.test_set(world, robots)
+    xt, ct = scenario.test_set(world, robots, scenario.eval_session(world, config))
     groups = scenario.stage_groups(robots)
     out: dict[str, Any] = {"student": student, "robots": [
         {"name": r.name, "session": r.session, "classes": list(r.classes)} for r in robots],
@@ -101,6 +101,7 @@ def _eval_row(ev, groups: dict[int, tuple[int, ...]]) -> dict[str, Any]:
 
 def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str) -> list[dict[str, Any]]:
     from owdl_mesh.learning.learner import ContinualLearner
+    from owdl_mesh.learning.prior import ViewPrior
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.transfer.budget import KINDS, Budget
     from owdl_mesh.transfer.link import LocalTeacher
@@ -108,7 +109,7 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
 
     world = _world(config)
     robots = scenario.robots_of(world, config, student)
-    xt, ct = scenario.test_set(world, robots)
+    xt, ct = scenario.test_set(world, robots, scenario.eval_session(world, config))
     groups = scenario.stage_groups(robots)
     n_cls = world.n_classes
     t_max = max(config.t_values)
@@ -124,17 +125,21 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
         teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
                                      classes=r.classes, codecs=(config.codec,)))
     seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
+    own_x, own_c = scenario.own_views(world, robots[0])
     learner = ContinualLearner(
         MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
         Budget(max_questions=config.questions, max_per_class=t, max_total=t * n_cls,
                wall_time_s=3600.0, think_time_s=3600.0, max_reply_bytes=1 << 30),
-        config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct))
+        config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct),
+        prior=ViewPrior.from_views(own_x, own_c, world.k), own_views=(own_x, own_c))
     rows = []
     for rep in learner.run(teachers):
         row = {"student": student, "scheme": scheme, "T": t, "stage": rep.stage, "teacher": rep.teacher,
-               "ok": rep.ok, "error_code": rep.error_code, "bought": rep.bought,
+               "ok": rep.ok, "error_code": rep.error_code, "error_message": rep.error_message,
+               "bought": rep.bought,
                "self_replay": rep.self_replay, "train_size": rep.train_size,
-               "reply_bytes": rep.reply_bytes, "questions_used": rep.questions_used,
+               "reply_bytes": rep.reply_bytes, "params_bytes": rep.params_bytes,
+               "questions_used": rep.questions_used,
                "wall_s": round(rep.wall_s, 3)}
         row.update(_eval_row(rep.evaluation, groups))
         rows.append(row)

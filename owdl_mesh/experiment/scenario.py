@@ -23,7 +23,7 @@ from owdl_mesh.places import draw_classes_in_charge
 from owdl_mesh.transfer.samples import SampleSet
 
 __all__ = ["Robot", "robots_of", "session_of_teacher", "train_initial", "teacher_localizer",
-           "test_set", "stage_groups"]
+           "test_set", "eval_session", "own_views", "stage_groups"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,11 @@ def _data(world, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(f.x[robot.rows], np.float32), f.cls[robot.rows].astype(np.int64)
 
 
+def own_views(world, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """A robot's own labelled training views ``(x (n, N) float32, cls (n,) int64)``."""
+    return _data(world, robot)
+
+
 def train_initial(world, config: ExperimentConfig, robot: Robot, route: str) -> MLPLocalizer:
     """A robot's initial MLP over the global class space (see :class:`ExperimentConfig.init_route`)."""
     x, cls = _data(world, robot)
@@ -122,9 +127,40 @@ def all_real_data(world, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
-def test_set(world, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
-    """Test-session views of the union of the robots' classes-in-charge."""
-    f = world.features(world.test_session)
+def _used_sessions(config: ExperimentConfig, n: int) -> set[int]:
+    """Training-session indices some robot of the run (any student, any stage) trains on."""
+    return {j for s in config.students
+            for j in [s] + [session_of_teacher(s, i, n) for i in range(1, config.stages + 1)]}
+
+
+def eval_session(world, config: ExperimentConfig) -> str:
+    """The session named by ``config.eval_session`` (see :class:`ExperimentConfig`).
+
+    ``validation`` is the last training session that no robot of any student of the run
+    trains on, so tuning never sees the test session nor any robot's own views.
+    """
+    name = config.eval_session
+    if name == "test":
+        return world.test_session
+    sessions = world.training_sessions
+    used = {sessions[j] for j in _used_sessions(config, len(sessions))}
+    if name == "validation":
+        free = [s for s in sessions if s not in used]
+        if not free:
+            raise ConfigError(f"no training session is left for validation: students "
+                              f"{list(config.students)} with {config.stages} stages use all {len(sessions)}")
+        return free[-1]
+    if name not in world.sessions:
+        raise ConfigError(f"eval_session {name!r} is not a session of the world "
+                          f"(known: test, validation, {', '.join(world.sessions)})")
+    if name in used:
+        raise ConfigError(f"eval_session {name!r} is a robot's own training session in this run")
+    return name
+
+
+def test_set(world, robots: list[Robot], session: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Views of ``session`` (default: the test session) of the union of the robots' classes-in-charge."""
+    f = world.features(session or world.test_session)
     union = sorted(set().union(*[r.classes for r in robots]))
     sel = np.flatnonzero(np.isin(f.cls, union))
     return np.ascontiguousarray(f.x[sel], np.float32), f.cls[sel].astype(np.int64)

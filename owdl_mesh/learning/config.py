@@ -43,7 +43,14 @@ class LearningConfig:
         the first ``self_replay_per_class`` answers per predicted class out of
         ``factor × per_class × |classes|`` random RR questions).
     self_replay_questioner:
-        Questioner reference used for self-replay (default the built-in ``rr``).
+        Questioner reference used for self-replay: ``lookalike`` (default) replays the
+        previous student through questions shaped like real views, with the student's view
+        prior; ``rr`` is the paper's uniformly random rankings (:meth:`paper`).
+    self_replay_own_views:
+        Remember the student's *own* places through its own real views (the previous
+        student's answers on up to ``self_replay_per_class`` of them per class) instead of
+        questions; places learned from teachers are still replayed through questions.
+        Off by default (the paper's students keep no data); the views never leave the student.
     balance:
         Oversample rarer classes to the count of the most frequent one (DESIGN §4 step 3).
     max_steps:
@@ -56,13 +63,14 @@ class LearningConfig:
     tau: float = 2.0
     alpha: float = 0.5
     epochs: int = 10
-    batch_size: int = 256
-    lr: float = 3e-3
+    batch_size: int = 128
+    lr: float = 1e-3
     weight_decay: float = 0.0
     hidden: int = 4096
     self_replay_per_class: int = 100
     self_replay_question_factor: int = 10
-    self_replay_questioner: str = "rr"
+    self_replay_questioner: str = "lookalike"
+    self_replay_own_views: bool = False
     balance: bool = True
     max_steps: int = 0
     seed: int = 0
@@ -89,10 +97,19 @@ class LearningConfig:
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
                          ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
             integer(name, lo)
+        if not isinstance(self.self_replay_own_views, bool):
+            raise ConfigError(f"self_replay_own_views must be true or false (got {self.self_replay_own_views!r})")
         if not isinstance(self.balance, bool):
             raise ConfigError(f"balance must be true or false (got {self.balance!r})")
         if not isinstance(self.self_replay_questioner, str) or not self.self_replay_questioner:
             raise ConfigError("self_replay_questioner must be a questioner reference")
+
+    @classmethod
+    def paper(cls, **changes: Any) -> "LearningConfig":
+        """The paper's protocol as this project ran it before issue 9: self-replay through
+        uniformly random RR questions (``rr``) and the earlier distillation settings (Adam
+        lr 3e-3, batch 256) — reproduces the tables made before the defaults changed."""
+        return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256, **changes})
 
     def replace(self, **changes: Any) -> "LearningConfig":
         return dataclasses.replace(self, **changes)

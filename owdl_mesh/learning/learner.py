@@ -19,10 +19,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
 from owdl_mesh.errors import LearningError, OwdlError
 from owdl_mesh.learning.config import LearningConfig
+from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.transfer.budget import Budget
@@ -87,6 +89,9 @@ class StageReport:
     checkpoint: str | None = None
     losses: list[float] = field(default_factory=list)
     wall_s: float = 0.0
+    #: Size of the questioner parameters sent with the request (msgpack, as on the wire;
+    #: the view prior of ``lookalike`` is most of it), bytes.
+    params_bytes: int = 0
 
     @property
     def reply_bytes(self) -> int:
@@ -124,15 +129,38 @@ class ContinualLearner:
         Where each stage's student is written atomically (None: no checkpoints).
     on_event:
         Called with a :class:`LearnerEvent` at every step (progress bars, logs, tests).
+    prior:
+        The student's :class:`~owdl_mesh.learning.prior.ViewPrior` (from its own views).
+        A questioner that declares a ``prior`` parameter (``lookalike``) gets it encoded
+        there — for the teachers and for self-replay — unless ``params`` sets one. The
+        encoded text travels with every transfer request. Default: measured on
+        ``own_views`` when they are given.
+    own_views:
+        The student's own labelled real views ``(x (n, N), cls (n,))``; used for the
+        default ``prior`` and, with ``config.self_replay_own_views``, for self-replay of
+        its own places. They never leave the student.
     """
 
     def __init__(self, student: MLPLocalizer, questioner: QuestionerProgram | str, budget: Budget,
                  config: LearningConfig | None = None, *, params: dict[str, Any] | None = None,
                  codec: str = "plain", evaluation: tuple[np.ndarray, np.ndarray] | None = None,
                  checkpoint_dir: str | Path | None = None,
-                 on_event: Callable[[LearnerEvent], None] | None = None) -> None:
+                 on_event: Callable[[LearnerEvent], None] | None = None,
+                 prior: ViewPrior | None = None,
+                 own_views: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.student = student
         self.program = load_questioner(questioner)
+        if own_views is not None:
+            ox = np.ascontiguousarray(own_views[0], np.float32)
+            oc = np.asarray(own_views[1], np.int64).reshape(-1)
+            if ox.ndim != 2 or ox.shape != (oc.size, student.n_inputs):
+                raise LearningError(f"own_views must be (n, {student.n_inputs}) views and n labels "
+                                    f"(got {ox.shape} and {oc.shape})")
+            own_views = (ox, oc)
+            if prior is None:
+                prior = ViewPrior.from_views(ox, oc, student.rank_depth)
+        self.own_views = own_views
+        self.prior = prior
         self.budget = budget
         self.config = config or LearningConfig()
         self.params = dict(params or {})
@@ -142,6 +170,17 @@ class ContinualLearner:
         self.on_event = on_event
         self.self_replay_program = load_questioner(self.config.self_replay_questioner)
         self.reports: list[StageReport] = []
+        self._prior_text: str | None = None
+
+    def params_for(self, program: QuestionerProgram, given: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The parameters sent with ``program``: ``given``, plus the encoded view prior when
+        the program declares a ``prior`` parameter that ``given`` leaves unset."""
+        out = dict(given or {})
+        if self.prior is not None and "prior" in program.params and "prior" not in out:
+            if self._prior_text is None:
+                self._prior_text = self.prior.encode()
+            out["prior"] = self._prior_text
+        return out
 
     def _emit(self, name: str, stage: int, **data: Any) -> None:
         if self.on_event is not None:
@@ -192,7 +231,8 @@ class ContinualLearner:
         report = StageReport(stage, teacher.robot_id, True, result.summary(), bought=len(bought),
                              self_replay=len(remembered), train_size=len(data), classes=data.classes,
                              evaluation=ev, checkpoint=None if path is None else str(path),
-                             losses=losses, wall_s=time.monotonic() - t0)
+                             losses=losses, wall_s=time.monotonic() - t0,
+                             params_bytes=int(result.extra.get("params_bytes", 0)))
         self.reports.append(report)
         self._emit("stage_end", stage, ok=True)
         return report
@@ -253,27 +293,60 @@ class ContinualLearner:
         except OwdlError as exc:
             return refusal(self.program, self.budget, exc)
         try:
-            return teacher.transfer(self.program, budget, seed=seed, params=self.params or None,
-                                    codec=self.codec)
+            params = self.params_for(self.program, self.params)
+            result = teacher.transfer(self.program, budget, seed=seed, params=params or None,
+                                      codec=self.codec)
+            result.extra["params_bytes"] = len(msgpack.packb(params)) if params else 0
+            return result
         except OwdlError as exc:  # a networked link may raise (timeouts, busy peers)
             return refusal(self.program, budget, exc)
 
     def self_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
-        """Cost-free RR samples of ``classes`` from the previous student (DESIGN §4 step 2).
+        """Cost-free samples of ``classes`` from the previous student (DESIGN §4 step 2).
 
         Runs the self-replay questioner (default ``rr``) in-process on ``previous``
-        through a :class:`LocalTeacher`, asking ``factor × per_class × |classes|`` random RR
+        through a :class:`LocalTeacher`, asking ``factor × per_class × |classes|``
         questions and keeping up to ``self_replay_per_class`` answers per predicted class;
-        rows predicted outside ``classes`` are dropped. Answers are ``probs``.
+        rows predicted outside ``classes`` are dropped. Answers are ``probs``. With
+        ``config.self_replay_own_views`` the student's own places among ``classes`` are
+        remembered through its own views instead (:meth:`own_view_replay`).
         """
         per = self.config.self_replay_per_class
+        empty = SampleSet.empty("probs", previous.n_inputs, previous.n_classes, previous.rank_depth)
         if not classes or per == 0:
+            return empty
+        parts = []
+        if self.config.self_replay_own_views and self.own_views is not None:
+            mine = self.own_view_replay(previous, classes, seed=seed)
+            parts.append(mine)
+            classes = [c for c in classes if c not in set(mine.cls.tolist())]
+        if classes:
+            parts.append(self._question_replay(previous, classes, seed=seed))
+        parts = [p for p in parts if len(p)]
+        return SampleSet.concat(parts) if parts else empty
+
+    def own_view_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
+        """The previous student's answers on up to ``self_replay_per_class`` own views of each
+        of ``classes`` that the student has views of (labels: the views' own places)."""
+        assert self.own_views is not None
+        x, c = self.own_views
+        rng = np.random.default_rng(seed)
+        rows = [rng.permutation(np.flatnonzero(c == k))[:self.config.self_replay_per_class]
+                for k in classes]
+        idx = np.sort(np.concatenate(rows)) if rows else np.zeros(0, np.int64)
+        if idx.size == 0:
             return SampleSet.empty("probs", previous.n_inputs, previous.n_classes, previous.rank_depth)
+        y = np.asarray(previous.answer(x[idx], "probs"), np.float32)
+        return SampleSet(x[idx], y, c[idx], np.ones(idx.size, np.uint8), "probs", previous.n_classes)
+
+    def _question_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
+        per = self.config.self_replay_per_class
         q = self.config.self_replay_question_factor * per * len(classes)
         caps = Budget(max_questions=q, max_per_class=per, max_total=per * previous.n_classes,
                       kind="probs", wall_time_s=600.0, think_time_s=600.0)
         link = LocalTeacher("previous-student", TeacherModel(previous), caps)
-        result = link.transfer(self.self_replay_program, caps, seed=seed)
+        params = self.params_for(self.self_replay_program)
+        result = link.transfer(self.self_replay_program, caps, seed=seed, params=params or None)
         if not result.ok or result.samples is None:
             raise LearningError(f"self-replay on the previous student failed "
                                 f"[{result.error_code}]: {result.error_message}")

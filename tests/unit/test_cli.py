@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from owdl_mesh.cli.main import build_parser, main
+from owdl_mesh.errors import ConfigError
 
 SUBCOMMANDS = ["world", "experiment", "questioner", "peer", "router", "peers", "transfer",
                "audit", "demo"]
@@ -54,3 +55,24 @@ def test_a_closed_pipe_is_not_a_traceback():
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err.decode()
     assert b"Traceback" not in err
+
+
+def test_student_views_file_is_checked_before_any_work(tmp_path):
+    import numpy as np
+
+    from owdl_mesh.cli.mesh import _load_views
+
+    good = tmp_path / "v.npz"
+    np.savez(good, x=np.zeros((4, 100), np.float32), cls=np.arange(4))
+    x, c = _load_views(str(good), 100)
+    assert x.shape == (4, 100) and c.dtype == np.int64
+    bad_shape = tmp_path / "b.npz"
+    np.savez(bad_shape, x=np.zeros((4, 50), np.float32), cls=np.arange(4))
+    no_cls = tmp_path / "n.npz"
+    np.savez(no_cls, x=np.zeros((4, 100), np.float32))
+    nan = tmp_path / "nan.npz"
+    np.savez(nan, x=np.full((2, 100), np.nan, np.float32), cls=np.arange(2))
+    for path, msg in ((tmp_path / "missing.npz", "does not exist"), (bad_shape, r"\(n, 100\)"),
+                      (no_cls, "needs arrays"), (nan, "finite")):
+        with pytest.raises(ConfigError, match=msg):
+            _load_views(str(path), 100)

@@ -154,3 +154,42 @@ def test_gcn_route_runs_and_is_compared_with_the_supervised_route():
     assert set(routes) == {"gcn", "supervised"}
     assert all(0.0 <= v["top1_mean"] <= 1.0 for v in routes.values())
     assert "initial-model routes" in res.table()
+
+
+def test_validation_session_is_one_no_robot_trains_on():
+    from owdl_mesh.experiment import scenario
+    from owdl_mesh.world import load_world
+
+    cfg = _cfg()
+    world = load_world(cfg.world, progress=False)
+    val = scenario.eval_session(world, cfg.replace(eval_session="validation"))
+    own = {rb.session for s in cfg.students for rb in scenario.robots_of(world, cfg, s)}
+    assert val in world.training_sessions and val not in own and val != world.test_session
+    assert scenario.eval_session(world, cfg) == world.test_session
+    with pytest.raises(ConfigError, match="own training session"):
+        scenario.eval_session(world, cfg.replace(eval_session=sorted(own)[0]))
+    with pytest.raises(ConfigError, match="not a session"):
+        scenario.eval_session(world, cfg.replace(eval_session="2099-01-01"))
+
+
+def test_paper_protocol_preset_keeps_the_old_self_replay():
+    from owdl_mesh.learning import LearningConfig
+
+    p = LearningConfig.paper(hidden=64)
+    assert (p.self_replay_questioner, p.lr, p.batch_size, p.hidden) == ("rr", 3e-3, 256, 64)
+    assert LearningConfig().self_replay_questioner == "lookalike"
+
+
+def test_targets_are_judged_by_fixed_rules(results):
+    from owdl_mesh.experiment.results import ExperimentResults
+
+    res = ExperimentResults(config={**results.config, "schemes": ["lookalike", "replay"]},
+                            prepared=results.prepared,
+                            rows=[{**r, "scheme": "lookalike" if r["scheme"] == "entropy" else r["scheme"]}
+                                  for r in results.rows if r["scheme"] in ("entropy", "replay")],
+                            wall_s=0.0)
+    got = {t["target"]: t for t in res.targets()}
+    assert ">= replay at every T >= 2" in got
+    gap = got[">= replay at every T >= 2"]["numbers"]["T=3"]
+    assert got[">= replay at every T >= 2"]["holds"] == (gap >= 0)
+    assert "quality targets" in res.table()

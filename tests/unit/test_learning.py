@@ -140,3 +140,60 @@ def test_nothing_to_distil_is_a_failed_stage_not_a_crash():
     rep = learner.stage(teachers[0], 1)
     assert rep.transfer["ok"] and not rep.ok and rep.error_code == "learning"
     assert learner.student is student
+
+
+def _own_views():
+    rng = np.random.default_rng(0)
+    protos = random_rr(rng, 12)
+    c = np.repeat(np.arange(0, 4), 20)
+    return np.clip(protos[c] + 0.02 * rng.random((len(c), 100)), 0, 1).astype(np.float32), c
+
+
+class _Spy(LocalTeacher):
+    """A local teacher that keeps the params each transfer was sent."""
+
+    def __init__(self, base: LocalTeacher) -> None:
+        self.__dict__.update(base.__dict__)
+        self.sent: list = []
+
+    def transfer(self, program, budget, *, seed=0, params=None, codec="plain"):
+        self.sent.append(dict(params or {}))
+        return super().transfer(program, budget, seed=seed, params=params, codec=codec)
+
+
+def test_view_prior_travels_only_to_questioners_that_declare_it():
+    student, teachers, test = _world()
+    x0, c0 = _own_views()
+    spy = _Spy(teachers[0])
+    ContinualLearner(student, "lookalike", Budget(max_questions=600, max_per_class=2, max_total=500),
+                     CFG, own_views=(x0, c0)).run([spy])
+    assert spy.sent[0]["prior"].startswith("v1;")
+    spy2 = _Spy(teachers[0])
+    ContinualLearner(student, "entropy", Budget(max_questions=600, max_per_class=2, max_total=500),
+                     CFG, own_views=(x0, c0)).run([spy2])
+    assert "prior" not in spy2.sent[0]
+    # the user's own prior wins
+    spy3 = _Spy(teachers[0])
+    ContinualLearner(student, "lookalike", Budget(max_questions=600, max_per_class=2, max_total=500),
+                     CFG, own_views=(x0, c0), params={"prior": ""}).run([spy3])
+    assert spy3.sent[0]["prior"] == ""
+
+
+def test_own_view_replay_remembers_own_places_through_their_views():
+    student, teachers, test = _world()
+    x0, c0 = _own_views()
+    cfg = CFG.replace(self_replay_own_views=True, self_replay_questioner="lookalike")
+    learner = ContinualLearner(student, "lookalike", Budget(max_questions=600, max_per_class=2, max_total=500),
+                               cfg, own_views=(x0, c0))
+    s = learner.self_replay(student, [0, 1, 2, 3], seed=1)
+    # every own class comes from its own views (20 per class, all of them), answered by the student
+    assert sorted(s.per_class_counts().items()) == [(0, 20), (1, 20), (2, 20), (3, 20)]
+    assert {tuple(r) for r in s.x.round(5).tolist()} <= {tuple(r) for r in x0.round(5).tolist()}
+    np.testing.assert_allclose(s.y, student.answer(s.x, "probs"), rtol=1e-5)
+    # without the option the same classes are replayed through questions
+    plain = ContinualLearner(student, "lookalike", Budget(max_questions=600, max_per_class=2, max_total=500),
+                             CFG.replace(self_replay_questioner="lookalike"), own_views=(x0, c0))
+    q = plain.self_replay(student, [0, 1, 2, 3], seed=1)
+    assert not ({tuple(r) for r in q.x.round(5).tolist()} & {tuple(r) for r in x0.round(5).tolist()})
+    with pytest.raises(Exception, match="own_views"):
+        ContinualLearner(student, "rr", Budget(), CFG, own_views=(x0[:, :50], c0))
