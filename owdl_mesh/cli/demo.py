@@ -41,7 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "recursive scenario over the mesh, then the budget audit")
     p.add_argument("--world", choices=("quick", "tiny", "default"), default="quick",
                    help="synthetic world preset (default: quick)")
-    p.add_argument("--questioner", default="entropy", help="questioner the student sends")
+    p.add_argument("--questioner", default="lookalike",
+                   help="questioner the student sends (default: %(default)s; built-in names: "
+                        "lookalike, entropy, rr, random, mixup, replay, adaptive, confidence, or a file)")
     p.add_argument("--codec", default="plain",
                    help="sample-set codec the student asks for (plain, compact, compact8)")
     p.add_argument("--T", type=int, default=10, dest="T", help="samples per class bought (KT cost)")

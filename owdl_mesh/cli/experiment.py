@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Students on sessions s, teachers on (6i+s) mod 25, schemes × T sweep, "
                                    "three stages; prints mean ± std over students.")
     p.add_argument("--quick", action="store_true",
-                   help="small run: the quick world, 2 students, T in 1,10,50 (~1–2 min on 2 cores)")
+                   help="small run: the quick world, 2 students, T in 2,20, T′ = 5,000")
     p.add_argument("--world", choices=("default", "quick", "tiny"), default=None,
                    help="world preset (default: 'quick' with --quick, else 'default')")
     p.add_argument("--config", type=Path, default=None,

@@ -61,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default: every teacher discovered, sorted)")
     s.add_argument("--discover", type=int, default=1, metavar="N",
                    help="without --teachers: wait for at least N teachers")
-    s.add_argument("--questioner", default="entropy,rr",
+    s.add_argument("--questioner", default="lookalike,entropy,rr",
                    help="questioners in order of preference (comma-separated built-in names, "
                    "files or module:attr); each teacher gets the first its card can serve")
     s.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")

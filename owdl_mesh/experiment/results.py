@@ -164,6 +164,23 @@ class ExperimentResults:
         return "\n".join(lines)
 
     # -- the paper's claims -----------------------------------------------------------------
+    def _drops(self, scheme: str, t: int) -> list[tuple[int, float]]:
+        """``(g, acc_g right after stage g − acc_g at the final stage)`` per student and group
+        g < stages; group 0 (the student's own) is measured from the stage-0 floor."""
+        last = self.stages
+        out = []
+        for p in self.prepared:
+            rows = {r["stage"]: r for r in self.rows
+                    if r["student"] == p["student"] and r["scheme"] == scheme and r["T"] == t}
+            if last not in rows:
+                continue
+            for g in range(last):
+                before = p["floor"].get(f"acc_s{g}") if g == 0 else rows.get(g, {}).get(f"acc_s{g}")
+                after = rows[last].get(f"acc_s{g}")
+                if before is not None and after is not None:
+                    out.append((g, before - after))
+        return out
+
     def forgetting(self, scheme: str, t: int) -> float | None:
         """Mean over groups g < stages of acc_g(stage g) − acc_g(final stage), over students.
 
@@ -171,18 +188,7 @@ class ExperimentResults:
         measured from the stage-0 floor. In accuracy units (0.05 = 5 points); 0 = nothing
         forgotten, negative = improved later.
         """
-        last = self.stages
-        vals = []
-        for p in self.prepared:
-            s = p["student"]
-            rows = {r["stage"]: r for r in self.rows if r["student"] == s and r["scheme"] == scheme and r["T"] == t}
-            if last not in rows:
-                continue
-            for g in range(last):
-                before = p["floor"].get(f"acc_s{g}") if g == 0 else rows.get(g, {}).get(f"acc_s{g}")
-                after = rows[last].get(f"acc_s{g}")
-                if before is not None and after is not None:
-                    vals.append(before - after)
+        vals = [d for _, d in self._drops(scheme, t)]
         return float(np.mean(vals)) if vals else None
 
     def claims(self) -> list[dict[str, Any]]:
@@ -258,18 +264,9 @@ class ExperimentResults:
     def group_drift(self, scheme: str, t: int) -> dict[int, float] | None:
         """Per class group g < stages: acc_g right after stage g − acc_g at the final stage
         (mean over students; group 0 from the stage-0 floor), in accuracy units."""
-        last = self.stages
         out: dict[int, list[float]] = {}
-        for p in self.prepared:
-            rows = {r["stage"]: r for r in self.rows
-                    if r["student"] == p["student"] and r["scheme"] == scheme and r["T"] == t}
-            if last not in rows:
-                continue
-            for g in range(last):
-                before = p["floor"].get(f"acc_s{g}") if g == 0 else rows.get(g, {}).get(f"acc_s{g}")
-                after = rows[last].get(f"acc_s{g}")
-                if before is not None and after is not None:
-                    out.setdefault(g, []).append(before - after)
+        for g, d in self._drops(scheme, t):
+            out.setdefault(g, []).append(d)
         return {g: float(np.mean(v)) for g, v in sorted(out.items())} if out else None
 
     #: Data-free schemes the quality targets are judged for (issue 9), when run.
