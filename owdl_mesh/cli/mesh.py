@@ -344,6 +344,11 @@ def cmd_student(args: argparse.Namespace) -> int:
             candidates = [load_questioner(q) for q in args.questioner.split(",") if q]
             if not candidates:
                 raise ConfigError("--questioner needs at least one questioner")
+            if any("prior" in c.params for c in candidates):
+                _log(f"owdl: view prior from {len(own_views[1])} own views in {args.views}"
+                     if own_views is not None else
+                     "owdl: no --views: questioners that take a view prior (lookalike) use the "
+                     "built-in rank prior and a uniform place affinity")
             codecs = _codec_preferences(args.codec)
             learner = ContinualLearner(student, candidates[0], budget, config,
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
