@@ -51,6 +51,10 @@ class LearningConfig:
         student's answers on up to ``self_replay_per_class`` of them per class) instead of
         questions; places learned from teachers are still replayed through questions.
         Off by default (the paper's students keep no data); the views never leave the student.
+    amalgamate:
+        Merge each bought ``probs`` answer with the previous student's belief about its own
+        places (:meth:`ContinualLearner.amalgamate`); off by default (an experiment on
+        own-class forgetting, docs/results.md).
     balance:
         Oversample rarer classes to the count of the most frequent one (DESIGN §4 step 3).
     max_steps:
@@ -71,6 +75,7 @@ class LearningConfig:
     self_replay_question_factor: int = 10
     self_replay_questioner: str = "lookalike"
     self_replay_own_views: bool = False
+    amalgamate: bool = False
     balance: bool = True
     max_steps: int = 0
     seed: int = 0
@@ -97,6 +102,8 @@ class LearningConfig:
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
                          ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
             integer(name, lo)
+        if not isinstance(self.amalgamate, bool):
+            raise ConfigError(f"amalgamate must be true or false (got {self.amalgamate!r})")
         if not isinstance(self.self_replay_own_views, bool):
             raise ConfigError(f"self_replay_own_views must be true or false (got {self.self_replay_own_views!r})")
         if not isinstance(self.balance, bool):

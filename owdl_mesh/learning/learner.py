@@ -260,6 +260,8 @@ class ContinualLearner:
         keep = [c for c in self.student.meta.classes if c not in covered]
         remembered = self.self_replay(self.student, keep, seed=s_self)
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
+        if self.config.amalgamate and bought.kind == "probs" and keep:
+            bought = self.amalgamate(self.student, bought, keep)
         parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER),
                  PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)
@@ -324,6 +326,29 @@ class ContinualLearner:
             parts.append(self._question_replay(previous, classes, seed=seed))
         parts = [p for p in parts if len(p)]
         return SampleSet.concat(parts) if parts else empty
+
+    def amalgamate(self, previous: MLPLocalizer, bought: SampleSet, keep: Sequence[int]) -> SampleSet:
+        """Bought ``probs`` answers merged with what the previous student knows of them.
+
+        The teacher knows nothing of the places in ``keep`` (the student's, not covered
+        by the teacher), so its answer puts no mass on them even for a question that looks
+        like one. With ``p_T`` the teacher's answer and ``p_S`` the previous student's
+        restricted to ``keep`` (renormalised), each weighted by its expert's confidence
+        ``w = max p``: ``p = (w_T·p_T + w_S·p_S) / (w_T + w_S)``; the pseudo label stays the
+        teacher's. Local and free; the bought samples themselves are unchanged.
+        """
+        pt = np.asarray(bought.y, np.float64)
+        ps = np.asarray(previous.answer(bought.x, "probs"), np.float64)
+        mask = np.zeros(ps.shape[1], bool)
+        mask[np.asarray(list(keep), np.int64)] = True
+        ps = np.where(mask[None, :], ps, 0.0)
+        mass = ps.sum(axis=1, keepdims=True)
+        ps = np.where(mass > 0, ps / np.where(mass > 0, mass, 1.0), 0.0)
+        w_s = (mass[:, 0] * ps.max(axis=1))[:, None]      # sure of one of its own places
+        w_t = pt.max(axis=1, keepdims=True)
+        y = (w_t * pt + w_s * ps) / (w_t + w_s)
+        return SampleSet(bought.x, y.astype(np.float32), bought.cls, bought.source, "probs",
+                         bought.n_classes)
 
     def own_view_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
         """The previous student's answers on up to ``self_replay_per_class`` own views of each

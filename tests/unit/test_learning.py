@@ -197,3 +197,22 @@ def test_own_view_replay_remembers_own_places_through_their_views():
     assert not ({tuple(r) for r in q.x.round(5).tolist()} & {tuple(r) for r in x0.round(5).tolist()})
     with pytest.raises(Exception, match="own_views"):
         ContinualLearner(student, "rr", Budget(), CFG, own_views=(x0[:, :50], c0))
+
+
+def test_amalgamate_gives_own_places_back_the_mass_the_teacher_cannot_know():
+    from owdl_mesh.transfer.samples import SampleSet
+
+    x0, c0 = _own_views()
+    student = MLPLocalizer(hidden=64, seed=0)
+    student.train_supervised(x0, c0, SupervisedConfig(epochs=150, batch_size=16, lr=3e-3), session="s0")
+    learner = ContinualLearner(student, "lookalike", Budget(), CFG.replace(amalgamate=True))
+    # the teacher answers a view of the student's place 0 as its own place 5, fully sure
+    y = np.zeros((4, 100), np.float32)
+    y[:, 5] = 1.0
+    bought = SampleSet(x0[:4], y, np.full(4, 5), np.zeros(4, np.uint8), "probs", 100)
+    out = learner.amalgamate(student, bought, [0, 1, 2, 3])
+    np.testing.assert_allclose(out.y.sum(axis=1), 1.0, rtol=1e-5)
+    assert (out.y[:, 0] > 0.2).all() and (out.y[:, 5] >= 0.4).all()
+    assert (out.cls == 5).all() and (out.x == bought.x).all()
+    # places outside `keep` get nothing from the student
+    assert out.y[:, 6:].sum() < 1e-6
