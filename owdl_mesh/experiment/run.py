@@ -101,7 +101,6 @@ def _eval_row(ev, groups: dict[int, tuple[int, ...]]) -> dict[str, Any]:
 
 def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str) -> list[dict[str, Any]]:
     from owdl_mesh.learning.learner import ContinualLearner
-    from owdl_mesh.learning.prior import ViewPrior
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.transfer.budget import KINDS, Budget
     from owdl_mesh.transfer.link import LocalTeacher
@@ -125,13 +124,12 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
         teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
                                      classes=r.classes, codecs=(config.codec,)))
     seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
-    own_x, own_c = scenario.own_views(world, robots[0])
     learner = ContinualLearner(
         MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
         Budget(max_questions=config.questions, max_per_class=t, max_total=t * n_cls,
                wall_time_s=3600.0, think_time_s=3600.0, max_reply_bytes=1 << 30),
         config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct),
-        prior=ViewPrior.from_views(own_x, own_c, world.k), own_views=(own_x, own_c))
+        own_views=scenario.own_views(world, robots[0]))
     rows = []
     for rep in learner.run(teachers):
         row = {"student": student, "scheme": scheme, "T": t, "stage": rep.stage, "teacher": rep.teacher,

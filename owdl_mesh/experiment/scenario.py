@@ -72,19 +72,15 @@ def robots_of(world, config: ExperimentConfig, student: int) -> list[Robot]:
     return [_robot(world, config, j) for j in idx]
 
 
-def _data(world, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+def own_views(world, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """A robot's own labelled training views ``(x (n, N) float32, cls (n,) int64)``."""
     f = world.features(robot.session)
     return np.ascontiguousarray(f.x[robot.rows], np.float32), f.cls[robot.rows].astype(np.int64)
 
 
-def own_views(world, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
-    """A robot's own labelled training views ``(x (n, N) float32, cls (n,) int64)``."""
-    return _data(world, robot)
-
-
 def train_initial(world, config: ExperimentConfig, robot: Robot, route: str) -> MLPLocalizer:
     """A robot's initial MLP over the global class space (see :class:`ExperimentConfig.init_route`)."""
-    x, cls = _data(world, robot)
+    x, cls = own_views(world, robot)
     seed = int(np.random.SeedSequence([config.seed, 3, robot.session_index]).generate_state(1)[0])
     n_in, n_cls = x.shape[1], world.n_classes
     if route == "supervised":
@@ -111,7 +107,7 @@ def train_initial(world, config: ExperimentConfig, robot: Robot, route: str) -> 
 
 def teacher_localizer(mlp: MLPLocalizer, world, config: ExperimentConfig, robot: Robot):
     """The teacher's localizer for ``config.teacher_type`` and its replay buffer."""
-    x, cls = _data(world, robot)
+    x, cls = own_views(world, robot)
     replay = ReplayBuffer.from_samples(x, cls, config.replay_per_class, seed=robot.session_index) \
         if config.replay_per_class > 0 else None
     if config.teacher_type == "mlp":
@@ -123,7 +119,7 @@ def teacher_localizer(mlp: MLPLocalizer, world, config: ExperimentConfig, robot:
 
 def all_real_data(world, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
     """The upper bound's training set: every robot's own supervised views."""
-    parts = [_data(world, r) for r in robots]
+    parts = [own_views(world, r) for r in robots]
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 

@@ -157,8 +157,9 @@ class ContinualLearner:
                 raise LearningError(f"own_views must be (n, {student.n_inputs}) views and n labels "
                                     f"(got {ox.shape} and {oc.shape})")
             own_views = (ox, oc)
-            if prior is None:
-                prior = ViewPrior.from_views(ox, oc, student.rank_depth)
+            if prior is None:  # k of the k-hot views, read off the views themselves
+                k = max(1, int(np.count_nonzero(ox, axis=1).max())) if ox.size else 1
+                prior = ViewPrior.from_views(ox, oc, k)
         self.own_views = own_views
         self.prior = prior
         self.budget = budget
