@@ -9,9 +9,11 @@ Public API::
     SandboxConfig(memory_mb=1024, cpu_s=600, start_timeout_s=30, stderr_bytes=8192, …)
     LAYERS                                                       every layer name
 
-Modules: :mod:`.runner` (the host's conversation with a child), :mod:`.host` (child
-processes, the pool), :mod:`.child` (the program the child runs), :mod:`.lockdown` and
-:mod:`.seccomp` (what the child installs on itself), :mod:`.frames` (the framing).
+Modules: :mod:`.runner` (the host's conversation with a child), :mod:`.process` (one
+child process, host side), :mod:`.pool` (children started ahead of time), :mod:`.reaper`
+(reaping killed children off the transfer's path), :mod:`.config` (the sandbox's limits),
+:mod:`.child` (the program the child runs), :mod:`.lockdown` and :mod:`.seccomp` (what the
+child installs on itself), :mod:`.frames` (the framing).
 
 Exports are resolved lazily: the child imports :mod:`.lockdown` and :mod:`.frames` from
 this package and must not pay for (or be handed) the host's subprocess and thread machinery.
@@ -25,8 +27,8 @@ __all__ = ["SandboxRunner", "SandboxPool", "SandboxConfig", "LAYERS"]
 
 _EXPORTS = {
     "SandboxRunner": "owdl_mesh.sandbox.runner",
-    "SandboxPool": "owdl_mesh.sandbox.host",
-    "SandboxConfig": "owdl_mesh.sandbox.host",
+    "SandboxPool": "owdl_mesh.sandbox.pool",
+    "SandboxConfig": "owdl_mesh.sandbox.config",
     "LAYERS": "owdl_mesh.sandbox.lockdown",
 }
 

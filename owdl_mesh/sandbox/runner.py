@@ -56,7 +56,9 @@ from owdl_mesh.errors import (
     OwdlError, QuestionerCrashed, SandboxMemory, SandboxProtocolError, SandboxTimeout,
     SandboxViolation, SelectionError, error_for_code,
 )
-from owdl_mesh.sandbox.host import ChildDied, ChildProcess, SandboxConfig, SandboxPool
+from owdl_mesh.sandbox.config import SandboxConfig
+from owdl_mesh.sandbox.pool import SandboxPool
+from owdl_mesh.sandbox.process import ChildDied, ChildProcess
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel

@@ -19,7 +19,8 @@ from owdl_mesh.localizers.prototype import PrototypeLocalizer
 from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import LAYERS, SandboxConfig, SandboxPool, SandboxRunner
 from owdl_mesh.sandbox import seccomp
-from owdl_mesh.sandbox.host import REAPER, ChildProcess
+from owdl_mesh.sandbox.process import ChildProcess
+from owdl_mesh.sandbox.reaper import REAPER
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, builtin_questioners, load_questioner
 from owdl_mesh.transfer.record import TeacherModel
@@ -293,7 +294,7 @@ def test_child_imports_stay_light():
     import subprocess
     import sys
 
-    from owdl_mesh.sandbox.host import child_paths
+    from owdl_mesh.sandbox.process import child_paths
 
     code = ("import sys; sys.path += %r; import owdl_mesh.qkit, owdl_mesh.wire, "
             "owdl_mesh.localizers.base, owdl_mesh.transfer.budget, owdl_mesh.sandbox.lockdown; "

@@ -1,9 +1,10 @@
-"""Host side of one questioner child: start it, talk frames to it, watch it, kill it.
+"""One questioner child, host side: start it, talk frames to it, watch it, kill it.
 
 A :class:`ChildProcess` is a fresh ``python -I -S -B owdl_mesh/sandbox/child.py`` started
 with :mod:`subprocess` (a new interpreter, never a fork of this process: a process with a
-Zenoh session must not fork), an empty environment but for thread counts, ``close_fds``,
-its own session, and three pipes: requests (its fd 0), frames (its fd 1), stderr (its fd 2).
+Zenoh session must not fork), an empty environment but for thread counts
+(:data:`CHILD_ENV`), ``close_fds``, its own session, and three pipes: requests (its fd 0),
+frames (its fd 1), stderr (its fd 2).
 
 Every wait is one ``epoll`` over the child's frame pipe, its stderr pipe and its
 **pidfd** (readable when it dies), bounded by the wall deadline and by the questioner's
@@ -11,8 +12,10 @@ think-time watchdog, so a child that blocks, sleeps, spins or dies is noticed wi
 polling. Frame lengths are checked against the cap before the payload buffer exists.
 stderr is kept as a bounded tail.
 
-:class:`SandboxPool` keeps ``size`` children started and locked down ahead of time; a
-child is handed out once and killed after its transfer, never reused.
+Also here: :func:`child_paths` (the ``sys.path`` the child is given) and
+:class:`ChildDied` (the host saw the child die while waiting on it). Killed children that
+need not be waited for go to :data:`owdl_mesh.sandbox.reaper.REAPER`; the pool that starts
+children ahead of time is :mod:`owdl_mesh.sandbox.pool`.
 """
 
 from __future__ import annotations
@@ -28,21 +31,21 @@ import selectors
 import signal
 import subprocess
 import sys
-import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from owdl_mesh import wire
 from owdl_mesh.errors import (
-    ConfigError, DecodeError, OversizeError, SandboxError, SandboxProtocolError, SandboxTimeout,
+    DecodeError, OversizeError, SandboxError, SandboxProtocolError, SandboxTimeout,
     SandboxUnavailable,
 )
 from owdl_mesh.sandbox import frames
+from owdl_mesh.sandbox.config import SandboxConfig
 from owdl_mesh.sandbox.lockdown import vm_size
+from owdl_mesh.sandbox.reaper import REAPER
 
-__all__ = ["SandboxConfig", "ChildProcess", "ChildDied", "SandboxPool", "REAPER", "child_paths"]
+__all__ = ["ChildProcess", "ChildDied", "child_paths", "CHILD_ENV", "CHILD_SCRIPT"]
 
 log = logging.getLogger("owdl_mesh.sandbox")
 
@@ -60,53 +63,6 @@ CHILD_ENV: dict[str, str] = {
 }
 _F_SETPIPE_SZ = 1031
 _PIPE_BYTES = 1 << 20
-
-
-@dataclass(frozen=True, kw_only=True)
-class SandboxConfig:
-    """Limits of the sandbox itself (the budget adds per-transfer limits on top).
-
-    Parameters
-    ----------
-    memory_mb: the most memory (MiB of address space on top of the child runtime's own
-        ≈ 190 MiB) any questioner gets; a transfer gets ``min(memory_mb, budget.memory_mb)``.
-    cpu_s: RLIMIT_CPU ceiling (CPU seconds) for children started ahead of a transfer;
-        lowered to the granted ``think_time_s`` (+ start-up CPU + 1 s) when one is assigned.
-    start_timeout_s: how long a child may take to import and lock down (wall seconds).
-    stderr_bytes: how much of a child's stderr is kept (the tail).
-    max_frame_bytes: hard cap on one frame from a child (a transfer's own cap is lower:
-        room for ``max_questions`` questions).
-    uid, gid: the unprivileged ids a child drops to when the host runs as root.
-    prefault_mb: heap the child touches before lockdown and keeps (MiB of resident memory
-        per idle child), so a transfer's first arrays skip page faults; 0 = none.
-    """
-
-    memory_mb: int = 1024
-    cpu_s: int = 600
-    start_timeout_s: float = 30.0
-    stderr_bytes: int = 8192
-    max_frame_bytes: int = 64 * 1024 * 1024
-    uid: int = 65534
-    gid: int = 65534
-    prefault_mb: int = 48
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.prefault_mb, int) or isinstance(self.prefault_mb, bool) \
-                or not 0 <= self.prefault_mb <= 1024:
-            raise ConfigError(f"sandbox prefault_mb must be an integer in 0..1024 (got {self.prefault_mb!r})")
-        for name in ("memory_mb", "cpu_s", "stderr_bytes", "max_frame_bytes"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                raise ConfigError(f"sandbox {name} must be a positive integer (got {v!r})")
-        if self.memory_mb < 16:
-            raise ConfigError(f"sandbox memory_mb must be >= 16 (got {self.memory_mb})")
-        v = self.start_timeout_s
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
-            raise ConfigError(f"sandbox start_timeout_s must be a number > 0 (got {v!r})")
-        for name in ("uid", "gid"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not 0 < v < 2**32 - 1:
-                raise ConfigError(f"sandbox {name} must be an unprivileged id > 0 (got {v!r})")
 
 
 def child_paths() -> list[str]:
@@ -498,179 +454,3 @@ class ChildProcess:
             os.close(self.pidfd)
             self.pidfd = -1
         self._state = "closed"
-
-
-class _Reaper:
-    """Reaps children killed with ``kill(wait=False)`` on one daemon thread."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._queue: list[ChildProcess] = []
-        self._busy = 0
-        self._thread: threading.Thread | None = None
-
-    def add(self, child: ChildProcess) -> None:
-        with self._cond:
-            self._queue.append(child)
-            self._busy += 1
-            if self._thread is None or not self._thread.is_alive():
-                self._thread = threading.Thread(target=self._loop, name="owdl-sandbox-reaper",
-                                                daemon=True)
-                self._thread.start()
-            self._cond.notify_all()
-
-    def _loop(self) -> None:
-        while True:
-            with self._cond:
-                while not self._queue:
-                    self._cond.wait()
-                child = self._queue.pop(0)
-            try:
-                child.returncode = child.proc.wait()
-                child._close(drain=False)
-            finally:
-                with self._cond:
-                    self._busy -= 1
-                    self._cond.notify_all()
-
-    def drain(self, timeout: float) -> bool:
-        """Wait until every child handed over so far is reaped and closed."""
-        end = time.monotonic() + timeout
-        with self._cond:
-            while self._busy:
-                left = end - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cond.wait(left)
-            return True
-
-
-REAPER = _Reaper()
-
-
-class SandboxPool:
-    """``size`` questioner children started and locked down ahead of time.
-
-    :meth:`acquire` hands out a ready child (or starts one when none is ready) and a
-    background thread replaces it; every child serves exactly one transfer. Close the
-    pool (or use it as a context manager) to kill the idle children.
-    """
-
-    def __init__(self, size: int, *, config: SandboxConfig | None = None,
-                 allow_unconfined: bool = False, skip: tuple[str, ...] = ()) -> None:
-        if not isinstance(size, int) or isinstance(size, bool) or size < 0:
-            raise ConfigError(f"pool size must be an integer >= 0 (got {size!r})")
-        self.size = size
-        self.config = config or SandboxConfig()
-        self.allow_unconfined = allow_unconfined
-        self.skip = tuple(skip)
-        self._ready: list[ChildProcess] = []
-        self._lock = threading.Condition()
-        self._closed = False
-        self.started = 0
-        self.failures = 0
-        self.last_error: str | None = None
-        self._thread: threading.Thread | None = None
-        if size:
-            self._thread = threading.Thread(target=self._fill, name="owdl-sandbox-pool", daemon=True)
-            self._thread.start()
-
-    def start_child(self, *, memory_mb: int | None = None, cpu_s: int | None = None) -> ChildProcess:
-        """Start one child and wait until it is locked down (raises SandboxUnavailable).
-
-        ``memory_mb``/``cpu_s`` lower the child's lockdown limits below the config's
-        (a cold start for a known budget gets exactly that budget's limits).
-        """
-        try:
-            child = ChildProcess(self.config, memory_mb=memory_mb, cpu_s=cpu_s,
-                                 allow_unconfined=self.allow_unconfined, skip=self.skip)
-        except OSError as exc:  # no fds, no memory, no interpreter: the host's trouble
-            raise SandboxUnavailable(f"cannot start a questioner child: {exc}") from None
-        try:
-            child.wait_ready(self.allow_unconfined)
-        except BaseException:
-            child.kill()
-            raise
-        return child
-
-    def _fill(self) -> None:
-        while True:
-            with self._lock:
-                while not self._closed and len(self._ready) >= self.size:
-                    self._lock.wait()
-                if self._closed:
-                    return
-            try:
-                child = self.start_child()
-            except SandboxError as exc:
-                with self._lock:
-                    self.failures += 1
-                    self.last_error = str(exc)
-                    # a sandbox that cannot start will not start next time either: stop
-                    # filling and let acquire() report the error on its own cold start
-                    if self.failures >= 3:
-                        return
-                continue
-            with self._lock:
-                if self._closed:
-                    child.kill()
-                    return
-                self.started += 1
-                self._ready.append(child)
-                self._lock.notify_all()
-
-    def acquire(self, *, memory_mb: int | None = None,
-                think_time_s: float | None = None) -> tuple[ChildProcess, bool]:
-        """A locked-down child for one transfer, and whether it came warm from the pool.
-
-        A cold start (empty pool) locks down with ``memory_mb`` and a CPU limit of
-        ``think_time_s`` + 1 s of its own; a warm child has the config's and is lowered by
-        :meth:`ChildProcess.lower_limits` where the host may.
-        """
-        with self._lock:
-            while self._ready:
-                child = self._ready.pop(0)
-                self._lock.notify_all()
-                if child.alive():
-                    return child, True
-                child.kill()
-        cpu = None if think_time_s is None else int(math.ceil(think_time_s + 1.0))
-        return self.start_child(memory_mb=memory_mb, cpu_s=cpu), False
-
-    def wait_full(self, timeout: float) -> bool:
-        """Block until ``size`` children are ready and every used child is reaped.
-
-        For benchmarks and tests: afterwards the host holds a steady set of processes/fds.
-        """
-        end = time.monotonic() + timeout
-        if not REAPER.drain(timeout):
-            return False
-        with self._lock:
-            while len(self._ready) < self.size and not self._closed:
-                left = end - time.monotonic()
-                if left <= 0 or self.failures >= 3:
-                    return False
-                self._lock.wait(left)
-            return len(self._ready) >= self.size
-
-    @property
-    def ready(self) -> int:
-        with self._lock:
-            return len(self._ready)
-
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-            idle, self._ready = self._ready, []
-            self._lock.notify_all()
-        for child in idle:
-            child.kill()
-        if self._thread is not None:
-            self._thread.join(timeout=self.config.start_timeout_s + 5)
-            self._thread = None
-
-    def __enter__(self) -> "SandboxPool":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
