@@ -6,9 +6,8 @@ imported only when a world is built or its GCN is loaded.
 """
 
 from owdl_mesh.world.config import WorldConfig
-from owdl_mesh.world.dataset import (
-    FeatureSet, World, cached_world, default_cache_dir, load_world, tiny_world,
-)
+from owdl_mesh.world.cache import FeatureSet, World, default_cache_dir
+from owdl_mesh.world.dataset import cached_world, load_world, tiny_world
 from owdl_mesh.world.nclt import NCLTConfig, load_nclt
 from owdl_mesh.world.sessions import (
     ALL_SESSIONS, EMBEDDING_SESSION, TEST_SESSION, TRAINING_SESSIONS,

@@ -212,7 +212,7 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
     LabelMapError
         A label map has the wrong shape, dtype or unknown labels (the message names the file).
     """
-    from owdl_mesh.world.dataset import World, default_cache_dir, publish_dir
+    from owdl_mesh.world.cache import World, cache_root, publish_dir
 
     cfg = config or NCLTConfig()
     rt = Path(root).expanduser()
@@ -231,7 +231,7 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
     key_blob = json.dumps({"format": FORMAT_VERSION, "nclt": cfg.to_dict(), "root": str(rt.resolve()),
                            "files": _fingerprint(rt, sessions, cfg.camera)}, sort_keys=True)
     key = hashlib.sha256(key_blob.encode()).hexdigest()[:16]
-    croot = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    croot = cache_root(cache_dir)
     final = croot / f"nclt-{key}"
     if not (final / "meta.json").exists():
         croot.mkdir(parents=True, exist_ok=True)
@@ -249,7 +249,8 @@ def _build(root: Path, cfg: NCLTConfig, sessions: list[str], out: Path, key: str
            progress: bool) -> None:
     from tqdm import tqdm
 
-    from owdl_mesh.world.dataset import train_embedding, write_world
+    from owdl_mesh.world.build import train_embedding
+    from owdl_mesh.world.cache import write_world
 
     t0 = time.perf_counter()
     skipped: dict[str, dict[str, int]] = {}
