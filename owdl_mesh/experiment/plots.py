@@ -1,0 +1,120 @@
+"""The experiment's figures (matplotlib, Agg backend; imported only when plotting).
+
+:func:`plot` draws three PNGs from an
+:class:`~owdl_mesh.experiment.results.ExperimentResults`, all on the final stage's
+numbers from :mod:`.aggregation` (mean ± std over students):
+
+``top1_vs_T.png``
+    top-1 against T (log axis) per scheme, with the stage-0 floor and the upper bound.
+``forgetting.png``
+    top-1 per scheme by the stage that first brought the class, at
+    :func:`~.aggregation.forgetting_t`.
+``top1_vs_bytes.png``
+    top-1 against the reply bytes per transfer (log axis) with the run's codec.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from owdl_mesh.experiment.aggregation import class_groups, forgetting_t, reference, summary
+
+if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
+    from owdl_mesh.experiment.results import ExperimentResults
+
+__all__ = ["plot"]
+
+
+def plot(res: ExperimentResults, out_dir: str | Path) -> list[Path]:
+    """Draw ``top1_vs_T.png``, ``forgetting.png`` and ``top1_vs_bytes.png`` into ``out_dir``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summ = summary(res)
+    return [_top1_vs_t(res, summ, out / "top1_vs_T.png"),
+            _forgetting(res, summ, out / "forgetting.png"),
+            _top1_vs_bytes(res, summ, out / "top1_vs_bytes.png")]
+
+
+def _top1_vs_t(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    last = res.stages
+    fl, ub = reference(res, "floor"), reference(res, "upper")
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for scheme in res.config["schemes"]:
+        rs = [r for r in summ if r["scheme"] == scheme and r["stage"] == last and r["top1_mean"] is not None]
+        if rs:
+            ax.errorbar([r["T"] for r in rs], [100 * r["top1_mean"] for r in rs],
+                        yerr=[100 * r["top1_std"] for r in rs], marker="o", capsize=3, label=scheme)
+    if fl["top1_mean"] is not None:
+        ax.axhline(100 * fl["top1_mean"], color="grey", ls=":", label="stage-0 floor")
+    if ub["top1_mean"] is not None:
+        ax.axhline(100 * ub["top1_mean"], color="black", ls="--", label="upper bound")
+    ax.set_xscale("log")
+    ts = list(res.config["t_values"])
+    ax.set_xticks(ts, [str(t) for t in ts])
+    ax.minorticks_off()
+    ax.set_xlabel("T (samples per class bought from each teacher)")
+    ax.set_ylabel(f"top-1 accuracy after stage {last} (%)")
+    ax.set_title(f"Top-1 vs KT cost (mean ± std over {len(res.prepared)} students)")
+    return _finish(fig, ax, path)
+
+
+def _forgetting(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    last = res.stages
+    t = forgetting_t(res)
+    groups = class_groups(res)
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    schemes = [s for s in res.config["schemes"]
+               if any(r["scheme"] == s and r["T"] == t and r["stage"] == last for r in summ)]
+    width = 0.8 / max(1, len(groups))
+    for gi, g in enumerate(groups):
+        vals, errs = [], []
+        for s in schemes:
+            r = next(r for r in summ if r["scheme"] == s and r["T"] == t and r["stage"] == last)
+            vals.append(100 * (r[g + "_mean"] or 0.0))
+            errs.append(100 * (r[g + "_std"] or 0.0))
+        xs = np.arange(len(schemes)) + (gi - (len(groups) - 1) / 2) * width
+        ax.bar(xs, vals, width, yerr=errs, capsize=2, label=f"classes of stage {g[-1]}")
+    ax.set_xticks(np.arange(len(schemes)), schemes)
+    ax.set_ylabel(f"top-1 at stage {last} (%)")
+    ax.set_title(f"Forgetting: stage-{last} top-1 by the stage that brought the class (T = {t})", fontsize=10)
+    return _finish(fig, ax, path, grid_axis="y")
+
+
+def _top1_vs_bytes(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    last = res.stages
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for scheme in res.config["schemes"]:
+        rs = [r for r in summ if r["scheme"] == scheme and r["stage"] == last
+              and r["top1_mean"] is not None and r["reply_bytes_mean"]]
+        if rs:
+            ax.plot([r["reply_bytes_mean"] for r in rs], [100 * r["top1_mean"] for r in rs],
+                    marker="o", label=scheme)
+    ax.set_xscale("log")
+    ax.set_xlabel(f"reply bytes per transfer (codec {res.config.get('codec', 'plain')})")
+    ax.set_ylabel(f"top-1 after stage {last} (%)")
+    return _finish(fig, ax, path)
+
+
+def _finish(fig: Any, ax: Any, path: Path, grid_axis: str = "both") -> Path:
+    """The common tail of every plot: light grid, small legend, tight layout, PNG, close."""
+    import matplotlib.pyplot as plt
+
+    ax.grid(alpha=0.3, axis=grid_axis)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
