@@ -9,5 +9,6 @@ This module stays import-light on purpose: sandboxed questioners import
 ``owdl_mesh.qkit``, which must not pull in torch, zenoh or anything with side effects.
 """
 
+from owdl_mesh.spec import PROTOCOL_VERSION
+
 __version__ = "0.1.0"
-PROTOCOL_VERSION = 1

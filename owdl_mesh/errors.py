@@ -47,6 +47,8 @@ Tree (code in brackets)::
 
 from __future__ import annotations
 
+from typing import Any
+
 __all__ = [
     "OwdlError", "ConfigError", "DataError", "LabelMapError", "WorldError", "NCLTError",
     "ModelError", "WireError", "DecodeError", "OversizeError", "VersionError",
@@ -70,14 +72,18 @@ class OwdlError(Exception):
         Human-readable, one line: what was wrong, what was expected, what was got.
     code:
         Overrides the class's stable code (used by :class:`RemoteError`).
+    detail:
+        Machine-readable context of a refusal (travels in the error frame's ``detail``).
     """
 
     code: str = "error"
 
-    def __init__(self, message: str, *, code: str | None = None) -> None:
+    def __init__(self, message: str, *, code: str | None = None,
+                 detail: dict[str, Any] | None = None) -> None:
         super().__init__(message)
         if code is not None:
             self.code = code
+        self.detail: dict[str, Any] = dict(detail or {})
 
     @property
     def message(self) -> str:

@@ -19,6 +19,8 @@ import json
 import sys
 from typing import Any
 
+from owdl_mesh.spec import KINDS
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``questioner check`` and ``questioner list`` to ``sub``."""
@@ -29,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         description="Static check, then a dry run under the sandbox against a "
                                     "local 10-class prototype teacher.")
     c.add_argument("file", metavar="FILE", help="questioner file, built-in name, module:attr or entry point")
-    c.add_argument("--kind", choices=("probs", "ranks", "label"),
+    c.add_argument("--kind", choices=KINDS,
                    help="answer kind of the dry run (default: the questioner's first ACCEPTS)")
     c.add_argument("--questions", type=int, default=1000, metavar="N", help="T′, max questions (1000)")
     c.add_argument("--per-class", type=int, default=10, metavar="T", help="T, samples per class (10)")

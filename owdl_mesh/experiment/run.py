@@ -103,7 +103,7 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
     from owdl_mesh.learning.learner import ContinualLearner
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.transfer.budget import KINDS, Budget
-    from owdl_mesh.transfer.link import LocalTeacher
+    from owdl_mesh.service.local import LocalTeacher
     from owdl_mesh.transfer.record import TeacherModel
 
     world = _world(config)

@@ -32,9 +32,13 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from owdl_mesh.errors import LedgerError, LedgerTampered
+
+if TYPE_CHECKING:  # the ledger stays below transfer at run time; it only reads results
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.runner import TransferResult
 
 __all__ = ["LEDGER_SCHEMA_VERSION", "GENESIS", "LedgerEntry", "Ledger", "Reconciliation",
            "reconcile"]
@@ -123,6 +127,26 @@ class LedgerEntry:
             raise LedgerError("an error row needs an error_code")
         object.__setattr__(self, "per_class", {int(k): int(v) for k, v in self.per_class.items()})
         object.__setattr__(self, "layers", tuple(self.layers))
+
+    @classmethod
+    def from_result(cls, result: TransferResult, *, role: str, transfer_id: str, robot_id: str,
+                    teacher_id: str, student_id: str, requested: Budget) -> LedgerEntry:
+        """The row ``role`` writes for ``result`` (either side of one transfer, same fields).
+
+        ``granted`` is the granted budget, or ``{}`` when the transfer was refused before a
+        grant; ``samples``/``per_class`` count what the result carries.
+        """
+        s = result.samples if result.ok else None
+        return cls(transfer_id=transfer_id, role=role, robot_id=robot_id, teacher_id=teacher_id,
+                   student_id=student_id, questioner=result.questioner,
+                   questioner_sha256=result.questioner_sha256,
+                   outcome="ok" if result.ok else "error", requested=requested.to_dict(),
+                   granted=result.budget.to_dict() if result.granted else {},
+                   questions_used=result.questions_used, samples=len(s) if s is not None else 0,
+                   per_class=s.per_class_counts() if s is not None else {},
+                   bytes=result.reply_bytes, layers=result.layers,
+                   error_code=result.error_code or (None if result.ok else "error"),
+                   error_message=result.error_message)
 
     def _row(self, prev_hash: str) -> dict[str, Any]:
         row = {c: getattr(self, c) for c in _COLUMNS if c != "prev_hash"}

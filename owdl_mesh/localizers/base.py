@@ -27,6 +27,7 @@ import numpy as np
 
 from owdl_mesh import qkit
 from owdl_mesh.errors import DataError, KindUnavailable
+from owdl_mesh.spec import KINDS
 
 __all__ = [
     "DEFAULT_RANK_DEPTH", "Localizer", "answers_from_probs", "answers_from_ranking",
@@ -100,7 +101,7 @@ def answers_from_ranking(ranking: np.ndarray, kind: str, rank_depth: int = DEFAU
 def top1(y: np.ndarray, kind: str) -> np.ndarray:
     """The top-1 class of each answer row, int64 ``(n,)`` (:func:`owdl_mesh.qkit.top1`, which
     questioners use too, with the kind checked)."""
-    if kind not in ("probs", "ranks", "label"):
+    if kind not in KINDS:
         raise KindUnavailable(f"unknown answer kind {kind!r}")
     return qkit.top1(y, kind)
 

@@ -28,10 +28,11 @@ from torch import nn
 from owdl_mesh.errors import ConfigError, KindUnavailable
 from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, validate_questions
 from owdl_mesh.localizers.model_file import ModelMeta, load_model_file, save_model_file
+from owdl_mesh.spec import KINDS
 
 __all__ = ["MLPLocalizer", "seeded_generator"]
 
-ALL_KINDS = frozenset({"probs", "ranks", "label"})
+ALL_KINDS = frozenset(KINDS)
 
 
 def seeded_generator(seed: int) -> torch.Generator:
@@ -114,7 +115,7 @@ class MLPLocalizer:
         self.net = nn.Sequential(l1, nn.ReLU(), l2)
         self.net.eval()
         self.meta = meta or ModelMeta(kind="mlp", n_inputs=n_inputs, n_classes=n_classes,
-                                      kinds=("probs", "ranks", "label"), hidden=hidden,
+                                      kinds=KINDS, hidden=hidden,
                                       rank_depth=self.rank_depth)
         self._lock = threading.Lock()
 

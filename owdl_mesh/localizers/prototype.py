@@ -10,6 +10,7 @@ import numpy as np
 
 from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, validate_questions
 from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.spec import KINDS
 
 __all__ = ["PrototypeLocalizer"]
 
@@ -27,7 +28,7 @@ class PrototypeLocalizer:
     """
 
     def __init__(self, prototypes: np.ndarray, classes: np.ndarray, n_classes: int,
-                 temperature: float = 0.5, kinds: frozenset[str] = frozenset({"probs", "ranks", "label"}),
+                 temperature: float = 0.5, kinds: frozenset[str] = frozenset(KINDS),
                  rank_depth: int = DEFAULT_RANK_DEPTH) -> None:
         self.prototypes = np.ascontiguousarray(prototypes, dtype=np.float32)
         self.classes = np.asarray(classes, dtype=np.int64)

@@ -1,20 +1,22 @@
-"""The Zenoh mesh (DESIGN.md §6): teacher peers, student clients, discovery, policy.
+"""The Zenoh mesh (DESIGN.md §6): teacher peers, student clients, discovery.
 
-Only this subpackage (and the CLI) imports zenoh; the learning manager sees a teacher
+Only this subpackage (and the CLI) imports zenoh. A teacher here is Zenoh plumbing around a
+transport-neutral :class:`~owdl_mesh.service.TeacherService` (envelopes, policy, handlers
+and ledger live in :mod:`owdl_mesh.service`); the learning manager sees a remote teacher
 through :class:`~owdl_mesh.transfer.link.TeacherLink`, which :class:`ZenohTeacher`
 implements. The wire format is specified in ``docs/protocol.md``.
 
-Modules: :mod:`.keys` (key expressions), :mod:`.envelope` (messages), :mod:`.policy`
-(per-requester budget middleware), :mod:`.teacher` (:class:`TeacherPeer`),
-:mod:`.student` (:class:`Discovery`, :class:`MeshClient`, :class:`ZenohTeacher`),
-:mod:`.config` (Zenoh session flags).
+Modules: :mod:`.keys` (key expressions), :mod:`.teacher` (:class:`TeacherPeer`,
+:class:`FairQueue`), :mod:`.student` (:class:`Discovery`, :class:`MeshClient`,
+:class:`ZenohTeacher`), :mod:`.config` (Zenoh session flags).
 """
 
 from owdl_mesh.mesh.config import ZenohOptions, add_zenoh_arguments, open_session
-from owdl_mesh.mesh.envelope import PROTOCOL_VERSION
-from owdl_mesh.mesh.policy import BudgetPolicy, Context, PolicyConfig, Reply, RequesterLimits, load_policy
 from owdl_mesh.mesh.student import Discovery, MeshClient, ZenohTeacher, alive_robots
 from owdl_mesh.mesh.teacher import FairQueue, TeacherPeer
+# The policy moved to owdl_mesh.service; these names stay importable from the mesh.
+from owdl_mesh.service.policy import BudgetPolicy, Context, PolicyConfig, Reply, RequesterLimits, load_policy
+from owdl_mesh.spec import PROTOCOL_VERSION
 
 __all__ = [
     "PROTOCOL_VERSION", "ZenohOptions", "add_zenoh_arguments", "open_session", "BudgetPolicy",

@@ -20,7 +20,7 @@ from __future__ import annotations
 import re
 
 from owdl_mesh.errors import ConfigError
-from owdl_mesh.mesh.envelope import ID_PATTERN
+from owdl_mesh.spec import ID_PATTERN
 
 __all__ = ["ROOT", "check_id", "op_key", "queryable_key", "alive_key", "alive_pattern",
            "robot_of_alive", "requester_of_key"]

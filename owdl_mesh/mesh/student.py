@@ -25,31 +25,26 @@ from __future__ import annotations
 
 import threading
 import time
-import uuid
 from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 
 from owdl_mesh import wire
-from owdl_mesh.errors import (
-    DecodeError, MeshError, MeshTimeout, OwdlError, PeerUnavailable, WireError, error_for_code,
-)
-from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.errors import DecodeError, MeshTimeout, OwdlError, PeerUnavailable, WireError
+from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
-from owdl_mesh.mesh.envelope import Assembler, ErrorFrame, decode_frame, encode_request
+from owdl_mesh.service.client import new_transfer_id, run_transfer, transfer_body
+from owdl_mesh.service.envelope import (
+    MAX_SMALL_RESULT, REPLY_SLACK, Assembler, ErrorFrame, decode_frame, encode_request,
+)
+from owdl_mesh.service.replies import LocalizeReply
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
-from owdl_mesh.transfer.samples import SampleSet
 
 __all__ = ["Discovery", "MeshClient", "ZenohTeacher", "alive_robots"]
-
-#: Result documents other than sample sets are small; this caps them on the student.
-MAX_SMALL_RESULT = 64 * 1024 * 1024
-#: Encoding overhead allowed on top of a granted ``max_reply_bytes`` (metadata, framing).
-REPLY_SLACK = 64 * 1024
 
 
 class Discovery:
@@ -154,7 +149,7 @@ class MeshClient:
         """The result document of ``op`` on ``robot``, or the error as an exception."""
         import zenoh
 
-        rid = uuid.uuid4().hex
+        rid = new_transfer_id()
         payload = encode_request(op, request_id=rid, requester=self.requester, body=body)
         key = keys.op_key(self.fleet, robot, op, self.requester if self.bind_requester else None)
         deadline = self.timeout if timeout is None else float(timeout)
@@ -183,9 +178,7 @@ class MeshClient:
                 raise DecodeError(f"a {frame.type} frame came as an error reply from {key}")
             asm.add(frame)
         if asm.error is not None:
-            exc = error_for_code(asm.error.code, f"{robot}: {asm.error.message}")
-            exc.detail = dict(asm.error.detail)  # type: ignore[attr-defined]
-            raise exc
+            raise asm.error.to_exception(robot)
         if asm.end is not None:
             return asm.document()
         waited = time.monotonic() - t0
@@ -248,91 +241,18 @@ class ZenohTeacher:
             q = q[None, :]
         doc = self.client.request(self._robot_id, "localize",
                                   {"x": wire.pack_array(q), "kind": kind})
-        if not isinstance(doc, dict) or set(doc) != {"kind", "y"} or doc["kind"] != kind:
-            raise DecodeError(f"localize reply from {self._robot_id} must be {{kind, y}} of kind {kind}")
-        from owdl_mesh.localizers.base import validate_answers
-
-        y = wire.unpack_array(doc["y"], "y", dtypes={"<f4", "<i4"})
-        try:
-            return validate_answers(y, kind, q.shape[0], card.n_classes, card.rank_depth)
-        except OwdlError as exc:
-            raise DecodeError(f"localize reply from {self._robot_id}: {exc}") from None
+        return LocalizeReply.from_doc(doc, teacher=self._robot_id, kind=kind, n=q.shape[0],
+                                      n_classes=card.n_classes, rank_depth=card.rank_depth).y
 
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
         """Run ``program`` on the teacher under ``budget``; never raises for its failure."""
-        tid = uuid.uuid4().hex
-        body = {"transfer_id": tid, "questioner_source": program.source,
-                "budget": budget.to_dict(), "seed": int(seed), "params": dict(params or {}),
-                "codec": codec}
-        t0 = time.monotonic()
-        result = TransferResult(ok=False, questioner=program.name,
-                                questioner_sha256=program.sha256, budget=budget)
-        try:
-            doc = self.client.request(self._robot_id, "transfer", body,
-                                      timeout=budget.wall_time_s + self.timeout,
-                                      max_bytes=budget.max_reply_bytes + REPLY_SLACK)
-            result = self._result(doc, program, budget, tid)
-        except (MeshError, WireError, OwdlError) as exc:
-            result.error_code = exc.code
-            result.error_message = str(exc)
-            result.wall_s = time.monotonic() - t0
-        if self.ledger is not None:
-            s = result.samples
-            self.ledger.append(LedgerEntry(
-                transfer_id=tid, role="student", robot_id=self.client.requester,
-                teacher_id=self._robot_id, student_id=self.client.requester,
-                questioner=result.questioner, questioner_sha256=result.questioner_sha256,
-                outcome="ok" if result.ok else "error", requested=budget.to_dict(),
-                granted=result.budget.to_dict() if result.ok or result.extra.get("granted") else {},
-                questions_used=result.questions_used, samples=len(s) if s is not None else 0,
-                per_class=s.per_class_counts() if s is not None else {}, bytes=result.reply_bytes,
-                layers=result.layers, error_code=result.error_code,
-                error_message=result.error_message))
-        result.extra["transfer_id"] = tid
-        return result
-
-    def _result(self, doc: Any, program: QuestionerProgram, requested: Budget,
-                tid: str) -> TransferResult:
-        want = {"transfer_id", "teacher", "ok", "questioner", "sha256", "requested", "granted",
-                "error_code", "error_message", "questions_used", "reply_bytes", "wall_s",
-                "think_s", "model_s", "layers", "per_class", "codec", "samples"}
-        if not isinstance(doc, dict) or set(doc) != want:
-            raise DecodeError(f"transfer reply from {self._robot_id} must have fields {sorted(want)}")
-        if doc["transfer_id"] != tid or doc["teacher"] != self._robot_id:
-            raise DecodeError(f"transfer reply is for {doc['transfer_id']!r} from {doc['teacher']!r}, "
-                              f"expected {tid!r} from {self._robot_id!r}")
-        try:
-            granted = Budget.from_dict(doc["granted"])
-        except OwdlError as exc:
-            raise DecodeError(f"granted budget from {self._robot_id}: {exc}") from None
-        r = TransferResult(ok=bool(doc["ok"]), questioner=str(doc["questioner"]),
-                           questioner_sha256=str(doc["sha256"]), budget=granted,
-                           error_code=doc["error_code"], error_message=doc["error_message"],
-                           questions_used=int(doc["questions_used"]),
-                           reply_bytes=int(doc["reply_bytes"]), wall_s=float(doc["wall_s"]),
-                           think_s=float(doc["think_s"]), model_s=float(doc["model_s"]),
-                           layers=tuple(str(x) for x in doc["layers"]))
-        r.extra["granted"] = True
-        if not r.ok:
-            if not r.error_code:
-                raise DecodeError(f"failed transfer from {self._robot_id} carries no error code")
-            return r
-        if r.questioner_sha256 != program.sha256:
-            raise DecodeError(f"teacher {self._robot_id} ran questioner {r.questioner_sha256[:12]}…, "
-                              f"not the one sent ({program.sha256[:12]}…)")
-        blob = doc["samples"]
-        if not isinstance(blob, bytes) or len(blob) != r.reply_bytes:
-            raise DecodeError(f"sample set from {self._robot_id} is {len(blob) if isinstance(blob, bytes) else None} "
-                              f"bytes, the teacher reported {r.reply_bytes}")
-        card = self.card()
-        samples = SampleSet.decode(blob, max_bytes=granted.max_reply_bytes, n_inputs=card.n_inputs)
-        if samples.kind != granted.kind:
-            raise DecodeError(f"samples of kind {samples.kind!r}, granted {granted.kind!r}")
-        counts = samples.per_class_counts()
-        if {str(c): n for c, n in counts.items()} != doc["per_class"]:
-            raise DecodeError(f"per-class counts from {self._robot_id} do not match its samples")
-        if len(samples) > granted.max_total or any(n > granted.max_per_class for n in counts.values()):
-            raise DecodeError(f"teacher {self._robot_id} sent more samples than it granted")
-        r.samples = samples
-        return r
+        tid = new_transfer_id()
+        body = transfer_body(program, budget, transfer_id=tid, seed=seed, params=params, codec=codec)
+        return run_transfer(
+            lambda: self.client.request(self._robot_id, "transfer", body,
+                                        timeout=budget.wall_time_s + self.timeout,
+                                        max_bytes=budget.max_reply_bytes + REPLY_SLACK),
+            program=program, requested=budget, transfer_id=tid, teacher=self._robot_id,
+            n_inputs=lambda: self.card().n_inputs, ledger=self.ledger,
+            student=self.client.requester)

@@ -1,5 +1,6 @@
-"""The teacher peer: a localizer and its questioner runner served on the Zenoh mesh.
+"""The teacher peer: a :class:`~owdl_mesh.service.TeacherService` served on a Zenoh session.
 
+This module is plumbing only; what the teacher answers and records is the service's.
 Threads and queues (DESIGN.md §6: a Zenoh callback must never block)::
 
     zenoh callback thread ── size cap, decode envelope, key/requester check ── card: answer inline
@@ -8,15 +9,15 @@ Threads and queues (DESIGN.md §6: a Zenoh callback must never block)::
     FairQueue per op (localize | transfer): one FIFO per requester, served round-robin,
           │  at most ``queue_size`` waiting in all and ``per_requester`` per requester
           ▼
-    worker threads (``localize_workers`` / ``transfer_workers``) ── policy middleware ──
-          handler ── reply frames (data…, end | error) ── query.drop() in ``finally``
+    worker threads (``localize_workers`` / ``transfer_workers``) ── service.handle ──
+          reply frames (data…, end | error) ── query.drop() in ``finally``
 
 Round-robin across requesters is what makes service fair: a student that floods the
 teacher waits behind its own requests, not in front of everyone else's.
 
-Every request that reaches a transfer handler (served, refused by policy or failed) is
-written to the teacher's ledger; requests that cannot even be decoded are not (they have
-no transfer id) and get a ``wire.*`` error frame.
+Every transfer request that reaches the service is written to the teacher's ledger by the
+service; requests that cannot even be decoded are not (they have no transfer id) and get a
+``wire.*`` error frame.
 """
 
 from __future__ import annotations
@@ -27,24 +28,19 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
-
-from owdl_mesh import wire
-from owdl_mesh.errors import (
-    AccessDenied, Busy, ConfigError, DecodeError, KindUnavailable, OversizeError, OwdlError,
-)
-from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.errors import AccessDenied, Busy, ConfigError, DecodeError, OversizeError, OwdlError
+from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
-from owdl_mesh.mesh.envelope import (
-    CHUNK_BYTES, MAX_REQUEST_BYTES, LocalizeBody, Request, TransferBody, decode_request,
-    encode_result, error_frame,
+from owdl_mesh.service.envelope import (
+    CHUNK_BYTES, MAX_REQUEST_BYTES, Request, TransferBody, decode_request, encode_result,
+    error_frame,
 )
-from owdl_mesh.mesh.policy import Context, Handler, Middleware, Reply, Usage, compose
+from owdl_mesh.service.policy import Context, Mod, Reply
+from owdl_mesh.service.teacher import TeacherService
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import Card, serve_transfer
-from owdl_mesh.transfer.questioner import QuestionerProgram
+from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.record import TeacherModel
-from owdl_mesh.transfer.runner import Runner, TransferResult
+from owdl_mesh.transfer.runner import Runner
 
 __all__ = ["FairQueue", "TeacherPeer"]
 
@@ -113,18 +109,15 @@ class FairQueue:
 
 
 class TeacherPeer:
-    """Serve ``model`` as robot ``robot_id`` of ``fleet`` on an open Zenoh ``session``.
+    """Serve a :class:`TeacherService` as robot ``robot_id`` of ``fleet`` on a Zenoh ``session``.
 
     Parameters
     ----------
     session: an open ``zenoh.Session`` (owned by the caller, closed after this peer).
     fleet, robot_id: key namespace ``owdl/<fleet>/<robot_id>/…`` (see :mod:`.keys`).
-    model: the localizer (and optional replay buffer) lent to transfers.
-    caps: the most one transfer is granted (published on the card).
-    runner: runs questioners; a foreign robot's code belongs in the sandbox runner.
-    k, classes: published on the card (``classes=None``: classes-in-charge undisclosed).
-    middlewares: policy around the handlers, outermost first (e.g. a :class:`BudgetPolicy`).
-    ledger: where every transfer is recorded (``None``: not recorded; tests only).
+    model, caps, runner, k, classes, middlewares, ledger: the teacher, as for
+        :class:`TeacherService` (``middlewares`` are its ``mods``); or pass ``service``.
+    service: an existing service to serve instead (then leave the teacher arguments out).
     localize_workers, transfer_workers: threads per op.
     queue_size, per_requester: bounds of each op's :class:`FairQueue`.
     max_request_bytes: requests larger than this are refused before decoding.
@@ -133,25 +126,27 @@ class TeacherPeer:
     Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
     """
 
-    def __init__(self, session: Any, *, fleet: str, robot_id: str, model: TeacherModel,
-                 caps: Budget, runner: Runner, k: int = 10, classes: Sequence[int] | None = None,
-                 middlewares: Sequence[Middleware] = (), ledger: Ledger | None = None,
+    def __init__(self, session: Any, *, fleet: str, robot_id: str, model: TeacherModel | None = None,
+                 caps: Budget | None = None, runner: Runner | None = None, k: int = 10,
+                 classes: Sequence[int] | None = None, middlewares: Sequence[Mod] = (),
+                 ledger: Ledger | None = None, service: TeacherService | None = None,
                  localize_workers: int = 2, transfer_workers: int = 1, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
                  chunk_bytes: int = CHUNK_BYTES) -> None:
         self.session = session
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
-        self.model = model
-        self.caps = caps
-        self.runner = runner
-        self.card = Card.for_model(robot_id, model, caps, k=k, classes=classes)
-        self.ledger = ledger
+        if service is None:
+            if model is None or caps is None or runner is None:
+                raise ConfigError("TeacherPeer needs a service, or model, caps and runner")
+            service = TeacherService(robot_id, model, caps, runner, k=k, classes=classes,
+                                     mods=middlewares, ledger=ledger,
+                                     max_request_bytes=max_request_bytes)
+        elif service.robot_id != robot_id:
+            raise ConfigError(f"service is robot {service.robot_id!r}, peer is {robot_id!r}")
+        self.service = service
         self.max_request_bytes = max_request_bytes
         self.chunk_bytes = chunk_bytes
-        self._handlers: dict[str, Handler] = {
-            op: compose(_refusing(h), middlewares) for op, h in
-            (("card", self._card), ("localize", self._localize), ("transfer", self._transfer))}
         self._queues = {"localize": FairQueue(queue_size, per_requester),
                         "transfer": FairQueue(queue_size, per_requester)}
         self._n_workers = {"localize": localize_workers, "transfer": transfer_workers}
@@ -161,8 +156,20 @@ class TeacherPeer:
         self._lock = threading.Lock()
         self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0}
 
+    @property
+    def card(self) -> Card:
+        return self.service.card
+
+    @property
+    def model(self) -> TeacherModel:
+        return self.service.model
+
+    @property
+    def ledger(self) -> Ledger | None:
+        return self.service.ledger
+
     # -- lifecycle -------------------------------------------------------------------
-    def start(self) -> "TeacherPeer":
+    def start(self) -> TeacherPeer:
         for op, n in self._n_workers.items():
             for i in range(n):
                 t = threading.Thread(target=self._work, args=(op,), daemon=True,
@@ -171,11 +178,16 @@ class TeacherPeer:
                 self._threads.append(t)
         for op in ("card", "localize", "transfer"):
             self._decls.append(self.session.declare_queryable(
-                keys.queryable_key(self.fleet, self.robot_id, op),
-                (lambda o: (lambda q: self._on_query(o, q)))(op)))
+                keys.queryable_key(self.fleet, self.robot_id, op), self._callback(op)))
         # The token goes last: whoever sees it can already reach every queryable.
         self._token = self.session.liveliness().declare_token(keys.alive_key(self.fleet, self.robot_id))
         return self
+
+    def _callback(self, op: str) -> Any:
+        def on_query(query: Any) -> None:
+            self._on_query(op, query)
+
+        return on_query
 
     def close(self) -> None:
         """Withdraw the token and queryables, refuse what waits, stop the workers."""
@@ -192,7 +204,7 @@ class TeacherPeer:
             t.join(timeout=60)
         self._threads.clear()
 
-    def __enter__(self) -> "TeacherPeer":
+    def __enter__(self) -> TeacherPeer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -214,7 +226,7 @@ class TeacherPeer:
                 raise DecodeError(f"request op {request.op!r} sent to the {op} key")
             ctx = self._context(str(query.key_expr), op, request)
             if op == "card":
-                self._answer(query, request, self._handlers["card"](request, ctx))
+                self._answer(query, request, self.service.handle(request, ctx))
                 query.drop()
                 return
             if not self._queues[op].put(request.requester, (query, request, ctx)):
@@ -254,14 +266,13 @@ class TeacherPeer:
                 return
             query, request, ctx = item
             try:
-                if op == "transfer":
-                    log.info("transfer %s from %s started", request.body.transfer_id, ctx.requester)  # type: ignore[union-attr]
-                reply = self._handlers[op](request, ctx)
-                if op == "transfer":
-                    log.info("transfer %s from %s finished: %s", request.body.transfer_id,  # type: ignore[union-attr]
-                             ctx.requester, "sent" if reply.ok else reply.error.code)  # type: ignore[union-attr]
-                if op == "transfer" and not reply.ok:
-                    self._ledger_refusal(request, ctx, reply.error)
+                tid = request.body.transfer_id if isinstance(request.body, TransferBody) else None
+                if tid is not None:
+                    log.info("transfer %s from %s started", tid, ctx.requester)
+                reply = self.service.handle(request, ctx)
+                if tid is not None:
+                    log.info("transfer %s from %s finished: %s", tid, ctx.requester,
+                             "sent" if reply.error is None else reply.error.code)
                 self._answer(query, request, reply)
             except Exception as exc:  # keep serving whatever one request did
                 self._send_error(query, request.request_id,
@@ -270,13 +281,13 @@ class TeacherPeer:
                 query.drop()
 
     def _answer(self, query: Any, request: Request, reply: Reply) -> None:
-        if not reply.ok:
+        if reply.error is not None:
             self._count("refused")
-            self._send_error(query, request.request_id, reply.error, reply.detail)  # type: ignore[arg-type]
+            self._send_error(query, request.request_id, reply.error, reply.detail)
             return
         self._count("served")
         key = self._reply_key(query, request.op)
-        for frame in encode_result(request.request_id, reply.doc, chunk_bytes=self.chunk_bytes):
+        for frame in encode_result(request.request_id, reply.document(), chunk_bytes=self.chunk_bytes):
             query.reply(key, frame)
 
     def _reply_key(self, query: Any, op: str) -> str:
@@ -293,99 +304,3 @@ class TeacherPeer:
     def _count(self, what: str) -> None:
         with self._lock:
             self.stats[what] += 1
-
-    # -- handlers ----------------------------------------------------------------------
-    def _card(self, request: Request, ctx: Context) -> Reply:
-        return Reply(doc=self.card.to_dict())
-
-    def _localize(self, request: Request, ctx: Context) -> Reply:
-        body = request.body
-        assert isinstance(body, LocalizeBody)
-        loc = self.model.localizer
-        x = wire.unpack_array(body.x, "x", dtypes={"<f4"}, shape=(None, self.card.n_inputs),
-                              finite=True, max_elements=self.max_request_bytes // 4)
-        if body.kind not in loc.kinds:
-            raise KindUnavailable(f"teacher {self.robot_id!r} does not answer kind {body.kind!r} "
-                                  f"(offers {', '.join(self.card.kinds)})")
-        if x.shape[0] == 0:
-            raise DecodeError("x has no rows (send at least one question)")
-        # a private writable copy: the decoded view aliases the request buffer, and some
-        # localizers (torch) warn on or keep read-only inputs
-        y = np.asarray(loc.answer(np.array(x), body.kind))
-        return Reply(doc={"kind": body.kind, "y": wire.pack_array(y)},
-                     usage=Usage(questions=int(x.shape[0])))
-
-    def _transfer(self, request: Request, ctx: Context) -> Reply:
-        body = request.body
-        assert isinstance(body, TransferBody)
-        if self.ledger is not None and self.ledger.has_transfer(body.transfer_id, "teacher"):
-            # ids are the join key of reconciliation: a reused one would blur two transfers
-            raise DecodeError(f"transfer_id {body.transfer_id!r} is already in this teacher's "
-                              f"ledger; use a fresh id per transfer")
-        try:
-            program = QuestionerProgram.from_source(body.questioner_source,
-                                                    origin=f"remote:{ctx.requester}")
-        except OwdlError as exc:
-            result = TransferResult(ok=False, questioner="?", questioner_sha256=_sha(body.questioner_source),
-                                    budget=body.budget, error_code=exc.code, error_message=str(exc),
-                                    layers=("refused",))
-        else:
-            result = serve_transfer(self.model, self.caps, self.card, self.runner, program,
-                                    body.budget, seed=body.seed, params=dict(body.params),
-                                    codec=body.codec)
-        samples = result.samples.encode(body.codec) if result.ok and result.samples is not None else None
-        summary = result.summary()
-        doc = {"transfer_id": body.transfer_id, "teacher": self.robot_id, "ok": result.ok,
-               "questioner": result.questioner, "sha256": result.questioner_sha256,
-               "requested": body.budget.to_dict(), "granted": result.budget.to_dict(),
-               "error_code": result.error_code, "error_message": result.error_message,
-               "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
-               "wall_s": result.wall_s, "think_s": result.think_s, "model_s": result.model_s,
-               "layers": list(result.layers),
-               "per_class": {str(c): n for c, n in summary["per_class"].items()},
-               "codec": body.codec, "samples": samples}
-        if self.ledger is not None:
-            self.ledger.append(LedgerEntry(
-                transfer_id=body.transfer_id, role="teacher", robot_id=self.robot_id,
-                teacher_id=self.robot_id, student_id=ctx.requester, questioner=result.questioner,
-                questioner_sha256=result.questioner_sha256, outcome="ok" if result.ok else "error",
-                requested=body.budget.to_dict(), granted=result.budget.to_dict(),
-                questions_used=result.questions_used, samples=summary["samples"],
-                per_class=summary["per_class"], bytes=result.reply_bytes, layers=result.layers,
-                error_code=result.error_code, error_message=result.error_message))
-        n = summary["samples"]
-        return Reply(doc=doc, usage=Usage(questions=result.questions_used, samples=n,
-                                          bytes=result.reply_bytes))
-
-    def _ledger_refusal(self, request: Request, ctx: Context, exc: OwdlError | None) -> None:
-        body = request.body
-        if self.ledger is None or exc is None or not isinstance(body, TransferBody):
-            return
-        if self.ledger.has_transfer(body.transfer_id, "teacher"):
-            return  # a reused id: the first row stands, the refusal went back on the wire
-        self.ledger.append(LedgerEntry(
-            transfer_id=body.transfer_id, role="teacher", robot_id=self.robot_id,
-            teacher_id=self.robot_id, student_id=ctx.requester, questioner="?",
-            questioner_sha256=_sha(body.questioner_source), outcome="error",
-            requested=body.budget.to_dict(), error_code=exc.code, error_message=str(exc),
-            layers=("refused",)))
-
-
-def _refusing(handler: Handler) -> Handler:
-    """A handler whose deliberate errors become refusals (so middlewares see a Reply)."""
-
-    def run(request: Request, ctx: Context) -> Reply:
-        try:
-            return handler(request, ctx)
-        except OwdlError as exc:
-            return Reply.refuse(exc)
-
-    return run
-
-
-def _sha(text: str) -> str:
-    import hashlib
-
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-

@@ -31,13 +31,10 @@ from typing import Any
 
 from owdl_mesh.config import known_fields
 from owdl_mesh.errors import BudgetRefused, ConfigError
+from owdl_mesh.spec import KIND_RICHNESS, KINDS
 
 __all__ = ["KINDS", "KIND_RICHNESS", "Budget"]
 
-#: Answer kinds, richest first.
-KINDS: tuple[str, ...] = ("probs", "ranks", "label")
-#: Higher is richer: a teacher that offers probs can also answer ranks and labels.
-KIND_RICHNESS: dict[str, int] = {"probs": 2, "ranks": 1, "label": 0}
 
 _INT_FIELDS = ("max_questions", "max_per_class", "max_total", "max_replay_per_class",
                "max_reply_bytes", "memory_mb")

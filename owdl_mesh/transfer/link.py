@@ -1,4 +1,4 @@
-"""The teacher link: what a student talks to, network-free (the in-memory twin of the mesh).
+"""The teacher link: what a student talks to, and the transfer rules every teacher applies.
 
 A student sees a teacher only through :class:`TeacherLink`::
 
@@ -6,10 +6,11 @@ A student sees a teacher only through :class:`TeacherLink`::
     kind = pick_kind(card, program)                      # best kind both support
     result = link.transfer(program, budget.replace(kind=kind), seed=1, params=None, codec="plain")
 
-:class:`LocalTeacher` implements it in memory (experiments, the student's own previous
-model, unit tests); the Zenoh teacher of :mod:`owdl_mesh.mesh` implements it over the
-network and serves requests with the very same :func:`serve_transfer`, so the refusal
-rules and budget clamping live in one place:
+:class:`~owdl_mesh.service.LocalTeacher` implements it in memory (experiments, the
+student's own previous model, unit tests) and :class:`~owdl_mesh.mesh.ZenohTeacher` over
+the network; both reach a :class:`~owdl_mesh.service.TeacherService`, which serves every
+transfer with :func:`serve_transfer`, so the refusal rules and budget clamping live in one
+place:
 
 1. the requested answer kind must be offered by the card and accepted by the program,
    else ``questioner.kind``;
@@ -33,17 +34,15 @@ from typing import Any, Protocol, runtime_checkable
 
 from owdl_mesh.config import known_fields
 from owdl_mesh.errors import BudgetRefused, ConfigError, KindUnavailable, OwdlError
-from owdl_mesh.transfer.budget import KIND_RICHNESS, KINDS, Budget
+from owdl_mesh.spec import KIND_RICHNESS, KINDS, PROTOCOL_VERSION
+from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.record import TeacherModel
-from owdl_mesh.transfer.runner import InProcessRunner, Runner, TransferResult
+from owdl_mesh.transfer.runner import Runner, TransferResult
 from owdl_mesh.transfer.samples import CODECS
 
-__all__ = ["PROTOCOL_VERSION", "Card", "TeacherLink", "serve_transfer", "LocalTeacher",
-           "pick_kind", "choose_questioner", "refusal"]
-
-#: Version of the transfer protocol (card, budget, selection semantics).
-PROTOCOL_VERSION = 1
+__all__ = ["PROTOCOL_VERSION", "Card", "TeacherLink", "serve_transfer", "pick_kind",
+           "choose_questioner", "refusal"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -114,6 +113,10 @@ class Card:
         d["classes"] = None if self.classes is None else list(self.classes)
         return d
 
+    def to_doc(self) -> dict[str, Any]:
+        """The card as the result document of a ``card`` request (same as :meth:`to_dict`)."""
+        return self.to_dict()
+
     @classmethod
     def from_dict(cls, d: Any) -> "Card":
         """Build from a decoded map; unknown or missing keys are rejected by name."""
@@ -176,7 +179,8 @@ def choose_questioner(card: Card, candidates: Sequence[QuestionerProgram]) -> tu
 def refusal(program: QuestionerProgram, budget: Budget, exc: OwdlError) -> TransferResult:
     """A refused transfer as a result (nothing ran)."""
     return TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
-                          budget=budget, error_code=exc.code, error_message=str(exc), layers=("refused",))
+                          budget=budget, granted=False, error_code=exc.code, error_message=str(exc),
+                          layers=("refused",))
 
 
 def serve_transfer(model: TeacherModel, caps: Budget, card: Card, runner: Runner,
@@ -209,36 +213,11 @@ def serve_transfer(model: TeacherModel, caps: Budget, card: Card, runner: Runner
     return runner.run(program, model, granted, seed=seed, params=params, k=card.k, codec=codec)
 
 
-class LocalTeacher:
-    """An in-memory teacher: a :class:`TeacherModel` behind :func:`serve_transfer`.
+def __getattr__(name: str) -> Any:
+    # LocalTeacher moved up to owdl_mesh.service (it runs the whole teacher service); the
+    # old import path keeps working without transfer importing the layer above it at load
+    if name == "LocalTeacher":
+        from owdl_mesh.service.local import LocalTeacher
 
-    Parameters
-    ----------
-    robot_id: the teacher's name.
-    model: its localizer and optional replay buffer.
-    caps: the most it grants per transfer.
-    runner: how questioners run (default :class:`InProcessRunner`, i.e. trusted code).
-    k: k of the k-hot RRF inputs of its model.
-    classes: classes-in-charge to advertise on the card (``None``: undisclosed).
-    """
-
-    def __init__(self, robot_id: str, model: TeacherModel, caps: Budget, runner: Runner | None = None,
-                 k: int = 10, classes: Sequence[int] | None = None,
-                 codecs: Sequence[str] | None = None) -> None:
-        self._robot_id = robot_id
-        self.model = model
-        self.caps = caps
-        self.runner: Runner = runner if runner is not None else InProcessRunner()
-        self._card = Card.for_model(robot_id, model, caps, k=k, classes=classes, codecs=codecs)
-
-    @property
-    def robot_id(self) -> str:
-        return self._robot_id
-
-    def card(self) -> Card:
-        return self._card
-
-    def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
-                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
-        return serve_transfer(self.model, self.caps, self._card, self.runner, program, budget,
-                              seed=seed, params=params, codec=codec)
+        return LocalTeacher
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

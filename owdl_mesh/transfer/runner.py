@@ -96,12 +96,17 @@ class TeacherHandle:
 
 @dataclass
 class TransferResult:
-    """Outcome of one questioner run. ``samples`` is set only when ``ok``."""
+    """Outcome of one questioner run. ``samples`` is set only when ``ok``.
+
+    ``budget`` is the granted budget, or the requested one when ``granted`` is False (the
+    transfer was refused before the teacher granted anything).
+    """
 
     ok: bool
     questioner: str
     questioner_sha256: str
     budget: Budget
+    granted: bool = True
     samples: SampleSet | None = None
     error_code: str | None = None
     error_message: str | None = None

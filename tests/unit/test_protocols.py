@@ -17,13 +17,13 @@ CLASSES = np.arange(20, 26)
 CAPS = Budget(max_questions=5000, max_per_class=50, max_total=1000, max_replay_per_class=8)
 
 
-def _teacher(localizer=None, replay=True):
+def _teacher(localizer=None, replay=True, runner=None):
     loc = localizer or PrototypeLocalizer.random(CLASSES, seed=3, temperature=0.5)
     rb = None
     if replay:
         x = random_rr(np.random.default_rng(1), 300)
         rb = ReplayBuffer.from_samples(x, PrototypeLocalizer.random(CLASSES, seed=3).answer(x, "label"), 8)
-    return LocalTeacher("known", TeacherModel(loc, rb), CAPS)
+    return LocalTeacher("known", TeacherModel(loc, rb), CAPS, runner=runner)
 
 
 def _transfer(teacher, name, T=4, questions=600, total=1000, seed=0):
@@ -135,8 +135,7 @@ def test_schemes_run_unchanged_in_the_sandbox(name):
     prog = load_questioner(name)
     got = []
     for runner in (InProcessRunner(), SandboxRunner()):
-        t = _teacher()
-        t.runner = runner
+        t = _teacher(runner=runner)
         kind = pick_kind(t.card(), prog)
         r = t.transfer(prog, Budget(max_questions=300, max_per_class=3, max_total=100, kind=kind,
                                     max_replay_per_class=3 if prog.uses_replay else 0), seed=4)

@@ -4,7 +4,8 @@
 
 * A **request** is one msgpack map sent as the payload of a Zenoh ``get`` on
   ``owdl/<fleet>/<teacher>/<op>`` (or ``…/<op>/<requester>``, which binds the requester id
-  to the key so that an ACL can authorise it, see :mod:`owdl_mesh.mesh.keys`)::
+  to the key so that an ACL can authorise it, see :mod:`owdl_mesh.mesh.keys`); the in-memory
+  teacher (:class:`~owdl_mesh.service.LocalTeacher`) can round-trip the same bytes::
 
       {"proto": "owdl", "v": 1, "op": "localize"|"transfer"|"card",
        "request_id": str, "requester": str, "body": {...}}
@@ -28,33 +29,41 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterator
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from owdl_mesh import wire
-from owdl_mesh.errors import ConfigError, DecodeError, OwdlError, VersionError
+from owdl_mesh.errors import (
+    ConfigError, DecodeError, OversizeError, OwdlError, VersionError, error_for_code,
+)
+from owdl_mesh.spec import ID_PATTERN, KINDS, OPS, PROTO, PROTOCOL_VERSION
 from owdl_mesh.transfer.budget import Budget
 
 __all__ = [
     "PROTO", "PROTOCOL_VERSION", "OPS", "ID_PATTERN", "MAX_REQUEST_BYTES", "CHUNK_BYTES",
+    "MAX_SMALL_RESULT", "REPLY_SLACK", "remote_error", "body_model",
     "LocalizeBody", "TransferBody", "CardBody", "Request", "DataFrame", "EndFrame",
     "ErrorFrame", "decode_request", "encode_request", "encode_result", "error_frame",
     "decode_frame", "Assembler",
 ]
 
-PROTO = "owdl"
-PROTOCOL_VERSION = 1
-OPS: tuple[str, ...] = ("localize", "transfer", "card")
-#: Robot, fleet, requester and request ids: one Zenoh key chunk, no wildcards or separators.
-ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 #: Default cap on one request payload on the teacher (a 1024×100 float32 batch is 400 KiB;
 #: a questioner source is at most 256 KiB).
 MAX_REQUEST_BYTES = 8 * 1024 * 1024
 #: Bytes of the result document per ``data`` frame.
 CHUNK_BYTES = 1024 * 1024
+#: Result documents other than sample sets are small; this caps them on the student.
+MAX_SMALL_RESULT = 64 * 1024 * 1024
+#: Encoding overhead allowed on top of a granted ``max_reply_bytes`` (metadata, framing).
+REPLY_SLACK = 64 * 1024
 
 _Id = Annotated[str, Field(pattern=ID_PATTERN)]
+# Literal types must be spelled out for type checkers; they are tied to spec here, once.
+_Proto = Literal["owdl"]
+_V = Literal[1]
+_Op = Literal["localize", "transfer", "card"]
+assert get_args(_Proto) == (PROTO,) and get_args(_V) == (PROTOCOL_VERSION,) and get_args(_Op) == OPS
 _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, arbitrary_types_allowed=True)
 
 
@@ -63,7 +72,14 @@ class LocalizeBody(BaseModel):
 
     model_config = _STRICT
     x: dict[str, Any]
-    kind: Literal["probs", "ranks", "label"]
+    kind: str
+
+    @field_validator("kind")
+    @classmethod
+    def _kind(cls, v: str) -> str:
+        if v not in KINDS:
+            raise ValueError(f"kind must be one of {', '.join(KINDS)} (got {v!r})")
+        return v
 
 
 class TransferBody(BaseModel):
@@ -101,13 +117,21 @@ _BODIES: dict[str, type[BaseModel]] = {"localize": LocalizeBody, "transfer": Tra
                                        "card": CardBody}
 
 
+def body_model(op: str) -> type[BaseModel]:
+    """The body schema of ``op`` (raises :class:`DecodeError` for an unknown op)."""
+    try:
+        return _BODIES[op]
+    except KeyError:
+        raise DecodeError(f"request op must be one of {', '.join(OPS)} (got {op!r})") from None
+
+
 class Request(BaseModel):
     """A decoded, validated request (see the module docstring)."""
 
     model_config = _STRICT
-    proto: Literal["owdl"]
-    v: Literal[1]
-    op: Literal["localize", "transfer", "card"]
+    proto: _Proto
+    v: _V
+    op: _Op
     request_id: _Id
     requester: _Id
     body: LocalizeBody | TransferBody | CardBody
@@ -168,8 +192,8 @@ def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, 
 
 class DataFrame(BaseModel):
     model_config = _STRICT
-    proto: Literal["owdl"]
-    v: Literal[1]
+    proto: _Proto
+    v: _V
     request_id: _Id
     type: Literal["data"]
     seq: Annotated[int, Field(ge=0)]
@@ -178,8 +202,8 @@ class DataFrame(BaseModel):
 
 class EndFrame(BaseModel):
     model_config = _STRICT
-    proto: Literal["owdl"]
-    v: Literal[1]
+    proto: _Proto
+    v: _V
     request_id: _Id
     type: Literal["end"]
     parts: Annotated[int, Field(ge=0)]
@@ -189,13 +213,24 @@ class EndFrame(BaseModel):
 
 class ErrorFrame(BaseModel):
     model_config = _STRICT
-    proto: Literal["owdl"]
-    v: Literal[1]
+    proto: _Proto
+    v: _V
     request_id: str
     type: Literal["error"]
     code: Annotated[str, Field(max_length=64)]
     message: Annotated[str, Field(max_length=4096)]
     detail: dict[str, Any] = {}
+
+    def to_exception(self, teacher: str) -> OwdlError:
+        """The exception this frame stands for (its code's class), message prefixed by ``teacher``."""
+        return remote_error(self.code, self.message, self.detail, teacher)
+
+
+def remote_error(code: str, message: str, detail: dict[str, Any], teacher: str) -> OwdlError:
+    """The student-side exception for a teacher's refusal ``code`` (``exc.detail`` = ``detail``)."""
+    exc = error_for_code(code, f"{teacher}: {message}")
+    exc.detail = dict(detail)
+    return exc
 
 
 _FRAMES: dict[str, type[BaseModel]] = {"data": DataFrame, "end": EndFrame, "error": ErrorFrame}
@@ -267,8 +302,6 @@ class Assembler:
                 raise DecodeError(f"data frame {frame.seq} arrived twice")
             self._size += len(frame.data)
             if self._size > self.max_bytes:
-                from owdl_mesh.errors import OversizeError
-
                 raise OversizeError(f"reply exceeds the cap of {self.max_bytes} bytes")
             self._parts[frame.seq] = frame.data
 

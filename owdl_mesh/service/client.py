@@ -1,0 +1,68 @@
+"""The student side of one transfer, shared by every link (Zenoh or in memory).
+
+A link only knows how to move a request and bring back its result document; building the
+request body, checking the reply against what was asked, turning failures into results
+and writing the student's ledger row happen here, the same way for every transport::
+
+    tid = new_transfer_id()
+    result = run_transfer(lambda: <send transfer_body(...), return the result document>,
+                          program=..., requested=..., transfer_id=tid, teacher=...,
+                          n_inputs=..., ledger=..., student=...)
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+from owdl_mesh.errors import OwdlError
+from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.service.replies import TransferReply
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.questioner import QuestionerProgram
+from owdl_mesh.transfer.runner import TransferResult
+
+__all__ = ["new_transfer_id", "transfer_body", "run_transfer"]
+
+
+def new_transfer_id() -> str:
+    """A fresh transfer id (the join key of both ledgers)."""
+    return uuid.uuid4().hex
+
+
+def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: str, seed: int = 0,
+                  params: dict[str, Any] | None = None, codec: str = "plain") -> dict[str, Any]:
+    """The ``body`` map of a transfer request (protocol.md §4.3)."""
+    return {"transfer_id": transfer_id, "questioner_source": program.source,
+            "budget": budget.to_dict(), "seed": int(seed), "params": dict(params or {}),
+            "codec": codec}
+
+
+def run_transfer(fetch: Callable[[], Any], *, program: QuestionerProgram, requested: Budget,
+                 transfer_id: str, teacher: str, n_inputs: Callable[[], int],
+                 ledger: Ledger | None, student: str) -> TransferResult:
+    """Run one transfer through ``fetch`` and account for it; never raises for its failure.
+
+    ``fetch()`` sends the request and returns the decoded result document, raising an
+    :class:`OwdlError` for a refusal or a transport failure. ``n_inputs()`` gives the
+    teacher's question width (its card), read only when samples arrive. The outcome —
+    samples, refusal, dead peer, timeout, bad reply — is the returned result (its
+    ``extra["transfer_id"]`` set) and, when ``ledger`` is given, one student row.
+    """
+    t0 = time.monotonic()
+    try:
+        doc = fetch()
+        result = TransferReply.from_doc(doc, teacher=teacher).to_result(
+            program, requested, transfer_id=transfer_id, teacher=teacher, n_inputs=n_inputs())
+    except OwdlError as exc:
+        result = TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
+                                budget=requested, granted=False, error_code=exc.code,
+                                error_message=str(exc), wall_s=time.monotonic() - t0)
+    if ledger is not None:
+        ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
+                                              robot_id=student, teacher_id=teacher,
+                                              student_id=student, requested=requested))
+    result.extra["transfer_id"] = transfer_id
+    return result

@@ -1,0 +1,172 @@
+"""The teacher as a transport-neutral service: card, localize and transfer, and every ledger write.
+
+One request's path through a teacher, whatever carries it::
+
+    transport (Zenoh TeacherPeer | in-memory LocalTeacher)
+      └── TeacherService.handle(request, ctx)
+            ├── mods (policy: allow list, bound identity, batch cap, per-transfer caps, window)
+            │     └── handler: card | localize | transfer        → Reply(doc=typed reply, usage)
+            │            transfer: questioner checks → serve_transfer → runner (sandbox or in-process)
+            └── ledger: one row per transfer request that reached the service
+                        (served, refused by a mod or the handler, or failed)
+
+The transport only decodes the envelope, builds the :class:`Context`, queues, and turns the
+:class:`Reply` into bytes; what a teacher answers and records is decided here, once, so the
+in-memory twin serves exactly what the mesh serves.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+
+from owdl_mesh import wire
+from owdl_mesh.errors import DecodeError, KindUnavailable, OwdlError
+from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.service.envelope import MAX_REQUEST_BYTES, LocalizeBody, Request, TransferBody
+from owdl_mesh.service.policy import Context, Handler, Mod, Reply, Usage, compose
+from owdl_mesh.service.replies import LocalizeReply, TransferReply
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.link import Card, serve_transfer
+from owdl_mesh.transfer.questioner import QuestionerProgram
+from owdl_mesh.transfer.record import TeacherModel
+from owdl_mesh.transfer.runner import Runner, TransferResult
+
+__all__ = ["TeacherService"]
+
+log = logging.getLogger("owdl_mesh.service.teacher")
+
+
+class TeacherService:
+    """Serve ``model`` as robot ``robot_id``: the handlers, the policy and the ledger.
+
+    Parameters
+    ----------
+    robot_id: the teacher's id (card, ledger rows, messages).
+    model: the localizer (and optional replay buffer) lent to transfers.
+    caps: the most one transfer is granted (published on the card).
+    runner: runs questioners; a foreign robot's code belongs in the sandbox runner.
+    k, classes, codecs: published on the card (``classes=None``: undisclosed; ``codecs=None``:
+        every codec this installation has).
+    mods: policy around the handlers, outermost first (e.g. a
+        :class:`~owdl_mesh.service.policy.BudgetPolicy`).
+    ledger: where every transfer is recorded (``None``: not recorded).
+    max_request_bytes: bounds the elements of a localize batch (``max_request_bytes // 4``).
+
+    :meth:`handle` is thread-safe when the runner, the mods and the localizer are (all
+    built-in ones are).
+    """
+
+    def __init__(self, robot_id: str, model: TeacherModel, caps: Budget, runner: Runner, *,
+                 k: int = 10, classes: Sequence[int] | None = None,
+                 codecs: Sequence[str] | None = None, mods: Sequence[Mod] = (),
+                 ledger: Ledger | None = None, max_request_bytes: int = MAX_REQUEST_BYTES) -> None:
+        self.robot_id = robot_id
+        self.model = model
+        self.caps = caps
+        self.runner = runner
+        self.card = Card.for_model(robot_id, model, caps, k=k, classes=classes, codecs=codecs)
+        self.mods = tuple(mods)
+        self.ledger = ledger
+        self.max_request_bytes = max_request_bytes
+        self._handlers: dict[str, Handler] = {
+            op: compose(_refusing(h), self.mods) for op, h in
+            (("card", self._card), ("localize", self._localize), ("transfer", self._transfer))}
+
+    def handle(self, request: Request, ctx: Context) -> Reply:
+        """Answer one decoded request. Never raises: every failure is a refusal ``Reply``.
+
+        A transfer request leaves exactly one row in the ledger, whichever way it ends (a
+        transfer id already in the ledger is refused and not written again).
+        """
+        try:
+            reply = self._handlers[request.op](request, ctx)
+        except Exception as exc:  # a bug below must not take the teacher down
+            log.exception("teacher %s: internal error on %s", self.robot_id, request.op)
+            reply = Reply.refuse(OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))
+        if isinstance(request.body, TransferBody) and not reply.ok:
+            try:
+                self._record_refusal(request.body, ctx, reply.error)
+            except OwdlError:  # the refusal still goes out; the log says the row is missing
+                log.exception("teacher %s: could not record refused transfer %s", self.robot_id,
+                              request.body.transfer_id)
+        return reply
+
+    # -- handlers ----------------------------------------------------------------------
+    def _card(self, request: Request, ctx: Context) -> Reply:
+        return Reply(doc=self.card)
+
+    def _localize(self, request: Request, ctx: Context) -> Reply:
+        body = request.body
+        assert isinstance(body, LocalizeBody)
+        loc = self.model.localizer
+        x = wire.unpack_array(body.x, "x", dtypes={"<f4"}, shape=(None, self.card.n_inputs),
+                              finite=True, max_elements=self.max_request_bytes // 4)
+        if body.kind not in loc.kinds:
+            raise KindUnavailable(f"teacher {self.robot_id!r} does not answer kind {body.kind!r} "
+                                  f"(offers {', '.join(self.card.kinds)})")
+        if x.shape[0] == 0:
+            raise DecodeError("x has no rows (send at least one question)")
+        # a private writable copy: the decoded view aliases the request buffer, and some
+        # localizers (torch) warn on or keep read-only inputs
+        y = np.asarray(loc.answer(np.array(x), body.kind))
+        return Reply(doc=LocalizeReply(body.kind, y), usage=Usage(questions=int(x.shape[0])))
+
+    def _transfer(self, request: Request, ctx: Context) -> Reply:
+        body = request.body
+        assert isinstance(body, TransferBody)
+        if self.ledger is not None and self.ledger.has_transfer(body.transfer_id, "teacher"):
+            # ids are the join key of reconciliation: a reused one would blur two transfers
+            raise DecodeError(f"transfer_id {body.transfer_id!r} is already in this teacher's "
+                              f"ledger; use a fresh id per transfer")
+        result = self._serve(body, ctx)
+        reply = TransferReply.from_result(result, transfer_id=body.transfer_id,
+                                          teacher=self.robot_id, requested=body.budget,
+                                          codec=body.codec)
+        if self.ledger is not None:
+            self.ledger.append(LedgerEntry.from_result(
+                result, role="teacher", transfer_id=body.transfer_id, robot_id=self.robot_id,
+                teacher_id=self.robot_id, student_id=ctx.requester, requested=body.budget))
+        n = len(result.samples) if result.ok and result.samples is not None else 0
+        return Reply(doc=reply, usage=Usage(questions=result.questions_used, samples=n,
+                                            bytes=result.reply_bytes))
+
+    def _serve(self, body: TransferBody, ctx: Context) -> TransferResult:
+        try:
+            program = QuestionerProgram.from_source(body.questioner_source,
+                                                    origin=f"remote:{ctx.requester}")
+        except OwdlError as exc:
+            return TransferResult(ok=False, questioner="?", questioner_sha256=_sha(body.questioner_source),
+                                  budget=body.budget, granted=False, error_code=exc.code,
+                                  error_message=str(exc), layers=("refused",))
+        return serve_transfer(self.model, self.caps, self.card, self.runner, program, body.budget,
+                              seed=body.seed, params=dict(body.params), codec=body.codec)
+
+    def _record_refusal(self, body: TransferBody, ctx: Context, exc: OwdlError | None) -> None:
+        if self.ledger is None or exc is None or self.ledger.has_transfer(body.transfer_id, "teacher"):
+            return  # not recorded, or a reused id: the first row stands
+        self.ledger.append(LedgerEntry(
+            transfer_id=body.transfer_id, role="teacher", robot_id=self.robot_id,
+            teacher_id=self.robot_id, student_id=ctx.requester, questioner="?",
+            questioner_sha256=_sha(body.questioner_source), outcome="error",
+            requested=body.budget.to_dict(), error_code=exc.code, error_message=str(exc),
+            layers=("refused",)))
+
+
+def _refusing(handler: Handler) -> Handler:
+    """A handler whose deliberate errors become refusals (so mods see a Reply)."""
+
+    def run(request: Request, ctx: Context) -> Reply:
+        try:
+            return handler(request, ctx)
+        except OwdlError as exc:
+            return Reply.refuse(exc)
+
+    return run
+
+
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()

@@ -1,0 +1,24 @@
+"""The protocol's fixed vocabulary: every wire constant, defined once.
+
+Import-light on purpose (stdlib only): the sandboxed questioner runtime, the localizers and
+the mesh all read these names, and nothing here may pull in numpy, torch or zenoh.
+``docs/protocol.md`` is the normative description of what they mean.
+"""
+
+from __future__ import annotations
+
+__all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "KINDS", "KIND_RICHNESS", "ID_PATTERN"]
+
+#: Magic of every envelope and frame (``{"proto": "owdl", ...}``).
+PROTO = "owdl"
+#: Version of the wire format and of the transfer protocol (card, budget, selection).
+PROTOCOL_VERSION = 1
+#: The requests a teacher answers.
+OPS: tuple[str, ...] = ("localize", "transfer", "card")
+#: Answer kinds, richest first.
+KINDS: tuple[str, ...] = ("probs", "ranks", "label")
+#: Higher is richer: a teacher that offers probs can also answer ranks and labels.
+KIND_RICHNESS: dict[str, int] = {"probs": 2, "ranks": 1, "label": 0}
+#: Robot, fleet, requester, request and transfer ids: one Zenoh key chunk, no wildcards
+#: or separators.
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"

@@ -1,0 +1,106 @@
+"""The in-memory teacher is the mesh's twin: one TeacherService, two transports, same results."""
+
+from __future__ import annotations
+
+import pytest
+
+from owdl_mesh.ledger import Ledger
+from owdl_mesh.mesh import Discovery, TeacherPeer, ZenohTeacher
+from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.service import BudgetPolicy, LocalTeacher, PolicyConfig, TeacherService
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.questioner import load_questioner
+from owdl_mesh.transfer.runner import InProcessRunner
+
+from mesh_peers import CAPS, FLEET, endpoint, free_port, prototype_model, session
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+#: Columns that name the occasion, not the transfer (the time and id of each attempt).
+_OCCASION = {"transfer_id", "time", "seq", "hash", "prev_hash"}
+
+
+def _row(ledger: Ledger) -> dict:
+    (entry,) = list(ledger.entries())
+    return {k: v for k, v in entry.to_dict().items() if k not in _OCCASION}
+
+
+def _policy() -> BudgetPolicy:
+    return BudgetPolicy(PolicyConfig.model_validate(
+        {"default": {"per_transfer": {"max_per_class": 3}, "samples_per_window": 10_000}}))
+
+
+@pytest.mark.parametrize("round_trip", [False, True])
+@pytest.mark.parametrize("scheme,codec", [("entropy", "plain"), ("replay", "compact8")])
+def test_same_transfer_same_samples_and_rows_in_memory_and_over_zenoh(tmp_path, round_trip, scheme, codec):
+    program = load_questioner(scheme)
+    budget = Budget(max_questions=400, max_per_class=5, max_total=200,
+                    max_replay_per_class=4 if program.uses_replay else 0)
+    model = prototype_model()
+    results, rows = {}, {}
+    # the in-memory twin: the same service class, the same policy, ledgers on disk
+    with Ledger(tmp_path / "mt.db") as tled, Ledger(tmp_path / "ms.db") as sled:
+        service = TeacherService("t1", model, CAPS, InProcessRunner(), mods=[_policy()], ledger=tled)
+        link = LocalTeacher.serving(service, requester="s1", student_ledger=sled, round_trip=round_trip)
+        results["memory"] = link.transfer(program, budget, seed=11, codec=codec)
+        rows["memory"] = (_row(tled), _row(sled))
+    port = free_port()
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss, \
+            Ledger(tmp_path / "zt.db") as tled, Ledger(tmp_path / "zs.db") as sled:
+        with TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
+                         runner=InProcessRunner(), middlewares=[_policy()], ledger=tled), \
+                Discovery(ss, FLEET) as disc:
+            disc.wait_for(["t1"], timeout=20)
+            link = ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20, ledger=sled)
+            results["zenoh"] = link.transfer(program, budget, seed=11, codec=codec)
+        rows["zenoh"] = (_row(tled), _row(sled))
+    mem, zen = results["memory"], results["zenoh"]
+    assert mem.ok and zen.ok, (mem.error_message, zen.error_message)
+    assert mem.samples.encode(codec) == zen.samples.encode(codec)
+    assert mem.budget == zen.budget and mem.budget.max_per_class == 3  # the policy clamped both
+    assert mem.questions_used == zen.questions_used and mem.reply_bytes == zen.reply_bytes
+    assert rows["memory"] == rows["zenoh"]
+    teacher_row, student_row = rows["memory"]
+    assert teacher_row["role"] == "teacher" and student_row["role"] == "student"
+    assert teacher_row["samples"] == student_row["samples"] == len(mem.samples)
+
+
+def test_refusals_are_the_same_both_ways(tmp_path):
+    """A policy refusal: the same code, message and rows in memory and over Zenoh."""
+    deny = BudgetPolicy(PolicyConfig.model_validate({"allow": ["someone-else"]}))
+    program = load_questioner("rr")
+    budget = Budget(max_questions=100, max_per_class=2, max_total=50)
+    model = prototype_model()
+    out = {}
+    with Ledger(tmp_path / "mt.db") as tled, Ledger(tmp_path / "ms.db") as sled:
+        link = LocalTeacher("t1", model, CAPS, mods=[deny], ledger=tled, requester="s1",
+                            student_ledger=sled, round_trip=True)
+        r = link.transfer(program, budget)
+        out["memory"] = (r.error_code, r.error_message, _row(tled), _row(sled))
+    port = free_port()
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss, \
+            Ledger(tmp_path / "zt.db") as tled, Ledger(tmp_path / "zs.db") as sled:
+        with TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
+                         runner=InProcessRunner(), middlewares=[deny], ledger=tled), \
+                Discovery(ss, FLEET) as disc:
+            disc.wait_for(["t1"], timeout=20)
+            r = ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20, ledger=sled).transfer(program, budget)
+        out["zenoh"] = (r.error_code, r.error_message, _row(tled), _row(sled))
+    assert out["memory"] == out["zenoh"]
+    code, message, teacher_row, student_row = out["memory"]
+    assert code == "mesh.denied" and "not allowed" in message
+    assert teacher_row["outcome"] == student_row["outcome"] == "error"
+    assert teacher_row["granted"] == student_row["granted"] == {}
+
+
+def test_localize_is_the_same_both_ways():
+    model = prototype_model()
+    x = random_rr(__import__("numpy").random.default_rng(0), 16)
+    local = LocalTeacher("t1", model, CAPS, round_trip=True).localize(x, "ranks")
+    port = free_port()
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
+        with TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
+                         runner=InProcessRunner()), Discovery(ss, FLEET) as disc:
+            disc.wait_for(["t1"], timeout=20)
+            remote = ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20).localize(x, "ranks")
+    assert (local == remote).all() and local.dtype == remote.dtype

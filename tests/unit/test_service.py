@@ -1,0 +1,157 @@
+"""The transport-neutral teacher service: typed replies, the ledger it writes, its mods."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from owdl_mesh.errors import DecodeError
+from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.localizers import PrototypeLocalizer, ReplayBuffer
+from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.service import (
+    BudgetPolicy, Context, LocalTeacher, PolicyConfig, Reply, TeacherService, TransferReply,
+    compose,
+)
+from owdl_mesh.service.envelope import decode_request, encode_request
+from owdl_mesh.service.policy import AllowList, PerTransfer, TransferCaps, Window
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.questioner import load_questioner
+from owdl_mesh.transfer.record import TeacherModel
+from owdl_mesh.transfer.runner import InProcessRunner
+
+CLASSES = np.arange(5, 9)
+CAPS = Budget(max_questions=500, max_per_class=5, max_total=100, max_replay_per_class=3)
+
+
+def _model() -> TeacherModel:
+    loc = PrototypeLocalizer.random(CLASSES, seed=2)
+    rb = ReplayBuffer.from_samples(random_rr(np.random.default_rng(0), 40), np.repeat(CLASSES, 10), 3)
+    return TeacherModel(loc, rb)
+
+
+def _result(**over):
+    link = LocalTeacher("t1", _model(), CAPS)
+    r = link.transfer(load_questioner("rr"), Budget(max_questions=200, max_per_class=3, max_total=50))
+    assert r.ok
+    return dataclasses.replace(r, **over) if over else r
+
+
+def test_transfer_reply_carries_every_field_both_ways():
+    program = load_questioner("rr")
+    requested = Budget(max_questions=200, max_per_class=3, max_total=50)
+    r = _result()
+    reply = TransferReply.from_result(r, transfer_id="tid", teacher="t1", requested=requested, codec="plain")
+    doc = reply.to_doc()
+    assert set(doc) == set(TransferReply.model_fields)  # one definition of the document's keys
+    back = TransferReply.from_doc(doc, teacher="t1")
+    assert back == reply
+    got = back.to_result(program, requested, transfer_id="tid", teacher="t1", n_inputs=100)
+    for f in ("ok", "questioner", "questioner_sha256", "budget", "granted", "error_code",
+              "error_message", "questions_used", "reply_bytes", "layers"):
+        assert getattr(got, f) == getattr(r, f), f
+    assert got.samples.encode("plain") == r.samples.encode("plain")
+
+
+@pytest.mark.parametrize("change,match", [
+    (lambda d: d.pop("codec"), "codec"),
+    (lambda d: d.update(extra=1), "extra"),
+    (lambda d: d.update(questions_used=-1), "questions_used"),
+    (lambda d: d.update(ok="yes"), "ok"),
+])
+def test_transfer_reply_rejects_bad_documents(change, match):
+    reply = TransferReply.from_result(_result(), transfer_id="tid", teacher="t1",
+                                      requested=CAPS, codec="plain")
+    doc = reply.to_doc()
+    change(doc)
+    with pytest.raises(DecodeError, match=match):
+        TransferReply.from_doc(doc, teacher="t1")
+
+
+def test_to_result_checks_the_reply_against_the_request():
+    program, requested = load_questioner("rr"), Budget(max_questions=200, max_per_class=3, max_total=50)
+    reply = TransferReply.from_result(_result(), transfer_id="tid", teacher="t1",
+                                      requested=requested, codec="plain")
+    with pytest.raises(DecodeError, match="expected 'other'"):
+        reply.to_result(program, requested, transfer_id="other", teacher="t1", n_inputs=100)
+    with pytest.raises(DecodeError, match="not the one sent"):
+        reply.to_result(load_questioner("entropy"), requested, transfer_id="tid", teacher="t1", n_inputs=100)
+    forged = reply.model_copy(update={"per_class": {"5": 99}})
+    with pytest.raises(DecodeError, match="per-class counts"):
+        forged.to_result(program, requested, transfer_id="tid", teacher="t1", n_inputs=100)
+
+
+def test_every_transfer_request_leaves_one_teacher_row(tmp_path):
+    """Served, refused by a mod, refused by the handler, or a bug: one row each, no more."""
+    with Ledger(tmp_path / "t.db") as led:
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led,
+                             mods=[AllowList(PolicyConfig(allow=["s1"]))])
+
+        def send(requester, source, tid):
+            req = decode_request(encode_request("transfer", request_id="r", requester=requester, body={
+                "transfer_id": tid, "questioner_source": source, "budget": {"max_per_class": 2}}))
+            return svc.handle(req, Context(teacher_id="t1", requester=requester, bound=True))
+
+        rr = load_questioner("rr").source
+        assert send("s1", rr, "a").ok
+        assert send("s2", rr, "b").error.code == "mesh.denied"
+        assert send("s1", rr, "a").error.code == "wire.decode"  # reused id: refused, not re-recorded
+        assert send("s1", "not python (", "c").ok  # ok on the wire, a failed transfer in the doc
+
+        def broken(*a, **k):
+            raise RuntimeError("boom")
+
+        svc.runner.run = broken  # a bug below the service
+        r = send("s1", rr, "d")
+        assert r.error.code == "error" and "RuntimeError: boom" in str(r.error)
+        rows = {e.transfer_id: e for e in led.entries()}
+    assert sorted(rows) == ["a", "b", "c", "d"]
+    assert rows["a"].outcome == "ok" and rows["a"].granted["max_per_class"] == 2
+    assert rows["b"].error_code == "mesh.denied" and rows["b"].granted == {}
+    assert rows["c"].error_code == "questioner.check" and rows["c"].granted == {}
+    assert rows["d"].error_code == "error"
+
+
+def test_ledger_entry_from_result_is_the_same_for_both_roles():
+    r = _result()
+    kw = dict(transfer_id="x", robot_id="t1", teacher_id="t1", student_id="s1", requested=CAPS)
+    t, s = LedgerEntry.from_result(r, role="teacher", **kw), LedgerEntry.from_result(r, role="student", **kw)
+    assert dataclasses.replace(t, role="student", time=s.time) == s
+    assert t.samples == len(r.samples) and t.per_class == r.samples.per_class_counts()
+
+
+def test_per_transfer_caps_only_the_fields_set():
+    b = Budget(max_questions=9000, max_per_class=10, max_total=900, max_replay_per_class=4)
+    got = TransferCaps(max_per_class=4).apply(b)
+    assert got == b.replace(max_per_class=4)  # replay, total, times untouched
+    seen = []
+    h = compose(lambda req, ctx: (seen.append(req.body.budget), Reply())[1],
+                [PerTransfer(PolicyConfig.model_validate({"default": {"per_transfer": {"max_total": 7}}}))])
+    req = decode_request(encode_request("transfer", request_id="r", requester="s", body={
+        "transfer_id": "t", "questioner_source": "x", "budget": b.to_dict()}))
+    h(req, Context(teacher_id="t1", requester="s", bound=False))
+    assert seen[0] == b.replace(max_total=7)
+
+
+def test_budget_policy_is_its_mods_in_order():
+    pol = BudgetPolicy()
+    assert [type(m).__name__ for m in pol.mods] == [
+        "AllowList", "RequireBound", "LocalizeRows", "PerTransfer", "Window"]
+    assert isinstance(pol.window, Window)
+
+
+def test_local_teacher_runs_the_policy_and_both_ledgers(tmp_path):
+    pol = BudgetPolicy(PolicyConfig.model_validate({"default": {"samples_per_window": 6}}))
+    with Ledger(tmp_path / "t.db") as tl, Ledger(tmp_path / "s.db") as sl:
+        link = LocalTeacher("t1", _model(), CAPS, mods=[pol], ledger=tl, student_ledger=sl,
+                            requester="s1")
+        first = link.transfer(load_questioner("rr"), Budget(max_questions=200, max_per_class=3, max_total=50))
+        assert first.ok and first.budget.max_total == 6 and len(first.samples) <= 6
+        second = link.transfer(load_questioner("rr"), Budget(max_questions=200, max_per_class=3,
+                                                             max_total=50))
+        if len(first.samples) == 6:
+            assert second.error_code == "budget.exceeded"
+        assert [e.role for e in tl.entries()] == ["teacher", "teacher"]
+        assert [e.transfer_id for e in sl.entries()] == [e.transfer_id for e in tl.entries()]
