@@ -48,7 +48,7 @@ if __name__ == "__main__":
 # Everything the questioner or this runtime will ever import, imported now: after
 # lockdown an import that has to open a file kills the child.
 import math  # noqa: E402,F401
-from typing import Any  # noqa: E402
+from typing import TYPE_CHECKING, Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 import numpy.fft  # noqa: E402,F401
@@ -59,6 +59,9 @@ from owdl_mesh import errors, qkit, wire  # noqa: E402,F401
 from owdl_mesh.localizers.base import validate_questions  # noqa: E402
 from owdl_mesh.sandbox import frames, lockdown  # noqa: E402
 from owdl_mesh.transfer.budget import Budget  # noqa: E402
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["ChildTeacher", "ImportGuard", "describe", "main", "recv", "run_questioner", "send"]
 
@@ -132,52 +135,48 @@ class ImportGuard:
 
 # -- the teacher handle --------------------------------------------------------------------
 
-class ChildTeacher:
-    """The sandbox twin of :class:`owdl_mesh.transfer.runner.TeacherHandle`.
+class ChildTeacher(qkit.TeacherBase):
+    """:class:`owdl_mesh.qkit.Teacher` in the sandbox, built from the host's ``start`` frame.
 
-    Built from the host's ``start`` frame; ``ask``/``replay`` are frames to the host, whose
-    record answers (and counts the budget again).
+    ``ask``/``replay`` are frames to the host, whose record answers (and counts the budget
+    again); the history is the child's own copy of what it asked and was answered.
     """
 
     def __init__(self, start: dict[str, Any]) -> None:
-        budget = Budget.from_dict(start["budget"])
-        self.params = dict(start["params"])
-        self.k = int(start["k"])
-        self.budget = budget
-        self.kind = budget.kind
-        self.n_inputs = int(start["n_inputs"])
-        self.n_classes = int(start["n_classes"])
-        self.rank_depth = int(start["rank_depth"])
-        self.questions_left = int(start["questions_left"])
-        self._x: list = []
-        self._y: list = []
+        super().__init__(Budget.from_dict(start["budget"]), n_inputs=start["n_inputs"],
+                         n_classes=start["n_classes"], rank_depth=start["rank_depth"],
+                         k=start["k"], params=start["params"])
+        self._questions_left = int(start["questions_left"])
+        self._x: list[np.ndarray] = []
+        self._y: list[np.ndarray] = []
 
-    def _call(self, obj: dict) -> dict:
+    def _call(self, obj: dict[str, Any]) -> dict[str, Any]:
         send(obj)
         reply = recv()
         if reply.get("t") == "refused":
             raise errors.error_for_code(str(reply.get("code")), str(reply.get("message")))
         return reply
 
-    def ask(self, x):
+    def ask(self, x: ArrayLike) -> np.ndarray:
         q = validate_questions(x, self.n_inputs, field_name="questions")
         m = q.shape[0]
         if m == 0:
             raise errors.DataError("ask() needs at least one question row")
-        if m > self.questions_left:  # the host refuses too; this keeps the frame small
-            used = self.budget.max_questions - self.questions_left
+        left = self._questions_left
+        if m > left:  # the host refuses too; this keeps the frame small
+            used = self.budget.max_questions - left
             raise errors.BudgetExceeded(
                 f"asking {m} question(s) would exceed max_questions={self.budget.max_questions} "
-                f"({used} used, {self.questions_left} left)")
+                f"({used} used, {left} left)")
         reply = self._call({"t": "ask", "x": wire.pack_array(q)})
         y = wire.unpack_array(reply["y"], "answers", ndim=None)
-        self.questions_left = int(reply["left"])
+        self._questions_left = int(reply["left"])
         q.setflags(write=False)
         self._x.append(q)
         self._y.append(y)
         return y
 
-    def history(self):
+    def history(self) -> tuple[np.ndarray, np.ndarray]:
         if not self._x:
             yshape = {"probs": (0, self.n_classes), "ranks": (0, self.rank_depth),
                       "label": (0,)}[self.kind]
@@ -188,7 +187,7 @@ class ChildTeacher:
             self._y = [np.concatenate(self._y)]
         return self._x[0], self._y[0]
 
-    def replay(self, cls, n):
+    def replay(self, cls: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if not isinstance(cls, (int, np.integer)) or not isinstance(n, (int, np.integer)) \
                 or isinstance(cls, bool) or isinstance(n, bool) or n < 0:
             raise errors.SelectionError(
@@ -197,6 +196,16 @@ class ChildTeacher:
         return (wire.unpack_array(reply["ids"], "replay.ids"),
                 wire.unpack_array(reply["x"], "replay.x"),
                 wire.unpack_array(reply["y"], "replay.y"))
+
+    @property
+    def questions_left(self) -> int:
+        return self._questions_left
+
+    @questions_left.setter
+    def questions_left(self, value: int) -> None:
+        # Settable, as it always was here: a questioner that raises its own count only skips
+        # the early check above; the host counts for itself (tests/attacks: tamper-handle).
+        self._questions_left = value
 
 
 # -- error description ---------------------------------------------------------------------

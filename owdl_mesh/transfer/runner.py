@@ -8,22 +8,8 @@ and never raise for a failing questioner: the outcome is in :class:`TransferResu
 (``ok``, a stable ``error_code``, a message, and whatever was measured). Only programming
 errors of the host itself propagate.
 
-The handle a questioner's ``run(teacher, rng)`` receives (:class:`TeacherHandle`) offers:
-
-==============================  ==============================================================
-``teacher.ask(x)``              answers for ``x`` (one row or ``(m, N)`` float32); each row
-                                costs one of ``budget.max_questions``; past it, BudgetExceeded
-``teacher.history()``           ``(X, Y)``: every question asked and its answer; row i = id i
-``teacher.replay(cls, n)``      ``(ids, x, y)`` real samples of class ``cls`` (if offered)
-``teacher.budget``              the granted :class:`~owdl_mesh.transfer.budget.Budget`
-``teacher.kind``                the granted answer kind
-``teacher.questions_left``      remaining questions
-``teacher.n_inputs``            N, the question width (100)
-``teacher.n_classes``           C, the number of place classes (100)
-``teacher.rank_depth``          r, the length of a ``ranks`` answer
-``teacher.k``                   k of the k-hot RRF inputs the teacher was trained on
-``teacher.params``              the questioner's parameters (defaults from ``PARAMS``)
-==============================  ==============================================================
+The handle a questioner's ``run(teacher, rng)`` receives (:class:`TeacherHandle`) is an
+:class:`owdl_mesh.qkit.Teacher`; its docstring lists the members.
 """
 
 from __future__ import annotations
@@ -31,34 +17,41 @@ from __future__ import annotations
 import time
 import types
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from owdl_mesh.errors import OwdlError, QuestionerCrashed, SandboxTimeout
+from owdl_mesh.qkit import TeacherBase
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
 from owdl_mesh.transfer.samples import SampleSet
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 __all__ = ["TeacherHandle", "TransferResult", "Runner", "InProcessRunner"]
 
 
-class TeacherHandle:
-    """What a questioner sees of the teacher (in-process form; the sandbox mirrors it)."""
+class TeacherHandle(TeacherBase):
+    """:class:`owdl_mesh.qkit.Teacher` in-process: asks and replays go to the host's record.
+
+    ``deadline`` (``time.monotonic()`` seconds) is checked at every ``ask``/``replay``.
+    """
 
     def __init__(self, record: QuestionRecord, params: dict[str, Any], k: int,
                  deadline: float | None = None) -> None:
+        super().__init__(record.budget, n_inputs=record.n_inputs, n_classes=record.n_classes,
+                         rank_depth=record.rank_depth, k=k, params=params)
         self._record = record
         self._deadline = deadline
-        self.params = dict(params)
-        self.k = int(k)
 
     def _check_clock(self) -> None:
         if self._deadline is not None and time.monotonic() > self._deadline:
             raise SandboxTimeout(f"transfer exceeded wall_time_s={self.budget.wall_time_s}")
 
-    def ask(self, x: Any) -> np.ndarray:
+    def ask(self, x: ArrayLike) -> np.ndarray:
         self._check_clock()
         return self._record.ask(x)
 
@@ -70,28 +63,8 @@ class TeacherHandle:
         return self._record.replay(cls, n)
 
     @property
-    def budget(self) -> Budget:
-        return self._record.budget
-
-    @property
-    def kind(self) -> str:
-        return self._record.budget.kind
-
-    @property
     def questions_left(self) -> int:
         return self._record.questions_left
-
-    @property
-    def n_inputs(self) -> int:
-        return self._record.n_inputs
-
-    @property
-    def n_classes(self) -> int:
-        return self._record.n_classes
-
-    @property
-    def rank_depth(self) -> int:
-        return self._record.rank_depth
 
 
 @dataclass
