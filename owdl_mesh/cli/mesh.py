@@ -252,14 +252,6 @@ def _codec_preferences(text: str) -> list[str]:
     return names
 
 
-def _pick_codec(card: Any, preferences: list[str]) -> str:
-    """The first preferred codec the teacher's card offers; ``plain`` every teacher speaks."""
-    for c in preferences:
-        if c in card.codecs:
-            return c
-    return "plain"
-
-
 def _load_views(path: str, n_inputs: int) -> tuple[Any, Any]:
     """``(x, cls)`` from an .npz of labelled views, checked: ConfigError names what is wrong."""
     import numpy as np
@@ -287,10 +279,8 @@ def cmd_student(args: argparse.Namespace) -> int:
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
-    from owdl_mesh.errors import OwdlError
     from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
     from owdl_mesh.transfer.budget import Budget
-    from owdl_mesh.transfer.link import choose_questioner
     from owdl_mesh.transfer.questioner import load_questioner
 
     if not Path(args.model).is_file():
@@ -328,6 +318,12 @@ def cmd_student(args: argparse.Namespace) -> int:
                 if ev.name == "stage_start":
                     _log(f"[stage {ev.stage}] meeting {ev.data['teacher']}: transfer, "
                          f"T={args.max_per_class}")
+                elif ev.name == "plan":
+                    _log(f"[stage {ev.stage}] {ev.data['teacher']} gets {ev.data['questioner']} "
+                         f"({ev.data['kind']} answers, {ev.data['codec']} codec)")
+                elif ev.name == "transfer_failed" and ev.data.get("code") == "questioner.kind":
+                    _log(f"[stage {ev.stage}]   no usable questioner: {ev.data.get('message')}; "
+                         f"the student is kept")
                 elif ev.name == "transfer":
                     _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
                          f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
@@ -349,33 +345,18 @@ def cmd_student(args: argparse.Namespace) -> int:
                      if own_views is not None else
                      "owdl: no --views: questioners that take a view prior (lookalike) use the "
                      "built-in rank prior and a uniform place affinity")
-            codecs = _codec_preferences(args.codec)
-            learner = ContinualLearner(student, candidates[0], budget, config,
+            learner = ContinualLearner(student, candidates, budget, config,
+                                       codec=_codec_preferences(args.codec),
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
                                        on_event=progress, own_views=own_views)
             stage0 = learner.evaluate(student)
-            reports = []
-            stage_codecs: list[str] = []
-            for i, link in enumerate(links, start=1):
-                # the learner's own loop is run() over one questioner; here each teacher's
-                # card picks from the preference list first, then one stage runs as usual
-                try:
-                    card = link.card()
-                    learner.program, kind = choose_questioner(card, candidates)
-                    learner.codec = _pick_codec(card, codecs)
-                    _log(f"[stage {i}] {link.robot_id} gets {learner.program.name} ({kind} answers, "
-                         f"{learner.codec} codec)")
-                except OwdlError as exc:
-                    _log(f"[stage {i}] {link.robot_id}: no usable questioner or card "
-                         f"[{exc.code}] {exc}; the stage will fail and the student is kept")
-                stage_codecs.append(learner.codec)
-                reports.append(learner.stage(link, i))
+            reports = learner.run(links)
     finally:
         session.close()
         ledger.close()
     out = {"robot": args.robot, "questioner": args.questioner, "T": args.max_per_class,
-           "questioners": [r.transfer.get("questioner") for r in reports],
-           "codecs": stage_codecs,
+           "questioners": [r.questioner for r in reports],
+           "codecs": [r.codec for r in reports],
            "stage0": None if stage0 is None else stage0.top1,
            "stages": [{"stage": r.stage, "teacher": r.teacher, "ok": r.ok,
                        "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,

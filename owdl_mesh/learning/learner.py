@@ -28,18 +28,28 @@ from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import TeacherLink, pick_kind, refusal
+from owdl_mesh.transfer.link import Card, TeacherLink, choose_questioner, pick_kind, refusal
 from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import TransferResult
 from owdl_mesh.transfer.samples import SampleSet
 
-__all__ = ["ContinualLearner", "LearnerEvent", "StageReport", "Evaluation", "EVENTS"]
+__all__ = ["ContinualLearner", "LearnerEvent", "StageReport", "Evaluation", "Plan", "EVENTS"]
 
 #: Event names emitted by :class:`ContinualLearner`, in loop order.
-EVENTS: tuple[str, ...] = ("stage_start", "transfer", "self_replay", "balance", "distil",
+EVENTS: tuple[str, ...] = ("stage_start", "plan", "transfer", "self_replay", "balance", "distil",
                            "evaluate", "checkpoint", "stage_end")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How the learner will meet one teacher: the questioner, its answer kind, the codec."""
+
+    program: QuestionerProgram
+    kind: str
+    codec: str
+
 
 
 @dataclass(frozen=True)
@@ -93,6 +103,10 @@ class StageReport:
     #: Size of the questioner parameters sent with the request (msgpack, as on the wire;
     #: the view prior of ``lookalike`` is most of it), bytes.
     params_bytes: int = 0
+    #: The questioner and codec :meth:`ContinualLearner.plan` chose for this teacher
+    #: (``None`` when no questioner fitted its card).
+    questioner: str | None = None
+    codec: str | None = None
 
     @property
     def reply_bytes(self) -> int:
@@ -112,7 +126,9 @@ class ContinualLearner:
         The current (stage-0) model; it knows ``student.meta.classes``.
     questioner:
         The scheme used with every teacher (a program or a reference for
-        :func:`~owdl_mesh.transfer.questioner.load_questioner`).
+        :func:`~owdl_mesh.transfer.questioner.load_questioner`), or several in preference
+        order: each teacher then gets the first whose ``ACCEPTS`` (and replay need) its
+        card meets (:meth:`plan`).
     budget:
         What the student asks for: ``max_per_class`` is T (KT cost per class),
         ``max_questions`` T′. The answer kind is picked per teacher
@@ -123,7 +139,8 @@ class ContinualLearner:
     params:
         Parameters for the questioner (its ``PARAMS``).
     codec:
-        Sample-set codec asked of the teacher.
+        Sample-set codec asked of the teacher, or several in preference order: each
+        teacher gets the first its card offers (else ``plain``, which every teacher has).
     evaluation:
         ``(x, cls)`` test set evaluated after every stage (None: skip).
     checkpoint_dir:
@@ -142,15 +159,25 @@ class ContinualLearner:
         its own places. They never leave the student.
     """
 
-    def __init__(self, student: MLPLocalizer, questioner: QuestionerProgram | str, budget: Budget,
-                 config: LearningConfig | None = None, *, params: dict[str, Any] | None = None,
-                 codec: str = "plain", evaluation: tuple[np.ndarray, np.ndarray] | None = None,
+    def __init__(self, student: MLPLocalizer,
+                 questioner: QuestionerProgram | str | Sequence[QuestionerProgram | str],
+                 budget: Budget, config: LearningConfig | None = None, *,
+                 params: dict[str, Any] | None = None, codec: str | Sequence[str] = "plain",
+                 evaluation: tuple[np.ndarray, np.ndarray] | None = None,
                  checkpoint_dir: str | Path | None = None,
                  on_event: Callable[[LearnerEvent], None] | None = None,
                  prior: ViewPrior | None = None,
                  own_views: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.student = student
-        self.program = load_questioner(questioner)
+        refs = [questioner] if isinstance(questioner, (str, QuestionerProgram)) else list(questioner)
+        if not refs:
+            raise LearningError("the learner needs at least one questioner")
+        self.questioners: tuple[QuestionerProgram, ...] = tuple(load_questioner(q) for q in refs)
+        self.program = self.questioners[0]
+        self.codecs: tuple[str, ...] = (codec,) if isinstance(codec, str) else tuple(codec)
+        if not self.codecs:
+            raise LearningError("the learner needs at least one codec")
+        self.codec = self.codecs[0]
         if own_views is not None:
             ox = np.ascontiguousarray(own_views[0], np.float32)
             oc = np.asarray(own_views[1], np.int64).reshape(-1)
@@ -166,7 +193,6 @@ class ContinualLearner:
         self.budget = budget
         self.config = config or LearningConfig()
         self.params = dict(params or {})
-        self.codec = codec
         self.evaluation = evaluation
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         self.on_event = on_event
@@ -198,7 +224,8 @@ class ContinualLearner:
         Call tree of one stage (:meth:`stage`)::
 
             stage(teacher, i)
-            ├── transfer_from(teacher, seed)          → TransferResult  (T per class, counted)
+            ├── plan(card)                            → Plan            (questioner, kind, codec)
+            ├── transfer_from(teacher, seed, plan)    → TransferResult  (T per class, counted)
             │     └── on failure: evaluate, keep the student, report ok=False, next stage
             ├── self_replay(previous, classes, seed)  → SampleSet       (free: rr on the old student)
             ├── PseudoDataset.from_samples ×2 → concat
@@ -219,41 +246,53 @@ class ContinualLearner:
         t0 = time.monotonic()
         s_transfer, s_self, s_balance, s_distil = self._seeds(stage)
         self._emit("stage_start", stage, teacher=teacher.robot_id)
-        result = self.transfer_from(teacher, seed=s_transfer)
+        try:
+            plan = self.plan(teacher.card())
+        except OwdlError as exc:  # no questioner fits, or the card is unreachable
+            result = refusal(self.program, self.budget, exc)
+            self._emit("transfer", stage, **result.summary())
+            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
+        self._emit("plan", stage, teacher=teacher.robot_id, questioner=plan.program.name,
+                   kind=plan.kind, codec=plan.codec)
+        result = self.transfer_from(teacher, seed=s_transfer, plan=plan)
         self._emit("transfer", stage, **result.summary())
         if not result.ok or result.samples is None:
-            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
+            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0,
+                                plan)
         bought = result.samples
         try:
             new, data, remembered, losses, ev, path = self._learn(teacher, stage, bought,
-                                                                   (s_self, s_balance, s_distil))
+                                                                   (s_self, s_balance, s_distil), plan)
         except LearningError as exc:  # nothing to distil / diverged: keep the student
-            return self._failed(stage, teacher, result, exc.code, str(exc), t0)
+            return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan)
         self.student = new
         report = StageReport(stage, teacher.robot_id, True, result.summary(), bought=len(bought),
                              self_replay=len(remembered), train_size=len(data), classes=data.classes,
                              evaluation=ev, checkpoint=None if path is None else str(path),
                              losses=losses, wall_s=time.monotonic() - t0,
-                             params_bytes=int(result.extra.get("params_bytes", 0)))
+                             params_bytes=int(result.extra.get("params_bytes", 0)),
+                             questioner=plan.program.name, codec=plan.codec)
         self.reports.append(report)
         self._emit("stage_end", stage, ok=True)
         return report
 
     def _failed(self, stage: int, teacher: TeacherLink, result: TransferResult, code: str | None,
-                message: str | None, t0: float) -> StageReport:
+                message: str | None, t0: float, plan: Plan | None = None) -> StageReport:
         """Report a stage that changed nothing: the previous student stays and is evaluated."""
         self._emit("transfer_failed", stage, code=code, message=message)
         report = StageReport(stage, teacher.robot_id, False, result.summary(), error_code=code,
                              error_message=message,
                              bought=len(result.samples) if result.samples is not None else 0,
                              classes=tuple(self.student.meta.classes), evaluation=self.evaluate(self.student),
-                             wall_s=time.monotonic() - t0)
+                             wall_s=time.monotonic() - t0,
+                             questioner=None if plan is None else plan.program.name,
+                             codec=None if plan is None else plan.codec)
         self.reports.append(report)
         self._emit("stage_end", stage, ok=False)
         return report
 
     def _learn(self, teacher: TeacherLink, stage: int, bought: SampleSet,
-               seeds: tuple[int, int, int]) -> tuple[Any, ...]:
+               seeds: tuple[int, int, int], plan: Plan) -> tuple[Any, ...]:
         s_self, s_balance, s_distil = seeds
         covered = set(int(c) for c in np.unique(bought.cls))
         card_classes = teacher.card().classes
@@ -271,7 +310,7 @@ class ContinualLearner:
             data = self.balance(data, seed=s_balance)
         self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
         new, losses = self.distil(data, seed=s_distil)
-        new.meta = new.meta.evolve(step=f"stage{stage}:{self.program.name}@{teacher.robot_id}")
+        new.meta = new.meta.evolve(step=f"stage{stage}:{plan.program.name}@{teacher.robot_id}")
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)
         self._emit("evaluate", stage, top1=None if ev is None else ev.top1)
@@ -280,30 +319,46 @@ class ContinualLearner:
         return new, data, remembered, losses, ev, path
 
     # -- hooks ------------------------------------------------------------------------------
-    def transfer_from(self, teacher: TeacherLink, *, seed: int) -> TransferResult:
-        """Ask ``teacher`` for samples with this learner's questioner and budget.
+    def plan(self, card: Card) -> Plan:
+        """The questioner, answer kind and codec for the teacher of ``card``.
 
-        The answer kind is the best both sides support; a mismatch or any link error comes
-        back as a failed :class:`TransferResult`, never as an exception.
+        The first of :attr:`questioners` the card can serve (its best kind both support)
+        and the first of :attr:`codecs` the card offers (else ``plain``). Raises
+        :class:`~owdl_mesh.errors.KindUnavailable` when no questioner fits, naming why.
         """
+        if len(self.questioners) == 1:
+            program, kind = self.program, pick_kind(card, self.program)
+        else:
+            program, kind = choose_questioner(card, self.questioners)
+        codec = next((c for c in self.codecs if c in card.codecs),
+                     "plain" if "plain" in card.codecs else self.codecs[0])
+        return Plan(program, kind, codec)
+
+    def transfer_from(self, teacher: TeacherLink, *, seed: int, plan: Plan | None = None) -> TransferResult:
+        """Ask ``teacher`` for samples under this learner's budget, as ``plan`` says.
+
+        ``plan`` defaults to :meth:`plan` of the teacher's card. A mismatch or any link
+        error comes back as a failed :class:`TransferResult`, never as an exception.
+        """
+        program = self.program if plan is None else plan.program
         try:
-            card = teacher.card()
-            kind = pick_kind(card, self.program)
-            budget = self.budget.replace(kind=kind)
-            if self.program.uses_replay and budget.max_replay_per_class == 0:
+            plan = plan or self.plan(teacher.card())
+            program = plan.program
+            budget = self.budget.replace(kind=plan.kind)
+            if program.uses_replay and budget.max_replay_per_class == 0:
                 budget = budget.replace(max_replay_per_class=budget.max_per_class)
-            if not self.program.uses_replay and budget.max_replay_per_class:
+            if not program.uses_replay and budget.max_replay_per_class:
                 budget = budget.replace(max_replay_per_class=0)
         except OwdlError as exc:
-            return refusal(self.program, self.budget, exc)
+            return refusal(program, self.budget, exc)
         try:
-            params = self.params_for(self.program, self.params)
-            result = teacher.transfer(self.program, budget, seed=seed, params=params or None,
-                                      codec=self.codec)
+            params = self.params_for(program, self.params)
+            result = teacher.transfer(program, budget, seed=seed, params=params or None,
+                                      codec=plan.codec)
             result.extra["params_bytes"] = len(msgpack.packb(params)) if params else 0
             return result
         except OwdlError as exc:  # a networked link may raise (timeouts, busy peers)
-            return refusal(self.program, budget, exc)
+            return refusal(program, budget, exc)
 
     def self_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
         """Cost-free samples of ``classes`` from the previous student (DESIGN §4 step 2).

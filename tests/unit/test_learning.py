@@ -113,6 +113,26 @@ def test_label_answers_fall_back_to_hard_labels():
     assert rep.ok and rep.transfer["per_class"] and learner.student is not student
 
 
+def test_plan_picks_a_questioner_and_codec_per_teacher_card():
+    """One learner, several questioners: each teacher gets the first its card can serve."""
+    student, teachers, test = _world()
+    from owdl_mesh.localizers import LabelOnlyLocalizer
+
+    lab = LocalTeacher("lab", TeacherModel(LabelOnlyLocalizer(teachers[0].model.localizer)),
+                       Budget(kind="label"), codecs=("plain",))
+    events = []
+    learner = ContinualLearner(student, ["entropy", "rr"], Budget(max_questions=600, max_per_class=5),
+                               CFG, codec=["compact8", "plain"], evaluation=test, on_event=events.append)
+    reports = learner.run([teachers[1], lab])
+    plans = [(e.data["questioner"], e.data["kind"], e.data["codec"]) for e in events if e.name == "plan"]
+    assert plans == [("entropy", "probs", "compact8"), ("rr", "label", "plain")]
+    assert [(r.questioner, r.codec, r.ok) for r in reports] == [("entropy", "compact8", True),
+                                                               ("rr", "plain", True)]
+    only_entropy = ContinualLearner(student, ["entropy"], Budget(max_per_class=5), CFG, evaluation=test)
+    rep = only_entropy.stage(lab, 1)
+    assert not rep.ok and rep.error_code == "questioner.kind" and rep.questioner is None
+
+
 def test_learning_config_validates_and_loads_toml(tmp_path):
     with pytest.raises(ConfigError, match="alpha"):
         LearningConfig(alpha=1.5)
