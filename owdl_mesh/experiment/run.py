@@ -15,8 +15,10 @@ Units never share state; each seeds itself from (seed, student, T), so the schem
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable
@@ -99,9 +101,22 @@ def _eval_row(ev, groups: dict[int, tuple[int, ...]]) -> dict[str, Any]:
     return row
 
 
+def _audit(link: Any, student_ledger: Any) -> None:
+    """Both ledgers of every transfer of a chain agree (what ``owdl audit --against`` checks)."""
+    from owdl_mesh.errors import LedgerError
+    from owdl_mesh.ledger import reconcile
+
+    rec = reconcile(link.service.ledger, student_ledger)
+    if not rec.ok:
+        raise LedgerError(f"ledgers of teacher {link.robot_id} and the student disagree: "
+                              f"{rec.to_dict()}")
+
+
 def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str) -> list[dict[str, Any]]:
     from owdl_mesh.learning.learner import ContinualLearner
+    from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.service import BudgetPolicy
     from owdl_mesh.transfer.budget import KINDS, Budget
     from owdl_mesh.service.local import LocalTeacher
     from owdl_mesh.transfer.record import TeacherModel
@@ -112,6 +127,11 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
     groups = scenario.stage_groups(robots)
     n_cls = world.n_classes
     t_max = max(config.t_values)
+    # every chain keeps both sides' ledgers, as robots on the mesh would, and audits them
+    ledger_dir = Path(workdir) / "ledgers" / f"student-{student}" / f"{scheme}-T{t}"
+    shutil.rmtree(ledger_dir, ignore_errors=True)
+    stack = contextlib.ExitStack()
+    student_ledger = stack.enter_context(Ledger(ledger_dir / f"{robots[0].name}.db"))
     teachers = []
     for j, r in enumerate(robots[1:], start=1):
         mlp = MLPLocalizer.load(_model_path(workdir, student, f"teacher-{j}"))
@@ -122,7 +142,10 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
                       kind=richest, wall_time_s=3600.0, think_time_s=3600.0,
                       max_reply_bytes=1 << 30)
         teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
-                                     classes=r.classes, codecs=(config.codec,)))
+                                     classes=r.classes, codecs=(config.codec,),
+                                     mods=[BudgetPolicy()],
+                                     ledger=stack.enter_context(Ledger(ledger_dir / f"{r.name}.db")),
+                                     requester=robots[0].name, student_ledger=student_ledger))
     seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
     learner = ContinualLearner(
         MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
@@ -131,7 +154,11 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
         config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct),
         own_views=scenario.own_views(world, robots[0]))
     rows = []
-    for rep in learner.run(teachers):
+    with stack:
+        reports = learner.run(teachers)
+        for link in teachers:
+            _audit(link, student_ledger)
+    for rep in reports:
         row = {"student": student, "scheme": scheme, "T": t, "stage": rep.stage, "teacher": rep.teacher,
                "ok": rep.ok, "error_code": rep.error_code, "error_message": rep.error_message,
                "bought": rep.bought,
