@@ -1,6 +1,23 @@
 """Perception (DESIGN.md §2.2–§2.4): label maps → scene graphs → GCN → RRF.
 
 Import-light on purpose: sandboxed questioners import :mod:`owdl_mesh.perception.rrf`, so
-this package imports nothing at import time; torch is imported only by
-:mod:`owdl_mesh.perception.gcn`.
+this package imports nothing at import time (its exports resolve lazily); torch is imported
+only by :mod:`owdl_mesh.perception.gcn`.
 """
+
+from owdl_mesh._lazy import exports
+
+__all__ = [
+    "category_map", "check_label_map", "CATEGORIES",
+    "SceneGraph", "Thresholds", "build_scene_graph", "build_scene_graphs",
+    "GCN", "train_gcn", "predict_probs",
+    "rrf", "khot_rrf", "khot_from_ranking", "random_rr",
+]
+
+__getattr__ = exports(__name__, {
+    **dict.fromkeys(["category_map", "check_label_map", "CATEGORIES"], "owdl_mesh.perception.labels"),
+    **dict.fromkeys(["SceneGraph", "Thresholds", "build_scene_graph", "build_scene_graphs"],
+                    "owdl_mesh.perception.scene_graph"),
+    **dict.fromkeys(["GCN", "train_gcn", "predict_probs"], "owdl_mesh.perception.gcn"),
+    **dict.fromkeys(["rrf", "khot_rrf", "khot_from_ranking", "random_rr"], "owdl_mesh.perception.rrf"),
+})

@@ -1,0 +1,117 @@
+"""The public API, pinned: every package's ``__all__``, resolvable, and import-light where promised.
+
+A change to a package's exports must change this file too: that is the point. Add the new
+name here (and to the package docstring), or say in the commit why a name went away.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+import subprocess
+import sys
+
+import pytest
+
+import owdl_mesh
+
+PINNED: dict[str, list[str]] = {
+    "owdl_mesh": [
+        'Budget', 'BudgetPolicy', 'Card', 'ContinualLearner', 'Discovery',
+        'ExperimentConfig', 'InProcessRunner', 'KINDS', 'LearningConfig', 'Ledger',
+        'LedgerEntry', 'LocalTeacher', 'MLPLocalizer', 'OwdlError', 'PROTOCOL_VERSION',
+        'PolicyConfig', 'QuestionerProgram', 'SampleSet', 'SandboxRunner', 'TeacherLink',
+        'TeacherModel', 'TeacherPeer', 'TeacherService', 'TransferResult', 'ViewPrior',
+        'WorldConfig', 'ZenohTeacher', '__version__', 'load_questioner', 'load_world',
+        'reconcile', 'run_experiment',
+    ],
+    "owdl_mesh.cli": [],
+    "owdl_mesh.experiment": [
+        'ExperimentConfig', 'ExperimentResults', 'INIT_ROUTES', 'PAPER_SCHEMES',
+        'TEACHER_TYPES', 'run_experiment',
+    ],
+    "owdl_mesh.learning": [
+        'ContinualLearner', 'EVENTS', 'Evaluation', 'LearnerEvent', 'LearningConfig',
+        'Plan', 'PseudoDataset', 'StageReport', 'ViewPrior', 'balance', 'distil',
+        'evaluate', 'kd_loss', 'soft_targets',
+    ],
+    "owdl_mesh.ledger": [
+        'LEDGER_SCHEMA_VERSION', 'Ledger', 'LedgerEntry', 'Reconciliation', 'reconcile',
+    ],
+    "owdl_mesh.localizers": [
+        'DEFAULT_RANK_DEPTH', 'LabelOnlyLocalizer', 'Localizer', 'MLPLocalizer',
+        'ModelMeta', 'PrototypeLocalizer', 'ReplayBuffer', 'RetrievalLocalizer',
+        'SupervisedConfig', 'answers_from_probs', 'answers_from_ranking', 'top1',
+        'validate_answers', 'validate_questions',
+    ],
+    "owdl_mesh.mesh": [
+        'BudgetPolicy', 'Context', 'Discovery', 'FairQueue', 'MeshClient',
+        'PROTOCOL_VERSION', 'PolicyConfig', 'Reply', 'RequesterLimits', 'TeacherPeer',
+        'ZenohOptions', 'ZenohTeacher', 'add_zenoh_arguments', 'alive_robots',
+        'load_policy', 'open_session',
+    ],
+    "owdl_mesh.perception": [
+        'CATEGORIES', 'GCN', 'SceneGraph', 'Thresholds', 'build_scene_graph',
+        'build_scene_graphs', 'category_map', 'check_label_map', 'khot_from_ranking',
+        'khot_rrf', 'predict_probs', 'random_rr', 'rrf', 'train_gcn',
+    ],
+    "owdl_mesh.places": [
+        'PlaceGrid', 'draw_classes_in_charge',
+    ],
+    "owdl_mesh.sandbox": [
+        'LAYERS', 'SandboxConfig', 'SandboxPool', 'SandboxRunner',
+    ],
+    "owdl_mesh.service": [
+        'AllowList', 'Assembler', 'BudgetPolicy', 'CHUNK_BYTES', 'CallNext', 'Context',
+        'Handler', 'LocalTeacher', 'LocalizeReply', 'LocalizeRows', 'MAX_REQUEST_BYTES',
+        'Mod', 'PerTransfer', 'PolicyConfig', 'Reply', 'Request', 'RequesterLimits',
+        'RequireBound', 'TeacherService', 'TransferCaps', 'TransferReply', 'Usage',
+        'Window', 'compose', 'decode_frame', 'decode_request', 'encode_request',
+        'encode_result', 'error_frame', 'load_policy', 'new_transfer_id', 'run_transfer',
+        'transfer_body',
+    ],
+    "owdl_mesh.transfer": [
+        'Budget', 'CODECS', 'Card', 'Codec', 'InProcessRunner', 'KINDS', 'KIND_RICHNESS',
+        'QuestionRecord', 'QuestionerProgram', 'Runner', 'SampleSet', 'TeacherHandle',
+        'TeacherLink', 'TeacherModel', 'TransferResult', 'builtin_questioners',
+        'choose_questioner', 'load_questioner', 'pick_kind', 'refusal', 'register_codec',
+        'serve_transfer',
+    ],
+    "owdl_mesh.world": [
+        'ALL_SESSIONS', 'EMBEDDING_SESSION', 'FeatureSet', 'NCLTConfig', 'TEST_SESSION',
+        'TRAINING_SESSIONS', 'World', 'WorldConfig', 'cached_world', 'default_cache_dir',
+        'load_nclt', 'load_world', 'tiny_world',
+    ],
+}
+
+
+def _packages() -> list[str]:
+    return ["owdl_mesh"] + sorted(m.name for m in pkgutil.iter_modules(owdl_mesh.__path__, "owdl_mesh.")
+                                  if m.ispkg)
+
+
+def test_every_package_is_pinned():
+    assert sorted(PINNED) == _packages()
+
+
+@pytest.mark.parametrize("package", sorted(PINNED))
+def test_exports_are_pinned_and_resolve(package):
+    mod = importlib.import_module(package)
+    assert sorted(mod.__all__) == PINNED[package]
+    assert len(set(mod.__all__)) == len(mod.__all__), "an export is listed twice"
+    for name in mod.__all__:
+        assert getattr(mod, name) is not None, f"{package}.{name}"
+
+
+@pytest.mark.parametrize("module", ["owdl_mesh", "owdl_mesh.qkit", "owdl_mesh.transfer",
+                                    "owdl_mesh.perception", "owdl_mesh.localizers"])
+def test_light_packages_import_no_torch_or_zenoh(module):
+    code = (f"import sys, {module}; heavy = sorted(m for m in ('torch', 'zenoh') if m in sys.modules); "
+            "print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"{module} imports {out.stdout.strip()}"
+
+
+def test_unknown_names_raise_attribute_error():
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        owdl_mesh.Nope  # noqa: B018
