@@ -40,7 +40,7 @@ must not expand into gigabytes of float32. Any malformed input is a
 :class:`~owdl_mesh.errors.DecodeError` or :class:`~owdl_mesh.errors.OversizeError`.
 
 Wire layout (a msgpack map, inside the common sample-set header of
-:mod:`owdl_mesh.transfer.samples`)::
+:mod:`owdl_mesh.transfer.codec_header`)::
 
     {"format": "owdl.sampleset", "codec": "compact", "v": 1, "kind", "n_classes", "n",
      "n_inputs": N, "k": k (0 if no k-hot row), "khot": <packbits of the row mask>,
@@ -49,25 +49,29 @@ Wire layout (a msgpack map, inside the common sample-set header of
           | uint (n, r) (ranks) | uint (n,) (label),
      "cls": uint (n,), "source": <packbits of source>}
 
-The codec is registered under ``compact`` and ``compact8`` when this module is imported
-(``owdl_mesh.transfer.samples`` imports it, so both are always available) and negotiated
-per transfer through the ``codec`` argument of the runners; ``SampleSet.count_bytes``
-returns the exact size of these bytes.
+This module works on arrays: :func:`encode_compact` reads a set's fields and
+:func:`decode_compact_fields` returns them in :class:`~owdl_mesh.transfer.samples.SampleSet`'s
+argument order; it never imports :mod:`owdl_mesh.transfer.samples`, which lists both
+codecs (``compact`` and ``compact8``) in its ``CODECS`` table and builds the set. They are
+negotiated per transfer through the ``codec`` argument of the runners;
+``SampleSet.count_bytes`` returns the exact size of these bytes.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, OversizeError, WireError
-from owdl_mesh.transfer.samples import (SAMPLESET_FORMAT, Codec, SampleSet, _check_keys,
-                                        register_codec)
+from owdl_mesh.transfer.codec_header import check_header, header
+
+if TYPE_CHECKING:  # for the annotation only: the set to encode is handed in
+    from owdl_mesh.transfer.samples import SampleSet
 
 __all__ = ["MAX_DECODED_ELEMENTS", "DEFAULT_TOP_M", "index_dtype", "khot_rankings",
-           "encode_compact", "decode_compact"]
+           "encode_compact", "decode_compact_fields", "SampleFields"]
 
 #: Cap on ``n · max(N, C)`` of a decoded set (64 MiB of float32 per field).
 MAX_DECODED_ELEMENTS = 1 << 24
@@ -77,6 +81,9 @@ DEFAULT_TOP_M = 10
 _KEYS = {"format", "codec", "v", "kind", "n_classes", "n", "n_inputs", "k", "khot", "xidx",
          "xdense", "y", "cls", "source"}
 _VALUE_DTYPES = {"compact": "<f2", "compact8": "|u1"}
+
+#: A decoded set's fields in ``SampleSet(x, y, cls, source, kind, n_classes)`` order.
+SampleFields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str, int]
 
 
 def index_dtype(n: int) -> np.dtype:
@@ -151,11 +158,10 @@ def encode_compact(s: SampleSet, *, codec: str = "compact", top_m: int = DEFAULT
     ``top_m`` probabilities are kept per ``probs`` answer (clipped to ``n_classes``).
     """
     vdt = _VALUE_DTYPES[codec]
-    n, big_n, nc = len(s), s.n_inputs, s.n_classes
+    big_n, nc = s.n_inputs, s.n_classes
     xdt, cdt = index_dtype(big_n), index_dtype(nc)
     k, mask, ranks = khot_rankings(s.x)
-    obj: dict[str, Any] = {"format": SAMPLESET_FORMAT, "codec": codec, "v": 1, "kind": s.kind,
-                           "n_classes": nc, "n": n, "n_inputs": big_n, "k": k,
+    obj: dict[str, Any] = {**header(s, codec), "n_inputs": big_n, "k": k,
                            "khot": _pack_bits(mask),
                            "xidx": wire.pack_array(ranks.reshape(ranks.shape[0], k).astype(xdt)),
                            "xdense": wire.pack_array(s.x[~mask])}
@@ -190,8 +196,12 @@ def _distinct_rows(a: np.ndarray, field: str) -> None:
             raise DecodeError(f"{field}: a row repeats a class id")
 
 
-def decode_compact(obj: dict[str, Any]) -> SampleSet:
-    """Rebuild a :class:`SampleSet` from a parsed compact map (see the module docstring)."""
+def decode_compact_fields(obj: dict[str, Any]) -> SampleFields:
+    """The fields of a sample set from a parsed compact map (see the module docstring).
+
+    Returns ``(x, y, cls, source, kind, n_classes)`` for
+    :class:`~owdl_mesh.transfer.samples.SampleSet`, whose construction validates them.
+    """
     try:
         return _decode(obj)
     except WireError:
@@ -201,8 +211,8 @@ def decode_compact(obj: dict[str, Any]) -> SampleSet:
         raise DecodeError(f"compact sample set is malformed ({type(exc).__name__}: {exc})") from None
 
 
-def _decode(obj: dict[str, Any]) -> SampleSet:
-    _check_keys(obj, _KEYS)
+def _decode(obj: dict[str, Any]) -> SampleFields:
+    check_header(obj, _KEYS)
     name = obj["codec"]
     vdt = _VALUE_DTYPES.get(name)
     if vdt is None:
@@ -257,13 +267,4 @@ def _decode(obj: dict[str, Any]) -> SampleSet:
         y = _ids(y_raw, "samples.y", cdt, (n,), nc).astype(np.int32)
     cls = _ids(obj["cls"], "samples.cls", cdt, (n,), nc)
     src = _unpack_bits(obj["source"], n, "samples.source").astype(np.uint8)
-    return SampleSet(x, y, cls, src, kind, nc)
-
-
-register_codec(Codec("compact", lambda s: encode_compact(s, codec="compact"), decode_compact,
-                     lossless=False,
-                     description="k-hot x as class ids; probs as top-10 float16; ranks/label/cls "
-                                 "as uint ids (lossless except probs)"))
-register_codec(Codec("compact8", lambda s: encode_compact(s, codec="compact8"), decode_compact,
-                     lossless=False,
-                     description="as compact, probs quantised to 8 bits (|error| <= 1/510)"))
+    return x, y, cls, src, kind, nc

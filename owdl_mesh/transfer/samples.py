@@ -15,10 +15,13 @@ field        dtype / shape                   meaning
 ``y`` is float32 ``(n, C)`` for ``probs``, int32 ``(n, r)`` for ``ranks``, int32 ``(n,)``
 for ``label`` (:mod:`owdl_mesh.localizers.base`).
 
-Codecs: ``plain`` (this module: msgpack, arrays as dtype + shape + bytes) is always
-available; further codecs register in :data:`CODECS` by name and are negotiated per
-transfer. :meth:`SampleSet.count_bytes` runs the very encoder that serialises the reply, so
-budgets, ledgers and benchmarks count the same bytes.
+Codecs: :data:`CODECS` is built here, explicitly, from the built-in codecs: ``plain``
+(this module: msgpack, arrays as dtype + shape + bytes) and ``compact`` / ``compact8``
+(:mod:`owdl_mesh.transfer.codec_compact`, which works on arrays and never imports this
+module); :func:`register_codec` adds a user's codec. Codecs are negotiated per transfer by
+name. The header every codec shares is :mod:`owdl_mesh.transfer.codec_header`.
+:meth:`SampleSet.count_bytes` runs the very encoder that serialises the reply, so budgets,
+ledgers and benchmarks count the same bytes.
 """
 
 from __future__ import annotations
@@ -33,10 +36,10 @@ from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError
 from owdl_mesh.localizers.base import validate_answers
 from owdl_mesh.transfer.budget import KINDS
+from owdl_mesh.transfer.codec_compact import decode_compact_fields, encode_compact
+from owdl_mesh.transfer.codec_header import SAMPLESET_FORMAT, check_header, header
 
 __all__ = ["SampleSet", "Codec", "CODECS", "register_codec", "SAMPLESET_FORMAT"]
-
-SAMPLESET_FORMAT = "owdl.sampleset"
 
 
 @dataclass(frozen=True)
@@ -153,50 +156,18 @@ class Codec:
     description: str
 
 
-CODECS: dict[str, Codec] = {}
-
-
-def register_codec(codec: Codec) -> None:
-    """Make a codec available by name (called explicitly by the module that defines it)."""
-    CODECS[codec.name] = codec
-
-
-def _codec(name: str) -> Codec:
-    try:
-        return CODECS[name]
-    except KeyError:
-        raise DecodeError(f"unknown sample-set codec {name!r} (known: {', '.join(sorted(CODECS))})") from None
-
-
-def _header(s: SampleSet, codec: str) -> dict[str, Any]:
-    return {"format": SAMPLESET_FORMAT, "codec": codec, "v": 1, "kind": s.kind,
-            "n_classes": s.n_classes, "n": len(s)}
-
-
-def _check_keys(obj: dict[str, Any], keys: set[str]) -> None:
-    if set(obj) != keys:
-        raise DecodeError(f"sample set fields must be {sorted(keys)} (got {sorted(map(str, obj))})")
-    if obj.get("v") != 1:
-        raise DecodeError(f"unsupported sample-set version {obj.get('v')!r} (expected 1)")
-    n, nc = obj.get("n"), obj.get("n_classes")
-    if not isinstance(n, int) or n < 0 or not isinstance(nc, int) or not 0 < nc <= 1_000_000:
-        raise DecodeError(f"sample set n / n_classes are invalid ({n!r}, {nc!r})")
-    if obj.get("kind") not in KINDS:
-        raise DecodeError(f"sample set kind must be one of {KINDS} (got {obj.get('kind')!r})")
-
-
 _PLAIN_KEYS = {"format", "codec", "v", "kind", "n_classes", "n", "x", "y", "cls", "source"}
 
 
 def _plain_encode(s: SampleSet) -> bytes:
-    obj = _header(s, "plain")
+    obj = header(s, "plain")
     obj.update(x=wire.pack_array(s.x), y=wire.pack_array(s.y),
                cls=wire.pack_array(s.cls.astype(np.int32)), source=wire.pack_array(s.source))
     return wire.packb(obj)
 
 
 def _plain_decode(obj: dict[str, Any]) -> SampleSet:
-    _check_keys(obj, _PLAIN_KEYS)
+    check_header(obj, _PLAIN_KEYS)
     n, kind = obj["n"], obj["kind"]
     x = wire.unpack_array(obj["x"], "samples.x", dtypes={"<f4"}, ndim=2)
     if x.shape[0] != n:
@@ -208,9 +179,33 @@ def _plain_decode(obj: dict[str, Any]) -> SampleSet:
     return SampleSet(x, y, cls, src, kind, obj["n_classes"])
 
 
-register_codec(Codec("plain", _plain_encode, _plain_decode, lossless=True,
-                     description="msgpack; float32 x, answers as answered, int32 classes"))
+def _compact_decode(obj: dict[str, Any]) -> SampleSet:
+    return SampleSet(*decode_compact_fields(obj))
 
-# The compact codecs register themselves here so every process that can decode a sample set
-# knows them (imported last: the module needs the names defined above).
-from owdl_mesh.transfer import codec_compact as _codec_compact  # noqa: E402,F401
+
+#: Every codec this process encodes and decodes, by name. The built-ins are listed here,
+#: once, so any process that imports :class:`SampleSet` knows them all; a user's codec is
+#: added with :func:`register_codec`.
+CODECS: dict[str, Codec] = {c.name: c for c in (
+    Codec("plain", _plain_encode, _plain_decode, lossless=True,
+          description="msgpack; float32 x, answers as answered, int32 classes"),
+    Codec("compact", lambda s: encode_compact(s, codec="compact"), _compact_decode,
+          lossless=False,
+          description="k-hot x as class ids; probs as top-10 float16; ranks/label/cls "
+                      "as uint ids (lossless except probs)"),
+    Codec("compact8", lambda s: encode_compact(s, codec="compact8"), _compact_decode,
+          lossless=False,
+          description="as compact, probs quantised to 8 bits (|error| <= 1/510)"),
+)}
+
+
+def register_codec(codec: Codec) -> None:
+    """Make a user's codec available by name (the built-ins are listed in :data:`CODECS`)."""
+    CODECS[codec.name] = codec
+
+
+def _codec(name: str) -> Codec:
+    try:
+        return CODECS[name]
+    except KeyError:
+        raise DecodeError(f"unknown sample-set codec {name!r} (known: {', '.join(sorted(CODECS))})") from None

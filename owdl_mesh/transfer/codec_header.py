@@ -1,0 +1,48 @@
+"""The header every sample-set codec writes and checks (a leaf: no codec, no SampleSet).
+
+Every encoded sample set is one msgpack map that starts with the same fields::
+
+    {"format": "owdl.sampleset", "codec": <name>, "v": 1, "kind": probs|ranks|label,
+     "n_classes": C, "n": n, …the codec's own fields…}
+
+:func:`header` writes them (in this order, so the bytes are fixed) and
+:func:`check_header` refuses a map whose key set is not exactly the codec's, whose
+version is not 1, whose ``n``/``n_classes`` are not sane integers or whose ``kind`` is
+unknown. The codecs (:mod:`owdl_mesh.transfer.samples` for ``plain``,
+:mod:`owdl_mesh.transfer.codec_compact`) import this module; it imports neither, so the
+codec table in :mod:`~owdl_mesh.transfer.samples` is built without an import cycle.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from owdl_mesh.errors import DecodeError
+from owdl_mesh.transfer.budget import KINDS
+
+if TYPE_CHECKING:  # for the annotation only: a codec is handed the set it encodes
+    from owdl_mesh.transfer.samples import SampleSet
+
+__all__ = ["SAMPLESET_FORMAT", "header", "check_header"]
+
+#: The ``format`` tag of every encoded sample set.
+SAMPLESET_FORMAT = "owdl.sampleset"
+
+
+def header(s: SampleSet, codec: str) -> dict[str, Any]:
+    """The common leading fields of ``s`` encoded with the codec named ``codec``."""
+    return {"format": SAMPLESET_FORMAT, "codec": codec, "v": 1, "kind": s.kind,
+            "n_classes": s.n_classes, "n": len(s)}
+
+
+def check_header(obj: dict[str, Any], keys: set[str]) -> None:
+    """Raise :class:`~owdl_mesh.errors.DecodeError` unless ``obj`` has exactly ``keys`` and a valid header."""
+    if set(obj) != keys:
+        raise DecodeError(f"sample set fields must be {sorted(keys)} (got {sorted(map(str, obj))})")
+    if obj.get("v") != 1:
+        raise DecodeError(f"unsupported sample-set version {obj.get('v')!r} (expected 1)")
+    n, nc = obj.get("n"), obj.get("n_classes")
+    if not isinstance(n, int) or n < 0 or not isinstance(nc, int) or not 0 < nc <= 1_000_000:
+        raise DecodeError(f"sample set n / n_classes are invalid ({n!r}, {nc!r})")
+    if obj.get("kind") not in KINDS:
+        raise DecodeError(f"sample set kind must be one of {KINDS} (got {obj.get('kind')!r})")
