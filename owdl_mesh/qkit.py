@@ -4,28 +4,63 @@ The one project module a questioner may import besides ``numpy`` and ``math``. I
 loaded inside the sandbox before lockdown, so it must stay free of I/O and side effects,
 and import nothing but the standard library and numpy.
 
-Functions take arrays and return arrays; none keep state. :class:`Teacher` is the type of
-the ``teacher`` a questioner's ``run(teacher, rng)`` receives.
+Shapes: ``n`` rows (questions or answers), ``N`` the question width
+(``teacher.n_inputs``), ``C`` the class space (``teacher.n_classes``), ``k`` the ranks of a
+k-hot question (``teacher.k``), ``r`` the length of a ``ranks`` answer.
+
+================================  ===========================================================
+the teacher                       :class:`Teacher` (the handle ``run(teacher, rng)`` gets)
+asking                            :func:`ask_in_batches`, :func:`empty_answers`
+questions                         :func:`random_rr`, :func:`khot_from_ranking`,
+                                  :func:`question_rankings`, :func:`local_moves`,
+                                  :func:`promote`, :func:`lookalike_rankings`,
+                                  :func:`decode_view_prior`, :data:`DEFAULT_RANK_PRIOR`
+reading answers                   :func:`top1`, :func:`entropy`, :func:`consistency`
+choosing what to keep             :func:`best_per_class`, :func:`diverse_best_per_class`,
+                                  :func:`balanced_take`, :func:`rank_in_class`,
+                                  :func:`round_robin`
+================================  ===========================================================
+
+The helpers take arrays (:func:`ask_in_batches` and :func:`empty_answers` a teacher) and
+return new arrays; none keep state, and every random choice is drawn from the ``rng``
+passed in, so a questioner stays reproducible for its seed.
+
+Stability
+---------
+The names in ``__all__`` are the stable API for questioner authors: their names,
+parameters, shapes and, for a given ``rng`` state, their results (the built-in
+questioners' replies depend on them byte for byte). A change to any of them is a breaking
+change of the questioner contract (docs/questioners.md); new names may be added. Anything
+else here (names starting with ``_``, :class:`TeacherBase`, which is for the runtimes that
+implement :class:`Teacher`) may change without notice.
 """
 
 from __future__ import annotations
 
 from abc import abstractmethod
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from owdl_mesh.perception.rrf import khot_from_ranking, random_rr
+from owdl_mesh.perception import rrf as _rrf
 
 if TYPE_CHECKING:  # for annotations only: neither is loaded into the sandbox through qkit
     from numpy.typing import ArrayLike
 
     from owdl_mesh.transfer.budget import Budget
 
-__all__ = ["Teacher", "random_rr", "khot_from_ranking", "entropy", "top1", "best_per_class",
-           "balanced_take", "question_rankings", "local_moves", "promote",
-           "diverse_best_per_class", "consistency", "decode_view_prior", "lookalike_rankings",
-           "DEFAULT_RANK_PRIOR"]
+__all__ = [
+    # the teacher, and asking it
+    "Teacher", "ask_in_batches", "empty_answers",
+    # questions
+    "random_rr", "khot_from_ranking", "question_rankings", "local_moves", "promote",
+    "lookalike_rankings", "decode_view_prior", "DEFAULT_RANK_PRIOR",
+    # reading answers
+    "top1", "entropy", "consistency",
+    # choosing what to keep
+    "best_per_class", "diverse_best_per_class", "balanced_take", "rank_in_class", "round_robin",
+]
 
 
 # -- the teacher a questioner talks to ------------------------------------------------------
@@ -192,16 +227,171 @@ class TeacherBase(Teacher):
         return self._params
 
 
-# -- answers --------------------------------------------------------------------------------
+# -- asking ---------------------------------------------------------------------------------
+
+def empty_answers(teacher: Teacher) -> np.ndarray:
+    """No answers, in the shape and dtype of the teacher's answer kind.
+
+    Parameters
+    ----------
+    teacher : Teacher
+
+    Returns
+    -------
+    ndarray
+        ``probs``: float32 ``(0, C)``; ``ranks``: int32 ``(0, r)``; ``label``: int32 ``(0,)``.
+    """
+    kind = teacher.kind
+    if kind == "probs":
+        return np.zeros((0, teacher.n_classes), np.float32)
+    if kind == "ranks":
+        return np.zeros((0, teacher.rank_depth), np.int32)
+    return np.zeros(0, np.int32)
+
+
+def ask_in_batches(teacher: Teacher, questions: ArrayLike | Callable[[int], ArrayLike], *,
+                   n: int | None = None, batch: int = 4096) -> np.ndarray:
+    """Ask many questions, ``batch`` rows per ``teacher.ask``; all the answers, in order.
+
+    One ``ask`` of a million rows would be one huge frame to the sandbox's host, and one
+    ask per row a round trip each; this is the loop in between. With a callable, the
+    questions are made batch by batch, so a questioner that draws them from its ``rng``
+    draws exactly what the loop ``for start in range(0, n, batch): ask(make(size))`` would.
+
+    Parameters
+    ----------
+    teacher : Teacher
+    questions : array_like ``(m, N)``, or callable ``make(size) -> (size, N)``
+        An array: every row is asked, in order (rows past the budget are refused by the
+        teacher with ``BudgetExceeded``); the rows are copied first, so the array may change
+        afterwards. A callable: called once per batch with the batch's number of rows,
+        until ``n`` questions have been asked.
+    n : int, optional
+        For a callable only: how many questions to ask. ``None`` or 0 = all of
+        ``teacher.questions_left``; more than ``questions_left`` = ``questions_left``.
+    batch : int
+        Rows per ``ask`` (values below 1 count as 1).
+
+    Returns
+    -------
+    ndarray
+        The answers, a new array: float32 ``(m, C)`` for ``probs``, int32 ``(m, r)`` for
+        ``ranks``, int32 ``(m,)`` for ``label``; :func:`empty_answers` when nothing was
+        asked. Row ``i`` is history row ``h + i``, ``h`` the length of
+        ``teacher.history()`` before the call.
+
+    Raises
+    ------
+    ValueError
+        If ``n < 0``, or ``n`` is given with an array.
+    """
+    step = max(1, int(batch))
+    answers: list[np.ndarray] = []
+    if callable(questions):
+        if n is not None and n < 0:
+            raise ValueError(f"`n` must be >= 0 (got {n})")
+        left = teacher.questions_left
+        total = min(int(n), left) if n else left
+        for start in range(0, total, step):
+            answers.append(teacher.ask(questions(min(step, total - start))))
+    else:
+        if n is not None:
+            raise ValueError("`n` is for a callable `questions`; slice an array instead "
+                             f"(got n={n!r} with an array)")
+        x = np.array(questions)  # our own copy: the in-process teacher keeps what it is given
+        if x.ndim == 1:
+            x = x[None, :]
+        x.setflags(write=False)
+        for start in range(0, x.shape[0], step):
+            answers.append(teacher.ask(x[start:start + step]))
+    return np.concatenate(answers) if answers else empty_answers(teacher)
+
+
+# -- questions ------------------------------------------------------------------------------
+
+def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = 10) -> np.ndarray:
+    """Random k-hot reciprocal-rank questions: ``k`` distinct ids in random order.
+
+    Row ``j`` is the k-hot RRF of a uniformly random ranking: ``x[j, c] = 1/p`` for the id
+    ``c`` at position ``p = 1..k``, 0 elsewhere (the paper's ``rr`` questions).
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    n : int
+        Questions to make (``>= 0``).
+    n_classes : int
+        N, the question width (``teacher.n_inputs``).
+    k : int
+        Ids ranked per question (``teacher.k``), ``1 <= k <= N``.
+
+    Returns
+    -------
+    ndarray
+        float32 ``(n, N)``.
+    """
+    return _rrf.random_rr(rng, n, n_classes, k)
+
+
+def khot_from_ranking(ranking: ArrayLike, n_classes: int) -> np.ndarray:
+    """k-hot RRF questions from rankings: ``x[j, ranking[j, p]] = 1/(p+1)``, 0 elsewhere.
+
+    Parameters
+    ----------
+    ranking : array_like of int, ``(n, k)`` or ``(k,)``
+        Distinct ids in ``0..N-1`` per row, best first.
+    n_classes : int
+        N, the question width (``teacher.n_inputs``).
+
+    Returns
+    -------
+    ndarray
+        float32 ``(n, N)`` (one row for a 1-D ranking).
+
+    Raises
+    ------
+    ValueError
+        For ids outside ``0..N-1`` or ``k > N``.
+    """
+    return _rrf.khot_from_ranking(ranking, n_classes)
+
+
+# -- reading answers, choosing rows ---------------------------------------------------------
 
 def entropy(p: np.ndarray) -> np.ndarray:
-    """Shannon entropy ``E(x) = -Σ_c P(c|x) log P(c|x)`` of each row (nats), ``(n,)``."""
+    """Shannon entropy ``E(x) = -Σ_c P(c|x) log P(c|x)`` of each row, in nats.
+
+    Parameters
+    ----------
+    p : array_like, ``(n, C)``
+        Probability rows (``probs`` answers); values are clipped to ``[1e-12, 1]``.
+
+    Returns
+    -------
+    ndarray
+        float64 ``(n,)``; 0 for a one-hot row, ``log C`` for a uniform one.
+    """
     q = np.clip(np.asarray(p, dtype=np.float64), 1e-12, 1.0)
     return -(q * np.log(q)).sum(axis=1)
 
 
 def top1(y: np.ndarray, kind: str) -> np.ndarray:
-    """Top-1 class of each answer row for answers of ``kind`` (probs | ranks | label)."""
+    """The top-1 class of each answer, for any answer kind.
+
+    Parameters
+    ----------
+    y : array_like
+        Answers as ``teacher.ask`` gives them: ``probs`` ``(n, C)``, ``ranks`` ``(n, r)``
+        or ``label`` ``(n,)``.
+    kind : str
+        ``"probs"`` (argmax; ties: the lower class), ``"ranks"`` (the first column) or
+        ``"label"``.
+
+    Returns
+    -------
+    ndarray
+        int64 ``(n,)`` class ids.
+    """
     a = np.asarray(y)
     if kind == "probs":
         return np.argmax(a, axis=1).astype(np.int64)
@@ -212,9 +402,24 @@ def top1(y: np.ndarray, kind: str) -> np.ndarray:
 
 def best_per_class(classes: np.ndarray, score: np.ndarray, per_class: int,
                    lowest: bool = True) -> np.ndarray:
-    """Ids of the ``per_class`` best-scoring rows of each class (lowest score first by default).
+    """Ids of the ``per_class`` best-scoring rows of each class.
 
-    ``classes`` and ``score`` are ``(n,)``; returns sorted row ids. Ties keep row order.
+    Parameters
+    ----------
+    classes : array_like of int, ``(n,)``
+        The class of each row (e.g. :func:`top1` of the answers).
+    score : array_like, ``(n,)``
+        The score of each row.
+    per_class : int
+        Rows kept per class (T, ``budget.max_per_class``).
+    lowest : bool
+        True: the lowest scores are best (entropy); False: the highest.
+
+    Returns
+    -------
+    ndarray
+        int64 ``(m,)`` row ids, sorted; at most ``per_class`` of each class. Ties keep row
+        order.
     """
     classes = np.asarray(classes)
     s = np.asarray(score, dtype=np.float64)
@@ -226,7 +431,22 @@ def best_per_class(classes: np.ndarray, score: np.ndarray, per_class: int,
 
 
 def balanced_take(classes: np.ndarray, per_class: int, rng: np.random.Generator) -> np.ndarray:
-    """Up to ``per_class`` random row ids of each class present in ``classes`` (sorted)."""
+    """Up to ``per_class`` random row ids of each class present in ``classes``.
+
+    Parameters
+    ----------
+    classes : array_like of int, ``(n,)``
+        The class of each row.
+    per_class : int
+        Rows drawn per class, without replacement (all of a class that has fewer).
+    rng : numpy.random.Generator
+        Draws the rows, class by class in increasing class order.
+
+    Returns
+    -------
+    ndarray
+        int64 ``(m,)`` row ids, sorted (empty for empty ``classes``).
+    """
     classes = np.asarray(classes)
     out = []
     for c in np.unique(classes):
@@ -235,13 +455,25 @@ def balanced_take(classes: np.ndarray, per_class: int, rng: np.random.Generator)
     return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
 
 
-# -- local moves in k-hot space (used by the confidence and adaptive questioners) ----------
+# -- local moves in k-hot space (used by the confidence and adaptive questioners) -----------
 
 def question_rankings(x: np.ndarray, k: int) -> np.ndarray:
-    """The top-``k`` input ids of each question in rank order, int64 ``(n, k)``.
+    """The ``k`` highest-weighted input ids of each question, best first.
 
     For a k-hot RRF question this is exactly the ranking it was built from
-    (``khot_from_ranking(question_rankings(x, k), N) == x``). Ties: lower id first.
+    (``khot_from_ranking(question_rankings(x, k), N) == x``).
+
+    Parameters
+    ----------
+    x : array_like, ``(n, N)``
+        Questions.
+    k : int
+        Ids per ranking (``teacher.k``).
+
+    Returns
+    -------
+    ndarray
+        int64 ``(n, k)``. Ties: the lower id first.
     """
     a = np.asarray(x, dtype=np.float32)
     return np.argsort(-a, axis=1, kind="stable")[:, :k].astype(np.int64)
@@ -269,10 +501,21 @@ def local_moves(rng: np.random.Generator, rankings: np.ndarray, n_inputs: int,
 
     Parameters
     ----------
-    rankings: int ``(n, k)`` distinct input ids per row (``k >= 1``).
-    n_inputs: N, the question width (``N > k`` for substitutions).
+    rng : numpy.random.Generator
+    rankings : array_like of int, ``(n, k)``
+        Distinct input ids per row (``k >= 1``), e.g. :func:`question_rankings`.
+    n_inputs : int
+        N, the question width (``N > k`` for substitutions; with ``N <= k`` every move is
+        a swap).
+    swap_prob : float
+        Probability of a swap rather than a substitution (swaps need ``k > 1``).
+    tail_from : float
+        Substitutions replace a position in ``[floor(tail_from·k), k)``.
 
-    Returns int64 ``(n, k)`` rankings (new array; rows keep distinct ids).
+    Returns
+    -------
+    ndarray
+        int64 ``(n, k)``, a new array; rows keep distinct ids.
     """
     r = np.array(rankings, dtype=np.int64, copy=True)
     n, k = r.shape
@@ -300,7 +543,19 @@ def promote(rankings: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """Put ``ids[j]`` at rank 1 of ``rankings[j]``, the others shifted down one place.
 
     An id already in the ranking moves up to the front (the ids behind it keep their
-    order); a new id pushes the last one out. int ``(n, k)`` and ``(n,)`` → int64 ``(n, k)``.
+    order); a new id pushes the last one out.
+
+    Parameters
+    ----------
+    rankings : array_like of int, ``(n, k)``
+        Distinct ids per row.
+    ids : array_like of int, ``(n,)``
+        The id to put first in each row.
+
+    Returns
+    -------
+    ndarray
+        int64 ``(n, k)``, a new array.
     """
     r = np.asarray(rankings, dtype=np.int64)
     t = np.asarray(ids, dtype=np.int64).reshape(-1)
@@ -324,7 +579,23 @@ def diverse_best_per_class(classes: np.ndarray, score: np.ndarray, rankings: np.
     ``rankings``) with a row already taken; skipped rows fill the class afterwards if it is
     still short. ``max_shared >= m`` gives exactly :func:`best_per_class`.
 
-    Returns sorted row ids (int64).
+    Parameters
+    ----------
+    classes, score : array_like, ``(n,)``
+        The class (int) and the score of each row, as in :func:`best_per_class`.
+    rankings : array_like of int, ``(n, m)``
+        Each row's question as a ranking (:func:`question_rankings`).
+    per_class : int
+        Rows kept per class (T).
+    max_shared : int
+        Ids a kept row may share with another kept row of its class while others remain.
+    lowest : bool
+        As in :func:`best_per_class`.
+
+    Returns
+    -------
+    ndarray
+        int64 ``(m,)`` row ids, sorted; at most ``per_class`` of each class.
     """
     classes = np.asarray(classes)
     s = np.asarray(score, dtype=np.float64)
@@ -354,9 +625,20 @@ def diverse_best_per_class(classes: np.ndarray, score: np.ndarray, rankings: np.
 
 
 def rank_in_class(classes: np.ndarray, score: np.ndarray, lowest: bool = True) -> np.ndarray:
-    """Position of each row within its class when the class is sorted by ``score``, ``(n,)``.
+    """Position of each row within its class when the class is sorted by ``score``.
 
-    0 = the best row of its class (lowest score first by default); ties keep row order.
+    Parameters
+    ----------
+    classes, score : array_like, ``(n,)``
+        The class (int) and the score of each row, as in :func:`best_per_class`.
+    lowest : bool
+        As in :func:`best_per_class`.
+
+    Returns
+    -------
+    ndarray
+        int64 ``(n,)``: 0 for the best row of its class, 1 for the next, …; ties keep row
+        order. ``rank_in_class(c, s) < T`` marks the rows :func:`best_per_class` keeps.
     """
     classes = np.asarray(classes)
     s = np.asarray(score, dtype=np.float64)
@@ -371,10 +653,25 @@ def rank_in_class(classes: np.ndarray, score: np.ndarray, lowest: bool = True) -
 
 
 def round_robin(classes: np.ndarray, score: np.ndarray, limit: int, lowest: bool = True) -> np.ndarray:
-    """Sorted ids of at most ``limit`` rows taken class by class in turns (best first).
+    """At most ``limit`` rows, taken class by class in turns (each class's best first).
 
     Every class gives its best row before any class gives its second, so when a total cap
-    binds, popular classes are undersampled and rare ones are kept.
+    (``budget.max_total``) binds, popular classes are undersampled and rare ones are kept.
+    In the last, partial turn, the better scores are taken first.
+
+    Parameters
+    ----------
+    classes, score : array_like, ``(n,)``
+        The class (int) and the score of each row, as in :func:`best_per_class`.
+    limit : int
+        Rows to keep (``<= 0``: none).
+    lowest : bool
+        As in :func:`best_per_class`.
+
+    Returns
+    -------
+    ndarray
+        int64 ``(min(n, limit),)`` row ids (indices into ``classes``), sorted.
     """
     r = rank_in_class(classes, score, lowest)
     s = np.asarray(score, dtype=np.float64)
@@ -383,7 +680,7 @@ def round_robin(classes: np.ndarray, score: np.ndarray, limit: int, lowest: bool
 
 
 def consistency(x: np.ndarray, y: np.ndarray, kind: str) -> np.ndarray:
-    """How far the teacher's answer agrees with the question's own ranking, in [0, 1], ``(n,)``.
+    """How far the teacher's answer agrees with the question's own ranking, in [0, 1].
 
     Meaningful where the question space is the class space (RRF inputs, N = C): a real
     feature of place c ranks c (and its look-alikes) first, and the teacher, localizing the
@@ -394,6 +691,20 @@ def consistency(x: np.ndarray, y: np.ndarray, kind: str) -> np.ndarray:
     - ``ranks``: ``Σ_j w_j·x[a_j] / Σ_j w_j²`` over the first ``min(r, k)`` answered classes
       ``a_j`` (1 when the question's ranking starts like the answer);
     - ``probs``: ``Σ_c P(c|x)·x[c]``.
+
+    Parameters
+    ----------
+    x : array_like, ``(n, N)`` with ``N = C``
+        The questions (k-hot RRF).
+    y : array_like
+        Their answers: ``probs`` ``(n, C)``, ``ranks`` ``(n, r)`` or ``label`` ``(n,)``.
+    kind : str
+        The answer kind.
+
+    Returns
+    -------
+    ndarray
+        float64 ``(n,)``.
     """
     q = np.asarray(x, dtype=np.float64)
     a = np.asarray(y)
@@ -418,11 +729,32 @@ DEFAULT_RANK_PRIOR = (0.58, 0.17, 0.08, 0.05, 0.03, 0.02, 0.02, 0.01, 0.01, 0.01
 def decode_view_prior(text: str, n_classes: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Decode a view prior (``owdl_mesh.learning.prior.ViewPrior.encode``) into arrays.
 
-    Returns ``(rank_prior (k,) float64 summing to 1, affinity (C, C) float64)``. The text
-    is ``"v1;<k rank weights, comma-separated>;<m>;<hex>"`` where the hex holds, per class,
-    ``m`` neighbour ids then ``m`` weights (uint8 each, weight 0 = none). An empty text
-    gives :data:`DEFAULT_RANK_PRIOR` (cut or padded to k) and a uniform affinity.
-    Raises ValueError on a malformed text.
+    The text is ``"v1;<k rank weights, comma-separated>;<m>;<hex>"`` where the hex holds,
+    per class, ``m`` neighbour ids then ``m`` weights (uint8 each, weight 0 = none). An
+    empty text gives :data:`DEFAULT_RANK_PRIOR` (cut or padded to k) and a uniform affinity.
+
+    Parameters
+    ----------
+    text : str
+        The prior, as the student passed it (e.g. ``teacher.params["prior"]``).
+    n_classes : int
+        C (``teacher.n_classes``).
+    k : int
+        Ranks per question (``teacher.k``).
+
+    Returns
+    -------
+    rank_prior : ndarray
+        float64 ``(k,)`` summing to 1: how often a real view ranks its own place at rank
+        ``1..k``.
+    affinity : ndarray
+        float64 ``(C, C)`` ≥ 0 with a zero diagonal: how strongly place ``b`` co-ranks with
+        place ``a`` in ``a``'s views (row ``a``).
+
+    Raises
+    ------
+    ValueError
+        For a malformed text.
     """
     rank = np.zeros(k)
     aff = np.ones((n_classes, n_classes))
@@ -459,13 +791,34 @@ def decode_view_prior(text: str, n_classes: int, k: int) -> tuple[np.ndarray, np
 def lookalike_rankings(rng: np.random.Generator, anchors: np.ndarray, rank_prior: np.ndarray,
                        affinity: np.ndarray, k: int, mix: float = 0.1,
                        sharpness: float = 1.0) -> np.ndarray:
-    """Rankings that look like real views of the ``anchors``' places, int64 ``(n, k)``.
+    """Rankings that look like real views of the ``anchors``' places.
 
     For anchor t a real view ranks t near the top (its position drawn from ``rank_prior``)
     among the places that look like t. The other ``k − 1`` ids are a Plackett–Luce draw
     (Gumbel top-k) with weights ``(1 − mix)·a_t^sharpness/Σ + mix/(C − 1)`` over the other
     classes, ``a_t`` the anchor's row of ``affinity`` (a row of zeros falls back to uniform),
-    in the order drawn. ``anchors`` int ``(n,)``; ``affinity`` ``(C, C)`` ≥ 0.
+    in the order drawn.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    anchors : array_like of int, ``(n,)``
+        The place each ranking stands for.
+    rank_prior : array_like, ``(k,)``
+        Probabilities of the anchor's rank ``1..k`` (sums to 1).
+    affinity : ndarray, ``(C, C)``
+        ≥ 0; row t weighs the places that look like t (:func:`decode_view_prior`).
+    k : int
+        Ids per ranking.
+    mix : float
+        Share of uniform weight mixed into the affinity, in ``[0, 1]``.
+    sharpness : float
+        Exponent on the affinity (> 1 sharpens, < 1 flattens).
+
+    Returns
+    -------
+    ndarray
+        int64 ``(n, k)`` rankings of distinct ids; feed them to :func:`khot_from_ranking`.
     """
     t = np.asarray(anchors, np.int64).reshape(-1)
     n, c = t.size, affinity.shape[0]

@@ -19,8 +19,6 @@ Needs ``probs`` answers (entropy is undefined on a ranking or a label).
 Budget use: exactly ``candidates`` questions, in batches of ``batch`` rows.
 """
 
-import numpy as np
-
 from owdl_mesh import qkit
 
 NAME = "entropy"
@@ -31,18 +29,9 @@ PARAMS = {"candidates": 0, "batch": 4096}
 
 def run(teacher, rng):
     b = teacher.budget
-    n = min(teacher.params["candidates"] or teacher.questions_left, teacher.questions_left)
-    step = max(1, int(teacher.params["batch"]))
-    cls_parts, ent_parts = [], []
-    for start in range(0, n, step):
-        x = qkit.random_rr(rng, min(step, n - start), teacher.n_inputs, teacher.k)
-        p = teacher.ask(x)
-        cls_parts.append(qkit.top1(p, "probs"))
-        ent_parts.append(qkit.entropy(p))
-    if not cls_parts:
-        return {"history": []}
-    cls = np.concatenate(cls_parts)
-    ent = np.concatenate(ent_parts)
+    p = qkit.ask_in_batches(teacher, lambda m: qkit.random_rr(rng, m, teacher.n_inputs, teacher.k),
+                            n=teacher.params["candidates"], batch=teacher.params["batch"])
+    cls, ent = qkit.top1(p, "probs"), qkit.entropy(p)
     ids = qkit.best_per_class(cls, ent, b.max_per_class, lowest=True)
     if ids.size > b.max_total:
         ids = ids[qkit.round_robin(cls[ids], ent[ids], b.max_total)]

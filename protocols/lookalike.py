@@ -45,13 +45,6 @@ PARAMS = {"prior": "", "sweep": 0.2, "mix": 0.1, "sharpness": 1.0, "min_hits": 1
           "score": "confidence", "spread": 0.5, "spread_pool": 40, "max_shared": 3, "batch": 4096}
 
 
-def _ask(teacher, rankings, step):
-    ys = []
-    for start in range(0, rankings.shape[0], step):
-        ys.append(teacher.ask(qkit.khot_from_ranking(rankings[start:start + step], teacher.n_inputs)))
-    return np.concatenate(ys)
-
-
 def _spread(cls, score, per_class, frac, pool_per_sample):
     """Per class, ``per_class`` ids evenly spaced over its best ``frac`` share by score
     (at most ``pool_per_sample·per_class`` rows when > 0; the best first): the typical
@@ -75,7 +68,6 @@ def run(teacher, rng):
     p = teacher.params
     kind, k, n_cls, n_in = teacher.kind, teacher.k, teacher.n_classes, teacher.n_inputs
     total = teacher.questions_left
-    step = max(1, int(p["batch"]))
     if total <= 0:
         return {"history": []}
     if n_in != n_cls:
@@ -91,7 +83,7 @@ def run(teacher, rng):
         n_sweep = min(total, max(n_cls, int(round(float(p["sweep"]) * total))))
         anchors = np.resize(rng.permutation(n_cls), n_sweep)
         rankings = draw(anchors)
-    y = _ask(teacher, rankings, step)
+    y = qkit.ask_in_batches(teacher, qkit.khot_from_ranking(rankings, n_in), batch=p["batch"])
     cls = qkit.top1(y, kind)
     if n_in == n_cls and teacher.questions_left > 0:
         hits = np.bincount(anchors[cls == anchors], minlength=n_cls)
@@ -100,7 +92,8 @@ def run(teacher, rng):
             known = np.unique(cls)
         more = np.resize(rng.permutation(known), teacher.questions_left)
         r2 = draw(more)
-        y = np.concatenate([y, _ask(teacher, r2, step)])
+        y = np.concatenate([y, qkit.ask_in_batches(teacher, qkit.khot_from_ranking(r2, n_in),
+                                                   batch=p["batch"])])
         rankings = np.concatenate([rankings, r2])
         anchors = np.concatenate([anchors, more])
         cls = qkit.top1(y, kind)

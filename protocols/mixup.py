@@ -33,18 +33,9 @@ def run(teacher, rng):
             replay_ids.extend(int(i) for i in ids)
             replay_count[c] = len(ids)
     replay_ids = replay_ids[: b.max_total]
-    n = min(teacher.params["candidates"] or teacher.questions_left, teacher.questions_left)
-    step = max(1, int(teacher.params["batch"]))
-    cls_parts, ent_parts = [], []
-    for start in range(0, n, step):
-        x = qkit.random_rr(rng, min(step, n - start), teacher.n_inputs, teacher.k)
-        p = teacher.ask(x)
-        cls_parts.append(qkit.top1(p, "probs"))
-        ent_parts.append(qkit.entropy(p))
-    if not cls_parts:
-        return {"history": [], "replay": replay_ids}
-    cls = np.concatenate(cls_parts)
-    ent = np.concatenate(ent_parts)
+    p = qkit.ask_in_batches(teacher, lambda m: qkit.random_rr(rng, m, teacher.n_inputs, teacher.k),
+                            n=teacher.params["candidates"], batch=teacher.params["batch"])
+    cls, ent = qkit.top1(p, "probs"), qkit.entropy(p)
     quota = b.max_per_class - replay_count[cls]
     ids = np.flatnonzero(qkit.rank_in_class(cls, ent) < quota)
     room = b.max_total - len(replay_ids)

@@ -24,15 +24,9 @@ PARAMS = {"candidates": 0, "batch": 4096}
 
 def run(teacher, rng):
     b = teacher.budget
-    n = min(teacher.params["candidates"] or teacher.questions_left, teacher.questions_left)
-    step = max(1, int(teacher.params["batch"]))
-    answers = []
-    for start in range(0, n, step):
-        x = qkit.random_rr(rng, min(step, n - start), teacher.n_inputs, teacher.k)
-        answers.append(qkit.top1(teacher.ask(x), teacher.kind))
-    if not answers:
-        return {"history": []}
-    cls = np.concatenate(answers)
+    y = qkit.ask_in_batches(teacher, lambda m: qkit.random_rr(rng, m, teacher.n_inputs, teacher.k),
+                            n=teacher.params["candidates"], batch=teacher.params["batch"])
+    cls = qkit.top1(y, teacher.kind)
     order = np.arange(cls.size)
     ids = qkit.best_per_class(cls, order, b.max_per_class, lowest=True)
     if ids.size > b.max_total:

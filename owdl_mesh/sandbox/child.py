@@ -55,7 +55,7 @@ import numpy.fft  # noqa: E402,F401
 import numpy.linalg  # noqa: E402,F401
 import numpy.random  # noqa: E402,F401
 
-from owdl_mesh import errors, qkit, wire  # noqa: E402,F401
+from owdl_mesh import errors, qkit, wire  # noqa: E402
 from owdl_mesh.localizers.base import validate_questions  # noqa: E402
 from owdl_mesh.sandbox import frames, lockdown  # noqa: E402
 from owdl_mesh.transfer.budget import Budget  # noqa: E402
@@ -178,10 +178,7 @@ class ChildTeacher(qkit.TeacherBase):
 
     def history(self) -> tuple[np.ndarray, np.ndarray]:
         if not self._x:
-            yshape = {"probs": (0, self.n_classes), "ranks": (0, self.rank_depth),
-                      "label": (0,)}[self.kind]
-            return (np.zeros((0, self.n_inputs), np.float32),
-                    np.zeros(yshape, np.float32 if self.kind == "probs" else np.int32))
+            return np.zeros((0, self.n_inputs), np.float32), qkit.empty_answers(self)
         if len(self._x) > 1:
             self._x = [np.concatenate(self._x)]
             self._y = [np.concatenate(self._y)]
