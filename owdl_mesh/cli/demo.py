@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from owdl_mesh.errors import ConfigError, OwdlError, PeerUnavailable
+from owdl_mesh.errors import ConfigError, OwdlError, PeerUnavailable, SandboxUnavailable
 
 FLEET = "demo"
 
@@ -58,7 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workdir", default="runs/demo",
                    help="where models, ledgers, checkpoints and logs go (default: runs/demo)")
     p.add_argument("--unsandboxed", action="store_true",
-                   help="teachers run questioners in-process (only if the sandbox cannot run here)")
+                   help="teachers run questioners in-process (trusted code only; without this "
+                        "flag the demo refuses to run when the sandbox is unavailable)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
@@ -167,26 +168,31 @@ class _Child:
         self.log.close()
 
 
-def _sandbox_available() -> bool:
+def _require_sandbox() -> None:
+    """Fail closed: raise SandboxUnavailable unless the sandboxed runner can be imported.
+
+    The teachers run the student's questioner, foreign code to them; without the sandbox
+    it would run in their own processes, which only ``--unsandboxed`` (trusted code) asks for.
+    """
     try:
-        from owdl_mesh.sandbox import SandboxRunner  # type: ignore[attr-defined]  # noqa: F401
-    except ImportError:
-        return False
-    return True
+        from owdl_mesh.sandbox import SandboxRunner  # noqa: F401
+    except ImportError as exc:
+        raise SandboxUnavailable(
+            "the questioner sandbox is not available here (cannot import "
+            f"owdl_mesh.sandbox.SandboxRunner: {exc}); refusing to run questioners in-process. "
+            "Pass --unsandboxed to run trusted questioner code without the sandbox") from None
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from owdl_mesh.cli.audit import audit
 
+    unsandboxed = args.unsandboxed
+    if not unsandboxed:
+        _require_sandbox()  # before anything is written or trained
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     for old in work.glob("*.db*"):
         old.unlink()  # a rerun starts fresh ledgers (chains are per run)
-    unsandboxed = args.unsandboxed
-    if not unsandboxed and not _sandbox_available():
-        _log("owdl demo: warning: the sandboxed runner is not available in this build; "
-             "teachers run the questioner in-process")
-        unsandboxed = True
     t_start = time.monotonic()
     plan = prepare(args, work)
     py = [sys.executable, "-m", "owdl_mesh.cli.main"]

@@ -17,14 +17,6 @@ OWDL = [sys.executable, "-m", "owdl_mesh.cli.main"]
 pytestmark = pytest.mark.timeout(300)
 
 
-def _sandbox_flags() -> list[str]:
-    try:
-        from owdl_mesh.sandbox import SandboxRunner  # type: ignore[attr-defined]  # noqa: F401
-    except ImportError:
-        return ["--unsandboxed"]
-    return []
-
-
 def _port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -36,7 +28,7 @@ class _Teacher:
         self.proc = subprocess.Popen(
             [*OWDL, "peer", "teacher", "--robot", "t1", "--fleet", "lab", "--model",
              "prototype:0:3,7,11,19", "--ledger", str(tmp / "t1.db"), "-l", f"tcp/127.0.0.1:{port}",
-             "--no-multicast-scouting", *_sandbox_flags()],
+             "--no-multicast-scouting"],  # sandboxed always: a broken sandbox fails these tests
             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
 
     def __enter__(self):
@@ -68,6 +60,7 @@ def test_two_terminals(tmp_path):
         assert tr.returncode == 0, tr.stderr
         summary = json.loads(tr.stdout)
         assert summary["ok"] and 0 < summary["samples"] <= 20
+        assert "seccomp" in summary["layers"]  # the teacher ran the questioner in the sandbox
     from owdl_mesh.transfer.samples import SampleSet
 
     s = SampleSet.decode((tmp_path / "samples.owdl").read_bytes())
@@ -126,6 +119,7 @@ def test_demo_on_the_tiny_world(tmp_path, codec):
              env={**os.environ, "OWDL_CACHE": str(tmp_path / "cache")})
     assert r.returncode == 0, r.stderr[-3000:]
     rep = json.loads(r.stdout)
+    assert rep["sandboxed"]  # the demo never falls back to in-process questioners
     stages = rep["student"]["stages"]
     assert [s["teacher"] for s in stages] == ["teacher-1", "teacher-2", "teacher-3"]
     assert all(s["ok"] for s in stages), stages
