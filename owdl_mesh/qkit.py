@@ -43,7 +43,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from owdl_mesh.perception import rrf as _rrf
+from owdl_mesh.perception.rrf import khot_from_ranking as _khot_from_ranking
+from owdl_mesh.perception.rrf import random_rr as _random_rr
 
 if TYPE_CHECKING:  # for annotations only: neither is loaded into the sandbox through qkit
     from numpy.typing import ArrayLike
@@ -330,7 +331,7 @@ def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = 1
     ndarray
         float32 ``(n, N)``.
     """
-    return _rrf.random_rr(rng, n, n_classes, k)
+    return _random_rr(rng, n, n_classes, k)
 
 
 def khot_from_ranking(ranking: ArrayLike, n_classes: int) -> np.ndarray:
@@ -353,7 +354,7 @@ def khot_from_ranking(ranking: ArrayLike, n_classes: int) -> np.ndarray:
     ValueError
         For ids outside ``0..N-1`` or ``k > N``.
     """
-    return _rrf.khot_from_ranking(ranking, n_classes)
+    return _khot_from_ranking(ranking, n_classes)
 
 
 # -- reading answers, choosing rows ---------------------------------------------------------
