@@ -11,13 +11,14 @@ __all__ = [
     "category_map", "check_label_map", "CATEGORIES",
     "SceneGraph", "Thresholds", "build_scene_graph", "build_scene_graphs",
     "GCN", "train_gcn", "predict_probs",
-    "rrf", "khot_rrf", "khot_from_ranking", "random_rr",
+    "khot_rrf", "khot_from_ranking", "random_rr",
 ]
+# (the function ``rrf`` is not exported here: the name is its module's, ``perception.rrf``)
 
 __getattr__ = exports(__name__, {
     **dict.fromkeys(["category_map", "check_label_map", "CATEGORIES"], "owdl_mesh.perception.labels"),
     **dict.fromkeys(["SceneGraph", "Thresholds", "build_scene_graph", "build_scene_graphs"],
                     "owdl_mesh.perception.scene_graph"),
     **dict.fromkeys(["GCN", "train_gcn", "predict_probs"], "owdl_mesh.perception.gcn"),
-    **dict.fromkeys(["rrf", "khot_rrf", "khot_from_ranking", "random_rr"], "owdl_mesh.perception.rrf"),
+    **dict.fromkeys(["khot_rrf", "khot_from_ranking", "random_rr"], "owdl_mesh.perception.rrf"),
 })

@@ -53,7 +53,7 @@ PINNED: dict[str, list[str]] = {
     "owdl_mesh.perception": [
         'CATEGORIES', 'GCN', 'SceneGraph', 'Thresholds', 'build_scene_graph',
         'build_scene_graphs', 'category_map', 'check_label_map', 'khot_from_ranking',
-        'khot_rrf', 'predict_probs', 'random_rr', 'rrf', 'train_gcn',
+        'khot_rrf', 'predict_probs', 'random_rr', 'train_gcn',
     ],
     "owdl_mesh.places": [
         'PlaceGrid', 'draw_classes_in_charge',
@@ -115,3 +115,15 @@ def test_light_packages_import_no_torch_or_zenoh(module):
 def test_unknown_names_raise_attribute_error():
     with pytest.raises(AttributeError, match="no attribute 'Nope'"):
         owdl_mesh.Nope  # noqa: B018
+
+
+def test_every_package_ships_in_the_wheel():
+    """A subpackage missing from pyproject's explicit list would vanish from installs."""
+    import tomllib
+    from pathlib import Path
+
+    root = Path(owdl_mesh.__file__).parent.parent
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    on_disk = {"owdl_mesh"} | {m.name for m in pkgutil.walk_packages(owdl_mesh.__path__, "owdl_mesh.")
+                               if m.ispkg}
+    assert on_disk - listed == set()
