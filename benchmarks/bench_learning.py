@@ -51,8 +51,8 @@ def main() -> None:
     from owdl_mesh.learning.kd import distil
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.perception.rrf import random_rr
+    from owdl_mesh.service import LocalTeacher
     from owdl_mesh.transfer.budget import Budget
-    from owdl_mesh.transfer.link import LocalTeacher
     from owdl_mesh.transfer.questioner import load_questioner
     from owdl_mesh.transfer.record import TeacherModel
     from owdl_mesh.world import WorldConfig

@@ -38,12 +38,12 @@ import time
 import numpy as np
 
 from owdl_mesh.localizers.prototype import PrototypeLocalizer
+from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import SandboxRunner
 from owdl_mesh.sandbox.pool import SandboxPool
 from owdl_mesh.sandbox.process import CHILD_ENV
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
-from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
 from owdl_mesh.transfer.runner import InProcessRunner, TeacherHandle
 

@@ -181,12 +181,12 @@ def _runner(unsandboxed: bool, pool_size: int = 0) -> Any:
 
 
 def cmd_teacher(args: argparse.Namespace) -> int:
+    import logging
+
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy, open_session
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.record import TeacherModel
-
-    import logging
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"owdl[{args.robot}] %(levelname)s %(message)s")

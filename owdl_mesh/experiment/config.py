@@ -132,7 +132,7 @@ class ExperimentConfig:
                 raise ConfigError(f"{name} must be a {typ.__name__} (got {type(getattr(self, name)).__name__})")
 
     @classmethod
-    def quick(cls, **changes: Any) -> "ExperimentConfig":
+    def quick(cls, **changes: Any) -> ExperimentConfig:
         """``owdl experiment --quick``: a smoke run of the whole pipeline (~1–2 min on 2 free cores).
 
         The quick world (20 views per class), students 0 and 1, T in {2, 20}, T′ = 5,000, and
@@ -144,7 +144,7 @@ class ExperimentConfig:
                    supervised=SupervisedConfig(epochs=20))
         return dataclasses.replace(base, **changes)
 
-    def replace(self, **changes: Any) -> "ExperimentConfig":
+    def replace(self, **changes: Any) -> ExperimentConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -157,7 +157,7 @@ class ExperimentConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Any) -> "ExperimentConfig":
+    def from_dict(cls, d: Any) -> ExperimentConfig:
         """Build from a map (TOML tables ``world``, ``learning``, ``supervised`` nest); unknown keys rejected."""
         fields = known_fields(cls, d, "experiment setting")
         if "world" in fields and isinstance(fields["world"], dict):
@@ -175,7 +175,7 @@ class ExperimentConfig:
         return cls(**fields)
 
     @classmethod
-    def from_toml(cls, path: str | Path) -> "ExperimentConfig":
+    def from_toml(cls, path: str | Path) -> ExperimentConfig:
         """Read an ``[experiment]`` table (or the whole file if it has none)."""
         data = read_toml(path, "experiment config")
         return cls.from_dict(data.get("experiment", data))

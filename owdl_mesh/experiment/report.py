@@ -24,7 +24,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from owdl_mesh.experiment.aggregation import (
-    class_groups, final_stage, forgetting, forgetting_t, group_drift, reference, routes, summary,
+    class_groups,
+    final_stage,
+    forgetting,
+    forgetting_t,
+    group_drift,
+    reference,
+    routes,
+    summary,
 )
 
 if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here

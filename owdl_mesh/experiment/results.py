@@ -120,7 +120,7 @@ class ExperimentResults:
         return p
 
     @classmethod
-    def read_json(cls, path: str | Path) -> "ExperimentResults":
+    def read_json(cls, path: str | Path) -> ExperimentResults:
         d = json.loads(Path(path).read_text())
         return cls(config=d["config"], prepared=d["prepared"], rows=d["rows"], wall_s=d["wall_s"])
 

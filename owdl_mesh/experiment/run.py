@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from owdl_mesh.experiment import scenario
 from owdl_mesh.experiment.config import ExperimentConfig
 from owdl_mesh.experiment.results import ExperimentResults
-from owdl_mesh.experiment import scenario
 
 __all__ = ["run_experiment"]
 
@@ -117,8 +117,8 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.service import BudgetPolicy
-    from owdl_mesh.transfer.budget import KINDS, Budget
     from owdl_mesh.service.local import LocalTeacher
+    from owdl_mesh.transfer.budget import KINDS, Budget
     from owdl_mesh.transfer.record import TeacherModel
 
     world = _world(config)

@@ -6,7 +6,13 @@ Network-free: teachers are :class:`~owdl_mesh.transfer.link.TeacherLink` objects
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import PseudoDataset, balance, distil, kd_loss, soft_targets
 from owdl_mesh.learning.learner import (
-    EVENTS, ContinualLearner, Evaluation, LearnerEvent, Plan, StageReport, evaluate,
+    EVENTS,
+    ContinualLearner,
+    Evaluation,
+    LearnerEvent,
+    Plan,
+    StageReport,
+    evaluate,
 )
 from owdl_mesh.learning.prior import ViewPrior
 

@@ -112,25 +112,25 @@ class LearningConfig:
             raise ConfigError("self_replay_questioner must be a questioner reference")
 
     @classmethod
-    def paper(cls, **changes: Any) -> "LearningConfig":
+    def paper(cls, **changes: Any) -> LearningConfig:
         """The paper's protocol as this project ran it before issue 9: self-replay through
         uniformly random RR questions (``rr``) and the earlier distillation settings (Adam
         lr 3e-3, batch 256) — reproduces the tables made before the defaults changed."""
         return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256, **changes})
 
-    def replace(self, **changes: Any) -> "LearningConfig":
+    def replace(self, **changes: Any) -> LearningConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Any) -> "LearningConfig":
+    def from_dict(cls, d: Any) -> LearningConfig:
         """Build from a map; unknown keys are rejected by name."""
         return cls(**known_fields(cls, d, "learning setting"))
 
     @classmethod
-    def from_toml(cls, path: str | Path, table: str | None = "learning") -> "LearningConfig":
+    def from_toml(cls, path: str | Path, table: str | None = "learning") -> LearningConfig:
         """Read ``[learning]`` (or the whole file when ``table`` is None) from a TOML file."""
         data = read_toml(path, "learning config")
         if table is not None:

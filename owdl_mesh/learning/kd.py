@@ -105,19 +105,19 @@ class PseudoDataset:
         return int(self.x.shape[0])
 
     @classmethod
-    def from_samples(cls, samples: SampleSet, tau: float, origin: int) -> "PseudoDataset":
+    def from_samples(cls, samples: SampleSet, tau: float, origin: int) -> PseudoDataset:
         soft, has = soft_targets(samples, tau)
         return cls(samples.x, samples.cls, soft, has, np.full(len(samples), origin, np.uint8))
 
     @classmethod
-    def concat(cls, parts: list["PseudoDataset"]) -> "PseudoDataset":
+    def concat(cls, parts: list[PseudoDataset]) -> PseudoDataset:
         parts = [p for p in parts if len(p)]
         if not parts:
             raise LearningError("the pseudo-dataset is empty: nothing to distil")
         return cls(*(np.concatenate([getattr(p, f) for p in parts])
                      for f in ("x", "cls", "soft", "has_soft", "origin")))
 
-    def take(self, index: np.ndarray) -> "PseudoDataset":
+    def take(self, index: np.ndarray) -> PseudoDataset:
         return PseudoDataset(self.x[index], self.cls[index], self.soft[index], self.has_soft[index],
                              self.origin[index])
 

@@ -24,12 +24,12 @@ import numpy as np
 
 from owdl_mesh.errors import LearningError, OwdlError
 from owdl_mesh.learning.config import LearningConfig
-from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
+from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.localizers.mlp import MLPLocalizer
+from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card, TeacherLink, choose_questioner, pick_kind, refusal
-from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import TransferResult

@@ -38,7 +38,7 @@ class ViewPrior:
     affinity: np.ndarray
 
     @classmethod
-    def from_views(cls, x: np.ndarray, classes: np.ndarray, k: int = 10) -> "ViewPrior":
+    def from_views(cls, x: np.ndarray, classes: np.ndarray, k: int = 10) -> ViewPrior:
         """Measure the prior on labelled k-hot RRF views ``x`` ``(n, C)``, ``classes`` ``(n,)``."""
         x = np.asarray(x, np.float64)
         c = np.asarray(classes, np.int64).reshape(-1)

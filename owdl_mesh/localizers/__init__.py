@@ -6,9 +6,16 @@ helpers) resolve lazily, so torch loads only when one is used.
 """
 
 from owdl_mesh._lazy import exports
-
-from owdl_mesh.localizers.base import (DEFAULT_RANK_DEPTH, Localizer, ReplayBuffer, answers_from_probs,
-                                       answers_from_ranking, top1, validate_answers, validate_questions)
+from owdl_mesh.localizers.base import (
+    DEFAULT_RANK_DEPTH,
+    Localizer,
+    ReplayBuffer,
+    answers_from_probs,
+    answers_from_ranking,
+    top1,
+    validate_answers,
+    validate_questions,
+)
 from owdl_mesh.localizers.prototype import PrototypeLocalizer
 from owdl_mesh.localizers.retrieval import LabelOnlyLocalizer, RetrievalLocalizer
 

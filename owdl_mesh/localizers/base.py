@@ -149,7 +149,7 @@ class ReplayBuffer:
 
     @classmethod
     def from_samples(cls, x: np.ndarray, labels: np.ndarray, per_class: int,
-                     seed: int = 0) -> "ReplayBuffer":
+                     seed: int = 0) -> ReplayBuffer:
         """Keep ``per_class`` samples of each class, chosen with a seeded generator."""
         rng = np.random.default_rng(seed)
         keep: list[np.ndarray] = []

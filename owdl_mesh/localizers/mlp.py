@@ -200,7 +200,7 @@ class MLPLocalizer:
         save_model_file(path, self.meta, self.state_dict())
 
     @classmethod
-    def load(cls, path: Any) -> "MLPLocalizer":
+    def load(cls, path: Any) -> MLPLocalizer:
         """Read a file written by :meth:`save`; never executes code from the file."""
         meta, state = load_model_file(path, expect_kind="mlp")
         m = cls(meta.n_inputs, meta.n_classes, meta.hidden, meta=meta, rank_depth=meta.rank_depth)
@@ -213,7 +213,7 @@ class MLPLocalizer:
                              f"{meta.n_classes}: {exc}") from None
         return m
 
-    def copy(self) -> "MLPLocalizer":
+    def copy(self) -> MLPLocalizer:
         m = MLPLocalizer(self.n_inputs, self.n_classes, self.hidden, meta=self.meta,
                          rank_depth=self.rank_depth)
         m.net.load_state_dict(self.state_dict())

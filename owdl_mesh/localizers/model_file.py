@@ -56,7 +56,7 @@ class ModelMeta:
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def evolve(self, *, classes: tuple[int, ...] | None = None, session: str | None = None,
-               step: str | None = None) -> "ModelMeta":
+               step: str | None = None) -> ModelMeta:
         """A copy with new known classes / session and ``step`` appended to the lineage."""
         return dataclasses.replace(
             self, classes=self.classes if classes is None else tuple(classes),
@@ -69,7 +69,7 @@ class ModelMeta:
         return d
 
     @classmethod
-    def from_dict(cls, d: Any) -> "ModelMeta":
+    def from_dict(cls, d: Any) -> ModelMeta:
         known_fields(cls, d, "model metadata key", error=ModelError)
         try:
             return cls(**{**d, "kinds": tuple(d.get("kinds", ())),

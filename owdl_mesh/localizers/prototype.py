@@ -40,7 +40,7 @@ class PrototypeLocalizer:
 
     @classmethod
     def random(cls, classes: np.ndarray, n_classes: int = 100, n_inputs: int = 100, k: int = 10,
-               seed: int = 0, **kw: object) -> "PrototypeLocalizer":
+               seed: int = 0, **kw: object) -> PrototypeLocalizer:
         """Prototypes that are random k-hot RR vectors (seeded)."""
         rng = np.random.default_rng(seed)
         protos = random_rr(rng, len(classes), n_inputs, k)

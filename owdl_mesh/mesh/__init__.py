@@ -14,6 +14,7 @@ Modules: :mod:`.keys` (key expressions), :mod:`.teacher` (:class:`TeacherPeer`,
 from owdl_mesh.mesh.config import ZenohOptions, add_zenoh_arguments, open_session
 from owdl_mesh.mesh.student import Discovery, MeshClient, ZenohTeacher, alive_robots
 from owdl_mesh.mesh.teacher import FairQueue, TeacherPeer
+
 # The policy moved to owdl_mesh.service; these names stay importable from the mesh.
 from owdl_mesh.service.policy import BudgetPolicy, Context, PolicyConfig, Reply, RequesterLimits, load_policy
 from owdl_mesh.spec import PROTOCOL_VERSION

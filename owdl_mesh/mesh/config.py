@@ -44,12 +44,12 @@ class ZenohOptions:
 
     @classmethod
     def loopback(cls, *, listen: list[str] | tuple[str, ...] = (),
-                 connect: list[str] | tuple[str, ...] = (), mode: str = "peer") -> "ZenohOptions":
+                 connect: list[str] | tuple[str, ...] = (), mode: str = "peer") -> ZenohOptions:
         """Explicit endpoints and no multicast scouting: what tests and ``owdl demo`` use."""
         return cls(mode=mode, listen=tuple(listen), connect=tuple(connect), multicast_scouting=False)
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> "ZenohOptions":
+    def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
         return cls(mode=args.mode, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                    config_file=args.config, cfg=tuple(args.cfg or ()),
                    multicast_scouting=not args.no_multicast_scouting)

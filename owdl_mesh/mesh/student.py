@@ -2,7 +2,7 @@
 
 :class:`ZenohTeacher` implements :class:`~owdl_mesh.transfer.link.TeacherLink` over Zenoh,
 so the continual-learning manager drives a remote teacher exactly like a
-:class:`~owdl_mesh.transfer.link.LocalTeacher`. Like it, ``transfer`` never raises for a
+:class:`~owdl_mesh.service.LocalTeacher`. Like it, ``transfer`` never raises for a
 failed transfer: the outcome (refusal, dead peer, timeout, bad reply) is in the returned
 :class:`~owdl_mesh.transfer.runner.TransferResult` with its stable code, and is written to
 the student's ledger.

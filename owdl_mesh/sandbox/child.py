@@ -47,18 +47,18 @@ if __name__ == "__main__":
 
 # Everything the questioner or this runtime will ever import, imported now: after
 # lockdown an import that has to open a file kills the child.
-import math  # noqa: E402,F401
-from typing import TYPE_CHECKING, Any  # noqa: E402
+import math  # noqa: F401
+from typing import TYPE_CHECKING, Any
 
-import numpy as np  # noqa: E402
-import numpy.fft  # noqa: E402,F401
-import numpy.linalg  # noqa: E402,F401
-import numpy.random  # noqa: E402,F401
+import numpy as np
+import numpy.fft
+import numpy.linalg
+import numpy.random
 
-from owdl_mesh import errors, qkit, wire  # noqa: E402
-from owdl_mesh.localizers.base import validate_questions  # noqa: E402
-from owdl_mesh.sandbox import frames, lockdown  # noqa: E402
-from owdl_mesh.transfer.budget import Budget  # noqa: E402
+from owdl_mesh import errors, qkit, wire
+from owdl_mesh.localizers.base import validate_questions
+from owdl_mesh.sandbox import frames, lockdown
+from owdl_mesh.transfer.budget import Budget
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike

@@ -141,7 +141,7 @@ class SandboxPool:
             self._thread.join(timeout=self.config.start_timeout_s + 5)
             self._thread = None
 
-    def __enter__(self) -> "SandboxPool":
+    def __enter__(self) -> SandboxPool:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -37,7 +37,11 @@ from typing import Any
 
 from owdl_mesh import wire
 from owdl_mesh.errors import (
-    DecodeError, OversizeError, SandboxError, SandboxProtocolError, SandboxTimeout,
+    DecodeError,
+    OversizeError,
+    SandboxError,
+    SandboxProtocolError,
+    SandboxTimeout,
     SandboxUnavailable,
 )
 from owdl_mesh.sandbox import frames

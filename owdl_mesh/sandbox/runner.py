@@ -52,9 +52,20 @@ import numpy as np
 
 from owdl_mesh import wire
 from owdl_mesh.errors import (
-    BudgetExceeded, ConfigError, DataError, DecodeError, KindUnavailable, OversizeError,
-    OwdlError, QuestionerCrashed, SandboxMemory, SandboxProtocolError, SandboxTimeout,
-    SandboxViolation, SelectionError, error_for_code,
+    BudgetExceeded,
+    ConfigError,
+    DataError,
+    DecodeError,
+    KindUnavailable,
+    OversizeError,
+    OwdlError,
+    QuestionerCrashed,
+    SandboxMemory,
+    SandboxProtocolError,
+    SandboxTimeout,
+    SandboxViolation,
+    SelectionError,
+    error_for_code,
 )
 from owdl_mesh.sandbox.config import SandboxConfig
 from owdl_mesh.sandbox.pool import SandboxPool
@@ -116,7 +127,7 @@ class SandboxRunner:
         if self._own_pool:
             self.pool.close()
 
-    def __enter__(self) -> "SandboxRunner":
+    def __enter__(self) -> SandboxRunner:
         return self
 
     def __exit__(self, *exc: object) -> None:

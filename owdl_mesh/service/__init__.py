@@ -14,13 +14,34 @@ side of one transfer, shared by every link), :mod:`.local` (:class:`LocalTeacher
 
 from owdl_mesh.service.client import new_transfer_id, run_transfer, transfer_body
 from owdl_mesh.service.envelope import (
-    CHUNK_BYTES, MAX_REQUEST_BYTES, Assembler, Request, decode_frame, decode_request,
-    encode_request, encode_result, error_frame,
+    CHUNK_BYTES,
+    MAX_REQUEST_BYTES,
+    Assembler,
+    Request,
+    decode_frame,
+    decode_request,
+    encode_request,
+    encode_result,
+    error_frame,
 )
 from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.service.policy import (
-    AllowList, BudgetPolicy, CallNext, Context, Handler, LocalizeRows, Mod, PerTransfer,
-    PolicyConfig, Reply, RequesterLimits, RequireBound, TransferCaps, Usage, Window, compose,
+    AllowList,
+    BudgetPolicy,
+    CallNext,
+    Context,
+    Handler,
+    LocalizeRows,
+    Mod,
+    PerTransfer,
+    PolicyConfig,
+    Reply,
+    RequesterLimits,
+    RequireBound,
+    TransferCaps,
+    Usage,
+    Window,
+    compose,
     load_policy,
 )
 from owdl_mesh.service.replies import LocalizeReply, TransferReply

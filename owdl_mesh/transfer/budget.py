@@ -75,7 +75,7 @@ class Budget:
             raise ConfigError(f"kind must be one of {', '.join(KINDS)} (got {self.kind!r})")
 
     # -- negotiation -----------------------------------------------------------------
-    def clamp(self, caps: "Budget", offered_kinds: frozenset[str] | set[str] | None = None) -> "Budget":
+    def clamp(self, caps: Budget, offered_kinds: frozenset[str] | set[str] | None = None) -> Budget:
         """The budget a teacher grants for this request under its ``caps``.
 
         Every numeric field becomes ``min(requested, cap)``. The answer kind is never
@@ -96,7 +96,7 @@ class Budget:
                                 f"(requested max_replay_per_class={self.max_replay_per_class})")
         return Budget(**fields)
 
-    def replace(self, **changes: Any) -> "Budget":
+    def replace(self, **changes: Any) -> Budget:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
@@ -105,6 +105,6 @@ class Budget:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Any) -> "Budget":
+    def from_dict(cls, d: Any) -> Budget:
         """Build from a decoded map; unknown keys are rejected with a message naming them."""
         return cls(**known_fields(cls, d, "budget field"))

@@ -96,7 +96,7 @@ class Card:
     @classmethod
     def for_model(cls, robot_id: str, model: TeacherModel, caps: Budget, *, k: int = 10,
                   classes: Sequence[int] | None = None,
-                  codecs: Sequence[str] | None = None) -> "Card":
+                  codecs: Sequence[str] | None = None) -> Card:
         """The card of a local model: its kinds, replay, shape; ``caps`` as given."""
         loc = model.localizer
         return cls(robot_id=robot_id, kinds=tuple(k_ for k_ in KINDS if k_ in loc.kinds), caps=caps,
@@ -118,7 +118,7 @@ class Card:
         return self.to_dict()
 
     @classmethod
-    def from_dict(cls, d: Any) -> "Card":
+    def from_dict(cls, d: Any) -> Card:
         """Build from a decoded map; unknown or missing keys are rejected by name."""
         known_fields(cls, d, "card field")
         required = {"robot_id", "kinds", "caps", "replay", "n_inputs", "n_classes"}

@@ -79,7 +79,7 @@ class QuestionerProgram:
         return hashlib.sha256(self.source.encode("utf-8")).hexdigest()
 
     @classmethod
-    def from_source(cls, source: str, origin: str = "<memory>") -> "QuestionerProgram":
+    def from_source(cls, source: str, origin: str = "<memory>") -> QuestionerProgram:
         """Parse and statically check ``source``; raise QuestionerCheckError if it is unfit."""
         meta = check_source(source, origin)
         return cls(source=source, origin=origin, **meta)

@@ -95,14 +95,14 @@ class SampleSet:
         return {int(a): int(b) for a, b in zip(u, c)}
 
     @classmethod
-    def empty(cls, kind: str, n_inputs: int, n_classes: int, rank_depth: int = 10) -> "SampleSet":
+    def empty(cls, kind: str, n_inputs: int, n_classes: int, rank_depth: int = 10) -> SampleSet:
         yshape = {"probs": (0, n_classes), "ranks": (0, rank_depth), "label": (0,)}[kind]
         ydt = np.float32 if kind == "probs" else np.int32
         return cls(np.zeros((0, n_inputs), np.float32), np.zeros(yshape, ydt),
                    np.zeros(0, np.int64), np.zeros(0, np.uint8), kind, n_classes)
 
     @classmethod
-    def concat(cls, parts: list["SampleSet"]) -> "SampleSet":
+    def concat(cls, parts: list[SampleSet]) -> SampleSet:
         if not parts:
             raise DecodeError("cannot concatenate zero sample sets")
         kinds = {p.kind for p in parts}
@@ -112,7 +112,7 @@ class SampleSet:
                    np.concatenate([p.cls for p in parts]), np.concatenate([p.source for p in parts]),
                    parts[0].kind, parts[0].n_classes)
 
-    def select(self, index: np.ndarray) -> "SampleSet":
+    def select(self, index: np.ndarray) -> SampleSet:
         return SampleSet(self.x[index], self.y[index], self.cls[index], self.source[index],
                          self.kind, self.n_classes)
 
@@ -127,7 +127,7 @@ class SampleSet:
 
     @classmethod
     def decode(cls, buf: bytes, *, max_bytes: int = wire.DEFAULT_MAX_BYTES,
-               n_inputs: int | None = None) -> "SampleSet":
+               n_inputs: int | None = None) -> SampleSet:
         """Decode a sample set written by any registered codec (named in the payload).
 
         Rejects oversize input before parsing, unknown codecs, bad dtypes/shapes, NaN,

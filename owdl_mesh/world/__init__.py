@@ -5,12 +5,15 @@
 imported only when a world is built or its GCN is loaded.
 """
 
-from owdl_mesh.world.config import WorldConfig
 from owdl_mesh.world.cache import FeatureSet, World, default_cache_dir
+from owdl_mesh.world.config import WorldConfig
 from owdl_mesh.world.dataset import cached_world, load_world, tiny_world
 from owdl_mesh.world.nclt import NCLTConfig, load_nclt
 from owdl_mesh.world.sessions import (
-    ALL_SESSIONS, EMBEDDING_SESSION, TEST_SESSION, TRAINING_SESSIONS,
+    ALL_SESSIONS,
+    EMBEDDING_SESSION,
+    TEST_SESSION,
+    TRAINING_SESSIONS,
 )
 
 __all__ = [

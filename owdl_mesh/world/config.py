@@ -16,7 +16,6 @@ from pathlib import Path
 
 from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
-
 from owdl_mesh.world.sessions import ALL_SESSIONS
 
 __all__ = ["WorldConfig", "FORMAT_VERSION"]

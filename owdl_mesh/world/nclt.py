@@ -42,8 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from owdl_mesh.errors import ConfigError, LabelMapError, NCLTError
-from owdl_mesh.perception.scene_graph import PackedGraphs, build_scene_graphs
 from owdl_mesh.perception.labels import check_label_map
+from owdl_mesh.perception.scene_graph import PackedGraphs, build_scene_graphs
 from owdl_mesh.places import PlaceGrid
 from owdl_mesh.world.config import FORMAT_VERSION
 from owdl_mesh.world.sessions import EMBEDDING_SESSION, TEST_SESSION, TRAINING_SESSIONS

@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from attack_catalogue import ATTACK_BUDGET, ATTACKS, Attack, markdown_table
 
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
+
+from attack_catalogue import ATTACK_BUDGET, ATTACKS, Attack, markdown_table
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -79,7 +79,7 @@ class TeacherProcess:
         self.proc: subprocess.Popen | None = None
         self.lines: queue.Queue[str] = queue.Queue()
 
-    def start(self) -> "TeacherProcess":
+    def start(self) -> TeacherProcess:
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True)
         threading.Thread(target=self._pump, args=(self.proc.stderr,), daemon=True).start()
@@ -136,7 +136,7 @@ class TeacherProcess:
             if not self.proc.stdout.closed:
                 self.proc.stdout.close()
 
-    def __enter__(self) -> "TeacherProcess":
+    def __enter__(self) -> TeacherProcess:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

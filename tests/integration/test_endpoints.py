@@ -13,8 +13,8 @@ from owdl_mesh import wire
 from owdl_mesh.errors import BudgetExceeded, Busy, KindUnavailable, MeshTimeout, PeerUnavailable
 from owdl_mesh.ledger import Ledger, reconcile
 from owdl_mesh.mesh import BudgetPolicy, Discovery, MeshClient, PolicyConfig, TeacherPeer, ZenohTeacher
-from owdl_mesh.service.envelope import decode_frame, encode_request
 from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.service.envelope import decode_frame, encode_request
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import load_questioner
 from owdl_mesh.transfer.runner import InProcessRunner

@@ -158,9 +158,9 @@ def test_impostor_certificate_cannot_connect(certs, secure_teacher):
 
 def test_policy_requires_bound_keys_even_without_acl():
     """Where no ACL filters keys, the teacher's own policy still refuses unbound requests."""
-    from mesh_peers import endpoint, session
-
     from owdl_mesh.mesh import PolicyConfig
+
+    from mesh_peers import endpoint, session
 
     port = free_port()
     with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:

@@ -11,8 +11,7 @@ from owdl_mesh.localizers.base import top1
 from owdl_mesh.localizers.prototype import PrototypeLocalizer
 from owdl_mesh.perception.rrf import khot_rrf, random_rr
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.codec_compact import (MAX_DECODED_ELEMENTS, index_dtype,
-                                              khot_rankings)
+from owdl_mesh.transfer.codec_compact import MAX_DECODED_ELEMENTS, index_dtype, khot_rankings
 from owdl_mesh.transfer.questioner import load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import InProcessRunner

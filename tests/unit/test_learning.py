@@ -10,9 +10,10 @@ from owdl_mesh.learning import EVENTS, ContinualLearner, LearningConfig, evaluat
 from owdl_mesh.localizers import PrototypeLocalizer, ReplayBuffer
 from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
 from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.service import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import LocalTeacher
 from owdl_mesh.transfer.record import TeacherModel
+
 
 @pytest.fixture(autouse=True, scope="module")
 def _one_torch_thread():

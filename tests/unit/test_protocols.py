@@ -8,8 +8,9 @@ import pytest
 from owdl_mesh import qkit
 from owdl_mesh.localizers import LabelOnlyLocalizer, PrototypeLocalizer, ReplayBuffer, RetrievalLocalizer
 from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.service import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import LocalTeacher, pick_kind
+from owdl_mesh.transfer.link import pick_kind
 from owdl_mesh.transfer.questioner import builtin_questioners, check_source, load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 

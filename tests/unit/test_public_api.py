@@ -119,11 +119,20 @@ def test_unknown_names_raise_attribute_error():
 
 def test_every_package_ships_in_the_wheel():
     """A subpackage missing from pyproject's explicit list would vanish from installs."""
-    import tomllib
     from pathlib import Path
+
+    import tomllib
 
     root = Path(owdl_mesh.__file__).parent.parent
     listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     on_disk = {"owdl_mesh"} | {m.name for m in pkgutil.walk_packages(owdl_mesh.__path__, "owdl_mesh.")
                                if m.ispkg}
     assert on_disk - listed == set()
+
+
+def test_moved_names_keep_their_old_import_paths():
+    from owdl_mesh.mesh import BudgetPolicy as A
+    from owdl_mesh.service import BudgetPolicy, LocalTeacher
+    from owdl_mesh.transfer.link import LocalTeacher as B
+
+    assert A is BudgetPolicy and B is LocalTeacher

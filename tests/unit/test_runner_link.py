@@ -8,8 +8,9 @@ import pytest
 from owdl_mesh.errors import ConfigError, KindUnavailable
 from owdl_mesh.localizers import LabelOnlyLocalizer, PrototypeLocalizer, ReplayBuffer
 from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.service import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import Card, LocalTeacher, TeacherLink, choose_questioner, pick_kind
+from owdl_mesh.transfer.link import Card, TeacherLink, choose_questioner, pick_kind
 from owdl_mesh.transfer.questioner import load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 

@@ -17,8 +17,7 @@ from owdl_mesh.errors import ConfigError
 from owdl_mesh.localizers.base import ReplayBuffer
 from owdl_mesh.localizers.prototype import PrototypeLocalizer
 from owdl_mesh.perception.rrf import random_rr
-from owdl_mesh.sandbox import LAYERS, SandboxConfig, SandboxPool, SandboxRunner
-from owdl_mesh.sandbox import seccomp
+from owdl_mesh.sandbox import LAYERS, SandboxConfig, SandboxPool, SandboxRunner, seccomp
 from owdl_mesh.sandbox.process import ChildProcess
 from owdl_mesh.sandbox.reaper import REAPER
 from owdl_mesh.transfer.budget import Budget

@@ -5,7 +5,10 @@ import pytest
 
 from owdl_mesh.errors import LabelMapError
 from owdl_mesh.perception.scene_graph import (
-    SceneGraph, Thresholds, build_scene_graph, build_scene_graphs,
+    SceneGraph,
+    Thresholds,
+    build_scene_graph,
+    build_scene_graphs,
 )
 
 SKY, VEG, BLD, POLE, ROAD, WALK, SIGN, TERRAIN, CAR = 10, 8, 2, 5, 0, 1, 7, 9, 13

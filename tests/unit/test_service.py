@@ -12,7 +12,13 @@ from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.localizers import PrototypeLocalizer, ReplayBuffer
 from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.service import (
-    BudgetPolicy, Context, LocalTeacher, PolicyConfig, Reply, TeacherService, TransferReply,
+    BudgetPolicy,
+    Context,
+    LocalTeacher,
+    PolicyConfig,
+    Reply,
+    TeacherService,
+    TransferReply,
     compose,
 )
 from owdl_mesh.service.envelope import decode_request, encode_request

@@ -10,7 +10,13 @@ from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, OversizeError, VersionError
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.envelope import (
-    Assembler, TransferBody, decode_frame, decode_request, encode_request, encode_result, error_frame,
+    Assembler,
+    TransferBody,
+    decode_frame,
+    decode_request,
+    encode_request,
+    encode_result,
+    error_frame,
 )
 
 

@@ -14,7 +14,12 @@ from owdl_mesh.perception.labels import TRAIN_IDS
 from owdl_mesh.perception.rrf import khot_rrf
 from owdl_mesh.perception.scene_graph import SceneGraph, build_scene_graph
 from owdl_mesh.world import (
-    ALL_SESSIONS, TRAINING_SESSIONS, FeatureSet, WorldConfig, cached_world, load_world,
+    ALL_SESSIONS,
+    TRAINING_SESSIONS,
+    FeatureSet,
+    WorldConfig,
+    cached_world,
+    load_world,
 )
 from owdl_mesh.world.synthetic import Campus, render_view
 
