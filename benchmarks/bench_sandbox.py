@@ -20,7 +20,8 @@ Rows (medians over ``--repeat`` runs):
 
 Teacher (start and entropy rows): a
 :class:`~owdl_mesh.localizers.prototype.PrototypeLocalizer` over 10 of 100 classes (N = 100).
-Pool refills happen between timed runs, never inside one. Run: ``.venv/bin/python benchmarks/bench_sandbox.py [--repeat 7]``
+Pool refills happen between timed runs, never inside one.
+Run: ``.venv/bin/python benchmarks/bench_sandbox.py [--repeat 7]``
 """
 
 from __future__ import annotations

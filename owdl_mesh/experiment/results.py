@@ -99,8 +99,8 @@ class ExperimentResults:
     def to_dict(self) -> dict[str, Any]:
         return {"format": "owdl.experiment", "version": 1, "config": self.config,
                 "wall_s": self.wall_s, "floor": self.reference("floor"), "upper": self.reference("upper"),
-                "routes": self.routes(), "claims": self.claims(), "targets": self.targets(), "summary": self.summary(), "prepared": self.prepared,
-                "rows": self.rows}
+                "routes": self.routes(), "claims": self.claims(), "targets": self.targets(),
+                "summary": self.summary(), "prepared": self.prepared, "rows": self.rows}
 
     def write_json(self, path: str | Path) -> Path:
         from owdl_mesh.localizers.model_file import atomic_write

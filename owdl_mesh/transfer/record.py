@@ -130,9 +130,9 @@ class QuestionRecord:
         and :class:`BudgetExceeded` when the encoded reply exceeds ``max_reply_bytes``.
         """
         if not isinstance(selection, dict) or not set(selection) <= {"history", "replay"}:
+            keys = f" with keys {sorted(map(str, selection))}" if isinstance(selection, dict) else ""
             raise SelectionError("a selection must be a dict with keys 'history' and/or 'replay' "
-                                 f"(got {type(selection).__name__}"
-                                 f"{' with keys ' + str(sorted(map(str, selection))) if isinstance(selection, dict) else ''})")
+                                 f"(got {type(selection).__name__}{keys})")
         hx, hy = self.history()
         h_ids = _ids(selection.get("history", []), "history", len(hx))
         parts_x = [hx[h_ids]]

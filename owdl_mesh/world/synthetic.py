@@ -131,11 +131,12 @@ class Campus:
         styles = tuple(STYLES[i] for i in r.choice(len(STYLES), 2, p=_STYLE_P))
         boxes: list[tuple] = []
         trees: list[tuple] = []
-        for side, style in zip((+1, -1), styles):
-            def span(near: float, far: float) -> tuple[float, float]:
-                a, b = yc + side * near, yc + side * far
-                return (min(a, b), max(a, b))
 
+        def span(side: int, near: float, far: float) -> tuple[float, float]:
+            a, b = yc + side * near, yc + side * far
+            return (min(a, b), max(a, b))
+
+        for side, style in zip((+1, -1), styles):
             if style in ("tall_buildings", "low_buildings"):
                 tall = style == "tall_buildings"
                 x = x0 + r.uniform(0, 4)
@@ -144,7 +145,7 @@ class Campus:
                     setback = r.uniform(8, 12)
                     depth = r.uniform(8, min(16, half - setback))
                     h = r.uniform(12, 24) if tall else r.uniform(4.5, 8)
-                    ya, yb = span(setback, setback + depth)
+                    ya, yb = span(side, setback, setback + depth)
                     boxes.append((x, ya, min(x + length, x1), yb, 0.0, h, BUILDING))
                     x += length + r.uniform(3, 10)
             elif style in ("forest", "tree_row"):
@@ -158,11 +159,11 @@ class Campus:
                         ty = yc + side * r.uniform(7.5, 8.5)
                     trees.append((tx, ty, r.uniform(1.6, 3.2), r.uniform(1.8, 2.8), r.uniform(6, 11)))
             elif style == "fence":
-                ya, yb = span(7.0, 7.3)
+                ya, yb = span(side, 7.0, 7.3)
                 boxes.append((x0, ya, x1, yb, 0.0, r.uniform(1.4, 2.4),
                               FENCE if r.random() < 0.6 else WALL))
                 if r.random() < 0.5:
-                    ya, yb = span(14, 24)
+                    ya, yb = span(side, 14, 24)
                     boxes.append((x0 + 5, ya, x1 - 5, yb, 0.0, r.uniform(6, 14), BUILDING))
             elif style == "parking":
                 for _ in range(int(r.integers(4, 10))):

@@ -129,7 +129,8 @@ def _handmade(order_ok: bool) -> ExperimentResults:
     for s, a in acc.items():
         for t in (1, 10):
             for st in (1, 2):
-                rows.append({"student": 0, "scheme": s, "T": t, "stage": st, "ok": True, "error_code": None, "top1": a - (0.1 if t == 1 and s == "rr" else 0),
+                rows.append({"student": 0, "scheme": s, "T": t, "stage": st, "ok": True, "error_code": None,
+                             "top1": a - (0.1 if t == 1 and s == "rr" else 0),
                              "acc_s0": a, "acc_s1": a, "acc_s2": a, "reply_bytes": 1, "bought": 1})
     cfg = {"schemes": list(acc), "t_values": [1, 10], "stages": 2, "forgetting_t": 10}
     prepared = [{"student": 0, "floor": {"top1": 0.2, "acc_s0": 0.8, "acc_s1": 0.0, "acc_s2": 0.0}}]

@@ -295,10 +295,10 @@ def test_child_imports_stay_light():
 
     from owdl_mesh.sandbox.process import child_paths
 
-    code = ("import sys; sys.path += %r; import owdl_mesh.qkit, owdl_mesh.wire, "
+    code = ("import sys; sys.path += " + repr(child_paths()) + "; import owdl_mesh.qkit, owdl_mesh.wire, "
             "owdl_mesh.localizers.base, owdl_mesh.transfer.budget, owdl_mesh.sandbox.lockdown; "
             "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'zenoh', 'scipy', "
-            "'pydantic', 'matplotlib', 'PIL', 'subprocess'}); print(heavy)") % child_paths()
+            "'pydantic', 'matplotlib', 'PIL', 'subprocess'}); print(heavy)")
     out = subprocess.run([sys.executable, "-I", "-S", "-B", "-c", code], capture_output=True,
                          text=True, timeout=60, check=True).stdout.strip()
     assert out == "[]", f"the sandbox child would import {out}"
