@@ -10,6 +10,12 @@ Rows:
 
 * ``localize bN`` — vectors answered per second (``probs``), batches of N rows, one student;
   reference: ``model.answer(x, "probs")`` in-process.
+* ``  vs floor bN`` — the same call in ms, against the bare-Zenoh floor: a plain ``get`` with a
+  payload of our request's size, answered by a bare queryable (its own process, same
+  session settings) with one reply of our reply stream's total size, plus the model's own
+  time for that batch in-process. The note gives what the serving path adds on top
+  (ours − floor; the targets of issue 10: ≤ 0.2 ms at batch 1, ≤ 5 % at batch 1024). The
+  three are measured alternately in the same run, best of rounds.
 * ``transfer`` — one whole transfer (entropy questioner, T′ questions, T per class) in
   seconds; reference: :class:`~owdl_mesh.transfer.link.LocalTeacher` with the same runner
   (the sandbox by default, ``--unsandboxed`` for in-process runners on both sides).
@@ -17,6 +23,7 @@ Rows:
   once, each from its own Zenoh session; reference: one in-process caller.
 
 Run: ``.venv/bin/python benchmarks/bench_mesh.py [--hidden 4096] [--seconds 3]``
+(``--bare-responder PORT`` is the floor's responder child mode, started by the benchmark.)
 """
 
 from __future__ import annotations
@@ -30,10 +37,12 @@ import sys
 import tempfile
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
 
+from owdl_mesh import wire
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
 from owdl_mesh.perception.rrf import random_rr
@@ -61,14 +70,70 @@ def _rate(fn, rows: int, seconds: float) -> float:
             return n * rows / dt
 
 
-def _pair_rates(ours, ref, rows: int, seconds: float, rounds: int = 3) -> tuple[float, float]:
-    """Best-of-``rounds`` rates of ``ours`` and ``ref``, measured alternately so that load
-    from other processes on a shared machine hits both sides alike."""
-    best_o = best_r = 0.0
+def _best_rates(fns, rows: int, seconds: float, rounds: int = 3) -> list[float]:
+    """Best-of-``rounds`` rates of each of ``fns`` (``seconds`` each in all), measured in
+    turn within each round so that load from other processes on a shared machine hits all
+    of them alike."""
+    best = [0.0] * len(fns)
     for _ in range(rounds):
-        best_o = max(best_o, _rate(ours, rows, seconds / rounds))
-        best_r = max(best_r, _rate(ref, rows, seconds / rounds))
-    return best_o, best_r
+        for i, fn in enumerate(fns):
+            best[i] = max(best[i], _rate(fn, rows, seconds / rounds))
+    return best
+
+
+#: Key prefix of the bare floor's queryable: ``bench/bare/<reply bytes>``.
+BARE_KEY = "bench/bare"
+
+
+def _bare_responder(port: int) -> None:
+    """Child mode: a bare Zenoh queryable answering ``bench/bare/<n>`` with ``n`` bytes.
+
+    It reads the request payload (as a server must) and sends one reply, nothing else: the
+    floor under our serving path. Runs until stdin closes.
+    """
+    opts = ZenohOptions.loopback(listen=[f"tcp/127.0.0.1:{port}"])
+    session = open_session(opts)
+    blobs: dict[int, bytes] = {}
+
+    def on_query(query) -> None:
+        with query:
+            if query.payload is not None:
+                query.payload.to_bytes()
+            n = int(str(query.key_expr).rsplit("/", 1)[1])
+            blob = blobs.get(n)
+            if blob is None:
+                blob = blobs[n] = bytes(min(n, 64 << 20))
+            query.reply(query.key_expr, blob)
+
+    try:
+        decl = session.declare_queryable(f"{BARE_KEY}/*", on_query)
+        token = session.liveliness().declare_token(f"{BARE_KEY}/alive")
+        print(json.dumps({"event": "ready"}), flush=True)
+        sys.stdin.read()  # until the benchmark closes our stdin
+        token.undeclare()
+        decl.undeclare()
+    finally:
+        session.close()
+
+
+def _wire_sizes(session, fleet: str, robot: str, requester: str, x: np.ndarray) -> tuple[int, int, int]:
+    """(request bytes, reply bytes in all, reply frames) of one localize, by a plain v1 request.
+
+    Built from docs/protocol.md rather than from the client's internals, so the floor's sizes
+    follow the wire whatever the code around it does.
+    """
+    import zenoh
+
+    req = wire.packb({"proto": "owdl", "v": 1, "op": "localize", "request_id": uuid.uuid4().hex,
+                      "requester": requester,
+                      "body": {"x": wire.pack_array(np.ascontiguousarray(x, np.float32)),
+                               "kind": "probs"}})
+    sizes = [len(r.ok.payload) for r in session.get(
+        f"owdl/{fleet}/{robot}/localize/{requester}", payload=req, timeout=60,
+        consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+    if not sizes:
+        raise RuntimeError("the teacher sent no localize reply to the plain request")
+    return len(req), sum(sizes), len(sizes)
 
 
 def _best_time(fn, repeat: int) -> float:
@@ -89,7 +154,12 @@ def main() -> None:
     ap.add_argument("--per-class", type=int, default=10, help="T of the transfer")
     ap.add_argument("--repeat", type=int, default=3, help="transfers per side (best of)")
     ap.add_argument("--unsandboxed", action="store_true")
+    ap.add_argument("--bare-responder", type=int, metavar="PORT", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.bare_responder:
+        _bare_responder(a.bare_responder)
+        return
+    load0 = os.getloadavg()[0]
 
     # One compute thread per side: the teacher process and this one then each own a core of
     # a 2-core box instead of both spinning OpenMP pools over the same two cores.
@@ -110,10 +180,17 @@ def main() -> None:
            "--no-multicast-scouting", "--localize-workers", "2"] + (["--unsandboxed"] if a.unsandboxed else [])
     teacher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
+    bare_port = _port()
+    bare = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--bare-responder",
+                             str(bare_port)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
     sessions = []
+    floor_sessions = []
     rows: list[tuple[str, str, float, float, str]] = []
     try:
         ready = json.loads(teacher.stdout.readline())
+        if json.loads(bare.stdout.readline()).get("event") != "ready":
+            raise RuntimeError("the bare responder did not start")
         opts = ZenohOptions.loopback(connect=[f"tcp/127.0.0.1:{port}"])
         s0 = open_session(opts)
         sessions.append(s0)
@@ -121,11 +198,39 @@ def main() -> None:
             d.wait_for(["bench"], timeout=30)
         link = ZenohTeacher(s0, "bench", "bench", requester="student-0", timeout=60)
         link.card()
+        import zenoh
+
+        sb = open_session(ZenohOptions.loopback(connect=[f"tcp/127.0.0.1:{bare_port}"]))
+        floor_sessions.append(sb)  # not in ``sessions``: the students below reuse those
+        seen = threading.Event()  # its token comes after its queryable: wait for it, never sleep
+        sub = sb.liveliness().declare_subscriber(f"{BARE_KEY}/alive", lambda _s: seen.set(),
+                                                 history=True)
+        if not seen.wait(30):
+            raise RuntimeError("no liveliness token from the bare responder within 30 s")
+        sub.undeclare()
         for n in (1, 1024):
             x = random_rr(rng, n, 100, 10)
-            ours, ref = _pair_rates(lambda: link.localize(x, "probs"),
-                                    lambda: model.answer(x, "probs"), n, a.seconds)
-            rows.append((f"localize b{n}", "vectors/s", ours, ref, "higher is better"))
+            req_bytes, rep_bytes, frames = _wire_sizes(s0, "bench", "bench", "student-0", x)
+            bare_payload = bytes(req_bytes)
+
+            def bare_get(key=f"{BARE_KEY}/{rep_bytes}", payload=bare_payload) -> None:
+                for r in sb.get(key, payload=payload, timeout=60,
+                                consolidation=zenoh.ConsolidationMode.NONE):
+                    r.ok.payload.to_bytes()
+
+            ours, ref, bare_rate = _best_rates([lambda x=x: link.localize(x, "probs"),
+                                                lambda x=x: model.answer(x, "probs"), bare_get],
+                                               1, a.seconds)
+            rows.append((f"localize b{n}", "vectors/s", ours * n, ref * n, "higher is better"))
+            t_ours, t_model, t_bare = 1e3 / ours, 1e3 / ref, 1e3 / bare_rate
+            floor = t_bare + t_model
+            extra = t_ours - floor
+            met = extra <= 0.2 if n == 1 else extra <= 0.05 * floor
+            target = ("target ≤ 0.2 ms" if n == 1 else f"{extra / floor * 100:+.1f} %, target ≤ 5 %")
+            target += ": met" if met else ": missed"
+            rows.append((f"  vs floor b{n}", "ms/call", t_ours, floor,
+                         f"{extra:+.3f} ms ({target}) over bare get {t_bare:.3f} + model "
+                         f"{t_model:.3f}; {req_bytes} B → {rep_bytes} B in {frames} frames"))
 
         prog = load_questioner("entropy")
         budget = Budget(max_questions=a.questions, max_per_class=a.per_class,
@@ -166,7 +271,7 @@ def main() -> None:
             stop = threading.Event()
             start = threading.Barrier(k + 1)
 
-            def student(i: int) -> None:
+            def student(i: int, start=start, stop=stop, links=links, busy=busy, counts=counts) -> None:
                 start.wait()
                 from owdl_mesh.errors import Busy
 
@@ -195,8 +300,15 @@ def main() -> None:
             rows.append((f"students x{k}", "vectors/s", total, ref1,
                          f"min/max per student {fair:.2f}, busy {sum(busy)}"))
     finally:
-        for s in sessions:
+        for s in sessions + floor_sessions:
             s.close()
+        bare.stdin.close()
+        try:
+            bare.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            bare.kill()
+            bare.wait(timeout=30)
+        bare.stdout.close()
         teacher.terminate()
         teacher.wait(timeout=30)
         teacher.stdout.close()
@@ -205,11 +317,11 @@ def main() -> None:
     load = os.getloadavg()[0]
     print(f"bench_mesh: MLP 100→{a.hidden}→100 teacher in its own process "
           f"(runner: {'+'.join(ready.get('layers', [])) or '?'}); students over Zenoh tcp/127.0.0.1; "
-          f"{cpu} CPUs, load average {load:.1f}; 1 torch thread per side")
+          f"{cpu} CPUs, load average {load0:.1f} → {load:.1f}; 1 torch thread per side")
     print(f"{'row':<20} {'unit':<10} {'mesh':>12} {'in-process':>12} {'ratio':>7}  note")
     for name, unit, ours, ref, note in rows:
         ratio = ours / ref
-        fmt = (lambda v: f"{v:12.4f}") if unit == "s" else (lambda v: f"{v:12.0f}")
+        fmt = ((lambda v: f"{v:12.4f}") if unit in ("s", "ms/call") else (lambda v: f"{v:12.0f}"))
         print(f"{name:<20} {unit:<10} {fmt(ours)} {fmt(ref)} {ratio:7.2f}  {note}")
 
 
