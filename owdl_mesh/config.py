@@ -11,15 +11,16 @@ by name, with the known ones listed, and file problems become a
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Any
 
 from owdl_mesh.errors import ConfigError, OwdlError
 
-try:  # Python >= 3.11
+if sys.version_info >= (3, 11):
     import tomllib
-except ModuleNotFoundError:  # pragma: no cover - 3.10
-    tomllib = None  # type: ignore[assignment]
+else:  # pragma: no cover - 3.10
+    tomllib = None
 
 __all__ = ["known_fields", "read_toml"]
 

@@ -373,7 +373,8 @@ def entropy(p: np.ndarray) -> np.ndarray:
         float64 ``(n,)``; 0 for a one-hot row, ``log C`` for a uniform one.
     """
     q = np.clip(np.asarray(p, dtype=np.float64), 1e-12, 1.0)
-    return -(q * np.log(q)).sum(axis=1)
+    e: np.ndarray = -(q * np.log(q)).sum(axis=1)
+    return e
 
 
 def top1(y: np.ndarray, kind: str) -> np.ndarray:
@@ -395,7 +396,8 @@ def top1(y: np.ndarray, kind: str) -> np.ndarray:
     """
     a = np.asarray(y)
     if kind == "probs":
-        return np.argmax(a, axis=1).astype(np.int64)
+        best: np.ndarray = np.argmax(a, axis=1).astype(np.int64)
+        return best
     if kind == "ranks":
         return a[:, 0].astype(np.int64)
     return a.astype(np.int64).reshape(-1)
@@ -482,7 +484,7 @@ def question_rankings(x: np.ndarray, k: int) -> np.ndarray:
 
 def _fresh_ids(rng: np.random.Generator, rankings: np.ndarray, n_inputs: int) -> np.ndarray:
     """One random input id per row that the row's ranking does not contain, ``(n,)``."""
-    n = rankings.shape[0]
+    n: int = rankings.shape[0]
     out = rng.integers(0, n_inputs, size=n)
     bad = (rankings == out[:, None]).any(axis=1)
     while bad.any():  # a k-of-N ranking leaves N-k free ids, so this ends fast for k << N
@@ -519,6 +521,8 @@ def local_moves(rng: np.random.Generator, rankings: np.ndarray, n_inputs: int,
         int64 ``(n, k)``, a new array; rows keep distinct ids.
     """
     r = np.array(rankings, dtype=np.int64, copy=True)
+    n: int
+    k: int
     n, k = r.shape
     if n == 0:
         return r
@@ -711,13 +715,15 @@ def consistency(x: np.ndarray, y: np.ndarray, kind: str) -> np.ndarray:
     a = np.asarray(y)
     n = q.shape[0]
     if kind == "probs":
-        return (a.astype(np.float64) * q).sum(axis=1)
+        expected: np.ndarray = (a.astype(np.float64) * q).sum(axis=1)
+        return expected
     if kind == "label":
         return q[np.arange(n), a.astype(np.int64).reshape(-1)]
     k = int(np.count_nonzero(q, axis=1).max()) if n else 1
     m = max(1, min(a.shape[1], k))
     w = 1.0 / np.arange(1, m + 1)
-    return (np.take_along_axis(q, a[:, :m].astype(np.int64), axis=1) * w).sum(axis=1) / (w * w).sum()
+    agreement: np.ndarray = (np.take_along_axis(q, a[:, :m].astype(np.int64), axis=1) * w).sum(axis=1) / (w * w).sum()
+    return agreement
 
 
 # -- questions that look like real views (the lookalike questioner) -------------------------
@@ -826,7 +832,8 @@ def lookalike_rankings(rng: np.random.Generator, anchors: np.ndarray, rank_prior
     if n == 0:
         return np.zeros((0, k), np.int64)
     if k == 1:
-        return t.reshape(n, 1).copy()
+        single: np.ndarray = t.reshape(n, 1).copy()
+        return single
     a = np.power(np.clip(affinity[t], 0.0, None), sharpness)
     a[np.arange(n), t] = 0.0
     tot = a.sum(axis=1, keepdims=True)

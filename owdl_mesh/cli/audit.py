@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``audit`` to ``sub``."""
     p = sub.add_parser("audit", help="verify a transfer ledger, print per-peer/per-class totals, "
                        "reconcile a teacher's ledger against a student's")
@@ -22,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_audit)
 
 
-def audit(path: str, against: str | None = None) -> dict:
+def audit(path: str, against: str | None = None) -> dict[str, Any]:
     """The audit report of ``path`` (and of its reconciliation with ``against``) as a dict.
 
     Raises :class:`~owdl_mesh.errors.LedgerTampered` / :class:`LedgerError` when a chain
@@ -33,7 +34,7 @@ def audit(path: str, against: str | None = None) -> dict:
     with Ledger(path, readonly=True) as led:
         rows = led.verify()
         entries = led.entries()
-        out = {"ledger": path, "verified": True, "rows": rows,
+        out: dict[str, Any] = {"ledger": path, "verified": True, "rows": rows,
                "robots": sorted({e.robot_id for e in entries}),
                "roles": sorted({e.role for e in entries}), **led.totals()}
         if against is not None:

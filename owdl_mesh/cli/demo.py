@@ -35,7 +35,7 @@ from owdl_mesh.errors import ConfigError, OwdlError, PeerUnavailable, SandboxUna
 FLEET = "demo"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``demo`` to ``sub``."""
     p = sub.add_parser("demo", help="3 teacher peers + 1 student peer on loopback: the paper's "
                        "recursive scenario over the mesh, then the budget audit")
@@ -75,7 +75,8 @@ def _free_port() -> int:
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        port: int = s.getsockname()[1]
+        return port
 
 
 def prepare(args: argparse.Namespace, work: Path) -> dict[str, Any]:
@@ -152,7 +153,8 @@ class _Child:
             self._fwd.join(timeout=5)
             raise PeerUnavailable(f"{self.name} exited before it was ready (code "
                                   f"{self.proc.returncode}); see {self.log.name}")
-        return json.loads(line)
+        info: dict[str, Any] = json.loads(line)
+        return info
 
     def stop(self) -> None:
         if self.proc.poll() is None:

@@ -12,6 +12,10 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from owdl_mesh.experiment import ExperimentConfig
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -25,7 +29,7 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(v.strip() for v in text.split(",") if v.strip())
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``owdl experiment``."""
     p = sub.add_parser("experiment", help="run the paper's experiment (accuracy vs KT cost)",
                        description="Students on sessions s, teachers on (6i+s) mod 25, schemes × T sweep, "
@@ -67,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def build_config(args: argparse.Namespace):
+def build_config(args: argparse.Namespace) -> ExperimentConfig:
     from owdl_mesh.experiment import ExperimentConfig
     from owdl_mesh.world import WorldConfig
 
@@ -77,7 +81,7 @@ def build_config(args: argparse.Namespace):
         cfg = ExperimentConfig.quick()
     else:
         cfg = ExperimentConfig()
-    changes: dict = {}
+    changes: dict[str, Any] = {}
     if args.world is not None:
         changes["world"] = getattr(WorldConfig, args.world)()
     if args.world_seed is not None:

@@ -21,7 +21,7 @@ from owdl_mesh.errors import ConfigError
 DEFAULT_FLEET = "default"
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``peer``, ``router``, ``peers`` and ``transfer`` to ``sub``."""
     from owdl_mesh.mesh.config import add_zenoh_arguments
 
@@ -162,8 +162,8 @@ def _load_model(spec: str) -> tuple[Any, tuple[int, ...] | None]:
 
     if not Path(spec).is_file():
         raise ConfigError(f"model file {spec!r} does not exist")
-    loc = MLPLocalizer.load(spec)
-    return loc, tuple(loc.meta.classes) or None
+    mlp = MLPLocalizer.load(spec)
+    return mlp, tuple(mlp.meta.classes) or None
 
 
 def _runner(unsandboxed: bool, pool_size: int = 0) -> Any:
@@ -173,7 +173,7 @@ def _runner(unsandboxed: bool, pool_size: int = 0) -> Any:
         _log("owdl: warning: questioners run unsandboxed in this process (--unsandboxed)")
         return InProcessRunner()
     try:
-        from owdl_mesh.sandbox import SandboxRunner  # type: ignore[attr-defined]
+        from owdl_mesh.sandbox import SandboxRunner
     except ImportError:
         raise ConfigError("the sandboxed runner is not available in this build; pass "
                           "--unsandboxed to run questioners in-process (trusted code only)") from None
@@ -402,7 +402,7 @@ def cmd_peers(args: argparse.Namespace) -> int:
     session = open_session(ZenohOptions.from_args(args))
     try:
         robots = alive_robots(session, args.fleet, timeout=args.timeout)
-        rows = []
+        rows: list[dict[str, Any]] = []
         for r in robots:
             try:
                 card = ZenohTeacher(session, args.fleet, r, requester=args.robot,

@@ -17,12 +17,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from owdl_mesh.spec import KINDS
 
+if TYPE_CHECKING:
+    from owdl_mesh.transfer.record import TeacherModel
 
-def register(sub: argparse._SubParsersAction) -> None:
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``questioner check`` and ``questioner list`` to ``sub``."""
     p = sub.add_parser("questioner", help="check and list questioner programs",
                        description="Check a questioner before it travels; list the known ones.")
@@ -50,7 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                          description="Built-in questioners and entry points in owdl_mesh.questioners.")
     ls.add_argument("--format", choices=("text", "json"), default="text")
     ls.set_defaults(func=_list)
-    p.set_defaults(func=lambda args: (p.print_help(sys.stderr), 2)[1])
+
+    def usage(args: argparse.Namespace) -> int:
+        p.print_help(sys.stderr)
+        return 2
+
+    p.set_defaults(func=usage)
 
 
 def _params(program: Any, pairs: list[str]) -> dict[str, Any]:
@@ -77,7 +85,7 @@ def _params(program: Any, pairs: list[str]) -> dict[str, Any]:
     return out
 
 
-def _stand_in_teacher(uses_replay: bool, replay: int, seed: int):
+def _stand_in_teacher(uses_replay: bool, replay: int, seed: int) -> tuple[TeacherModel, list[int]]:
     import numpy as np
 
     from owdl_mesh.localizers.base import ReplayBuffer

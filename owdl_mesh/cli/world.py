@@ -11,11 +11,15 @@ import argparse
 import dataclasses
 import json
 import sys
+from typing import TYPE_CHECKING, Any
 
 from owdl_mesh.errors import WorldError
 
+if TYPE_CHECKING:
+    from owdl_mesh.world import World, WorldConfig
 
-def register(sub: argparse._SubParsersAction) -> None:
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``world build`` and ``world info`` to ``sub``."""
     p = sub.add_parser("world", help="build and inspect the world datasets (synthetic campus or NCLT)",
                        description="Build and inspect the per-session datasets the pipeline learns from.")
@@ -32,7 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     _selection(i)
     i.add_argument("--format", choices=("text", "json"), default="text")
     i.set_defaults(func=_info)
-    p.set_defaults(func=lambda args: (p.print_help(sys.stderr), 2)[1])
+
+    def usage(args: argparse.Namespace) -> int:
+        p.print_help(sys.stderr)
+        return 2
+
+    p.set_defaults(func=usage)
 
 
 def _selection(p: argparse.ArgumentParser) -> None:
@@ -46,7 +55,7 @@ def _selection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", default="Cam1", help="NCLT camera folder that looks forward")
 
 
-def _config(args: argparse.Namespace):
+def _config(args: argparse.Namespace) -> WorldConfig:
     from owdl_mesh.world import WorldConfig
 
     if args.config:
@@ -58,7 +67,7 @@ def _config(args: argparse.Namespace):
     return dataclasses.replace(cfg, **changes) if changes else cfg
 
 
-def _open(args: argparse.Namespace, build: bool, workers: int | None = None, progress: bool = True):
+def _open(args: argparse.Namespace, build: bool, workers: int | None = None, progress: bool = True) -> World:
     if args.nclt:
         from owdl_mesh.world.nclt import NCLTConfig, load_nclt
 
@@ -76,7 +85,7 @@ def _open(args: argparse.Namespace, build: bool, workers: int | None = None, pro
     return w
 
 
-def _print(info: dict, fmt: str) -> None:
+def _print(info: dict[str, Any], fmt: str) -> None:
     if fmt == "json":
         print(json.dumps(info, indent=1))
         return
@@ -104,7 +113,7 @@ def _print(info: dict, fmt: str) -> None:
             print(f"skipped    {s}: " + ", ".join(f"{k} {v}" for k, v in sk.items()), file=sys.stderr)
 
 
-def _emit(info: dict, fmt: str) -> int:
+def _emit(info: dict[str, Any], fmt: str) -> int:
     try:
         _print(info, fmt)
         sys.stdout.flush()

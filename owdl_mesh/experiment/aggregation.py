@@ -97,7 +97,7 @@ def routes(res: ExperimentResults) -> dict[str, dict[str, Any]] | None:
 
 def forgetting_t(res: ExperimentResults) -> int:
     """The T of the sweep nearest the config's ``forgetting_t`` (default 10; ties: the smaller)."""
-    ts = res.config["t_values"]
+    ts: list[int] = res.config["t_values"]
     want = int(res.config.get("forgetting_t", 10))
     return min(ts, key=lambda t: (abs(t - want), t))
 

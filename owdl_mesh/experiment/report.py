@@ -198,10 +198,11 @@ def _claims_forgetting(res: ExperimentResults, have: set[str]) -> list[dict[str,
     rest = [s for s in ("entropy", "rr", "random") if s in have]
     if "mixup" in have and rest:
         fg = {s: forgetting(res, s, t) for s in ["mixup"] + rest}
-        ok = all(v is not None for v in fg.values())
+        known = {s: v for s, v in fg.items() if v is not None}
+        ok = len(known) == len(fg)
         out.append({"claim": "mixup forgets least of the rest",
                     "rule": f"mixup's forgetting (T={t}) < that of " + ", ".join(rest),
-                    "holds": (all(fg["mixup"] < fg[s] for s in rest) if ok else None),
+                    "holds": (all(known["mixup"] < known[s] for s in rest) if ok else None),
                     "numbers": {f"{s} forgetting (points)": None if v is None else round(100 * v, 1)
                                 for s, v in fg.items()}})
     return out

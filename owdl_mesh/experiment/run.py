@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,12 +32,16 @@ from owdl_mesh.experiment import scenario
 from owdl_mesh.experiment.config import ExperimentConfig
 from owdl_mesh.experiment.results import ExperimentResults
 
+if TYPE_CHECKING:
+    from owdl_mesh.learning import Evaluation
+    from owdl_mesh.world import World
+
 __all__ = ["run_experiment"]
 
-_WORLD: dict[str, Any] = {}
+_WORLD: dict[str, World] = {}
 
 
-def _world(config: ExperimentConfig):
+def _world(config: ExperimentConfig) -> World:
     key = config.world.cache_key() + str(config.cache_dir)
     if key not in _WORLD:
         from owdl_mesh.world import load_world
@@ -94,7 +98,7 @@ def _prepare(config: ExperimentConfig, student: int, workdir: str) -> dict[str, 
     return out
 
 
-def _eval_row(ev, groups: dict[int, tuple[int, ...]]) -> dict[str, Any]:
+def _eval_row(ev: Evaluation, groups: dict[int, tuple[int, ...]]) -> dict[str, Any]:
     row: dict[str, Any] = {"top1": float(ev.top1)}
     for g, classes in groups.items():
         row[f"acc_s{g}"] = ev.accuracy_on(classes)
@@ -166,6 +170,7 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
                "reply_bytes": rep.reply_bytes, "params_bytes": rep.params_bytes,
                "questions_used": rep.questions_used,
                "wall_s": round(rep.wall_s, 3)}
+        assert rep.evaluation is not None  # the learner has evaluation=(xt, ct): every stage is evaluated
         row.update(_eval_row(rep.evaluation, groups))
         rows.append(row)
     return rows
@@ -223,8 +228,8 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
                     prepared[futs[f]] = f.result()
                     tick()
                 cfuts = {pool.submit(_chain, config, s, sc, t, workdir): (s, sc, t) for s, sc, t in chains}
-                for f in as_completed(cfuts):
-                    rows[cfuts[f]] = f.result()
+                for cf in as_completed(cfuts):
+                    rows[cfuts[cf]] = cf.result()
                     tick()
     finally:
         if bar is not None:

@@ -10,17 +10,21 @@ in every run; it keeps ``samples_per_class`` supervised views per class.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from owdl_mesh.errors import ConfigError
 from owdl_mesh.experiment.config import ExperimentConfig
 from owdl_mesh.learning.kd import ORIGIN_TEACHER, PseudoDataset, distil, soft_targets
-from owdl_mesh.localizers.base import ReplayBuffer
+from owdl_mesh.localizers.base import Localizer, ReplayBuffer
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.localizers.retrieval import LabelOnlyLocalizer, RetrievalLocalizer
 from owdl_mesh.places import draw_classes_in_charge
 from owdl_mesh.transfer.samples import SampleSet
+
+if TYPE_CHECKING:
+    from owdl_mesh.world import World
 
 __all__ = ["Robot", "robots_of", "session_of_teacher", "train_initial", "teacher_localizer",
            "test_set", "eval_session", "own_views", "stage_groups"]
@@ -42,7 +46,7 @@ def session_of_teacher(student: int, i: int, n_sessions: int) -> int:
     return (6 * i + student) % n_sessions
 
 
-def _robot(world, config: ExperimentConfig, session_index: int) -> Robot:
+def _robot(world: World, config: ExperimentConfig, session_index: int) -> Robot:
     sessions = world.training_sessions
     session = sessions[session_index]
     f = world.features(session)
@@ -63,7 +67,7 @@ def _robot(world, config: ExperimentConfig, session_index: int) -> Robot:
                  tuple(int(c) for c in classes), np.sort(np.concatenate(rows)))
 
 
-def robots_of(world, config: ExperimentConfig, student: int) -> list[Robot]:
+def robots_of(world: World, config: ExperimentConfig, student: int) -> list[Robot]:
     """``[student robot, teacher 1, …, teacher stages]`` for student index ``student``."""
     n = len(world.training_sessions)
     if student >= n:
@@ -72,13 +76,13 @@ def robots_of(world, config: ExperimentConfig, student: int) -> list[Robot]:
     return [_robot(world, config, j) for j in idx]
 
 
-def own_views(world, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+def own_views(world: World, robot: Robot) -> tuple[np.ndarray, np.ndarray]:
     """A robot's own labelled training views ``(x (n, N) float32, cls (n,) int64)``."""
     f = world.features(robot.session)
     return np.ascontiguousarray(f.x[robot.rows], np.float32), f.cls[robot.rows].astype(np.int64)
 
 
-def train_initial(world, config: ExperimentConfig, robot: Robot, route: str) -> MLPLocalizer:
+def train_initial(world: World, config: ExperimentConfig, robot: Robot, route: str) -> MLPLocalizer:
     """A robot's initial MLP over the global class space (see :class:`ExperimentConfig.init_route`)."""
     x, cls = own_views(world, robot)
     seed = int(np.random.SeedSequence([config.seed, 3, robot.session_index]).generate_state(1)[0])
@@ -105,7 +109,8 @@ def train_initial(world, config: ExperimentConfig, robot: Robot, route: str) -> 
     raise ConfigError(f"unknown init route {route!r}")
 
 
-def teacher_localizer(mlp: MLPLocalizer, world, config: ExperimentConfig, robot: Robot):
+def teacher_localizer(mlp: MLPLocalizer, world: World, config: ExperimentConfig,
+                      robot: Robot) -> tuple[Localizer, ReplayBuffer | None]:
     """The teacher's localizer for ``config.teacher_type`` and its replay buffer."""
     x, cls = own_views(world, robot)
     replay = ReplayBuffer.from_samples(x, cls, config.replay_per_class, seed=robot.session_index) \
@@ -117,7 +122,7 @@ def teacher_localizer(mlp: MLPLocalizer, world, config: ExperimentConfig, robot:
     return LabelOnlyLocalizer(mlp), replay
 
 
-def all_real_data(world, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
+def all_real_data(world: World, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:
     """The upper bound's training set: every robot's own supervised views."""
     parts = [own_views(world, r) for r in robots]
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
@@ -129,7 +134,7 @@ def _used_sessions(config: ExperimentConfig, n: int) -> set[int]:
             for j in [s] + [session_of_teacher(s, i, n) for i in range(1, config.stages + 1)]}
 
 
-def eval_session(world, config: ExperimentConfig) -> str:
+def eval_session(world: World, config: ExperimentConfig) -> str:
     """The session named by ``config.eval_session`` (see :class:`ExperimentConfig`).
 
     ``validation`` is the last training session that no robot of any student of the run
@@ -154,7 +159,7 @@ def eval_session(world, config: ExperimentConfig) -> str:
     return name
 
 
-def test_set(world, robots: list[Robot], session: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def test_set(world: World, robots: list[Robot], session: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Views of ``session`` (default: the test session) of the union of the robots' classes-in-charge."""
     f = world.features(session or world.test_session)
     union = sorted(set().union(*[r.classes for r in robots]))

@@ -21,13 +21,16 @@ This module is numpy-only; torch lives in the concrete localizers.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, cast, runtime_checkable
 
 import numpy as np
 
 from owdl_mesh import qkit
 from owdl_mesh.errors import DataError, KindUnavailable
 from owdl_mesh.spec import KINDS
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "DEFAULT_RANK_DEPTH", "Localizer", "answers_from_probs", "answers_from_ranking",
@@ -65,7 +68,8 @@ def validate_questions(x: object, n_inputs: int, *, field_name: str = "x",
     if a.ndim == 1:
         a = a[None, :]
     if a.ndim != 2 or a.shape[1] != n_inputs:
-        raise DataError(f"{field_name} must have shape (n, {n_inputs}) (got {np.shape(x)})")
+        got = np.shape(cast("ArrayLike", x))  # x is anything; np.shape reads its shape as numpy would
+        raise DataError(f"{field_name} must have shape (n, {n_inputs}) (got {got})")
     if max_rows is not None and a.shape[0] > max_rows:
         raise DataError(f"{field_name} has {a.shape[0]} rows, more than the cap of {max_rows}")
     a = np.ascontiguousarray(a, dtype=np.float32)

@@ -138,7 +138,8 @@ class MLPLocalizer:
         z = self.logits(x).astype(np.float64)
         z -= z.max(axis=1, keepdims=True)
         e = np.exp(z)
-        return (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
+        p: np.ndarray = (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
+        return p
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
         if kind not in self.kinds:
@@ -147,7 +148,8 @@ class MLPLocalizer:
 
     def predict(self, x: Any) -> np.ndarray:
         """Top-1 class ids, int64 ``(n,)``."""
-        return np.argmax(self.logits(x), axis=1).astype(np.int64)
+        best: np.ndarray = np.argmax(self.logits(x), axis=1).astype(np.int64)
+        return best
 
     # -- supervised training --------------------------------------------------------------
     def train_supervised(self, x: Any, cls: Any, config: SupervisedConfig | None = None, *,

@@ -40,11 +40,13 @@ class PrototypeLocalizer:
 
     @classmethod
     def random(cls, classes: np.ndarray, n_classes: int = 100, n_inputs: int = 100, k: int = 10,
-               seed: int = 0, **kw: object) -> PrototypeLocalizer:
-        """Prototypes that are random k-hot RR vectors (seeded)."""
+               seed: int = 0, *, temperature: float = 0.5, kinds: frozenset[str] = frozenset(KINDS),
+               rank_depth: int = DEFAULT_RANK_DEPTH) -> PrototypeLocalizer:
+        """Prototypes that are random k-hot RR vectors (seeded); the rest as in the constructor."""
         rng = np.random.default_rng(seed)
         protos = random_rr(rng, len(classes), n_inputs, k)
-        return cls(protos, np.asarray(classes), n_classes, **kw)  # type: ignore[arg-type]
+        return cls(protos, np.asarray(classes), n_classes, temperature=temperature, kinds=kinds,
+                   rank_depth=rank_depth)
 
     def probs(self, x: np.ndarray) -> np.ndarray:
         q = validate_questions(x, self.n_inputs)

@@ -35,6 +35,8 @@ class RetrievalLocalizer:
     """
 
     kinds = frozenset({"ranks", "label"})
+    _classes: np.ndarray  # the classes present, sorted; set by add()
+    _starts: np.ndarray  # first column of each class in _d (for reduceat); set by add()
 
     def __init__(self, descriptors: Any, cls: Any, n_classes: int = 100, *,
                  rank_depth: int = DEFAULT_RANK_DEPTH) -> None:
@@ -66,7 +68,8 @@ class RetrievalLocalizer:
 
     @property
     def classes(self) -> np.ndarray:
-        return self._classes.copy()
+        classes: np.ndarray = self._classes.copy()
+        return classes
 
     def __len__(self) -> int:
         return int(self._d.shape[0])
@@ -109,4 +112,5 @@ class LabelOnlyLocalizer:
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
         if kind != "label":
             raise KindUnavailable(f"this teacher answers only 'label', not {kind!r}")
-        return self.inner.answer(x, "label")
+        labels: np.ndarray = self.inner.answer(x, "label")
+        return labels

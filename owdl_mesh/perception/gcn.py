@@ -16,6 +16,7 @@ Torch is imported here only; the rest of :mod:`owdl_mesh.perception` stays numpy
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -92,7 +93,7 @@ class GCN(nn.Module):
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.head = nn.Linear(width, n_classes)
 
-    def hparams(self) -> dict:
+    def hparams(self) -> dict[str, Any]:
         return {"n_classes": self.n_classes, "width": self.width, "layers": self.n_layers,
                 "self_loops": self.self_loops, "n_codes": self.n_codes}
 
@@ -108,7 +109,8 @@ class GCN(nn.Module):
             h = torch.relu(fc(agg))
         pooled = torch.zeros(batch.n_graphs, h.shape[1]).index_add_(0, batch.graph_of, h)
         count = torch.bincount(batch.graph_of, minlength=batch.n_graphs).clamp_min(1)
-        return self.head(pooled / count[:, None].to(h.dtype))
+        logits: torch.Tensor = self.head(pooled / count[:, None].to(h.dtype))
+        return logits
 
 
 def train_gcn(graphs: PackedGraphs | Sequence[SceneGraph], cls: np.ndarray, n_classes: int,

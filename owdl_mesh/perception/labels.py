@@ -80,4 +80,5 @@ def check_label_map(label_map: np.ndarray, *, batch: bool = False) -> np.ndarray
 
 def category_map(label_map: np.ndarray) -> np.ndarray:
     """Category index per pixel (``uint8``; 255 = void). Input must be checked already."""
-    return CATEGORY_OF_TRAIN_ID[label_map]
+    categories: np.ndarray = CATEGORY_OF_TRAIN_ID[label_map]
+    return categories

@@ -12,7 +12,12 @@ Ties are broken by class index (lower index ranks first) so results are determin
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = ["rrf", "khot_rrf", "khot_from_ranking", "ranking_of", "random_rr"]
 
@@ -43,7 +48,7 @@ def ranking_of(p: np.ndarray, k: int | None = None) -> np.ndarray:
     return np.argsort(-a, axis=1, kind="stable")[:, :kk].astype(np.int64)
 
 
-def khot_from_ranking(ranking: np.ndarray, n_classes: int) -> np.ndarray:
+def khot_from_ranking(ranking: ArrayLike, n_classes: int) -> np.ndarray:
     """k-hot RRF vectors from rankings ``(n, k)`` of class ids: ``x[c] = 1/(position+1)``."""
     r = np.asarray(ranking)
     if r.ndim == 1:

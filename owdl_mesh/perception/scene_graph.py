@@ -61,7 +61,10 @@ class Thresholds:
         return cls(noise=1000.0 * s, medium=50_000.0 * s, large=150_000.0 * s)
 
 
-@dataclass(frozen=True)
+# eq=False: the __eq__ below compares the arrays, and defining it leaves __hash__ = None, so a
+# graph is unhashable. With eq=True the dataclass would put back a field hash (which then fails
+# on the arrays with a confusing message).
+@dataclass(frozen=True, eq=False)
 class SceneGraph:
     """One scene graph: ``node_codes`` int64 ``(n,)`` in 0..188, ``edges`` int64 ``(m, 2)``."""
 
@@ -87,8 +90,6 @@ class SceneGraph:
             return NotImplemented
         return (np.array_equal(self.node_codes, other.node_codes)
                 and np.array_equal(self.edges, other.edges))
-
-    __hash__ = None  # type: ignore[assignment]
 
     def describe(self) -> list[str]:
         """Human-readable node names, e.g. ``'building@top-left/medium'``."""

@@ -240,7 +240,7 @@ def _call_questioner(start: dict[str, Any], teacher: ChildTeacher) -> Any:
     """
     builtins_ns = dict(vars(builtins))
     builtins_ns["__import__"] = ImportGuard(start.get("allowed", ()))
-    namespace = {"__name__": f"questioner_{start['name']}", "__builtins__": builtins_ns}
+    namespace: dict[str, Any] = {"__name__": f"questioner_{start['name']}", "__builtins__": builtins_ns}
     exec(compile(start["source"], start["origin"], "exec"), namespace)
     rng = np.random.default_rng(int(start["seed"]))
     return namespace["run"](teacher, rng)

@@ -38,4 +38,5 @@ def encode(obj: dict[str, Any]) -> bytes:
 
 def payload_length(header: bytes | bytearray | memoryview) -> int:
     """The payload length announced by a 4-byte header."""
-    return HEADER.unpack(bytes(header))[0]
+    length: int = HEADER.unpack(bytes(header))[0]
+    return length

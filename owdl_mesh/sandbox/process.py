@@ -82,7 +82,8 @@ def child_paths() -> list[str]:
 
     out: list[str] = []
     for mod in (numpy, msgpack, owdl_mesh):
-        p = str(Path(mod.__file__).resolve().parent.parent)  # type: ignore[arg-type]
+        assert mod.__file__ is not None  # regular packages (an __init__.py), never namespace ones
+        p = str(Path(mod.__file__).resolve().parent.parent)
         if p not in out:
             out.append(p)
     return out
@@ -124,9 +125,10 @@ class ChildProcess:
             env=dict(CHILD_ENV), close_fds=True, start_new_session=True, cwd="/", bufsize=0)
         self.pid = self.proc.pid
         self.pidfd = os.pidfd_open(self.pid)
-        self._in = self.proc.stdin.fileno()    # type: ignore[union-attr]
-        self._out = self.proc.stdout.fileno()  # type: ignore[union-attr]
-        self._err = self.proc.stderr.fileno()  # type: ignore[union-attr]
+        assert self.proc.stdin is not None and self.proc.stdout is not None and self.proc.stderr is not None
+        self._in = self.proc.stdin.fileno()  # all three are PIPEs, so never None
+        self._out = self.proc.stdout.fileno()
+        self._err = self.proc.stderr.fileno()
         for fd in (self._in, self._out, self._err):
             os.set_blocking(fd, False)
         for fd in (self._in, self._out):
@@ -447,8 +449,10 @@ class ChildProcess:
                 pass
         self._sel.close()
         for f in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
+            if f is None:  # never: all three are PIPEs
+                continue
             try:
-                f.close()  # type: ignore[union-attr]
+                f.close()
             except OSError:
                 pass
         if self._stat_fd is not None:

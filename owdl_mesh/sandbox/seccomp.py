@@ -71,8 +71,8 @@ ARCHES: dict[str, tuple[int, dict[str, int]]] = {
 }
 
 #: The allow-list: syscall → argument rule (None = any arguments).
-#: ``("fd", {…})``: arg 0 must be one of the fds; ``("noexec", i)``: arg i lacks PROT_EXEC.
-ALLOWED: dict[str, tuple[str, object] | None] = {
+#: ``("fd", (…))``: arg 0 must be one of the fds; ``("noexec", i)``: arg i lacks PROT_EXEC.
+ALLOWED: dict[str, tuple[str, int | tuple[int, ...]] | None] = {
     "read": ("fd", (0,)),
     "write": ("fd", (1, 2)),
     "mmap": ("noexec", 2),
@@ -130,12 +130,12 @@ def build_filter(arch: str | None = None, *, kill: int = RET_KILL_PROCESS) -> li
     return prog
 
 
-def _body(rule: tuple[str, object] | None, kill: int) -> list[tuple[int, int, int, int]]:
+def _body(rule: tuple[str, int | tuple[int, ...]] | None, kill: int) -> list[tuple[int, int, int, int]]:
     if rule is None:
         return [(_RET_K, 0, 0, RET_ALLOW)]
     what, arg = rule
-    if what == "fd":
-        fds = tuple(arg)  # type: ignore[arg-type]
+    if what == "fd" and isinstance(arg, tuple):
+        fds = arg
         n = len(fds)
         body = [(_LD_W_ABS, 0, 0, _OFF_ARGS + 4),      # high word of arg 0 must be 0
                 (_JEQ_K, 0, n + 1, 0),
@@ -143,8 +143,8 @@ def _body(rule: tuple[str, object] | None, kill: int) -> list[tuple[int, int, in
         for i, fd in enumerate(fds):
             body.append((_JEQ_K, n - i, 0, fd))
         return body + [(_RET_K, 0, 0, kill), (_RET_K, 0, 0, RET_ALLOW)]
-    if what == "noexec":
-        idx = int(arg)  # type: ignore[arg-type]
+    if what == "noexec" and isinstance(arg, int):
+        idx = arg
         return [(_LD_W_ABS, 0, 0, _OFF_ARGS + 8 * idx),
                 (_JSET_K, 0, 1, _PROT_EXEC),
                 (_RET_K, 0, 0, kill),

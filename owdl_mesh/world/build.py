@@ -47,8 +47,11 @@ __all__ = ["build_world_dir", "train_embedding"]
 
 _WORKER: dict[str, Any] = {}
 
+#: One render task's result: graphs, poses ``(n, 3)`` float32, classes ``(n,)`` int64.
+_Part = tuple[PackedGraphs, np.ndarray, np.ndarray]
 
-def _worker_init(config_dict: dict) -> None:
+
+def _worker_init(config_dict: dict[str, Any]) -> None:
     from owdl_mesh.world.synthetic import Campus
 
     cfg = WorldConfig.from_dict(config_dict)
@@ -56,7 +59,7 @@ def _worker_init(config_dict: dict) -> None:
     _WORKER["ground"] = {}
 
 
-def _render_task(session: str, classes: list[int]) -> tuple[PackedGraphs, np.ndarray, np.ndarray]:
+def _render_task(session: str, classes: list[int]) -> _Part:
     """Render and build graphs for the session's views of each class (in a worker)."""
     from owdl_mesh.perception.scene_graph import build_scene_graphs
     from owdl_mesh.world.synthetic import render_views, sample_poses, session_scene
@@ -75,11 +78,11 @@ def _render_task(session: str, classes: list[int]) -> tuple[PackedGraphs, np.nda
 
 
 def _run_tasks(config: WorldConfig, tasks: list[tuple[str, list[int]]], workers: int,
-               progress: bool, on_session_done: Any) -> dict[str, list]:
+               progress: bool, on_session_done: Any) -> dict[str, list[_Part]]:
     """Run render tasks; call ``on_session_done(session, results)`` when a session completes."""
     from tqdm import tqdm
 
-    results: dict[str, list] = {}
+    results: dict[str, list[_Part]] = {}
     per_session: dict[str, dict[int, Any]] = {s: {} for s, _ in tasks}
     n_of: dict[str, int] = {}
     for s, _ in tasks:
@@ -111,7 +114,7 @@ def _run_tasks(config: WorldConfig, tasks: list[tuple[str, list[int]]], workers:
             with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                                      initializer=_worker_init,
                                      initargs=(config.to_dict(),)) as pool:
-                futs: list[Future] = [pool.submit(_render_task, s, cl) for s, cl in tasks]
+                futs: list[Future[_Part]] = [pool.submit(_render_task, s, cl) for s, cl in tasks]
                 # Consume in submission order: the embedding session is first, so its GCN
                 # trains here while the workers render the other sessions.
                 try:
@@ -131,7 +134,7 @@ def _run_tasks(config: WorldConfig, tasks: list[tuple[str, list[int]]], workers:
     return results
 
 
-def _merge(parts: list) -> tuple[PackedGraphs, np.ndarray, np.ndarray]:
+def _merge(parts: list[_Part]) -> _Part:
     return (PackedGraphs.concatenate([p[0] for p in parts]),
             np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts]))
 
@@ -150,7 +153,7 @@ def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
     tasks = [(s, classes[i:i + block]) for s in order for i in range(0, len(classes), block)]
     state: dict[str, Any] = {}
 
-    def on_done(session: str, parts: list) -> None:
+    def on_done(session: str, parts: list[_Part]) -> None:
         if session != EMBEDDING_SESSION:
             return
         pg, _, cls = _merge(parts)

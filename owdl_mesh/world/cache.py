@@ -219,7 +219,7 @@ class World:
         model.eval()
         return model
 
-    def info(self) -> dict:
+    def info(self) -> dict[str, Any]:
         """Sessions, classes, sizes and accuracy, as plain data (``owdl world info``)."""
         sizes = self.meta.get("sizes", {})
         return {
@@ -242,9 +242,9 @@ class World:
 # ---------------------------------------------------------------------------------------
 def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.ndarray]],
                 model: GCN, grid: PlaceGrid, k: int, *, source: str, cache_key: str,
-                config: dict, test_session: str, embedding_session: str,
+                config: dict[str, Any], test_session: str, embedding_session: str,
                 training_sessions: list[str], timings: dict[str, float],
-                extra: dict | None = None, t0: float | None = None) -> None:
+                extra: dict[str, Any] | None = None, t0: float | None = None) -> None:
     """Predict ``P(c | view)`` for every session and write the cache layout into ``out``.
 
     ``data[session] = (graphs, pose (n, 3), cls (n,))``.
@@ -252,7 +252,9 @@ def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.nd
     import torch
 
     (out / "sessions").mkdir(parents=True)
-    acc, sizes, populated = {}, {}, {}
+    acc: dict[str, float] = {}
+    sizes: dict[str, int] = {}
+    populated: dict[str, int] = {}
     t2 = time.perf_counter()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # same numbers whatever the machine's thread count
@@ -277,8 +279,8 @@ def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.nd
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
 
 
-def _predict_all(out: Path, data: dict, model: GCN, grid: PlaceGrid, acc: dict, sizes: dict,
-                 populated: dict) -> None:
+def _predict_all(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.ndarray]], model: GCN,
+                 grid: PlaceGrid, acc: dict[str, float], sizes: dict[str, int], populated: dict[str, int]) -> None:
     from owdl_mesh.perception.gcn import predict_probs
 
     for s, (pg, pose, cls) in data.items():

@@ -13,6 +13,7 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
@@ -144,14 +145,14 @@ class WorldConfig:
                    gcn_width=64, gcn_epochs=20)
 
     # -- (de)serialisation ----------------------------------------------------------
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["resolution"] = list(self.resolution)
         d["sessions"] = list(self.sessions)
         return d
 
     @classmethod
-    def from_dict(cls, data: dict) -> WorldConfig:
+    def from_dict(cls, data: dict[str, Any]) -> WorldConfig:
         kw = known_fields(cls, data, "world setting")
         for key in ("resolution", "sessions"):
             if key in kw and isinstance(kw[key], list):

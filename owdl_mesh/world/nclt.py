@@ -38,6 +38,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,6 +48,9 @@ from owdl_mesh.perception.scene_graph import PackedGraphs, build_scene_graphs
 from owdl_mesh.places import PlaceGrid
 from owdl_mesh.world.config import FORMAT_VERSION
 from owdl_mesh.world.sessions import EMBEDDING_SESSION, TEST_SESSION, TRAINING_SESSIONS
+
+if TYPE_CHECKING:
+    from owdl_mesh.world.cache import World
 
 __all__ = ["NCLTConfig", "load_nclt", "read_groundtruth", "match_utimes"]
 
@@ -86,7 +90,7 @@ class NCLTConfig:
         if self.sessions is not None:
             object.__setattr__(self, "sessions", tuple(sorted(self.sessions)))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         if d["sessions"] is not None:
             d["sessions"] = list(d["sessions"])
@@ -197,7 +201,7 @@ def _fingerprint(root: Path, sessions: list[str], camera: str) -> str:
 
 
 def load_nclt(root: str | Path, config: NCLTConfig | None = None,
-              cache_dir: str | Path | None = None, progress: bool = True):
+              cache_dir: str | Path | None = None, progress: bool = True) -> World:
     """A :class:`~owdl_mesh.world.World` from NCLT-format data under ``root``.
 
     Builds (scene graphs, embedding GCN on ``config.embedding_session``, features) on first
@@ -256,7 +260,10 @@ def _build(root: Path, cfg: NCLTConfig, sessions: list[str], out: Path, key: str
     skipped: dict[str, dict[str, int]] = {}
     matched: dict[str, tuple[list[Path], np.ndarray]] = {}
     for s in sessions:
-        gt_u, gt_pose, skips = read_groundtruth(_gt_path(root, s))  # type: ignore[arg-type]
+        gt = _gt_path(root, s)
+        if gt is None:  # load_nclt checked it; the file went away since
+            raise NCLTError(f"session {s}: missing {root / 'ground_truth' / f'groundtruth_{s}.csv'}")
+        gt_u, gt_pose, skips = read_groundtruth(gt)
         folder = root / "labels" / s / cfg.camera
         files, utimes, other = [], [], 0
         for p in sorted(folder.iterdir()):
@@ -291,9 +298,9 @@ def _build(root: Path, cfg: NCLTConfig, sessions: list[str], out: Path, key: str
                 rng = np.random.default_rng([cfg.seed, sessions.index(s)])
                 sel = []
                 for c in np.unique(cls):
-                    i = np.flatnonzero(cls == c)
-                    sel.append(i if len(i) <= cfg.views_per_class
-                               else rng.choice(i, cfg.views_per_class, replace=False))
+                    members = np.flatnonzero(cls == c)
+                    sel.append(members if len(members) <= cfg.views_per_class
+                               else rng.choice(members, cfg.views_per_class, replace=False))
                 keep = np.sort(np.concatenate(sel))
             parts = []
             for i in keep:

@@ -128,9 +128,10 @@ class Campus:
         x0, y0, x1, y1 = self.grid.cell_bounds(c)
         yc = self.road_y(c)
         half = cfg.cell_size / 2
-        styles = tuple(STYLES[i] for i in r.choice(len(STYLES), 2, p=_STYLE_P))
-        boxes: list[tuple] = []
-        trees: list[tuple] = []
+        north, south = r.choice(len(STYLES), 2, p=_STYLE_P)
+        styles = (STYLES[north], STYLES[south])
+        boxes: list[tuple[float, ...]] = []
+        trees: list[tuple[float, ...]] = []
 
         def span(side: int, near: float, far: float) -> tuple[float, float]:
             a, b = yc + side * near, yc + side * far
@@ -249,14 +250,14 @@ def _session_ground(campus: Campus, session: str, app: Appearance) -> np.ndarray
     blk = int(8 / GROUND_RES)
     field = r.random((ny // blk + 1, nx // blk + 1))
     field = np.repeat(np.repeat(field, blk, 0), blk, 1)[:ny, :nx]
-    out = ground.copy()
+    out: np.ndarray = ground.copy()
     out[(ground == SIDEWALK) & (field < snow * 1.2)] = TERRAIN
     out[(ground == ROAD) & (field < snow * 0.7)] = TERRAIN
     return out
 
 
 def session_scene(campus: Campus, session: str, c: int,
-                  ground_cache: dict | None = None) -> SessionScene:
+                  ground_cache: dict[str, np.ndarray] | None = None) -> SessionScene:
     """The boxes visible from cell ``c`` in ``session`` (its 3×3 neighbourhood)."""
     cfg = campus.config
     app = appearance_of(session)
@@ -289,12 +290,12 @@ def session_scene(campus: Campus, session: str, c: int,
         prog = app.construction * ch
         if n in campus.construction_cells and prog > 0:
             rs = _rng(cfg.seed, TAG_SITES, n)
-            side = 1.0 if rs.random() < 0.5 else -1.0
+            site_side = 1.0 if rs.random() < 0.5 else -1.0
             xa = x0 + rs.uniform(2, 8)
             xb = xa + 8 + 20 * prog
-            ya, yb = sorted((yc + side * 7.0, yc + side * 7.3))
+            ya, yb = sorted((yc + site_side * 7.0, yc + site_side * 7.3))
             parts.append(np.array([[xa, ya, xb, yb, 0.0, 2.0, FENCE]]))
-            ya, yb = sorted((yc + side * 10, yc + side * 18))
+            ya, yb = sorted((yc + site_side * 10, yc + site_side * 18))
             parts.append(np.array([[xa + 2, ya, xa + 9, yb, 0.0, 3.5, TRUCK],
                                    [xa + 10, ya, xb, yb, 0.0, 4 + 12 * prog, BUILDING]]))
     boxes = np.concatenate(parts, axis=0) if parts else np.zeros((0, 7))
@@ -367,7 +368,7 @@ def _render_chunk(campus: Campus, scene: SessionScene, poses: np.ndarray, pitch:
     iy = ((poses[:, 1, None, None] - g.y_min + t_g * dy[:, None, :]) / GROUND_RES).astype(np.int64)
     np.clip(ix, 0, nx - 1, out=ix)
     np.clip(iy, 0, ny - 1, out=iy)
-    img = scene.ground[iy, ix]
+    img: np.ndarray = scene.ground[iy, ix]
     img[np.broadcast_to((below <= 0)[:, :, None], img.shape)] = SKY
 
     # Ray-box slab test, keep the nearest LAYERS hits per column. Boxes entirely behind

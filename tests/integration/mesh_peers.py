@@ -14,7 +14,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -40,7 +40,7 @@ def endpoint(port: int) -> str:
 
 
 @contextmanager
-def session(*, listen: list[str] = (), connect: list[str] = (),  # type: ignore[assignment]
+def session(*, listen: Sequence[str] = (), connect: Sequence[str] = (),
             mode: str = "peer") -> Iterator[Any]:
     s = open_session(ZenohOptions.loopback(listen=list(listen), connect=list(connect), mode=mode))
     try:
