@@ -28,6 +28,7 @@ shape, NaN) by the handler that knows the expected width.
 from __future__ import annotations
 
 import hashlib
+import re
 from collections.abc import Iterator
 from typing import Annotated, Any, Literal, get_args
 
@@ -35,14 +36,19 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from owdl_mesh import wire
 from owdl_mesh.errors import (
-    ConfigError, DecodeError, OversizeError, OwdlError, VersionError, error_for_code,
+    ConfigError,
+    DecodeError,
+    OversizeError,
+    OwdlError,
+    VersionError,
+    error_for_code,
 )
 from owdl_mesh.spec import ID_PATTERN, KINDS, OPS, PROTO, PROTOCOL_VERSION
 from owdl_mesh.transfer.budget import Budget
 
 __all__ = [
     "PROTO", "PROTOCOL_VERSION", "OPS", "ID_PATTERN", "MAX_REQUEST_BYTES", "CHUNK_BYTES",
-    "MAX_SMALL_RESULT", "REPLY_SLACK", "remote_error", "body_model",
+    "MAX_SMALL_RESULT", "REPLY_SLACK", "remote_error", "make_request",
     "LocalizeBody", "TransferBody", "CardBody", "Request", "DataFrame", "EndFrame",
     "ErrorFrame", "decode_request", "encode_request", "encode_result", "error_frame",
     "decode_frame", "Assembler",
@@ -117,14 +123,6 @@ _BODIES: dict[str, type[BaseModel]] = {"localize": LocalizeBody, "transfer": Tra
                                        "card": CardBody}
 
 
-def body_model(op: str) -> type[BaseModel]:
-    """The body schema of ``op`` (raises :class:`DecodeError` for an unknown op)."""
-    try:
-        return _BODIES[op]
-    except KeyError:
-        raise DecodeError(f"request op must be one of {', '.join(OPS)} (got {op!r})") from None
-
-
 class Request(BaseModel):
     """A decoded, validated request (see the module docstring)."""
 
@@ -169,9 +167,16 @@ def decode_request(payload: bytes | None, *, max_bytes: int = MAX_REQUEST_BYTES)
     if not payload:
         raise DecodeError("request has no payload (expected an owdl request envelope)")
     obj = _check_version(wire.unpackb(payload, max_bytes=max_bytes, what="request"), "request")
+    return _validate_request(obj)
+
+
+def _validate_request(obj: dict[str, Any]) -> Request:
     op = obj.get("op")
     if op not in _BODIES:
         raise DecodeError(f"request op must be one of {', '.join(OPS)} (got {op!r})")
+    fast = _fast_localize(obj) if op == "localize" else None
+    if fast is not None:
+        return fast
     try:
         body = _BODIES[op].model_validate(obj.get("body", {}))
         return Request.model_validate({**obj, "body": body})
@@ -179,13 +184,41 @@ def decode_request(payload: bytes | None, *, max_bytes: int = MAX_REQUEST_BYTES)
         raise DecodeError(_pydantic_message(exc, f"{op} request")) from None
 
 
+_ID = re.compile(ID_PATTERN)
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
+_REQUEST_KEYS = frozenset(Request.model_fields)
+
+
+def _is_id(v: Any) -> bool:
+    return type(v) is str and _ID.match(v) is not None
+
+
+def _fast_localize(obj: dict[str, Any]) -> Request | None:
+    """The localize hot path: a request whose every field is exactly what the schema asks
+    for is built without pydantic's validator (``None``: let the schema judge it).
+
+    Only exact types pass here (``str``, a ``dict`` for ``x``); anything else, however
+    close, goes through the full schema and gets its error message from there.
+    """
+    body = obj.get("body")
+    if (obj.keys() != _REQUEST_KEYS or type(body) is not dict or body.keys() != {"x", "kind"}
+            or type(body["x"]) is not dict or body["kind"] not in KINDS
+            or not _is_id(obj["request_id"]) or not _is_id(obj["requester"])):
+        return None
+    return Request.model_construct(**{**obj, "body": LocalizeBody.model_construct(**body)})
+
+
+def make_request(op: str, *, request_id: str, requester: str, body: dict[str, Any]) -> Request:
+    """Validate a request as the teacher will (the student side of :func:`decode_request`)."""
+    return _validate_request({"proto": PROTO, "v": PROTOCOL_VERSION, "op": op,
+                              "request_id": request_id, "requester": requester, "body": body})
+
+
 def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, Any]) -> bytes:
-    """Build and validate a request payload (the student side of :func:`decode_request`)."""
-    obj = {"proto": PROTO, "v": PROTOCOL_VERSION, "op": op, "request_id": request_id,
-           "requester": requester, "body": body}
-    payload = wire.packb(obj)
-    decode_request(payload, max_bytes=max(MAX_REQUEST_BYTES, len(payload)))  # fail here, not remotely
-    return payload
+    """Build and validate a request payload: a bad request fails here, not remotely."""
+    make_request(op, request_id=request_id, requester=requester, body=body)
+    return wire.packb({"proto": PROTO, "v": PROTOCOL_VERSION, "op": op, "request_id": request_id,
+                       "requester": requester, "body": body})
 
 
 # -- reply frames -----------------------------------------------------------------------
@@ -233,7 +266,26 @@ def remote_error(code: str, message: str, detail: dict[str, Any], teacher: str) 
     return exc
 
 
-_FRAMES: dict[str, type[BaseModel]] = {"data": DataFrame, "end": EndFrame, "error": ErrorFrame}
+_FRAMES: dict[str, type[DataFrame] | type[EndFrame] | type[ErrorFrame]] = {
+    "data": DataFrame, "end": EndFrame, "error": ErrorFrame}
+_DATA_KEYS = frozenset(DataFrame.model_fields)
+_END_KEYS = frozenset(EndFrame.model_fields)
+
+
+def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | None:
+    """The data/end hot path (two per reply): exact fields and types skip pydantic's
+    validator; anything else returns ``None`` and meets the full schema."""
+    kind = obj.get("type")
+    if kind == "data":
+        if (obj.keys() == _DATA_KEYS and _is_id(obj["request_id"]) and type(obj["seq"]) is int
+                and obj["seq"] >= 0 and type(obj["data"]) is bytes):
+            return DataFrame.model_construct(**obj)
+    elif kind == "end":
+        if (obj.keys() == _END_KEYS and _is_id(obj["request_id"]) and type(obj["parts"]) is int
+                and obj["parts"] >= 0 and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
+                and type(obj["sha256"]) is str and _HEX64.match(obj["sha256"])):
+            return EndFrame.model_construct(**obj)
+    return None
 
 
 def encode_result(request_id: str, doc: Any, *, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
@@ -259,11 +311,14 @@ def decode_frame(payload: bytes, *, max_bytes: int) -> DataFrame | EndFrame | Er
     """Decode one reply frame; raises a :class:`WireError` subclass."""
     obj = _check_version(wire.unpackb(payload, max_bytes=max_bytes, what="reply frame"),
                          "reply frame")
+    fast = _fast_frame(obj)
+    if fast is not None:
+        return fast
     kind = obj.get("type")
     if kind not in _FRAMES:
         raise DecodeError(f"reply frame type must be data, end or error (got {kind!r})")
     try:
-        return _FRAMES[kind].model_validate(obj)  # type: ignore[return-value]
+        return _FRAMES[kind].model_validate(obj)
     except ValidationError as exc:
         raise DecodeError(_pydantic_message(exc, f"{kind} frame")) from None
 
@@ -313,7 +368,7 @@ class Assembler:
         if sorted(self._parts) != list(range(end.parts)):
             raise DecodeError(f"stream has data frames {sorted(self._parts)[:8]}, end frame "
                               f"says {end.parts}")
-        blob = b"".join(self._parts[i] for i in range(end.parts))
+        blob = self._parts[0] if end.parts == 1 else b"".join(self._parts[i] for i in range(end.parts))
         if len(blob) != end.nbytes or hashlib.sha256(blob).hexdigest() != end.sha256:
             raise DecodeError(f"reassembled reply of {len(blob)} bytes does not match the end "
                               f"frame ({end.nbytes} bytes, sha256 {end.sha256[:12]}…)")

@@ -126,9 +126,7 @@ class LocalTeacher:
             request = env.decode_request(env.encode_request(op, request_id=rid, requester=self.requester,
                                                             body=body))
         else:
-            request = env.Request.model_validate(
-                {"proto": env.PROTO, "v": env.PROTOCOL_VERSION, "op": op, "request_id": rid,
-                 "requester": self.requester, "body": env.body_model(op).model_validate(body)})
+            request = env.make_request(op, request_id=rid, requester=self.requester, body=body)
         reply = self.service.handle(request, Context(teacher_id=self.robot_id,
                                                      requester=self.requester, bound=True))
         if not self.round_trip:

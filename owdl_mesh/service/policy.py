@@ -180,6 +180,12 @@ class RequesterLimits(BaseModel):
     def transfer_caps(self) -> TransferCaps | None:
         return self.per_transfer
 
+    @property
+    def has_window_limit(self) -> bool:
+        """Whether any sliding-window allowance applies (else the window tracks nothing)."""
+        return any(v is not None for v in (self.requests_per_window, self.questions_per_window,
+                                           self.samples_per_window, self.bytes_per_window))
+
 
 class PolicyConfig(BaseModel):
     """The ``[policy]`` table of a teacher config (TOML), unknown keys rejected::
@@ -284,6 +290,11 @@ class PerTransfer:
 class Window:
     """Sliding-window allowances per requester (see the module docstring). Thread-safe.
 
+    Each requester with a ``*_per_window`` or ``requests_per_window`` limit has an account:
+    its charges in time order and their running totals, so admitting a request costs the
+    same whether the window holds one request or ten thousand. Requesters without such a
+    limit are not tracked at all (no cost, no memory); :meth:`used` reports zero for them.
+
     Parameters
     ----------
     config: the limits.
@@ -294,48 +305,45 @@ class Window:
         self.config = config
         self._clock = clock
         self._lock = threading.Lock()
-        # requester -> deque of _Charge: a reservation, replaced in place by actual usage
-        self._log: dict[str, deque[_Charge]] = {}
+        self._accounts: dict[str, _Account] = {}
 
     def used(self, requester: str) -> tuple[Usage, int]:
         """Usage and request count of ``requester`` in its current window."""
+        lim = self.config.limits_for(requester)
         with self._lock:
-            return self._window(requester, self.config.limits_for(requester))
-
-    def _window(self, requester: str, lim: RequesterLimits) -> tuple[Usage, int]:
-        log = self._log.setdefault(requester, deque())
-        horizon = self._clock() - lim.window_s
-        while log and log[0].at < horizon:
-            log.popleft()
-        total = Usage()
-        for charge in log:
-            total = total + charge.usage
-        return total, len(log)
+            acct = self._accounts.get(requester)
+            if acct is None:
+                return Usage(), 0
+            acct.expire(self._clock() - lim.window_s)
+            return acct.total(), len(acct.charges)
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
-        if request.op == "card":
+        lim = self.config.limits_for(ctx.requester)
+        if request.op == "card" or not lim.has_window_limit:
             return call_next(request, ctx)
         with self._lock:
-            admitted = self._admit(request, ctx.requester)
+            admitted = self._admit(request, ctx.requester, lim)
             if isinstance(admitted, Reply):
                 return admitted
-            request, charge = admitted
+            request, acct, charge = admitted
         reply = call_next(request, ctx)
         with self._lock:
-            charge.usage = reply.usage  # the reservation becomes what was really consumed
+            acct.settle(charge, reply.usage)  # the reservation becomes what was really consumed
         return reply
 
-    def _admit(self, request: Request, who: str) -> Reply | tuple[Request, _Charge]:
+    def _admit(self, request: Request, who: str,
+               lim: RequesterLimits) -> Reply | tuple[Request, _Account, _Charge]:
         """Refuse, or reserve the request's most usage (lock held)."""
-        lim = self.config.limits_for(who)
-        used, n_req = self._window(who, lim)
+        acct = self._accounts.setdefault(who, _Account())
+        acct.expire(self._clock() - lim.window_s)
+        n_req = len(acct.charges)
         if lim.requests_per_window is not None and n_req >= lim.requests_per_window:
             return Reply.refuse(BudgetExceeded(
                 f"requester {who!r} made {n_req} requests in {lim.window_s:g} s "
                 f"(allowed {lim.requests_per_window})"))
-        left = {"questions": _left(lim.questions_per_window, used.questions),
-                "samples": _left(lim.samples_per_window, used.samples),
-                "bytes": _left(lim.bytes_per_window, used.bytes)}
+        left = {"questions": _left(lim.questions_per_window, acct.questions),
+                "samples": _left(lim.samples_per_window, acct.samples),
+                "bytes": _left(lim.bytes_per_window, acct.bytes)}
         body = request.body
         if isinstance(body, LocalizeBody):
             rows = _rows_of(body)
@@ -355,15 +363,46 @@ class Window:
             reserved = Usage(questions=b.max_questions, samples=b.max_total, bytes=b.max_reply_bytes)
         else:  # pragma: no cover - the envelope admits no other op
             reserved = Usage()
-        charge = _Charge(self._clock(), reserved)
-        self._log.setdefault(who, deque()).append(charge)
-        return request, charge
+        return request, acct, acct.charge(self._clock(), reserved)
 
 
 @dataclass
 class _Charge:
     at: float
     usage: Usage
+
+
+@dataclass
+class _Account:
+    """One requester's charges in arrival order, with their running totals."""
+
+    charges: deque[_Charge] = field(default_factory=deque)
+    questions: int = 0
+    samples: int = 0
+    bytes: int = 0
+
+    def _add(self, u: Usage, sign: int) -> None:
+        self.questions += sign * u.questions
+        self.samples += sign * u.samples
+        self.bytes += sign * u.bytes
+
+    def charge(self, at: float, usage: Usage) -> _Charge:
+        c = _Charge(at, usage)
+        self.charges.append(c)
+        self._add(usage, +1)
+        return c
+
+    def settle(self, c: _Charge, actual: Usage) -> None:
+        self._add(c.usage, -1)
+        c.usage = actual
+        self._add(actual, +1)
+
+    def expire(self, horizon: float) -> None:
+        while self.charges and self.charges[0].at < horizon:
+            self._add(self.charges.popleft().usage, -1)
+
+    def total(self) -> Usage:
+        return Usage(questions=self.questions, samples=self.samples, bytes=self.bytes)
 
 
 class BudgetPolicy:

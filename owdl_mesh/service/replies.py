@@ -159,7 +159,8 @@ class LocalizeReply:
         """Validate a decoded document: the asked kind, ``n`` rows of valid answers."""
         if not isinstance(doc, dict) or set(doc) != {"kind", "y"} or doc["kind"] != kind:
             raise DecodeError(f"localize reply from {teacher} must be {{kind, y}} of kind {kind}")
-        y = wire.unpack_array(doc["y"], "y", dtypes={"<f4", "<i4"})
+        # finiteness is validate_answers' check (once, not twice)
+        y = wire.unpack_array(doc["y"], "y", dtypes={"<f4", "<i4"}, finite=False)
         try:
             return cls(kind, validate_answers(y, kind, n, n_classes, rank_depth))
         except OwdlError as exc:

@@ -135,3 +135,23 @@ def test_fair_queue_round_robin_and_bounds():
     assert [q.get() for _ in range(5)] == ["g0", "p0", "l0", "g1", "g2"]
     q.put("a", 1)
     assert q.close() == [1] and q.get() is None and not q.put("a", 2)
+
+
+def test_window_running_totals_match_the_charges_and_untracked_requesters_cost_nothing():
+    clock = Clock()
+    pol = BudgetPolicy(PolicyConfig.model_validate(
+        {"default": {"questions_per_window": 10**9, "window_s": 10},
+         "requesters": {"free": {}}}), clock=clock)
+    h = compose(_echo, [pol])
+    rng = np.random.default_rng(0)
+    sent = []  # (time, rows) of every admitted request
+    for _ in range(300):
+        clock.t += float(rng.uniform(0, 0.2))
+        rows = int(rng.integers(1, 50))
+        assert h(_loc(rows), CTX).ok
+        sent.append((clock.t, rows))
+        assert h(_loc(rows), Context(teacher_id="t1", requester="free", bound=False)).ok
+    horizon = clock.t - 10
+    alive = [r for t, r in sent if t >= horizon]
+    assert pol.used("s") == (Usage(questions=sum(alive)), len(alive))
+    assert pol.used("free") == (Usage(), 0) and "free" not in pol.window._accounts

@@ -127,3 +127,27 @@ def test_keys():
         keys.requester_of_key("owdl/f/t1/card/a/b", "f", "t1", "card")
     with pytest.raises(ConfigError):
         keys.op_key("f", "t*", "card")
+
+
+def test_hot_paths_build_what_the_schema_builds():
+    """Localize requests and data/end frames skip pydantic's validator only when exact."""
+    from owdl_mesh.service import envelope as env
+
+    payload = env.encode_request("localize", request_id="r1", requester="s1",
+                                 body={"x": wire.pack_array(np.zeros((2, 100), np.float32)), "kind": "ranks"})
+    fast = env.decode_request(payload)
+    obj = wire.unpackb(payload)
+    slow = env.Request.model_validate({**obj, "body": env.LocalizeBody.model_validate(obj["body"])})
+    assert fast == slow and fast.body == slow.body
+    for frame in env.encode_result("r1", {"y": b"x" * 10}):
+        got = env.decode_frame(frame, max_bytes=1 << 20)
+        assert got == type(got).model_validate(wire.unpackb(frame))
+    # near misses go to the schema and get its message
+    for bad, match in [({"seq": True}, "seq"), ({"seq": -1}, "seq"), ({"request_id": "a/b"}, "request_id"),
+                       ({"extra": 1}, "extra")]:
+        head = wire.unpackb(next(env.encode_result("r1", {"y": 1})))
+        with pytest.raises(DecodeError, match=match):
+            env.decode_frame(wire.packb({**head, **bad}), max_bytes=1 << 20)
+    for body, match in [({"x": {}, "kind": "probz"}, "kind"), ({"x": [], "kind": "probs"}, "x")]:
+        with pytest.raises(DecodeError, match=match):
+            env.decode_request(wire.packb({**obj, "body": body}))
