@@ -104,7 +104,8 @@ def unpack_array(
 
 def packb(obj: Any) -> bytes:
     """msgpack-encode ``obj`` (bytes stay bytes; no extension types)."""
-    return msgpack.packb(obj, use_bin_type=True)
+    packed: bytes = msgpack.packb(obj, use_bin_type=True)  # msgpack ships no annotations
+    return packed
 
 
 def unpackb(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_BYTES,

@@ -36,7 +36,12 @@ from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.client import new_transfer_id, run_transfer, transfer_body
 from owdl_mesh.service.envelope import (
-    MAX_SMALL_RESULT, REPLY_SLACK, Assembler, ErrorFrame, decode_frame, encode_request,
+    MAX_SMALL_RESULT,
+    REPLY_SLACK,
+    Assembler,
+    ErrorFrame,
+    decode_frame,
+    encode_request,
 )
 from owdl_mesh.service.replies import LocalizeReply
 from owdl_mesh.transfer.budget import Budget
@@ -105,7 +110,7 @@ class Discovery:
     def close(self) -> None:
         self._sub.undeclare()
 
-    def __enter__(self) -> "Discovery":
+    def __enter__(self) -> Discovery:
         return self
 
     def __exit__(self, *exc: object) -> None:

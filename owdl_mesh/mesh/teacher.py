@@ -32,7 +32,12 @@ from owdl_mesh.errors import AccessDenied, Busy, ConfigError, DecodeError, Overs
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.envelope import (
-    CHUNK_BYTES, MAX_REQUEST_BYTES, Request, TransferBody, decode_request, encode_result,
+    CHUNK_BYTES,
+    MAX_REQUEST_BYTES,
+    Request,
+    TransferBody,
+    decode_request,
+    encode_result,
     error_frame,
 )
 from owdl_mesh.service.policy import Context, Mod, Reply
