@@ -17,7 +17,7 @@ Rows:
   (ours − floor; the targets of issue 10: ≤ 0.2 ms at batch 1, ≤ 5 % at batch 1024). The
   three are measured alternately in the same run, best of rounds.
 * ``transfer`` — one whole transfer (entropy questioner, T′ questions, T per class) in
-  seconds; reference: :class:`~owdl_mesh.transfer.link.LocalTeacher` with the same runner
+  seconds; reference: :class:`~owdl_mesh.service.LocalTeacher` with the same runner
   (the sandbox by default, ``--unsandboxed`` for in-process runners on both sides).
 * ``students xK`` — aggregate localize throughput (batch 1024) of K students querying at
   once, each from its own Zenoh session; reference: one in-process caller.
@@ -46,8 +46,8 @@ from owdl_mesh import wire
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
 from owdl_mesh.perception.rrf import random_rr
+from owdl_mesh.service import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import LocalTeacher
 from owdl_mesh.transfer.questioner import load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 
@@ -82,18 +82,33 @@ def _best_rates(fns, rows: int, seconds: float, rounds: int = 3) -> list[float]:
 
 
 #: Key prefix of the bare floor's queryable: ``bench/bare/<reply bytes>``.
+MODEL_KEY = "bench/model"
 BARE_KEY = "bench/bare"
 
 
-def _bare_responder(port: int) -> None:
+def _bare_responder(port: int, model_path: str | None = None) -> None:
     """Child mode: a bare Zenoh queryable answering ``bench/bare/<n>`` with ``n`` bytes.
 
     It reads the request payload (as a server must) and sends one reply, nothing else: the
-    floor under our serving path. Runs until stdin closes.
+    floor under our serving path. With ``model_path`` it also answers ``bench/model``: the
+    payload is raw float32 rows of 100, the reply the model's raw float32 ``probs`` — a bare
+    Python server of the same model, with none of our envelopes, checks, policy or queues.
+    Runs until stdin closes.
     """
     opts = ZenohOptions.loopback(listen=[f"tcp/127.0.0.1:{port}"])
     session = open_session(opts)
     blobs: dict[int, bytes] = {}
+    model = None
+    if model_path is not None:
+        import torch
+
+        torch.set_num_threads(1)
+        model = MLPLocalizer.load(model_path)
+
+    def on_model(query) -> None:
+        with query:
+            x = np.frombuffer(query.payload.to_bytes(), np.float32).reshape(-1, 100)
+            query.reply(query.key_expr, np.asarray(model.answer(x, "probs"), np.float32).tobytes())
 
     def on_query(query) -> None:
         with query:
@@ -107,6 +122,8 @@ def _bare_responder(port: int) -> None:
 
     try:
         decl = session.declare_queryable(f"{BARE_KEY}/*", on_query)
+        if model is not None:
+            session.declare_queryable(MODEL_KEY, on_model)
         token = session.liveliness().declare_token(f"{BARE_KEY}/alive")
         print(json.dumps({"event": "ready"}), flush=True)
         sys.stdin.read()  # until the benchmark closes our stdin
@@ -155,9 +172,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="transfers per side (best of)")
     ap.add_argument("--unsandboxed", action="store_true")
     ap.add_argument("--bare-responder", type=int, metavar="PORT", help=argparse.SUPPRESS)
+    ap.add_argument("--bare-model", metavar="PATH", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.bare_responder:
-        _bare_responder(a.bare_responder)
+        _bare_responder(a.bare_responder, a.bare_model)
         return
     load0 = os.getloadavg()[0]
 
@@ -182,8 +200,10 @@ def main() -> None:
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
     bare_port = _port()
     bare = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--bare-responder",
-                             str(bare_port)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
+                             str(bare_port), "--bare-model", str(tmp / "teacher.pt")],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
     sessions = []
     floor_sessions = []
     rows: list[tuple[str, str, float, float, str]] = []
@@ -218,9 +238,16 @@ def main() -> None:
                                 consolidation=zenoh.ConsolidationMode.NONE):
                     r.ok.payload.to_bytes()
 
-            ours, ref, bare_rate = _best_rates([lambda x=x: link.localize(x, "probs"),
-                                                lambda x=x: model.answer(x, "probs"), bare_get],
-                                               1, a.seconds)
+            raw_x = np.ascontiguousarray(x, np.float32).tobytes()
+
+            def bare_model(raw=raw_x) -> None:
+                for r in sb.get(MODEL_KEY, payload=raw, timeout=60,
+                                consolidation=zenoh.ConsolidationMode.NONE):
+                    np.frombuffer(r.ok.payload.to_bytes(), np.float32)
+
+            ours, ref, bare_rate, server_rate = _best_rates(
+                [lambda x=x: link.localize(x, "probs"), lambda x=x: model.answer(x, "probs"),
+                 bare_get, bare_model], 1, a.seconds)
             rows.append((f"localize b{n}", "vectors/s", ours * n, ref * n, "higher is better"))
             t_ours, t_model, t_bare = 1e3 / ours, 1e3 / ref, 1e3 / bare_rate
             floor = t_bare + t_model
@@ -231,6 +258,11 @@ def main() -> None:
             rows.append((f"  vs floor b{n}", "ms/call", t_ours, floor,
                          f"{extra:+.3f} ms ({target}) over bare get {t_bare:.3f} + model "
                          f"{t_model:.3f}; {req_bytes} B → {rep_bytes} B in {frames} frames"))
+            t_server = 1e3 / server_rate
+            rows.append((f"  vs bare server b{n}", "ms/call", t_ours, t_server,
+                         f"{t_ours - t_server:+.3f} ms ({(t_ours - t_server) / t_server * 100:+.1f} %): "
+                         f"what our envelopes, checks, policy, queue and frames add to a bare "
+                         f"Python queryable running the same model"))
 
         prog = load_questioner("entropy")
         budget = Budget(max_questions=a.questions, max_per_class=a.per_class,
