@@ -34,7 +34,7 @@ from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, MeshTimeout, OwdlError, PeerUnavailable, WireError
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
-from owdl_mesh.service.client import new_transfer_id, run_transfer, transfer_body
+from owdl_mesh.service.client import new_transfer_id, run_transfer
 from owdl_mesh.service.envelope import (
     MAX_SMALL_RESULT,
     REPLY_SLACK,
@@ -252,12 +252,11 @@ class ZenohTeacher:
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
         """Run ``program`` on the teacher under ``budget``; never raises for its failure."""
-        tid = new_transfer_id()
-        body = transfer_body(program, budget, transfer_id=tid, seed=seed, params=params, codec=codec)
-        return run_transfer(
-            lambda: self.client.request(self._robot_id, "transfer", body,
-                                        timeout=budget.wall_time_s + self.timeout,
-                                        max_bytes=budget.max_reply_bytes + REPLY_SLACK),
-            program=program, requested=budget, transfer_id=tid, teacher=self._robot_id,
-            n_inputs=lambda: self.card().n_inputs, ledger=self.ledger,
-            student=self.client.requester)
+        def send(body: dict[str, Any]) -> Any:
+            return self.client.request(self._robot_id, "transfer", body,
+                                       timeout=budget.wall_time_s + self.timeout,
+                                       max_bytes=budget.max_reply_bytes + REPLY_SLACK)
+
+        return run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
+                            teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
+                            ledger=self.ledger, student=self.client.requester)

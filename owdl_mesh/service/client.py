@@ -4,10 +4,11 @@ A link only knows how to move a request and bring back its result document; buil
 request body, checking the reply against what was asked, turning failures into results
 and writing the student's ledger row happen here, the same way for every transport::
 
-    tid = new_transfer_id()
-    result = run_transfer(lambda: <send transfer_body(...), return the result document>,
-                          program=..., requested=..., transfer_id=tid, teacher=...,
-                          n_inputs=..., ledger=..., student=...)
+    result = run_transfer(send, program, budget, seed=..., params=..., codec=...,
+                          teacher=..., n_inputs=..., ledger=..., student=...)
+
+where ``send(body)`` delivers a transfer request with that body and returns the decoded
+result document.
 """
 
 from __future__ import annotations
@@ -40,20 +41,25 @@ def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: st
             "codec": codec}
 
 
-def run_transfer(fetch: Callable[[], Any], *, program: QuestionerProgram, requested: Budget,
-                 transfer_id: str, teacher: str, n_inputs: Callable[[], int],
+def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
+                 requested: Budget, *, seed: int = 0, params: dict[str, Any] | None = None,
+                 codec: str = "plain", teacher: str, n_inputs: Callable[[], int],
                  ledger: Ledger | None, student: str) -> TransferResult:
-    """Run one transfer through ``fetch`` and account for it; never raises for its failure.
+    """Run one transfer through ``send`` and account for it; never raises for its failure.
 
-    ``fetch()`` sends the request and returns the decoded result document, raising an
+    ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
+    fresh transfer id) and returns the decoded result document, raising an
     :class:`OwdlError` for a refusal or a transport failure. ``n_inputs()`` gives the
     teacher's question width (its card), read only when samples arrive. The outcome —
     samples, refusal, dead peer, timeout, bad reply — is the returned result (its
     ``extra["transfer_id"]`` set) and, when ``ledger`` is given, one student row.
     """
+    transfer_id = new_transfer_id()
+    body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
+                         codec=codec)
     t0 = time.monotonic()
     try:
-        doc = fetch()
+        doc = send(body)
         result = TransferReply.from_doc(doc, teacher=teacher).to_result(
             program, requested, transfer_id=transfer_id, teacher=teacher, n_inputs=n_inputs())
     except OwdlError as exc:

@@ -17,7 +17,7 @@ import numpy as np
 from owdl_mesh import wire
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.service import envelope as env
-from owdl_mesh.service.client import new_transfer_id, run_transfer, transfer_body
+from owdl_mesh.service.client import new_transfer_id, run_transfer
 from owdl_mesh.service.policy import Context, Mod, Reply
 from owdl_mesh.service.replies import LocalizeReply
 from owdl_mesh.service.teacher import TeacherService
@@ -111,13 +111,12 @@ class LocalTeacher:
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
         """Run ``program`` on the teacher under ``budget``; never raises for its failure."""
-        tid = new_transfer_id()
-        body = transfer_body(program, budget, transfer_id=tid, seed=seed, params=params, codec=codec)
-        return run_transfer(
-            lambda: self._call("transfer", body, max_bytes=budget.max_reply_bytes + env.REPLY_SLACK),
-            program=program, requested=budget, transfer_id=tid, teacher=self.robot_id,
-            n_inputs=lambda: self.card().n_inputs, ledger=self.student_ledger,
-            student=self.requester)
+        def send(body: dict[str, Any]) -> Any:
+            return self._call("transfer", body, max_bytes=budget.max_reply_bytes + env.REPLY_SLACK)
+
+        return run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
+                            teacher=self.robot_id, n_inputs=lambda: self.card().n_inputs,
+                            ledger=self.student_ledger, student=self.requester)
 
     def _call(self, op: str, body: dict[str, Any], *, max_bytes: int = env.MAX_SMALL_RESULT) -> Any:
         """The result document of ``op``, or the teacher's refusal raised as on the mesh."""
