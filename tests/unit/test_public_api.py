@@ -136,3 +136,23 @@ def test_moved_names_keep_their_old_import_paths():
     from owdl_mesh.transfer.link import LocalTeacher as B
 
     assert A is BudgetPolicy and B is LocalTeacher
+
+
+#: Modules whose names are a contract of their own: qkit for questioner authors (it runs
+#: inside the sandbox too), spec for anyone speaking the wire.
+PINNED_MODULES: dict[str, list[str]] = {
+    "owdl_mesh.qkit": [
+        "DEFAULT_RANK_PRIOR", "Teacher", "ask_in_batches", "balanced_take", "best_per_class",
+        "consistency", "decode_view_prior", "diverse_best_per_class", "empty_answers", "entropy",
+        "khot_from_ranking", "local_moves", "lookalike_rankings", "promote", "question_rankings",
+        "random_rr", "rank_in_class", "round_robin", "top1",
+    ],
+    "owdl_mesh.spec": ["ID_PATTERN", "KINDS", "KIND_RICHNESS", "OPS", "PROTO", "PROTOCOL_VERSION"],
+}
+
+
+@pytest.mark.parametrize("module", sorted(PINNED_MODULES))
+def test_contract_modules_are_pinned(module):
+    mod = importlib.import_module(module)
+    assert sorted(mod.__all__) == PINNED_MODULES[module]
+    assert all(getattr(mod, n) is not None for n in mod.__all__)
