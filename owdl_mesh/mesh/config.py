@@ -2,8 +2,16 @@
 
 ``-m/--mode``, ``-e/--connect``, ``-l/--listen``, ``-c/--config`` (a JSON5 file), ``--cfg
 KEY:VALUE`` (one JSON5 value at a config path, e.g. ``--cfg 'transport/link/tls/root_ca_certificate:"ca.pem"'``)
-and ``--no-multicast-scouting``. Applied in that order of increasing precedence: the
-file, then mode/endpoints/scouting, then each ``--cfg``.
+and ``--no-multicast-scouting``; plus ``--shared-memory``. Applied in that order of
+increasing precedence: the file, then mode/endpoints/scouting/shared memory, then each
+``--cfg``.
+
+Shared memory is **off** unless asked for (``--shared-memory``, or ``--cfg
+transport/shared_memory/enabled:true``, which wins): with Zenoh 1.10's default, every
+same-host session that sends a few KB to a peer leaves a 16 MiB ``/dev/shm`` segment mapped
+in that peer until it exits — a teacher serving many short student sessions grows without
+bound (measured: +80 MB of RSS over 60 sessions; flat with it off). docs/deployment.md says
+when turning it on pays.
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ class ZenohOptions:
     config_file: str | None = None
     cfg: tuple[str, ...] = ()
     multicast_scouting: bool = True
+    shared_memory: bool = False
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -52,7 +61,8 @@ class ZenohOptions:
     def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
         return cls(mode=args.mode, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                    config_file=args.config, cfg=tuple(args.cfg or ()),
-                   multicast_scouting=not args.no_multicast_scouting)
+                   multicast_scouting=not args.no_multicast_scouting,
+                   shared_memory=bool(getattr(args, "shared_memory", False)))
 
     def to_config(self) -> Any:
         """A ``zenoh.Config`` for these options (imports zenoh)."""
@@ -76,6 +86,7 @@ class ZenohOptions:
             settings.append(("listen/endpoints", json.dumps(list(self.listen))))
         if not self.multicast_scouting:
             settings.append(("scouting/multicast/enabled", "false"))
+        settings.append(("transport/shared_memory/enabled", "true" if self.shared_memory else "false"))
         for item in self.cfg:
             key, _, value = item.partition(":")
             settings.append((key.strip(), value))
@@ -100,6 +111,9 @@ def add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
                    help="set one zenoh config value (JSON5), e.g. 'scouting/gossip/enabled:false'")
     g.add_argument("--no-multicast-scouting", action="store_true",
                    help="disable multicast scouting (use explicit -e/-l endpoints)")
+    g.add_argument("--shared-memory", action="store_true",
+                   help="enable zenoh's shared-memory transport between same-host peers (off by "
+                        "default: each client session leaves a 16 MiB segment mapped in the peer)")
 
 
 def open_session(options: ZenohOptions) -> Any:

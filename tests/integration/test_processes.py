@@ -113,3 +113,41 @@ def test_through_a_router(tmp_path):
         router.terminate()
         assert router.wait(timeout=30) == 0
         router.stdout.close()
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+def test_teacher_memory_stays_flat_over_hundreds_of_client_sessions(tmp_path):
+    """Issue 12.1: with Zenoh's shared memory on (its default), every same-host session that
+    sent a few KB left a 16 MiB segment mapped in the teacher (+80 MB per 60 sessions)."""
+    import numpy as np
+
+    from owdl_mesh.mesh import ZenohOptions, open_session
+
+    port = free_port()
+    x = np.zeros((16, 100), np.float32)  # 6.4 KB requests, twice per session
+
+    def one_session() -> None:
+        s = open_session(ZenohOptions.loopback(connect=[endpoint(port)], mode="client"))
+        try:
+            link = ZenohTeacher(s, FLEET, "t", requester="s", timeout=10)
+            link.card()
+            link.localize(x)
+            link.localize(x)
+        finally:
+            s.close()
+
+    with TeacherProcess("t", port, tmp_path / "t.db") as t:
+        for _ in range(10):  # warm up: the first sessions size the teacher's pools
+            one_session()
+        before = _rss_mb(t.proc.pid)
+        for _ in range(200):
+            one_session()
+        grown = _rss_mb(t.proc.pid) - before
+    assert grown < 25, f"teacher RSS grew {grown:.0f} MB over 200 client sessions"

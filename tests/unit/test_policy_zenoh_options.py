@@ -51,3 +51,16 @@ def test_shipped_multi_machine_configs_parse():
     acl = json.loads(ZenohOptions(config_file=str(root / "teacher.json5")).to_config()
                      .get_json("access_control"))
     assert acl["enabled"] and acl["default_permission"] == "deny"
+
+
+def test_shared_memory_is_off_unless_asked_for():
+    import argparse
+
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    assert not ZenohOptions.from_args(p.parse_args([])).shared_memory
+    assert ZenohOptions.from_args(p.parse_args(["--shared-memory"])).shared_memory
+    conf = ZenohOptions().to_config()
+    assert conf.get_json("transport/shared_memory/enabled") == "false"
+    on = ZenohOptions(cfg=("transport/shared_memory/enabled:true",)).to_config()  # --cfg wins
+    assert on.get_json("transport/shared_memory/enabled") == "true"
