@@ -7,7 +7,8 @@ the mesh all read these names, and nothing here may pull in numpy, torch or zeno
 
 from __future__ import annotations
 
-__all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "KINDS", "KIND_RICHNESS", "ID_PATTERN"]
+__all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
+           "MAX_QUESTION_ABS"]
 
 #: Magic of every envelope and frame (``{"proto": "owdl", ...}``).
 PROTO = "owdl"
@@ -22,3 +23,7 @@ KIND_RICHNESS: dict[str, int] = {"probs": 2, "ranks": 1, "label": 0}
 #: Robot, fleet, requester, request and transfer ids: one Zenoh key chunk, no wildcards
 #: or separators.
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
+#: The largest magnitude a question's value may have. Questions are reciprocal-rank feature
+#: vectors (values in [0, 1]); far larger finite values overflow float32 inside a model and
+#: come back as NaN or garbage answers, so every teacher refuses them (``data``).
+MAX_QUESTION_ABS = 1e6

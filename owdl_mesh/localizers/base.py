@@ -27,7 +27,7 @@ import numpy as np
 
 from owdl_mesh import qkit
 from owdl_mesh.errors import DataError, KindUnavailable
-from owdl_mesh.spec import KINDS
+from owdl_mesh.spec import KINDS, MAX_QUESTION_ABS
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -59,7 +59,8 @@ def validate_questions(x: object, n_inputs: int, *, field_name: str = "x",
     """Questions as a float32 C-contiguous ``(n, n_inputs)`` array, or a clear DataError.
 
     Accepts a single vector ``(n_inputs,)`` as one row. Rejects other ranks, wrong widths,
-    non-numeric dtypes, NaN/inf, and more than ``max_rows`` rows.
+    non-numeric dtypes, NaN/inf, values beyond ±:data:`~owdl_mesh.spec.MAX_QUESTION_ABS`,
+    and more than ``max_rows`` rows.
     """
     a = np.asarray(x)
     if a.dtype == object or not (np.issubdtype(a.dtype, np.floating)
@@ -72,10 +73,15 @@ def validate_questions(x: object, n_inputs: int, *, field_name: str = "x",
         raise DataError(f"{field_name} must have shape (n, {n_inputs}) (got {got})")
     if max_rows is not None and a.shape[0] > max_rows:
         raise DataError(f"{field_name} has {a.shape[0]} rows, more than the cap of {max_rows}")
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    if not np.isfinite(a).all():
-        bad = int((~np.isfinite(a)).any(axis=1).sum())
-        raise DataError(f"{field_name} contains NaN or infinite values ({bad} row(s))")
+    with np.errstate(over="ignore"):  # a float64 beyond float32 becomes inf, refused below
+        a = np.ascontiguousarray(a, dtype=np.float32)
+    if a.size and not float(np.abs(a).max()) <= MAX_QUESTION_ABS:  # one pass; NaN fails too
+        bad_rows = ~np.isfinite(a).all(axis=1)
+        if bad_rows.any():
+            raise DataError(f"{field_name} contains NaN or infinite values ({int(bad_rows.sum())} row(s))")
+        big = int((np.abs(a) > MAX_QUESTION_ABS).any(axis=1).sum())
+        raise DataError(f"{field_name} has values beyond ±{MAX_QUESTION_ABS:g} ({big} row(s)); "
+                        f"questions are reciprocal-rank vectors with values in [0, 1]")
     return a
 
 

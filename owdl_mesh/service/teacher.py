@@ -24,8 +24,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from owdl_mesh import wire
-from owdl_mesh.errors import DecodeError, KindUnavailable, OwdlError
+from owdl_mesh.errors import DataError, DecodeError, KindUnavailable, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.localizers.base import validate_answers, validate_questions
 from owdl_mesh.service.envelope import MAX_REQUEST_BYTES, LocalizeBody, Request, TransferBody
 from owdl_mesh.service.policy import Context, Handler, Mod, Reply, Usage, compose
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
@@ -110,9 +111,15 @@ class TeacherService:
                                   f"(offers {', '.join(self.card.kinds)})")
         if x.shape[0] == 0:
             raise DecodeError("x has no rows (send at least one question)")
+        x = validate_questions(x, self.card.n_inputs)  # the value range, whatever the localizer
         # a private writable copy: the decoded view aliases the request buffer, and some
         # localizers (torch) warn on or keep read-only inputs
         y = np.asarray(loc.answer(np.array(x), body.kind))
+        try:  # the transfer path checks every answer the same way (QuestionRecord.ask)
+            y = validate_answers(y, body.kind, x.shape[0], self.card.n_classes, self.card.rank_depth)
+        except DataError as exc:
+            raise DataError(f"teacher {self.robot_id!r} could not answer these questions: its "
+                            f"model returned invalid {body.kind} ({exc})") from None
         return Reply(doc=LocalizeReply(body.kind, y), usage=Usage(questions=int(x.shape[0])))
 
     def _transfer(self, request: Request, ctx: Context) -> Reply:

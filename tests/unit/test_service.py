@@ -161,3 +161,33 @@ def test_local_teacher_runs_the_policy_and_both_ledgers(tmp_path):
             assert second.error_code == "budget.exceeded"
         assert [e.role for e in tl.entries()] == ["teacher", "teacher"]
         assert [e.transfer_id for e in sl.entries()] == [e.transfer_id for e in tl.entries()]
+
+
+def test_localize_refuses_questions_that_overflow_the_model():
+    """Issue 12.5: finite inputs around 2e19 made a prototype teacher answer NaN and garbage."""
+    from owdl_mesh.errors import DataError
+
+    link = LocalTeacher("t1", _model(), CAPS, round_trip=True)
+    x = np.full((4, 100), 2e19, np.float32)
+    x[::2] *= -1
+    with pytest.raises(DataError, match=r"beyond ±1e\+06"):
+        link.localize(x, "probs")
+    ok = link.localize(random_rr(np.random.default_rng(1), 4), "probs")
+    assert np.isfinite(ok).all() and np.allclose(ok.sum(axis=1), 1, atol=1e-5)
+
+
+def test_localize_never_sends_invalid_answers():
+    """A model that answers NaN for in-range questions is refused, not relayed."""
+    from owdl_mesh.errors import DataError
+
+    class Broken(PrototypeLocalizer):
+        def answer(self, x, kind):
+            y = super().answer(x, kind)
+            return np.full_like(y, np.nan) if kind == "probs" else y
+
+    base = PrototypeLocalizer.random(CLASSES, seed=2)
+    broken = Broken(base.prototypes, base.classes, base.n_classes)
+    link = LocalTeacher("t1", TeacherModel(broken), CAPS)
+    with pytest.raises(DataError, match="returned invalid probs"):
+        link.localize(random_rr(np.random.default_rng(1), 3), "probs")
+    assert link.localize(random_rr(np.random.default_rng(1), 3), "label").shape == (3,)
