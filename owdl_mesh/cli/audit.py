@@ -1,4 +1,8 @@
-"""``owdl audit LEDGER [--against OTHER]``: verify a ledger's hash chain, print totals, reconcile.
+"""``owdl audit LEDGER [--against OTHER] [--export OUT.db]``: verify a ledger's hash chain, print
+totals, reconcile, and write a safe copy for an auditor.
+
+``--export`` copies the ledger with SQLite's backup API (consistent while a peer appends;
+one self-contained file) and verifies the copy; copy a live ledger this way, not with ``cp``.
 
 Exit codes: 0 verified (and reconciled, with ``--against``); 2 tampered, unreadable, or the
 two ledgers disagree (the error line names the first problem).
@@ -18,13 +22,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("ledger", help="ledger file (SQLite)")
     p.add_argument("--against", metavar="LEDGER",
                    help="the other side's ledger: reconcile the two by transfer id")
+    p.add_argument("--export", metavar="OUT.db",
+                   help="write a verified, self-contained copy of LEDGER to a new file")
     p.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     p.set_defaults(func=cmd_audit)
 
 
-def audit(path: str, against: str | None = None) -> dict[str, Any]:
+def audit(path: str, against: str | None = None, export: str | None = None) -> dict[str, Any]:
     """The audit report of ``path`` (and of its reconciliation with ``against``) as a dict.
+
+    ``export``: also copy ``path`` there (:meth:`Ledger.export`); the report's ``export``
+    names it and its verified row count.
 
     Raises :class:`~owdl_mesh.errors.LedgerTampered` / :class:`LedgerError` when a chain
     does not verify or a file cannot be read.
@@ -37,6 +46,8 @@ def audit(path: str, against: str | None = None) -> dict[str, Any]:
         out: dict[str, Any] = {"ledger": path, "verified": True, "rows": rows,
                "robots": sorted({e.robot_id for e in entries}),
                "roles": sorted({e.role for e in entries}), **led.totals()}
+        if export is not None:
+            out["export"] = {"ledger": export, "rows": led.export(export)}
         if against is not None:
             with Ledger(against, readonly=True) as other:
                 out["against"] = {"ledger": against, "rows": other.verify()}
@@ -49,7 +60,7 @@ def audit(path: str, against: str | None = None) -> dict[str, Any]:
 def cmd_audit(args: argparse.Namespace) -> int:
     from owdl_mesh.errors import LedgerError
 
-    report = audit(args.ledger, args.against)
+    report = audit(args.ledger, args.against, args.export)
     rec = report.get("reconciliation")
     if args.format == "json":
         print(json.dumps(report))
@@ -60,6 +71,8 @@ def cmd_audit(args: argparse.Namespace) -> int:
         for peer, t in report["per_peer"].items():
             print(f"{peer:<20} {t['transfers']:>9} {t['failed']:>6} {t['samples']:>8} "
                   f"{t['questions']:>10} {t['bytes']:>10}")
+        if "export" in report:
+            print(f"exported to {args.export}: chain verified, {report['export']['rows']} rows")
         if report["per_class"]:
             print("samples per class: " + ", ".join(f"{c}:{n}" for c, n in report["per_class"].items()))
         if rec is not None:

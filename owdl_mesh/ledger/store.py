@@ -8,8 +8,20 @@ Storage
 -------
 One SQLite file in WAL mode with ``synchronous=FULL``: a row is either committed whole or
 absent, so a peer killed mid-write (SIGKILL, power cut after fsync) leaves a ledger whose
-chain still verifies. Several processes may append to one file (``BEGIN IMMEDIATE``
-serialises them); within a process a :class:`Ledger` is safe to share between threads.
+chain still verifies. Every commit (the schema's and each row's) is followed by a full WAL
+checkpoint, so a committed row is in the main ``.db`` file, not only in ``-wal``: losing
+the ``-wal``/``-shm`` files, or copying the ``.db`` alone, loses no committed row (about
+0.5 ms more per append here, docs/deployment.md §5). :meth:`Ledger.export` writes a
+self-contained copy with SQLite's backup API. Several processes may append to one file
+(``BEGIN IMMEDIATE`` serialises them); within a process a :class:`Ledger` is safe to share
+between threads.
+
+Opening for writing verifies the whole chain and compares it with the row count and head
+hash kept in ``meta`` (updated in each row's transaction): a writable ledger never opens
+on a broken chain, on lost newest rows, or on a file that exists but holds no ledger
+tables, so a peer never silently starts a fresh chain where rows were
+(:class:`~owdl_mesh.errors.LedgerTampered` / :class:`~owdl_mesh.errors.LedgerError`,
+whose message gives the recovery).
 
 Chain rule
 ----------
@@ -17,8 +29,9 @@ Row ``i`` stores ``hash_i = sha256(hash_{i-1} || canonical_json(row_i))`` as hex
 ``hash_0`` = 64 zeros and ``canonical_json`` = UTF-8 JSON with sorted keys, no spaces, of
 every column except ``seq`` and ``hash`` (``prev_hash`` included). Editing, deleting or
 reordering any committed row breaks the chain at that row, which :meth:`Ledger.verify`
-reports with :class:`~owdl_mesh.errors.LedgerTampered`. (Truncating the newest rows is not
-detectable from the file alone; :func:`reconcile` against the other side catches it.)
+reports with :class:`~owdl_mesh.errors.LedgerTampered`. Removing the newest rows is caught
+by ``meta``'s row count and head hash unless ``meta`` was rewritten too; :func:`reconcile`
+against the other side catches that.
 """
 
 from __future__ import annotations
@@ -26,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import sqlite3
 import threading
 import time
@@ -43,8 +57,13 @@ if TYPE_CHECKING:  # the ledger stays below transfer at run time; it only reads 
 __all__ = ["LEDGER_SCHEMA_VERSION", "GENESIS", "LedgerEntry", "Ledger", "Reconciliation",
            "reconcile"]
 
+log = logging.getLogger("owdl_mesh.ledger")
+
 LEDGER_SCHEMA_VERSION = 1
 GENESIS = "0" * 64
+RECOVERY = ("Recovery (docs/deployment.md §5): keep the file as evidence (`owdl audit` it, "
+            "reconcile it against the other side's ledger), move it aside and start the peer "
+            "on a new --ledger file.")
 ROLES = ("teacher", "student")
 OUTCOMES = ("ok", "error")
 
@@ -194,12 +213,20 @@ class Ledger:
                 self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True,
                                            check_same_thread=False, timeout=30.0)
             else:
+                existed = self.path.is_file() and self.path.stat().st_size > 0
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=30.0,
                                            isolation_level=None)
                 self._db.execute("PRAGMA journal_mode=WAL")
                 self._db.execute("PRAGMA synchronous=FULL")
+                if existed and not self._has_meta():
+                    self._db.close()
+                    raise LedgerError(
+                        f"ledger {self.path} exists but holds no ledger tables (its rows may "
+                        f"have lived only in a lost -wal file); not starting a fresh chain over "
+                        f"it. {RECOVERY}")
                 self._db.executescript(_SCHEMA)
+                self._checkpoint()
             version = self._db.execute(
                 "SELECT value FROM meta WHERE key='schema_version'").fetchone()
         except sqlite3.Error as exc:
@@ -207,6 +234,24 @@ class Ledger:
         if version is None or int(version[0]) != LEDGER_SCHEMA_VERSION:
             raise LedgerError(f"ledger {self.path} has schema version "
                               f"{version[0] if version else None!r} (expected {LEDGER_SCHEMA_VERSION})")
+        if not readonly:
+            try:
+                self.verify()
+            except LedgerError as exc:
+                self._db.close()
+                raise type(exc)(f"{exc}; refusing to append to it. {RECOVERY}") from None
+
+    def _has_meta(self) -> bool:
+        return self._db.execute("SELECT 1 FROM sqlite_master WHERE type='table' "
+                                "AND name='meta'").fetchone() is not None
+
+    def _checkpoint(self) -> None:
+        # copy the WAL into the main file now, so the .db alone holds every committed row
+        busy, wal, done = self._db.execute("PRAGMA wal_checkpoint(FULL)").fetchone()
+        if busy or done < wal:
+            log.warning("ledger %s: checkpoint incomplete (%s of %s WAL frames; a reader held "
+                        "it); the rows are committed and the next append retries", self.path,
+                        done, wal)
 
     # -- lifecycle -------------------------------------------------------------------
     def close(self) -> None:
@@ -243,24 +288,39 @@ class Ledger:
                         f"INSERT INTO transfers ({', '.join(_COLUMNS)}, hash) "
                         f"VALUES ({', '.join('?' * (len(_COLUMNS) + 1))})", [*values, h])
                     seq = cur.lastrowid
+                    self._db.execute(
+                        "INSERT INTO meta (key, value) VALUES ('rows', "
+                        "(SELECT COUNT(*) FROM transfers)), ('head', ?) ON CONFLICT (key) "
+                        "DO UPDATE SET value = excluded.value", (h,))
                     self._db.execute("COMMIT")
                 except BaseException:
                     self._db.execute("ROLLBACK")
                     raise
+                self._checkpoint()
             except sqlite3.Error as exc:
                 raise LedgerError(f"cannot append to ledger {self.path}: {exc}") from None
         return dataclasses.replace(entry, seq=seq, hash=h)
 
     # -- reading ---------------------------------------------------------------------
-    def _rows(self) -> Iterator[tuple[dict[str, Any], int, str]]:
+    def _read(self) -> tuple[list[tuple[Any, ...]], dict[str, str]]:
+        """Every row and the ``meta`` map, from one read transaction (one snapshot)."""
         with self._lock:
             try:
-                cur = self._db.execute(
-                    f"SELECT seq, {', '.join(_COLUMNS)}, hash FROM transfers ORDER BY seq")
-                rows = cur.fetchall()
+                self._db.execute("BEGIN")
+                try:
+                    rows = self._db.execute(
+                        f"SELECT seq, {', '.join(_COLUMNS)}, hash FROM transfers ORDER BY seq"
+                    ).fetchall()
+                    meta = dict(self._db.execute("SELECT key, value FROM meta").fetchall())
+                finally:
+                    self._db.execute("COMMIT")
             except sqlite3.Error as exc:
                 raise LedgerError(f"cannot read ledger {self.path}: {exc}") from None
-        for r in rows:
+        return rows, meta
+
+    def _rows(self, rows: list[tuple[Any, ...]] | None = None
+              ) -> Iterator[tuple[dict[str, Any], int, str]]:
+        for r in self._read()[0] if rows is None else rows:
             seq, *vals, h = r
             row = dict(zip(_COLUMNS, vals))
             for c in _JSON_COLUMNS:
@@ -299,9 +359,10 @@ class Ledger:
             At the first row whose ``prev_hash`` or ``hash`` does not follow the chain rule,
             naming the row's ``seq``.
         """
+        rows, meta = self._read()
         prev = GENESIS
         n = 0
-        for row, seq, h in self._rows():
+        for row, seq, h in self._rows(rows):
             if row["prev_hash"] != prev:
                 raise LedgerTampered(f"ledger {self.path} row {seq}: prev_hash does not match "
                                      f"the previous row (expected {prev[:12]}…, got "
@@ -312,7 +373,36 @@ class Ledger:
                                      f"its hash (expected {want[:12]}…, got {str(h)[:12]}…)")
             prev = h
             n += 1
+        if "rows" in meta and (int(meta["rows"]) != n or meta.get("head") != prev):
+            # (a ledger written before meta kept the head has no "rows"; its next append adds it)
+            raise LedgerTampered(
+                f"ledger {self.path} row {n + 1}: meta records {meta['rows']} rows ending in "
+                f"{str(meta.get('head'))[:12]}…, the file holds {n} ending in {prev[:12]}…: "
+                f"the newest rows were lost or removed")
         return n
+
+    def export(self, dest: str | Path) -> int:
+        """Copy the ledger to ``dest`` with SQLite's backup API; returns its verified rows.
+
+        Safe while peers append (the backup is one consistent snapshot). The copy is one
+        self-contained file (rollback journal, no ``-wal``), verified after writing.
+        ``dest`` must not exist.
+        """
+        dest = Path(dest)
+        if dest.exists():
+            raise LedgerError(f"export target {dest} already exists (expected a new file)")
+        try:
+            out = sqlite3.connect(dest, isolation_level=None)
+            try:
+                with self._lock:
+                    self._db.backup(out)
+                out.execute("PRAGMA journal_mode=DELETE")
+            finally:
+                out.close()
+        except sqlite3.Error as exc:
+            raise LedgerError(f"cannot export ledger {self.path} to {dest}: {exc}") from None
+        with Ledger(dest, readonly=True) as copy:
+            return copy.verify()
 
     def totals(self) -> dict[str, Any]:
         """Per-peer and per-class totals of successful transfers (failures counted apart).

@@ -111,20 +111,105 @@ WRITER = textwrap.dedent("""
 """)
 
 
-def test_writer_killed_mid_write_leaves_a_consistent_ledger(tmp_path):
-    path = tmp_path / "crash.db"
+def _kill_writer(path, before_kill=lambda: None) -> None:
+    """Run WRITER on ``path`` until it has 20 rows, call ``before_kill()``, then SIGKILL it."""
     proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE,
                             text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"  # readiness by the writer's own word
+        before_kill()
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.stdout.close()
+
+
+def test_writer_killed_mid_write_leaves_a_consistent_ledger(tmp_path):
+    path = tmp_path / "crash.db"
+    _kill_writer(path)
     with Ledger(path) as led:
         n = led.verify()
         assert n >= 20
         led.append(_entry("after-crash"))  # the chain continues where the writer stopped
         assert led.verify() == n + 1
+
+
+# -- ledgers survive their files (issue 11.4) ----------------------------------------------
+
+def test_rows_survive_a_lost_wal_under_a_killed_writer(tmp_path):
+    path = tmp_path / "crash.db"
+
+    def lose_wal() -> None:  # an operator's `rm`, a backup tool, a /tmp sweep
+        for side in ("-wal", "-shm"):
+            os.unlink(f"{path}{side}")
+
+    _kill_writer(path, lose_wal)
+    with Ledger(path) as led:
+        assert led.verify() >= 20  # every row committed before the loss is in the .db
+
+
+def test_a_copy_of_the_db_alone_is_a_complete_ledger(tmp_path):
+    path, copy = tmp_path / "live.db", tmp_path / "copy.db"
+    with Ledger(path) as led:  # still open: the peer is running
+        for i in range(3):
+            led.append(_entry(f"x{i}"))
+        copy.write_bytes(path.read_bytes())
+    with Ledger(copy, readonly=True) as back:
+        assert back.verify() == 3
+
+
+def _tamper(path, sql):
+    db = sqlite3.connect(path)
+    db.execute(sql)
+    db.commit()
+    db.close()
+
+
+def test_a_writable_ledger_refuses_to_open_on_a_broken_chain(tmp_path):
+    path = tmp_path / "l.db"
+    with Ledger(path) as led:
+        for i in range(3):
+            led.append(_entry(f"x{i}"))
+    _tamper(path, "UPDATE transfers SET samples = 99 WHERE seq = 2")
+    with pytest.raises(LedgerTampered, match=r"row 2: .*refusing to append.*Recovery"):
+        Ledger(path)
+
+
+def test_lost_newest_rows_are_detected(tmp_path):
+    path = tmp_path / "l.db"
+    with Ledger(path) as led:
+        for i in range(3):
+            led.append(_entry(f"x{i}"))
+    _tamper(path, "DELETE FROM transfers WHERE seq = 3")  # the chain of rows 1-2 still holds
+    with Ledger(path, readonly=True) as led, pytest.raises(LedgerTampered, match="newest rows"):
+        led.verify()
+    with pytest.raises(LedgerTampered, match="row 3: meta records 3 rows"):
+        Ledger(path)
+
+
+def test_a_file_without_ledger_tables_is_not_restarted_as_a_fresh_chain(tmp_path):
+    path = tmp_path / "l.db"
+    db = sqlite3.connect(path)  # what a WAL ledger whose -wal was lost looks like: a header
+    db.execute("PRAGMA journal_mode=WAL")
+    db.close()
+    assert path.stat().st_size > 0
+    with pytest.raises(LedgerError, match="holds no ledger tables"):
+        Ledger(path)
+
+
+def test_audit_export_is_a_verified_self_contained_copy(tmp_path, capsys):
+    from owdl_mesh.cli.main import main
+
+    path, out = tmp_path / "live.db", tmp_path / "audit.db"
+    with Ledger(path) as led:  # exported while the peer keeps it open
+        for i in range(4):
+            led.append(_entry(f"x{i}"))
+        assert main(["audit", str(path), "--export", str(out)]) == 0
+    assert "exported to" in capsys.readouterr().out
+    assert not os.path.exists(f"{out}-wal")
+    with Ledger(out, readonly=True) as copy:
+        assert copy.verify() == 4
+    assert main(["audit", str(path), "--export", str(out)]) == 2  # never overwrites
+    assert "already exists" in capsys.readouterr().err
