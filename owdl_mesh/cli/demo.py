@@ -83,8 +83,7 @@ def prepare(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     """Steps 1–2: the world, the robots' models and the test set, written under ``work``."""
     import numpy as np
 
-    from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
-    from owdl_mesh.places import draw_classes_in_charge
+    from owdl_mesh.cli.model import robot_views, train_robot
     from owdl_mesh.world import WorldConfig, load_world
 
     cfg = {"quick": WorldConfig.quick, "tiny": WorldConfig.tiny, "default": WorldConfig.default}[args.world]()
@@ -101,24 +100,18 @@ def prepare(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     out: dict[str, Any] = {"robots": {}}
     union: set[int] = set()
     for j, (name, session) in enumerate(robots):
-        feats = world.features(session)
-        populated = np.unique(feats.cls)
-        n = min(args.classes, len(populated))
-        classes = draw_classes_in_charge(populated, n, seed=np.random.SeedSequence([args.seed, j]))
-        own = feats.of_classes(classes).per_class(100, seed=args.seed + j)
-        model = MLPLocalizer(n_inputs=own.x.shape[1], n_classes=world.n_classes, hidden=args.hidden,
-                             seed=args.seed + j)
-        model.train_supervised(own.x, own.cls, SupervisedConfig(epochs=args.epochs),
-                               seed=args.seed + j, session=session)
+        x, cls, classes = robot_views(world, session, None, args.classes, args.seed + j,
+                                      np.random.SeedSequence([args.seed, j]))
+        model = train_robot(x, cls, world.n_classes, hidden=args.hidden, epochs=args.epochs,
+                            seed=args.seed + j, session=session)
         path = work / f"{name}.pt"
         model.save(path)
         if j == 0:  # the student's own views: its view prior for questioners that take one
-            np.savez(work / "student-views.npz", x=own.x, cls=own.cls)
+            np.savez(work / "student-views.npz", x=x, cls=cls)
         union |= {int(c) for c in classes}
-        out["robots"][name] = {"session": session, "classes": sorted(int(c) for c in classes),
-                               "model": str(path), "train": len(own)}
-        _log(f"      {name:<10} session {session}  classes {sorted(int(c) for c in classes)}  "
-             f"({len(own)} samples)")
+        out["robots"][name] = {"session": session, "classes": classes, "model": str(path),
+                               "train": len(cls)}
+        _log(f"      {name:<10} session {session}  classes {classes}  ({len(cls)} samples)")
     test = world.features(world.test_session).of_classes(sorted(union))
     np.savez(work / "test.npz", x=test.x, cls=test.cls)
     out["test"] = {"session": world.test_session, "n": len(test), "classes": len(union)}

@@ -252,30 +252,10 @@ def _codec_preferences(text: str) -> list[str]:
     return names
 
 
-def _load_views(path: str, n_inputs: int) -> tuple[Any, Any]:
-    """``(x, cls)`` from an .npz of labelled views, checked: ConfigError names what is wrong."""
-    import numpy as np
-
-    if not Path(path).is_file():
-        raise ConfigError(f"views file {path!r} does not exist")
-    try:
-        with np.load(path) as z:
-            x, c = np.asarray(z["x"], np.float32), np.asarray(z["cls"]).reshape(-1)
-    except KeyError as exc:
-        raise ConfigError(f"views file {path!r} needs arrays 'x' and 'cls' (missing {exc})") from None
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"views file {path!r} is not a readable .npz: {exc}") from None
-    if x.ndim != 2 or x.shape[1] != n_inputs or x.shape[0] != c.size or c.size == 0:
-        raise ConfigError(f"views file {path!r}: x must be (n, {n_inputs}) and cls (n,) "
-                          f"(got {x.shape} and {c.shape})")
-    if not np.isfinite(x).all() or not np.issubdtype(c.dtype, np.integer):
-        raise ConfigError(f"views file {path!r}: x must be finite and cls integer class ids")
-    return x, c.astype(np.int64)
-
-
 def cmd_student(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from owdl_mesh.cli.model import load_views
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
@@ -292,7 +272,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             evaluation = (z["x"].astype(np.float32), z["cls"].astype(np.int64))
     own_views = None
     if args.views:
-        own_views = _load_views(args.views, student.n_inputs)
+        own_views = load_views(args.views, student.n_inputs)
     overrides: dict[str, Any] = {}
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
@@ -362,7 +342,8 @@ def cmd_student(args: argparse.Namespace) -> int:
                        "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,
                        "bought": r.bought, "self_replay": r.self_replay,
                        "questions": r.questions_used, "bytes": r.reply_bytes,
-                       "checkpoint": r.checkpoint, "wall_s": round(r.wall_s, 3)} for r in reports]}
+                       "checkpoint": r.checkpoint, "wall_s": round(r.wall_s, 3),
+                       "ledger_error": r.ledger_error} for r in reports]}
     if args.format == "json":
         print(json.dumps(out))
     else:
@@ -371,7 +352,11 @@ def cmd_student(args: argparse.Namespace) -> int:
             acc = "-" if st["top1"] is None else f"{st['top1']:.3f}"
             print(f"stage {st['stage']} ({st['teacher']}): {'ok' if st['ok'] else st['error_code']}, "
                   f"top-1 {acc}, {st['bought']} samples bought, {st['bytes']} B")
-    return 0
+    unrecorded = [st for st in out["stages"] if st["ledger_error"]]
+    for st in unrecorded:
+        _log(f"owdl: error [ledger]: stage {st['stage']} ({st['teacher']}) is not in the "
+             f"student's ledger: {st['ledger_error']}")
+    return 2 if unrecorded else 0
 
 
 # -- router / peers / transfer ------------------------------------------------------------
@@ -463,6 +448,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
             ledger.close()
     summary = result.summary()
     summary["transfer_id"] = result.extra.get("transfer_id")
+    summary["ledger_error"] = result.extra.get("ledger_error")
     if result.ok and args.out and result.samples is not None:
         Path(args.out).write_bytes(result.samples.encode(args.codec))
         summary["out"] = args.out
@@ -474,6 +460,9 @@ def cmd_transfer(args: argparse.Namespace) -> int:
               f"(layers: {', '.join(summary['layers'])})" + (f" → {args.out}" if args.out else ""))
     if not result.ok:
         print(f"owdl: error [{result.error_code}]: {result.error_message}", file=sys.stderr)
+        return 2
+    if summary["ledger_error"]:  # received, but this robot's audit trail does not show it
+        print(f"owdl: error [ledger]: {summary['ledger_error']}", file=sys.stderr)
         return 2
     return 0
 

@@ -10,7 +10,7 @@ import pytest
 from owdl_mesh.cli.main import build_parser, main
 from owdl_mesh.errors import ConfigError
 
-SUBCOMMANDS = ["world", "experiment", "questioner", "peer", "router", "peers", "transfer",
+SUBCOMMANDS = ["world", "experiment", "questioner", "model", "peer", "router", "peers", "transfer",
                "audit", "demo"]
 
 
@@ -23,8 +23,9 @@ def test_help_lists_every_subcommand(capsys):
         assert f"    {name}" in out
 
 
-@pytest.mark.parametrize("argv", [[n] for n in SUBCOMMANDS if n not in ("world", "peer", "questioner")]
-                         + [["world", "build"], ["world", "info"], ["peer", "teacher"],
+@pytest.mark.parametrize("argv", [[n] for n in SUBCOMMANDS if n not in ("world", "peer", "questioner", "model")]
+                         + [["world", "build"], ["world", "info"], ["model", "train"], ["model", "info"],
+                            ["peer", "teacher"],
                             ["peer", "student"], ["questioner", "check"], ["questioner", "list"]])
 def test_every_subcommand_has_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -60,11 +61,11 @@ def test_a_closed_pipe_is_not_a_traceback():
 def test_student_views_file_is_checked_before_any_work(tmp_path):
     import numpy as np
 
-    from owdl_mesh.cli.mesh import _load_views
+    from owdl_mesh.cli.model import load_views
 
     good = tmp_path / "v.npz"
     np.savez(good, x=np.zeros((4, 100), np.float32), cls=np.arange(4))
-    x, c = _load_views(str(good), 100)
+    x, c = load_views(str(good), 100)
     assert x.shape == (4, 100) and c.dtype == np.int64
     bad_shape = tmp_path / "b.npz"
     np.savez(bad_shape, x=np.zeros((4, 50), np.float32), cls=np.arange(4))
@@ -75,4 +76,4 @@ def test_student_views_file_is_checked_before_any_work(tmp_path):
     for path, msg in ((tmp_path / "missing.npz", "does not exist"), (bad_shape, r"\(n, 100\)"),
                       (no_cls, "needs arrays"), (nan, "finite")):
         with pytest.raises(ConfigError, match=msg):
-            _load_views(str(path), 100)
+            load_views(str(path), 100)
