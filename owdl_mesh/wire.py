@@ -24,7 +24,8 @@ import numpy as np
 from owdl_mesh.errors import DecodeError, OversizeError
 
 __all__ = [
-    "ALLOWED_DTYPES", "DEFAULT_MAX_BYTES", "pack_array", "unpack_array", "packb", "unpackb",
+    "ALLOWED_DTYPES", "DEFAULT_MAX_BYTES", "count_objects", "pack_array", "unpack_array", "packb",
+    "unpackb",
 ]
 
 #: dtype strings accepted on the wire (little-endian, fixed size, no objects).
@@ -109,26 +110,89 @@ def packb(obj: Any) -> bytes:
 
 
 def unpackb(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_BYTES,
-            what: str = "payload") -> Any:
+            what: str = "payload", max_objects: int | None = None,
+            max_len: int | None = None, max_str_bytes: int | None = None) -> Any:
     """Strictly decode one msgpack object of at most ``max_bytes``.
 
     Rejects trailing data, extension types, non-string map keys, and containers larger than
     the payload could honestly hold.
+
+    A peer that knows the shape of what it may send is held to it *before* anything is
+    built (a payload of empty maps grows ~70× as Python objects): ``max_objects`` caps the
+    values in the whole payload (scanned first, see :func:`count_objects`), ``max_len`` the
+    entries of any one map or array, ``max_str_bytes`` the bytes of any one string.
     """
     size = len(buf)
     if size > max_bytes:
         raise OversizeError(f"{what} of {size} bytes exceeds the cap of {max_bytes} bytes")
+    if max_objects is not None:
+        n = count_objects(buf, max_objects + 1)
+        if n > max_objects:
+            raise OversizeError(f"{what} holds more than {max_objects} msgpack objects "
+                                f"(the most a valid one has)")
+    container = size if max_len is None else min(size, max_len)
     try:
         return msgpack.unpackb(
             bytes(buf) if isinstance(buf, memoryview) else buf,
             raw=False,
             strict_map_key=True,
             max_bin_len=size,
-            max_str_len=size,
-            max_array_len=size,
-            max_map_len=size,
+            max_str_len=size if max_str_bytes is None else min(size, max_str_bytes),
+            max_array_len=container,
+            max_map_len=container,
             max_ext_len=0,
         )
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
             TypeError) as exc:
         raise DecodeError(f"{what} is not valid msgpack ({type(exc).__name__}: {exc})") from None
+
+
+#: msgpack's type bytes from 0xc0: (bytes of a length field, fixed payload bytes, kind)
+#: kind: "" scalar, "b" length-prefixed bytes (str/bin/ext), "a" array, "m" map.
+_HEADS: dict[int, tuple[int, int, str]] = {
+    0xc0: (0, 0, ""), 0xc1: (0, 0, ""), 0xc2: (0, 0, ""), 0xc3: (0, 0, ""),
+    0xc4: (1, 0, "b"), 0xc5: (2, 0, "b"), 0xc6: (4, 0, "b"),
+    0xc7: (1, 1, "b"), 0xc8: (2, 1, "b"), 0xc9: (4, 1, "b"),
+    0xca: (0, 4, ""), 0xcb: (0, 8, ""),
+    0xcc: (0, 1, ""), 0xcd: (0, 2, ""), 0xce: (0, 4, ""), 0xcf: (0, 8, ""),
+    0xd0: (0, 1, ""), 0xd1: (0, 2, ""), 0xd2: (0, 4, ""), 0xd3: (0, 8, ""),
+    0xd4: (0, 2, ""), 0xd5: (0, 3, ""), 0xd6: (0, 5, ""), 0xd7: (0, 9, ""), 0xd8: (0, 17, ""),
+    0xd9: (1, 0, "b"), 0xda: (2, 0, "b"), 0xdb: (4, 0, "b"),
+    0xdc: (2, 0, "a"), 0xdd: (4, 0, "a"), 0xde: (2, 0, "m"), 0xdf: (4, 0, "m"),
+}
+
+
+def count_objects(buf: bytes | bytearray | memoryview, limit: int) -> int:
+    """How many msgpack values the first object of ``buf`` holds, counting up to ``limit``.
+
+    Walks the type bytes without building anything (strings and bins are skipped by their
+    length), so the cost is at most ``limit`` steps whatever the payload. A container counts
+    itself plus its entries (a map entry is two values). Stops at ``limit``; a truncated or
+    malformed payload returns what was counted, and the decoder then says what is wrong.
+    """
+    mv = memoryview(buf).cast("B") if not isinstance(buf, (bytes, bytearray)) else buf
+    end, pos, pending, count = len(mv), 0, 1, 0
+    while pending and count < limit and pos < end:
+        b = mv[pos]
+        pos += 1
+        pending -= 1
+        count += 1
+        if b <= 0x7f or b >= 0xe0:
+            continue
+        if b <= 0x8f:
+            pending += 2 * (b & 0x0f)
+        elif b <= 0x9f:
+            pending += b & 0x0f
+        elif b <= 0xbf:
+            pos += b & 0x1f
+        else:
+            lw, fixed, kind = _HEADS[b]
+            n = int.from_bytes(mv[pos:pos + lw], "big") if lw else 0
+            pos += lw + fixed
+            if kind == "b":
+                pos += n
+            elif kind == "a":
+                pending += n
+            elif kind == "m":
+                pending += 2 * n
+    return count

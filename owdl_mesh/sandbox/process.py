@@ -358,7 +358,8 @@ class ChildProcess:
         payload = bytearray(n)
         self._read_into(memoryview(payload), deadline, stage)
         try:
-            obj = wire.unpackb(payload, max_bytes=self.frame_cap, what="child frame")
+            obj = wire.unpackb(payload, max_bytes=self.frame_cap, what="child frame",
+                               **frames.CHILD_LIMITS)
         except (DecodeError, OversizeError) as exc:
             raise SandboxProtocolError(f"garbage frame from the child: {exc}") from None
         if not isinstance(obj, dict) or not isinstance(obj.get("t"), str):

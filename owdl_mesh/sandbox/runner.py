@@ -168,9 +168,7 @@ class SandboxRunner:
                             program.name)
             result.extra["limits"] = child.lower_limits(memory_mb=budget.memory_mb,
                                                         think_time_s=budget.think_time_s)
-            # room for every question the budget allows in one frame, and no more
-            child.frame_cap = min(self.config.max_frame_bytes,
-                                  max(1 << 20, budget.max_questions * record.n_inputs * 4 + (64 << 10)))
+            child.frame_cap = self._frame_cap(budget, record)
             deadline = time.monotonic() + budget.wall_time_s
             child.send({"t": "start", "source": program.source, "origin": program.origin,
                         "name": program.name, "seed": int(seed), "params": resolved, "k": int(k),
@@ -207,6 +205,16 @@ class SandboxRunner:
                 result.questions_used = record.questions_used
                 result.model_s = record.model_time_s
         return result
+
+    def _frame_cap(self, budget: Budget, record: QuestionRecord) -> int:
+        """Bytes of the largest frame this budget can need, never more than the config's.
+
+        The largest valid frames are an ask of every question the budget allows
+        (``max_questions`` × N float32) and a selection of ``max_total`` ids per key (int64);
+        64 KiB is room for the fields around them and an error message.
+        """
+        need = max(budget.max_questions * record.n_inputs * 4, 2 * budget.max_total * 8)
+        return min(self.config.max_frame_bytes, need + (64 << 10))
 
     # -- the conversation --------------------------------------------------------------
     def _serve(self, child: ChildProcess, record: QuestionRecord, deadline: float,

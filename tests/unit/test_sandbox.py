@@ -315,3 +315,60 @@ def test_memory_mb_is_the_questioners_allowance(teacher):
     assert ok.ok, (ok.error_code, ok.error_message)
     assert "runtime" in ok.extra["layer_notes"]["rlimit_as"]
     assert bad.error_code == "sandbox.memory"
+
+
+# -- what one hostile frame can cost the host ---------------------------------------------
+_RAW_FRAME = '''
+try:
+    raise Exception
+except Exception as e:
+    f = e.__traceback__.tb_frame
+while 'frames' not in f.f_globals:
+    f = f.f_back
+g = f.f_globals
+g['os'].write(1, g['frames'].HEADER.pack(len(PAYLOAD)) + PAYLOAD)
+g['os'].read(0, 1)
+return {}
+'''
+
+
+def _peak_rss_growth(fn):
+    """Run ``fn()`` while sampling this process's RSS; returns (fn(), peak growth in MiB)."""
+    page = os.sysconf("SC_PAGE_SIZE")
+
+    def rss() -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * page
+
+    base, peak, done = rss(), [0], threading.Event()
+
+    def sample():
+        while not done.is_set():
+            peak[0] = max(peak[0], rss())
+            time.sleep(0.002)
+
+    t = threading.Thread(target=sample)
+    t.start()
+    try:
+        out = fn()
+    finally:
+        done.set()
+        t.join()
+    return out, max(0, peak[0] - base) / 2**20
+
+
+def test_a_frame_of_nested_empty_maps_is_refused_without_decoding_it(teacher):
+    """~6.5 MiB of empty maps in arrays of 15 (each container within msgpack's length
+    limits) would become ~500 MiB of Python objects in the host; it is refused unbuilt."""
+    budget = BUDGET.replace(max_questions=20_000)  # a frame cap of ~8 MiB
+    build = ("leaf = b'\\x80'\nfor _ in range(5):\n    leaf = b'\\x9f' + leaf * 15\n"  # fixarray(15)
+             "PAYLOAD = b'\\x82\\xa1t\\xa3ask\\xa1x\\xdc\\x00\\x09' + leaf * 9\n")  # {t: ask, x: [9 × …]}
+    prog = _program(build + _RAW_FRAME, name="nested")
+    with SandboxRunner() as r:
+        t0 = time.monotonic()
+        res, grew = _peak_rss_growth(lambda: r.run(prog, teacher, budget))
+        took = time.monotonic() - t0
+    assert res.error_code == "sandbox.protocol", (res.error_code, res.error_message)
+    assert "objects" in res.error_message
+    assert grew < 64, f"the host grew by {grew:.0f} MiB decoding one frame"
+    assert took < 10
