@@ -190,7 +190,8 @@ def _describe(path: str) -> dict[str, Any]:
     m = MLPLocalizer.load(path).meta
     return {"file": str(path), "kind": m.kind, "classes": list(m.classes), "session": m.session,
             "lineage": list(m.lineage), "n_inputs": m.n_inputs, "n_classes": m.n_classes,
-            "hidden": m.hidden, "rank_depth": m.rank_depth, "kinds": list(m.kinds)}
+            "hidden": m.hidden, "rank_depth": m.rank_depth, "kinds": list(m.kinds),
+            "stages": list(m.extra.get("stages", []))}
 
 
 def _print(info: dict[str, Any], fmt: str) -> None:
@@ -202,6 +203,10 @@ def _print(info: dict[str, Any], fmt: str) -> None:
             ("classes", ",".join(map(str, info["classes"])) or "-"),
             ("session", info["session"] or "-"), ("lineage", " → ".join(info["lineage"]) or "-"),
             ("answers", ", ".join(info["kinds"]) + f" (ranks of depth {info['rank_depth']})")]
+    for st in info["stages"]:
+        rows.append((f"stage {st['stage']}", f"{st['samples']} samples from {st['teacher']} by "
+                     f"{st['questioner']} ({st['kind']}, T={st['T']}, T'={st['T_prime']}, "
+                     f"{st['reply_bytes']} B)"))
     if "train_views" in info:
         rows += [("trained on", f"{info['train_views']} views ({info['source']}), "
                                 f"top-1 on them {info['train_top1']:.3f}")]

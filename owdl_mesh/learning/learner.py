@@ -27,6 +27,7 @@ from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
 from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.localizers.mlp import MLPLocalizer
+from owdl_mesh.localizers.model_file import ModelMeta
 from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card, TeacherLink, choose_questioner, pick_kind, refusal
@@ -107,6 +108,9 @@ class StageReport:
     #: (``None`` when no questioner fitted its card).
     questioner: str | None = None
     codec: str | None = None
+    #: Why the student's ledger has no row for this stage's transfer (``None``: recorded);
+    #: see :func:`owdl_mesh.service.client.run_transfer`.
+    ledger_error: str | None = None
 
     @property
     def reply_bytes(self) -> int:
@@ -261,7 +265,7 @@ class ContinualLearner:
                                 plan)
         bought = result.samples
         try:
-            new, data, remembered, losses, ev, path = self._learn(teacher, stage, bought,
+            new, data, remembered, losses, ev, path = self._learn(teacher, stage, result,
                                                                    (s_self, s_balance, s_distil), plan)
         except LearningError as exc:  # nothing to distil / diverged: keep the student
             return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan)
@@ -271,7 +275,8 @@ class ContinualLearner:
                              evaluation=ev, checkpoint=None if path is None else str(path),
                              losses=losses, wall_s=time.monotonic() - t0,
                              params_bytes=int(result.extra.get("params_bytes", 0)),
-                             questioner=plan.program.name, codec=plan.codec)
+                             questioner=plan.program.name, codec=plan.codec,
+                             ledger_error=result.extra.get("ledger_error"))
         self.reports.append(report)
         self._emit("stage_end", stage, ok=True)
         return report
@@ -286,14 +291,17 @@ class ContinualLearner:
                              classes=tuple(self.student.meta.classes), evaluation=self.evaluate(self.student),
                              wall_s=time.monotonic() - t0,
                              questioner=None if plan is None else plan.program.name,
-                             codec=None if plan is None else plan.codec)
+                             codec=None if plan is None else plan.codec,
+                             ledger_error=result.extra.get("ledger_error"))
         self.reports.append(report)
         self._emit("stage_end", stage, ok=False)
         return report
 
-    def _learn(self, teacher: TeacherLink, stage: int, bought: SampleSet,
+    def _learn(self, teacher: TeacherLink, stage: int, result: TransferResult,
                seeds: tuple[int, int, int], plan: Plan) -> tuple[Any, ...]:
         s_self, s_balance, s_distil = seeds
+        assert result.samples is not None
+        bought = result.samples
         covered = set(int(c) for c in np.unique(bought.cls))
         card_classes = teacher.card().classes
         if card_classes is not None:
@@ -310,13 +318,27 @@ class ContinualLearner:
             data = self.balance(data, seed=s_balance)
         self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
         new, losses = self.distil(data, seed=s_distil)
-        new.meta = new.meta.evolve(step=f"stage{stage}:{plan.program.name}@{teacher.robot_id}")
+        new.meta = self._lineage(new.meta, stage, teacher, plan, result)
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)
         self._emit("evaluate", stage, top1=None if ev is None else ev.top1)
         path = self.checkpoint(new, stage)
         self._emit("checkpoint", stage, path=None if path is None else str(path))
         return new, data, remembered, losses, ev, path
+
+    def _lineage(self, meta: ModelMeta, stage: int, teacher: TeacherLink, plan: Plan,
+                 result: TransferResult) -> ModelMeta:
+        """``meta`` with this stage in its lineage: a step name, and in ``extra["stages"]``
+        the record of what was bought from whom (teacher, questioner, budget, bytes)."""
+        record = {"stage": stage, "teacher": teacher.robot_id, "questioner": plan.program.name,
+                  "questioner_sha256": plan.program.sha256, "kind": plan.kind, "codec": plan.codec,
+                  "T": result.budget.max_per_class, "T_prime": result.budget.max_questions,
+                  "samples": len(result.samples) if result.samples is not None else 0,
+                  "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
+                  "transfer_id": result.extra.get("transfer_id")}
+        stages = [*self.student.meta.extra.get("stages", []), record]
+        meta = meta.evolve(step=f"stage{stage}:{plan.program.name}@{teacher.robot_id}")
+        return dataclasses.replace(meta, extra={**meta.extra, "stages": stages})
 
     # -- hooks ------------------------------------------------------------------------------
     def plan(self, card: Card) -> Plan:

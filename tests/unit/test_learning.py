@@ -114,7 +114,7 @@ def test_label_answers_fall_back_to_hard_labels():
     assert rep.ok and rep.transfer["per_class"] and learner.student is not student
 
 
-def test_plan_picks_a_questioner_and_codec_per_teacher_card():
+def test_plan_picks_a_questioner_and_codec_per_teacher_card(tmp_path):
     """One learner, several questioners: each teacher gets the first its card can serve."""
     student, teachers, test = _world()
     from owdl_mesh.localizers import LabelOnlyLocalizer
@@ -129,6 +129,13 @@ def test_plan_picks_a_questioner_and_codec_per_teacher_card():
     assert plans == [("entropy", "probs", "compact8"), ("rr", "label", "plain")]
     assert [(r.questioner, r.codec, r.ok) for r in reports] == [("entropy", "compact8", True),
                                                                ("rr", "plain", True)]
+    # the model carries what it learned from whom, through a save and a load
+    stages = learner.student.meta.extra["stages"]
+    assert [(st["stage"], st["teacher"], st["questioner"], st["kind"], st["T"]) for st in stages] == [
+        (1, "t2", "entropy", "probs", 5), (2, "lab", "rr", "label", 5)]
+    assert stages[0]["samples"] == reports[0].bought and stages[0]["transfer_id"]
+    learner.student.save(tmp_path / "s.pt")
+    assert MLPLocalizer.load(tmp_path / "s.pt").meta.extra["stages"] == stages
     only_entropy = ContinualLearner(student, ["entropy"], Budget(max_per_class=5), CFG, evaluation=test)
     rep = only_entropy.stage(lab, 1)
     assert not rep.ok and rep.error_code == "questioner.kind" and rep.questioner is None
