@@ -31,7 +31,7 @@ _ID = re.compile(ID_PATTERN)
 
 def check_id(value: str, what: str) -> str:
     """``value`` if it is a valid id (one key chunk, no wildcards), else ConfigError."""
-    if not isinstance(value, str) or not _ID.match(value):
+    if not isinstance(value, str) or not _ID.fullmatch(value):
         raise ConfigError(f"{what} must match {ID_PATTERN} (got {value!r})")
     return value
 
@@ -56,7 +56,7 @@ def alive_pattern(fleet: str) -> str:
 
 def robot_of_alive(key: str) -> str | None:
     parts = str(key).split("/")
-    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "alive" and _ID.match(parts[2]):
+    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "alive" and _ID.fullmatch(parts[2]):
         return parts[2]
     return None
 
@@ -71,6 +71,6 @@ def requester_of_key(key: str, fleet: str, robot: str, op: str) -> str | None:
     if k == base:
         return None
     rest = k[len(base) + 1:] if k.startswith(base + "/") else None
-    if rest is None or "/" in rest or not _ID.match(rest):
+    if rest is None or "/" in rest or not _ID.fullmatch(rest):
         raise ConfigError(f"query key {k!r} is not {base} or {base}/<requester id>")
     return rest

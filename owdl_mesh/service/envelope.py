@@ -190,7 +190,7 @@ _REQUEST_KEYS = frozenset(Request.model_fields)
 
 
 def _is_id(v: Any) -> bool:
-    return type(v) is str and _ID.match(v) is not None
+    return type(v) is str and _ID.fullmatch(v) is not None
 
 
 def _fast_localize(obj: dict[str, Any]) -> Request | None:
@@ -283,7 +283,7 @@ def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | None:
     elif kind == "end":
         if (obj.keys() == _END_KEYS and _is_id(obj["request_id"]) and type(obj["parts"]) is int
                 and obj["parts"] >= 0 and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
-                and type(obj["sha256"]) is str and _HEX64.match(obj["sha256"])):
+                and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
             return EndFrame.model_construct(**obj)
     return None
 

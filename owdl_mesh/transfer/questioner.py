@@ -161,7 +161,7 @@ def check_source(source: str, origin: str = "<memory>") -> dict[str, Any]:
     if len(run_def.args.args) != 2 or run_def.args.vararg or run_def.args.kwonlyargs:
         raise QuestionerCheckError(f"{origin}:{run_def.lineno}: `run` must take exactly (teacher, rng)")
     name = meta.get("NAME")
-    if not isinstance(name, str) or not _NAME_RE.match(name):
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
         raise QuestionerCheckError(f"{origin}: NAME must be a short lowercase name (got {name!r})")
     accepts = meta.get("ACCEPTS")
     if isinstance(accepts, str):

@@ -151,3 +151,21 @@ def test_hot_paths_build_what_the_schema_builds():
     for body, match in [({"x": {}, "kind": "probz"}, "kind"), ({"x": [], "kind": "probs"}, "x")]:
         with pytest.raises(DecodeError, match=match):
             env.decode_request(wire.packb({**obj, "body": body}))
+
+
+def test_ids_and_names_with_a_trailing_newline_are_refused():
+    """Python's ``$`` matches before a final newline: every id/name check must be a full match."""
+    from owdl_mesh.errors import ConfigError, QuestionerCheckError
+    from owdl_mesh.service import envelope as env
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+
+    with pytest.raises(ConfigError):
+        keys.check_id("robot\n", "robot id")
+    body = {"x": wire.pack_array(np.zeros((1, 100), np.float32)), "kind": "probs"}
+    for field in ("request_id", "requester"):
+        ids = {"request_id": "r1", "requester": "s1", field: "evil\n"}
+        with pytest.raises(DecodeError, match=field):
+            env.decode_request(wire.packb({"proto": "owdl", "v": 1, "op": "localize", **ids, "body": body}))
+    src = 'NAME = "evil\\n"\nACCEPTS = ("probs",)\n\ndef run(teacher, rng):\n    return {"history": []}\n'
+    with pytest.raises(QuestionerCheckError, match="NAME"):
+        QuestionerProgram.from_source(src, origin="t.py")
