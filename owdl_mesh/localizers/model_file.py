@@ -15,9 +15,11 @@ the new one, never a torn one.
 from __future__ import annotations
 
 import dataclasses
+import glob
 import json
 import os
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -96,6 +98,7 @@ def atomic_write(path: str | os.PathLike[str], write: Any) -> Path:
         except FileNotFoundError:
             pass
         raise
+    _sweep_abandoned(target)
     try:  # make the rename itself durable
         dfd = os.open(target.parent, os.O_RDONLY)
         try:
@@ -105,6 +108,25 @@ def atomic_write(path: str | os.PathLike[str], write: Any) -> Path:
     except OSError:
         pass
     return target
+
+
+#: A temp file of a write that is older than this was abandoned (its writer was killed).
+ABANDONED_TMP_S = 600.0
+
+
+def _sweep_abandoned(target: Path) -> None:
+    """Remove temp files that killed writers of ``target`` left behind (``.<name>.*.tmp``).
+
+    Only ones untouched for :data:`ABANDONED_TMP_S`: a live writer's file is never older
+    than its write.
+    """
+    horizon = time.time() - ABANDONED_TMP_S
+    for tmp in target.parent.glob(f".{glob.escape(target.name)}.*.tmp"):
+        try:
+            if tmp.stat().st_mtime < horizon:
+                tmp.unlink()
+        except OSError:
+            pass  # gone already, or not ours to remove
 
 
 def save_model_file(path: str | os.PathLike[str], meta: ModelMeta,

@@ -148,3 +148,23 @@ def test_mlp_answers_read_only_questions_as_decoded_off_the_wire(trained):
     ro = wire.unpack_array(wire.pack_array(x), "x")
     assert not ro.flags.writeable
     np.testing.assert_array_equal(m.answer(ro, "probs"), m.answer(x.copy(), "probs"))
+
+
+def test_a_save_sweeps_temp_files_that_killed_writers_left(tmp_path):
+    """Issue 11.9: checkpoints interrupted by SIGKILL left .stage-N.pt.*.tmp files forever."""
+    import os
+    import time
+
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+
+    target = tmp_path / "stage-1.pt"
+    stale, fresh = tmp_path / ".stage-1.pt.abc.tmp", tmp_path / ".stage-1.pt.def.tmp"
+    other = tmp_path / ".stage-2.pt.xyz.tmp"
+    for p in (stale, fresh, other):
+        p.write_bytes(b"x" * 10)
+    old = time.time() - 3600
+    os.utime(stale, (old, old))
+    os.utime(other, (old, old))
+    MLPLocalizer(100, 100, 8, seed=0).save(target)
+    assert target.is_file() and not stale.exists()
+    assert fresh.exists() and other.exists()  # a live writer's file, another target's file
