@@ -247,7 +247,12 @@ class Ledger:
 
     def _checkpoint(self) -> None:
         # copy the WAL into the main file now, so the .db alone holds every committed row
-        busy, wal, done = self._db.execute("PRAGMA wal_checkpoint(FULL)").fetchone()
+        try:
+            busy, wal, done = self._db.execute("PRAGMA wal_checkpoint(FULL)").fetchone()
+        except sqlite3.Error as exc:  # the row is committed (in the WAL): not a failed append
+            log.warning("ledger %s: checkpoint failed (%s); the rows are committed in the WAL "
+                        "and the next append retries", self.path, exc)
+            return
         if busy or done < wal:
             log.warning("ledger %s: checkpoint incomplete (%s of %s WAL frames; a reader held "
                         "it); the rows are committed and the next append retries", self.path,
@@ -294,11 +299,19 @@ class Ledger:
                         "DO UPDATE SET value = excluded.value", (h,))
                     self._db.execute("COMMIT")
                 except BaseException:
-                    self._db.execute("ROLLBACK")
+                    # SQLite has already rolled back after SQLITE_FULL/IOERR; a ROLLBACK then
+                    # fails ("no transaction is active") and would hide the real cause
+                    if self._db.in_transaction:
+                        try:
+                            self._db.execute("ROLLBACK")
+                        except sqlite3.Error:
+                            log.exception("ledger %s: rollback failed", self.path)
                     raise
-                self._checkpoint()
             except sqlite3.Error as exc:
-                raise LedgerError(f"cannot append to ledger {self.path}: {exc}") from None
+                raise LedgerError(f"cannot append to ledger {self.path}: {exc} "
+                                  f"({getattr(exc, 'sqlite_errorname', type(exc).__name__)}); "
+                                  f"the row was not written") from None
+            self._checkpoint()
         return dataclasses.replace(entry, seq=seq, hash=h)
 
     # -- reading ---------------------------------------------------------------------

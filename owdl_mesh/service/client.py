@@ -13,12 +13,13 @@ result document.
 
 from __future__ import annotations
 
+import logging
 import time
 import uuid
 from collections.abc import Callable
 from typing import Any
 
-from owdl_mesh.errors import OwdlError
+from owdl_mesh.errors import LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.service.replies import TransferReply
 from owdl_mesh.transfer.budget import Budget
@@ -26,6 +27,8 @@ from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
 
 __all__ = ["new_transfer_id", "transfer_body", "run_transfer"]
+
+log = logging.getLogger("owdl_mesh.service.client")
 
 
 def new_transfer_id() -> str:
@@ -53,6 +56,11 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     teacher's question width (its card), read only when samples arrive. The outcome —
     samples, refusal, dead peer, timeout, bad reply — is the returned result (its
     ``extra["transfer_id"]`` set) and, when ``ledger`` is given, one student row.
+
+    A student row that cannot be written (disk full, read-only file) does not raise either:
+    the result keeps what arrived (its samples were sent and billed) and carries the
+    :class:`LedgerError` message in ``extra["ledger_error"]``, which callers must treat as
+    a failure to report (the CLI exits non-zero).
     """
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
@@ -66,9 +74,14 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         result = TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
                                 budget=requested, granted=False, error_code=exc.code,
                                 error_message=str(exc), wall_s=time.monotonic() - t0)
-    if ledger is not None:
-        ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
-                                              robot_id=student, teacher_id=teacher,
-                                              student_id=student, requested=requested))
     result.extra["transfer_id"] = transfer_id
+    if ledger is not None:
+        try:
+            ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
+                                                  robot_id=student, teacher_id=teacher,
+                                                  student_id=student, requested=requested))
+        except LedgerError as exc:
+            log.error("student %s: transfer %s from %s is not in its ledger: %s", student,
+                      transfer_id, teacher, exc)
+            result.extra["ledger_error"] = str(exc)
     return result

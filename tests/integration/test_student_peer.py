@@ -56,3 +56,36 @@ def test_student_moves_on_past_a_refusing_teacher(tmp_path):
     with Ledger(tmp_path / "ta.db", readonly=True) as ta, Ledger(tmp_path / "s.db", readonly=True) as sl:
         assert [e.error_code for e in ta.entries()] == ["budget.exceeded"]  # on both books
         assert reconcile(ta, sl).ok
+
+
+def test_a_transfer_the_student_cannot_ledger_is_reported_and_fails_the_command(tmp_path):
+    """``owdl transfer --ledger`` whose disk fills mid-transfer: samples shown, exit 2, cause named."""
+    import resource
+
+    from mesh_peers import SLOW_QUESTIONER
+
+    (tmp_path / "slow.py").write_text(SLOW_QUESTIONER)
+    port = free_port()
+    with TeacherProcess("t", port, tmp_path / "t.db", extra=("--max-questions", "10000000")) as t:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "owdl_mesh.cli.main", "transfer", "--from", "t", "--fleet",
+             "itest", "--robot", "s", "--questioner", str(tmp_path / "slow.py"), "--kind", "label",
+             "--max-questions", "20000", "--ledger", str(tmp_path / "s.db"), "--format", "json",
+             "-e", endpoint(port), "--no-multicast-scouting"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            t.wait_log("started")  # the student's ledger is open; its transfer is being served
+            # from now on the student's files cannot grow: a full disk, as the kernel reports it
+            resource.prlimit(p.pid, resource.RLIMIT_FSIZE, (1, 1))
+            out, err = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert p.returncode == 2, err[-2000:]
+    summary = json.loads(out)
+    assert summary["ok"] and summary["samples"] > 0  # what was sent is not thrown away
+    # EFBIG from the kernel: SQLite's own name for it, not "cannot rollback"
+    assert "(SQLITE_IOERR_WRITE); the row was not written" in summary["ledger_error"]
+    assert "cannot rollback" not in err
+    assert "owdl: error [ledger]" in err

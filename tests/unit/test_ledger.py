@@ -213,3 +213,22 @@ def test_audit_export_is_a_verified_self_contained_copy(tmp_path, capsys):
         assert copy.verify() == 4
     assert main(["audit", str(path), "--export", str(out)]) == 2  # never overwrites
     assert "already exists" in capsys.readouterr().err
+
+
+# -- write failures are loud (issue 11.5) ---------------------------------------------------
+
+@pytest.mark.parametrize("pragma,cause", [
+    ("max_page_count = {pages}", "database or disk is full"),  # a full disk, at this file's size
+    ("query_only = ON", "readonly"),  # a ledger that can no longer be written
+])
+def test_a_failed_append_names_the_real_cause(tmp_path, pragma, cause):
+    with Ledger(tmp_path / "l.db") as led:
+        led.append(_entry("a"))
+        pages = led._db.execute("PRAGMA page_count").fetchone()[0]
+        led._db.execute("PRAGMA " + pragma.format(pages=pages))
+        with pytest.raises(LedgerError, match=f"{cause}.*the row was not written") as info:
+            for i in range(50):  # the next page the chain needs is refused
+                led.append(_entry(f"x{i}", questioner="q" * 2000))
+        assert "cannot rollback" not in str(info.value)
+        led._db.execute("PRAGMA query_only = OFF")
+        assert led.verify() == len(led.entries())  # what was committed still verifies

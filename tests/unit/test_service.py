@@ -191,3 +191,28 @@ def test_localize_never_sends_invalid_answers():
     with pytest.raises(DataError, match="returned invalid probs"):
         link.localize(random_rr(np.random.default_rng(1), 3), "probs")
     assert link.localize(random_rr(np.random.default_rng(1), 3), "label").shape == (3,)
+
+
+def _readonly(led: Ledger, on: bool = True) -> Ledger:
+    """``led`` as a read-only file or a dead disk leaves it: SQLite refuses every write."""
+    led._db.execute(f"PRAGMA query_only = {'ON' if on else 'OFF'}")
+    return led
+
+
+def test_a_ledger_that_cannot_be_written_is_loud_on_both_sides(tmp_path):
+    budget = Budget(max_questions=200, max_per_class=3, max_total=50)
+    rr = load_questioner("rr")
+    with Ledger(tmp_path / "t.db") as tl, Ledger(tmp_path / "s.db") as sl:
+        # the teacher cannot record a served transfer: no samples leave, the refusal says why
+        r = LocalTeacher("t1", _model(), CAPS, ledger=_readonly(tl), student_ledger=sl,
+                         requester="s1").transfer(rr, budget)
+        assert not r.ok and r.samples is None
+        assert r.error_code == "ledger" and "readonly database" in r.error_message
+        assert tl.entries() == []
+        # the student cannot record what it received: the samples stay, the result says so
+        _readonly(tl, False)
+        r = LocalTeacher.serving(TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=tl),
+                                 student_ledger=_readonly(sl), requester="s1").transfer(rr, budget)
+        assert r.ok and len(r.samples) > 0
+        assert "readonly database" in r.extra["ledger_error"]
+        assert [e.outcome for e in tl.entries()] == ["ok"]
