@@ -22,6 +22,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("ledger", help="ledger file (SQLite)")
     p.add_argument("--against", metavar="LEDGER",
                    help="the other side's ledger: reconcile the two by transfer id")
+    p.add_argument("--teacher-id", metavar="ID",
+                   help="with --against: the teacher's robot id (default: its ledger's owner)")
+    p.add_argument("--student-id", metavar="ID",
+                   help="with --against: the student's robot id (default: its ledger's owner; "
+                   "needed when the student's ledger is empty or was lost)")
     p.add_argument("--export", metavar="OUT.db",
                    help="write a verified, self-contained copy of LEDGER to a new file")
     p.add_argument("--format", choices=("text", "json"), default="text",
@@ -29,8 +34,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=cmd_audit)
 
 
-def audit(path: str, against: str | None = None, export: str | None = None) -> dict[str, Any]:
+def audit(path: str, against: str | None = None, export: str | None = None, *,
+          teacher_id: str | None = None, student_id: str | None = None) -> dict[str, Any]:
     """The audit report of ``path`` (and of its reconciliation with ``against``) as a dict.
+
+    ``teacher_id``/``student_id``: the two robots reconciled (default: each ledger's owner,
+    :func:`~owdl_mesh.ledger.reconcile`).
 
     ``export``: also copy ``path`` there (:meth:`Ledger.export`); the report's ``export``
     names it and its verified row count.
@@ -53,14 +62,16 @@ def audit(path: str, against: str | None = None, export: str | None = None) -> d
                 out["against"] = {"ledger": against, "rows": other.verify()}
                 roles = {e.role for e in entries}
                 t, s = (led, other) if "teacher" in roles else (other, led)
-                out["reconciliation"] = reconcile(t, s).to_dict()
+                out["reconciliation"] = reconcile(t, s, teacher_id=teacher_id,
+                                                  student_id=student_id).to_dict()
     return out
 
 
 def cmd_audit(args: argparse.Namespace) -> int:
     from owdl_mesh.errors import LedgerError
 
-    report = audit(args.ledger, args.against, args.export)
+    report = audit(args.ledger, args.against, args.export, teacher_id=args.teacher_id,
+                   student_id=args.student_id)
     rec = report.get("reconciliation")
     if args.format == "json":
         print(json.dumps(report))
@@ -76,9 +87,15 @@ def cmd_audit(args: argparse.Namespace) -> int:
         if report["per_class"]:
             print("samples per class: " + ", ".join(f"{c}:{n}" for c, n in report["per_class"].items()))
         if rec is not None:
-            print(f"reconciled with {args.against}: {rec['matched']} transfers agree"
-                  + ("" if rec["ok"] else f"; only here/there: {rec['only_teacher']} / "
-                     f"{rec['only_student']}; mismatches: {len(rec['mismatches'])}"))
+            print(f"reconciled teacher {rec['teacher_id']} with student {rec['student_id']} "
+                  f"({args.against}): {rec['matched']} transfers agree"
+                  + ("" if rec["ok"] else f"; delivered only on the teacher / only on the "
+                     f"student: {rec['only_teacher']} / {rec['only_student']}; mismatches: "
+                     f"{len(rec['mismatches'])}"))
+            for side in ("teacher", "student"):
+                if rec[f"failed_only_{side}"]:
+                    print(f"failed transfers only the {side} recorded (not a discrepancy): "
+                          f"{', '.join(rec[f'failed_only_{side}'])}")
     if rec is not None and not rec["ok"]:
         raise LedgerError(f"ledgers {args.ledger} and {args.against} disagree: "
                           f"{len(rec['mismatches'])} mismatching, {len(rec['only_teacher'])} only on "

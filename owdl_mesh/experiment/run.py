@@ -110,7 +110,8 @@ def _audit(link: Any, student_ledger: Any) -> None:
     from owdl_mesh.errors import LedgerError
     from owdl_mesh.ledger import reconcile
 
-    rec = reconcile(link.service.ledger, student_ledger)
+    rec = reconcile(link.service.ledger, student_ledger, teacher_id=link.robot_id,
+                    student_id=link.requester)
     if not rec.ok:
         raise LedgerError(f"ledgers of teacher {link.robot_id} and the student disagree: "
                               f"{rec.to_dict()}")

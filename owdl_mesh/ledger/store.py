@@ -293,6 +293,8 @@ class Ledger:
                         f"INSERT INTO transfers ({', '.join(_COLUMNS)}, hash) "
                         f"VALUES ({', '.join('?' * (len(_COLUMNS) + 1))})", [*values, h])
                     seq = cur.lastrowid
+                    self._db.execute("INSERT OR IGNORE INTO meta (key, value) "
+                                     "VALUES ('robot', ?)", (entry.robot_id,))
                     self._db.execute(
                         "INSERT INTO meta (key, value) VALUES ('rows', "
                         "(SELECT COUNT(*) FROM transfers)), ('head', ?) ON CONFLICT (key) "
@@ -352,6 +354,16 @@ class Ledger:
             fields["layers"] = tuple(row["layers"])
             out.append(LedgerEntry(**fields, seq=seq, hash=h))
         return out
+
+    @property
+    def robot_id(self) -> str | None:
+        """The robot that owns this ledger: ``meta``'s ``robot`` (set by the first append),
+        else the one ``robot_id`` of its rows (older ledgers); ``None`` when it is empty."""
+        rows, meta = self._read()
+        if "robot" in meta:
+            return meta["robot"]
+        ids = {r[1 + _COLUMNS.index("robot_id")] for r in rows}
+        return ids.pop() if len(ids) == 1 else None
 
     def has_transfer(self, transfer_id: str, role: str | None = None) -> bool:
         """Whether a row with ``transfer_id`` (and ``role``, if given) exists (indexed)."""
@@ -447,41 +459,69 @@ class Ledger:
 
 @dataclass(frozen=True, kw_only=True)
 class Reconciliation:
-    """Result of :func:`reconcile`. ``ok`` when both sides agree on every shared transfer
-    and neither has a successful transfer the other lacks."""
+    """Result of :func:`reconcile` between robots ``teacher_id`` and ``student_id``.
 
+    ``only_teacher``/``only_student``: successful transfers one side lacks (discrepancies).
+    ``failed_only_teacher``/``failed_only_student``: failed transfers only one side recorded
+    — labelled, not discrepancies (a request that never reached the teacher, a refusal whose
+    requester died). ``ok`` when both sides agree on every shared transfer and neither has a
+    successful transfer the other lacks.
+    """
+
+    teacher_id: str
+    student_id: str
     matched: int
     only_teacher: tuple[str, ...]
     only_student: tuple[str, ...]
     mismatches: tuple[dict[str, Any], ...]
+    failed_only_teacher: tuple[str, ...] = ()
+    failed_only_student: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
         return not (self.only_teacher or self.only_student or self.mismatches)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"ok": self.ok, "matched": self.matched, "only_teacher": list(self.only_teacher),
-                "only_student": list(self.only_student), "mismatches": list(self.mismatches)}
+        return {"ok": self.ok, "teacher_id": self.teacher_id, "student_id": self.student_id,
+                "matched": self.matched, "only_teacher": list(self.only_teacher),
+                "only_student": list(self.only_student), "mismatches": list(self.mismatches),
+                "failed_only_teacher": list(self.failed_only_teacher),
+                "failed_only_student": list(self.failed_only_student)}
 
 
 _AGREE = ("teacher_id", "student_id", "questioner_sha256", "granted", "samples", "per_class",
           "bytes", "outcome")
 
 
-def reconcile(teacher: Ledger, student: Ledger) -> Reconciliation:
+def _owner(ledger: Ledger, given: str | None, role: str) -> str:
+    robot = given or ledger.robot_id
+    if robot is None:
+        raise LedgerError(f"cannot tell which robot owns the {role}'s ledger {ledger.path} (it is "
+                          f"empty and names no robot); give the {role}'s id explicitly "
+                          f"(owdl audit --{role}-id ID)")
+    return robot
+
+
+def reconcile(teacher: Ledger, student: Ledger, *, teacher_id: str | None = None,
+              student_id: str | None = None) -> Reconciliation:
     """Match a teacher's ledger against a student's by ``transfer_id``.
 
+    The two robots are ``teacher_id`` and ``student_id`` when given, else each ledger's
+    owner (:attr:`Ledger.robot_id`) — never guessed from the other side's rows, so an empty
+    or replaced student ledger does not reconcile "ok" against a teacher that served it.
     Only rows between the two robots are compared (a teacher serves many students, a
-    student meets many teachers). Fields that must agree: :data:`_AGREE`. A failed
-    transfer the teacher never saw (e.g. a dead peer) is not a discrepancy; a successful
-    one is.
+    student meets many teachers). Fields that must agree: :data:`_AGREE`.
+
+    Raises
+    ------
+    LedgerError
+        When an id is not given and its ledger cannot name its owner (empty, no meta).
     """
-    t_rows = [e for e in teacher.entries() if e.role == "teacher"]
-    s_rows = [e for e in student.entries() if e.role == "student"]
-    t_ids = {e.robot_id for e in t_rows}
-    s_ids = {e.robot_id for e in s_rows}
-    t_map = {e.transfer_id: e for e in t_rows if e.student_id in s_ids}
-    s_map = {e.transfer_id: e for e in s_rows if e.teacher_id in t_ids}
+    t_id, s_id = _owner(teacher, teacher_id, "teacher"), _owner(student, student_id, "student")
+    t_map = {e.transfer_id: e for e in teacher.entries() if e.role == "teacher"
+             and e.robot_id == t_id and e.student_id == s_id}
+    s_map = {e.transfer_id: e for e in student.entries() if e.role == "student"
+             and e.robot_id == s_id and e.teacher_id == t_id}
     mismatches = []
     matched = 0
     for tid in sorted(set(t_map) & set(s_map)):
@@ -492,10 +532,16 @@ def reconcile(teacher: Ledger, student: Ledger) -> Reconciliation:
             mismatches.append({"transfer_id": tid, "fields": diff})
         else:
             matched += 1
-    only_t = tuple(sorted(t for t in set(t_map) - set(s_map) if t_map[t].outcome == "ok"))
-    only_s = tuple(sorted(t for t in set(s_map) - set(t_map) if s_map[t].outcome == "ok"))
-    return Reconciliation(matched=matched, only_teacher=only_t, only_student=only_s,
-                          mismatches=tuple(mismatches))
+
+    def one_sided(side: dict[str, LedgerEntry], other: dict[str, LedgerEntry], ok: bool) -> tuple[str, ...]:
+        return tuple(sorted(t for t in set(side) - set(other) if (side[t].outcome == "ok") == ok))
+
+    return Reconciliation(teacher_id=t_id, student_id=s_id, matched=matched,
+                          only_teacher=one_sided(t_map, s_map, True),
+                          only_student=one_sided(s_map, t_map, True),
+                          mismatches=tuple(mismatches),
+                          failed_only_teacher=one_sided(t_map, s_map, False),
+                          failed_only_student=one_sided(s_map, t_map, False))
 
 
 def _jsonable(v: Any) -> Any:

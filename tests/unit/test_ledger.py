@@ -89,6 +89,7 @@ def test_reconcile_finds_agreement_gaps_and_mismatches(tmp_path):
     assert r.only_teacher == ("c",) and r.only_student == ()
     assert r.mismatches[0]["transfer_id"] == "b"
     assert r.mismatches[0]["fields"]["samples"] == {"teacher": 10, "student": 11}
+    assert r.failed_only_student == ("d",) and r.failed_only_teacher == ()  # labelled, not a gap
 
 
 def test_error_row_needs_code():
@@ -232,3 +233,38 @@ def test_a_failed_append_names_the_real_cause(tmp_path, pragma, cause):
         assert "cannot rollback" not in str(info.value)
         led._db.execute("PRAGMA query_only = OFF")
         assert led.verify() == len(led.entries())  # what was committed still verifies
+
+
+# -- reconciliation by both robots' ids (issue 11.3) ----------------------------------------
+
+def test_an_empty_student_ledger_does_not_reconcile_ok(tmp_path, capsys):
+    from owdl_mesh.cli.main import main
+
+    with Ledger(tmp_path / "t.db") as t, Ledger(tmp_path / "lost.db") as s:
+        for tid in ("a", "b", "c"):
+            t.append(_entry(tid))
+        t.append(_entry("r", outcome="error", error_code="budget.exceeded", samples=0,
+                        per_class={}))
+        assert t.robot_id == "t1" and s.robot_id is None  # meta names the owner once it writes
+        with pytest.raises(LedgerError, match="give the student's id"):
+            reconcile(t, s)  # no guess from the other side's rows
+        r = reconcile(t, s, student_id="s1")
+    assert not r.ok and r.only_teacher == ("a", "b", "c") and r.failed_only_teacher == ("r",)
+    assert (r.teacher_id, r.student_id) == ("t1", "s1")
+    args = ["audit", str(tmp_path / "t.db"), "--against", str(tmp_path / "lost.db")]
+    assert main(args) == 2
+    assert "--student-id" in capsys.readouterr().err
+    assert main([*args, "--student-id", "s1"]) == 2
+    io = capsys.readouterr()
+    assert "3 only on the teacher" in io.err
+    assert "failed transfers only the teacher recorded (not a discrepancy): r" in io.out
+
+
+def test_a_student_ledger_is_matched_by_its_owner_not_by_its_rows(tmp_path):
+    with Ledger(tmp_path / "t.db") as t, Ledger(tmp_path / "s.db") as s:
+        t.append(_entry("a"))
+        s.append(_entry("a", role="student"))
+        s.append(_entry("x", role="student", robot_id="s9", student_id="s9"))  # another robot's row
+        assert s.robot_id == "s1"
+        r = reconcile(t, s)
+    assert r.ok and r.matched == 1 and r.student_id == "s1"
