@@ -26,6 +26,7 @@ counted too.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,8 +69,10 @@ class Budget:
             raise ConfigError(f"max_replay_per_class must be >= 0 (got {self.max_replay_per_class})")
         for name in _FLOAT_FIELDS:
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0 or v != v:
-                raise ConfigError(f"{name} must be a number > 0 (got {v!r})")
+            # finite: an unbounded time would hold a worker forever, and no ledger can
+            # record it (the chain's canonical JSON has no inf)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0 < v < math.inf:
+                raise ConfigError(f"{name} must be a finite number > 0 (got {v!r})")
             object.__setattr__(self, name, float(v))
         if self.kind not in KINDS:
             raise ConfigError(f"kind must be one of {', '.join(KINDS)} (got {self.kind!r})")

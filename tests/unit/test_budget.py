@@ -12,7 +12,8 @@ from owdl_mesh.transfer.budget import Budget
     ("max_questions", -1, "max_questions must be > 0 (got -1)"),
     ("max_per_class", 1.5, "max_per_class must be an integer"),
     ("kind", "vibes", "kind must be one of probs, ranks, label"),
-    ("wall_time_s", 0, "wall_time_s must be a number > 0"),
+    ("wall_time_s", 0, "wall_time_s must be a finite number > 0 (got 0)"),
+    ("think_time_s", float("inf"), "think_time_s must be a finite number > 0 (got inf)"),
     ("max_replay_per_class", -2, "max_replay_per_class must be >= 0"),
 ])
 def test_invalid_fields_say_what_and_got(field, value, msg):

@@ -216,3 +216,22 @@ def test_a_ledger_that_cannot_be_written_is_loud_on_both_sides(tmp_path):
         assert r.ok and len(r.samples) > 0
         assert "readonly database" in r.extra["ledger_error"]
         assert [e.outcome for e in tl.entries()] == ["ok"]
+
+
+@pytest.mark.parametrize("field", ["wall_time_s", "think_time_s"])
+def test_a_budget_time_that_is_not_finite_is_refused_at_decode_and_leaves_the_id_unused(tmp_path, field):
+    """msgpack carries inf; the request never becomes a transfer (protocol.md §4.3), no row."""
+    rr = load_questioner("rr").source
+
+    def request(budget):
+        return encode_request("transfer", request_id="r", requester="s1", body={
+            "transfer_id": "tid-1", "questioner_source": rr, "budget": budget})
+
+    with pytest.raises(DecodeError, match=f"{field} must be a finite number > 0 \\(got inf\\)"):
+        decode_request(request({"max_per_class": 2, field: float("inf")}))
+    with Ledger(tmp_path / "t.db") as led:
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led)
+        ok = svc.handle(decode_request(request({"max_per_class": 2, field: 1e300})),
+                        Context(teacher_id="t1", requester="s1", bound=True))
+        assert ok.ok  # the same id, now with a finite budget, is a fresh transfer
+        assert [e.transfer_id for e in led.entries()] == ["tid-1"]
