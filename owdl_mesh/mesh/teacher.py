@@ -127,6 +127,9 @@ class TeacherPeer:
     queue_size, per_requester: bounds of each op's :class:`FairQueue`.
     max_request_bytes: requests larger than this are refused before decoding.
     chunk_bytes: bytes of the result document per data frame.
+    alive_check_s: at most how long :meth:`start` waits for liveliness replies when it
+        checks that no other teacher serves ``robot_id`` (seconds; replies from connected
+        peers come at once).
 
     Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
     """
@@ -137,7 +140,7 @@ class TeacherPeer:
                  ledger: Ledger | None = None, service: TeacherService | None = None,
                  localize_workers: int = 2, transfer_workers: int = 1, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
-                 chunk_bytes: int = CHUNK_BYTES) -> None:
+                 chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0) -> None:
         self.session = session
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
@@ -152,6 +155,7 @@ class TeacherPeer:
         self.service = service
         self.max_request_bytes = max_request_bytes
         self.chunk_bytes = chunk_bytes
+        self.alive_check_s = alive_check_s
         self._queues = {"localize": FairQueue(queue_size, per_requester),
                         "transfer": FairQueue(queue_size, per_requester)}
         self._n_workers = {"localize": localize_workers, "transfer": transfer_workers}
@@ -175,6 +179,17 @@ class TeacherPeer:
 
     # -- lifecycle -------------------------------------------------------------------
     def start(self) -> TeacherPeer:
+        """Serve: refuse a robot id already alive, then workers, queryables, token.
+
+        Raises
+        ------
+        ConfigError
+            When a liveliness token ``owdl/<fleet>/<robot_id>/alive`` is already visible
+            from this session: another teacher serves this id (two would split every
+            reply stream and bill requests twice). Only peers this session reaches are
+            seen; two teachers started at the same instant can both pass.
+        """
+        self._refuse_duplicate()
         for op, n in self._n_workers.items():
             for i in range(n):
                 t = threading.Thread(target=self._work, args=(op,), daemon=True,
@@ -187,6 +202,16 @@ class TeacherPeer:
         # The token goes last: whoever sees it can already reach every queryable.
         self._token = self.session.liveliness().declare_token(keys.alive_key(self.fleet, self.robot_id))
         return self
+
+    def _refuse_duplicate(self) -> None:
+        key = keys.alive_key(self.fleet, self.robot_id)
+        for reply in self.session.liveliness().get(key, timeout=self.alive_check_s):
+            if reply.ok is not None:
+                raise ConfigError(
+                    f"robot id {self.robot_id!r} is already served in fleet {self.fleet!r} (its "
+                    f"liveliness token {key} is alive on this network); start this teacher with "
+                    f"another robot id, or stop the other one (a teacher that just died lapses "
+                    f"within Zenoh's lease, 10 s by default)")
 
     def _callback(self, op: str) -> Any:
         def on_query(query: Any) -> None:

@@ -10,7 +10,14 @@ import pytest
 import zenoh
 
 from owdl_mesh import wire
-from owdl_mesh.errors import BudgetExceeded, Busy, KindUnavailable, MeshTimeout, PeerUnavailable
+from owdl_mesh.errors import (
+    BudgetExceeded,
+    Busy,
+    ConfigError,
+    KindUnavailable,
+    MeshTimeout,
+    PeerUnavailable,
+)
 from owdl_mesh.ledger import Ledger, reconcile
 from owdl_mesh.mesh import BudgetPolicy, Discovery, MeshClient, PolicyConfig, TeacherPeer, ZenohTeacher
 from owdl_mesh.perception.rrf import random_rr
@@ -302,3 +309,30 @@ def test_a_transfer_id_is_served_once(mesh):
     assert not oks and errs[0].code == "wire.decode" and "already" in errs[0].message
     rows = [e for e in mesh["teacher_ledger"].entries() if e.transfer_id == "once-only"]
     assert len(rows) == 1 and rows[0].outcome == "ok"
+
+
+def test_a_second_teacher_with_a_live_robot_id_refuses_to_start():
+    """Two teachers as one id split every reply stream and bill twice (issue 11.8)."""
+    port = free_port()
+
+    def teacher(s, fleet=FLEET):
+        return TeacherPeer(s, fleet=fleet, robot_id="dup", model=prototype_model(), caps=CAPS,
+                           runner=InProcessRunner())
+
+    with session(listen=[endpoint(port)]) as a, session(connect=[endpoint(port)]) as b, \
+            Discovery(b, FLEET) as disc:
+        first = teacher(a).start()
+        try:
+            disc.wait_for(["dup"], timeout=20)
+            second = teacher(b)
+            with pytest.raises(ConfigError, match=r"'dup' is already served in fleet 'itest' "
+                               r"\(its liveliness token owdl/itest/dup/alive"):
+                second.start()
+            # the first serves alone: one reply stream per request
+            assert ZenohTeacher(b, FLEET, "dup", requester="s", timeout=10).card().robot_id == "dup"
+            teacher(b, fleet="other").start().close()  # the same id in another fleet is another robot
+        finally:
+            first.close()
+        disc.wait_for(["dup"], gone=True, timeout=30)
+        with teacher(b):  # once its token is gone the id is free again
+            assert ZenohTeacher(a, FLEET, "dup", requester="s", timeout=10).card().robot_id == "dup"
