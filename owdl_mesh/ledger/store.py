@@ -11,7 +11,7 @@ absent, so a peer killed mid-write (SIGKILL, power cut after fsync) leaves a led
 chain still verifies. Every commit (the schema's and each row's) is followed by a full WAL
 checkpoint, so a committed row is in the main ``.db`` file, not only in ``-wal``: losing
 the ``-wal``/``-shm`` files, or copying the ``.db`` alone, loses no committed row (about
-0.5 ms more per append here, docs/deployment.md §5). :meth:`Ledger.export` writes a
+0.7 ms more per append here, docs/deployment.md §5). :meth:`Ledger.export` writes a
 self-contained copy with SQLite's backup API. Several processes may append to one file
 (``BEGIN IMMEDIATE`` serialises them); within a process a :class:`Ledger` is safe to share
 between threads.
@@ -230,7 +230,8 @@ class Ledger:
             version = self._db.execute(
                 "SELECT value FROM meta WHERE key='schema_version'").fetchone()
         except sqlite3.Error as exc:
-            raise LedgerError(f"cannot open ledger {self.path}: {exc}") from None
+            raise LedgerError(f"cannot open ledger {self.path}: {exc}"
+                              + ("" if readonly else f". {RECOVERY}")) from None
         if version is None or int(version[0]) != LEDGER_SCHEMA_VERSION:
             raise LedgerError(f"ledger {self.path} has schema version "
                               f"{version[0] if version else None!r} (expected {LEDGER_SCHEMA_VERSION})")

@@ -268,3 +268,13 @@ def test_a_student_ledger_is_matched_by_its_owner_not_by_its_rows(tmp_path):
         assert s.robot_id == "s1"
         r = reconcile(t, s)
     assert r.ok and r.matched == 1 and r.student_id == "s1"
+
+
+def test_a_ledger_that_cannot_be_read_says_how_to_recover(tmp_path):
+    path = tmp_path / "l.db"
+    with Ledger(path) as led:
+        led.append(_entry("a"))
+    with open(path, "r+b") as f:  # one corrupted page: the header's
+        f.write(b"\0" * 100)
+    with pytest.raises(LedgerError, match=r"cannot open ledger .*Recovery \(docs/deployment.md"):
+        Ledger(path)
