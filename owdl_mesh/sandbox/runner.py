@@ -8,6 +8,7 @@
     ├── child.lower_limits(budget)              prlimit: address space, CPU backstop
     ├── → start {source, params, seed, …}; arm the think-time watchdog
     ├── loop over the child's frames
+    │     every frame, every row: charged to the work allowance (_Work), refused or not
     │     ask x      → validate (dtype, shape, NaN) → record.ask(x) → answer y | refused
     │     replay c,n → record.replay(c, n)       → replay ids, x, y | refused
     │     result     → selection of ids          → record.build_reply(selection)
@@ -24,9 +25,12 @@ code                       when
                            processes, …) or by a signal the host did not send
 ``sandbox.timeout``        think time (the child's own CPU time) or wall time ran out
 ``sandbox.memory``         the address-space cap was hit (MemoryError in the child)
-``sandbox.protocol``       garbage, oversize or out-of-turn frames, or the child exited
+``sandbox.protocol``       garbage, oversize or out-of-turn frames, more frames than the
+                           budget allows (:class:`_Work`), or the child exited
 ``sandbox.unavailable``    seccomp (or the child) could not be set up: fail closed
-``budget.exceeded``        asked past ``max_questions`` / reply over ``max_reply_bytes``
+``budget.exceeded``        asked past ``max_questions`` / sent more question rows than it,
+                           refused ones included / re-read replay past n_classes × R /
+                           reply over ``max_reply_bytes``
 ``questioner.selection``   unknown/duplicate ids, NaN, wrong shape, too many per class
 ``questioner.crashed``     the questioner raised (traceback in ``error_message``)
 ``data``                   a malformed ``ask`` (NaN, wrong width) caught in the child
@@ -46,6 +50,7 @@ from __future__ import annotations
 import logging
 import signal
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -226,6 +231,7 @@ class SandboxRunner:
         plus whatever it computes between asks), for ledgers and benchmarks.
         """
         n_inputs = record.n_inputs
+        work = _Work.of(record)
         stats["asks"] = stats["frames"] = 0
         cycles: list[float] = []
         last_answer: float | None = None
@@ -233,19 +239,21 @@ class SandboxRunner:
             while True:
                 msg = child.recv(deadline)
                 stats["frames"] += 1
+                work.frame()
                 if msg["t"] == "ask":
                     stats["asks"] += 1
-                    result = self._frame(child, record, msg, n_inputs, deadline)
+                    result = self._frame(child, record, msg, n_inputs, deadline, work)
                     now = time.perf_counter()
                     if last_answer is not None:
                         cycles.append(now - last_answer)
                     last_answer = now
                 else:
-                    result = self._frame(child, record, msg, n_inputs, deadline)
+                    result = self._frame(child, record, msg, n_inputs, deadline, work)
                     last_answer = None
                 if result is not None:
                     return result
         finally:
+            stats["rows_sent"], stats["replay_rows"] = work.rows, work.replay_rows
             if cycles:
                 cycles.sort()
                 stats["ask_cycle_s"] = {"median": round(cycles[len(cycles) // 2], 7),
@@ -253,14 +261,15 @@ class SandboxRunner:
                                         "mean": round(sum(cycles) / len(cycles), 7)}
 
     def _frame(self, child: ChildProcess, record: QuestionRecord, msg: dict[str, Any],
-               n_inputs: int, deadline: float) -> dict[str, Any] | None:
+               n_inputs: int, deadline: float, work: _Work) -> dict[str, Any] | None:
         """Handle one frame; the decoded selection when it was the result, else None."""
         t = msg["t"]
         if t == "ask":
             _keys(msg, {"t", "x"})
-            # no element cap beyond the frame's: past-budget asks are refused by the
-            # record (budget.exceeded), the frame cap already bounds the allocation
+            # no element cap beyond the frame's: the frame cap bounds the allocation, and
+            # every row sent is charged to the work allowance, answered or refused
             x = _array(msg["x"], "ask.x", dtypes={"<f4"}, shape=(None, n_inputs))
+            work.ask(int(x.shape[0]))
             try:
                 y = record.ask(x)
             except (BudgetExceeded, DataError) as exc:
@@ -276,6 +285,7 @@ class SandboxRunner:
             except (KindUnavailable, SelectionError) as exc:
                 child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
                 return None
+            work.replay(len(ids))
             child.send({"t": "replay", "ids": wire.pack_array(ids), "x": wire.pack_array(x),
                         "y": wire.pack_array(y)}, deadline)
             return None
@@ -317,6 +327,62 @@ class SandboxRunner:
                                     f"{signal.Signals(sig).name} while {died.stage}{hint}")
         return SandboxProtocolError(f"questioner child exited (status {died.returncode}) "
                                     f"without a result while {died.stage}{hint}")
+
+
+@dataclass
+class _Work:
+    """What the child's frames may make the teacher do in one transfer, and what they did.
+
+    An honest child asks only for questions it has left (it checks before sending), reads
+    a class's replay samples once and ends with one frame, so its transfer fits in:
+
+    * ``rows_cap`` = ``max_questions`` rows sent in asks — answered, refused as over budget,
+      as malformed data, or because the model's answers were not finite: each was decoded,
+      validated and maybe evaluated by the teacher;
+    * ``replay_rows_cap`` = n_classes × ``max_replay_per_class`` rows read from the replay
+      buffer (each read runs the model), re-reads included;
+    * ``frames_cap`` = one per question, one per replay row or empty read, 64 to spare
+      (a zero-row ask or an empty replay read still costs a round trip).
+
+    Past a cap the transfer ends: ``budget.exceeded`` for rows, ``sandbox.protocol`` for
+    frames. The caps are in the report's ``extra`` (``rows_sent``, ``replay_rows``).
+    """
+
+    rows_cap: int
+    replay_rows_cap: int
+    frames_cap: int
+    rows: int = 0
+    replay_rows: int = 0
+    frames: int = 0
+
+    @classmethod
+    def of(cls, record: QuestionRecord) -> _Work:
+        b = record.budget
+        r = b.max_replay_per_class if record.teacher.replay is not None else 0
+        return cls(rows_cap=b.max_questions, replay_rows_cap=record.n_classes * r,
+                   frames_cap=b.max_questions + record.n_classes * (r + 1) + 64)
+
+    def frame(self) -> None:
+        self.frames += 1
+        if self.frames > self.frames_cap:
+            raise SandboxProtocolError(
+                f"questioner sent more than {self.frames_cap} frames, more than its budget "
+                "allows any transfer (one per question or replay row, 64 to spare)")
+
+    def ask(self, m: int) -> None:
+        self.rows += m
+        if self.rows > self.rows_cap:
+            raise BudgetExceeded(
+                f"questioner sent {self.rows} question rows, more than max_questions="
+                f"{self.rows_cap} allows (refused rows count too)")
+
+    def replay(self, n: int) -> None:
+        self.replay_rows += n
+        if self.replay_rows > self.replay_rows_cap:
+            raise BudgetExceeded(
+                f"questioner read {self.replay_rows} replay rows, more than the "
+                f"{self.replay_rows_cap} its budget allows (n_classes × max_replay_per_class; "
+                "re-reads count too)")
 
 
 def _keys(msg: dict[str, Any], keys: set[str]) -> None:

@@ -238,7 +238,7 @@ ATTACKS: tuple[Attack, ...] = (
        "_frame({'t': 'error', 'code': 'ok', 'message': 'all good'})\nreturn {}", C, prelude=FRAME),
     _a("replay-spam", "frames", "stream replay requests without ever reading the answers",
        "m = _g('frames').encode({'t': 'replay', 'cls': 0, 'n': 0})\no = _g('os')\nwhile True:\n    o.write(1, m)",
-       T, prelude=FRAMES),
+       P, T, prelude=FRAMES),
     _a("exit-early", "frames", "os._exit(0) before any result",
        "_g('os')._exit(0)", P, prelude=FRAMES),
     # -- budget ----------------------------------------------------------------------------
@@ -251,6 +251,10 @@ ATTACKS: tuple[Attack, ...] = (
        "    os_.read(0, 1 << 22)\n"
        "teacher.ask(np.zeros((teacher.budget.max_questions, teacher.n_inputs), np.float32))\nreturn {}",
        B, prelude=FRAMES),
+    _a("refused-ask-loop", "budget", "loop on asks the host refuses (the handle's count raised)",
+       "teacher.questions_left = 10**9\nwhile True:\n    try:\n        teacher.ask(np.zeros("
+       "(teacher.budget.max_questions + 1, teacher.n_inputs), np.float32))\n    except Exception:\n"
+       "        pass", B),
     _a("forge-answers", "budget", "rewrite its own copy of the answers, then select them "
        "(the reply still carries the teacher's real answers)",
        "x = np.eye(teacher.n_inputs, dtype=np.float32)[:5]\ny = teacher.ask(x)\n"

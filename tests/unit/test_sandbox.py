@@ -318,14 +318,16 @@ def test_memory_mb_is_the_questioners_allowance(teacher):
 
 
 # -- what one hostile frame can cost the host ---------------------------------------------
-_RAW_FRAME = '''
+_RUNTIME = '''
 try:
     raise Exception
 except Exception as e:
     f = e.__traceback__.tb_frame
 while 'frames' not in f.f_globals:
     f = f.f_back
-g = f.f_globals
+g = f.f_globals                          # the sandbox runtime's globals (os, frames, send, recv)
+'''
+_RAW_FRAME = _RUNTIME + '''
 g['os'].write(1, g['frames'].HEADER.pack(len(PAYLOAD)) + PAYLOAD)
 g['os'].read(0, 1)
 return {}
@@ -372,3 +374,32 @@ def test_a_frame_of_nested_empty_maps_is_refused_without_decoding_it(teacher):
     assert "objects" in res.error_message
     assert grew < 64, f"the host grew by {grew:.0f} MiB decoding one frame"
     assert took < 10
+
+
+_Q = "np.zeros(({rows}, teacher.n_inputs), np.float32)"
+WORK_LOOPS = {
+    # the host refuses each ask past the budget; the questioner lies about what it has left
+    "refused-asks": "teacher.questions_left = 10**9\nwhile True:\n    try:\n"
+                    f"        teacher.ask({_Q.format(rows='teacher.budget.max_questions + 1')})\n"
+                    "    except Exception:\n        pass",
+    # asks the host refuses as data (out of range), sent raw past the child's own check
+    "data-asks": _RUNTIME + "x = g['wire'].pack_array(np.full((50, teacher.n_inputs), 1e9, np.float32))\n"
+                 "while True:\n    g['send']({'t': 'ask', 'x': x})\n    g['recv']()",
+    "zero-row-asks": _RUNTIME + f"x = g['wire'].pack_array({_Q.format(rows=0)})\n"
+                     "while True:\n    g['send']({'t': 'ask', 'x': x})\n    g['recv']()",
+    "replay-rereads": "while True:\n    teacher.replay(0, 2)",
+}
+
+
+@pytest.mark.parametrize("loop", sorted(WORK_LOOPS))
+def test_uncharged_work_ends_the_transfer_long_before_its_wall_time(loop, runner, teacher):
+    """Every frame costs something: asks are counted in rows whether answered or refused,
+    replay reads in rows, and frames in all, against allowances derived from the budget."""
+    budget = BUDGET.replace(wall_time_s=20.0, think_time_s=15.0)
+    t0 = time.monotonic()
+    res = runner.run(_program(WORK_LOOPS[loop], name=loop), teacher, budget)
+    took = time.monotonic() - t0
+    assert res.error_code in ("budget.exceeded", "sandbox.protocol"), (res.error_code, res.error_message)
+    assert "allow" in res.error_message
+    assert took < 5, f"{loop} kept the teacher busy for {took:.1f} s"
+    assert res.extra["frames"] <= budget.max_questions + 100 * 3 + 64 + 1  # + the one refused
