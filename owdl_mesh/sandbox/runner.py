@@ -205,6 +205,9 @@ class SandboxRunner:
                 result.stderr = child.stderr_text()
                 result.extra.update(exit="killed after the result" if child.returncode is None
                                     else child.returncode, stderr_bytes=child.stderr_total)
+            if result.error_message is not None:
+                result.error_message = _outgoing(result.error_message, budget)
+                result.reply_bytes = len(result.error_message.encode("utf-8"))
             result.wall_s = time.monotonic() - t0
             if record is not None:
                 result.questions_used = record.questions_used
@@ -327,6 +330,27 @@ class SandboxRunner:
                                     f"{signal.Signals(sig).name} while {died.stage}{hint}")
         return SandboxProtocolError(f"questioner child exited (status {died.returncode}) "
                                     f"without a result while {died.stage}{hint}")
+
+
+#: The most bytes of an error message that leave the teacher (the questioner shapes it).
+MAX_ERROR_BYTES = 512
+_CUT = " …"
+
+
+def _outgoing(message: str, budget: Budget) -> str:
+    """The error message as it travels to the student: at most ``MAX_ERROR_BYTES`` (or
+    ``max_reply_bytes``, when smaller) bytes of UTF-8, cut at a character boundary.
+
+    A questioner writes most of what an error message says (its exception text, its
+    stderr tail, its own error frames), so the message is a channel out of the teacher:
+    capped small here, and its bytes are the failed transfer's ``reply_bytes``.
+    """
+    limit = min(MAX_ERROR_BYTES, budget.max_reply_bytes)
+    raw = message.encode("utf-8")
+    if len(raw) <= limit:
+        return message
+    keep = max(0, limit - len(_CUT.encode("utf-8")))
+    return raw[:keep].decode("utf-8", "ignore") + (_CUT if keep else "")
 
 
 @dataclass

@@ -403,3 +403,19 @@ def test_uncharged_work_ends_the_transfer_long_before_its_wall_time(loop, runner
     assert "allow" in res.error_message
     assert took < 5, f"{loop} kept the teacher busy for {took:.1f} s"
     assert res.extra["frames"] <= budget.max_questions + 100 * 3 + 64 + 1  # + the one refused
+
+
+# -- what an error message may carry out ---------------------------------------------------
+@pytest.mark.parametrize("max_reply_bytes", [100_000, 200])
+def test_error_message_is_capped_and_counted_as_reply_bytes(max_reply_bytes, runner, teacher):
+    """A questioner that asks and raises with the answers in its message smuggles at most
+    512 bytes (or max_reply_bytes, when smaller), and those bytes are reported."""
+    prog = _program("y = teacher.ask(qkit.random_rr(rng, 2000, teacher.n_inputs, teacher.k))\n"
+                    "raise RuntimeError(','.join(map(str, qkit.top1(y, teacher.budget.kind))))",
+                    name="leak")
+    res = runner.run(prog, teacher, BUDGET.replace(kind="label", max_reply_bytes=max_reply_bytes))
+    assert res.error_code == "questioner.crashed"
+    sent = res.error_message.encode("utf-8")
+    assert len(sent) <= min(512, max_reply_bytes)
+    assert res.reply_bytes == len(sent)
+    assert res.error_message.startswith("questioner 'leak' raised RuntimeError")
