@@ -77,6 +77,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--epochs", type=int, default=None, help="distillation epochs (default: config)")
     s.add_argument("--hidden", type=int, default=None, help="student hidden width")
     s.add_argument("--timeout", type=float, default=30.0, help="seconds of slack per request")
+    _retries_argument(s)
     s.add_argument("--wait", type=float, default=60.0, help="seconds to wait for teachers")
     add_zenoh_arguments(s)
     s.set_defaults(func=cmd_student)
@@ -113,6 +114,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     x.add_argument("--timeout", type=float, default=30.0,
                    help="seconds the transfer may take end to end beyond its wall-time budget (default 30)")
     x.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the teacher")
+    _retries_argument(x)
     x.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     add_zenoh_arguments(x)
@@ -240,6 +242,20 @@ def _rich(kind: str) -> int:
 
 # -- student ----------------------------------------------------------------------------
 
+def _retries_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--retries", type=int, default=3,
+                   help="retries of a transfer the teacher could not take (busy, unreachable, "
+                        "timed out), with doubling waits from 0.5 s and jitter (default 3; 0: none)")
+
+
+def _retry(args: argparse.Namespace) -> Any:
+    from owdl_mesh.service.client import RetryPolicy
+
+    if args.retries < 0:
+        raise ConfigError(f"--retries must be >= 0 (got {args.retries})")
+    return RetryPolicy(attempts=args.retries + 1)
+
+
 def _codec_preferences(text: str) -> list[str]:
     """Parse ``--codec a,b``; every name must be a codec this installation can decode."""
     from owdl_mesh.transfer.samples import CODECS
@@ -292,7 +308,8 @@ def cmd_student(args: argparse.Namespace) -> int:
                 order = sorted(disc.wait_for(count=args.discover, timeout=args.wait) - {args.robot})
             _log(f"owdl: student {args.robot} found teachers {', '.join(order)}")
             links = [ZenohTeacher(session, args.fleet, t, requester=args.robot,
-                                  timeout=args.timeout, ledger=ledger) for t in order]
+                                  timeout=args.timeout, ledger=ledger, retry=_retry(args))
+                     for t in order]
 
             def progress(ev: Any) -> None:
                 if ev.name == "stage_start":
@@ -435,7 +452,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         with Discovery(session, args.fleet) as disc:
             disc.wait_for([args.teacher], timeout=args.wait)
         link = ZenohTeacher(session, args.fleet, args.teacher, requester=args.robot,
-                            timeout=args.timeout, ledger=ledger)
+                            timeout=args.timeout, ledger=ledger, retry=_retry(args))
         kind = args.kind or pick_kind(link.card(), program)
         budget = Budget(max_questions=args.max_questions, max_per_class=args.max_per_class,
                         max_total=args.max_total, max_replay_per_class=args.replay_per_class,

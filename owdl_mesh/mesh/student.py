@@ -34,7 +34,7 @@ from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, MeshTimeout, OwdlError, PeerUnavailable, WireError
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
-from owdl_mesh.service.client import new_transfer_id, run_transfer
+from owdl_mesh.service.client import RetryPolicy, new_transfer_id, run_transfer
 from owdl_mesh.service.envelope import (
     MAX_SMALL_RESULT,
     REPLY_SLACK,
@@ -207,18 +207,22 @@ class ZenohTeacher:
     fleet, robot_id: the teacher's namespace and id.
     requester: this (student) robot's id.
     timeout: deadline for card/localize requests, and the slack added to a transfer's
-        granted ``wall_time_s`` for its deadline (seconds).
+        ``wall_time_s`` for its deadline (seconds). A transfer waits at most the smaller of
+        the asked and the card's ``wall_time_s`` plus this, never a fixed long wait.
     ledger: the student's ledger; every transfer attempt is appended.
+    retry: how transfers the teacher could not take (busy, unreachable, timed out) are
+        retried (:class:`~owdl_mesh.service.client.RetryPolicy`; ``NO_RETRY`` for one try).
     """
 
     def __init__(self, session: Any, fleet: str, robot_id: str, *, requester: str,
                  timeout: float = 30.0, ledger: Ledger | None = None,
-                 bind_requester: bool = True) -> None:
+                 bind_requester: bool = True, retry: RetryPolicy | None = None) -> None:
         self._robot_id = keys.check_id(robot_id, "robot id")
         self.client = MeshClient(session, fleet, requester, timeout=timeout,
                                  bind_requester=bind_requester)
         self.timeout = float(timeout)
         self.ledger = ledger
+        self.retry = RetryPolicy() if retry is None else retry
         self._card: Card | None = None
 
     @property
@@ -253,10 +257,12 @@ class ZenohTeacher:
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
         """Run ``program`` on the teacher under ``budget``; never raises for its failure."""
         def send(body: dict[str, Any]) -> Any:
-            return self.client.request(self._robot_id, "transfer", body,
-                                       timeout=budget.wall_time_s + self.timeout,
+            # the teacher grants at most its card's wall time: do not wait for more than that
+            wall = budget.wall_time_s if self._card is None else \
+                min(budget.wall_time_s, self._card.caps.wall_time_s)
+            return self.client.request(self._robot_id, "transfer", body, timeout=wall + self.timeout,
                                        max_bytes=budget.max_reply_bytes + REPLY_SLACK)
 
         return run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
                             teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
-                            ledger=self.ledger, student=self.client.requester)
+                            ledger=self.ledger, student=self.client.requester, retry=self.retry)

@@ -14,19 +14,21 @@ result document.
 from __future__ import annotations
 
 import logging
+import random
 import time
 import uuid
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
-from owdl_mesh.errors import LedgerError, OwdlError
+from owdl_mesh.errors import ConfigError, LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.service.replies import TransferReply
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
 
-__all__ = ["new_transfer_id", "transfer_body", "run_transfer"]
+__all__ = ["new_transfer_id", "transfer_body", "run_transfer", "RetryPolicy", "NO_RETRY"]
 
 log = logging.getLogger("owdl_mesh.service.client")
 
@@ -44,24 +46,79 @@ def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: st
             "codec": codec}
 
 
+@dataclass(frozen=True, kw_only=True)
+class RetryPolicy:
+    """How a student retries a transfer the teacher could not take (DESIGN §6, issue 11).
+
+    Only failures where the teacher ran nothing for this attempt — ``mesh.busy`` (its
+    queue was full), ``mesh.unavailable`` (no reply: gone, restarting, a router blip) —
+    and ``mesh.timeout`` are retried, at most ``attempts`` tries in all, waiting
+    ``min(max_s, base_s · 2^i)`` scaled by a random factor in ``[1 − jitter, 1 + jitter]``
+    before try ``i + 2`` (so students refused together do not come back together). Every
+    attempt is its own transfer id and its own ledger row. A timeout may hide a transfer
+    the teacher did serve; its row stays "served" on the teacher and failed on the
+    student, which ``owdl audit --against`` lists.
+    """
+
+    attempts: int = 4
+    base_s: float = 0.5
+    max_s: float = 8.0
+    jitter: float = 0.5
+    retry_on: tuple[str, ...] = ("mesh.busy", "mesh.unavailable", "mesh.timeout")
+
+    def __post_init__(self) -> None:
+        if self.attempts < 1 or self.base_s < 0 or self.max_s < 0 or not 0 <= self.jitter <= 1:
+            raise ConfigError(f"retry policy needs attempts >= 1, times >= 0 and jitter in [0, 1] "
+                              f"(got {self})")
+
+    def delay(self, retry: int, rng: random.Random) -> float:
+        """Seconds to wait before retry number ``retry`` (1, 2, …)."""
+        d: float = min(self.max_s, self.base_s * 2.0 ** (retry - 1))
+        return d * (1 + self.jitter * (2 * rng.random() - 1))
+
+
+#: No retries: one attempt.
+NO_RETRY = RetryPolicy(attempts=1)
+
+
 def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
                  requested: Budget, *, seed: int = 0, params: dict[str, Any] | None = None,
                  codec: str = "plain", teacher: str, n_inputs: Callable[[], int],
-                 ledger: Ledger | None, student: str) -> TransferResult:
-    """Run one transfer through ``send`` and account for it; never raises for its failure.
+                 ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
+                 sleep: Callable[[float], None] = time.sleep) -> TransferResult:
+    """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
     ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
     fresh transfer id) and returns the decoded result document, raising an
     :class:`OwdlError` for a refusal or a transport failure. ``n_inputs()`` gives the
     teacher's question width (its card), read only when samples arrive. The outcome —
     samples, refusal, dead peer, timeout, bad reply — is the returned result (its
-    ``extra["transfer_id"]`` set) and, when ``ledger`` is given, one student row.
+    ``extra["transfer_id"]`` set, and ``extra["attempts"]``) and, when ``ledger`` is
+    given, one student row per attempt.
 
     A student row that cannot be written (disk full, read-only file) does not raise either:
     the result keeps what arrived (its samples were sent and billed) and carries the
     :class:`LedgerError` message in ``extra["ledger_error"]``, which callers must treat as
     a failure to report (the CLI exits non-zero).
     """
+    rng = random.Random()
+    for attempt in range(1, retry.attempts + 1):
+        result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
+                          teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student)
+        result.extra["attempts"] = attempt
+        if result.ok or result.error_code not in retry.retry_on or attempt == retry.attempts:
+            return result
+        wait = retry.delay(attempt, rng)
+        log.warning("student %s: transfer from %s failed [%s] (attempt %d of %d); retrying in "
+                    "%.2f s", student, teacher, result.error_code, attempt, retry.attempts, wait)
+        sleep(wait)
+    raise AssertionError("unreachable")  # pragma: no cover - the loop always returns
+
+
+def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
+             requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
+             teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
+             student: str) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
                          codec=codec)

@@ -336,3 +336,33 @@ def test_a_second_teacher_with_a_live_robot_id_refuses_to_start():
         disc.wait_for(["dup"], gone=True, timeout=30)
         with teacher(b):  # once its token is gone the id is free again
             assert ZenohTeacher(a, FLEET, "dup", requester="s", timeout=10).card().robot_id == "dup"
+
+
+def test_a_hung_teacher_holds_a_student_for_its_card_wall_time_not_the_asked_one():
+    """Issue 11.7: a student asking wall_time_s=600 waited 630 s on a hung teacher whose card
+    grants 2 s; it now gives up after the card's wall time plus its own slack."""
+    import time
+
+    from owdl_mesh.service.client import NO_RETRY
+    from owdl_mesh.transfer.record import TeacherModel
+
+    gate, entered = threading.Event(), threading.Event()
+    model = TeacherModel(_GatedLocalizer(prototype_model(replay=False).localizer, gate, entered))
+    port = free_port()
+    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
+        peer = TeacherPeer(ts, fleet=FLEET, robot_id="hung", model=model,
+                           caps=CAPS.replace(wall_time_s=2.0), runner=InProcessRunner())
+        try:
+            peer.start()
+            with Discovery(ss, FLEET) as d:
+                d.wait_for(["hung"])
+            link = ZenohTeacher(ss, FLEET, "hung", requester="s", timeout=1.0, retry=NO_RETRY)
+            link.card()
+            t0 = time.monotonic()
+            r = link.transfer(load_questioner("rr"), Budget(max_questions=100, wall_time_s=600.0))
+            waited = time.monotonic() - t0
+            assert not r.ok and r.error_code == "mesh.timeout" and entered.is_set()
+            assert waited < 10, f"waited {waited:.1f} s"
+        finally:
+            gate.set()
+            peer.close()

@@ -8,6 +8,7 @@ import pytest
 
 from owdl_mesh.ledger import Ledger, reconcile
 from owdl_mesh.mesh import Discovery, ZenohTeacher
+from owdl_mesh.service.client import NO_RETRY
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
 
@@ -25,7 +26,8 @@ def test_teacher_killed_mid_transfer_then_restarted_and_rediscovered(tmp_path):
     with a, b, session(connect=[endpoint(pa), endpoint(pb)]) as ss, \
             Ledger(tmp_path / "s.db") as sled, Discovery(ss, FLEET) as disc:
         disc.wait_for(["ta", "tb"], timeout=30)
-        link_a = ZenohTeacher(ss, FLEET, "ta", requester="s", timeout=5, ledger=sled)
+        # one attempt: this test is about what a kill leaves behind (retries: test_service.py)
+        link_a = ZenohTeacher(ss, FLEET, "ta", requester="s", timeout=5, ledger=sled, retry=NO_RETRY)
         link_a.card()
         out = {}
         t = threading.Thread(target=lambda: out.setdefault(

@@ -235,3 +235,34 @@ def test_a_budget_time_that_is_not_finite_is_refused_at_decode_and_leaves_the_id
                         Context(teacher_id="t1", requester="s1", bound=True))
         assert ok.ok  # the same id, now with a finite budget, is a fresh transfer
         assert [e.transfer_id for e in led.entries()] == ["tid-1"]
+
+
+def test_transfers_the_teacher_could_not_take_are_retried_with_backoff(tmp_path):
+    """Issue 11.6: one busy refusal used to lose the stage. Each attempt is its own row."""
+    from owdl_mesh.errors import Busy
+    from owdl_mesh.service.client import RetryPolicy, run_transfer
+
+    link = LocalTeacher("t1", _model(), CAPS)
+    waits, calls = [], []
+
+    def send(body):
+        calls.append(body["transfer_id"])
+        if len(calls) <= 2:
+            raise Busy("t1: no room for another transfer request; retry later")
+        return link._call("transfer", body, max_bytes=1 << 26)
+
+    budget = Budget(max_questions=200, max_per_class=3, max_total=50)
+    with Ledger(tmp_path / "s.db") as led:
+        r = run_transfer(send, load_questioner("rr"), budget, teacher="t1", n_inputs=lambda: 100,
+                         ledger=led, student="s1", retry=RetryPolicy(attempts=4, base_s=1, jitter=0.5),
+                         sleep=waits.append)
+        rows = led.entries()
+    assert r.ok and r.extra["attempts"] == 3 and len(set(calls)) == 3  # a fresh id per attempt
+    assert 0.5 <= waits[0] <= 1.5 and 1.0 <= waits[1] <= 3.0  # doubling, with jitter
+    assert [e.error_code for e in rows] == ["mesh.busy", "mesh.busy", None]
+    # what the teacher itself refused (a policy, a bad program) is never retried
+    waits.clear()
+    r = run_transfer(lambda body: (_ for _ in ()).throw(DecodeError("bad")), load_questioner("rr"),
+                     budget, teacher="t1", n_inputs=lambda: 100, ledger=None, student="s1",
+                     retry=RetryPolicy(), sleep=waits.append)
+    assert not r.ok and r.extra["attempts"] == 1 and waits == []
