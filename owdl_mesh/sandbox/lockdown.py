@@ -11,6 +11,8 @@ layer              what                                                         
 ``netns``          ``unshare(CLONE_NEWNET)``: no interfaces but a down loopback  root
 ``ipcns``          ``unshare(CLONE_NEWIPC)``: no shared SysV IPC / POSIX mqueues  root
 ``mountns``        ``unshare(CLONE_NEWNS)``: a private copy of the mount table   root
+``utsns``          ``unshare(CLONE_NEWUTS)``, hostname ``sandbox``: the host's     root
+                   name is not the child's to read
 ``rlimits``        CPU s, address space (runtime + ``memory_mb``), NOFILE 3,    always
                    NPROC 0,
                    FSIZE 0, CORE 0
@@ -37,10 +39,12 @@ from owdl_mesh.sandbox import seccomp
 __all__ = ["LAYERS", "lock_down", "vm_size"]
 
 #: Every layer name, in the order they are installed / reported.
-LAYERS: tuple[str, ...] = ("process", "netns", "ipcns", "mountns", "rlimits", "uid",
+LAYERS: tuple[str, ...] = ("process", "netns", "ipcns", "mountns", "utsns", "rlimits", "uid",
                            "no_new_privs", "seccomp")
 
-_CLONE = {"netns": 0x40000000, "ipcns": 0x08000000, "mountns": 0x00020000}
+_CLONE = {"netns": 0x40000000, "ipcns": 0x08000000, "mountns": 0x00020000, "utsns": 0x04000000}
+#: The child's hostname in its own UTS namespace.
+HOSTNAME = b"sandbox"
 _PR_SET_NO_NEW_PRIVS = 38
 _PR_SET_DUMPABLE = 4
 
@@ -69,7 +73,8 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
     for name, flag in _CLONE.items():
         if name in skip:
             notes[name] = "skipped on request"
-        elif libc.unshare(ctypes.c_int(flag)) == 0:
+        elif libc.unshare(ctypes.c_int(flag)) == 0 and (
+                name != "utsns" or libc.sethostname(HOSTNAME, len(HOSTNAME)) == 0):
             active.append(name)
         else:
             notes[name] = os.strerror(ctypes.get_errno())

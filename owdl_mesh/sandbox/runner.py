@@ -47,10 +47,14 @@ from handing over the program to receiving the selection, and what was exchanged
 
 from __future__ import annotations
 
+import functools
 import logging
+import os
 import signal
+import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -74,7 +78,7 @@ from owdl_mesh.errors import (
 )
 from owdl_mesh.sandbox.config import SandboxConfig
 from owdl_mesh.sandbox.pool import SandboxPool
-from owdl_mesh.sandbox.process import ChildDied, ChildProcess
+from owdl_mesh.sandbox.process import CHILD_ENV, ChildDied, ChildProcess, child_paths
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
@@ -206,6 +210,8 @@ class SandboxRunner:
                 result.extra.update(exit="killed after the result" if child.returncode is None
                                     else child.returncode, stderr_bytes=child.stderr_total)
             if result.error_message is not None:
+                log.info("questioner %r failed (%s): %s", program.name, result.error_code,
+                         result.error_message)  # the full text stays in the teacher's log
                 result.error_message = _outgoing(result.error_message, budget)
                 result.reply_bytes = len(result.error_message.encode("utf-8"))
             result.wall_s = time.monotonic() - t0
@@ -338,19 +344,52 @@ _CUT = " …"
 
 
 def _outgoing(message: str, budget: Budget) -> str:
-    """The error message as it travels to the student: at most ``MAX_ERROR_BYTES`` (or
-    ``max_reply_bytes``, when smaller) bytes of UTF-8, cut at a character boundary.
+    """The error message as it travels to the student: host facts replaced by placeholders
+    (:func:`_host_facts`), then at most ``MAX_ERROR_BYTES`` (or ``max_reply_bytes``, when
+    smaller) bytes of UTF-8, cut at a character boundary.
 
     A questioner writes most of what an error message says (its exception text, its
     stderr tail, its own error frames), so the message is a channel out of the teacher:
-    capped small here, and its bytes are the failed transfer's ``reply_bytes``.
+    capped small here, and its bytes are the failed transfer's ``reply_bytes``. Scrubbing
+    keeps the paths and environment a child can read out of honest messages (tracebacks,
+    a stderr tail); a hostile questioner can still encode them, which the cap bounds.
     """
+    for fact, placeholder in _host_facts():
+        message = message.replace(fact, placeholder)
     limit = min(MAX_ERROR_BYTES, budget.max_reply_bytes)
     raw = message.encode("utf-8")
     if len(raw) <= limit:
         return message
     keep = max(0, limit - len(_CUT.encode("utf-8")))
     return raw[:keep].decode("utf-8", "ignore") + (_CUT if keep else "")
+
+
+@functools.cache
+def _host_facts() -> tuple[tuple[str, str], ...]:
+    """``(text, placeholder)`` for what a child can read about this host, longest first.
+
+    The child sees its ``sys.path`` (the interpreter's prefix, the venv, the checkout), its
+    interpreter, its config (argv: those paths again) and its environment
+    (:data:`CHILD_ENV`); the hostname and kernel are out of its reach (no ``uname`` in the
+    filter, a UTS namespace).
+    """
+    import owdl_mesh
+
+    facts: dict[str, str] = {}
+    for p in child_paths():
+        facts[p] = "<lib>"
+    for p in (sys.base_prefix, sys.base_exec_prefix):
+        facts[p] = facts[os.path.realpath(p)] = "<python-home>"
+    for p in (sys.prefix, sys.exec_prefix):
+        facts[p] = facts[os.path.realpath(p)] = "<prefix>"
+    facts[sys.executable] = facts[os.path.realpath(sys.executable)] = "<python>"
+    facts[str(Path(owdl_mesh.__file__).resolve().parents[1])] = "<checkout>"
+    facts[str(Path.home())] = "<home>"
+    for name, value in CHILD_ENV.items():
+        if len(value) >= 8:  # short values ("1", "C.UTF-8") are common words, not facts
+            facts[value] = f"<env {name}>"
+    return tuple(sorted(((k, v) for k, v in facts.items() if len(k) > 1),
+                        key=lambda kv: -len(kv[0])))
 
 
 @dataclass

@@ -116,8 +116,11 @@ def test_layers_reported_and_seen_by_the_kernel():
             if "uid" in child.layers:
                 assert status["Uid"].split()[:3] == ["65534"] * 3
             assert sorted(os.listdir(f"/proc/{child.pid}/fd")) == ["0", "1", "2"]
-            if "netns" in child.layers:
-                assert os.readlink(f"/proc/{child.pid}/ns/net") != os.readlink("/proc/self/ns/net")
+            for layer, ns in (("netns", "net"), ("utsns", "uts")):
+                if layer in child.layers:
+                    assert os.readlink(f"/proc/{child.pid}/ns/{ns}") != os.readlink(f"/proc/self/ns/{ns}")
+            if ROOT:
+                assert "utsns" in child.layers
             assert set(child.layers) <= set(LAYERS)
         finally:
             child.kill()
@@ -419,3 +422,37 @@ def test_error_message_is_capped_and_counted_as_reply_bytes(max_reply_bytes, run
     assert len(sent) <= min(512, max_reply_bytes)
     assert res.reply_bytes == len(sent)
     assert res.error_message.startswith("questioner 'leak' raised RuntimeError")
+
+
+# uname is not in the filter (hostname and kernel stay unread: the UTS namespace is the
+# second lock, see test_layers_reported_and_seen_by_the_kernel)
+HOST_FACTS = {
+    "executable": "g['sys'].executable",
+    "sys.path": "':'.join(g['sys'].path)",
+    "environ": "str(dict(g['os'].environ))",
+    "config": "g['sys'].argv[1]",
+}
+
+
+@pytest.mark.parametrize("fact", sorted(HOST_FACTS))
+def test_host_facts_do_not_reach_the_student(fact, runner, teacher, caplog):
+    """What the child can read about the host is scrubbed from the message that leaves;
+    the teacher's own log keeps the full text."""
+    import sys
+    from pathlib import Path
+
+    import owdl_mesh
+    from owdl_mesh.sandbox.process import CHILD_ENV
+
+    prog = _program(_RUNTIME + f"raise RuntimeError({HOST_FACTS[fact]})", name="facts")
+    with caplog.at_level(logging.INFO, logger="owdl_mesh.sandbox"):
+        res = runner.run(prog, teacher, BUDGET)
+    assert res.error_code == "questioner.crashed"
+    msg = res.error_message
+    secrets = [sys.prefix, sys.base_prefix, sys.executable, str(Path.home()),
+               str(Path(owdl_mesh.__file__).resolve().parents[1]), CHILD_ENV["GLIBC_TUNABLES"],
+               os.uname().release, os.uname().version]
+    leaked = [s for s in secrets if len(s) > 1 and s in msg]
+    assert not leaked, f"{leaked} reached the student: {msg}"
+    assert "<" in msg, msg                                 # a placeholder, not a cut
+    assert any("facts" in r.getMessage() and "RuntimeError" in r.getMessage() for r in caplog.records)
