@@ -217,7 +217,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                "--max-per-class", str(args.T),
                "--max-questions", str(args.questions), "--test", str(work / "test.npz"),
                "--views", str(work / "student-views.npz"),
-               "--checkpoints", str(work / "checkpoints"), "--ledger", str(work / "student.db"),
+               "--checkpoints", str(work / "checkpoints"), "--out", str(work / "student.latest.pt"),
+               "--ledger", str(work / "student.db"),
                "--epochs", str(args.kd_epochs), "--hidden", str(args.hidden), "--format", "json",
                "--no-multicast-scouting"]
         for n in teachers:

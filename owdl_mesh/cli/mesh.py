@@ -73,7 +73,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--views", help=".npz with x and cls: the student's own labelled views; they "
                                    "never leave the student, their view prior travels to questioners "
                                    "that declare a 'prior' parameter (lookalike)")
-    s.add_argument("--checkpoints", help="folder for stage-<i>.pt (atomic writes)")
+    s.add_argument("--checkpoints", help="also keep every stage's model as DIR/stage-<i>.pt")
+    s.add_argument("--out", help="where the student's latest model is written after every stage "
+                   "that learned (atomically; default <robot>.latest.pt)")
+    s.add_argument("--no-save", action="store_true", help="keep nothing (no --out file)")
     s.add_argument("--epochs", type=int, default=None, help="distillation epochs (default: config)")
     s.add_argument("--hidden", type=int, default=None, help="student hidden width")
     s.add_argument("--timeout", type=float, default=30.0, help="seconds of slack per request")
@@ -333,6 +336,10 @@ def cmd_student(args: argparse.Namespace) -> int:
                     _log(f"[stage {ev.stage}]   distilled ({len(losses)} epochs, loss {losses[-1]:.3f})")
                 elif ev.name == "evaluate" and ev.data.get("top1") is not None:
                     _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}")
+                elif ev.name == "stage_end" and ev.data.get("ok") and out_path is not None:
+                    learner.student.save(out_path)
+                    saved[ev.stage] = str(out_path)
+                    _log(f"[stage {ev.stage}]   model saved to {out_path}")
 
             candidates = [load_questioner(q) for q in args.questioner.split(",") if q]
             if not candidates:
@@ -342,6 +349,13 @@ def cmd_student(args: argparse.Namespace) -> int:
                      if own_views is not None else
                      "owdl: no --views: questioners that take a view prior (lookalike) use the "
                      "built-in rank prior and a uniform place affinity")
+            out_path = None if args.no_save else Path(args.out or f"{args.robot}.latest.pt")
+            if out_path is not None and out_path.resolve() == Path(args.model).resolve():
+                raise ConfigError(f"--out {out_path} is the --model file; the student keeps its "
+                                  f"stage-0 model: pass another --out")
+            saved: dict[int, str] = {}
+            if evaluation is None:
+                _log("owdl: no --test set: stages are not evaluated (give --test FILE.npz with x, cls)")
             learner = ContinualLearner(student, candidates, budget, config,
                                        codec=_codec_preferences(args.codec),
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
@@ -359,16 +373,20 @@ def cmd_student(args: argparse.Namespace) -> int:
                        "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,
                        "bought": r.bought, "self_replay": r.self_replay,
                        "questions": r.questions_used, "bytes": r.reply_bytes,
-                       "checkpoint": r.checkpoint, "wall_s": round(r.wall_s, 3),
+                       "checkpoint": r.checkpoint, "model": saved.get(r.stage),
+                       "wall_s": round(r.wall_s, 3),
                        "ledger_error": r.ledger_error} for r in reports]}
     if args.format == "json":
         print(json.dumps(out))
     else:
-        print(f"stage 0 (own data): top-1 {out['stage0'] if out['stage0'] is None else round(out['stage0'], 3)}")
+        def acc(v: float | None) -> str:
+            return "not evaluated (no --test)" if v is None else f"{v:.3f}"
+
+        print(f"stage 0 (own data): top-1 {acc(out['stage0'])}")
         for st in out["stages"]:
-            acc = "-" if st["top1"] is None else f"{st['top1']:.3f}"
+            kept = f", model → {st['model']}" if st["model"] else ", student kept"
             print(f"stage {st['stage']} ({st['teacher']}): {'ok' if st['ok'] else st['error_code']}, "
-                  f"top-1 {acc}, {st['bought']} samples bought, {st['bytes']} B")
+                  f"top-1 {acc(st['top1'])}, {st['bought']} samples bought, {st['bytes']} B{kept}")
     unrecorded = [st for st in out["stages"] if st["ledger_error"]]
     for st in unrecorded:
         _log(f"owdl: error [ledger]: stage {st['stage']} ({st['teacher']}) is not in the "

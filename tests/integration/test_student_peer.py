@@ -38,10 +38,11 @@ def test_student_moves_on_past_a_refusing_teacher(tmp_path):
              str(tmp_path / "test.npz"), "--checkpoints", str(tmp_path / "ckpt"), "--ledger",
              str(tmp_path / "s.db"), "--epochs", "2", "--format", "json", "-e", endpoint(pa),
              "-e", endpoint(pb), "--no-multicast-scouting"],
-            capture_output=True, text=True, timeout=200)
+            capture_output=True, text=True, timeout=200, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)
     s1, s2 = out["stages"]
+    assert s1["model"] is None and s2["model"] == "s.latest.pt" and (tmp_path / "s.latest.pt").is_file()
     assert (s1["teacher"], s1["ok"], s1["error_code"]) == ("ta", False, "budget.exceeded")
     assert s1["checkpoint"] is None
     assert s2["teacher"] == "tb" and s2["ok"] and 0 < s2["bought"] <= 10
@@ -89,3 +90,29 @@ def test_a_transfer_the_student_cannot_ledger_is_reported_and_fails_the_command(
     assert "(SQLITE_IOERR_WRITE); the row was not written" in summary["ledger_error"]
     assert "cannot rollback" not in err
     assert "owdl: error [ledger]" in err
+
+
+def test_the_student_keeps_what_it_learns_and_says_when_nothing_is_evaluated(tmp_path):
+    """Issue 13.2: without --checkpoints a student saved nothing; without --test it printed
+    'top-1 None'. Now the latest model is written after every stage, with its lineage."""
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 100, 100, 10), np.repeat([3, 7], 50), seed=0)
+    student.save(tmp_path / "s0.pt")
+    port = free_port()
+    with TeacherProcess("tb", port, tmp_path / "tb.db", model="prototype:2:11,19"):
+        r = subprocess.run(
+            [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+             "itest", "--model", "s0.pt", "--teachers", "tb", "--questioner", "rr", "--max-per-class",
+             "3", "--max-questions", "500", "--ledger", "s.db", "--epochs", "2", "-e", endpoint(port),
+             "--no-multicast-scouting"], capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "no --test set: stages are not evaluated" in r.stderr
+    assert "top-1 not evaluated (no --test)" in r.stdout and "None" not in r.stdout
+    assert "model → s.latest.pt" in r.stdout and "model saved to s.latest.pt" in r.stderr
+    learned = MLPLocalizer.load(tmp_path / "s.latest.pt").meta
+    assert {11, 19} & set(learned.classes) and learned.lineage[-1] == "stage1:rr@tb"
+    (stage,) = learned.extra["stages"]
+    assert (stage["teacher"], stage["questioner"], stage["T"]) == ("tb", "rr", 3)
