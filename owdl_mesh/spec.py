@@ -8,7 +8,7 @@ the mesh all read these names, and nothing here may pull in numpy, torch or zeno
 from __future__ import annotations
 
 __all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
-           "MAX_QUESTION_ABS"]
+           "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES"]
 
 #: Magic of every envelope and frame (``{"proto": "owdl", ...}``).
 PROTO = "owdl"
@@ -27,3 +27,5 @@ ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
 #: vectors (values in [0, 1]); far larger finite values overflow float32 inside a model and
 #: come back as NaN or garbage answers, so every teacher refuses them (``data``).
 MAX_QUESTION_ABS = 1e6
+#: The largest questioner program, in bytes of UTF-8 (the one unit everywhere it is checked).
+MAX_SOURCE_BYTES = 256 * 1024

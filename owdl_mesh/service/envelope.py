@@ -43,7 +43,7 @@ from owdl_mesh.errors import (
     VersionError,
     error_for_code,
 )
-from owdl_mesh.spec import ID_PATTERN, KINDS, OPS, PROTO, PROTOCOL_VERSION
+from owdl_mesh.spec import ID_PATTERN, KINDS, MAX_SOURCE_BYTES, OPS, PROTO, PROTOCOL_VERSION
 from owdl_mesh.transfer.budget import Budget
 
 __all__ = [
@@ -98,11 +98,19 @@ class TransferBody(BaseModel):
 
     model_config = _STRICT
     transfer_id: _Id
-    questioner_source: Annotated[str, Field(max_length=256 * 1024)]
+    questioner_source: str
     budget: Budget
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     params: Annotated[dict[str, int | float | str | bool], Field(max_length=64)] = {}
     codec: Annotated[str, Field(max_length=32)] = "plain"
+
+    @field_validator("questioner_source")
+    @classmethod
+    def _source_size(cls, v: str) -> str:
+        # characters can be up to 4 bytes: the limit is in bytes, as the static check counts
+        if len(v) > MAX_SOURCE_BYTES or len(v.encode("utf-8", "surrogatepass")) > MAX_SOURCE_BYTES:
+            raise ValueError(f"questioner source is larger than {MAX_SOURCE_BYTES} bytes of UTF-8")
+        return v
 
     @field_validator("budget", mode="before")
     @classmethod

@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from owdl_mesh.errors import KindUnavailable, QuestionerCheckError, QuestionerLoadError
-from owdl_mesh.transfer.budget import KINDS
+from owdl_mesh.spec import KINDS, MAX_SOURCE_BYTES
 
 __all__ = [
     "ALLOWED_IMPORTS", "ENTRY_POINT_GROUP", "MAX_SOURCE_BYTES", "QuestionerProgram",
@@ -58,7 +58,6 @@ __all__ = [
 #: Modules a questioner may import (and their submodules for ``numpy`` only via attributes).
 ALLOWED_IMPORTS: frozenset[str] = frozenset({"numpy", "math", "owdl_mesh.qkit"})
 ENTRY_POINT_GROUP = "owdl_mesh.questioners"
-MAX_SOURCE_BYTES = 256 * 1024
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_\-]{0,63}$")
 _PARAM_TYPES = (int, float, str, bool)
 

@@ -169,3 +169,20 @@ def test_ids_and_names_with_a_trailing_newline_are_refused():
     src = 'NAME = "evil\\n"\nACCEPTS = ("probs",)\n\ndef run(teacher, rng):\n    return {"history": []}\n'
     with pytest.raises(QuestionerCheckError, match="NAME"):
         QuestionerProgram.from_source(src, origin="t.py")
+
+
+def test_the_source_limit_is_one_unit_bytes_at_decode_and_at_check():
+    """Issue 12 (spec): decode counted characters (256 Ki), the check bytes (256 KiB)."""
+    from owdl_mesh.service import envelope as env
+    from owdl_mesh.spec import MAX_SOURCE_BYTES
+
+    def body(source):
+        return {"transfer_id": "t", "questioner_source": source, "budget": {}}
+
+    wide = "é" * (MAX_SOURCE_BYTES // 2 + 1)  # fewer characters than the limit, more bytes
+    assert len(wide) < MAX_SOURCE_BYTES < len(wide.encode())
+    with pytest.raises(DecodeError, match=f"larger than {MAX_SOURCE_BYTES} bytes"):
+        env.decode_request(wire.packb({"proto": "owdl", "v": 1, "op": "transfer", "request_id": "r",
+                                       "requester": "s", "body": body(wide)}))
+    ok = "#" * (MAX_SOURCE_BYTES - 1)
+    assert env.make_request("transfer", request_id="r", requester="s", body=body(ok)).op == "transfer"
