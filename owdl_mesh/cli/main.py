@@ -18,6 +18,7 @@ import sys
 from collections.abc import Sequence
 
 from owdl_mesh import __version__
+from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import OwdlError
 
 COMMAND_MODULES: tuple[str, ...] = (
@@ -55,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(func(args) or 0)
     except OwdlError as exc:
-        print(f"owdl: error [{exc.code}]: {exc}", file=sys.stderr)
+        print(f"owdl: error [{exc.code}]: {printable(exc)}", file=sys.stderr)  # may quote a stranger
         return 2
     except KeyboardInterrupt:
         print("owdl: interrupted", file=sys.stderr)

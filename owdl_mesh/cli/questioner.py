@@ -19,6 +19,7 @@ import json
 import sys
 from typing import TYPE_CHECKING, Any
 
+from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.spec import KINDS
 
 if TYPE_CHECKING:
@@ -141,33 +142,39 @@ def _check(args: argparse.Namespace) -> int:
     return 0 if res.ok else 1
 
 
+def _say(line: str) -> None:
+    """Print one line of questioner-controlled text, control characters escaped."""
+    sys.stdout.write(printable(line) + "\n")
+
+
 def _emit(info: dict[str, Any], fmt: str) -> None:
     if fmt == "json":
         print(json.dumps(info, indent=2, sort_keys=True))
         return
-    print(f"questioner   {info['questioner']}  ({info['origin']}, sha256 {info['sha256'][:12]}…)")
-    print(f"accepts      {', '.join(info['accepts'])}; replay: {'yes' if info['uses_replay'] else 'no'}; "
+    # the questioner wrote much of this (name, params, messages, stderr): shown, never obeyed
+    _say(f"questioner   {info['questioner']}  ({info['origin']}, sha256 {info['sha256'][:12]}…)")
+    _say(f"accepts      {', '.join(info['accepts'])}; replay: {'yes' if info['uses_replay'] else 'no'}; "
           f"params: {info['params'] or '{}'}")
-    print(f"static check {info['static_check']}")
+    _say(f"static check {info['static_check']}")
     d = info.get("dry_run")
     if d is None:
         return
     status = "ok" if d["ok"] else f"FAILED [{d['error_code']}]: {d['error_message']}"
-    print(f"dry run      {status}")
-    print(f"  kind       {d['kind']} (stand-in teacher: 10 prototype classes)")
-    print(f"  questions  {d['questions_used']} / {d['max_questions']}")
+    _say(f"dry run      {status}")
+    _say(f"  kind       {d['kind']} (stand-in teacher: 10 prototype classes)")
+    _say(f"  questions  {d['questions_used']} / {d['max_questions']}")
     per = d["per_class"]
-    print(f"  samples    {d['samples']} in {len(per)} classes (max {d['max_per_class']} per class"
+    _say(f"  samples    {d['samples']} in {len(per)} classes (max {d['max_per_class']} per class"
           f"{', most ' + str(max(per.values())) if per else ''}); reply {d['reply_bytes']} bytes")
-    print(f"  time       wall {d['wall_s']:.3f} s, thinking {d['think_s']:.3f} s CPU, "
+    _say(f"  time       wall {d['wall_s']:.3f} s, thinking {d['think_s']:.3f} s CPU, "
           f"model {d['model_s']:.3f} s, child start {d['start_s'] or 0:.3f} s")
-    print(f"  layers     {', '.join(d['layers']) or 'none'}")
+    _say(f"  layers     {', '.join(d['layers']) or 'none'}")
     for layer, why in sorted(d["layer_notes"].items()):
-        print(f"    {layer}: {why}")
+        _say(f"    {layer}: {why}")
     if d["stderr_tail"]:
-        print("  stderr (tail):")
-        for line in d["stderr_tail"].splitlines()[-20:]:
-            print(f"    {line}")
+        _say("  stderr (tail):")
+        for line in d["stderr_tail"].rstrip("\n").split("\n")[-20:]:  # a CR is shown, not a break
+            _say(f"    {line}")
 
 
 def _list(args: argparse.Namespace) -> int:
@@ -192,8 +199,8 @@ def _list(args: argparse.Namespace) -> int:
         return 0
     for r in rows:
         if "error" in r:
-            print(f"{r['ref']:<12} {r['from']}: {r['error']}")
+            _say(f"{r['ref']:<12} {r['from']}: {r['error']}")
         else:
-            print(f"{r['ref']:<12} accepts {','.join(r['accepts']):<18} "
+            _say(f"{r['ref']:<12} accepts {','.join(r['accepts']):<18} "
                   f"replay {'yes' if r['uses_replay'] else 'no ':<3}  {r['from']}")
     return 0

@@ -61,3 +61,29 @@ def test_worked_example_in_the_docs_passes_the_check(tmp_path):
     assert p.returncode == 0, p.stdout + p.stderr
     d = json.loads(p.stdout)["dry_run"]
     assert d["samples"] == 50 and d["questions_used"] == 2000
+
+
+# ESC [2J (clear), a cursor move, a carriage return over the line, OSC 52 (clipboard write),
+# a bell, and a right-to-left override: none may reach the terminal as it was sent
+_HOSTILE_TEXT = "\x1b[2J\x1b[1;1Hdry run      ok\r\x1b]52;c;cm0gLXJmIH4=\x07\u202eko"
+
+
+def test_check_prints_questioner_text_with_control_characters_escaped(tmp_path):
+    f = tmp_path / "q.py"
+    f.write_text('NAME = "q"\nACCEPTS = ("label",)\n\ndef run(teacher, rng):\n'
+                 f'    print({_HOSTILE_TEXT!r})\n    raise RuntimeError({_HOSTILE_TEXT!r})\n')
+    p = _owdl("questioner", "check", str(f))
+    assert p.returncode == 1, p.stderr
+    for raw in ("\x1b", "\x07", "\r", "\u202e"):
+        assert raw not in p.stdout, repr(p.stdout)
+    tail = p.stdout.split("stderr (tail):")[1]
+    assert r"\x1b]52;c;" in p.stdout.split("stderr (tail):")[0] and r"\x1b]52;c;" in tail  # shown, escaped
+    assert r"\u202e" in p.stdout
+
+
+def test_printable_keeps_text_and_escapes_controls():
+    from owdl_mesh.cli.safe_text import printable
+
+    assert printable("line 1\n\tplain ü — 東京") == "line 1\n\tplain ü — 東京"
+    assert printable("a\x1b[31mb\rc\x00\x7f\x9b\u200bd") == r"a\x1b[31mb\x0dc\x00\x7f\x9b\u200bd"
+    assert printable(3) == "3"
