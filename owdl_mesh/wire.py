@@ -15,6 +15,7 @@ Every failure is a :class:`~owdl_mesh.errors.DecodeError` or
 from __future__ import annotations
 
 import math
+import reprlib
 from collections.abc import Iterable
 from typing import Any
 
@@ -78,10 +79,11 @@ def unpack_array(
     dt, shp, data = obj["dtype"], obj["shape"], obj["data"]
     allowed = ALLOWED_DTYPES if dtypes is None else frozenset(dtypes)
     if not isinstance(dt, str) or dt not in allowed:
-        raise DecodeError(f"{field}: dtype must be one of {sorted(allowed)} (got {dt!r})")
+        raise DecodeError(f"{field}: dtype must be one of {sorted(allowed)} (got {reprlib.repr(dt)})")
     if (not isinstance(shp, list) or len(shp) > 8
             or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d < 2**40 for d in shp)):
-        raise DecodeError(f"{field}: shape must be a list of at most 8 non-negative ints (got {shp!r})")
+        raise DecodeError(f"{field}: shape must be a list of at most 8 non-negative ints "
+                          f"(got {reprlib.repr(shp)})")  # bounded: a stranger's value, maybe deep
     if ndim is not None and len(shp) != ndim:
         raise DecodeError(f"{field}: expected {ndim} dimensions (got shape {tuple(shp)})")
     if shape is not None:

@@ -51,6 +51,9 @@ __all__ = ["FairQueue", "TeacherPeer"]
 
 log = logging.getLogger("owdl_mesh.mesh.teacher")
 
+#: The wait a ``mesh.busy`` refusal suggests (its ``detail["retry_after_s"]``), seconds.
+BUSY_RETRY_AFTER_S = 0.5
+
 
 class FairQueue:
     """A bounded multi-requester queue served round-robin. Thread-safe.
@@ -261,9 +264,11 @@ class TeacherPeer:
                 return
             if not self._queues[op].put(request.requester, (query, request, ctx)):
                 self._count("busy")
+                q = self._queues[op]
                 raise Busy(f"teacher {self.robot_id!r} has no room for another {op} request "
-                           f"(queue {self._queues[op].capacity}, "
-                           f"{self._queues[op].per_requester} per requester); retry later")
+                           f"(queue {q.capacity}, {q.per_requester} per requester); retry later",
+                           detail={"op": op, "queue": q.capacity, "per_requester": q.per_requester,
+                                   "retry_after_s": BUSY_RETRY_AFTER_S})
             return  # the worker finishes the query
         except OwdlError as exc:
             if exc.code.startswith("wire") or isinstance(exc, AccessDenied):
@@ -327,7 +332,7 @@ class TeacherPeer:
     def _send_error(self, query: Any, request_id: str, exc: OwdlError,
                     detail: dict[str, Any] | None = None) -> None:
         try:
-            query.reply_err(error_frame(request_id, exc, detail))
+            query.reply_err(error_frame(request_id, exc, detail or exc.detail))
         finally:
             query.drop()
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+import reprlib
 from collections.abc import Iterator
 from typing import Annotated, Any, Literal, get_args
 
@@ -162,12 +163,25 @@ def _check_version(obj: Any, what: str) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise DecodeError(f"{what} must be a msgpack map (got {type(obj).__name__})")
     if obj.get("proto") != PROTO:
-        raise DecodeError(f"{what}: proto must be {PROTO!r} (got {obj.get('proto')!r})")
-    v = obj.get("v")
-    if v != PROTOCOL_VERSION or isinstance(v, bool):
-        raise VersionError(f"{what}: protocol version {v!r} is not supported "
+        raise DecodeError(f"{what}: proto must be {PROTO!r} (got {_short(obj.get('proto'))})")
+    if "v" not in obj:
+        raise DecodeError(f"{what} has no protocol version 'v' (this peer speaks v{PROTOCOL_VERSION})")
+    v = obj["v"]
+    if type(v) is not int:  # 1.0 and True are not versions
+        raise DecodeError(f"{what}: v must be an integer version (got {_short(v)})")
+    if v != PROTOCOL_VERSION:
+        raise VersionError(f"{what}: protocol version {v} is not supported "
                            f"(this peer speaks v{PROTOCOL_VERSION})")
     return obj
+
+
+def _short(value: Any) -> str:
+    """``repr(value)`` for a message, bounded in depth and length (values here are a stranger's)."""
+    return _REPR.repr(value)
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 40, 40
 
 
 def decode_request(payload: bytes | None, *, max_bytes: int = MAX_REQUEST_BYTES) -> Request:
@@ -180,8 +194,8 @@ def decode_request(payload: bytes | None, *, max_bytes: int = MAX_REQUEST_BYTES)
 
 def _validate_request(obj: dict[str, Any]) -> Request:
     op = obj.get("op")
-    if op not in _BODIES:
-        raise DecodeError(f"request op must be one of {', '.join(OPS)} (got {op!r})")
+    if not isinstance(op, str) or op not in _BODIES:
+        raise DecodeError(f"request op must be one of {', '.join(OPS)} (got {_short(op)})")
     fast = _fast_localize(obj) if op == "localize" else None
     if fast is not None:
         return fast

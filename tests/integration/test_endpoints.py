@@ -265,6 +265,9 @@ def test_hung_teacher_times_out_and_full_pool_answers_busy():
                     outcomes.append("answered")
                 except (MeshTimeout, Busy) as exc:
                     outcomes.append(type(exc).__name__)
+                    if isinstance(exc, Busy):  # the refusal says what was full and when to retry
+                        assert exc.detail == {"op": "localize", "queue": 1, "per_requester": 1,
+                                              "retry_after_s": 0.5}
 
             waiting = threading.Thread(target=other, args=("b",))
             waiting.start()

@@ -34,7 +34,7 @@ def test_request_round_trip_per_op():
 
 @pytest.mark.parametrize("mutate,exc,match", [
     (lambda o: o.update(v=2), VersionError, "version 2"),
-    (lambda o: o.update(v=True), VersionError, "version"),
+    (lambda o: o.update(v=True), DecodeError, "v must be an integer"),
     (lambda o: o.update(proto="x"), DecodeError, "proto"),
     (lambda o: o.update(op="delete"), DecodeError, "op must be"),
     (lambda o: o.update(extra=1), DecodeError, "extra"),
@@ -186,3 +186,43 @@ def test_the_source_limit_is_one_unit_bytes_at_decode_and_at_check():
                                        "requester": "s", "body": body(wide)}))
     ok = "#" * (MAX_SOURCE_BYTES - 1)
     assert env.make_request("transfer", request_id="r", requester="s", body=body(ok)).op == "transfer"
+
+
+@pytest.mark.parametrize("change,code,match", [
+    ({"op": ["localize"]}, "wire.decode", "op must be one of"),
+    ({"v": 1.0}, "wire.decode", "v must be an integer"),
+    ({"v": True}, "wire.decode", "v must be an integer"),
+    ({"v": 2}, "wire.version", "version 2 is not supported"),
+    ({"v": None}, "wire.decode", "v must be an integer"),
+])
+def test_envelope_field_types_are_exact(change, code, match):
+    """Issue 12 (spec): an op given as a list was an internal error; v = 1.0 was accepted."""
+    from owdl_mesh.service import envelope as env
+
+    obj = {"proto": "owdl", "v": 1, "op": "card", "request_id": "r", "requester": "s", "body": {}, **change}
+    with pytest.raises(DecodeError if code == "wire.decode" else VersionError, match=match) as exc:
+        env.decode_request(wire.packb(obj))
+    assert exc.value.code == code
+    no_v = {k: v for k, v in obj.items() if k != "v"}
+    with pytest.raises(DecodeError, match="no protocol version"):
+        env.decode_request(wire.packb(no_v))
+
+
+def test_a_deeply_nested_value_is_a_decode_error_not_a_crash():
+    """A 1,000-deep shape made the error message itself recurse (teacher internal error)."""
+    from owdl_mesh.localizers import PrototypeLocalizer
+    from owdl_mesh.service import LocalTeacher
+    from owdl_mesh.service import envelope as env
+    from owdl_mesh.service.policy import Context
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.record import TeacherModel
+
+    deep: list = []
+    for _ in range(1000):
+        deep = [deep]
+    svc = LocalTeacher("t", TeacherModel(PrototypeLocalizer.random(np.arange(3))), Budget()).service
+    for x in ({"dtype": "<f4", "shape": deep, "data": b""}, {"dtype": deep, "shape": [1, 100], "data": b""}):
+        req = env.decode_request(wire.packb({"proto": "owdl", "v": 1, "op": "localize", "request_id": "r",
+                                             "requester": "s", "body": {"x": x, "kind": "probs"}}))
+        r = svc.handle(req, Context(teacher_id="t", requester="s", bound=True))
+        assert r.error.code == "wire.decode" and len(str(r.error)) < 400
