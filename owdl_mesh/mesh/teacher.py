@@ -246,6 +246,10 @@ class TeacherPeer:
     # -- the zenoh callback: cheap work only -------------------------------------------
     def _on_query(self, op: str, query: Any) -> None:
         request_id = "-"
+        key = str(query.key_expr)
+        if "*" in key and not self._answers_wildcard(key, op):
+            query.drop()  # another of this teacher's queryables gives the one refusal
+            return
         try:
             payload = query.payload
             size = len(payload) if payload is not None else 0
@@ -255,9 +259,12 @@ class TeacherPeer:
             request = decode_request(payload.to_bytes() if payload is not None else None,
                                      max_bytes=self.max_request_bytes)
             request_id = request.request_id
+            if "*" in key:
+                raise DecodeError(f"request keys must name one robot and one op "
+                                  f"(owdl/<fleet>/<robot>/<op>[/<requester>]); {key!r} is a wildcard")
             if request.op != op:
                 raise DecodeError(f"request op {request.op!r} sent to the {op} key")
-            ctx = self._context(str(query.key_expr), op, request)
+            ctx = self._context(key, op, request)
             if op == "card":
                 self._answer(query, request, self.service.handle(request, ctx))
                 query.drop()
@@ -277,6 +284,14 @@ class TeacherPeer:
         except Exception as exc:  # a bug here must not kill the session's callback thread
             self._send_error(query, request_id, OwdlError(f"teacher internal error: "
                                                           f"{type(exc).__name__}: {exc}"))
+
+    @staticmethod
+    def _answers_wildcard(key: str, op: str) -> bool:
+        """Which one of this teacher's queryables refuses a wildcard query: the op's own when
+        the key names it, else the card's (so a wildcard gets exactly one error frame)."""
+        chunks = key.split("/")
+        named = chunks[3] if len(chunks) > 3 else "*"
+        return named == op or ("*" in named and op == "card")
 
     def _context(self, key: str, op: str, request: Request) -> Context:
         bound = False

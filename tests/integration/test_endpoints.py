@@ -369,3 +369,15 @@ def test_a_hung_teacher_holds_a_student_for_its_card_wall_time_not_the_asked_one
         finally:
             gate.set()
             peer.close()
+
+
+@pytest.mark.parametrize("key,op", [("t1/*", "card"), ("*/card", "card"), ("t1/**", "localize"),
+                                    ("t1/card/*", "card"), ("t1/ca$*", "card")])
+def test_a_wildcard_key_gets_one_clear_refusal(mesh, key, op):
+    """Issue 12 (spec): wildcard queries got internal errors, or a card stream mixed with
+    error frames from the other queryables. Now: one wire.decode from the op's queryable."""
+    body = {} if op == "card" else {"x": wire.pack_array(np.zeros((1, 100), np.float32)), "kind": "probs"}
+    payload = encode_request(op, request_id="r1", requester="s1", body=body)
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/{key}", payload)
+    assert not oks and [e.code for e in errs] == ["wire.decode"]
+    assert "wildcard" in errs[0].message and errs[0].request_id == "r1"
