@@ -111,13 +111,25 @@ def packb(obj: Any) -> bytes:
     return packed
 
 
+def _map_without_repeats(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[Any] = set()
+        for k, _ in pairs:
+            if k in seen:
+                raise ValueError(f"map repeats key {reprlib.repr(k)}")
+            seen.add(k)
+    return out
+
+
 def unpackb(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX_BYTES,
             what: str = "payload", max_objects: int | None = None,
             max_len: int | None = None, max_str_bytes: int | None = None) -> Any:
     """Strictly decode one msgpack object of at most ``max_bytes``.
 
-    Rejects trailing data, extension types, non-string map keys, and containers larger than
-    the payload could honestly hold.
+    Rejects trailing data, extension types, non-string map keys, a key repeated within one
+    map (msgpack itself would keep the last one silently), and containers larger than the
+    payload could honestly hold.
 
     A peer that knows the shape of what it may send is held to it *before* anything is
     built (a payload of empty maps grows ~70× as Python objects): ``max_objects`` caps the
@@ -143,6 +155,7 @@ def unpackb(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX
             max_array_len=container,
             max_map_len=container,
             max_ext_len=0,
+            object_pairs_hook=_map_without_repeats,
         )
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
             TypeError) as exc:

@@ -226,3 +226,15 @@ def test_a_deeply_nested_value_is_a_decode_error_not_a_crash():
                                              "requester": "s", "body": {"x": x, "kind": "probs"}}))
         r = svc.handle(req, Context(teacher_id="t", requester="s", bound=True))
         assert r.error.code == "wire.decode" and len(str(r.error)) < 400
+
+
+def test_a_map_that_repeats_a_key_is_refused():
+    """msgpack keeps the last of two equal keys silently; two readers could disagree."""
+    repeated = b"\x82\xa1a\x01\xa1a\x02"  # {"a": 1, "a": 2}
+    with pytest.raises(DecodeError, match="repeats key 'a'"):
+        wire.unpackb(repeated)
+    envelope = wire.packb({"proto": "owdl", "v": 1, "op": "card", "request_id": "r",
+                           "requester": "s", "body": {}})
+    evil = b"\x87" + envelope[1:] + b"\xa9requester\xa4evil"  # requester given twice
+    with pytest.raises(DecodeError, match="repeats key 'requester'"):
+        decode_request(evil)
