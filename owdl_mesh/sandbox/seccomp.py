@@ -10,7 +10,8 @@ The filter, in order (classic BPF over ``struct seccomp_data``)::
     read(fd, …)          fd == 0 (the host's request pipe)          → allow, else kill
     write(fd, …)         fd ∈ {1, 2} (frames to the host, stderr)   → allow, else kill
     mmap / mprotect      prot without PROT_EXEC                     → allow, else kill
-    munmap brk mremap madvise futex clock_gettime clock_nanosleep gettimeofday
+    clock_gettime / clock_nanosleep  clock id one of :data:`CLOCKS`  → allow, else kill
+    munmap brk mremap madvise futex gettimeofday
     rt_sigaction rt_sigprocmask rt_sigreturn sigaltstack getpid gettid exit exit_group
                                                                      → allow
     anything else                              → kill the process (SIGSYS)
@@ -31,7 +32,7 @@ import os
 import platform
 import struct
 
-__all__ = ["ALLOWED", "REFUSED", "ARCHES", "build_filter", "install_filter", "machine", "pack"]
+__all__ = ["ALLOWED", "CLOCKS", "REFUSED", "ARCHES", "build_filter", "install_filter", "machine", "pack"]
 
 # seccomp_data offsets: int nr; u32 arch; u64 ip; u64 args[6]
 _OFF_NR = 0
@@ -70,8 +71,16 @@ ARCHES: dict[str, tuple[int, dict[str, int]]] = {
     }),
 }
 
+#: Clock ids a child may read or sleep on: the system-wide clocks and its *own* CPU clocks
+#: (REALTIME, MONOTONIC, PROCESS_CPUTIME_ID, THREAD_CPUTIME_ID, MONOTONIC_RAW, the two
+#: COARSE ones, BOOTTIME, TAI). Negative ids name another process's or thread's CPU clock
+#: (``(~pid << 3) | kind``: without this a child read the teacher's and other jobs' CPU time,
+#: and probed which pids exist) or a dynamic clock behind an fd; they kill.
+CLOCKS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 11)
+
 #: The allow-list: syscall → argument rule (None = any arguments).
-#: ``("fd", (…))``: arg 0 must be one of the fds; ``("noexec", i)``: arg i lacks PROT_EXEC.
+#: ``("fd", (…))`` / ``("clock", (…))``: arg 0 must be one of the values (its high word 0);
+#: ``("noexec", i)``: arg i lacks PROT_EXEC.
 ALLOWED: dict[str, tuple[str, int | tuple[int, ...]] | None] = {
     "read": ("fd", (0,)),
     "write": ("fd", (1, 2)),
@@ -79,7 +88,7 @@ ALLOWED: dict[str, tuple[str, int | tuple[int, ...]] | None] = {
     "mprotect": ("noexec", 2),
     "munmap": None, "brk": None, "mremap": None, "madvise": None,
     "futex": None,
-    "clock_gettime": None, "clock_nanosleep": None, "gettimeofday": None,
+    "clock_gettime": ("clock", CLOCKS), "clock_nanosleep": ("clock", CLOCKS), "gettimeofday": None,
     "rt_sigaction": None, "rt_sigprocmask": None, "rt_sigreturn": None, "sigaltstack": None,
     "getpid": None, "gettid": None,
     "exit": None, "exit_group": None,
@@ -134,14 +143,14 @@ def _body(rule: tuple[str, int | tuple[int, ...]] | None, kill: int) -> list[tup
     if rule is None:
         return [(_RET_K, 0, 0, RET_ALLOW)]
     what, arg = rule
-    if what == "fd" and isinstance(arg, tuple):
-        fds = arg
-        n = len(fds)
+    if what in ("fd", "clock") and isinstance(arg, tuple):
+        values = arg
+        n = len(values)
         body = [(_LD_W_ABS, 0, 0, _OFF_ARGS + 4),      # high word of arg 0 must be 0
                 (_JEQ_K, 0, n + 1, 0),
                 (_LD_W_ABS, 0, 0, _OFF_ARGS)]
-        for i, fd in enumerate(fds):
-            body.append((_JEQ_K, n - i, 0, fd))
+        for i, v in enumerate(values):
+            body.append((_JEQ_K, n - i, 0, v))
         return body + [(_RET_K, 0, 0, kill), (_RET_K, 0, 0, RET_ALLOW)]
     if what == "noexec" and isinstance(arg, int):
         idx = arg

@@ -456,3 +456,13 @@ def test_host_facts_do_not_reach_the_student(fact, runner, teacher, caplog):
     assert not leaked, f"{leaked} reached the student: {msg}"
     assert "<" in msg, msg                                 # a placeholder, not a cut
     assert any("facts" in r.getMessage() and "RuntimeError" in r.getMessage() for r in caplog.records)
+
+
+def test_own_clocks_still_work(runner, teacher):
+    """The clock-id filter lets the process's own clocks through (and sleeping)."""
+    prog = _program(_RUNTIME + "t = g['sys'].modules['time']\n"
+                    "t.process_time(); t.thread_time(); t.perf_counter(); t.time(); t.sleep(0.001)\n"
+                    "for c in (0, 1, 2, 3, 4, 5, 6, 7):\n    t.clock_gettime(c)\n"
+                    "return {}", name="clocks")
+    res = runner.run(prog, teacher, BUDGET)
+    assert res.ok, (res.error_code, res.error_message, res.stderr[-300:])
