@@ -16,6 +16,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import ConfigError
 
 DEFAULT_FLEET = "default"
@@ -133,7 +134,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+    # what peers log carries remote text (teacher ids, refusal messages): never raw to a tty
+    print(printable(msg), file=sys.stderr, flush=True)
 
 
 def _stop_event() -> threading.Event:
@@ -385,8 +387,9 @@ def cmd_student(args: argparse.Namespace) -> int:
         print(f"stage 0 (own data): top-1 {acc(out['stage0'])}")
         for st in out["stages"]:
             kept = f", model → {st['model']}" if st["model"] else ", student kept"
-            print(f"stage {st['stage']} ({st['teacher']}): {'ok' if st['ok'] else st['error_code']}, "
-                  f"top-1 {acc(st['top1'])}, {st['bought']} samples bought, {st['bytes']} B{kept}")
+            print(printable(f"stage {st['stage']} ({st['teacher']}): "
+                            f"{'ok' if st['ok'] else st['error_code']}, top-1 {acc(st['top1'])}, "
+                            f"{st['bought']} samples bought, {st['bytes']} B{kept}"))
     unrecorded = [st for st in out["stages"] if st["ledger_error"]]
     for st in unrecorded:
         _log(f"owdl: error [ledger]: stage {st['stage']} ({st['teacher']}) is not in the "
@@ -440,7 +443,7 @@ def cmd_peers(args: argparse.Namespace) -> int:
     for row in rows:
         c = row.get("card")
         if c is None:
-            print(f"{row['robot']}: {row['error']}")
+            print(printable(f"{row['robot']}: {row['error']}"))
             continue
         caps = c["caps"]
         print(f"{row['robot']}: kinds {','.join(c['kinds'])}; replay {'yes' if c['replay'] else 'no'}; "
@@ -494,7 +497,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
               f"{summary['questions_used']} questions, {summary['reply_bytes']} bytes "
               f"(layers: {', '.join(summary['layers'])})" + (f" → {args.out}" if args.out else ""))
     if not result.ok:
-        print(f"owdl: error [{result.error_code}]: {result.error_message}", file=sys.stderr)
+        print(printable(f"owdl: error [{result.error_code}]: {result.error_message}"), file=sys.stderr)
         return 2
     if summary["ledger_error"]:  # received, but this robot's audit trail does not show it
         print(f"owdl: error [ledger]: {summary['ledger_error']}", file=sys.stderr)

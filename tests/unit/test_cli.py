@@ -77,3 +77,12 @@ def test_student_views_file_is_checked_before_any_work(tmp_path):
                       (no_cls, "needs arrays"), (nan, "finite")):
         with pytest.raises(ConfigError, match=msg):
             load_views(str(path), 100)
+
+
+def test_transfer_errors_from_a_teacher_are_printed_with_escapes(capsys):
+    """Issue 12.9: a refusal message is remote text; printed raw it can drive the terminal."""
+    from owdl_mesh.cli import mesh
+
+    mesh._log("teacher t1: refused \x1b[2J\x1b]52;c;ZXZpbA==\x07 done")
+    err = capsys.readouterr().err
+    assert "\x1b" not in err and "\\x1b[2J" in err and "\\x07" in err
