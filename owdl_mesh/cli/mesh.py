@@ -58,8 +58,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s = roles.add_parser("student", help="learn from teachers on the mesh (continual learning)")
     _common(s)
     s.add_argument("--model", required=True, help="the stage-0 student model file (owdl MLP)")
-    s.add_argument("--teachers", help="comma-separated teacher ids, met in this order "
-                   "(default: every teacher discovered, sorted)")
+    s.add_argument("--teachers", help="comma-separated teacher ids to pin, met in this order "
+                   "(default: the discovered teachers chosen by their cards: most classes new "
+                   "to the student first, teachers that add none skipped)")
+    s.add_argument("--exclude", help="comma-separated teacher ids never to meet")
+    s.add_argument("--max-teachers", type=int, metavar="N", help="meet at most N teachers")
     s.add_argument("--discover", type=int, default=1, metavar="N",
                    help="without --teachers: wait for at least N teachers")
     s.add_argument("--questioner", default="lookalike,entropy,rr",
@@ -247,6 +250,30 @@ def _rich(kind: str) -> int:
 
 # -- student ----------------------------------------------------------------------------
 
+def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any,
+            candidates: list[Any]) -> list[str]:
+    """The discovered teachers to meet, in order, chosen by their cards; each verdict logged."""
+    from owdl_mesh.errors import OwdlError
+    from owdl_mesh.learning.choice import choose_teachers
+    from owdl_mesh.mesh import ZenohTeacher
+
+    cards = []
+    for t in alive:
+        try:
+            cards.append(ZenohTeacher(session, args.fleet, t, requester=args.robot,
+                                      timeout=args.timeout).card())
+        except OwdlError as exc:
+            _log(f"owdl: {t}: skipped, no card [{exc.code}] {exc}")
+    choices = choose_teachers(cards, known=known, questioners=candidates, limit=args.max_teachers)
+    for c in choices:
+        _log(f"owdl: {c.reason}")
+    order = [c.robot_id for c in choices if c.chosen]
+    if not order:
+        raise ConfigError(f"none of the teachers alive in fleet {args.fleet!r} "
+                          f"({', '.join(alive) or 'none'}) has anything to teach this student")
+    return order
+
+
 def _retries_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retries", type=int, default=3,
                    help="retries of a transfer the teacher could not take (busy, unreachable, "
@@ -305,13 +332,18 @@ def cmd_student(args: argparse.Namespace) -> int:
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     session = open_session(ZenohOptions.from_args(args))
     try:
+        candidates = [load_questioner(q) for q in args.questioner.split(",") if q]
+        if not candidates:
+            raise ConfigError("--questioner needs at least one questioner")
         with Discovery(session, args.fleet) as disc:
+            excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
             if args.teachers:
                 order = [t for t in args.teachers.split(",") if t]
                 disc.wait_for(order, timeout=args.wait)
+                _log(f"owdl: student {args.robot} meets the pinned teachers {', '.join(order)}")
             else:
-                order = sorted(disc.wait_for(count=args.discover, timeout=args.wait) - {args.robot})
-            _log(f"owdl: student {args.robot} found teachers {', '.join(order)}")
+                alive = sorted(disc.wait_for(count=args.discover, timeout=args.wait) - excluded)
+                order = _choose(session, args, alive, student.meta.classes, candidates)
             links = [ZenohTeacher(session, args.fleet, t, requester=args.robot,
                                   timeout=args.timeout, ledger=ledger, retry=_retry(args))
                      for t in order]
@@ -343,9 +375,6 @@ def cmd_student(args: argparse.Namespace) -> int:
                     saved[ev.stage] = str(out_path)
                     _log(f"[stage {ev.stage}]   model saved to {out_path}")
 
-            candidates = [load_questioner(q) for q in args.questioner.split(",") if q]
-            if not candidates:
-                raise ConfigError("--questioner needs at least one questioner")
             if any("prior" in c.params for c in candidates):
                 _log(f"owdl: view prior from {len(own_views[1])} own views in {args.views}"
                      if own_views is not None else

@@ -116,3 +116,36 @@ def test_the_student_keeps_what_it_learns_and_says_when_nothing_is_evaluated(tmp
     assert {11, 19} & set(learned.classes) and learned.lineage[-1] == "stage1:rr@tb"
     (stage,) = learned.extra["stages"]
     assert (stage["teacher"], stage["questioner"], stage["T"]) == ("tb", "rr", 3)
+
+
+def test_a_student_chooses_its_teachers_by_their_cards(tmp_path):
+    """Issue 13.5: with several teachers alive the student met all, sorted by name; now it
+    meets those with new classes first, skips one that teaches nothing new, honours --exclude."""
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 100, 100, 10), np.repeat([3, 7], 50), seed=0)
+    student.save(tmp_path / "s0.pt")
+    ports = [free_port() for _ in range(4)]
+    teachers = [("ta", "prototype:1:3,7"), ("tb", "prototype:2:11,19,23"), ("tc", "prototype:3:11,29"),
+                ("td", "prototype:4:31,37,41,43")]
+    procs = [TeacherProcess(n, p, tmp_path / f"{n}.db", model=m) for (n, m), p in zip(teachers, ports)]
+    for t in procs:
+        t.start()
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+             "itest", "--model", "s0.pt", "--discover", "4", "--exclude", "td", "--questioner", "rr",
+             "--max-per-class", "2", "--max-questions", "300", "--epochs", "1", "--no-save",
+             "--format", "json", *[a for p in ports for a in ("-e", endpoint(p))],
+             "--no-multicast-scouting"], capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    finally:
+        for t in procs:
+            t.stop()
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert [st["teacher"] for st in out["stages"]] == ["tb", "tc"]  # 3 new classes, then 1 new
+    assert "ta: skipped, its 2 classes are all known" in r.stderr
+    assert "tb: met 1, 3 new classes of 3" in r.stderr and "tc: met 2, 1 new class of 2" in r.stderr
+    assert "td" not in [st["teacher"] for st in out["stages"]]

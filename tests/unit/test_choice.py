@@ -1,0 +1,44 @@
+"""Choosing teachers by their cards: new classes first, useless ones skipped, reasons given."""
+
+from __future__ import annotations
+
+from owdl_mesh.learning.choice import choose_teachers
+from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.link import Card
+from owdl_mesh.transfer.questioner import load_questioner
+
+QS = [load_questioner("entropy"), load_questioner("rr")]
+
+
+def _card(robot, classes, kinds=("probs", "ranks", "label"), per_class=10):
+    return Card(robot_id=robot, kinds=kinds, caps=Budget(max_per_class=per_class), replay=False,
+                n_inputs=100, n_classes=100, classes=classes)
+
+
+def test_greedy_order_by_classes_not_yet_known():
+    cards = [_card("a", (1, 2, 3)), _card("b", (3, 4, 5, 6, 7)), _card("c", (4, 5)),
+             _card("d", (8,)), _card("e", (1, 2)), _card("u", None)]
+    got = choose_teachers(cards, known=(1, 2), questioners=QS)
+    assert [(c.robot_id, c.chosen) for c in got] == [
+        ("b", True), ("d", True), ("u", True), ("a", False), ("c", False), ("e", False)]
+    assert got[0].new_classes == (3, 4, 5, 6, 7) and got[0].order == 1
+    assert "5 new classes of 5" in got[0].reason and "entropy on probs" in got[0].reason
+    skipped = {c.robot_id: c.reason for c in got if not c.chosen}
+    assert "all known to this student" in skipped["a"]  # 3 came with b
+    assert "all known" in skipped["e"] and "undisclosed" in got[2].reason
+
+
+def test_kind_and_cap_break_ties_and_unservable_teachers_say_why():
+    cards = [_card("label", (5,), kinds=("label",)), _card("rich", (6,)),
+             _card("big", (7,), per_class=50)]
+    got = choose_teachers(cards, known=(), questioners=[load_questioner("entropy")])
+    assert [c.robot_id for c in got if c.chosen] == ["big", "rich"]
+    (label,) = [c for c in got if c.robot_id == "label"]
+    assert not label.chosen and "entropy" in label.reason and "label" in label.reason
+
+
+def test_limit():
+    cards = [_card("a", (1,)), _card("b", (2, 3)), _card("c", (4, 5, 6))]
+    got = choose_teachers(cards, known=(), questioners=QS, limit=2)
+    assert [c.robot_id for c in got if c.chosen] == ["c", "b"]
+    assert "at most 2 teachers" in [c for c in got if c.robot_id == "a"][0].reason
