@@ -3,6 +3,7 @@
 Network-free: teachers are :class:`~owdl_mesh.transfer.link.TeacherLink` objects.
 """
 
+from owdl_mesh.learning.choice import TeacherChoice, choose_teachers
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import PseudoDataset, balance, distil, kd_loss, soft_targets
 from owdl_mesh.learning.learner import (
@@ -17,4 +18,5 @@ from owdl_mesh.learning.learner import (
 from owdl_mesh.learning.prior import ViewPrior
 
 __all__ = ["LearningConfig", "PseudoDataset", "balance", "distil", "kd_loss", "soft_targets",
-           "ContinualLearner", "Evaluation", "LearnerEvent", "StageReport", "Plan", "EVENTS", "evaluate", "ViewPrior"]
+           "ContinualLearner", "Evaluation", "LearnerEvent", "StageReport", "Plan", "EVENTS", "evaluate", "ViewPrior",
+           "TeacherChoice", "choose_teachers"]
