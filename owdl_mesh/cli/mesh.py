@@ -81,6 +81,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--out", help="where the student's latest model is written after every stage "
                    "that learned (atomically; default <robot>.latest.pt)")
     s.add_argument("--no-save", action="store_true", help="keep nothing (no --out file)")
+    s.add_argument("--follow", action="store_true",
+                   help="keep running: meet every teacher that appears later too (once per card), "
+                        "resume from --out after a restart, stop on SIGTERM/SIGINT")
     s.add_argument("--epochs", type=int, default=None, help="distillation epochs (default: config)")
     s.add_argument("--hidden", type=int, default=None, help="student hidden width")
     s.add_argument("--timeout", type=float, default=30.0, help="seconds of slack per request")
@@ -268,10 +271,70 @@ def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any
     for c in choices:
         _log(f"owdl: {c.reason}")
     order = [c.robot_id for c in choices if c.chosen]
-    if not order:
+    if not order and not args.follow:  # a following student waits for better teachers instead
         raise ConfigError(f"none of the teachers alive in fleet {args.fleet!r} "
                           f"({', '.join(alive) or 'none'}) has anything to teach this student")
     return order
+
+
+def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argparse.Namespace,
+            ledger: Any, candidates: list[Any], excluded: set[str], stop: threading.Event) -> list[Any]:
+    """``owdl peer student --follow``: meet ``first``, then every teacher that appears later,
+    once per card (the model's lineage says which cards it learned from, so a restarted
+    student does not buy them again), until ``stop`` is set. Returns the stage reports."""
+    from owdl_mesh.errors import OwdlError
+    from owdl_mesh.learning.choice import choose_teachers
+    from owdl_mesh.mesh import ZenohTeacher
+
+    learned = {(st["teacher"], st.get("card_sha256")) for st in learner.student.meta.extra.get("stages", [])}
+    reports: list[Any] = []
+    stage = len(learner.student.meta.extra.get("stages", []))
+
+    def meet(link: Any) -> None:
+        nonlocal stage
+        try:
+            key = (link.robot_id, link.card(refresh=True).digest())
+        except OwdlError as exc:
+            _log(f"owdl: {link.robot_id}: no card [{exc.code}] {exc}; skipped for now")
+            return
+        if key in learned:
+            _log(f"owdl: {link.robot_id}: already learned from this card; not bought again")
+            return
+        stage += 1
+        report = learner.stage(link, stage)
+        reports.append(report)
+        if report.ok:
+            learned.add(key)
+
+    for link in first:
+        if stop.is_set():
+            break
+        meet(link)
+    seen: frozenset[str] = disc.alive
+    _log(f"owdl: following fleet {args.fleet!r} for new teachers (SIGTERM/Ctrl-C to stop)")
+    while not stop.is_set():
+        alive = disc.wait_change(seen, timeout=0.5)
+        appeared = sorted(alive - seen - excluded)
+        seen = alive
+        if not appeared or stop.is_set():
+            continue
+        links = {t: ZenohTeacher(session, args.fleet, t, requester=args.robot, timeout=args.timeout,
+                                 ledger=ledger, retry=_retry(args)) for t in appeared}
+        cards = []
+        for t, link in links.items():
+            try:
+                if (t, link.card().digest()) in learned:
+                    _log(f"owdl: {t}: back, already learned from this card; not bought again")
+                    continue
+                cards.append(link.card())
+            except OwdlError as exc:
+                _log(f"owdl: {t}: appeared, but no card [{exc.code}] {exc}")
+        for choice in choose_teachers(cards, known=learner.student.meta.classes, questioners=candidates):
+            _log(f"owdl: {choice.reason}")
+            if choice.chosen and not stop.is_set():
+                meet(links[choice.robot_id])
+    _log(f"owdl: student {args.robot} stopping: {len(reports)} stage(s) this run")
+    return reports
 
 
 def _retries_argument(p: argparse.ArgumentParser) -> None:
@@ -314,6 +377,16 @@ def cmd_student(args: argparse.Namespace) -> int:
     if not Path(args.model).is_file():
         raise ConfigError(f"model file {args.model!r} does not exist")
     student = MLPLocalizer.load(args.model)
+    out_path = None if args.no_save else Path(args.out or f"{args.robot}.latest.pt")
+    if out_path is not None and out_path.resolve() == Path(args.model).resolve():
+        raise ConfigError(f"--out {out_path} is the --model file; the student keeps its "
+                          f"stage-0 model: pass another --out")
+    if args.follow and out_path is not None and out_path.is_file():
+        student = MLPLocalizer.load(out_path)  # what it learned before a restart
+        done = student.meta.extra.get("stages", [])
+        _log(f"owdl: resuming from {out_path}: {len(done)} stage(s) learned "
+             f"({', '.join(st['teacher'] for st in done) or 'none'})")
+    stop = _stop_event() if args.follow else None
     evaluation = None
     if args.test:
         with np.load(args.test) as z:
@@ -342,7 +415,8 @@ def cmd_student(args: argparse.Namespace) -> int:
                 disc.wait_for(order, timeout=args.wait)
                 _log(f"owdl: student {args.robot} meets the pinned teachers {', '.join(order)}")
             else:
-                alive = sorted(disc.wait_for(count=args.discover, timeout=args.wait) - excluded)
+                alive = sorted((disc.wait_for(count=args.discover, timeout=args.wait)
+                                if args.discover > 0 else disc.alive) - excluded)
                 order = _choose(session, args, alive, student.meta.classes, candidates)
             links = [ZenohTeacher(session, args.fleet, t, requester=args.robot,
                                   timeout=args.timeout, ledger=ledger, retry=_retry(args))
@@ -380,10 +454,6 @@ def cmd_student(args: argparse.Namespace) -> int:
                      if own_views is not None else
                      "owdl: no --views: questioners that take a view prior (lookalike) use the "
                      "built-in rank prior and a uniform place affinity")
-            out_path = None if args.no_save else Path(args.out or f"{args.robot}.latest.pt")
-            if out_path is not None and out_path.resolve() == Path(args.model).resolve():
-                raise ConfigError(f"--out {out_path} is the --model file; the student keeps its "
-                                  f"stage-0 model: pass another --out")
             saved: dict[int, str] = {}
             if evaluation is None:
                 _log("owdl: no --test set: stages are not evaluated (give --test FILE.npz with x, cls)")
@@ -392,7 +462,11 @@ def cmd_student(args: argparse.Namespace) -> int:
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
                                        on_event=progress, own_views=own_views)
             stage0 = learner.evaluate(student)
-            reports = learner.run(links)
+            if stop is None:
+                reports = learner.run(links)
+            else:
+                reports = _follow(learner, links, disc, session, args, ledger, candidates,
+                                  excluded, stop)
     finally:
         session.close()
         ledger.close()

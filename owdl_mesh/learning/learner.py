@@ -335,7 +335,8 @@ class ContinualLearner:
                   "T": result.budget.max_per_class, "T_prime": result.budget.max_questions,
                   "samples": len(result.samples) if result.samples is not None else 0,
                   "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
-                  "transfer_id": result.extra.get("transfer_id")}
+                  "transfer_id": result.extra.get("transfer_id"),
+                  "card_sha256": teacher.card().digest()}
         stages = [*self.student.meta.extra.get("stages", []), record]
         meta = meta.evolve(step=f"stage{stage}:{plan.program.name}@{teacher.robot_id}")
         return dataclasses.replace(meta, extra={**meta.extra, "stages": stages})

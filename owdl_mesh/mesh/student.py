@@ -107,6 +107,12 @@ class Discovery:
                                       f"{self.fleet!r} within {timeout} s (alive: {sorted(self._alive)})")
             return frozenset(self._alive)
 
+    def wait_change(self, seen: frozenset[str], timeout: float) -> frozenset[str]:
+        """The robots alive once the set differs from ``seen``, or after ``timeout`` seconds."""
+        with self._cv:
+            self._cv.wait_for(lambda: frozenset(self._alive) != seen, timeout=timeout)
+            return frozenset(self._alive)
+
     def close(self) -> None:
         self._sub.undeclare()
 

@@ -113,6 +113,14 @@ class Card:
         d["classes"] = None if self.classes is None else list(self.classes)
         return d
 
+    def digest(self) -> str:
+        """sha256 (hex) of the card's canonical JSON: a student notices a changed card by it."""
+        import hashlib
+        import json
+
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True,
+                                         separators=(",", ":")).encode()).hexdigest()
+
     def to_doc(self) -> dict[str, Any]:
         """The card as the result document of a ``card`` request (same as :meth:`to_dict`)."""
         return self.to_dict()

@@ -149,3 +149,75 @@ def test_a_student_chooses_its_teachers_by_their_cards(tmp_path):
     assert "ta: skipped, its 2 classes are all known" in r.stderr
     assert "tb: met 1, 3 new classes of 3" in r.stderr and "tc: met 2, 1 new class of 2" in r.stderr
     assert "td" not in [st["teacher"] for st in out["stages"]]
+
+
+def _lines_until(proc, needle: str, seen: list[str], timeout: float = 90.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            raise AssertionError(f"student exited before {needle!r}: {''.join(seen[-20:])}")
+        seen.append(line)
+        if needle in line:
+            return
+    raise AssertionError(f"no {needle!r} within {timeout} s: {''.join(seen[-20:])}")
+
+
+def test_a_following_student_meets_teachers_as_they_appear_and_resumes_without_rebuying(tmp_path):
+    """Issue 13.3: --follow keeps discovering teachers, learns from each card once, survives
+    its own restart (state from its model's lineage) and stops cleanly on SIGTERM."""
+    import signal
+
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 100, 100, 10), np.repeat([3, 7], 50), seed=0)
+    student.save(tmp_path / "s0.pt")
+    pa, pb = free_port(), free_port()
+    cmd = [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+           "itest", "--model", "s0.pt", "--follow", "--discover", "1", "--questioner", "rr",
+           "--max-per-class", "2", "--max-questions", "300", "--epochs", "1", "--format", "json",
+           "-e", endpoint(pa), "-e", endpoint(pb), "--no-multicast-scouting"]
+    ta = TeacherProcess("ta", pa, tmp_path / "ta.db", model="prototype:1:11,19")
+    tb = TeacherProcess("tb", pb, tmp_path / "tb.db", model="prototype:2:23,29")
+    with ta:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        seen: list[str] = []
+        try:
+            _lines_until(proc, "following fleet", seen)
+            assert any("[stage 1]   model saved" in line for line in seen)
+            with tb:  # a teacher that appears later is met too
+                _lines_until(proc, "[stage 2]   model saved", seen)
+                proc.send_signal(signal.SIGTERM)
+                out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, err[-2000:]
+        assert [st["teacher"] for st in json.loads(out)["stages"]] == ["ta", "tb"]
+        assert [st["teacher"] for st in MLPLocalizer.load(tmp_path / "s.latest.pt").meta.extra["stages"]] \
+            == ["ta", "tb"]
+        # restarted with both teachers alive: it resumes and buys nothing again
+        with tb:
+            proc = subprocess.Popen([*cmd[:-1], "--discover", "2", cmd[-1]], cwd=tmp_path,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            seen = []
+            try:
+                _lines_until(proc, "resuming from s.latest.pt: 2 stage(s) learned (ta, tb)", seen)
+                _lines_until(proc, "following fleet", seen)
+                proc.send_signal(signal.SIGINT)
+                out, err = proc.communicate(timeout=60)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert json.loads(out)["stages"] == []
+    said = "".join(seen) + err  # each teacher is passed over, by its card or by the lineage
+    for t in ("ta", "tb"):
+        assert (f"{t}: already learned from this card; not bought again" in said
+                or f"{t}: skipped, its 2 classes are all known" in said), said[-2000:]
+    with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:
+        assert [e.teacher_id for e in led.entries()] == ["ta", "tb"]  # bought once each
