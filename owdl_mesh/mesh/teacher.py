@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -51,8 +52,11 @@ __all__ = ["FairQueue", "TeacherPeer"]
 
 log = logging.getLogger("owdl_mesh.mesh.teacher")
 
-#: The wait a ``mesh.busy`` refusal suggests (its ``detail["retry_after_s"]``), seconds.
+#: The least wait a ``mesh.busy`` refusal suggests (its ``detail["retry_after_s"]``), seconds;
+#: the hint itself is how long the queue ahead takes to drain at the recent pace.
 BUSY_RETRY_AFTER_S = 0.5
+#: Weight of the newest request in the running mean of service time per op.
+_PACE_WEIGHT = 0.2
 
 
 class FairQueue:
@@ -162,6 +166,7 @@ class TeacherPeer:
         self._queues = {"localize": FairQueue(queue_size, per_requester),
                         "transfer": FairQueue(queue_size, per_requester)}
         self._n_workers = {"localize": localize_workers, "transfer": transfer_workers}
+        self._pace = {"localize": 0.0, "transfer": 0.0}  # running mean seconds per request
         self._threads: list[threading.Thread] = []
         self._decls: list[Any] = []
         self._token: Any = None
@@ -275,7 +280,7 @@ class TeacherPeer:
                 raise Busy(f"teacher {self.robot_id!r} has no room for another {op} request "
                            f"(queue {q.capacity}, {q.per_requester} per requester); retry later",
                            detail={"op": op, "queue": q.capacity, "per_requester": q.per_requester,
-                                   "retry_after_s": BUSY_RETRY_AFTER_S})
+                                   "retry_after_s": self._drain_s(op)})
             return  # the worker finishes the query
         except OwdlError as exc:
             if exc.code.startswith("wire") or isinstance(exc, AccessDenied):
@@ -315,6 +320,7 @@ class TeacherPeer:
             if item is None:
                 return
             query, request, ctx = item
+            t0 = time.monotonic()
             try:
                 tid = request.body.transfer_id if isinstance(request.body, TransferBody) else None
                 if tid is not None:
@@ -329,6 +335,17 @@ class TeacherPeer:
                                  OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))
             finally:
                 query.drop()
+                with self._lock:
+                    old = self._pace[op]
+                    took = time.monotonic() - t0
+                    self._pace[op] = took if old == 0 else old + _PACE_WEIGHT * (took - old)
+
+    def _drain_s(self, op: str) -> float:
+        """Seconds until the requests queued for ``op`` are served at the recent pace."""
+        with self._lock:
+            pace = self._pace[op]
+        waiting = self._queues[op].capacity  # refused because it is full (or the share is)
+        return round(max(BUSY_RETRY_AFTER_S, waiting * pace / max(1, self._n_workers[op])), 3)
 
     def _answer(self, query: Any, request: Request, reply: Reply) -> None:
         if reply.error is not None:

@@ -54,7 +54,9 @@ class RetryPolicy:
     queue was full), ``mesh.unavailable`` (no reply: gone, restarting, a router blip) —
     and ``mesh.timeout`` are retried, at most ``attempts`` tries in all, waiting
     ``min(max_s, base_s · 2^i)`` scaled by a random factor in ``[1 − jitter, 1 + jitter]``
-    before try ``i + 2`` (so students refused together do not come back together). Every
+    before try ``i + 2`` (so students refused together do not come back together) — or, when
+    the refusal carries the teacher's ``retry_after_s`` hint (how long its queue takes to
+    drain), that hint scaled by ``[1, 1 + jitter]`` if it is longer (at most ``max_hint_s``). Every
     attempt is its own transfer id and its own ledger row. A timeout may hide a transfer
     the teacher did serve; its row stays "served" on the teacher and failed on the
     student, which ``owdl audit --against`` lists.
@@ -65,6 +67,8 @@ class RetryPolicy:
     max_s: float = 8.0
     jitter: float = 0.5
     retry_on: tuple[str, ...] = ("mesh.busy", "mesh.unavailable", "mesh.timeout")
+    #: The longest wait a teacher's ``retry_after_s`` hint may ask for.
+    max_hint_s: float = 60.0
 
     def __post_init__(self) -> None:
         if self.attempts < 1 or self.base_s < 0 or self.max_s < 0 or not 0 <= self.jitter <= 1:
@@ -108,7 +112,9 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         result.extra["attempts"] = attempt
         if result.ok or result.error_code not in retry.retry_on or attempt == retry.attempts:
             return result
-        wait = retry.delay(attempt, rng)
+        # the teacher's hint (how long its queue takes to drain) when it gave one, jittered
+        hint = float(result.extra.get("retry_after_s") or 0.0)
+        wait = max(retry.delay(attempt, rng), min(retry.max_hint_s, hint * (1 + retry.jitter * rng.random())))
         log.warning("student %s: transfer from %s failed [%s] (attempt %d of %d); retrying in "
                     "%.2f s", student, teacher, result.error_code, attempt, retry.attempts, wait)
         sleep(wait)
@@ -131,6 +137,9 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
         result = TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
                                 budget=requested, granted=False, error_code=exc.code,
                                 error_message=str(exc), wall_s=time.monotonic() - t0)
+        hint = exc.detail.get("retry_after_s")
+        if isinstance(hint, (int, float)) and not isinstance(hint, bool) and 0 <= hint < 3600:
+            result.extra["retry_after_s"] = float(hint)
     result.extra["transfer_id"] = transfer_id
     if ledger is not None:
         try:

@@ -266,3 +266,21 @@ def test_transfers_the_teacher_could_not_take_are_retried_with_backoff(tmp_path)
                      budget, teacher="t1", n_inputs=lambda: 100, ledger=None, student="s1",
                      retry=RetryPolicy(), sleep=waits.append)
     assert not r.ok and r.extra["attempts"] == 1 and waits == []
+
+
+def test_a_busy_teachers_drain_hint_sets_the_wait():
+    """A refused request keeps no place in line: waiting less than the queue takes to drain
+    only buys another refusal, so the teacher's retry_after_s hint wins when it is longer."""
+    from owdl_mesh.errors import Busy
+    from owdl_mesh.service.client import RetryPolicy, run_transfer
+
+    waits = []
+
+    def send(body):
+        raise Busy("t1: full", detail={"retry_after_s": 3.0})
+
+    r = run_transfer(send, load_questioner("rr"), Budget(), teacher="t1", n_inputs=lambda: 100,
+                     ledger=None, student="s1", retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5),
+                     sleep=waits.append)
+    assert not r.ok and r.extra["attempts"] == 3 and r.extra["retry_after_s"] == 3.0
+    assert len(waits) == 2 and all(3.0 <= w <= 4.5 for w in waits)
