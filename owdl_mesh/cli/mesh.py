@@ -81,6 +81,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--out", help="where the student's latest model is written after every stage "
                    "that learned (atomically; default <robot>.latest.pt)")
     s.add_argument("--no-save", action="store_true", help="keep nothing (no --out file)")
+    s.add_argument("--serve", action="store_true",
+                   help="after learning, serve the learned model as a teacher (same robot id, same "
+                        "session; its card lists the learned classes and the model's lineage) until "
+                        "SIGTERM/SIGINT: the next robot can learn from this one")
     s.add_argument("--follow", action="store_true",
                    help="keep running: meet every teacher that appears later too (once per card), "
                         "resume from --out after a restart, stop on SIGTERM/SIGINT")
@@ -337,6 +341,27 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
     return reports
 
 
+def _serve_learned(session: Any, args: argparse.Namespace, model: Any, ledger: Any,
+                   stop: threading.Event) -> None:
+    """Serve ``model`` (what the student learned) as teacher ``args.robot`` until ``stop``."""
+    from owdl_mesh.mesh import BudgetPolicy, TeacherPeer
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.record import TeacherModel
+
+    runner = _runner(False)
+    try:
+        with TeacherPeer(session, fleet=args.fleet, robot_id=args.robot, model=TeacherModel(model),
+                         caps=Budget(), runner=runner, classes=model.meta.classes,
+                         middlewares=[BudgetPolicy()], ledger=ledger) as peer:
+            _log(f"owdl: student {args.robot} now teaches {len(model.meta.classes)} classes as "
+                 f"owdl/{args.fleet}/{args.robot}/* (lineage: {' → '.join(model.meta.lineage)}; "
+                 f"Ctrl-C to stop)")
+            stop.wait()
+            _log(f"owdl: teacher {args.robot} stopping ({peer.stats})")
+    finally:
+        runner.close()
+
+
 def _retries_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retries", type=int, default=3,
                    help="retries of a transfer the teacher could not take (busy, unreachable, "
@@ -386,7 +411,11 @@ def cmd_student(args: argparse.Namespace) -> int:
         done = student.meta.extra.get("stages", [])
         _log(f"owdl: resuming from {out_path}: {len(done)} stage(s) learned "
              f"({', '.join(st['teacher'] for st in done) or 'none'})")
+    if args.serve and args.follow:
+        raise ConfigError("--serve and --follow together are not supported yet: serve a "
+                          "following student's --out file with `owdl peer teacher --model`")
     stop = _stop_event() if args.follow else None
+    serve_stop = _stop_event() if args.serve else None
     evaluation = None
     if args.test:
         with np.load(args.test) as z:
@@ -464,12 +493,22 @@ def cmd_student(args: argparse.Namespace) -> int:
             stage0 = learner.evaluate(student)
             if stop is None:
                 reports = learner.run(links)
+                if serve_stop is not None:
+                    _report_student(args, stage0, reports, saved)
+                    _serve_learned(session, args, learner.student, ledger, serve_stop)
+                    return 0
             else:
                 reports = _follow(learner, links, disc, session, args, ledger, candidates,
                                   excluded, stop)
     finally:
         session.close()
         ledger.close()
+    return _report_student(args, stage0, reports, saved)
+
+
+def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
+                    saved: dict[int, str]) -> int:
+    """Print what the student did (text or json) and the exit code it earns."""
     out = {"robot": args.robot, "questioner": args.questioner, "T": args.max_per_class,
            "questioners": [r.questioner for r in reports],
            "codecs": [r.codec for r in reports],

@@ -67,6 +67,9 @@ class Card:
     classes: tuple[int, ...] | None = None
     codecs: tuple[str, ...] = ("plain",)
     protocol_version: int = PROTOCOL_VERSION
+    #: How a teacher that was once a student came to know its places (its model's lineage,
+    #: oldest step first); absent from the card of a teacher trained on its own data only.
+    lineage: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot_id, str) or not self.robot_id:
@@ -92,6 +95,10 @@ class Card:
         object.__setattr__(self, "codecs", codecs)
         if not isinstance(self.replay, bool):
             raise ConfigError(f"replay must be True or False (got {self.replay!r})")
+        if self.lineage is not None:
+            if not all(isinstance(step, str) for step in self.lineage):
+                raise ConfigError("card lineage must be a list of strings")
+            object.__setattr__(self, "lineage", tuple(self.lineage))
 
     @classmethod
     def for_model(cls, robot_id: str, model: TeacherModel, caps: Budget, *, k: int = 10,
@@ -99,7 +106,11 @@ class Card:
                   codecs: Sequence[str] | None = None) -> Card:
         """The card of a local model: its kinds, replay, shape; ``caps`` as given."""
         loc = model.localizer
+        meta = getattr(loc, "meta", None)  # a distilled student's model knows where it came from
+        lineage = (tuple(meta.lineage) if meta is not None and getattr(meta, "extra", {}).get("stages")
+                   else None)
         return cls(robot_id=robot_id, kinds=tuple(k_ for k_ in KINDS if k_ in loc.kinds), caps=caps,
+                   lineage=lineage,
                    replay=model.replay is not None and len(model.replay) > 0 and caps.max_replay_per_class > 0,
                    n_inputs=int(loc.n_inputs), n_classes=int(loc.n_classes),
                    rank_depth=int(getattr(loc, "rank_depth", 10)), k=k,
@@ -111,6 +122,10 @@ class Card:
         d["caps"] = self.caps.to_dict()
         d["kinds"], d["codecs"] = list(self.kinds), list(self.codecs)
         d["classes"] = None if self.classes is None else list(self.classes)
+        if self.lineage is None:
+            del d["lineage"]  # the card of a teacher that never was a student is unchanged
+        else:
+            d["lineage"] = list(self.lineage)
         return d
 
     def digest(self) -> str:
@@ -135,7 +150,7 @@ class Card:
             raise ConfigError(f"card is missing field(s): {', '.join(missing)}")
         fields = dict(d)
         fields["caps"] = Budget.from_dict(d["caps"])
-        for name in ("kinds", "codecs"):
+        for name in ("kinds", "codecs", "lineage"):
             if name in fields:
                 if not isinstance(fields[name], (list, tuple)):
                     raise ConfigError(f"card {name} must be a list (got {type(fields[name]).__name__})")

@@ -196,6 +196,7 @@ def test_a_following_student_meets_teachers_as_they_appear_and_resumes_without_r
         finally:
             if proc.poll() is None:
                 proc.kill()
+                proc.communicate()
         assert proc.returncode == 0, err[-2000:]
         assert [st["teacher"] for st in json.loads(out)["stages"]] == ["ta", "tb"]
         assert [st["teacher"] for st in MLPLocalizer.load(tmp_path / "s.latest.pt").meta.extra["stages"]] \
@@ -213,6 +214,7 @@ def test_a_following_student_meets_teachers_as_they_appear_and_resumes_without_r
             finally:
                 if proc.poll() is None:
                     proc.kill()
+                    proc.communicate()
     assert proc.returncode == 0, err[-2000:]
     assert json.loads(out)["stages"] == []
     said = "".join(seen) + err  # each teacher is passed over, by its card or by the lineage
@@ -221,3 +223,51 @@ def test_a_following_student_meets_teachers_as_they_appear_and_resumes_without_r
                 or f"{t}: skipped, its 2 classes are all known" in said), said[-2000:]
     with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:
         assert [e.teacher_id for e in led.entries()] == ["ta", "tb"]  # bought once each
+
+
+def test_a_student_becomes_a_teacher_with_its_lineage_on_the_card(tmp_path):
+    """Issue 13.4: the paper's recursion over the mesh: s learns from ta, then serves; a third
+    robot reads s's card (learned classes, lineage) and buys samples of ta's places from s."""
+    import signal
+
+    from owdl_mesh.mesh import Discovery, ZenohTeacher
+    from owdl_mesh.perception.rrf import random_rr
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import load_questioner
+
+    from mesh_peers import FLEET, session
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 100, 100, 10), np.repeat([3, 7], 50), seed=0)
+    student.save(tmp_path / "s0.pt")
+    pa, ps = free_port(), free_port()
+    with TeacherProcess("ta", pa, tmp_path / "ta.db", model="prototype:1:11,19"):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+             FLEET, "--model", "s0.pt", "--teachers", "ta", "--questioner", "rr", "--max-per-class", "5",
+             "--max-questions", "1000", "--epochs", "5", "--serve", "--format", "json",
+             "-e", endpoint(pa), "-l", endpoint(ps), "--no-multicast-scouting"],
+            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            learned = json.loads(proc.stdout.readline())  # the learning report comes first
+            assert [st["teacher"] for st in learned["stages"]] == ["ta"] and learned["stages"][0]["ok"]
+            with session(connect=[endpoint(ps)]) as ss, Discovery(ss, FLEET) as disc:
+                disc.wait_for(["s"], timeout=60)
+                link = ZenohTeacher(ss, FLEET, "s", requester="next-robot", timeout=30)
+                card = link.card()
+                assert card.lineage[0] == "supervised" and card.lineage[-1] == "stage1:rr@ta"
+                assert {11, 19} <= set(card.classes)
+                r = link.transfer(load_questioner("rr"), Budget(max_questions=500, max_per_class=3,
+                                                                max_total=30))
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert proc.returncode == 0, err[-2000:]
+    assert r.ok and "seccomp" in r.layers  # a stranger's questioner runs in the sandbox
+    assert len(r.samples) > 0  # (which places a random question lands on is this toy model's business)
+    with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:  # both roles, one book
+        assert [(e.role, e.teacher_id) for e in led.entries()] == [("student", "ta"), ("teacher", "s")]

@@ -70,3 +70,16 @@ def test_refusals_come_back_as_results_with_stable_codes():
     no_replay_caps = Budget(max_questions=100, max_replay_per_class=0)
     r = _teacher(caps=no_replay_caps).transfer(load_questioner("replay"), Budget(max_replay_per_class=2))
     assert not r.ok and r.error_code in ("budget.refused", "questioner.kind")
+
+
+def test_a_card_carries_lineage_only_for_a_teacher_that_was_a_student():
+    plain = _teacher().card()
+    assert plain.lineage is None and "lineage" not in plain.to_dict()  # v1 cards unchanged
+    learned = Card(**{**{f: getattr(plain, f) for f in ("robot_id", "kinds", "caps", "replay",
+                                                        "n_inputs", "n_classes")},
+                      "lineage": ["supervised", "stage1:rr@t1"]})
+    d = learned.to_dict()
+    assert d["lineage"] == ["supervised", "stage1:rr@t1"] and Card.from_dict(d) == learned
+    assert learned.digest() != plain.digest()
+    with pytest.raises(ConfigError, match="lineage"):
+        Card.from_dict({**d, "lineage": "supervised"})
