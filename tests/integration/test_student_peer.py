@@ -165,6 +165,26 @@ def _lines_until(proc, needle: str, seen: list[str], timeout: float = 90.0) -> N
     raise AssertionError(f"no {needle!r} within {timeout} s: {''.join(seen[-20:])}")
 
 
+def _drive(cmd, cwd, steps, sig):
+    """Run ``cmd``; wait for each stderr line of ``steps`` (or call it), then send ``sig``.
+    Returns (exit code, stdout, the rest of stderr, the stderr lines seen)."""
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen: list[str] = []
+    try:
+        for step in steps:
+            if isinstance(step, str):
+                _lines_until(proc, step, seen)
+            else:
+                step()
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc.returncode, out, err, seen
+
+
 def test_a_following_student_meets_teachers_as_they_appear_and_resumes_without_rebuying(tmp_path):
     """Issue 13.3: --follow keeps discovering teachers, learns from each card once, survives
     its own restart (state from its model's lineage) and stops cleanly on SIGTERM."""
@@ -184,38 +204,22 @@ def test_a_following_student_meets_teachers_as_they_appear_and_resumes_without_r
     ta = TeacherProcess("ta", pa, tmp_path / "ta.db", model="prototype:1:11,19")
     tb = TeacherProcess("tb", pb, tmp_path / "tb.db", model="prototype:2:23,29")
     with ta:
-        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        seen: list[str] = []
-        try:
-            _lines_until(proc, "following fleet", seen)
-            assert any("[stage 1]   model saved" in line for line in seen)
-            with tb:  # a teacher that appears later is met too
-                _lines_until(proc, "[stage 2]   model saved", seen)
-                proc.send_signal(signal.SIGTERM)
-                out, err = proc.communicate(timeout=60)
+        try:  # a teacher that appears later is met too
+            rc, out, err, seen = _drive(cmd, tmp_path, ["following fleet", tb.start, "[stage 2]   model saved"],
+                                        signal.SIGTERM)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
-        assert proc.returncode == 0, err[-2000:]
+            tb.stop()
+        assert rc == 0, err[-2000:]
+        assert any("[stage 1]   model saved" in line for line in seen)
         assert [st["teacher"] for st in json.loads(out)["stages"]] == ["ta", "tb"]
         assert [st["teacher"] for st in MLPLocalizer.load(tmp_path / "s.latest.pt").meta.extra["stages"]] \
             == ["ta", "tb"]
         # restarted with both teachers alive: it resumes and buys nothing again
         with tb:
-            proc = subprocess.Popen([*cmd[:-1], "--discover", "2", cmd[-1]], cwd=tmp_path,
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            seen = []
-            try:
-                _lines_until(proc, "resuming from s.latest.pt: 2 stage(s) learned (ta, tb)", seen)
-                _lines_until(proc, "following fleet", seen)
-                proc.send_signal(signal.SIGINT)
-                out, err = proc.communicate(timeout=60)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.communicate()
-    assert proc.returncode == 0, err[-2000:]
+            rc, out, err, seen = _drive([*cmd[:-1], "--discover", "2", cmd[-1]], tmp_path,
+                                        ["resuming from s.latest.pt: 2 stage(s) learned (ta, tb)",
+                                         "following fleet"], signal.SIGINT)
+    assert rc == 0, err[-2000:]
     assert json.loads(out)["stages"] == []
     said = "".join(seen) + err  # each teacher is passed over, by its card or by the lineage
     for t in ("ta", "tb"):
