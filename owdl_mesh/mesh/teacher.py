@@ -23,6 +23,7 @@ service; requests that cannot even be decoded are not (they have no transfer id)
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 from collections import deque
@@ -43,6 +44,7 @@ from owdl_mesh.service.envelope import (
 )
 from owdl_mesh.service.policy import Context, Mod, Reply
 from owdl_mesh.service.teacher import TeacherService
+from owdl_mesh.spec import OPS
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.record import TeacherModel
@@ -292,11 +294,17 @@ class TeacherPeer:
 
     @staticmethod
     def _answers_wildcard(key: str, op: str) -> bool:
-        """Which one of this teacher's queryables refuses a wildcard query: the op's own when
-        the key names it, else the card's (so a wildcard gets exactly one error frame)."""
+        """Which one of this teacher's queryables refuses a wildcard query: the first op (card,
+        localize, transfer) that the key's op chunk can match, so exactly one error frame goes
+        back (``…/*``: card; ``…/lo$*``: localize; a key with too few chunks: card)."""
         chunks = key.split("/")
-        named = chunks[3] if len(chunks) > 3 else "*"
-        return named == op or ("*" in named and op == "card")
+        pattern = chunks[3] if len(chunks) > 3 else "**"
+        if pattern in ("*", "**"):
+            matched = list(OPS)
+        else:  # "$*" within a chunk matches any run of characters
+            rx = re.compile(".*".join(re.escape(part) for part in pattern.split("$*")))
+            matched = [o for o in OPS if rx.fullmatch(o)]
+        return bool(matched) and matched[0] == op
 
     def _context(self, key: str, op: str, request: Request) -> Context:
         bound = False

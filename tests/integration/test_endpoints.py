@@ -372,11 +372,13 @@ def test_a_hung_teacher_holds_a_student_for_its_card_wall_time_not_the_asked_one
 
 
 @pytest.mark.parametrize("key,op", [("t1/*", "card"), ("*/card", "card"), ("t1/**", "localize"),
-                                    ("t1/card/*", "card"), ("t1/ca$*", "card")])
+                                    ("t1/card/*", "card"), ("t1/ca$*", "card"), ("t1/lo$*", "localize"),
+                                    ("t1/tr$*", "transfer"), ("t1/$*ize", "localize")])
 def test_a_wildcard_key_gets_one_clear_refusal(mesh, key, op):
     """Issue 12 (spec): wildcard queries got internal errors, or a card stream mixed with
     error frames from the other queryables. Now: one wire.decode from the op's queryable."""
-    body = {} if op == "card" else {"x": wire.pack_array(np.zeros((1, 100), np.float32)), "kind": "probs"}
+    body = {"card": {}, "localize": {"x": wire.pack_array(np.zeros((1, 100), np.float32)), "kind": "probs"},
+            "transfer": {"transfer_id": "w1", "questioner_source": "x", "budget": {}}}[op]
     payload = encode_request(op, request_id="r1", requester="s1", body=body)
     oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/{key}", payload)
     assert not oks and [e.code for e in errs] == ["wire.decode"]
