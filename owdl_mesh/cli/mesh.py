@@ -183,7 +183,7 @@ def _load_model(spec: str) -> tuple[Any, tuple[int, ...] | None]:
     return mlp, tuple(mlp.meta.classes) or None
 
 
-def _runner(unsandboxed: bool, pool_size: int = 0) -> Any:
+def _runner(unsandboxed: bool, pool_size: int = 0, memory_mb: int | None = None) -> Any:
     if unsandboxed:
         from owdl_mesh.transfer.runner import InProcessRunner
 
@@ -194,7 +194,12 @@ def _runner(unsandboxed: bool, pool_size: int = 0) -> Any:
     except ImportError:
         raise ConfigError("the sandboxed runner is not available in this build; pass "
                           "--unsandboxed to run questioners in-process (trusted code only)") from None
-    return SandboxRunner(pool_size=pool_size)
+    if memory_mb is None:
+        return SandboxRunner(pool_size=pool_size)
+    from owdl_mesh.sandbox import SandboxConfig
+
+    # warm children lock down at the teacher's memory cap: a grant below it gets a cold child
+    return SandboxRunner(pool_size=pool_size, config=SandboxConfig(memory_mb=memory_mb))
 
 
 def cmd_teacher(args: argparse.Namespace) -> int:
@@ -223,7 +228,7 @@ def cmd_teacher(args: argparse.Namespace) -> int:
                   max_reply_bytes=args.max_reply_bytes, kind=sorted(loc.kinds, key=_rich)[0],
                   wall_time_s=args.wall_time, think_time_s=args.think_time, memory_mb=args.memory_mb)
     policy = BudgetPolicy(load_policy(args.policy) if args.policy else None)
-    runner = _runner(args.unsandboxed, args.sandbox_pool)
+    runner = _runner(args.unsandboxed, args.sandbox_pool, memory_mb=args.memory_mb)
     stop = _stop_event()
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     session = open_session(ZenohOptions.from_args(args))

@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import os
 import signal
 import sys
@@ -152,6 +153,24 @@ class SandboxRunner:
             child.kill()
 
     # -- one transfer ------------------------------------------------------------------
+    def _acquire(self, budget: Budget) -> tuple[ChildProcess, bool, dict[str, Any]]:
+        """A child whose limits are the budget's: warm when the host can lower a pool child's
+        to them, else a cold one that locks down with them (issue 12.4).
+
+        A host without CAP_SYS_RESOURCE (root in most containers) cannot ``prlimit`` a child
+        that already dropped to nobody; a warm child would then keep the pool's larger
+        memory limit while the ledger records the smaller one granted.
+        """
+        child, warm = self.pool.acquire(memory_mb=budget.memory_mb, think_time_s=budget.think_time_s)
+        limits = child.lower_limits(memory_mb=budget.memory_mb, think_time_s=budget.think_time_s)
+        if warm and limits["memory_mb"] > budget.memory_mb:
+            child.kill(wait=False)
+            cpu = int(math.ceil(budget.think_time_s + 1.0))
+            child, warm = self.pool.start_child(memory_mb=budget.memory_mb, cpu_s=cpu), False
+            limits = child.lower_limits(memory_mb=budget.memory_mb, think_time_s=budget.think_time_s)
+            limits["cold_because"] = "the host cannot lower a warm child's memory limit"
+        return child, warm, limits
+
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
             seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
             codec: str = "plain") -> TransferResult:
@@ -164,8 +183,7 @@ class SandboxRunner:
         try:
             record = QuestionRecord(teacher, budget, codec=codec)
             resolved = program.resolve_params(params)
-            child, warm = self.pool.acquire(memory_mb=budget.memory_mb,
-                                            think_time_s=budget.think_time_s)
+            child, warm, limits = self._acquire(budget)
             result.layers = child.layers
             result.extra.update(start="warm" if warm else "cold", pid=child.pid,
                                 startup_s=round(child.ready_s, 6),
@@ -175,8 +193,7 @@ class SandboxRunner:
             if "seccomp" not in child.layers:
                 log.warning("questioner %r runs WITHOUT seccomp (allow_unconfined=True)",
                             program.name)
-            result.extra["limits"] = child.lower_limits(memory_mb=budget.memory_mb,
-                                                        think_time_s=budget.think_time_s)
+            result.extra["limits"] = limits
             child.frame_cap = self._frame_cap(budget, record)
             deadline = time.monotonic() + budget.wall_time_s
             child.send({"t": "start", "source": program.source, "origin": program.origin,

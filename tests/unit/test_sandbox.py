@@ -466,3 +466,31 @@ def test_own_clocks_still_work(runner, teacher):
                     "return {}", name="clocks")
     res = runner.run(prog, teacher, BUDGET)
     assert res.ok, (res.error_code, res.error_message, res.stderr[-300:])
+
+
+def test_a_warm_child_never_lets_a_questioner_past_its_granted_memory():
+    """Issue 12.4: a teacher that cannot prlimit its pool children (root without
+    CAP_SYS_RESOURCE, as in most containers) let a warm child keep the pool's 1,024 MiB while
+    the ledger recorded 64 granted. Such a transfer now gets a cold child with its own limits."""
+    import numpy as np
+
+    from owdl_mesh.localizers import PrototypeLocalizer
+    from owdl_mesh.sandbox import SandboxRunner
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+    from owdl_mesh.transfer.record import TeacherModel
+
+    hog = QuestionerProgram.from_source(
+        'import numpy as np\nNAME = "hog"\nACCEPTS = ("probs",)\n\ndef run(teacher, rng):\n'
+        '    big = np.ones(300 * 131072)  # 300 MiB\n    return {"history": []}\n', origin="hog.py")
+    runner = SandboxRunner(pool_size=1)
+    try:
+        assert runner.pool.wait_full(60)
+        r = runner.run(hog, TeacherModel(PrototypeLocalizer.random(np.arange(4))),
+                       Budget(memory_mb=64, max_questions=10))
+    finally:
+        runner.close()
+    if r.error_code == "sandbox.unavailable":
+        pytest.skip(r.error_message)
+    assert not r.ok and r.error_code == "sandbox.memory", (r.error_code, r.error_message)
+    assert r.extra["limits"]["memory_mb"] == 64
