@@ -81,7 +81,7 @@ from owdl_mesh.sandbox.config import SandboxConfig
 from owdl_mesh.sandbox.pool import SandboxPool
 from owdl_mesh.sandbox.process import CHILD_ENV, ChildDied, ChildProcess, child_paths
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram
+from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram, parse_source
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
 from owdl_mesh.transfer.runner import TransferResult
 
@@ -183,6 +183,7 @@ class SandboxRunner:
         try:
             record = QuestionRecord(teacher, budget, codec=codec)
             resolved = program.resolve_params(params)
+            parse_source(program.source, program.origin)  # in the child a syntax error kills it
             child, warm, limits = self._acquire(budget)
             result.layers = child.layers
             result.extra.update(start="warm" if warm else "cold", pid=child.pid,

@@ -52,7 +52,7 @@ from owdl_mesh.spec import KINDS, MAX_SOURCE_BYTES
 
 __all__ = [
     "ALLOWED_IMPORTS", "ENTRY_POINT_GROUP", "MAX_SOURCE_BYTES", "QuestionerProgram",
-    "load_questioner", "builtin_questioners", "check_source",
+    "load_questioner", "builtin_questioners", "check_source", "parse_source",
 ]
 
 #: Modules a questioner may import (and their submodules for ``numpy`` only via attributes).
@@ -113,6 +113,18 @@ def _literal(node: ast.AST, what: str, origin: str) -> Any:
         raise QuestionerCheckError(f"{origin}: {what} must be a literal value") from None
 
 
+def parse_source(source: str, origin: str = "<memory>") -> ast.Module:
+    """The program's syntax tree, or :class:`QuestionerCheckError` naming the syntax error.
+
+    Runners call it on the host before a program runs: in a locked-down sandbox child,
+    Python's own syntax-error path reaches for the file and the child is killed.
+    """
+    try:
+        return ast.parse(source, filename=origin)
+    except SyntaxError as exc:
+        raise QuestionerCheckError(f"{origin}:{exc.lineno}: syntax error: {exc.msg}") from None
+
+
 def check_source(source: str, origin: str = "<memory>") -> dict[str, Any]:
     """Static checks of a questioner; returns its metadata (name, accepts, uses_replay, params).
 
@@ -124,10 +136,7 @@ def check_source(source: str, origin: str = "<memory>") -> dict[str, Any]:
         raise QuestionerCheckError(f"{origin}: questioner source must be text")
     if len(source.encode("utf-8")) > MAX_SOURCE_BYTES:
         raise QuestionerCheckError(f"{origin}: source is larger than {MAX_SOURCE_BYTES} bytes")
-    try:
-        tree = ast.parse(source, filename=origin)
-    except SyntaxError as exc:
-        raise QuestionerCheckError(f"{origin}:{exc.lineno}: syntax error: {exc.msg}") from None
+    tree = parse_source(source, origin)
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:

@@ -24,7 +24,7 @@ import numpy as np
 from owdl_mesh.errors import OwdlError, QuestionerCrashed, SandboxTimeout
 from owdl_mesh.qkit import TeacherBase
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.questioner import QuestionerProgram
+from owdl_mesh.transfer.questioner import QuestionerProgram, parse_source
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
 from owdl_mesh.transfer.samples import SampleSet
 
@@ -139,7 +139,8 @@ class InProcessRunner:
     def _compile(self, program: QuestionerProgram) -> types.CodeType:
         code = self._code_cache.get(program.sha256)
         if code is None:
-            code = compile(program.source, program.origin, "exec")
+            # a syntax error is one even for a program built without the static check
+            code = compile(parse_source(program.source, program.origin), program.origin, "exec")
             self._code_cache[program.sha256] = code
         return code
 
@@ -157,9 +158,10 @@ class InProcessRunner:
             resolved = program.resolve_params(params)
             handle = TeacherHandle(record, resolved, k, deadline=t0 + budget.wall_time_s)
             namespace: dict[str, Any] = {"__name__": f"questioner_{program.name}"}
-            exec(self._compile(program), namespace)  # trusted code by contract
+            code = self._compile(program)
             rng = np.random.default_rng(seed)
             try:
+                exec(code, namespace)  # trusted code by contract
                 selection = namespace["run"](handle, rng)
             except OwdlError:
                 raise

@@ -494,3 +494,29 @@ def test_a_warm_child_never_lets_a_questioner_past_its_granted_memory():
         pytest.skip(r.error_message)
     assert not r.ok and r.error_code == "sandbox.memory", (r.error_code, r.error_message)
     assert r.extra["limits"]["memory_mb"] == 64
+
+
+@pytest.mark.parametrize("sandboxed", [False, True])
+def test_a_syntax_error_is_reported_as_one_even_without_the_static_check(sandboxed):
+    """Issue 12 (messages): a program built without from_source() skipped the check; its
+    syntax error came back as questioner.crashed from the sandbox and crashed the in-process
+    runner outright."""
+    import numpy as np
+
+    from owdl_mesh.localizers import PrototypeLocalizer
+    from owdl_mesh.sandbox import SandboxRunner
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+    from owdl_mesh.transfer.record import TeacherModel
+    from owdl_mesh.transfer.runner import InProcessRunner
+
+    broken = QuestionerProgram(name="broken", source="def run(teacher, rng):\n    return {\n",
+                               accepts=("probs",), uses_replay=False, origin="broken.py")
+    runner = SandboxRunner() if sandboxed else InProcessRunner()
+    try:
+        r = runner.run(broken, TeacherModel(PrototypeLocalizer.random(np.arange(4))), Budget(max_questions=10))
+    finally:
+        getattr(runner, "close", lambda: None)()
+    if r.error_code == "sandbox.unavailable":
+        pytest.skip(r.error_message)
+    assert r.error_code == "questioner.check" and "broken.py:2: syntax error" in r.error_message
