@@ -194,10 +194,11 @@ def _ids(raw: Any, what: str, n: int) -> np.ndarray:
         return np.zeros(0, np.int64)
     if a.ndim != 1 or not np.issubdtype(a.dtype, np.integer):
         raise SelectionError(f"selection[{what!r}] must be a flat list of integer ids (got {a.dtype} {a.shape})")
-    a = a.astype(np.int64)
-    bad = a[(a < 0) | (a >= n)]
+    # judged (and printed) as sent: a uint64 id past int64 must not wrap into a valid one
+    bad = a[(a < 0) | (a >= n)] if a.dtype.kind == "i" else a[a >= n]
     if bad.size:
         raise SelectionError(f"selection[{what!r}] has unknown ids {bad[:5].tolist()} (valid: 0..{n - 1})")
+    a = a.astype(np.int64)
     if np.unique(a).size != a.size:
         raise SelectionError(f"selection[{what!r}] repeats ids")
     return a

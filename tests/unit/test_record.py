@@ -67,3 +67,13 @@ def test_kind_not_offered_is_refused():
 
     with pytest.raises(KindUnavailable):
         QuestionRecord(TeacherModel(LabelOnlyLocalizer(LOC)), Budget(kind="probs"))
+
+
+@pytest.mark.parametrize("raw,shown", [(np.array([2**64 - 1], np.uint64), "18446744073709551615"),
+                                       ([2**63 + 5], "9223372036854775813"), ([-3, 1], "-3")])
+def test_selection_ids_are_judged_and_printed_as_sent(raw, shown):
+    """A uint64 id past int64 wrapped when cast: printed as another number (or accepted)."""
+    from owdl_mesh.transfer.record import _ids
+
+    with pytest.raises(SelectionError, match=rf"unknown ids \[{shown}\]"):
+        _ids(raw, "history", 10)
