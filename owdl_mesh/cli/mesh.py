@@ -276,7 +276,8 @@ def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any
                                       timeout=args.timeout).card())
         except OwdlError as exc:
             _log(f"owdl: {t}: skipped, no card [{exc.code}] {exc}")
-    choices = choose_teachers(cards, known=known, questioners=candidates, limit=args.max_teachers)
+    choices = choose_teachers(cards, known=known, questioners=candidates, limit=args.max_teachers,
+                              student=args.robot)
     for c in choices:
         _log(f"owdl: {c.reason}")
     order = [c.robot_id for c in choices if c.chosen]
@@ -338,7 +339,8 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
                 cards.append(link.card())
             except OwdlError as exc:
                 _log(f"owdl: {t}: appeared, but no card [{exc.code}] {exc}")
-        for choice in choose_teachers(cards, known=learner.student.meta.classes, questioners=candidates):
+        for choice in choose_teachers(cards, known=learner.student.meta.classes, questioners=candidates,
+                                      student=args.robot):
             _log(f"owdl: {choice.reason}")
             if choice.chosen and not stop.is_set():
                 meet(links[choice.robot_id])

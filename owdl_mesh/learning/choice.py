@@ -11,13 +11,16 @@ every card, chosen or not::
     links = [links_by_id[c.robot_id] for c in choices if c.chosen]
 
 Ties go to the richer answer kind, then the larger per-class cap (more samples for the same
-transfer), then the id. A teacher that discloses no classes is met after every teacher that
-adds a disclosed one (it may teach anything or nothing). A teacher no questioner of the
-student can serve is skipped with the reason.
+transfer), then an order of the teachers that is each student's own (a hash of the student's
+and the teacher's ids): students that know the same places spread over equal teachers
+instead of all queueing at the one whose id sorts first. A teacher that discloses no
+classes is met after every teacher that adds a disclosed one (it may teach anything or
+nothing). A teacher no questioner of the student can serve is skipped with the reason.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -40,19 +43,22 @@ class TeacherChoice:
     order: int | None = None
 
 
-def _rank(card: Card, covered: set[int]) -> tuple[int, int, int, int, str]:
+def _rank(card: Card, covered: set[int], student: str) -> tuple[int, int, int, int, str, str]:
     """Sort key (smaller first): most new classes, disclosed before undisclosed, richer
-    kind, larger per-class cap, id."""
+    kind, larger per-class cap, then this student's own order of the teachers, then id."""
     new = len(set(card.classes or ()) - covered)
+    spread = hashlib.sha256(f"{student}\0{card.robot_id}".encode()).hexdigest()
     return (-new, 0 if card.classes is not None else 1, -max(KIND_RICHNESS[k] for k in card.kinds),
-            -card.caps.max_per_class, card.robot_id)
+            -card.caps.max_per_class, spread, card.robot_id)
 
 
 def choose_teachers(cards: Sequence[Card], *, known: Iterable[int],
-                    questioners: Sequence[QuestionerProgram], limit: int | None = None) -> list[TeacherChoice]:
+                    questioners: Sequence[QuestionerProgram], limit: int | None = None,
+                    student: str = "") -> list[TeacherChoice]:
     """The order to meet ``cards`` in, and why each is met or skipped (see the module docstring).
 
     ``known``: the classes the student knows already. ``limit``: meet at most this many.
+    ``student``: the student's id, which orders otherwise equal teachers (its own order).
     Returns one :class:`TeacherChoice` per card, the chosen ones first in meeting order.
     """
     covered = {int(c) for c in known}
@@ -67,7 +73,7 @@ def choose_teachers(cards: Sequence[Card], *, known: Iterable[int],
         servable[card.robot_id] = (card, f"{program.name} on {kind} answers")
     chosen: list[TeacherChoice] = []
     while servable and (limit is None or len(chosen) < limit):
-        robot = min(servable, key=lambda r: _rank(servable[r][0], covered))
+        robot = min(servable, key=lambda r: _rank(servable[r][0], covered, student))
         card, how = servable[robot]
         del servable[robot]
         if card.classes is None:

@@ -42,3 +42,14 @@ def test_limit():
     got = choose_teachers(cards, known=(), questioners=QS, limit=2)
     assert [c.robot_id for c in got if c.chosen] == ["c", "b"]
     assert "at most 2 teachers" in [c for c in got if c.robot_id == "a"][0].reason
+
+
+def test_students_spread_over_equal_teachers():
+    """bench_fleet: with the id as the last tie-break, 25 students all bought from t0 and t1
+    while 23 equal teachers idled."""
+    cards = [_card(f"t{i}", (40 + i,)) for i in range(20)]
+    firsts = {choose_teachers(cards, known=(), questioners=QS, limit=1, student=f"s{j}")[0].robot_id
+              for j in range(20)}
+    assert len(firsts) >= 8  # each student its own order
+    again = choose_teachers(cards, known=(), questioners=QS, limit=1, student="s3")[0].robot_id
+    assert again == choose_teachers(cards, known=(), questioners=QS, limit=1, student="s3")[0].robot_id
