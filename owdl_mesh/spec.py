@@ -7,8 +7,11 @@ the mesh all read these names, and nothing here may pull in numpy, torch or zeno
 
 from __future__ import annotations
 
+import re
+from typing import Any
+
 __all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
-           "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES"]
+           "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "is_id"]
 
 #: Magic of every envelope and frame (``{"proto": "owdl", ...}``).
 PROTO = "owdl"
@@ -23,6 +26,13 @@ KIND_RICHNESS: dict[str, int] = {"probs": 2, "ranks": 1, "label": 0}
 #: Robot, fleet, requester, request and transfer ids: one Zenoh key chunk, no wildcards
 #: or separators.
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$"
+_ID = re.compile(ID_PATTERN)
+
+
+def is_id(value: Any) -> bool:
+    """Whether ``value`` is an id: a ``str`` matching :data:`ID_PATTERN` in full (Python's
+    ``$`` alone would also match before a trailing newline)."""
+    return type(value) is str and _ID.fullmatch(value) is not None
 #: The largest magnitude a question's value may have. Questions are reciprocal-rank feature
 #: vectors (values in [0, 1]); far larger finite values overflow float32 inside a model and
 #: come back as NaN or garbage answers, so every teacher refuses them (``data``).

@@ -17,21 +17,18 @@ policy sees to the authenticated transport identity. Without it the id is only c
 
 from __future__ import annotations
 
-import re
-
 from owdl_mesh.errors import ConfigError
-from owdl_mesh.spec import ID_PATTERN
+from owdl_mesh.spec import ID_PATTERN, is_id
 
 __all__ = ["ROOT", "check_id", "op_key", "queryable_key", "alive_key", "alive_pattern",
            "robot_of_alive", "requester_of_key"]
 
 ROOT = "owdl"
-_ID = re.compile(ID_PATTERN)
 
 
 def check_id(value: str, what: str) -> str:
     """``value`` if it is a valid id (one key chunk, no wildcards), else ConfigError."""
-    if not isinstance(value, str) or not _ID.fullmatch(value):
+    if not is_id(value):
         raise ConfigError(f"{what} must match {ID_PATTERN} (got {value!r})")
     return value
 
@@ -56,7 +53,7 @@ def alive_pattern(fleet: str) -> str:
 
 def robot_of_alive(key: str) -> str | None:
     parts = str(key).split("/")
-    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "alive" and _ID.fullmatch(parts[2]):
+    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "alive" and is_id(parts[2]):
         return parts[2]
     return None
 
@@ -71,6 +68,6 @@ def requester_of_key(key: str, fleet: str, robot: str, op: str) -> str | None:
     if k == base:
         return None
     rest = k[len(base) + 1:] if k.startswith(base + "/") else None
-    if rest is None or "/" in rest or not _ID.fullmatch(rest):
+    if rest is None or "/" in rest or not is_id(rest):
         raise ConfigError(f"query key {k!r} is not {base} or {base}/<requester id>")
     return rest

@@ -30,11 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, MeshTimeout, OwdlError, PeerUnavailable, WireError
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
-from owdl_mesh.service.client import RetryPolicy, new_transfer_id, run_transfer
+from owdl_mesh.service.client import RetryPolicy, new_transfer_id, run_localize, run_transfer
 from owdl_mesh.service.envelope import (
     MAX_SMALL_RESULT,
     REPLY_SLACK,
@@ -43,7 +42,6 @@ from owdl_mesh.service.envelope import (
     decode_frame,
     encode_request,
 )
-from owdl_mesh.service.replies import LocalizeReply
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
@@ -251,13 +249,8 @@ class ZenohTeacher:
     def localize(self, x: np.ndarray, kind: str = "probs") -> np.ndarray:
         """The teacher's answers for ``x`` (float32 ``(n, N)``). Raises on any failure."""
         card = self.card()
-        q = np.ascontiguousarray(x, dtype=np.float32)
-        if q.ndim == 1:
-            q = q[None, :]
-        doc = self.client.request(self._robot_id, "localize",
-                                  {"x": wire.pack_array(q), "kind": kind})
-        return LocalizeReply.from_doc(doc, teacher=self._robot_id, kind=kind, n=q.shape[0],
-                                      n_classes=card.n_classes, rank_depth=card.rank_depth).y
+        return run_localize(lambda body: self.client.request(self._robot_id, "localize", body), x,
+                            kind, card=card, teacher=self._robot_id)
 
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:

@@ -21,16 +21,36 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
+from owdl_mesh import wire
 from owdl_mesh.errors import ConfigError, LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
-from owdl_mesh.service.replies import TransferReply
+from owdl_mesh.service.replies import LocalizeReply, TransferReply
 from owdl_mesh.transfer.budget import Budget
+from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
 
-__all__ = ["new_transfer_id", "transfer_body", "run_transfer", "RetryPolicy", "NO_RETRY"]
+__all__ = ["new_transfer_id", "transfer_body", "run_transfer", "run_localize", "RetryPolicy",
+           "NO_RETRY"]
 
 log = logging.getLogger("owdl_mesh.service.client")
+
+
+def run_localize(send: Callable[[dict[str, Any]], Any], x: Any, kind: str, *, card: Card,
+                 teacher: str) -> np.ndarray:
+    """The teacher's answers for ``x`` (float32 ``(n, N)`` or one row), checked against its card.
+
+    ``send(body)`` delivers a localize request and returns the decoded result document,
+    raising an :class:`OwdlError` on any failure (this call raises too).
+    """
+    q = np.ascontiguousarray(x, dtype=np.float32)
+    if q.ndim == 1:
+        q = q[None, :]
+    doc = send({"x": wire.pack_array(q), "kind": kind})
+    return LocalizeReply.from_doc(doc, teacher=teacher, kind=kind, n=q.shape[0],
+                                  n_classes=card.n_classes, rank_depth=card.rank_depth).y
 
 
 def new_transfer_id() -> str:

@@ -44,7 +44,7 @@ from owdl_mesh.errors import (
     VersionError,
     error_for_code,
 )
-from owdl_mesh.spec import ID_PATTERN, KINDS, MAX_SOURCE_BYTES, OPS, PROTO, PROTOCOL_VERSION
+from owdl_mesh.spec import ID_PATTERN, KINDS, MAX_SOURCE_BYTES, OPS, PROTO, PROTOCOL_VERSION, is_id
 from owdl_mesh.transfer.budget import Budget
 
 __all__ = [
@@ -206,13 +206,8 @@ def _validate_request(obj: dict[str, Any]) -> Request:
         raise DecodeError(_pydantic_message(exc, f"{op} request")) from None
 
 
-_ID = re.compile(ID_PATTERN)
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 _REQUEST_KEYS = frozenset(Request.model_fields)
-
-
-def _is_id(v: Any) -> bool:
-    return type(v) is str and _ID.fullmatch(v) is not None
 
 
 def _fast_localize(obj: dict[str, Any]) -> Request | None:
@@ -225,7 +220,7 @@ def _fast_localize(obj: dict[str, Any]) -> Request | None:
     body = obj.get("body")
     if (obj.keys() != _REQUEST_KEYS or type(body) is not dict or body.keys() != {"x", "kind"}
             or type(body["x"]) is not dict or body["kind"] not in KINDS
-            or not _is_id(obj["request_id"]) or not _is_id(obj["requester"])):
+            or not is_id(obj["request_id"]) or not is_id(obj["requester"])):
         return None
     return Request.model_construct(**{**obj, "body": LocalizeBody.model_construct(**body)})
 
@@ -299,11 +294,11 @@ def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | None:
     validator; anything else returns ``None`` and meets the full schema."""
     kind = obj.get("type")
     if kind == "data":
-        if (obj.keys() == _DATA_KEYS and _is_id(obj["request_id"]) and type(obj["seq"]) is int
+        if (obj.keys() == _DATA_KEYS and is_id(obj["request_id"]) and type(obj["seq"]) is int
                 and obj["seq"] >= 0 and type(obj["data"]) is bytes):
             return DataFrame.model_construct(**obj)
     elif kind == "end":
-        if (obj.keys() == _END_KEYS and _is_id(obj["request_id"]) and type(obj["parts"]) is int
+        if (obj.keys() == _END_KEYS and is_id(obj["request_id"]) and type(obj["parts"]) is int
                 and obj["parts"] >= 0 and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
                 and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
             return EndFrame.model_construct(**obj)

@@ -17,9 +17,8 @@ import numpy as np
 from owdl_mesh import wire
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.service import envelope as env
-from owdl_mesh.service.client import new_transfer_id, run_transfer
+from owdl_mesh.service.client import new_transfer_id, run_localize, run_transfer
 from owdl_mesh.service.policy import Context, Mod, Reply
-from owdl_mesh.service.replies import LocalizeReply
 from owdl_mesh.service.teacher import TeacherService
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
@@ -100,13 +99,8 @@ class LocalTeacher:
 
     def localize(self, x: np.ndarray, kind: str = "probs") -> np.ndarray:
         """The teacher's answers for ``x`` (float32 ``(n, N)``). Raises on any failure."""
-        card = self.card()
-        q = np.ascontiguousarray(x, dtype=np.float32)
-        if q.ndim == 1:
-            q = q[None, :]
-        doc = self._call("localize", {"x": wire.pack_array(q), "kind": kind})
-        return LocalizeReply.from_doc(doc, teacher=self.robot_id, kind=kind, n=q.shape[0],
-                                      n_classes=card.n_classes, rank_depth=card.rank_depth).y
+        return run_localize(lambda body: self._call("localize", body), x, kind, card=self.card(),
+                            teacher=self.robot_id)
 
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:

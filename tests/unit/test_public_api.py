@@ -148,7 +148,7 @@ PINNED_MODULES: dict[str, list[str]] = {
         "random_rr", "rank_in_class", "round_robin", "top1",
     ],
     "owdl_mesh.spec": ["ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES",
-                       "OPS", "PROTO", "PROTOCOL_VERSION"],
+                       "OPS", "PROTO", "PROTOCOL_VERSION", "is_id"],
 }
 
 
