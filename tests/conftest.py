@@ -4,5 +4,9 @@ from __future__ import annotations
 
 import os
 
-# Tests never touch the user's cache: each run gets its own unless a test sets one.
-os.environ.setdefault("OWDL_CACHE", os.path.join(os.path.dirname(__file__), "..", ".owdl-cache", "tests"))
+# Tests never touch the user's cache, whatever $OWDL_CACHE says: worlds the tests build go
+# under the repository's ignored .owdl-cache/tests (shared by test runs, rebuilt when a
+# preset changes). A test that wants another cache passes cache_dir or sets the variable
+# for its own subprocess. tests/unit/test_test_cache.py checks this.
+TEST_CACHE = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".owdl-cache", "tests"))
+os.environ["OWDL_CACHE"] = TEST_CACHE
