@@ -33,22 +33,49 @@ from typing import Any
 from owdl_mesh.errors import ConfigError, OwdlError, PeerUnavailable, SandboxUnavailable
 
 FLEET = "demo"
+#: The sample-set codecs (``owdl_mesh.transfer.samples.CODECS``; a unit test keeps them equal),
+#: spelled out so ``owdl --help`` does not import numpy.
+CODEC_CHOICES = ("plain", "compact", "compact8")
+#: The integer flags and the least value each may take.
+_AT_LEAST = {"T": 1, "questions": 1, "teachers": 1, "classes": 1, "student_session": 0,
+             "hidden": 1, "epochs": 1, "kd_epochs": 1}
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Every flag's value, before a world is built or a model trained (raises OwdlError)."""
+    from owdl_mesh.cli.questioner import load_named
+
+    for name, least in _AT_LEAST.items():
+        if getattr(args, name) < least:
+            flag = "--T" if name == "T" else "--" + name.replace("_", "-")
+            raise ConfigError(f"{flag} must be >= {least} (got {getattr(args, name)})")
+    load_named(args.questioner)
+    work = Path(args.workdir)
+    if work.exists() and not work.is_dir():
+        raise ConfigError(f"--workdir {args.workdir} exists and is not a directory")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``demo`` to ``sub``."""
+    from owdl_mesh.transfer.questioner import builtin_questioners
+
     p = sub.add_parser("demo", help="3 teacher peers + 1 student peer on loopback: the paper's "
-                       "recursive scenario over the mesh, then the budget audit")
+                       "recursive scenario over the mesh, then the budget audit",
+                       description="Build (or load) a world, train a student and its teachers, run "
+                       "them as real peers on 127.0.0.1, learn stage by stage, audit the ledgers. "
+                       "Every flag is checked before any work starts.")
     p.add_argument("--world", choices=("quick", "tiny", "default"), default="quick",
-                   help="synthetic world preset (default: quick)")
-    p.add_argument("--questioner", default="lookalike",
-                   help="questioner the student sends (default: %(default)s; built-in names: "
-                        "lookalike, entropy, rr, random, mixup, replay, adaptive, confidence, or a file)")
-    p.add_argument("--codec", default="plain",
-                   help="sample-set codec the student asks for (plain, compact, compact8)")
+                   help="synthetic world preset (tiny: 16 classes, for a fast first look)")
+    p.add_argument("--questioner", default="lookalike", metavar="NAME|FILE",
+                   help="questioner the student sends: one of "
+                        f"{', '.join(builtin_questioners())}, a file, module:attr or an installed "
+                        "entry point (`owdl questioner list`)")
+    p.add_argument("--codec", default="plain", choices=CODEC_CHOICES,
+                   help="sample-set codec the student asks for (compact: fewer bytes on the wire)")
     p.add_argument("--T", type=int, default=10, dest="T", help="samples per class bought (KT cost)")
     p.add_argument("--questions", type=int, default=10_000, help="T′: questions per transfer")
-    p.add_argument("--teachers", type=int, default=3)
+    p.add_argument("--teachers", type=int, default=3,
+                   help="teacher peers (teacher i trains on session (6i+s) mod 25, DESIGN.md §5)")
     p.add_argument("--classes", type=int, default=10, help="classes-in-charge per robot")
     p.add_argument("--student-session", type=int, default=0, help="s, the student's session index")
     p.add_argument("--hidden", type=int, default=1024,
@@ -56,11 +83,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--epochs", type=int, default=30, help="supervised epochs of each robot's own model")
     p.add_argument("--kd-epochs", type=int, default=10, help="distillation epochs per stage")
     p.add_argument("--workdir", default="runs/demo",
-                   help="where models, ledgers, checkpoints and logs go (default: runs/demo)")
+                   help="where models, ledgers, checkpoints and logs go")
     p.add_argument("--unsandboxed", action="store_true",
                    help="teachers run questioners in-process (trusted code only; without this "
                         "flag the demo refuses to run when the sandbox is unavailable)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the robots' classes-in-charge, view samples and model weights "
+                        "(the world has its own seed)")
     p.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     p.set_defaults(func=cmd_demo)
@@ -182,6 +211,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from owdl_mesh.cli.audit import audit
 
     unsandboxed = args.unsandboxed
+    check_args(args)
     if not unsandboxed:
         _require_sandbox()  # before anything is written or trained
     work = Path(args.workdir).resolve()

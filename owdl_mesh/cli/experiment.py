@@ -61,12 +61,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--paper-protocol", action="store_true",
                    help="self-replay through random RR questions with the earlier distillation "
                         "settings (LearningConfig.paper), as the paper's protocol ran before issue 9")
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None, help="seed of the robots' class draws and training (default 0)")
     p.add_argument("--workers", type=int, default=None, help="processes (default 2)")
     p.add_argument("--out", type=Path, default=Path("results/experiment"),
                    help="directory for results.json, results.csv and the plots")
-    p.add_argument("--no-plots", action="store_true")
-    p.add_argument("--format", choices=("text", "json"), default="text")
+    p.add_argument("--no-plots", action="store_true", help="write results.json and results.csv only")
+    p.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text: the table; json: the results document")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(func=run)
 
@@ -108,14 +109,14 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from owdl_mesh.cli.questioner import load_named
     from owdl_mesh.errors import ConfigError
     from owdl_mesh.experiment import run_experiment
-    from owdl_mesh.transfer.questioner import load_questioner
     from owdl_mesh.transfer.samples import CODECS
 
     cfg = build_config(args)
     for ref in cfg.schemes:  # fail before hours of work, with the loader's message
-        load_questioner(ref)
+        load_named(ref, "--schemes")
     if cfg.codec not in CODECS:
         raise ConfigError(f"unknown codec {cfg.codec!r} (known: {', '.join(sorted(CODECS))})")
     res = run_experiment(cfg, progress=not args.no_progress)

@@ -16,6 +16,7 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from owdl_mesh import __version__
 from owdl_mesh.cli.safe_text import printable
@@ -32,8 +33,35 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that shows each option's default, unless its text already says it.
+
+    ``None`` and ``False`` defaults (options that are off unless given) say nothing: their
+    help says what happens without them.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        off = action.default is None or action.default is False or action.default == argparse.SUPPRESS
+        if (action.option_strings and not off
+                and "default" not in text.lower() and not isinstance(action, argparse._VersionAction)):
+            text += " (default: %(default)s)"
+        return text
+
+
+class OwdlParser(argparse.ArgumentParser):
+    """The ``owdl`` parser and every subcommand's: :class:`HelpFormatter` throughout.
+
+    ``add_subparsers`` makes sub-parsers of the parent's class, so every level gets it.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OwdlParser(
         prog="owdl",
         description="Teach robots unfamiliar places through other robots "
         "(data-free teacher-to-student knowledge transfer over Zenoh).",

@@ -16,6 +16,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from owdl_mesh.cli.questioner import load_named
 from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import ConfigError
 
@@ -39,10 +40,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--max-questions", type=int, default=20_000, help="cap T′ per transfer")
     t.add_argument("--max-per-class", type=int, default=50, help="cap T per class per transfer")
     t.add_argument("--max-total", type=int, default=2_000, help="cap on samples per transfer")
-    t.add_argument("--max-reply-bytes", type=int, default=16 * 1024 * 1024)
+    t.add_argument("--max-reply-bytes", type=int, default=16 * 1024 * 1024, help="cap on a reply's bytes")
     t.add_argument("--wall-time", type=float, default=120.0, help="seconds per transfer")
     t.add_argument("--think-time", type=float, default=60.0, help="questioner CPU seconds")
-    t.add_argument("--memory-mb", type=int, default=1024)
+    t.add_argument("--memory-mb", type=int, default=1024, help="memory cap of a questioner's sandbox, MiB")
     t.add_argument("--hide-classes", action="store_true",
                    help="do not advertise classes-in-charge on the card")
     t.add_argument("--policy", help="TOML file with a [policy] table (per-requester limits)")
@@ -50,8 +51,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="run questioners in this process (trusted code only; default: sandbox)")
     t.add_argument("--sandbox-pool", type=int, default=1, metavar="N",
                    help="sandbox children kept started, so a transfer skips the cold start")
-    t.add_argument("--transfer-workers", type=int, default=1)
-    t.add_argument("--localize-workers", type=int, default=2)
+    t.add_argument("--transfer-workers", type=int, default=1, help="transfers served at once")
+    t.add_argument("--localize-workers", type=int, default=2, help="threads answering localize queries")
     add_zenoh_arguments(t)
     t.set_defaults(func=cmd_teacher)
 
@@ -101,7 +102,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r.set_defaults(func=cmd_router)
 
     p = sub.add_parser("peers", help="list the teachers alive in a fleet and their cards")
-    p.add_argument("--fleet", default=DEFAULT_FLEET)
+    p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet namespace (owdl/<fleet>/…)")
     p.add_argument("--robot", default="owdl-cli", help="requester id for the card queries")
     p.add_argument("--timeout", type=float, default=3.0,
                    help="seconds to wait for liveliness tokens and cards (default 3)")
@@ -111,18 +112,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=cmd_peers)
 
     x = sub.add_parser("transfer", help="run one transfer from a teacher and save the samples")
-    x.add_argument("--from", dest="teacher", required=True, metavar="ROBOT")
-    x.add_argument("--questioner", required=True, metavar="NAME|FILE")
-    x.add_argument("--fleet", default=DEFAULT_FLEET)
+    x.add_argument("--from", dest="teacher", required=True, metavar="ROBOT", help="the teacher's robot id")
+    x.add_argument("--questioner", required=True, metavar="NAME|FILE",
+                   help="built-in name (`owdl questioner list`), file, module:attr or entry point")
+    x.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet namespace (owdl/<fleet>/…)")
     x.add_argument("--robot", default="owdl-cli", help="this (requesting) robot's id")
     x.add_argument("--kind", default=None, help="answer kind (default: best both support)")
-    x.add_argument("--max-per-class", type=int, default=10)
-    x.add_argument("--max-questions", type=int, default=10_000)
-    x.add_argument("--max-total", type=int, default=1_000)
-    x.add_argument("--replay-per-class", type=int, default=0)
-    x.add_argument("--seed", type=int, default=0)
+    x.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")
+    x.add_argument("--max-questions", type=int, default=10_000, help="T′: questions asked")
+    x.add_argument("--max-total", type=int, default=1_000, help="cap on samples in all")
+    x.add_argument("--replay-per-class", type=int, default=0,
+                   help="R: the teacher's real replay samples per class (where its card offers replay)")
+    x.add_argument("--seed", type=int, default=0, help="seed of the questioner's rng")
     x.add_argument("--param", action="append", metavar="NAME=VALUE", help="questioner parameter")
-    x.add_argument("--codec", default="plain")
+    x.add_argument("--codec", default="plain", help="sample-set codec of the reply (plain, compact, compact8)")
     x.add_argument("--out", help="write the sample set here (owdl sample-set bytes)")
     x.add_argument("--ledger", help="append this transfer to a ledger (SQLite)")
     x.add_argument("--timeout", type=float, default=30.0,
@@ -404,8 +407,11 @@ def cmd_student(args: argparse.Namespace) -> int:
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
     from owdl_mesh.transfer.budget import Budget
-    from owdl_mesh.transfer.questioner import load_questioner
 
+    candidates = [load_named(q) for q in args.questioner.split(",") if q]
+    if not candidates:
+        raise ConfigError("--questioner needs at least one questioner")
+    codecs = _codec_preferences(args.codec)
     if not Path(args.model).is_file():
         raise ConfigError(f"model file {args.model!r} does not exist")
     student = MLPLocalizer.load(args.model)
@@ -441,9 +447,6 @@ def cmd_student(args: argparse.Namespace) -> int:
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     session = open_session(ZenohOptions.from_args(args))
     try:
-        candidates = [load_questioner(q) for q in args.questioner.split(",") if q]
-        if not candidates:
-            raise ConfigError("--questioner needs at least one questioner")
         with Discovery(session, args.fleet) as disc:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
             if args.teachers:
@@ -494,7 +497,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             if evaluation is None:
                 _log("owdl: no --test set: stages are not evaluated (give --test FILE.npz with x, cls)")
             learner = ContinualLearner(student, candidates, budget, config,
-                                       codec=_codec_preferences(args.codec),
+                                       codec=codecs,
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
                                        on_event=progress, own_views=own_views)
             stage0 = learner.evaluate(student)
@@ -607,9 +610,8 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.link import pick_kind
-    from owdl_mesh.transfer.questioner import load_questioner
 
-    program = load_questioner(args.questioner)
+    program = load_named(args.questioner)
     params: dict[str, Any] = {}
     for item in args.param or ():
         name, eq, value = item.partition("=")

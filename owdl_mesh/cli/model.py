@@ -45,17 +45,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    "from the session's populated classes)")
     t.add_argument("--n-classes", type=int, default=10, help="classes-in-charge to draw (default 10)")
     t.add_argument("--hidden", type=int, default=1024, help="MLP hidden width (paper: 4096)")
-    t.add_argument("--epochs", type=int, default=30)
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--epochs", type=int, default=30, help="supervised training epochs")
+    t.add_argument("--seed", type=int, default=0, help="seed of the class draw, view sample and weights")
     t.add_argument("--out", required=True, help="model file to write (atomically)")
     t.add_argument("--views-out", metavar="NPZ",
                    help="also write the training views (x, cls): `owdl peer student --views` "
                         "measures the robot's view prior on them")
-    t.add_argument("--format", choices=("text", "json"), default="text")
+    t.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     t.set_defaults(func=cmd_train)
     i = msub.add_parser("info", help="classes, session, lineage, shape and answer kinds of a model file")
-    i.add_argument("file")
-    i.add_argument("--format", choices=("text", "json"), default="text")
+    i.add_argument("file", help="a model file (owdl MLP, e.g. from `owdl model train`)")
+    i.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     i.set_defaults(func=cmd_info)
 
     def usage(args: argparse.Namespace) -> int:

@@ -37,22 +37,25 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("file", metavar="FILE", help="questioner file, built-in name, module:attr or entry point")
     c.add_argument("--kind", choices=KINDS,
                    help="answer kind of the dry run (default: the questioner's first ACCEPTS)")
-    c.add_argument("--questions", type=int, default=1000, metavar="N", help="T′, max questions (1000)")
-    c.add_argument("--per-class", type=int, default=10, metavar="T", help="T, samples per class (10)")
+    c.add_argument("--questions", type=int, default=1000, metavar="N", help="T′, max questions")
+    c.add_argument("--per-class", type=int, default=10, metavar="T", help="T, samples per class")
     c.add_argument("--replay", type=int, default=1, metavar="R",
-                   help="replay samples per class offered when the questioner uses replay (1)")
-    c.add_argument("--seed", type=int, default=0)
+                   help="replay samples per class offered when the questioner uses replay")
+    c.add_argument("--seed", type=int, default=0, help="seed of the dry run's rng and stand-in teacher")
     c.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="a questioner parameter (repeatable; int/float/bool/str by its default)")
-    c.add_argument("--wall-time", type=float, default=60.0, metavar="S")
-    c.add_argument("--think-time", type=float, default=30.0, metavar="S")
-    c.add_argument("--memory-mb", type=int, default=1024)
+    c.add_argument("--wall-time", type=float, default=60.0, metavar="S", help="wall-clock seconds of the dry run")
+    c.add_argument("--think-time", type=float, default=30.0, metavar="S",
+                   help="questioner CPU seconds (model time excluded)")
+    c.add_argument("--memory-mb", type=int, default=1024, help="memory cap of the sandbox child, MiB")
     c.add_argument("--no-dry-run", action="store_true", help="static check only")
-    c.add_argument("--format", choices=("text", "json"), default="text")
+    c.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     c.set_defaults(func=_check)
     ls = qsub.add_parser("list", help="built-in and installed questioners",
                          description="Built-in questioners and entry points in owdl_mesh.questioners.")
-    ls.add_argument("--format", choices=("text", "json"), default="text")
+    ls.add_argument("--format", choices=("text", "json"), default="text",
+                    help="text for people, json for scripts")
     ls.set_defaults(func=_list)
 
     def usage(args: argparse.Namespace) -> int:
@@ -204,3 +207,26 @@ def _list(args: argparse.Namespace) -> int:
             _say(f"{r['ref']:<12} accepts {','.join(r['accepts']):<18} "
                   f"replay {'yes' if r['uses_replay'] else 'no ':<3}  {r['from']}")
     return 0
+
+
+def load_named(ref: str, flag: str = "--questioner") -> Any:
+    """:func:`~owdl_mesh.transfer.questioner.load_questioner`, with a close-match suggestion.
+
+    For the commands that take a questioner reference: a typo (``entrpy``) fails at once,
+    before any world is built or any peer is met, naming the valid built-ins (the loader's
+    message) and the nearest name ("did you mean 'entropy'?").
+    """
+    import difflib
+    import importlib.metadata
+
+    from owdl_mesh.errors import QuestionerLoadError
+    from owdl_mesh.transfer.questioner import ENTRY_POINT_GROUP, builtin_questioners, load_questioner
+
+    try:
+        return load_questioner(ref)
+    except QuestionerLoadError as exc:
+        known = [*builtin_questioners(), *(ep.name for ep in
+                                           importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))]
+        close = difflib.get_close_matches(ref, known, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise QuestionerLoadError(f"{flag}: {exc}{hint}") from None

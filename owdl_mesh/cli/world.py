@@ -29,12 +29,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _selection(b)
     b.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
-    b.add_argument("--format", choices=("text", "json"), default="text")
+    b.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     b.set_defaults(func=_build)
     i = wsub.add_parser("info", help="sessions, classes, sizes and the GCN's accuracy per session",
                         description="Describe a built world (it must be in the cache).")
     _selection(i)
-    i.add_argument("--format", choices=("text", "json"), default="text")
+    i.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
     i.set_defaults(func=_info)
 
     def usage(args: argparse.Namespace) -> int:
@@ -45,11 +47,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _selection(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=("default", "quick", "tiny"), default="default")
+    p.add_argument("--preset", choices=("default", "quick", "tiny"), default="default",
+                   help="synthetic world preset (`owdl demo` and `owdl experiment --quick` use quick)")
     p.add_argument("-c", "--config", metavar="TOML", help="world settings file (WorldConfig keys)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--difficulty", type=float)
-    p.add_argument("--views-per-class", type=int)
+    p.add_argument("--seed", type=int, help="world seed (default: the preset's, 0)")
+    p.add_argument("--difficulty", type=float,
+                   help="0..1: viewpoint jitter, segmentation noise, date changes (default: the preset's)")
+    p.add_argument("--views-per-class", type=int,
+                   help="views rendered per class and session (default: the preset's)")
     p.add_argument("--cache-dir", help="default: $OWDL_CACHE or ~/.cache/owdl_mesh")
     p.add_argument("--nclt", metavar="ROOT", help="read NCLT-format data under ROOT instead")
     p.add_argument("--camera", default="Cam1", help="NCLT camera folder that looks forward")

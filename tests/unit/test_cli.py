@@ -86,3 +86,36 @@ def test_transfer_errors_from_a_teacher_are_printed_with_escapes(capsys):
     mesh._log("teacher t1: refused \x1b[2J\x1b]52;c;ZXZpbA==\x07 done")
     err = capsys.readouterr().err
     assert "\x1b" not in err and "\\x1b[2J" in err and "\\x07" in err
+
+
+def _options(parser, path=()):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _options(sub, (*path, name))
+        elif action.dest != "help":
+            yield " ".join(path), action
+
+
+def test_every_option_of_every_command_has_help_and_shows_its_default():
+    """The help sweep (issue 13): no bare flags; a default is shown unless the text says it."""
+    import argparse
+
+    from owdl_mesh.cli.main import HelpFormatter
+
+    missing, no_default = [], []
+    for path, action in _options(build_parser()):
+        if path.startswith("audit"):  # owned elsewhere; its help is checked by its own tests
+            continue
+        name = action.option_strings[-1] if action.option_strings else action.dest
+        if not action.help:
+            missing.append(f"{path} {name}")
+        elif (action.option_strings and action.default is not None and action.default is not False
+              and action.default != argparse.SUPPRESS):
+            shown = HelpFormatter("owdl")._get_help_string(action) or ""
+            if "default" not in shown.lower():
+                no_default.append(f"{path} {name}")
+    assert not missing, missing
+    assert not no_default, no_default

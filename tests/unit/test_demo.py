@@ -46,3 +46,49 @@ def test_unsandboxed_is_the_only_way_past_a_missing_sandbox(no_sandbox, prepared
     with pytest.raises(_Stop):
         main(["demo", "--world", "tiny", "--workdir", str(tmp_path / "d"), "--unsandboxed"])
     assert len(prepared) == 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--questioner", "entrpy"], r"unknown questioner 'entrpy'.*entropy, lookalike.*did you mean 'entropy'\?"),
+    (["--T", "0"], r"--T must be >= 1 \(got 0\)"),
+    (["--teachers", "0"], r"--teachers must be >= 1"),
+    (["--kd-epochs", "-1"], r"--kd-epochs must be >= 1"),
+])
+def test_bad_flags_fail_before_any_work(argv, message, prepared, tmp_path, capsys):
+    """`owdl demo --questioner entrpy` used to fail after 67 s of building and training."""
+    import re
+
+    work = tmp_path / "d"
+    rc = main(["demo", "--world", "tiny", "--workdir", str(work), *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and re.search(message, err), err
+    assert prepared == [] and not work.exists()
+
+
+def test_an_unknown_codec_is_refused_by_the_parser(prepared, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["demo", "--codec", "zip", "--workdir", str(tmp_path / "d")])
+    assert exc.value.code == 2 and "choose from 'plain', 'compact', 'compact8'" in capsys.readouterr().err
+    assert prepared == []
+
+
+def test_the_codec_choices_are_the_codecs():
+    from owdl_mesh.transfer.samples import CODECS
+
+    assert set(demo.CODEC_CHOICES) == set(CODECS)
+
+
+def test_help_shows_defaults_choices_and_every_flag(capsys):
+    from owdl_mesh.transfer.questioner import builtin_questioners
+
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name in builtin_questioners():
+        assert name in text
+    for flag, default in (("--questioner", "lookalike"), ("--T", "10"), ("--teachers", "3"),
+                          ("--seed", "0"), ("--questions", "10000"), ("--world", "quick"),
+                          ("--codec", "plain"), ("--workdir", "runs/demo")):
+        section = text.split(f" {flag} ", 1)[1]
+        assert f"(default: {default})" in section.split(" --", 1)[0] or \
+            f"(default: {default})" in section[:400], (flag, section[:300])
