@@ -9,10 +9,13 @@ on SIGINT/SIGTERM (token withdrawn, queued requests answered busy, session close
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import re
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +57,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--transfer-workers", type=int, default=1, help="transfers served at once")
     t.add_argument("--localize-workers", type=int, default=2, help="threads answering localize queries")
     add_zenoh_arguments(t)
-    t.set_defaults(func=cmd_teacher)
+    t.set_defaults(func=leaves_no_empty_ledger(cmd_teacher))
 
     s = roles.add_parser("student", help="learn from teachers on the mesh (continual learning)")
     _common(s)
@@ -95,7 +98,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _retries_argument(s)
     s.add_argument("--wait", type=float, default=60.0, help="seconds to wait for teachers")
     add_zenoh_arguments(s)
-    s.set_defaults(func=cmd_student)
+    s.set_defaults(func=leaves_no_empty_ledger(cmd_student))
 
     r = sub.add_parser("router", help="run a Zenoh router (a Python session in router mode)")
     add_zenoh_arguments(r)
@@ -135,7 +138,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     x.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     add_zenoh_arguments(x)
-    x.set_defaults(func=cmd_transfer)
+    x.set_defaults(func=leaves_no_empty_ledger(cmd_transfer, default=False))
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -156,6 +159,75 @@ def _stop_event() -> threading.Event:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+def leaves_no_empty_ledger(cmd: Callable[[argparse.Namespace], int], *,
+                           default: bool = True) -> Callable[[argparse.Namespace], int]:
+    """A command that fails before it recorded anything leaves no ledger file behind.
+
+    Wraps a command handler whose ledger is ``--ledger`` (or, with ``default``,
+    ``<robot>.ledger.db``; ``owdl transfer`` keeps one only when asked). When the handler
+    raises (a port in use, an unreachable teacher, a bad flag found late, Ctrl-C), its
+    ledger file did not exist before it started and it holds no row, the file (with its
+    ``-wal``/``-shm``) is removed. A ledger with rows, or one
+    that was there already, is always kept: it is evidence.
+    """
+    @functools.wraps(cmd)
+    def run(args: argparse.Namespace) -> int:
+        path = args.ledger or (f"{args.robot}.ledger.db" if default else None)
+        fresh = path is not None and not Path(path).exists()
+        try:
+            return cmd(args)
+        except BaseException:
+            if fresh and path is not None and Path(path).is_file():
+                _remove_if_empty(Path(path))
+            raise
+
+    return run
+
+
+def _remove_if_empty(path: Path) -> None:
+    from owdl_mesh.errors import OwdlError
+    from owdl_mesh.ledger import Ledger
+
+    try:
+        led = Ledger(path, readonly=True)
+        try:
+            empty = not led.entries()
+        finally:
+            led.close()
+    except OwdlError:
+        return  # unreadable: not ours to judge, keep it
+    if empty:
+        for extra in ("", "-wal", "-shm"):
+            Path(f"{path}{extra}").unlink(missing_ok=True)
+
+
+def open_cli_session(options: Any) -> Any:
+    """``open_session`` for a command's :class:`~owdl_mesh.mesh.ZenohOptions`, its failures
+    said in one line.
+
+    Zenoh's own message for a taken port quotes its Rust source paths; this says which
+    endpoint and what to do (exit 2 through :func:`owdl_mesh.cli.main.main`).
+    """
+    from owdl_mesh.mesh import open_session
+
+    try:
+        return open_session(options)
+    except ConfigError as exc:
+        raise ConfigError(zenoh_message(str(exc))) from None
+
+
+_IN_USE = re.compile(r"bound to (?P<ep>[a-z]+/\S+?): \[.*?(?:Address already in use|os error 98)", re.S)
+_RUST_PLACE = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+
+
+def zenoh_message(text: str) -> str:
+    """One readable line for a Zenoh session error (see :func:`open_cli_session`)."""
+    m = _IN_USE.search(text)
+    if m:
+        return f"cannot listen on {m['ep']}: address already in use — pick another --listen (-l)"
+    return " ".join(_RUST_PLACE.sub("", text).split())
 
 
 def _ready(**info: Any) -> None:
@@ -209,7 +281,7 @@ def cmd_teacher(args: argparse.Namespace) -> int:
     import logging
 
     from owdl_mesh.ledger import Ledger
-    from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy, open_session
+    from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.record import TeacherModel
 
@@ -234,7 +306,7 @@ def cmd_teacher(args: argparse.Namespace) -> int:
     runner = _runner(args.unsandboxed, args.sandbox_pool, memory_mb=args.memory_mb)
     stop = _stop_event()
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
-    session = open_session(ZenohOptions.from_args(args))
+    session = open_cli_session(ZenohOptions.from_args(args))
     try:
         peer = TeacherPeer(session, fleet=args.fleet, robot_id=args.robot,
                            model=TeacherModel(loc, replay), caps=caps, runner=runner,
@@ -405,7 +477,7 @@ def cmd_student(args: argparse.Namespace) -> int:
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
-    from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
+    from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher
     from owdl_mesh.transfer.budget import Budget
 
     candidates = [load_named(q) for q in args.questioner.split(",") if q]
@@ -445,7 +517,7 @@ def cmd_student(args: argparse.Namespace) -> int:
                     max_total=args.max_per_class * student.n_classes,
                     wall_time_s=600.0, think_time_s=300.0)
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
-    session = open_session(ZenohOptions.from_args(args))
+    session = open_cli_session(ZenohOptions.from_args(args))
     try:
         with Discovery(session, args.fleet) as disc:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
@@ -552,7 +624,7 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
 # -- router / peers / transfer ------------------------------------------------------------
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from owdl_mesh.mesh import ZenohOptions, open_session
+    from owdl_mesh.mesh import ZenohOptions
 
     opts = ZenohOptions.from_args(args)
     if opts.mode is None:
@@ -560,7 +632,7 @@ def cmd_router(args: argparse.Namespace) -> int:
                             config_file=opts.config_file, cfg=opts.cfg,
                             multicast_scouting=opts.multicast_scouting)
     stop = _stop_event()
-    session = open_session(opts)
+    session = open_cli_session(opts)
     try:
         _ready(role="router", zid=str(session.info.zid()), listen=list(opts.listen))
         _log("owdl: router running (Ctrl-C to stop)")
@@ -572,9 +644,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def cmd_peers(args: argparse.Namespace) -> int:
     from owdl_mesh.errors import OwdlError
-    from owdl_mesh.mesh import ZenohOptions, ZenohTeacher, alive_robots, open_session
+    from owdl_mesh.mesh import ZenohOptions, ZenohTeacher, alive_robots
 
-    session = open_session(ZenohOptions.from_args(args))
+    session = open_cli_session(ZenohOptions.from_args(args))
     try:
         robots = alive_robots(session, args.fleet, timeout=args.timeout)
         rows: list[dict[str, Any]] = []
@@ -607,7 +679,7 @@ def cmd_peers(args: argparse.Namespace) -> int:
 
 def cmd_transfer(args: argparse.Namespace) -> int:
     from owdl_mesh.ledger import Ledger
-    from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
+    from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.link import pick_kind
 
@@ -619,7 +691,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
             raise ConfigError(f"--param takes NAME=VALUE (got {item!r})")
         params[name] = _scalar(value)
     ledger = Ledger(args.ledger) if args.ledger else None
-    session = open_session(ZenohOptions.from_args(args))
+    session = open_cli_session(ZenohOptions.from_args(args))
     try:
         with Discovery(session, args.fleet) as disc:
             disc.wait_for([args.teacher], timeout=args.wait)

@@ -1,0 +1,91 @@
+"""Commands that fail say so in one line and leave nothing behind (issue 13, friction list).
+
+Real processes in a temporary working directory, real sockets on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mesh_peers import free_port
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+OWDL = [sys.executable, "-m", "owdl_mesh.cli.main"]
+
+
+def _owdl(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*OWDL, *args], cwd=cwd, capture_output=True, text=True, timeout=90)
+
+
+def _model(path: Path) -> Path:
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+
+    MLPLocalizer(n_inputs=100, n_classes=100, hidden=8, seed=0).save(path)
+    return path
+
+
+@pytest.mark.parametrize("role", ["teacher", "student", "router"])
+def test_a_port_in_use_is_one_line_exit_2_and_no_ledger(role, tmp_path):
+    with socket.socket() as held:  # a real listener holds the port
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        ep = f"tcp/127.0.0.1:{port}"
+        args = {"teacher": ["peer", "teacher", "--robot", "t1", "--model", "prototype:0:3,7"],
+                "student": ["peer", "student", "--robot", "s1", "--model", str(_model(tmp_path / "s.pt"))],
+                "router": ["router"]}[role]
+        r = _owdl([*args, "-l", ep, "--no-multicast-scouting"], tmp_path)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert lines[-1] == (f"owdl: error [config]: cannot listen on {ep}: address already in use — "
+                         "pick another --listen (-l)"), r.stderr
+    assert ".rs:" not in r.stderr and "cargo" not in r.stderr
+    assert not list(tmp_path.glob("*.db*")), list(tmp_path.iterdir())
+
+
+def test_an_unreachable_teacher_leaves_no_ledger_files(tmp_path):
+    ep = ["-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting"]
+    tr = _owdl(["transfer", "--from", "t9", "--robot", "s1", "--questioner", "rr", "--wait", "0.5",
+                "--ledger", "s1.db", *ep], tmp_path)
+    assert tr.returncode == 2 and "[mesh." in tr.stderr, tr.stderr
+    st = _owdl(["peer", "student", "--robot", "s1", "--model", str(_model(tmp_path / "s.pt")),
+                "--teachers", "t9", "--wait", "0.5", *ep], tmp_path)
+    assert st.returncode == 2 and "[mesh." in st.stderr, st.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.pt"]
+
+
+def test_a_ledger_that_was_there_is_kept_even_when_the_command_fails(tmp_path):
+    from owdl_mesh.ledger import Ledger
+
+    Ledger(tmp_path / "s1.db").close()  # the user's, empty: not ours to remove
+    ep = ["-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting"]
+    tr = _owdl(["transfer", "--from", "t9", "--robot", "s1", "--questioner", "rr", "--wait", "0.5",
+                "--ledger", "s1.db", *ep], tmp_path)
+    assert tr.returncode == 2
+    assert (tmp_path / "s1.db").is_file()
+
+
+def test_a_bad_flag_found_before_work_creates_no_ledger(tmp_path):
+    r = _owdl(["peer", "student", "--robot", "s1", "--model", str(_model(tmp_path / "s.pt")),
+               "--questioner", "entrpy", "--no-multicast-scouting"], tmp_path)
+    assert r.returncode == 2 and "did you mean 'entropy'?" in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.pt"]
+
+
+def test_zenoh_messages_lose_their_rust_source_paths():
+    from owdl_mesh.cli.mesh import zenoh_message
+
+    raw = ("cannot open zenoh session: Can not create a new TCP listener bound to tcp/127.0.0.1:7447: "
+           "[127.0.0.1:7447: Address already in use (os error 98) at /root/.cargo/git/checkouts/"
+           "zenoh-9c599d5ef3e0480e/cc83980/io/zenoh-link-commons/src/tcp.rs:61.] at /root/.cargo/"
+           "git/checkouts/zenoh/io/zenoh-links/zenoh-link-tcp/src/unicast.rs:338.")
+    assert zenoh_message(raw) == ("cannot listen on tcp/127.0.0.1:7447: address already in use — "
+                                  "pick another --listen (-l)")
+    other = "cannot open zenoh session: Invalid endpoint at /root/.cargo/x/src/endpoint.rs:12."
+    assert zenoh_message(other) == "cannot open zenoh session: Invalid endpoint"
