@@ -3,6 +3,11 @@
 Which world: ``--preset`` (default / quick / tiny), optionally a ``--config`` TOML file
 (keys of :class:`owdl_mesh.world.WorldConfig`, unknown keys rejected) and overrides
 ``--seed``, ``--difficulty``, ``--views-per-class``; or ``--nclt ROOT`` for NCLT-format data.
+
+``owdl world info`` with none of those lists what the cache holds and which preset each
+world is (``owdl demo`` builds ``quick``; plain ``owdl world build`` builds ``default``);
+with one, it describes that world, or says it is not built, naming its preset and the
+command that builds it.
 """
 
 from __future__ import annotations
@@ -32,9 +37,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     b.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     b.set_defaults(func=_build)
-    i = wsub.add_parser("info", help="sessions, classes, sizes and the GCN's accuracy per session",
-                        description="Describe a built world (it must be in the cache).")
-    _selection(i)
+    i = wsub.add_parser("info", help="what the cache holds (which preset each world is); with a "
+                        "selection, one world's sessions, classes, sizes and GCN accuracy",
+                        description="Without --preset/--config/--seed/…: list the cached worlds and "
+                                    "their presets. With them: describe that world (it must be built).")
+    _selection(i, preset_default=None)
     i.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     i.set_defaults(func=_info)
@@ -46,9 +53,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=usage)
 
 
-def _selection(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=("default", "quick", "tiny"), default="default",
-                   help="synthetic world preset (`owdl demo` and `owdl experiment --quick` use quick)")
+def _selection(p: argparse.ArgumentParser, preset_default: str | None = "default") -> None:
+    p.add_argument("--preset", choices=("default", "quick", "tiny"), default=preset_default,
+                   help="synthetic world preset (`owdl demo` and `owdl experiment --quick` use quick)"
+                   + ("" if preset_default else "; without it and the flags below: list the cache"))
     p.add_argument("-c", "--config", metavar="TOML", help="world settings file (WorldConfig keys)")
     p.add_argument("--seed", type=int, help="world seed (default: the preset's, 0)")
     p.add_argument("--difficulty", type=float,
@@ -66,7 +74,7 @@ def _config(args: argparse.Namespace) -> WorldConfig:
     if args.config:
         cfg = WorldConfig.from_toml(args.config)
     else:
-        cfg = getattr(WorldConfig, args.preset)()
+        cfg = getattr(WorldConfig, args.preset or "default")()
     changes = {k: v for k, v in (("seed", args.seed), ("difficulty", args.difficulty),
                                  ("views_per_class", args.views_per_class)) if v is not None}
     return dataclasses.replace(cfg, **changes) if changes else cfg
@@ -85,9 +93,70 @@ def _open(args: argparse.Namespace, build: bool, workers: int | None = None, pro
         return load_world(cfg, cache_dir=args.cache_dir, progress=progress, workers=workers)
     w = cached_world(cfg, cache_dir=args.cache_dir)
     if w is None:
-        raise WorldError(f"world {cfg.cache_key()} is not built yet (run `owdl world build` "
-                         "with the same options)")
+        raise WorldError(_not_built(args, cfg))
     return w
+
+
+def _build_command(args: argparse.Namespace) -> str:
+    """The ``owdl world build`` command line for the selection in ``args``."""
+    parts = ["owdl world build"]
+    if args.config:
+        parts.append(f"--config {args.config}")
+    else:
+        parts.append(f"--preset {args.preset or 'default'}")
+    for flag, value in (("--seed", args.seed), ("--difficulty", args.difficulty),
+                        ("--views-per-class", args.views_per_class), ("--cache-dir", args.cache_dir)):
+        if value is not None:
+            parts.append(f"{flag} {value}")
+    return " ".join(parts)
+
+
+def _not_built(args: argparse.Namespace, cfg: WorldConfig) -> str:
+    from owdl_mesh.world.cache import cache_root, cached_worlds, preset_of
+
+    preset = preset_of(cfg.cache_key())
+    what = f"preset {preset!r}" if preset else "this custom world"
+    have = [e.get("preset") or f"custom {e['cache_key']}" for e in cached_worlds(args.cache_dir)]
+    cached = (f"cached: {', '.join(have)} (`owdl world info` lists them)" if have
+              else "nothing is cached there yet")
+    return (f"world {cfg.cache_key()} ({what}) is not built in {cache_root(args.cache_dir)}; "
+            f"build it with `{_build_command(args)}`; {cached}")
+
+
+def _selected(args: argparse.Namespace) -> bool:
+    return any(v is not None for v in (args.preset, args.config, args.seed, args.difficulty,
+                                       args.views_per_class, args.nclt))
+
+
+def _list_cache(args: argparse.Namespace) -> int:
+    """``owdl world info`` without a selection: what is cached, and which preset each is."""
+    from owdl_mesh.world.cache import cache_root, cached_worlds
+
+    root = cache_root(args.cache_dir)
+    worlds = cached_worlds(args.cache_dir)
+    if args.format == "json":
+        print(json.dumps({"cache": str(root), "worlds": worlds}, indent=1))
+        return 0
+    print(f"cache {root}" + ("" if args.cache_dir else "  ($OWDL_CACHE, else ~/.cache/owdl_mesh)"))
+    if not worlds:
+        print("no worlds built yet: `owdl world build --preset quick` builds the one `owdl demo` "
+              "uses (`--preset tiny` for a fast first look)")
+        return 0
+    print(f"{'preset':<9} {'classes':>7} {'sessions':>8} {'views':>7} {'views/class':>11} "
+          f"{'seed':>4} {'built in':>8}  key")
+    for e in worlds:
+        if "error" in e:
+            print(f"{'?':<9} {e['path']}: {e['error']}")
+            continue
+        name = e["preset"] or ("nclt" if e["source"] == "nclt" else "custom")
+        built = "-" if e["built_s"] is None else f"{e['built_s']:.0f} s"
+        vpc = "-" if e["views_per_class"] is None else str(e["views_per_class"])
+        seed = "-" if e["seed"] is None else str(e["seed"])
+        print(f"{name:<9} {e['n_classes']:>7} {e['sessions']:>8} {e['views']:>7} {vpc:>11} "
+              f"{seed:>4} {built:>8}  {e['cache_key']}")
+    first = next((e["preset"] for e in worlds if e.get("preset")), "quick")
+    print(f"\none world's sessions and GCN accuracy: owdl world info --preset {first}")
+    return 0
 
 
 def _print(info: dict[str, Any], fmt: str) -> None:
@@ -95,7 +164,8 @@ def _print(info: dict[str, Any], fmt: str) -> None:
         print(json.dumps(info, indent=1))
         return
     g = info["grid"]
-    print(f"world      {info['path']}  ({info['source']}, key {info['cache_key']})")
+    preset = f"preset {info['preset']}, " if info.get("preset") else ""
+    print(f"world      {info['path']}  ({info['source']}, {preset}key {info['cache_key']})")
     print(f"classes    {info['n_classes']} ({g['rows']}×{g['cols']} grid over "
           f"x {g['x_min']:.1f}..{g['x_max']:.1f} m, y {g['y_min']:.1f}..{g['y_max']:.1f} m); "
           f"k-hot RRF k={info['k']}")
@@ -131,8 +201,16 @@ def _emit(info: dict[str, Any], fmt: str) -> int:
 
 def _build(args: argparse.Namespace) -> int:
     w = _open(args, build=True, workers=args.workers, progress=not args.no_progress)
-    return _emit(w.info(), args.format)
+    return _emit(_with_preset(w.info()), args.format)
 
 
 def _info(args: argparse.Namespace) -> int:
-    return _emit(_open(args, build=False).info(), args.format)
+    if not _selected(args):
+        return _list_cache(args)
+    return _emit(_with_preset(_open(args, build=False).info()), args.format)
+
+
+def _with_preset(info: dict[str, Any]) -> dict[str, Any]:
+    from owdl_mesh.world.cache import preset_of
+
+    return {**info, "preset": preset_of(info.get("cache_key")) if info["source"] == "synthetic" else None}

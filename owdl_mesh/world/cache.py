@@ -45,7 +45,11 @@ from owdl_mesh.world.config import FORMAT_VERSION, WorldConfig
 if TYPE_CHECKING:  # pragma: no cover
     from owdl_mesh.perception.gcn import GCN
 
-__all__ = ["FeatureSet", "World", "default_cache_dir", "cache_root", "write_world", "publish_dir"]
+__all__ = ["FeatureSet", "World", "default_cache_dir", "cache_root", "cached_worlds", "preset_of",
+           "write_world", "publish_dir"]
+
+#: The presets of :class:`WorldConfig`, in the order ``owdl world`` lists them.
+PRESETS = ("default", "quick", "tiny")
 
 
 def default_cache_dir() -> Path:
@@ -57,6 +61,52 @@ def default_cache_dir() -> Path:
 def cache_root(cache_dir: str | Path | None) -> Path:
     """``cache_dir`` (``~`` expanded), or :func:`default_cache_dir` when it is ``None``."""
     return Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+
+
+def preset_of(cache_key: str | None) -> str | None:
+    """The :class:`WorldConfig` preset whose cache key is ``cache_key``, else ``None``."""
+    for name in PRESETS:
+        if getattr(WorldConfig, name)().cache_key() == cache_key:
+            return name
+    return None
+
+
+def cached_worlds(cache_dir: str | Path | None = None) -> list[dict[str, Any]]:
+    """What the cache holds: one entry per built world, presets first (``owdl world info``).
+
+    Each entry: ``path``, ``cache_key``, ``source`` (synthetic / nclt), ``preset`` (a
+    :class:`WorldConfig` preset name, or ``None`` for a custom synthetic config or NCLT data),
+    ``n_classes``, ``sessions``, ``views`` (all sessions), ``views_per_class`` (synthetic),
+    ``seed`` and ``built_s`` (build time, seconds). Unreadable entries are listed with an
+    ``error``; half-built temporary directories are not listed.
+    """
+    root = cache_root(cache_dir)
+    out: list[dict[str, Any]] = []
+    if not root.is_dir():
+        return out
+    for d in sorted(root.iterdir()):
+        if d.name.startswith(".") or not d.is_dir() or not (d / "meta.json").exists():
+            continue
+        try:
+            meta = json.loads((d / "meta.json").read_text())
+            cfg = meta.get("config") or {}
+            g = meta["grid"]
+            key = meta.get("cache_key")
+            entry: dict[str, Any] = {
+                "path": str(d), "cache_key": key, "source": meta.get("source", "synthetic"),
+                "preset": preset_of(key) if meta.get("source", "synthetic") == "synthetic" else None,
+                "n_classes": int(g["rows"]) * int(g["cols"]), "sessions": len(meta["sessions"]),
+                "views": int(sum(meta.get("sizes", {}).values())),
+                "views_per_class": cfg.get("views_per_class"), "seed": cfg.get("seed"),
+                "built_s": (meta.get("timings_s") or {}).get("total"),
+            }
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            entry = {"path": str(d), "cache_key": None, "source": "?", "preset": None,
+                     "error": f"unreadable: {exc}"}
+        out.append(entry)
+    rank = {name: i for i, name in enumerate(PRESETS)}
+    out.sort(key=lambda e: (rank.get(e["preset"], len(PRESETS)), e["path"]))
+    return out
 
 
 # ---------------------------------------------------------------------------------------

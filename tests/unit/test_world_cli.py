@@ -1,0 +1,59 @@
+"""``owdl world info`` says what the cache holds and which preset each world is (issue 13).
+
+Right after ``owdl demo`` (which builds ``quick``) it used to fail with "world … is not built
+yet", looking at the default preset, naming no preset; its advice built another world.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from owdl_mesh.cli.main import main
+from owdl_mesh.world import WorldConfig, tiny_world
+
+
+@pytest.fixture
+def cache(tmp_path):
+    """A cache holding only the tiny world (linked from the tests' own cache)."""
+    world = tiny_world()
+    root = tmp_path / "cache"
+    root.mkdir()
+    (root / world.path.name).symlink_to(world.path, target_is_directory=True)
+    (root / ".world-x.tmp-1-2").mkdir()  # a build in progress is not listed
+    return root
+
+
+def test_info_without_a_selection_lists_the_cache_with_presets(cache, capsys):
+    assert main(["world", "info", "--cache-dir", str(cache)]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.startswith("tiny")]
+    assert len(rows) == 1 and rows[0][1] == "16" and rows[0][-1] == WorldConfig.tiny().cache_key()
+    assert str(cache) in out and "owdl world info --preset tiny" in out
+    assert ".tmp" not in out
+
+
+def test_info_lists_in_json(cache, capsys):
+    assert main(["world", "info", "--cache-dir", str(cache), "--format", "json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [(w["preset"], w["n_classes"]) for w in doc["worlds"]] == [("tiny", 16)]
+
+
+def test_a_world_not_built_names_its_preset_the_command_and_what_is_cached(cache, capsys):
+    assert main(["world", "info", "--preset", "quick", "--cache-dir", str(cache)]) == 2
+    err = capsys.readouterr().err
+    assert f"world {WorldConfig.quick().cache_key()} (preset 'quick') is not built in {cache}" in err
+    assert f"`owdl world build --preset quick --cache-dir {cache}`" in err
+    assert "cached: tiny" in err
+
+
+def test_info_of_a_world_says_its_preset(cache, capsys):
+    assert main(["world", "info", "--preset", "tiny", "--cache-dir", str(cache)]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "preset tiny, key " + WorldConfig.tiny().cache_key() in first
+
+
+def test_an_empty_cache_says_how_to_build(tmp_path, capsys):
+    assert main(["world", "info", "--cache-dir", str(tmp_path / "none")]) == 0
+    assert "owdl world build --preset quick" in capsys.readouterr().out
