@@ -18,6 +18,15 @@ if TYPE_CHECKING:
     from owdl_mesh.experiment import ExperimentConfig
 
 
+#: What ``--quick`` runs (ExperimentConfig.quick(); tests/unit/test_experiment_cli.py keeps the
+#: two equal) and how long it took here.
+QUICK_HELP = ("a smoke run, not the paper's numbers: the quick world (100 classes, 20 views per class), "
+              "students 0 and 1, the six schemes random, rr, entropy, mixup, replay, lookalike at "
+              "T = 2 and 20 (T′ = 5,000), three stages, hidden width 1024, plus the upper bound. "
+              "Measured on the 2-core development box while other jobs ran (load ≈ 4): 81 s with "
+              "the quick world cached; building that world first adds ≈ 50 s")
+
+
 def _ints(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(v) for v in text.split(",") if v.strip())
@@ -34,8 +43,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("experiment", help="run the paper's experiment (accuracy vs KT cost)",
                        description="Students on sessions s, teachers on (6i+s) mod 25, schemes × T sweep, "
                                    "three stages; prints mean ± std over students.")
-    p.add_argument("--quick", action="store_true",
-                   help="small run: the quick world, 2 students, T in 2,20, T′ = 5,000")
+    p.add_argument("--quick", action="store_true", help=QUICK_HELP)
     p.add_argument("--world", choices=("default", "quick", "tiny"), default=None,
                    help="world preset (default: 'quick' with --quick, else 'default')")
     p.add_argument("--config", type=Path, default=None,

@@ -133,7 +133,10 @@ class ExperimentConfig:
 
     @classmethod
     def quick(cls, **changes: Any) -> ExperimentConfig:
-        """``owdl experiment --quick``: a smoke run of the whole pipeline (~1–2 min on 2 free cores).
+        """``owdl experiment --quick``: a smoke run of the whole pipeline.
+
+        Measured: 81 s on the 2-core development box with the quick world cached (other jobs
+        running, load ≈ 4); building the quick world first adds ≈ 50 s.
 
         The quick world (20 views per class), students 0 and 1, T in {2, 20}, T′ = 5,000, and
         a narrower student/teacher MLP (hidden 1024 instead of the paper's 4096) with 20
