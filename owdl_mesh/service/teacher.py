@@ -114,7 +114,8 @@ class TeacherService:
         x = validate_questions(x, self.card.n_inputs)  # the value range, whatever the localizer
         # a private writable copy: the decoded view aliases the request buffer, and some
         # localizers (torch) warn on or keep read-only inputs
-        y = np.asarray(loc.answer(np.array(x), body.kind))
+        with np.errstate(all="ignore"):  # any localizer: no numpy warnings (host paths) on stderr
+            y = np.asarray(loc.answer(np.array(x), body.kind))
         try:  # the transfer path checks every answer the same way (QuestionRecord.ask)
             y = validate_answers(y, body.kind, x.shape[0], self.card.n_classes, self.card.rank_depth)
         except DataError as exc:
