@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
 __all__ = [
-    "DEFAULT_RANK_DEPTH", "Localizer", "answers_from_probs", "answers_from_ranking",
+    "DEFAULT_RANK_DEPTH", "Localizer", "answers_from_probs", "answers_from_ranking", "softmax",
     "top1", "validate_questions", "validate_answers", "ReplayBuffer",
 ]
 
@@ -83,6 +83,25 @@ def validate_questions(x: object, n_inputs: int, *, field_name: str = "x",
         raise DataError(f"{field_name} has values beyond ±{MAX_QUESTION_ABS:g} ({big} row(s)); "
                         f"questions are reciprocal-rank vectors with values in [0, 1]")
     return a
+
+
+def softmax(z: np.ndarray) -> np.ndarray:
+    """Row softmax ``exp(z - max z) / Σ exp(z - max z)`` of scores ``z`` (float ``(n, c)``).
+
+    Questions in the allowed range can still push a model's scores to ±inf (a small
+    temperature, large weights): such rows are a :class:`~owdl_mesh.errors.DataError`
+    (code ``data``) for every answer kind, computed with numpy's floating-point warnings
+    off here, so hostile input never prints a RuntimeWarning (with host paths) on the
+    teacher's stderr and never yields ranks or labels sorted from NaN.
+    """
+    with np.errstate(all="ignore"):
+        e = np.exp(z - z.max(axis=1, keepdims=True))
+        p: np.ndarray = e / e.sum(axis=1, keepdims=True)
+        bad = ~np.isfinite(p).all(axis=1)
+    if bad.any():
+        raise DataError(f"the model's scores overflow for {int(bad.sum())} question row(s): "
+                        "they are far outside the range it was trained on")
+    return p
 
 
 def answers_from_probs(probs: np.ndarray, kind: str, rank_depth: int = DEFAULT_RANK_DEPTH) -> np.ndarray:

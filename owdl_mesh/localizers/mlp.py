@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from owdl_mesh.errors import ConfigError, KindUnavailable
-from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, validate_questions
+from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, softmax, validate_questions
 from owdl_mesh.localizers.model_file import ModelMeta, load_model_file, save_model_file
 from owdl_mesh.spec import KINDS
 
@@ -135,10 +135,7 @@ class MLPLocalizer:
 
     def probs(self, x: Any) -> np.ndarray:
         """Softmax of :meth:`logits`, float32 ``(n, n_classes)``, rows sum to 1."""
-        z = self.logits(x).astype(np.float64)
-        z -= z.max(axis=1, keepdims=True)
-        e = np.exp(z)
-        p: np.ndarray = (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
+        p: np.ndarray = softmax(self.logits(x).astype(np.float64)).astype(np.float32)
         return p
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:

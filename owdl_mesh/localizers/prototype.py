@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, validate_questions
+from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, softmax, validate_questions
 from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.spec import KINDS
 
@@ -50,11 +50,10 @@ class PrototypeLocalizer:
 
     def probs(self, x: np.ndarray) -> np.ndarray:
         q = validate_questions(x, self.n_inputs)
-        d = ((q[:, None, :] - self.prototypes[None, :, :]) ** 2).sum(axis=2)
-        z = -d / self.temperature
-        z -= z.max(axis=1, keepdims=True)
-        e = np.exp(z)
-        p_local = e / e.sum(axis=1, keepdims=True)
+        with np.errstate(over="ignore"):  # an inf distance is refused by softmax
+            d = ((q[:, None, :] - self.prototypes[None, :, :]) ** 2).sum(axis=2)
+            z = -d / self.temperature
+        p_local = softmax(z)
         p = np.zeros((q.shape[0], self.n_classes), dtype=np.float32)
         p[:, self.classes] = p_local
         return p
