@@ -334,7 +334,8 @@ def main(cfg: dict[str, Any]) -> None:
     # print() in a questioner goes to the bounded stderr capture, never into the frames.
     sys.stdout = sys.stderr
     layers, notes = lockdown.lock_down(memory_mb=int(cfg["memory_mb"]), cpu_s=int(cfg["cpu_s"]),
-                                       skip=tuple(cfg.get("skip", ())))
+                                       skip=tuple(cfg.get("skip", ())),
+                                       trap_fd=cfg.get("trap_fd"))
     send({"t": "ready", "layers": layers, "notes": notes, "pid": os.getpid()})
     start = recv()
     if start.get("t") != "start":

@@ -34,7 +34,7 @@ import os
 import resource
 import time
 
-from owdl_mesh.sandbox import seccomp
+from owdl_mesh.sandbox import seccomp, trap
 
 __all__ = ["LAYERS", "lock_down", "vm_size"]
 
@@ -50,7 +50,7 @@ _PR_SET_DUMPABLE = 4
 
 
 def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
-              skip: tuple[str, ...] = ()) -> tuple[list[str], dict[str, str]]:
+              skip: tuple[str, ...] = (), trap_fd: int | None = None) -> tuple[list[str], dict[str, str]]:
     """Install every layer this process can get; return ``(active layers, notes)``.
 
     Parameters
@@ -62,6 +62,8 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
     uid, gid: the unprivileged ids to drop to when running as root.
     skip: layers to leave out on purpose — fault injection for the host's fail-closed
         tests; the host only sends it when its caller asked for it explicitly.
+    trap_fd: the host's memfd for the SIGSYS report (:mod:`owdl_mesh.sandbox.trap`); when
+        it can be armed, forbidden calls trap and are named, else they kill unnamed.
 
     ``notes`` maps a layer that did not take to why (errno text), for the report.
     Never raises: a missing layer is reported, and the host decides (fail closed).
@@ -69,6 +71,13 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
     libc = ctypes.CDLL(None, use_errno=True)
     active = ["process"]
     notes: dict[str, str] = {}
+    armed = False
+    if trap_fd is not None:
+        try:
+            trap.arm(trap_fd)  # before the fds close: it maps the memfd, then needs no fd
+            armed = True
+        except OSError as exc:
+            notes["sigsys_report"] = f"not armed ({exc}); forbidden calls kill unnamed"
     _close_other_fds()
     for name, flag in _CLONE.items():
         if name in skip:
@@ -123,7 +132,7 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
         notes["seccomp"] = "needs no_new_privs"
     else:
         try:
-            notes["seccomp_mode"] = seccomp.install_filter()
+            notes["seccomp_mode"] = seccomp.install_filter(trap=armed)
             active.append("seccomp")
         except OSError as exc:
             notes["seccomp"] = str(exc)

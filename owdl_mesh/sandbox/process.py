@@ -44,7 +44,7 @@ from owdl_mesh.errors import (
     SandboxTimeout,
     SandboxUnavailable,
 )
-from owdl_mesh.sandbox import frames
+from owdl_mesh.sandbox import frames, seccomp, trap
 from owdl_mesh.sandbox.config import SandboxConfig
 from owdl_mesh.sandbox.lockdown import vm_size
 from owdl_mesh.sandbox.reaper import REAPER
@@ -114,15 +114,22 @@ class ChildProcess:
         self.config = config
         self.memory_mb = min(config.memory_mb, memory_mb or config.memory_mb)
         self.rlimit_cpu_s = min(config.cpu_s, cpu_s or config.cpu_s)
-        cfg = {"paths": child_paths(), "memory_mb": self.memory_mb,
+        # the child's signal stack, where the kernel leaves a trapped call's number
+        self._trap_fd = trap.make_region()
+        cfg = {"trap_fd": self._trap_fd, "paths": child_paths(), "memory_mb": self.memory_mb,
                "cpu_s": self.rlimit_cpu_s, "allow_unconfined": bool(allow_unconfined),
                "skip": list(skip), "uid": config.uid, "gid": config.gid,
                "prefault_mb": config.prefault_mb}
         self.started_at = time.monotonic()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-I", "-S", "-B", str(CHILD_SCRIPT), json.dumps(cfg)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            env=dict(CHILD_ENV), close_fds=True, start_new_session=True, cwd="/", bufsize=0)
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-I", "-S", "-B", str(CHILD_SCRIPT), json.dumps(cfg)],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                env=dict(CHILD_ENV), close_fds=True, pass_fds=(self._trap_fd,),
+                start_new_session=True, cwd="/", bufsize=0)
+        except BaseException:
+            os.close(self._trap_fd)
+            raise
         self.pid = self.proc.pid
         self.pidfd = os.pidfd_open(self.pid)
         assert self.proc.stdin is not None and self.proc.stdout is not None and self.proc.stderr is not None
@@ -236,6 +243,18 @@ class ChildProcess:
             if mem < self.memory_mb or think_time_s + 1 < self.rlimit_cpu_s:
                 out["lowered"] = f"no ({exc.strerror or exc}); lockdown limits hold"
         return out
+
+    def trapped_syscall(self) -> int | None:
+        """The number of the forbidden call the child trapped on (it exited with status 31),
+        from its SIGSYS report (:mod:`owdl_mesh.sandbox.trap`); None when there is none.
+
+        The child could have forged or moved the report: the number only names the call
+        in the message, it decides nothing.
+        """
+        if self.returncode != int(signal.SIGSYS) or self._trap_fd < 0:
+            return None
+        audit_arch = seccomp.ARCHES.get(seccomp.machine(), (0, {}))[0]
+        return trap.read_report(self._trap_fd, audit_arch)
 
     # -- measurements ------------------------------------------------------------------
     def cpu_s(self) -> float:
@@ -462,4 +481,7 @@ class ChildProcess:
         if self.pidfd >= 0:
             os.close(self.pidfd)
             self.pidfd = -1
+        if self._trap_fd >= 0:
+            os.close(self._trap_fd)
+            self._trap_fd = -1
         self._state = "closed"

@@ -21,8 +21,10 @@ It never raises for anything the questioner does: every outcome is a
 =========================  ==============================================================
 code                       when
 =========================  ==============================================================
-``sandbox.violation``      killed by seccomp (a forbidden system call: files, sockets,
-                           processes, …) or by a signal the host did not send
+``sandbox.violation``      stopped by seccomp (a forbidden system call: files, sockets,
+                           processes, …; named, "forbidden system call: socket (41)",
+                           when the trap report holds it) or by a signal the host did
+                           not send
 ``sandbox.timeout``        think time (the child's own CPU time) or wall time ran out
 ``sandbox.memory``         the address-space cap was hit (MemoryError in the child)
 ``sandbox.protocol``       garbage, oversize or out-of-turn frames, more frames than the
@@ -77,6 +79,7 @@ from owdl_mesh.errors import (
     SelectionError,
     error_for_code,
 )
+from owdl_mesh.sandbox import seccomp, syscalls
 from owdl_mesh.sandbox.config import SandboxConfig
 from owdl_mesh.sandbox.pool import SandboxPool
 from owdl_mesh.sandbox.process import CHILD_ENV, ChildDied, ChildProcess, child_paths
@@ -339,6 +342,14 @@ class SandboxRunner:
         sig = died.signal
         tail = child.stderr_text()[-300:].strip() if child is not None else ""
         hint = f"; stderr: {tail}" if tail else ""
+        if died.returncode == int(signal.SIGSYS) and child is not None:
+            # the trap's SIGSYS handler is libc's _exit: status 31, the call named on the
+            # shared signal stack (a questioner's own os._exit(31) lands here too: its choice)
+            nr = child.trapped_syscall()
+            what = "a forbidden system call" if nr is None else \
+                f"forbidden system call: {syscalls.name(nr, seccomp.machine()) or 'unknown'} ({nr})"
+            return SandboxViolation(f"questioner was stopped by the seccomp filter ({what}) "
+                                    f"while {died.stage}{hint}")
         if sig == signal.SIGSYS:
             return SandboxViolation(f"questioner was killed by the seccomp filter "
                                     f"(a forbidden system call) while {died.stage}{hint}")

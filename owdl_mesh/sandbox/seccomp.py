@@ -7,22 +7,29 @@ The filter, in order (classic BPF over ``struct seccomp_data``)::
 
     arch != this machine's AUDIT_ARCH          → kill      (no syscall-table confusion)
     x86_64: nr has the x32 bit (0x40000000)    → kill
-    read(fd, …)          fd == 0 (the host's request pipe)          → allow, else kill
-    write(fd, …)         fd ∈ {1, 2} (frames to the host, stderr)   → allow, else kill
-    mmap / mprotect      prot without PROT_EXEC                     → allow, else kill
-    clock_gettime / clock_nanosleep  clock id one of :data:`CLOCKS`  → allow, else kill
+    read(fd, …)          fd == 0 (the host's request pipe)          → allow, else deny
+    write(fd, …)         fd ∈ {1, 2} (frames to the host, stderr)   → allow, else deny
+    mmap / mprotect      prot without PROT_EXEC                     → allow, else deny
+    clock_gettime / clock_nanosleep  clock id one of :data:`CLOCKS`  → allow, else deny
+    rt_sigaction         signal ≠ SIGSYS, or no new action (a query) → allow, else deny
     munmap brk mremap madvise futex gettimeofday
-    rt_sigaction rt_sigprocmask rt_sigreturn sigaltstack getpid gettid exit exit_group
+    rt_sigprocmask rt_sigreturn sigaltstack getpid gettid exit exit_group
                                                                      → allow
-    anything else                              → kill the process (SIGSYS)
+    anything else                              → deny
+
+*deny* is ``SECCOMP_RET_TRAP`` when the child armed its SIGSYS report
+(:mod:`owdl_mesh.sandbox.trap`: the call is skipped and the child calls ``_exit`` at once,
+leaving the call's number for the host), else the kill; *kill* is
+``SECCOMP_RET_KILL_PROCESS`` (``KILL_THREAD`` on kernels before 4.14).
 
 That list was measured: ``strace -f`` of a child running every protocol in ``protocols/``
 after lockdown shows only these calls (see docs/security.md). ``open``, ``socket``,
-``clone``, ``execve``, ``ptrace``, ``kill``, ``ioctl``, ``close`` … all kill the child; the
-host maps a death by SIGSYS to ``sandbox.violation``.
+``clone``, ``execve``, ``ptrace``, ``kill``, ``ioctl``, ``close`` … all end the child; the
+host maps that (exit status 31 after a trap, or a death by SIGSYS) to ``sandbox.violation``,
+naming the call when the trap report holds it.
 
-Killing rather than returning an errno is deliberate: a questioner that tries a forbidden
-call is hostile or broken, and a dead process cannot retry or probe the policy.
+Ending the process rather than returning an errno is deliberate: a questioner that tries a
+forbidden call is hostile or broken, and a dead process cannot retry or probe the policy.
 """
 
 from __future__ import annotations
@@ -32,7 +39,10 @@ import os
 import platform
 import struct
 
-__all__ = ["ALLOWED", "CLOCKS", "REFUSED", "ARCHES", "build_filter", "install_filter", "machine", "pack"]
+from owdl_mesh.sandbox.trap import TRAP_DATA as _TRAP_DATA
+
+__all__ = ["ALLOWED", "CLOCKS", "REFUSED", "ARCHES", "build_filter", "install_filter", "machine", "pack",
+           "RET_TRAP"]
 
 # seccomp_data offsets: int nr; u32 arch; u64 ip; u64 args[6]
 _OFF_NR = 0
@@ -49,8 +59,10 @@ _RET_K = 0x06       # BPF_RET | BPF_K
 RET_KILL_PROCESS = 0x80000000
 RET_KILL_THREAD = 0x00000000
 RET_ALLOW = 0x7FFF0000
+RET_TRAP = 0x00030000
 
 _PROT_EXEC = 0x4
+_SIGSYS = 31  # the same on x86_64 and aarch64
 _X32_SYSCALL_BIT = 0x40000000
 
 #: machine() name → (AUDIT_ARCH value, syscall numbers by name)
@@ -80,7 +92,8 @@ CLOCKS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 11)
 
 #: The allow-list: syscall → argument rule (None = any arguments).
 #: ``("fd", (…))`` / ``("clock", (…))``: arg 0 must be one of the values (its high word 0);
-#: ``("noexec", i)``: arg i lacks PROT_EXEC.
+#: ``("noexec", i)``: arg i lacks PROT_EXEC; ``("sigsys", 0)``: arg 0 is not SIGSYS or arg 1
+#: (the new action) is NULL — the SIGSYS handler of :mod:`owdl_mesh.sandbox.trap` stays.
 ALLOWED: dict[str, tuple[str, int | tuple[int, ...]] | None] = {
     "read": ("fd", (0,)),
     "write": ("fd", (1, 2)),
@@ -89,7 +102,7 @@ ALLOWED: dict[str, tuple[str, int | tuple[int, ...]] | None] = {
     "munmap": None, "brk": None, "mremap": None, "madvise": None,
     "futex": None,
     "clock_gettime": ("clock", CLOCKS), "clock_nanosleep": ("clock", CLOCKS), "gettimeofday": None,
-    "rt_sigaction": None, "rt_sigprocmask": None, "rt_sigreturn": None, "sigaltstack": None,
+    "rt_sigaction": ("sigsys", 0), "rt_sigprocmask": None, "rt_sigreturn": None, "sigaltstack": None,
     "getpid": None, "gettid": None,
     "exit": None, "exit_group": None,
 }
@@ -107,8 +120,12 @@ def machine() -> str:
     return {"amd64": "x86_64", "arm64": "aarch64"}.get(m, m)
 
 
-def build_filter(arch: str | None = None, *, kill: int = RET_KILL_PROCESS) -> list[tuple[int, int, int, int]]:
+def build_filter(arch: str | None = None, *, kill: int = RET_KILL_PROCESS,
+                 deny: int | None = None) -> list[tuple[int, int, int, int]]:
     """The filter program as ``(code, jt, jf, k)`` instructions for ``arch``.
+
+    ``kill`` answers a foreign ABI (arch, x32); ``deny`` (default: ``kill``) answers a
+    forbidden call of this ABI — ``RET_TRAP | data`` to have it reported.
 
     Each allowed syscall is a ``jeq`` followed by a self-contained body that ends in a
     ``ret``, so every jump is a short forward offset and no labels are needed.
@@ -119,6 +136,7 @@ def build_filter(arch: str | None = None, *, kill: int = RET_KILL_PROCESS) -> li
         raise OSError(f"no seccomp syscall table for architecture {arch!r} "
                       f"(known: {', '.join(sorted(ARCHES))})")
     audit_arch, nrs = ARCHES[arch]
+    deny = kill if deny is None else deny
     prog: list[tuple[int, int, int, int]] = [
         (_LD_W_ABS, 0, 0, _OFF_ARCH),
         (_JEQ_K, 1, 0, audit_arch),
@@ -128,12 +146,12 @@ def build_filter(arch: str | None = None, *, kill: int = RET_KILL_PROCESS) -> li
     if arch == "x86_64":
         prog += [(_JGE_K, 0, 1, _X32_SYSCALL_BIT), (_RET_K, 0, 0, kill)]
     for name, rule in ALLOWED.items():
-        body = _body(rule, kill)
+        body = _body(rule, deny)
         prog.append((_JEQ_K, 0, len(body), nrs[name]))
         prog += body
     for name, err in REFUSED.items():
         prog += [(_JEQ_K, 0, 1, nrs[name]), (_RET_K, 0, 0, RET_ERRNO | (err & 0xFFFF))]
-    prog.append((_RET_K, 0, 0, kill))
+    prog.append((_RET_K, 0, 0, deny))
     if len(prog) > 4096:  # BPF_MAXINSNS
         raise OSError(f"seccomp filter too long ({len(prog)} instructions)")
     return prog
@@ -158,6 +176,15 @@ def _body(rule: tuple[str, int | tuple[int, ...]] | None, kill: int) -> list[tup
                 (_JSET_K, 0, 1, _PROT_EXEC),
                 (_RET_K, 0, 0, kill),
                 (_RET_K, 0, 0, RET_ALLOW)]
+    if what == "sigsys":
+        return [(_LD_W_ABS, 0, 0, _OFF_ARGS),               # signal number (an int: low word)
+                (_JEQ_K, 0, 5, _SIGSYS),
+                (_LD_W_ABS, 0, 0, _OFF_ARGS + 8),           # new action pointer, both words 0
+                (_JEQ_K, 0, 2, 0),
+                (_LD_W_ABS, 0, 0, _OFF_ARGS + 12),
+                (_JEQ_K, 1, 0, 0),
+                (_RET_K, 0, 0, kill),
+                (_RET_K, 0, 0, RET_ALLOW)]
     raise ValueError(f"unknown seccomp rule {rule!r}")
 
 
@@ -176,8 +203,11 @@ _SECCOMP_SET_MODE_FILTER = 1
 _SECCOMP_FILTER_FLAG_TSYNC = 1
 
 
-def install_filter(arch: str | None = None) -> str:
+def install_filter(arch: str | None = None, *, trap: bool = False) -> str:
     """Install the filter on every thread of this process; return how (for the report).
+
+    ``trap``: forbidden calls trap (``RET_TRAP | trap.TRAP_DATA``) instead of killing —
+    only when the child armed the SIGSYS report of :mod:`owdl_mesh.sandbox.trap`.
 
     Requires ``no_new_privs`` (or CAP_SYS_ADMIN). Uses the ``seccomp`` syscall with
     ``SECCOMP_FILTER_FLAG_TSYNC`` so no thread is left unfiltered; falls back to
@@ -189,8 +219,10 @@ def install_filter(arch: str | None = None) -> str:
     if not nrs:
         raise OSError(f"no seccomp syscall table for architecture {arch!r}")
     libc = ctypes.CDLL(None, use_errno=True)
+    deny = (RET_TRAP | _TRAP_DATA) if trap else None
     for kill, label in ((RET_KILL_PROCESS, "kill-process"), (RET_KILL_THREAD, "kill-thread")):
-        prog = build_filter(arch, kill=kill)
+        prog = build_filter(arch, kill=kill, deny=deny)
+        label = f"trap+{label}" if trap else label
         arr = (_SockFilter * len(prog))(*[_SockFilter(*ins) for ins in prog])
         fprog = _SockFprog(len(prog), ctypes.cast(arr, ctypes.POINTER(_SockFilter)))
         rc = libc.syscall(ctypes.c_long(nrs["seccomp"]), ctypes.c_ulong(_SECCOMP_SET_MODE_FILTER),
