@@ -219,6 +219,24 @@ class RemoteError(MeshError):
     code = "remote"
 
 
+class ReceiptError(OwdlError):
+    """A delivery receipt the teacher cannot record (docs/protocol.md §4.5)."""
+
+    code = "receipt"
+
+
+class ReceiptUnknown(ReceiptError):
+    """No transfer served to this requester under that id is waiting for a receipt."""
+
+    code = "receipt.unknown"
+
+
+class ReceiptMismatch(ReceiptError):
+    """The receipt's sha256 is not that of the reply the teacher sent."""
+
+    code = "receipt.mismatch"
+
+
 class LedgerError(OwdlError):
     code = "ledger"
 

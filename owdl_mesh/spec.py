@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-__all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
+__all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "FEATURES", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
            "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "is_id"]
 
 #: Magic of every envelope and frame (``{"proto": "owdl", ...}``).
@@ -18,7 +18,11 @@ PROTO = "owdl"
 #: Version of the wire format and of the transfer protocol (card, budget, selection).
 PROTOCOL_VERSION = 1
 #: The requests a teacher answers.
-OPS: tuple[str, ...] = ("localize", "transfer", "card")
+OPS: tuple[str, ...] = ("localize", "transfer", "card", "receipt")
+#: What a teacher of this revision supports beyond protocol version 1's first form, listed on
+#: its card (``features``): ``receipt`` — it ledgers a reply as ``served`` and expects a
+#: delivery receipt; ``deadline`` — it honours a transfer's ``deadline_s``.
+FEATURES: tuple[str, ...] = ("receipt", "deadline")
 #: Answer kinds, richest first.
 KINDS: tuple[str, ...] = ("probs", "ranks", "label")
 #: Higher is richer: a teacher that offers probs can also answer ranks and labels.

@@ -1,8 +1,22 @@
 """A durable, tamper-evident record of knowledge transfers (issue 5, DESIGN.md §3.2).
 
-Both peers of a transfer write one row each: the teacher when it has served (or refused) a
-request, the student when the reply has been received (or has failed). Rows are never
-updated or deleted.
+Both peers of a transfer write rows under its ``transfer_id``; rows are never updated or
+deleted, so a transfer's state is its newest row (docs/protocol.md §4.5, delivery receipts):
+
+========== ========= ================================================================
+outcome    written by meaning
+========== ========= ================================================================
+error      both      refused (``granted`` is ``{}``) or failed; final
+served     teacher   the reply was built and recorded (``reply_sha256``) and is being sent
+delivered  teacher   the student acknowledged that reply (a receipt with its sha256)
+delivered  student   the reply arrived, passed every check and was recorded
+abandoned  teacher   no receipt came within the receipt window (student gone, link cut,
+                     teacher restarted); a late receipt still appends ``delivered``
+ok         both      ledgers of schema 1 (before receipts): delivered, unacknowledged
+========== ========= ================================================================
+
+Only ``delivered`` (and schema-1 ``ok``) rows count as delivered in :meth:`Ledger.totals`;
+``served``/``abandoned`` transfers are "sent, not acknowledged".
 
 Storage
 -------
@@ -27,7 +41,9 @@ Chain rule
 ----------
 Row ``i`` stores ``hash_i = sha256(hash_{i-1} || canonical_json(row_i))`` as hex, with
 ``hash_0`` = 64 zeros and ``canonical_json`` = UTF-8 JSON with sorted keys, no spaces, of
-every column except ``seq`` and ``hash`` (``prev_hash`` included). Editing, deleting or
+every column except ``seq`` and ``hash`` (``prev_hash`` included), where ``reply_sha256``
+is left out when it is NULL (so rows written under schema 1, which had no such column, keep
+their hashes). Editing, deleting or
 reordering any committed row breaks the chain at that row, which :meth:`Ledger.verify`
 reports with :class:`~owdl_mesh.errors.LedgerTampered`. Removing the newest rows is caught
 by ``meta``'s row count and head hash unless ``meta`` was rewritten too; :func:`reconcile`
@@ -59,19 +75,25 @@ __all__ = ["LEDGER_SCHEMA_VERSION", "GENESIS", "LedgerEntry", "Ledger", "Reconci
 
 log = logging.getLogger("owdl_mesh.ledger")
 
-LEDGER_SCHEMA_VERSION = 1
+LEDGER_SCHEMA_VERSION = 2
 GENESIS = "0" * 64
 RECOVERY = ("Recovery (docs/deployment.md §5): keep the file as evidence (`owdl audit` it, "
             "reconcile it against the other side's ledger), move it aside and start the peer "
             "on a new --ledger file.")
 ROLES = ("teacher", "student")
-OUTCOMES = ("ok", "error")
+OUTCOMES = ("ok", "error", "served", "delivered", "abandoned")
+#: Outcomes that mean the samples reached the student (``ok``: schema-1 rows).
+DELIVERED = ("delivered", "ok")
+#: Teacher outcomes of a reply sent but not acknowledged.
+UNACKNOWLEDGED = ("served", "abandoned")
 
 _COLUMNS = (
     "transfer_id", "time", "role", "robot_id", "teacher_id", "student_id", "questioner",
     "questioner_sha256", "requested", "granted", "questions_used", "samples", "per_class",
-    "bytes", "layers", "outcome", "error_code", "error_message", "prev_hash",
+    "bytes", "layers", "outcome", "error_code", "error_message", "prev_hash", "reply_sha256",
 )
+#: Columns left out of a row's canonical JSON when NULL (added after schema 1).
+_OPTIONAL = ("reply_sha256",)
 _JSON_COLUMNS = ("requested", "granted", "per_class", "layers")
 
 _SCHEMA = f"""
@@ -93,14 +115,28 @@ CREATE TABLE IF NOT EXISTS transfers (
     per_class TEXT NOT NULL,
     bytes INTEGER NOT NULL,
     layers TEXT NOT NULL,
-    outcome TEXT NOT NULL CHECK (outcome IN ('ok', 'error')),
+    outcome TEXT NOT NULL CHECK (outcome IN ({", ".join(f"'{o}'" for o in OUTCOMES)})),
     error_code TEXT,
     error_message TEXT,
     prev_hash TEXT NOT NULL,
-    hash TEXT NOT NULL UNIQUE
+    hash TEXT NOT NULL UNIQUE,
+    reply_sha256 TEXT
 );
 CREATE INDEX IF NOT EXISTS transfers_tid ON transfers (transfer_id);
 INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', '{LEDGER_SCHEMA_VERSION}');
+"""
+# Schema 1 → 2: the outcome CHECK gains the receipt states and the table gains reply_sha256.
+# SQLite cannot alter a CHECK, so the table is rebuilt in one transaction; every row keeps
+# its seq, columns and hash (reply_sha256 NULL is outside the canonical JSON).
+_MIGRATE_1_2 = _SCHEMA.split("CREATE INDEX")[0].replace(
+    "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);", "").replace(
+    "CREATE TABLE IF NOT EXISTS transfers", "CREATE TABLE transfers_v2") + f"""
+INSERT INTO transfers_v2 (seq, {", ".join(c for c in _COLUMNS if c not in _OPTIONAL)}, hash)
+    SELECT seq, {", ".join(c for c in _COLUMNS if c not in _OPTIONAL)}, hash FROM transfers;
+DROP TABLE transfers;
+ALTER TABLE transfers_v2 RENAME TO transfers;
+CREATE INDEX IF NOT EXISTS transfers_tid ON transfers (transfer_id);
+UPDATE meta SET value = '2' WHERE key = 'schema_version';
 """
 
 
@@ -113,7 +149,8 @@ class LedgerEntry:
     got that far); ``per_class`` maps class id → samples returned; ``bytes`` is the encoded
     reply size (``SampleSet.count_bytes``, the same code that serialised it); ``layers`` the
     isolation layers the questioner ran under (teacher side; the student copies what the
-    teacher reported).
+    teacher reported); ``reply_sha256`` the sha256 of the encoded sample set as sent (teacher)
+    or received (student), the value a delivery receipt carries.
     """
 
     transfer_id: str
@@ -133,6 +170,7 @@ class LedgerEntry:
     layers: tuple[str, ...] = ()
     error_code: str | None = None
     error_message: str | None = None
+    reply_sha256: str | None = None
     time: float = field(default_factory=time.time)
     seq: int | None = None
     hash: str | None = None
@@ -142,8 +180,8 @@ class LedgerEntry:
             raise LedgerError(f"ledger role must be one of {ROLES} (got {self.role!r})")
         if self.outcome not in OUTCOMES:
             raise LedgerError(f"ledger outcome must be one of {OUTCOMES} (got {self.outcome!r})")
-        if self.outcome == "error" and not self.error_code:
-            raise LedgerError("an error row needs an error_code")
+        if self.outcome in ("error", "abandoned") and not self.error_code:
+            raise LedgerError(f"an {self.outcome} row needs an error_code")
         object.__setattr__(self, "per_class", {int(k): int(v) for k, v in self.per_class.items()})
         object.__setattr__(self, "layers", tuple(self.layers))
 
@@ -156,19 +194,35 @@ class LedgerEntry:
         grant; ``samples``/``per_class`` count what the result carries.
         """
         s = result.samples if result.ok else None
+        delivered = "served" if role == "teacher" else "delivered"
+        sha = result.extra.get("reply_sha256") if result.ok else None
         return cls(transfer_id=transfer_id, role=role, robot_id=robot_id, teacher_id=teacher_id,
                    student_id=student_id, questioner=result.questioner,
                    questioner_sha256=result.questioner_sha256,
-                   outcome="ok" if result.ok else "error", requested=requested.to_dict(),
+                   outcome=delivered if result.ok else "error", requested=requested.to_dict(),
                    granted=result.budget.to_dict() if result.granted else {},
                    questions_used=result.questions_used, samples=len(s) if s is not None else 0,
                    per_class=s.per_class_counts() if s is not None else {},
                    bytes=result.reply_bytes, layers=result.layers,
                    error_code=result.error_code or (None if result.ok else "error"),
-                   error_message=result.error_message)
+                   error_message=result.error_message,
+                   reply_sha256=sha if isinstance(sha, str) else None)
+
+    def follow_up(self, outcome: str, *, error_code: str | None = None,
+                  error_message: str | None = None) -> LedgerEntry:
+        """The next row of this transfer (same fields, a new ``outcome`` and time)."""
+        return dataclasses.replace(self, outcome=outcome, error_code=error_code,
+                                   error_message=error_message, time=time.time(), seq=None,
+                                   hash=None)
+
+    @property
+    def delivered(self) -> bool:
+        """Whether this row says the samples reached the student."""
+        return self.outcome in DELIVERED
 
     def _row(self, prev_hash: str) -> dict[str, Any]:
-        row = {c: getattr(self, c) for c in _COLUMNS if c != "prev_hash"}
+        row = {c: getattr(self, c) for c in _COLUMNS if c != "prev_hash"
+               and not (c in _OPTIONAL and getattr(self, c) is None)}
         row["prev_hash"] = prev_hash
         row["per_class"] = {str(k): v for k, v in sorted(self.per_class.items())}
         row["layers"] = list(self.layers)
@@ -232,15 +286,51 @@ class Ledger:
         except sqlite3.Error as exc:
             raise LedgerError(f"cannot open ledger {self.path}: {exc}"
                               + ("" if readonly else f". {RECOVERY}")) from None
-        if version is None or int(version[0]) != LEDGER_SCHEMA_VERSION:
+        self.schema_version = int(version[0]) if version is not None else None
+        if self.schema_version == 1 and not readonly:
+            self._migrate_1_2()
+        elif self.schema_version not in (1, LEDGER_SCHEMA_VERSION):
+            self._db.close()
             raise LedgerError(f"ledger {self.path} has schema version "
-                              f"{version[0] if version else None!r} (expected {LEDGER_SCHEMA_VERSION})")
+                              f"{version[0] if version else None!r} (expected 1 or "
+                              f"{LEDGER_SCHEMA_VERSION}); a newer owdl wrote it")
         if not readonly:
             try:
                 self.verify()
             except LedgerError as exc:
                 self._db.close()
                 raise type(exc)(f"{exc}; refusing to append to it. {RECOVERY}") from None
+
+    def _migrate_1_2(self) -> None:
+        """Rebuild a schema-1 table as schema 2 (receipt states); rows and hashes unchanged."""
+        try:
+            self.verify()  # never migrate (and so bless) a broken chain
+        except LedgerError as exc:
+            self._db.close()
+            raise type(exc)(f"{exc}; refusing to append to it. {RECOVERY}") from None
+        try:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for stmt in _MIGRATE_1_2.split(";"):
+                    if stmt.strip():
+                        self._db.execute(stmt)
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                raise
+        except sqlite3.Error as exc:
+            self._db.close()
+            raise LedgerError(f"cannot upgrade ledger {self.path} to schema 2: {exc}; the file "
+                              f"is unchanged") from None
+        self._checkpoint()
+        self.schema_version = 2
+        log.info("ledger %s: upgraded to schema 2 (delivery receipts)", self.path)
+
+    def _select(self) -> str:
+        cols = [c if c not in _OPTIONAL or self.schema_version != 1 else f"NULL AS {c}"
+                for c in _COLUMNS]
+        return f"SELECT seq, {', '.join(cols)}, hash FROM transfers ORDER BY seq"
 
     def _has_meta(self) -> bool:
         return self._db.execute("SELECT 1 FROM sqlite_master WHERE type='table' "
@@ -289,7 +379,7 @@ class Ledger:
                     row = entry._row(prev)
                     h = chain_hash(prev, row)
                     values = [json.dumps(row[c], sort_keys=True, separators=(",", ":"))
-                              if c in _JSON_COLUMNS else row[c] for c in _COLUMNS]
+                              if c in _JSON_COLUMNS else row.get(c) for c in _COLUMNS]
                     cur = self._db.execute(
                         f"INSERT INTO transfers ({', '.join(_COLUMNS)}, hash) "
                         f"VALUES ({', '.join('?' * (len(_COLUMNS) + 1))})", [*values, h])
@@ -324,9 +414,7 @@ class Ledger:
             try:
                 self._db.execute("BEGIN")
                 try:
-                    rows = self._db.execute(
-                        f"SELECT seq, {', '.join(_COLUMNS)}, hash FROM transfers ORDER BY seq"
-                    ).fetchall()
+                    rows = self._db.execute(self._select()).fetchall()
                     meta = dict(self._db.execute("SELECT key, value FROM meta").fetchall())
                 finally:
                     self._db.execute("COMMIT")
@@ -339,6 +427,9 @@ class Ledger:
         for r in self._read()[0] if rows is None else rows:
             seq, *vals, h = r
             row = dict(zip(_COLUMNS, vals))
+            for c in _OPTIONAL:
+                if row[c] is None:
+                    del row[c]
             for c in _JSON_COLUMNS:
                 try:
                     row[c] = json.loads(row[c])
@@ -350,7 +441,7 @@ class Ledger:
         """All rows, oldest first (not verified; call :meth:`verify` for that)."""
         out = []
         for row, seq, h in self._rows():
-            fields = {c: row[c] for c in _COLUMNS if c != "prev_hash"}
+            fields: dict[str, Any] = {c: row.get(c) for c in _COLUMNS if c != "prev_hash"}
             fields["per_class"] = {int(k): int(v) for k, v in row["per_class"].items()}
             fields["layers"] = tuple(row["layers"])
             out.append(LedgerEntry(**fields, seq=seq, hash=h))
@@ -430,31 +521,54 @@ class Ledger:
         with Ledger(dest, readonly=True) as copy:
             return copy.verify()
 
-    def totals(self) -> dict[str, Any]:
-        """Per-peer and per-class totals of successful transfers (failures counted apart).
+    def states(self, role: str | None = None) -> dict[str, LedgerEntry]:
+        """The newest row of each transfer (of ``role``, if given), by transfer id.
 
-        Returns ``{"rows", "per_peer": {peer: {transfers, failed, samples, bytes,
-        questions}}, "per_class": {class: samples}}``, where *peer* is the other robot of
-        each row (the student on a teacher's ledger and vice versa).
+        A transfer's state is its newest row (rows are never updated): a teacher's
+        ``served`` row followed by ``delivered`` is delivered. A ledger that holds both roles
+        (a student that also teaches) needs ``role``.
+        """
+        out: dict[str, LedgerEntry] = {}
+        for e in self.entries():
+            if role is None or e.role == role:
+                out[e.transfer_id] = e
+        return out
+
+    def unacknowledged(self) -> list[LedgerEntry]:
+        """Teacher transfers served but never acknowledged (newest row ``served``), oldest first."""
+        return [e for e in self.states("teacher").values() if e.outcome == "served"]
+
+    def totals(self) -> dict[str, Any]:
+        """Per-peer and per-class totals of delivered transfers (the rest counted apart).
+
+        Returns ``{"rows", "per_peer": {peer: {transfers, unacknowledged, failed, samples,
+        bytes, questions}}, "per_class": {class: samples}}``, where *peer* is the other robot
+        of each row (the student on a teacher's ledger and vice versa). Each transfer counts
+        once, by its state (:meth:`states`): ``transfers`` are delivered ones (receipt
+        acknowledged, or received on the student's side), ``unacknowledged`` ones the teacher
+        sent without a receipt (``served``/``abandoned``: not delivered, never in the sample
+        totals), ``failed`` refused or failed ones.
         """
         per_peer: dict[str, dict[str, int]] = {}
         per_class: dict[int, int] = {}
-        rows = 0
-        for e in self.entries():
-            rows += 1
+        entries = self.entries()
+        last = {(e.role, e.transfer_id): e for e in entries}
+        for e in last.values():
             peer = e.student_id if e.role == "teacher" else e.teacher_id
-            t = per_peer.setdefault(peer, {"transfers": 0, "failed": 0, "samples": 0,
-                                           "bytes": 0, "questions": 0})
-            if e.outcome == "ok":
+            t = per_peer.setdefault(peer, {"transfers": 0, "unacknowledged": 0, "failed": 0,
+                                           "samples": 0, "bytes": 0, "questions": 0})
+            if e.delivered:
                 t["transfers"] += 1
                 t["samples"] += e.samples
                 t["bytes"] += e.bytes
                 t["questions"] += e.questions_used
                 for c, n in e.per_class.items():
                     per_class[c] = per_class.get(c, 0) + n
+            elif e.outcome in UNACKNOWLEDGED:
+                t["unacknowledged"] += 1
             else:
                 t["failed"] += 1
-        return {"rows": rows, "per_peer": dict(sorted(per_peer.items())),
+        return {"rows": len(entries), "per_peer": dict(sorted(per_peer.items())),
                 "per_class": {str(c): per_class[c] for c in sorted(per_class)}}
 
 
@@ -462,11 +576,25 @@ class Ledger:
 class Reconciliation:
     """Result of :func:`reconcile` between robots ``teacher_id`` and ``student_id``.
 
-    ``only_teacher``/``only_student``: successful transfers one side lacks (discrepancies).
-    ``failed_only_teacher``/``failed_only_student``: failed transfers only one side recorded
-    — labelled, not discrepancies (a request that never reached the teacher, a refusal whose
-    requester died). ``ok`` when both sides agree on every shared transfer and neither has a
-    successful transfer the other lacks.
+    Each transfer is judged by its state on each side (its newest row, :meth:`Ledger.states`).
+
+    Discrepancies (``ok`` is False when there is any):
+
+    - ``only_teacher``: the teacher holds a *receipt* (``delivered``) the student's ledger
+      does not back (its row is missing: lost or removed rows, a replaced file);
+    - ``only_student``: the student recorded a delivery the teacher's ledger lacks;
+    - ``mismatches``: both sides recorded the transfer and disagree on a field of
+      :data:`_AGREE` (or one side delivered and the other failed).
+
+    Labelled, not discrepancies (each is a truthful account of a fault):
+
+    - ``unacknowledged``: the teacher sent the reply, no receipt came back and the student
+      has no delivery — it died, timed out or lost the link before the reply arrived
+      ("sent, not acknowledged"; not delivered on either side);
+    - ``receipt_lost``: the student received and recorded the reply but its receipt never
+      reached the teacher (the fields still agree, or it would be a mismatch);
+    - ``failed_only_teacher``/``failed_only_student``: failed transfers only one side
+      recorded (a request that never reached the teacher, a refusal whose requester died).
     """
 
     teacher_id: str
@@ -477,6 +605,8 @@ class Reconciliation:
     mismatches: tuple[dict[str, Any], ...]
     failed_only_teacher: tuple[str, ...] = ()
     failed_only_student: tuple[str, ...] = ()
+    unacknowledged: tuple[str, ...] = ()
+    receipt_lost: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -486,12 +616,14 @@ class Reconciliation:
         return {"ok": self.ok, "teacher_id": self.teacher_id, "student_id": self.student_id,
                 "matched": self.matched, "only_teacher": list(self.only_teacher),
                 "only_student": list(self.only_student), "mismatches": list(self.mismatches),
+                "unacknowledged": list(self.unacknowledged),
+                "receipt_lost": list(self.receipt_lost),
                 "failed_only_teacher": list(self.failed_only_teacher),
                 "failed_only_student": list(self.failed_only_student)}
 
 
 _AGREE = ("teacher_id", "student_id", "questioner_sha256", "granted", "samples", "per_class",
-          "bytes", "outcome")
+          "bytes", "reply_sha256")
 
 
 def _owner(ledger: Ledger, given: str | None, role: str) -> str:
@@ -503,15 +635,26 @@ def _owner(ledger: Ledger, given: str | None, role: str) -> str:
     return robot
 
 
+def _differences(a: LedgerEntry, b: LedgerEntry) -> dict[str, Any]:
+    diff = {}
+    for f in _AGREE:
+        va, vb = getattr(a, f), getattr(b, f)
+        if f == "reply_sha256" and (va is None or vb is None):
+            continue  # schema-1 rows carry no reply hash
+        if va != vb:
+            diff[f] = {"teacher": _jsonable(va), "student": _jsonable(vb)}
+    return diff
+
+
 def reconcile(teacher: Ledger, student: Ledger, *, teacher_id: str | None = None,
               student_id: str | None = None) -> Reconciliation:
-    """Match a teacher's ledger against a student's by ``transfer_id``.
+    """Match a teacher's ledger against a student's by ``transfer_id`` (the classes above).
 
     The two robots are ``teacher_id`` and ``student_id`` when given, else each ledger's
     owner (:attr:`Ledger.robot_id`) — never guessed from the other side's rows, so an empty
     or replaced student ledger does not reconcile "ok" against a teacher that served it.
     Only rows between the two robots are compared (a teacher serves many students, a
-    student meets many teachers). Fields that must agree: :data:`_AGREE`.
+    student meets many teachers).
 
     Raises
     ------
@@ -519,30 +662,45 @@ def reconcile(teacher: Ledger, student: Ledger, *, teacher_id: str | None = None
         When an id is not given and its ledger cannot name its owner (empty, no meta).
     """
     t_id, s_id = _owner(teacher, teacher_id, "teacher"), _owner(student, student_id, "student")
-    t_map = {e.transfer_id: e for e in teacher.entries() if e.role == "teacher"
-             and e.robot_id == t_id and e.student_id == s_id}
-    s_map = {e.transfer_id: e for e in student.entries() if e.role == "student"
-             and e.robot_id == s_id and e.teacher_id == t_id}
-    mismatches = []
+    t_map = {k: e for k, e in teacher.states("teacher").items()
+             if e.robot_id == t_id and e.student_id == s_id}
+    s_map = {k: e for k, e in student.states("student").items()
+             if e.robot_id == s_id and e.teacher_id == t_id}
+    mismatches: list[dict[str, Any]] = []
+    out: dict[str, list[str]] = {k: [] for k in (
+        "only_teacher", "only_student", "unacknowledged", "receipt_lost", "failed_only_teacher",
+        "failed_only_student")}
     matched = 0
-    for tid in sorted(set(t_map) & set(s_map)):
-        a, b = t_map[tid], s_map[tid]
-        diff = {f: {"teacher": _jsonable(getattr(a, f)), "student": _jsonable(getattr(b, f))}
-                for f in _AGREE if getattr(a, f) != getattr(b, f)}
+    for tid in sorted(set(t_map) | set(s_map)):
+        a, b = t_map.get(tid), s_map.get(tid)
+        if a is None or b is None:
+            e = a or b
+            assert e is not None
+            side = "teacher" if a is not None else "student"
+            if e.delivered:
+                out[f"only_{side}"].append(tid)
+            elif e.outcome in UNACKNOWLEDGED:
+                out["unacknowledged"].append(tid)
+            else:
+                out[f"failed_only_{side}"].append(tid)
+            continue
+        if a.outcome in UNACKNOWLEDGED and not b.delivered:
+            out["unacknowledged"].append(tid)
+            continue
+        if a.delivered != b.delivered and not (a.outcome in UNACKNOWLEDGED and b.delivered):
+            mismatches.append({"transfer_id": tid, "fields": {"outcome": {
+                "teacher": a.outcome, "student": b.outcome}}})
+            continue
+        diff = _differences(a, b)
         if diff:
             mismatches.append({"transfer_id": tid, "fields": diff})
+        elif a.outcome in UNACKNOWLEDGED:
+            out["receipt_lost"].append(tid)
         else:
             matched += 1
-
-    def one_sided(side: dict[str, LedgerEntry], other: dict[str, LedgerEntry], ok: bool) -> tuple[str, ...]:
-        return tuple(sorted(t for t in set(side) - set(other) if (side[t].outcome == "ok") == ok))
-
     return Reconciliation(teacher_id=t_id, student_id=s_id, matched=matched,
-                          only_teacher=one_sided(t_map, s_map, True),
-                          only_student=one_sided(s_map, t_map, True),
                           mismatches=tuple(mismatches),
-                          failed_only_teacher=one_sided(t_map, s_map, False),
-                          failed_only_student=one_sided(s_map, t_map, False))
+                          **{k: tuple(v) for k, v in out.items()})
 
 
 def _jsonable(v: Any) -> Any:

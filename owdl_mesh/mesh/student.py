@@ -33,7 +33,13 @@ import numpy as np
 from owdl_mesh.errors import DecodeError, MeshTimeout, OwdlError, PeerUnavailable, WireError
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
-from owdl_mesh.service.client import RetryPolicy, new_transfer_id, run_localize, run_transfer
+from owdl_mesh.service.client import (
+    RetryPolicy,
+    new_transfer_id,
+    run_localize,
+    run_transfer,
+    send_receipt,
+)
 from owdl_mesh.service.envelope import (
     MAX_SMALL_RESULT,
     REPLY_SLACK,
@@ -254,14 +260,32 @@ class ZenohTeacher:
 
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
-        """Run ``program`` on the teacher under ``budget``; never raises for its failure."""
+        """Run ``program`` on the teacher under ``budget``; never raises for its failure.
+
+        With a teacher whose card lists them, the request carries the student's deadline
+        (``deadline_s``: the teacher drops or cuts work nobody waits for any more) and the
+        samples are acknowledged with a delivery receipt once they are in the ledger.
+        """
+        try:
+            card: Card | None = self.card()
+        except OwdlError:
+            card = None  # the attempt itself reports the teacher's state
+        # the teacher grants at most its card's wall time: do not wait for more than that
+        wall = budget.wall_time_s if card is None else min(budget.wall_time_s, card.caps.wall_time_s)
+        wait = wall + self.timeout
+        features = card.features if card is not None else ()
+
         def send(body: dict[str, Any]) -> Any:
-            # the teacher grants at most its card's wall time: do not wait for more than that
-            wall = budget.wall_time_s if self._card is None else \
-                min(budget.wall_time_s, self._card.caps.wall_time_s)
-            return self.client.request(self._robot_id, "transfer", body, timeout=wall + self.timeout,
+            return self.client.request(self._robot_id, "transfer", body, timeout=wait,
                                        max_bytes=budget.max_reply_bytes + REPLY_SLACK)
+
+        def receipt(transfer_id: str, sha: str) -> None:
+            send_receipt(lambda body: self.client.request(self._robot_id, "receipt", body,
+                                                          timeout=min(self.timeout, 10.0)),
+                         transfer_id, sha, teacher=self._robot_id)
 
         return run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
                             teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
-                            ledger=self.ledger, student=self.client.requester, retry=self.retry)
+                            ledger=self.ledger, student=self.client.requester, retry=self.retry,
+                            deadline_s=wait if "deadline" in features else None,
+                            receipt=receipt if "receipt" in features else None)

@@ -9,8 +9,9 @@ Threads and queues (DESIGN.md §6: a Zenoh callback must never block)::
     FairQueue per op (localize | transfer): one FIFO per requester, served round-robin,
           │  at most ``queue_size`` waiting in all and ``per_requester`` per requester
           ▼
-    worker threads (``localize_workers`` / ``transfer_workers``) ── service.handle ──
-          reply frames (data…, end | error) ── query.drop() in ``finally``
+    worker threads (``localize_workers`` / ``transfer_workers``; one for receipts) ──
+          service.handle ── reply frames (data…, end | error) ── query.drop() in ``finally``
+    sweeper thread ── service.sweep(): served replies whose receipt never came → abandoned
 
 Round-robin across requesters is what makes service fair: a student that floods the
 teacher waits behind its own requests, not in front of everyone else's.
@@ -132,7 +133,10 @@ class TeacherPeer:
     model, caps, runner, k, classes, middlewares, ledger: the teacher, as for
         :class:`TeacherService` (``middlewares`` are its ``mods``); or pass ``service``.
     service: an existing service to serve instead (then leave the teacher arguments out).
-    localize_workers, transfer_workers: threads per op.
+    localize_workers, transfer_workers: threads per op (two transfer workers by default, so
+        one slow or hung questioner does not hold every student; each runs in its own
+        sandbox child, and the policy's window reserves a transfer's most usage before it
+        runs, so concurrent transfers cannot overspend an allowance).
     queue_size, per_requester: bounds of each op's :class:`FairQueue`.
     max_request_bytes: requests larger than this are refused before decoding.
     chunk_bytes: bytes of the result document per data frame.
@@ -147,7 +151,7 @@ class TeacherPeer:
                  caps: Budget | None = None, runner: Runner | None = None, k: int = 10,
                  classes: Sequence[int] | None = None, middlewares: Sequence[Mod] = (),
                  ledger: Ledger | None = None, service: TeacherService | None = None,
-                 localize_workers: int = 2, transfer_workers: int = 1, queue_size: int = 16,
+                 localize_workers: int = 2, transfer_workers: int = 2, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
                  chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0) -> None:
         self.session = session
@@ -166,9 +170,11 @@ class TeacherPeer:
         self.chunk_bytes = chunk_bytes
         self.alive_check_s = alive_check_s
         self._queues = {"localize": FairQueue(queue_size, per_requester),
-                        "transfer": FairQueue(queue_size, per_requester)}
-        self._n_workers = {"localize": localize_workers, "transfer": transfer_workers}
-        self._pace = {"localize": 0.0, "transfer": 0.0}  # running mean seconds per request
+                        "transfer": FairQueue(queue_size, per_requester),
+                        "receipt": FairQueue(queue_size, per_requester)}
+        self._n_workers = {"localize": localize_workers, "transfer": transfer_workers, "receipt": 1}
+        self._pace = {op: 0.0 for op in self._queues}  # running mean seconds per request
+        self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._decls: list[Any] = []
         self._token: Any = None
@@ -206,7 +212,10 @@ class TeacherPeer:
                                      name=f"owdl-{self.robot_id}-{op}-{i}")
                 t.start()
                 self._threads.append(t)
-        for op in ("card", "localize", "transfer"):
+        sweeper = threading.Thread(target=self._sweep, daemon=True, name=f"owdl-{self.robot_id}-sweep")
+        sweeper.start()
+        self._threads.append(sweeper)
+        for op in OPS:
             self._decls.append(self.session.declare_queryable(
                 keys.queryable_key(self.fleet, self.robot_id, op), self._callback(op)))
         # The token goes last: whoever sees it can already reach every queryable.
@@ -240,6 +249,7 @@ class TeacherPeer:
         for q in self._queues.values():
             for query, request, _ in q.close():
                 self._send_error(query, request.request_id, Busy(f"teacher {self.robot_id!r} is shutting down"))
+        self._stop.set()
         for t in self._threads:
             t.join(timeout=60)
         self._threads.clear()
@@ -348,6 +358,15 @@ class TeacherPeer:
                     took = time.monotonic() - t0
                     self._pace[op] = took if old == 0 else old + _PACE_WEIGHT * (took - old)
 
+    def _sweep(self) -> None:
+        """Abandon served replies whose receipt window has passed, about once a second."""
+        period = min(1.0, max(0.05, self.service.receipt_window_s / 4))
+        while not self._stop.wait(period):
+            try:
+                self.service.sweep()
+            except Exception:  # keep sweeping whatever one pass hit
+                log.exception("teacher %s: receipt sweep failed", self.robot_id)
+
     def _drain_s(self, op: str) -> float:
         """Seconds until the requests queued for ``op`` are served at the recent pace."""
         with self._lock:
@@ -362,8 +381,14 @@ class TeacherPeer:
             return
         self._count("served")
         key = self._reply_key(query, request.op)
-        for frame in encode_result(request.request_id, reply.document(), chunk_bytes=self.chunk_bytes):
-            query.reply(key, frame)
+        try:
+            for frame in encode_result(request.request_id, reply.document(), chunk_bytes=self.chunk_bytes):
+                query.reply(key, frame)
+        except Exception as exc:
+            if isinstance(request.body, TransferBody):  # its served row must not stand as sent
+                self.service.abandon(request.body.transfer_id,
+                                     f"the reply could not be sent: {type(exc).__name__}: {exc}")
+            raise
 
     def _reply_key(self, query: Any, op: str) -> str:
         k = str(query.key_expr)

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from owdl_mesh import wire
-from owdl_mesh.errors import ConfigError, LedgerError, OwdlError
+from owdl_mesh.errors import ConfigError, DecodeError, LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
 from owdl_mesh.transfer.budget import Budget
@@ -32,8 +32,8 @@ from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
 
-__all__ = ["new_transfer_id", "transfer_body", "run_transfer", "run_localize", "RetryPolicy",
-           "NO_RETRY"]
+__all__ = ["new_transfer_id", "transfer_body", "run_transfer", "run_localize", "send_receipt",
+           "SendReceipt", "RetryPolicy", "NO_RETRY"]
 
 log = logging.getLogger("owdl_mesh.service.client")
 
@@ -59,11 +59,45 @@ def new_transfer_id() -> str:
 
 
 def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: str, seed: int = 0,
-                  params: dict[str, Any] | None = None, codec: str = "plain") -> dict[str, Any]:
-    """The ``body`` map of a transfer request (protocol.md §4.3)."""
-    return {"transfer_id": transfer_id, "questioner_source": program.source,
+                  params: dict[str, Any] | None = None, codec: str = "plain",
+                  deadline_s: float | None = None) -> dict[str, Any]:
+    """The ``body`` map of a transfer request (protocol.md §4.3).
+
+    ``deadline_s``: how long the student will wait, for a teacher whose card lists the
+    ``deadline`` feature (left out otherwise: older teachers refuse unknown fields).
+    """
+    body = {"transfer_id": transfer_id, "questioner_source": program.source,
             "budget": budget.to_dict(), "seed": int(seed), "params": dict(params or {}),
             "codec": codec}
+    if deadline_s is not None:
+        body["deadline_s"] = float(deadline_s)
+    return body
+
+
+#: Sends a delivery receipt ``(transfer_id, reply_sha256)``; raises OwdlError on failure.
+SendReceipt = Callable[[str, str], None]
+
+
+def send_receipt(send: Callable[[dict[str, Any]], Any], transfer_id: str, reply_sha256: str, *,
+                 teacher: str, attempts: int = 3, sleep: Callable[[float], None] = time.sleep) -> None:
+    """Acknowledge the reply of ``transfer_id`` through ``send`` (a ``receipt`` request).
+
+    Retried on ``mesh.unavailable``/``mesh.timeout`` (a receipt is idempotent on the
+    teacher); raises the last :class:`OwdlError` when it cannot be delivered.
+    """
+    for attempt in range(1, attempts + 1):
+        try:
+            doc = send({"transfer_id": transfer_id, "reply_sha256": reply_sha256})
+        except OwdlError as exc:
+            if exc.code not in ("mesh.unavailable", "mesh.timeout") or attempt == attempts:
+                raise
+            sleep(0.25 * attempt)
+            continue
+        if not isinstance(doc, dict) or doc.get("transfer_id") != transfer_id or \
+                doc.get("state") != "delivered":
+            raise DecodeError(f"receipt reply from {teacher} must be {{transfer_id: "
+                              f"{transfer_id!r}, state: 'delivered'}} (got {str(doc)[:80]})")
+        return
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -109,7 +143,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  requested: Budget, *, seed: int = 0, params: dict[str, Any] | None = None,
                  codec: str = "plain", teacher: str, n_inputs: Callable[[], int],
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
-                 sleep: Callable[[float], None] = time.sleep) -> TransferResult:
+                 sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
+                 receipt: SendReceipt | None = None) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
     ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
@@ -124,12 +159,22 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     the result keeps what arrived (its samples were sent and billed) and carries the
     :class:`LedgerError` message in ``extra["ledger_error"]``, which callers must treat as
     a failure to report (the CLI exits non-zero).
+
+    ``receipt`` (for a teacher whose card lists ``receipt``): called once the samples are
+    checked and the student's ``delivered`` row is committed, to acknowledge them with their
+    sha256; ``extra["receipt"]`` is then ``"acknowledged"`` or why it is not (the samples
+    are kept either way; the teacher's row stays "sent, not acknowledged"). No receipt is
+    sent for samples the student could not record. ``deadline_s`` goes into the request
+    (the teacher's ``deadline`` feature).
     """
     rng = random.Random()
     for attempt in range(1, retry.attempts + 1):
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
-                          teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student)
+                          teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
+                          deadline_s=deadline_s)
         result.extra["attempts"] = attempt
+        if result.ok and receipt is not None:
+            _acknowledge(result, receipt, teacher=teacher, student=student)
         if result.ok or result.error_code not in retry.retry_on or attempt == retry.attempts:
             return result
         # the teacher's hint (how long its queue takes to drain) when it gave one, jittered
@@ -141,13 +186,30 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     raise AssertionError("unreachable")  # pragma: no cover - the loop always returns
 
 
+def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,
+                 student: str) -> None:
+    tid, sha = result.extra["transfer_id"], result.extra.get("reply_sha256")
+    if "ledger_error" in result.extra or not isinstance(sha, str):
+        result.extra["receipt"] = "not sent: the delivery is not in the student's ledger"
+        return
+    try:
+        receipt(tid, sha)
+    except OwdlError as exc:
+        log.warning("student %s: receipt for transfer %s did not reach %s [%s]: %s; the "
+                    "samples are kept, the teacher's ledger will say sent, not acknowledged",
+                    student, tid, teacher, exc.code, exc)
+        result.extra["receipt"] = f"failed [{exc.code}]: {exc}"
+        return
+    result.extra["receipt"] = "acknowledged"
+
+
 def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
-             student: str) -> TransferResult:
+             student: str, deadline_s: float | None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
-                         codec=codec)
+                         codec=codec, deadline_s=deadline_s)
     t0 = time.monotonic()
     try:
         doc = send(body)

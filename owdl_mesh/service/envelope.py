@@ -50,7 +50,7 @@ from owdl_mesh.transfer.budget import Budget
 __all__ = [
     "PROTO", "PROTOCOL_VERSION", "OPS", "ID_PATTERN", "MAX_REQUEST_BYTES", "CHUNK_BYTES",
     "MAX_SMALL_RESULT", "REPLY_SLACK", "remote_error", "make_request",
-    "LocalizeBody", "TransferBody", "CardBody", "Request", "DataFrame", "EndFrame",
+    "LocalizeBody", "TransferBody", "CardBody", "ReceiptBody", "Request", "DataFrame", "EndFrame",
     "ErrorFrame", "decode_request", "encode_request", "encode_result", "error_frame",
     "decode_frame", "Assembler",
 ]
@@ -69,7 +69,7 @@ _Id = Annotated[str, Field(pattern=ID_PATTERN)]
 # Literal types must be spelled out for type checkers; they are tied to spec here, once.
 _Proto = Literal["owdl"]
 _V = Literal[1]
-_Op = Literal["localize", "transfer", "card"]
+_Op = Literal["localize", "transfer", "card", "receipt"]
 assert get_args(_Proto) == (PROTO,) and get_args(_V) == (PROTOCOL_VERSION,) and get_args(_Op) == OPS
 _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, arbitrary_types_allowed=True)
 
@@ -104,6 +104,9 @@ class TransferBody(BaseModel):
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     params: Annotated[dict[str, int | float | str | bool], Field(max_length=64)] = {}
     codec: Annotated[str, Field(max_length=32)] = "plain"
+    #: How long the student waits for the reply, seconds from sending (feature ``deadline``):
+    #: a request still queued past it is dropped, and the run gets at most what is left.
+    deadline_s: Annotated[float, Field(gt=0, le=86400, allow_inf_nan=False)] | None = None
 
     @field_validator("questioner_source")
     @classmethod
@@ -128,8 +131,17 @@ class CardBody(BaseModel):
     model_config = _STRICT
 
 
+class ReceiptBody(BaseModel):
+    """A delivery receipt: the student has the reply of ``transfer_id`` whose sample set has
+    sha256 ``reply_sha256`` (lowercase hex), checked and recorded in its ledger (§4.5)."""
+
+    model_config = _STRICT
+    transfer_id: _Id
+    reply_sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
 _BODIES: dict[str, type[BaseModel]] = {"localize": LocalizeBody, "transfer": TransferBody,
-                                       "card": CardBody}
+                                       "card": CardBody, "receipt": ReceiptBody}
 
 
 class Request(BaseModel):
@@ -141,7 +153,7 @@ class Request(BaseModel):
     op: _Op
     request_id: _Id
     requester: _Id
-    body: LocalizeBody | TransferBody | CardBody
+    body: LocalizeBody | TransferBody | CardBody | ReceiptBody
 
     def body_dict(self) -> dict[str, Any]:
         d = self.body.model_dump()

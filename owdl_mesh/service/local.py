@@ -17,7 +17,7 @@ import numpy as np
 from owdl_mesh import wire
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.service import envelope as env
-from owdl_mesh.service.client import new_transfer_id, run_localize, run_transfer
+from owdl_mesh.service.client import new_transfer_id, run_localize, run_transfer, send_receipt
 from owdl_mesh.service.policy import Context, Mod, Reply
 from owdl_mesh.service.teacher import TeacherService
 from owdl_mesh.transfer.budget import Budget
@@ -108,9 +108,14 @@ class LocalTeacher:
         def send(body: dict[str, Any]) -> Any:
             return self._call("transfer", body, max_bytes=budget.max_reply_bytes + env.REPLY_SLACK)
 
+        def receipt(transfer_id: str, sha: str) -> None:
+            send_receipt(lambda body: self._call("receipt", body), transfer_id, sha,
+                         teacher=self.robot_id)
+
         return run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
                             teacher=self.robot_id, n_inputs=lambda: self.card().n_inputs,
-                            ledger=self.student_ledger, student=self.requester)
+                            ledger=self.student_ledger, student=self.requester,
+                            receipt=receipt if "receipt" in self.card().features else None)
 
     def _call(self, op: str, body: dict[str, Any], *, max_bytes: int = env.MAX_SMALL_RESULT) -> Any:
         """The result document of ``op``, or the teacher's refusal raised as on the mesh."""

@@ -62,13 +62,15 @@ class Context:
     ``requester`` is the id budgets are accounted against (the envelope's); ``bound`` is
     True when the query key carried it too (authenticated as far as an ACL on the TLS
     identity restricts that key; the in-memory teacher binds by construction).
-    ``received`` is ``time.monotonic()`` at arrival.
+    ``received`` is ``time.monotonic()`` at arrival; ``gone`` is set by a transport that
+    learns the requester has left (its session closed) while the request waits or runs.
     """
 
     teacher_id: str
     requester: str
     bound: bool
     received: float = field(default_factory=time.monotonic)
+    gone: threading.Event | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -319,7 +321,7 @@ class Window:
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
         lim = self.config.limits_for(ctx.requester)
-        if request.op == "card" or not lim.has_window_limit:
+        if request.op in ("card", "receipt") or not lim.has_window_limit:
             return call_next(request, ctx)
         with self._lock:
             admitted = self._admit(request, ctx.requester, lim)

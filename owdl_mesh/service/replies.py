@@ -12,6 +12,7 @@ service, the Zenoh client and the in-memory link all go through these classes.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -136,6 +137,7 @@ class TransferReply(BaseModel):
         if len(samples) > granted.max_total or any(n > granted.max_per_class for n in counts.values()):
             raise DecodeError(f"teacher {teacher} sent more samples than it granted")
         r.samples = samples
+        r.extra["reply_sha256"] = hashlib.sha256(blob).hexdigest()  # what a receipt names
         return r
 
 

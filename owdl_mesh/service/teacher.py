@@ -7,8 +7,10 @@ One request's path through a teacher, whatever carries it::
             ├── mods (policy: allow list, bound identity, batch cap, per-transfer caps, window)
             │     └── handler: card | localize | transfer        → Reply(doc=typed reply, usage)
             │            transfer: questioner checks → serve_transfer → runner (sandbox or in-process)
+            │            receipt: the student has the reply        → delivered row
             └── ledger: one row per transfer request that reached the service
-                        (served, refused by a mod or the handler, or failed)
+                        (served, refused by a mod or the handler, or failed), then
+                        delivered (a matching receipt) or abandoned (none in the window)
 
 The transport only decodes the envelope, builds the :class:`Context`, queues, and turns the
 :class:`Reply` into bytes; what a teacher answers and records is decided here, once, so the
@@ -17,19 +19,37 @@ in-memory twin serves exactly what the mesh serves.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
+import threading
+import time
 from collections.abc import Sequence
 
 import numpy as np
 
 from owdl_mesh import wire
-from owdl_mesh.errors import DataError, DecodeError, KindUnavailable, OwdlError
+from owdl_mesh.errors import (
+    DataError,
+    DecodeError,
+    KindUnavailable,
+    MeshTimeout,
+    OwdlError,
+    ReceiptMismatch,
+    ReceiptUnknown,
+)
 from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.localizers.base import validate_answers, validate_questions
-from owdl_mesh.service.envelope import MAX_REQUEST_BYTES, LocalizeBody, Request, TransferBody
-from owdl_mesh.service.policy import Context, Handler, Mod, Reply, Usage, compose
+from owdl_mesh.service.envelope import (
+    MAX_REQUEST_BYTES,
+    LocalizeBody,
+    ReceiptBody,
+    Request,
+    TransferBody,
+)
+from owdl_mesh.service.policy import Context, Handler, LocalizeRows, Mod, Reply, Usage, compose
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
+from owdl_mesh.spec import FEATURES
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card, serve_transfer
 from owdl_mesh.transfer.questioner import QuestionerProgram
@@ -56,26 +76,57 @@ class TeacherService:
         :class:`~owdl_mesh.service.policy.BudgetPolicy`).
     ledger: where every transfer is recorded (``None``: not recorded).
     max_request_bytes: bounds the elements of a localize batch (``max_request_bytes // 4``).
+    receipt_window_s: how long a served reply waits for its delivery receipt before
+        :meth:`sweep` records it ``abandoned`` (seconds after it was served).
+
+    Delivery (docs/protocol.md §4.5): a transfer that ends with samples is ledgered
+    ``served`` with its reply's sha256 *before* the reply leaves; the student's ``receipt``
+    request with that sha256 appends ``delivered``; a transport that could not send the
+    reply calls :meth:`abandon`; :meth:`sweep` abandons replies whose receipt never came.
 
     :meth:`handle` is thread-safe when the runner, the mods and the localizer are (all
     built-in ones are).
     """
 
+    #: Seconds kept back from a requester's deadline (``deadline_s``) for the reply's trip.
+    DEADLINE_MARGIN_S = 1.0
+
     def __init__(self, robot_id: str, model: TeacherModel, caps: Budget, runner: Runner, *,
                  k: int = 10, classes: Sequence[int] | None = None,
                  codecs: Sequence[str] | None = None, mods: Sequence[Mod] = (),
-                 ledger: Ledger | None = None, max_request_bytes: int = MAX_REQUEST_BYTES) -> None:
+                 ledger: Ledger | None = None, max_request_bytes: int = MAX_REQUEST_BYTES,
+                 receipt_window_s: float = 60.0) -> None:
         self.robot_id = robot_id
         self.model = model
         self.caps = caps
         self.runner = runner
-        self.card = Card.for_model(robot_id, model, caps, k=k, classes=classes, codecs=codecs)
         self.mods = tuple(mods)
+        self.card = Card.for_model(robot_id, model, caps, k=k, classes=classes, codecs=codecs,
+                                   features=FEATURES,
+                                   max_localize_rows=self._localize_rows(model, max_request_bytes))
         self.ledger = ledger
         self.max_request_bytes = max_request_bytes
+        self.receipt_window_s = float(receipt_window_s)
+        self._lock = threading.Lock()
+        # served replies waiting for their receipt: transfer id → (served row, abandon after)
+        self._pending: dict[str, tuple[LedgerEntry, float]] = {}
+        if ledger is not None:  # replies served before a restart get one more window
+            until = time.monotonic() + self.receipt_window_s
+            self._pending = {e.transfer_id: (e, until) for e in ledger.unacknowledged()}
         self._handlers: dict[str, Handler] = {
             op: compose(_refusing(h), self.mods) for op, h in
-            (("card", self._card), ("localize", self._localize), ("transfer", self._transfer))}
+            (("card", self._card), ("localize", self._localize), ("transfer", self._transfer),
+             ("receipt", self._receipt))}
+
+    def _localize_rows(self, model: TeacherModel, max_request_bytes: int) -> int:
+        """The card's ``max_localize_rows``: the size cap's rows, or a policy's lower cap
+        (the default requester's; a per-requester limit may differ)."""
+        rows = max(1, max_request_bytes // 4 // max(1, int(model.localizer.n_inputs)))
+        for mod in self.mods:
+            for m in getattr(mod, "mods", (mod,)):
+                if isinstance(m, LocalizeRows):
+                    rows = min(rows, m.config.limits_for("").max_localize_rows)
+        return rows
 
     def handle(self, request: Request, ctx: Context) -> Reply:
         """Answer one decoded request. Never raises: every failure is a refusal ``Reply``.
@@ -134,15 +185,28 @@ class TeacherService:
         reply = TransferReply.from_result(result, transfer_id=body.transfer_id,
                                           teacher=self.robot_id, requested=body.budget,
                                           codec=body.codec)
+        if reply.samples is not None:
+            result.extra["reply_sha256"] = hashlib.sha256(reply.samples).hexdigest()
         if self.ledger is not None:
-            self.ledger.append(LedgerEntry.from_result(
+            row = self.ledger.append(LedgerEntry.from_result(
                 result, role="teacher", transfer_id=body.transfer_id, robot_id=self.robot_id,
                 teacher_id=self.robot_id, student_id=ctx.requester, requested=body.budget))
+            if row.outcome == "served":
+                with self._lock:
+                    self._pending[row.transfer_id] = (row, time.monotonic() + self.receipt_window_s)
         n = len(result.samples) if result.ok and result.samples is not None else 0
         return Reply(doc=reply, usage=Usage(questions=result.questions_used, samples=n,
                                             bytes=result.reply_bytes))
 
     def _serve(self, body: TransferBody, ctx: Context) -> TransferResult:
+        budget = body.budget
+        if body.deadline_s is not None:  # never run past the moment the student stops waiting
+            left = ctx.received + body.deadline_s - time.monotonic() - self.DEADLINE_MARGIN_S
+            if left <= 0:
+                raise MeshTimeout(f"transfer {body.transfer_id} waited past its requester's "
+                                  f"deadline ({body.deadline_s:g} s) before it could start")
+            if left < budget.wall_time_s:
+                budget = dataclasses.replace(budget, wall_time_s=left)
         try:
             program = QuestionerProgram.from_source(body.questioner_source,
                                                     origin=f"remote:{ctx.requester}")
@@ -150,8 +214,78 @@ class TeacherService:
             return TransferResult(ok=False, questioner="?", questioner_sha256=_sha(body.questioner_source),
                                   budget=body.budget, granted=False, error_code=exc.code,
                                   error_message=str(exc), layers=("refused",))
-        return serve_transfer(self.model, self.caps, self.card, self.runner, program, body.budget,
+        return serve_transfer(self.model, self.caps, self.card, self.runner, program, budget,
                               seed=body.seed, params=dict(body.params), codec=body.codec)
+
+    # -- delivery ------------------------------------------------------------------------
+    def _receipt(self, request: Request, ctx: Context) -> Reply:
+        body = request.body
+        assert isinstance(body, ReceiptBody)
+        tid = body.transfer_id
+        if self.ledger is None:  # nothing is recorded, so there is nothing to confirm
+            return Reply(doc={"transfer_id": tid, "state": "delivered"})
+        with self._lock:
+            waiting = self._pending.get(tid)
+        row = waiting[0] if waiting is not None else self.ledger.states("teacher").get(tid)
+        if row is None or row.student_id != ctx.requester or row.reply_sha256 is None:
+            raise ReceiptUnknown(f"teacher {self.robot_id!r} served no transfer {tid!r} to "
+                                 f"{ctx.requester!r} that takes a receipt")
+        if body.reply_sha256 != row.reply_sha256:
+            raise ReceiptMismatch(
+                f"receipt for transfer {tid} names reply {body.reply_sha256[:12]}…, but teacher "
+                f"{self.robot_id!r} sent {row.reply_sha256[:12]}… (the reply was altered in "
+                f"transit, or the receipt is for another reply)")
+        if row.outcome == "delivered":
+            return Reply(doc={"transfer_id": tid, "state": "delivered"})  # a repeated receipt
+        with self._lock:  # one delivered row even when two receipts race
+            if self._pending.pop(tid, None) is None and waiting is not None:
+                return Reply(doc={"transfer_id": tid, "state": "delivered"})
+            late = row.outcome == "abandoned"
+            self.ledger.append(row.follow_up("delivered"))
+        if late:
+            log.info("teacher %s: late receipt for abandoned transfer %s: now delivered",
+                     self.robot_id, tid)
+        return Reply(doc={"transfer_id": tid, "state": "delivered"})
+
+    def abandon(self, transfer_id: str, reason: str, *, code: str = "delivery.failed") -> bool:
+        """Record that the reply of ``transfer_id`` did not go out (the transport failed).
+
+        Returns whether a waiting ``served`` row was abandoned (False: none was waiting).
+        """
+        with self._lock:
+            waiting = self._pending.pop(transfer_id, None)
+            if waiting is None or self.ledger is None:
+                return False
+            self._append_quietly(waiting[0].follow_up("abandoned", error_code=code,
+                                                      error_message=reason))
+        return True
+
+    def sweep(self, now: float | None = None) -> int:
+        """Abandon served replies whose receipt window has passed; returns how many."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            due = [tid for tid, (_, until) in self._pending.items() if until <= now]
+            for tid in due:
+                row, _ = self._pending.pop(tid)
+                self._append_quietly(row.follow_up(
+                    "abandoned", error_code="receipt.missing",
+                    error_message=f"no delivery receipt from {row.student_id!r} within "
+                                  f"{self.receipt_window_s:g} s of serving"))
+        return len(due)
+
+    @property
+    def awaiting_receipt(self) -> int:
+        """Served replies still waiting for their receipt."""
+        with self._lock:
+            return len(self._pending)
+
+    def _append_quietly(self, row: LedgerEntry) -> None:
+        assert self.ledger is not None
+        try:
+            self.ledger.append(row)
+        except OwdlError:
+            log.exception("teacher %s: could not record %s for transfer %s", self.robot_id,
+                          row.outcome, row.transfer_id)
 
     def _record_refusal(self, body: TransferBody, ctx: Context, exc: OwdlError | None) -> None:
         if self.ledger is None or exc is None or self.ledger.has_transfer(body.transfer_id, "teacher"):

@@ -70,6 +70,12 @@ class Card:
     #: How a teacher that was once a student came to know its places (its model's lineage,
     #: oldest step first); absent from the card of a teacher trained on its own data only.
     lineage: tuple[str, ...] | None = None
+    #: What the teacher supports beyond the first form of protocol v1 (:data:`spec.FEATURES`:
+    #: ``receipt``, ``deadline``); absent on the cards of older teachers.
+    features: tuple[str, ...] = ()
+    #: The most rows one ``localize`` request may carry (its size cap, or a policy's lower
+    #: ``max_localize_rows``); ``None``: not published.
+    max_localize_rows: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot_id, str) or not self.robot_id:
@@ -99,11 +105,18 @@ class Card:
             if not all(isinstance(step, str) for step in self.lineage):
                 raise ConfigError("card lineage must be a list of strings")
             object.__setattr__(self, "lineage", tuple(self.lineage))
+        if not all(isinstance(f, str) for f in self.features):
+            raise ConfigError("card features must be a list of strings")
+        object.__setattr__(self, "features", tuple(self.features))
+        m = self.max_localize_rows
+        if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m <= 0):
+            raise ConfigError(f"max_localize_rows must be an integer > 0 or absent (got {m!r})")
 
     @classmethod
     def for_model(cls, robot_id: str, model: TeacherModel, caps: Budget, *, k: int = 10,
                   classes: Sequence[int] | None = None,
-                  codecs: Sequence[str] | None = None) -> Card:
+                  codecs: Sequence[str] | None = None, features: Sequence[str] = (),
+                  max_localize_rows: int | None = None) -> Card:
         """The card of a local model: its kinds, replay, shape; ``caps`` as given."""
         loc = model.localizer
         meta = getattr(loc, "meta", None)  # a distilled student's model knows where it came from
@@ -115,7 +128,8 @@ class Card:
                    n_inputs=int(loc.n_inputs), n_classes=int(loc.n_classes),
                    rank_depth=int(getattr(loc, "rank_depth", 10)), k=k,
                    classes=None if classes is None else tuple(int(c) for c in classes),
-                   codecs=tuple(codecs) if codecs is not None else tuple(sorted(CODECS)))
+                   codecs=tuple(codecs) if codecs is not None else tuple(sorted(CODECS)),
+                   features=tuple(features), max_localize_rows=max_localize_rows)
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -126,6 +140,13 @@ class Card:
             del d["lineage"]  # the card of a teacher that never was a student is unchanged
         else:
             d["lineage"] = list(self.lineage)
+        # later fields appear only when set, so cards without them keep their digest
+        if self.features:
+            d["features"] = list(self.features)
+        else:
+            del d["features"]
+        if self.max_localize_rows is None:
+            del d["max_localize_rows"]
         return d
 
     def digest(self) -> str:
@@ -142,15 +163,22 @@ class Card:
 
     @classmethod
     def from_dict(cls, d: Any) -> Card:
-        """Build from a decoded map; unknown or missing keys are rejected by name."""
-        known_fields(cls, d, "card field")
+        """Build from a decoded map; missing required keys are rejected by name.
+
+        Keys this version does not know are ignored (a later teacher may publish more; the
+        card only describes it): protocol.md §4.1.
+        """
+        if not isinstance(d, dict):
+            known_fields(cls, d, "card field")  # its message for a non-map
+        names = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k in names}
         required = {"robot_id", "kinds", "caps", "replay", "n_inputs", "n_classes"}
         missing = sorted(required - set(d))
         if missing:
             raise ConfigError(f"card is missing field(s): {', '.join(missing)}")
         fields = dict(d)
         fields["caps"] = Budget.from_dict(d["caps"])
-        for name in ("kinds", "codecs", "lineage"):
+        for name in ("kinds", "codecs", "lineage", "features"):
             if name in fields:
                 if not isinstance(fields[name], (list, tuple)):
                     raise ConfigError(f"card {name} must be a list (got {type(fields[name]).__name__})")

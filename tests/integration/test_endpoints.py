@@ -311,7 +311,7 @@ def test_a_transfer_id_is_served_once(mesh):
     oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/transfer/s1", payload)
     assert not oks and errs[0].code == "wire.decode" and "already" in errs[0].message
     rows = [e for e in mesh["teacher_ledger"].entries() if e.transfer_id == "once-only"]
-    assert len(rows) == 1 and rows[0].outcome == "ok"
+    assert len(rows) == 1 and rows[0].outcome == "served"  # a raw request sends no receipt
 
 
 def test_a_second_teacher_with_a_live_robot_id_refuses_to_start():

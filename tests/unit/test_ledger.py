@@ -72,7 +72,7 @@ def test_totals_per_peer_and_class(tmp_path):
         led.append(_entry("c", outcome="error", error_code="mesh.busy"))
         t = led.totals()
     assert t["rows"] == 3
-    assert t["per_peer"]["s1"] == {"transfers": 1, "failed": 1, "samples": 10, "bytes": 4321,
+    assert t["per_peer"]["s1"] == {"transfers": 1, "unacknowledged": 0, "failed": 1, "samples": 10, "bytes": 4321,
                                    "questions": 100}
     assert t["per_class"] == {"3": 7, "7": 5}
 
@@ -278,3 +278,111 @@ def test_a_ledger_that_cannot_be_read_says_how_to_recover(tmp_path):
         f.write(b"\0" * 100)
     with pytest.raises(LedgerError, match=r"cannot open ledger .*Recovery \(docs/deployment.md"):
         Ledger(path)
+
+
+# -- delivery receipts (issue 11.1): states, schema 1 → 2, reconciliation labels ------------
+
+def _v1_ledger(path, entries):
+    """A ledger exactly as schema 1 wrote it (no reply_sha256 column, outcome ok|error)."""
+    with Ledger(path) as led:
+        for e in entries:
+            led.append(e)
+    db = sqlite3.connect(path, isolation_level=None)
+    cols = ("transfer_id, time, role, robot_id, teacher_id, student_id, questioner, "
+            "questioner_sha256, requested, granted, questions_used, samples, per_class, bytes, "
+            "layers, outcome, error_code, error_message, prev_hash")
+    db.executescript(f"""
+        BEGIN;
+        CREATE TABLE t1 (seq INTEGER PRIMARY KEY AUTOINCREMENT, transfer_id TEXT NOT NULL,
+            time REAL NOT NULL, role TEXT NOT NULL, robot_id TEXT NOT NULL, teacher_id TEXT NOT NULL,
+            student_id TEXT NOT NULL, questioner TEXT NOT NULL, questioner_sha256 TEXT NOT NULL,
+            requested TEXT NOT NULL, granted TEXT NOT NULL, questions_used INTEGER NOT NULL,
+            samples INTEGER NOT NULL, per_class TEXT NOT NULL, bytes INTEGER NOT NULL,
+            layers TEXT NOT NULL, outcome TEXT NOT NULL CHECK (outcome IN ('ok', 'error')),
+            error_code TEXT, error_message TEXT, prev_hash TEXT NOT NULL, hash TEXT NOT NULL UNIQUE);
+        INSERT INTO t1 (seq, {cols}, hash) SELECT seq, {cols}, hash FROM transfers;
+        DROP TABLE transfers;
+        ALTER TABLE t1 RENAME TO transfers;
+        UPDATE meta SET value = '1' WHERE key = 'schema_version';
+        COMMIT;""")
+    db.close()
+
+
+def test_a_schema_1_ledger_is_read_as_is_and_upgraded_on_the_first_writable_open(tmp_path):
+    path = tmp_path / "old.db"
+    _v1_ledger(path, [_entry("a"), _entry("b", outcome="error", error_code="mesh.busy")])
+    with Ledger(path, readonly=True) as ro:  # an auditor's read changes nothing
+        assert ro.schema_version == 1 and ro.verify() == 2
+        hashes = [e.hash for e in ro.entries()]
+        assert ro.totals()["per_peer"]["s1"]["transfers"] == 1  # schema-1 "ok" is delivered
+    with Ledger(path) as led:
+        assert led.schema_version == 2 and led.verify() == 2
+        assert [e.hash for e in led.entries()] == hashes  # every row keeps its hash
+        led.append(_entry("c", outcome="served", reply_sha256="cd" * 32))
+        assert led.verify() == 3
+    with Ledger(path, readonly=True) as ro:
+        assert ro.schema_version == 2 and ro.entries()[-1].reply_sha256 == "cd" * 32
+
+
+def test_a_tampered_schema_1_ledger_is_not_upgraded(tmp_path):
+    path = tmp_path / "old.db"
+    _v1_ledger(path, [_entry("a"), _entry("b")])
+    db = sqlite3.connect(path)
+    db.execute("UPDATE transfers SET samples = 99 WHERE transfer_id = 'a'")
+    db.commit()
+    db.close()
+    with pytest.raises(LedgerTampered, match="row 1"):
+        Ledger(path)
+    with Ledger(path, readonly=True) as ro:
+        assert ro.schema_version == 1  # left as evidence
+
+
+def test_a_transfer_state_is_its_newest_row_and_only_delivered_ones_count(tmp_path):
+    sha = "ef" * 32
+    with Ledger(tmp_path / "t.db") as led:
+        served = led.append(_entry("a", outcome="served", reply_sha256=sha))
+        led.append(served.follow_up("delivered"))
+        led.append(_entry("b", outcome="served", reply_sha256=sha))
+        b = led.append(_entry("c", outcome="served", reply_sha256=sha))
+        led.append(b.follow_up("abandoned", error_code="receipt.missing", error_message="none"))
+        states = led.states("teacher")
+        assert {k: e.outcome for k, e in states.items()} == {
+            "a": "delivered", "b": "served", "c": "abandoned"}
+        assert [e.transfer_id for e in led.unacknowledged()] == ["b"]
+        peer = led.totals()["per_peer"]["s1"]
+    assert peer["transfers"] == 1 and peer["unacknowledged"] == 2 and peer["failed"] == 0
+    assert peer["samples"] == 10  # a sent-but-unacknowledged reply is not in the sample totals
+    with pytest.raises(LedgerError, match="abandoned row needs an error_code"):
+        served.follow_up("abandoned")
+
+
+def test_reconcile_labels_each_delivery_fault_and_flags_only_real_discrepancies(tmp_path):
+    sha = "ef" * 32
+    with Ledger(tmp_path / "t.db") as t, Ledger(tmp_path / "s.db") as s:
+        def teacher(tid, *states):
+            row = t.append(_entry(tid, outcome="served", reply_sha256=sha))
+            for st in states:
+                t.append(row.follow_up(st, error_code="receipt.missing" if st == "abandoned" else None))
+
+        def student(tid, outcome="delivered", **kw):
+            s.append(_entry(tid, role="student", outcome=outcome, **{"reply_sha256": sha, **kw}))
+
+        teacher("both", "delivered")
+        student("both")                               # matched
+        teacher("phantom", "abandoned")               # student died before the reply: labelled
+        teacher("timed-out", "abandoned")
+        student("timed-out", "error", error_code="mesh.timeout", samples=0, per_class={},
+                granted={}, bytes=0, reply_sha256=None)
+        teacher("lost-receipt", "abandoned")          # student has it, its receipt was lost
+        student("lost-receipt")
+        teacher("in-flight")                          # served, receipt not yet due
+        teacher("lost-student-row", "delivered")      # a receipt the student's ledger lacks
+        student("tampered", samples=11)               # fields differ from the teacher's
+        teacher("tampered", "delivered")
+        rec = reconcile(t, s)
+    assert rec.matched == 1
+    assert rec.unacknowledged == ("in-flight", "phantom", "timed-out")
+    assert rec.receipt_lost == ("lost-receipt",)
+    assert rec.only_teacher == ("lost-student-row",) and rec.only_student == ()
+    assert [m["transfer_id"] for m in rec.mismatches] == ["tampered"]
+    assert not rec.ok

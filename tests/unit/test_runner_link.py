@@ -34,9 +34,8 @@ def test_card_describes_the_model_and_round_trips():
     assert card.n_inputs == 100 and card.n_classes == 100 and "plain" in card.codecs
     assert Card.from_dict(card.to_dict()) == card
     d = card.to_dict()
-    d["surprise"] = 1
-    with pytest.raises(ConfigError, match="unknown card field.*surprise"):
-        Card.from_dict(d)
+    d["surprise"] = 1  # a later teacher may publish more: ignored, not refused (protocol.md §4.1)
+    assert Card.from_dict(d) == card
     with pytest.raises(ConfigError, match="missing"):
         Card.from_dict({"robot_id": "x"})
 

@@ -114,7 +114,9 @@ def test_every_transfer_request_leaves_one_teacher_row(tmp_path):
         assert r.error.code == "error" and "RuntimeError: boom" in str(r.error)
         rows = {e.transfer_id: e for e in led.entries()}
     assert sorted(rows) == ["a", "b", "c", "d"]
-    assert rows["a"].outcome == "ok" and rows["a"].granted["max_per_class"] == 2
+    # served and recorded; no receipt came (this test sends none), so not "delivered"
+    assert rows["a"].outcome == "served" and rows["a"].granted["max_per_class"] == 2
+    assert rows["a"].reply_sha256 is not None
     assert rows["b"].error_code == "mesh.denied" and rows["b"].granted == {}
     assert rows["c"].error_code == "questioner.check" and rows["c"].granted == {}
     assert rows["d"].error_code == "error"
@@ -124,7 +126,9 @@ def test_ledger_entry_from_result_is_the_same_for_both_roles():
     r = _result()
     kw = dict(transfer_id="x", robot_id="t1", teacher_id="t1", student_id="s1", requested=CAPS)
     t, s = LedgerEntry.from_result(r, role="teacher", **kw), LedgerEntry.from_result(r, role="student", **kw)
-    assert dataclasses.replace(t, role="student", time=s.time) == s
+    # the same fields; the teacher's row is "served" until a receipt, the student's "delivered"
+    assert (t.outcome, s.outcome) == ("served", "delivered")
+    assert dataclasses.replace(t, role="student", outcome="delivered", time=s.time) == s
     assert t.samples == len(r.samples) and t.per_class == r.samples.per_class_counts()
 
 
@@ -159,8 +163,11 @@ def test_local_teacher_runs_the_policy_and_both_ledgers(tmp_path):
                                                              max_total=50))
         if len(first.samples) == 6:
             assert second.error_code == "budget.exceeded"
-        assert [e.role for e in tl.entries()] == ["teacher", "teacher"]
-        assert [e.transfer_id for e in sl.entries()] == [e.transfer_id for e in tl.entries()]
+        assert [e.role for e in sl.entries()] == ["student", "student"]
+        # the teacher's rows: each transfer once, plus "delivered" when its receipt came
+        assert list(tl.states("teacher")) == [e.transfer_id for e in sl.entries()]
+        assert tl.states("teacher")[first.extra["transfer_id"]].outcome == "delivered"
+        assert first.extra["receipt"] == "acknowledged"
 
 
 def test_localize_refuses_questions_that_overflow_the_model():
@@ -215,7 +222,9 @@ def test_a_ledger_that_cannot_be_written_is_loud_on_both_sides(tmp_path):
                                  student_ledger=_readonly(sl), requester="s1").transfer(rr, budget)
         assert r.ok and len(r.samples) > 0
         assert "readonly database" in r.extra["ledger_error"]
-        assert [e.outcome for e in tl.entries()] == ["ok"]
+        # a delivery the student could not record is not acknowledged
+        assert r.extra["receipt"].startswith("not sent")
+        assert [e.outcome for e in tl.entries()] == ["served"]
 
 
 @pytest.mark.parametrize("field", ["wall_time_s", "think_time_s"])
@@ -284,3 +293,99 @@ def test_a_busy_teachers_drain_hint_sets_the_wait():
                      sleep=waits.append)
     assert not r.ok and r.extra["attempts"] == 3 and r.extra["retry_after_s"] == 3.0
     assert len(waits) == 2 and all(3.0 <= w <= 4.5 for w in waits)
+
+
+# -- delivery receipts and deadlines (issue 11.1) -----------------------------------------
+
+def _send(svc, op, body, requester="s1", **ctx):
+    req = decode_request(encode_request(op, request_id="r", requester=requester, body=body))
+    return svc.handle(req, Context(teacher_id="t1", requester=requester, bound=True, **ctx))
+
+
+def _served(svc, tid):
+    rr = load_questioner("rr").source
+    reply = _send(svc, "transfer", {"transfer_id": tid, "questioner_source": rr,
+                                    "budget": {"max_per_class": 2}})
+    assert reply.ok
+    import hashlib
+    return hashlib.sha256(reply.doc.samples).hexdigest()
+
+
+def test_a_receipt_turns_served_into_delivered_once_and_checks_requester_and_hash(tmp_path):
+    with Ledger(tmp_path / "t.db") as led:
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led)
+        assert set(svc.card.features) == {"receipt", "deadline"}
+        sha = _served(svc, "a")
+        assert svc.awaiting_receipt == 1 and led.states()["a"].reply_sha256 == sha
+        bad = _send(svc, "receipt", {"transfer_id": "a", "reply_sha256": "0" * 64})
+        assert bad.error.code == "receipt.mismatch"
+        other = _send(svc, "receipt", {"transfer_id": "a", "reply_sha256": sha}, requester="s2")
+        assert other.error.code == "receipt.unknown"  # another student cannot confirm it
+        unknown = _send(svc, "receipt", {"transfer_id": "zz", "reply_sha256": sha})
+        assert unknown.error.code == "receipt.unknown"
+        for _ in range(2):  # a repeated receipt is answered, not recorded twice
+            ok = _send(svc, "receipt", {"transfer_id": "a", "reply_sha256": sha})
+            assert ok.ok and ok.doc == {"transfer_id": "a", "state": "delivered"}
+        assert [e.outcome for e in led.entries()] == ["served", "delivered"]
+        assert svc.awaiting_receipt == 0 and led.verify() == 2
+
+
+def test_an_unacknowledged_reply_is_abandoned_after_the_window_and_a_late_receipt_still_counts(tmp_path):
+    with Ledger(tmp_path / "t.db") as led:
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led,
+                             receipt_window_s=30)
+        sha = _served(svc, "a")
+        _served(svc, "b")
+        assert svc.sweep() == 0  # not due yet
+        import time
+        assert svc.sweep(now=time.monotonic() + 31) == 2
+        assert {k: e.outcome for k, e in led.states().items()} == {"a": "abandoned", "b": "abandoned"}
+        assert led.states()["a"].error_code == "receipt.missing"
+        assert _send(svc, "receipt", {"transfer_id": "a", "reply_sha256": sha}).ok
+        assert led.states()["a"].outcome == "delivered"
+        assert svc.abandon("b", "gone") is False  # nothing waits any more
+
+
+def test_a_restarted_teacher_still_takes_the_receipts_of_replies_it_served_before(tmp_path):
+    with Ledger(tmp_path / "t.db") as led:
+        sha = _served(TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led), "a")
+    with Ledger(tmp_path / "t.db") as led:  # the teacher process restarted
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led)
+        assert svc.awaiting_receipt == 1
+        assert _send(svc, "receipt", {"transfer_id": "a", "reply_sha256": sha}).ok
+        assert led.states()["a"].outcome == "delivered"
+
+
+def test_a_request_that_waited_past_its_deadline_is_dropped_and_a_late_one_runs_shorter(tmp_path):
+    import time
+    rr = load_questioner("rr").source
+    with Ledger(tmp_path / "t.db") as led:
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led)
+        late = _send(svc, "transfer", {"transfer_id": "late", "questioner_source": rr,
+                                       "budget": {"max_per_class": 2}, "deadline_s": 5.0},
+                     received=time.monotonic() - 10)
+        assert late.error.code == "mesh.timeout" and "deadline" in str(late.error)
+        assert led.states()["late"].outcome == "error"  # ledgered like every refusal
+        short = _send(svc, "transfer", {"transfer_id": "short", "questioner_source": rr,
+                                        "budget": {"max_per_class": 2}, "deadline_s": 5.0},
+                      received=time.monotonic() - 2)
+        assert short.ok and short.doc.granted["wall_time_s"] <= 2.0  # 5 − 2 waited − margin
+
+
+def test_a_local_transfer_is_acknowledged_and_both_ledgers_reconcile(tmp_path):
+    from owdl_mesh.ledger import reconcile
+    with Ledger(tmp_path / "t.db") as tl, Ledger(tmp_path / "s.db") as sl:
+        link = LocalTeacher("t1", _model(), CAPS, ledger=tl, student_ledger=sl, requester="s1",
+                            round_trip=True)
+        r = link.transfer(load_questioner("rr"), Budget(max_questions=200, max_per_class=3))
+        assert r.ok and r.extra["receipt"] == "acknowledged"
+        assert sl.entries()[0].reply_sha256 == tl.entries()[0].reply_sha256 == r.extra["reply_sha256"]
+        rec = reconcile(tl, sl)
+    assert rec.ok and rec.matched == 1 and rec.unacknowledged == ()
+
+
+def test_the_card_publishes_the_localize_row_cap():
+    svc = TeacherService("t1", _model(), CAPS, InProcessRunner(),
+                         mods=[BudgetPolicy(PolicyConfig.model_validate({"default": {"max_localize_rows": 64}}))])
+    assert svc.card.max_localize_rows == 64
+    assert TeacherService("t1", _model(), CAPS, InProcessRunner()).card.max_localize_rows == 8 * 1024 * 1024 // 4 // 100
