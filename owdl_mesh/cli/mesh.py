@@ -88,7 +88,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--serve", action="store_true",
                    help="after learning, serve the learned model as a teacher (same robot id, same "
                         "session; its card lists the learned classes and the model's lineage) until "
-                        "SIGTERM/SIGINT: the next robot can learn from this one")
+                        "SIGTERM/SIGINT: the next robot can learn from this one. With --follow: serve "
+                        "from the start, and again (a new card) after every stage it learns")
     s.add_argument("--follow", action="store_true",
                    help="keep running: meet every teacher that appears later too (once per card), "
                         "resume from --out after a restart, stop on SIGTERM/SIGINT")
@@ -363,10 +364,13 @@ def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any
 
 
 def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argparse.Namespace,
-            ledger: Any, candidates: list[Any], excluded: set[str], stop: threading.Event) -> list[Any]:
+            ledger: Any, candidates: list[Any], excluded: set[str], stop: threading.Event,
+            on_learned: Callable[[], None] | None = None) -> list[Any]:
     """``owdl peer student --follow``: meet ``first``, then every teacher that appears later,
     once per card (the model's lineage says which cards it learned from, so a restarted
-    student does not buy them again), until ``stop`` is set. Returns the stage reports."""
+    student does not buy them again), until ``stop`` is set. ``on_learned()`` is called
+    after every stage that learned (``--serve``: re-serve the new model). Returns the stage
+    reports."""
     from owdl_mesh.errors import OwdlError
     from owdl_mesh.learning.choice import choose_teachers
     from owdl_mesh.mesh import ZenohTeacher
@@ -390,6 +394,8 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
         reports.append(report)
         if report.ok:
             learned.add(key)
+            if on_learned is not None:
+                on_learned()
 
     for link in first:
         if stop.is_set():
@@ -423,25 +429,51 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
     return reports
 
 
-def _serve_learned(session: Any, args: argparse.Namespace, model: Any, ledger: Any,
-                   stop: threading.Event) -> None:
-    """Serve ``model`` (what the student learned) as teacher ``args.robot`` until ``stop``."""
-    from owdl_mesh.mesh import BudgetPolicy, TeacherPeer
-    from owdl_mesh.transfer.budget import Budget
-    from owdl_mesh.transfer.record import TeacherModel
+class _Serving:
+    """``--serve``: the student teaches its latest model as teacher ``args.robot``.
 
-    runner = _runner(False)
-    try:
-        with TeacherPeer(session, fleet=args.fleet, robot_id=args.robot, model=TeacherModel(model),
-                         caps=Budget(), runner=runner, classes=model.meta.classes,
-                         middlewares=[BudgetPolicy()], ledger=ledger) as peer:
-            _log(f"owdl: student {args.robot} now teaches {len(model.meta.classes)} classes as "
-                 f"owdl/{args.fleet}/{args.robot}/* (lineage: {' → '.join(model.meta.lineage)}; "
-                 f"Ctrl-C to stop)")
-            stop.wait()
-            _log(f"owdl: teacher {args.robot} stopping ({peer.stats})")
-    finally:
-        runner.close()
+    :meth:`serve` (re)starts the teacher on a model: the old one is withdrawn (token,
+    queryables; what waits is answered busy) and the new one declared, so its card — the
+    learned classes and the model's lineage — gets a new digest and followers see it
+    again. Sandboxed questioners, default caps; the ledger gains teacher rows. The learner
+    replaces its student on every stage (never changes it in place), so the served model
+    stays as it was served.
+    """
+
+    def __init__(self, session: Any, args: argparse.Namespace, ledger: Any) -> None:
+        self.session, self.args, self.ledger = session, args, ledger
+        self.runner = _runner(False)
+        self.peer: Any = None
+        self.served = 0
+
+    def serve(self, model: Any) -> None:
+        from owdl_mesh.mesh import BudgetPolicy, TeacherPeer
+        from owdl_mesh.transfer.budget import Budget
+        from owdl_mesh.transfer.record import TeacherModel
+
+        args = self.args
+        if self.peer is not None:
+            self.peer.close()
+            self.peer = None
+        peer = TeacherPeer(self.session, fleet=args.fleet, robot_id=args.robot,
+                           model=TeacherModel(model), caps=Budget(), runner=self.runner,
+                           classes=model.meta.classes, middlewares=[BudgetPolicy()],
+                           ledger=self.ledger,
+                           # the id was checked at the first start; a re-serve replaces our own token
+                           alive_check_s=2.0 if self.served == 0 else 0.0)
+        self.peer = peer.start()
+        self.served += 1
+        _log(f"owdl: student {args.robot} {'now' if self.served == 1 else 'again'} teaches "
+             f"{len(model.meta.classes)} classes as owdl/{args.fleet}/{args.robot}/* (card "
+             f"{peer.card.digest()[:12]}; lineage: {' → '.join(model.meta.lineage)}; Ctrl-C to stop)")
+
+    def close(self) -> None:
+        try:
+            if self.peer is not None:
+                _log(f"owdl: teacher {self.args.robot} stopping ({self.peer.stats})")
+                self.peer.close()
+        finally:
+            self.runner.close()
 
 
 def _retries_argument(p: argparse.ArgumentParser) -> None:
@@ -496,11 +528,8 @@ def cmd_student(args: argparse.Namespace) -> int:
         done = student.meta.extra.get("stages", [])
         _log(f"owdl: resuming from {out_path}: {len(done)} stage(s) learned "
              f"({', '.join(st['teacher'] for st in done) or 'none'})")
-    if args.serve and args.follow:
-        raise ConfigError("--serve and --follow together are not supported yet: serve a "
-                          "following student's --out file with `owdl peer teacher --model`")
     stop = _stop_event() if args.follow else None
-    serve_stop = _stop_event() if args.serve else None
+    serve_stop = _stop_event() if args.serve and not args.follow else None
     evaluation = None
     if args.test:
         with np.load(args.test) as z:
@@ -518,6 +547,7 @@ def cmd_student(args: argparse.Namespace) -> int:
                     wall_time_s=600.0, think_time_s=300.0)
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     session = open_cli_session(ZenohOptions.from_args(args))
+    serving: _Serving | None = None
     try:
         with Discovery(session, args.fleet) as disc:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
@@ -577,12 +607,25 @@ def cmd_student(args: argparse.Namespace) -> int:
                 reports = learner.run(links)
                 if serve_stop is not None:
                     _report_student(args, stage0, reports, saved)
-                    _serve_learned(session, args, learner.student, ledger, serve_stop)
+                    serving = _Serving(session, args, ledger)
+                    serving.serve(learner.student)
+                    serve_stop.wait()
                     return 0
             else:
+                on_learned = None
+                if args.serve:  # teach what it knows now, and again after every stage it learns
+                    serving = _Serving(session, args, ledger)
+                    serving.serve(learner.student)
+
+                    def on_learned() -> None:
+                        assert serving is not None
+                        serving.serve(learner.student)
+
                 reports = _follow(learner, links, disc, session, args, ledger, candidates,
-                                  excluded, stop)
+                                  excluded, stop, on_learned=on_learned)
     finally:
+        if serving is not None:
+            serving.close()
         session.close()
         ledger.close()
     return _report_student(args, stage0, reports, saved)

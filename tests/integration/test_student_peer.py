@@ -275,3 +275,60 @@ def test_a_student_becomes_a_teacher_with_its_lineage_on_the_card(tmp_path):
     assert len(r.samples) > 0  # (which places a random question lands on is this toy model's business)
     with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:  # both roles, one book
         assert [(e.role, e.teacher_id) for e in led.entries()] == [("student", "ta"), ("teacher", "s")]
+
+
+def test_a_following_student_serves_and_reserves_after_each_stage(tmp_path):
+    """``--serve --follow`` was refused. Now the student teaches from the start, and after
+    each stage it learns it serves the new model: a new card digest, the stage in its lineage."""
+    import signal
+
+    from owdl_mesh.mesh import Discovery, ZenohTeacher
+    from owdl_mesh.perception.rrf import random_rr
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import load_questioner
+
+    from mesh_peers import FLEET, session
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 100, 100, 10), np.repeat([3, 7], 50), seed=0)
+    student.save(tmp_path / "s0.pt")
+    pa, pb, ps = free_port(), free_port(), free_port()
+    cmd = [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+           FLEET, "--model", "s0.pt", "--follow", "--serve", "--questioner", "rr", "--max-per-class",
+           "3", "--max-questions", "500", "--epochs", "2", "--format", "json", "-e", endpoint(pa),
+           "-e", endpoint(pb), "-l", endpoint(ps), "--no-multicast-scouting"]
+    tb = TeacherProcess("tb", pb, tmp_path / "tb.db", model="prototype:2:23,29")
+    cards: list = []
+    bought: list = []
+
+    def card_now(expect_last: str) -> None:
+        with session(connect=[endpoint(ps)]) as ss, Discovery(ss, FLEET) as disc:
+            disc.wait_for(["s"], timeout=60)
+            link = ZenohTeacher(ss, FLEET, "s", requester="next-robot", timeout=30)
+            card = link.card()
+            assert card.lineage[-1] == expect_last, card.lineage
+            cards.append(card)
+            if len(cards) == 2:  # the next robot buys from the re-served student
+                bought.append(link.transfer(load_questioner("rr"), Budget(max_questions=300, max_per_class=2,
+                                                                          max_total=20)))
+
+    with TeacherProcess("ta", pa, tmp_path / "ta.db", model="prototype:1:11,19"):
+        try:
+            rc, out, err, seen = _drive(cmd, tmp_path, [
+                "now teaches 2 classes", "[stage 1]   model saved", "again teaches", "following fleet",
+                lambda: card_now("stage1:rr@ta"), tb.start, "[stage 2]   model saved", "again teaches",
+                lambda: card_now("stage2:rr@tb")], signal.SIGTERM)
+        finally:
+            tb.stop()
+    assert rc == 0, err[-2000:]
+    assert [st["teacher"] for st in json.loads(out)["stages"]] == ["ta", "tb"]
+    first, second = cards
+    assert first.digest() != second.digest()
+    assert {11, 19} <= set(first.classes) and {23, 29} <= set(second.classes)
+    (r,) = bought
+    assert r.ok and len(r.samples) > 0 and "seccomp" in r.layers
+    with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:  # learned twice, then taught
+        rows = [(e.role, e.teacher_id, e.student_id) for e in led.entries()]
+    assert [r[1] for r in rows if r[0] == "student"] == ["ta", "tb"]
+    assert {r for r in rows if r[0] == "teacher"} == {("teacher", "s", "next-robot")}
