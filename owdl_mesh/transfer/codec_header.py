@@ -7,9 +7,10 @@ Every encoded sample set is one msgpack map that starts with the same fields::
 
 :func:`header` writes them (in this order, so the bytes are fixed) and
 :func:`check_header` refuses a map whose key set is not exactly the codec's, whose
-version is not 1, whose ``n``/``n_classes`` are not sane integers or whose ``kind`` is
-unknown. The codecs (:mod:`owdl_mesh.transfer.samples` for ``plain``,
-:mod:`owdl_mesh.transfer.codec_compact`) import this module; it imports neither, so the
+version is not the int 1, whose ``n``/``n_classes`` are not sane integers (a bool is not
+one) or whose ``kind`` is unknown (docs/protocol.md §4.4, §4.5). The codecs
+(:mod:`owdl_mesh.transfer.samples` for ``plain``, :mod:`owdl_mesh.transfer.codec_compact`)
+import this module; it imports neither, so the
 codec table in :mod:`~owdl_mesh.transfer.samples` is built without an import cycle.
 """
 
@@ -39,10 +40,11 @@ def check_header(obj: dict[str, Any], keys: set[str]) -> None:
     """Raise :class:`~owdl_mesh.errors.DecodeError` unless ``obj`` has exactly ``keys`` and a valid header."""
     if set(obj) != keys:
         raise DecodeError(f"sample set fields must be {sorted(keys)} (got {sorted(map(str, obj))})")
-    if obj.get("v") != 1:
-        raise DecodeError(f"unsupported sample-set version {obj.get('v')!r} (expected 1)")
+    v = obj.get("v")
+    if type(v) is not int or v != 1:  # the int 1: True and 1.0 compare equal to it in Python
+        raise DecodeError(f"unsupported sample-set version {v!r} (expected the int 1)")
     n, nc = obj.get("n"), obj.get("n_classes")
-    if not isinstance(n, int) or n < 0 or not isinstance(nc, int) or not 0 < nc <= 1_000_000:
+    if type(n) is not int or n < 0 or type(nc) is not int or not 0 < nc <= 1_000_000:
         raise DecodeError(f"sample set n / n_classes are invalid ({n!r}, {nc!r})")
     if obj.get("kind") not in KINDS:
         raise DecodeError(f"sample set kind must be one of {KINDS} (got {obj.get('kind')!r})")
