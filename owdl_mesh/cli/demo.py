@@ -235,10 +235,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
                    "--max-total", str(args.T * 100), "-l", f"tcp/127.0.0.1:{ports[n]}",
                    "--no-multicast-scouting"] + (["--unsandboxed"] if unsandboxed else [])
             children.append(_Child(n, cmd, work / f"{n}.log"))
+        t_mesh = time.monotonic()
+        _log(f"      waiting for {len(children)} teachers to import torch, load their models and "
+             f"start their sandboxes (a few seconds each on a busy machine)")
         for c in children:
             info = c.ready()
-            _log(f"      {c.name} ready (kinds {','.join(info['kinds'])}; questioner runs under "
-                 f"{'+'.join(info['layers']) or '?'})")
+            _log(f"      {c.name} ready after {time.monotonic() - t_mesh:.1f} s (kinds "
+                 f"{','.join(info['kinds'])}; questioner runs under {'+'.join(info['layers']) or '?'})")
         _log(f"[4/5] learn: student peer meets {', '.join(teachers)} in turn "
              f"({args.questioner}, T={args.T}, T′={args.questions})")
         cmd = [*py, "peer", "student", "--robot", "student", "--fleet", FLEET,
@@ -256,15 +259,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
         student = _Child("student", cmd, work / "student.log")
         children.append(student)
         assert student.proc.stdout is not None
+        _log("      starting the student peer (imports torch, loads its model, dials the teachers)")
+        t_learn = time.monotonic()
         text = student.proc.stdout.read()
         student.proc.wait()
+        _log(f"      student peer done after {time.monotonic() - t_learn:.1f} s "
+             f"(exit {student.proc.returncode})")
         if student.proc.returncode != 0 or not text.strip():
             raise OwdlError(f"the student peer failed (exit {student.proc.returncode}); see "
                             f"{work / 'student.log'}")
         student_out = json.loads(text.strip().splitlines()[-1])
     finally:
-        for c in reversed(children):
-            c.stop()
+        if children:
+            t_stop = time.monotonic()
+            _log(f"      stopping {len(children)} peer(s): each withdraws its token, answers what "
+                 f"waits, closes its sandbox pool and ledger")
+            for c in reversed(children):
+                c.stop()
+            _log(f"      peers stopped after {time.monotonic() - t_stop:.1f} s")
     _log("[5/5] audit: verifying ledger chains and reconciling each teacher with the student")
     audits = {n: audit(str(work / f"{n}.db"), str(work / "student.db")) for n in teachers}
     s_audit = audit(str(work / "student.db"))

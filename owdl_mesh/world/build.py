@@ -98,10 +98,14 @@ def _run_tasks(config: WorldConfig, tasks: list[tuple[str, list[int]]], workers:
         if len(per_session[s]) == n_of[s]:
             results[s] = [per_session[s][j] for j in sorted(per_session[s])]
             if s == EMBEDDING_SESSION:
-                # Training blocks this loop (not the workers): say so rather than look stuck.
-                bar.set_description_str(f"training the GCN on {s}; rendering goes on")
+                # Training blocks this loop (not the workers): say so, and let the GCN's own
+                # per-epoch bar move meanwhile, rather than look stuck for a minute.
+                bar.set_description_str(f"rendering goes on; training the GCN on {s}")
                 bar.refresh()
             on_session_done(s, results[s])
+            if s == EMBEDDING_SESSION:
+                # the render rate must not count the training pause (it showed ETA 18:37)
+                bar.unpause()
             bar.set_description_str("render + scene graphs")
 
     try:
@@ -158,7 +162,7 @@ def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
             return
         pg, _, cls = _merge(parts)
         t1 = time.perf_counter()
-        state["model"] = train_embedding(config, pg, cls, config.n_classes)
+        state["model"] = train_embedding(config, pg, cls, config.n_classes, progress=progress)
         state["train_s"] = time.perf_counter() - t1
 
     results = _run_tasks(config, tasks, n_workers, progress, on_done)
@@ -174,11 +178,13 @@ def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
                 extra={"workers": n_workers}, t0=t0)
 
 
-def train_embedding(config: Any, graphs: PackedGraphs, cls: np.ndarray, n_classes: int) -> GCN:
+def train_embedding(config: Any, graphs: PackedGraphs, cls: np.ndarray, n_classes: int,
+                    progress: bool = False) -> GCN:
     """Train the embedding GCN with the ``gcn_*`` settings of a world or NCLT config.
 
     On one torch thread: the render workers have the other cores, and the weights must not
-    depend on the machine's thread count.
+    depend on the machine's thread count. ``progress``: a per-epoch bar on stderr (the
+    GCN trains for ~40 s on the quick world; without it the build looked frozen).
     """
     import torch
 
@@ -190,7 +196,8 @@ def train_embedding(config: Any, graphs: PackedGraphs, cls: np.ndarray, n_classe
         return train_gcn(graphs, cls, n_classes, epochs=config.gcn_epochs,
                          width=config.gcn_width, layers=config.gcn_layers,
                          self_loops=config.gcn_self_loops, lr=config.gcn_lr,
-                         batch_size=config.gcn_batch_size, seed=config.gcn_seed)
+                         batch_size=config.gcn_batch_size, seed=config.gcn_seed,
+                         progress=progress)
     finally:
         torch.set_num_threads(threads)
 

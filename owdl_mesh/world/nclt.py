@@ -311,7 +311,7 @@ def _build(root: Path, cfg: NCLTConfig, sessions: list[str], out: Path, key: str
         bar.close()
     t1 = time.perf_counter()
     pg, _, cls = data[cfg.embedding_session]
-    model = train_embedding(cfg, pg, cls, grid.n_classes)
+    model = train_embedding(cfg, pg, cls, grid.n_classes, progress=progress)
     t2 = time.perf_counter()
     test = cfg.test_session if cfg.test_session in data else sessions[-1]
     write_world(out, data, model, grid, cfg.k, source="nclt", cache_key=key,

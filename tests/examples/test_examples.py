@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -134,3 +135,8 @@ def test_demo_on_the_tiny_world(tmp_path, codec):
     ref = 2 * 4 * 16
     assert all((b < ref / 2) if codec == "compact" else (b > ref) for b in per_sample), per_sample
     assert "[4/5] learn" in r.stderr and "top-1 accuracy" in r.stderr
+    # no silent gaps (issue 13): the wait for the teachers and the shutdown say what happens
+    assert "waiting for 3 teachers to import torch" in r.stderr
+    assert re.search(r"teacher-3 ready after \d+\.\d s", r.stderr)
+    assert re.search(r"student peer done after \d+\.\d s \(exit 0\)", r.stderr)
+    assert re.search(r"stopping 4 peer\(s\).*\n.*peers stopped after \d+\.\d s", r.stderr)
