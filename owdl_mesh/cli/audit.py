@@ -6,6 +6,13 @@ one self-contained file) and verifies the copy; copy a live ledger this way, not
 
 Exit codes: 0 verified (and reconciled, with ``--against``); 2 tampered, unreadable, or the
 two ledgers disagree (the error line names the first problem).
+
+A reconciliation labels what faults leave behind without calling it a disagreement
+(docs/deployment.md, "After a fault"): replies *sent, not acknowledged* (the teacher served
+them, no receipt came and the student has no delivery: never delivered on either side),
+*receipt lost* (the student has them, its receipt did not reach the teacher), and failed
+transfers only one side saw. Disagreements are deliveries only one side records and rows
+whose fields differ.
 """
 
 from __future__ import annotations
@@ -60,11 +67,24 @@ def audit(path: str, against: str | None = None, export: str | None = None, *,
         if against is not None:
             with Ledger(against, readonly=True) as other:
                 out["against"] = {"ledger": against, "rows": other.verify()}
-                roles = {e.role for e in entries}
-                t, s = (led, other) if "teacher" in roles else (other, led)
+                t, s = _sides(led, {e.role for e in entries}, other)
                 out["reconciliation"] = reconcile(t, s, teacher_id=teacher_id,
                                                   student_id=student_id).to_dict()
     return out
+
+
+def _sides(led: Any, roles: set[str], other: Any) -> tuple[Any, Any]:
+    """(teacher's ledger, student's ledger): by the rows each holds, else argument order.
+
+    An empty ledger (a teacher killed before its first row, a lost student file) takes the
+    role the other one leaves; two empty ones are LEDGER = teacher, OTHER = student.
+    """
+    other_roles = {e.role for e in other.entries()}
+    if "teacher" in roles:
+        return led, other
+    if "teacher" in other_roles or "student" in roles:
+        return other, led
+    return led, other
 
 
 def cmd_audit(args: argparse.Namespace) -> int:
@@ -78,10 +98,13 @@ def cmd_audit(args: argparse.Namespace) -> int:
     else:
         print(f"{args.ledger}: chain verified, {report['rows']} rows "
               f"({', '.join(report['roles']) or 'empty'}; robot {', '.join(report['robots']) or '-'})")
-        print(f"{'peer':<20} {'transfers':>9} {'failed':>6} {'samples':>8} {'questions':>10} {'bytes':>10}")
+        print(f"{'peer':<20} {'delivered':>9} {'unacked':>7} {'failed':>6} {'samples':>8} "
+              f"{'questions':>10} {'bytes':>10}")
         for peer, t in report["per_peer"].items():
-            print(f"{peer:<20} {t['transfers']:>9} {t['failed']:>6} {t['samples']:>8} "
-                  f"{t['questions']:>10} {t['bytes']:>10}")
+            print(f"{peer:<20} {t['transfers']:>9} {t['unacknowledged']:>7} {t['failed']:>6} "
+                  f"{t['samples']:>8} {t['questions']:>10} {t['bytes']:>10}")
+        if any(t["unacknowledged"] for t in report["per_peer"].values()):
+            print("unacked: replies sent without a delivery receipt (not counted as delivered)")
         if "export" in report:
             print(f"exported to {args.export}: chain verified, {report['export']['rows']} rows")
         if report["per_class"]:
@@ -89,15 +112,22 @@ def cmd_audit(args: argparse.Namespace) -> int:
         if rec is not None:
             print(f"reconciled teacher {rec['teacher_id']} with student {rec['student_id']} "
                   f"({args.against}): {rec['matched']} transfers agree"
-                  + ("" if rec["ok"] else f"; delivered only on the teacher / only on the "
-                     f"student: {rec['only_teacher']} / {rec['only_student']}; mismatches: "
+                  + ("" if rec["ok"] else f"; DISAGREE — delivered only on the teacher / only "
+                     f"on the student: {rec['only_teacher']} / {rec['only_student']}; mismatches: "
                      f"{len(rec['mismatches'])}"))
+            if rec["unacknowledged"]:
+                print(f"sent, not acknowledged (the student never recorded them; not delivered, "
+                      f"not a discrepancy): {', '.join(rec['unacknowledged'])}")
+            if rec["receipt_lost"]:
+                print(f"delivered, receipt lost (the student has them; its receipt never reached "
+                      f"the teacher): {', '.join(rec['receipt_lost'])}")
             for side in ("teacher", "student"):
                 if rec[f"failed_only_{side}"]:
                     print(f"failed transfers only the {side} recorded (not a discrepancy): "
                           f"{', '.join(rec[f'failed_only_{side}'])}")
     if rec is not None and not rec["ok"]:
         raise LedgerError(f"ledgers {args.ledger} and {args.against} disagree: "
-                          f"{len(rec['mismatches'])} mismatching, {len(rec['only_teacher'])} only on "
-                          f"the teacher, {len(rec['only_student'])} only on the student")
+                          f"{len(rec['mismatches'])} mismatching, {len(rec['only_teacher'])} "
+                          f"acknowledged deliveries only on the teacher, "
+                          f"{len(rec['only_student'])} deliveries only on the student")
     return 0

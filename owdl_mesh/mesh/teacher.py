@@ -31,6 +31,7 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
+from owdl_mesh import faults
 from owdl_mesh.errors import AccessDenied, Busy, ConfigError, DecodeError, OversizeError, OwdlError
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
@@ -382,7 +383,12 @@ class TeacherPeer:
         self._count("served")
         key = self._reply_key(query, request.op)
         try:
-            for frame in encode_result(request.request_id, reply.document(), chunk_bytes=self.chunk_bytes):
+            blob = getattr(reply.doc, "samples", None)  # a transfer reply's sample set
+            several = isinstance(blob, bytes) and len(blob) > self.chunk_bytes
+            for i, frame in enumerate(encode_result(request.request_id, reply.document(),
+                                                    chunk_bytes=self.chunk_bytes)):
+                if i == 1 and several:  # the first data frame has left, more are to come
+                    faults.point("teacher.mid_reply")
                 query.reply(key, frame)
         except Exception as exc:
             if isinstance(request.body, TransferBody):  # its served row must not stand as sent

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from owdl_mesh import wire
+from owdl_mesh import faults, wire
 from owdl_mesh.errors import ConfigError, DecodeError, LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
@@ -192,6 +192,7 @@ def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,
     if "ledger_error" in result.extra or not isinstance(sha, str):
         result.extra["receipt"] = "not sent: the delivery is not in the student's ledger"
         return
+    faults.point("student.before_receipt")
     try:
         receipt(tid, sha)
     except OwdlError as exc:
@@ -201,6 +202,7 @@ def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,
         result.extra["receipt"] = f"failed [{exc.code}]: {exc}"
         return
     result.extra["receipt"] = "acknowledged"
+    faults.point("student.after_receipt")
 
 
 def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
@@ -223,6 +225,8 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
         if isinstance(hint, (int, float)) and not isinstance(hint, bool) and 0 <= hint < 3600:
             result.extra["retry_after_s"] = float(hint)
     result.extra["transfer_id"] = transfer_id
+    if result.ok:
+        faults.point("student.before_ledger")
     if ledger is not None:
         try:
             ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,

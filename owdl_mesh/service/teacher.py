@@ -28,7 +28,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from owdl_mesh import wire
+from owdl_mesh import faults, wire
 from owdl_mesh.errors import (
     DataError,
     DecodeError,
@@ -187,6 +187,7 @@ class TeacherService:
                                           codec=body.codec)
         if reply.samples is not None:
             result.extra["reply_sha256"] = hashlib.sha256(reply.samples).hexdigest()
+        faults.point("teacher.before_ledger")
         if self.ledger is not None:
             row = self.ledger.append(LedgerEntry.from_result(
                 result, role="teacher", transfer_id=body.transfer_id, robot_id=self.robot_id,
@@ -194,6 +195,7 @@ class TeacherService:
             if row.outcome == "served":
                 with self._lock:
                     self._pending[row.transfer_id] = (row, time.monotonic() + self.receipt_window_s)
+        faults.point("teacher.after_served")
         n = len(result.samples) if result.ok and result.samples is not None else 0
         return Reply(doc=reply, usage=Usage(questions=result.questions_used, samples=n,
                                             bytes=result.reply_bytes))
@@ -241,6 +243,7 @@ class TeacherService:
             if self._pending.pop(tid, None) is None and waiting is not None:
                 return Reply(doc={"transfer_id": tid, "state": "delivered"})
             late = row.outcome == "abandoned"
+            faults.point("teacher.on_receipt")
             self.ledger.append(row.follow_up("delivered"))
         if late:
             log.info("teacher %s: late receipt for abandoned transfer %s: now delivered",

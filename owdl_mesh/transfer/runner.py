@@ -101,8 +101,13 @@ class TransferResult:
         raise error_for_code(self.error_code or "error", self.error_message or "transfer failed")
 
     def summary(self) -> dict[str, Any]:
-        """JSON-ready summary (no arrays): what ledgers and CLIs print."""
-        return {
+        """JSON-ready summary (no arrays): what ledgers and CLIs print.
+
+        ``receipt`` (a student's result from a teacher that takes delivery receipts):
+        ``"acknowledged"``, or why the teacher's ledger will not say delivered.
+        """
+        extra: dict[str, Any] = {k: self.extra[k] for k in ("receipt", "reply_sha256") if k in self.extra}
+        return {**extra,
             "ok": self.ok, "questioner": self.questioner, "sha256": self.questioner_sha256,
             "error_code": self.error_code, "error_message": self.error_message,
             "questions_used": self.questions_used,
