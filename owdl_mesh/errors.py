@@ -209,6 +209,12 @@ class Busy(MeshError):
     code = "mesh.busy"
 
 
+class Cancelled(MeshError):
+    """The teacher stopped a transfer whose requester left (its session closed)."""
+
+    code = "mesh.cancelled"
+
+
 class AccessDenied(MeshError):
     code = "mesh.denied"
 

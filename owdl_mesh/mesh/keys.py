@@ -7,6 +7,7 @@ key                                          what
 ``owdl/<fleet>/<robot>/transfer[/<req>]``    queryable: questioner + budget → sample set
 ``owdl/<fleet>/<robot>/card[/<req>]``        queryable: what the teacher offers
 ``owdl/<fleet>/<robot>/alive``               liveliness token of a serving teacher
+``owdl/<fleet>/<robot>/student``             liveliness token of a robot asking as a student
 ===========================================  ===============================================
 
 The optional last chunk ``<req>`` is the requester id. When present it must equal the
@@ -21,7 +22,8 @@ from owdl_mesh.errors import ConfigError
 from owdl_mesh.spec import ID_PATTERN, is_id
 
 __all__ = ["ROOT", "check_id", "op_key", "queryable_key", "alive_key", "alive_pattern",
-           "robot_of_alive", "requester_of_key"]
+           "robot_of_alive", "requester_of_key", "student_key", "student_pattern",
+           "robot_of_student"]
 
 ROOT = "owdl"
 
@@ -71,3 +73,20 @@ def requester_of_key(key: str, fleet: str, robot: str, op: str) -> str | None:
     if rest is None or "/" in rest or not is_id(rest):
         raise ConfigError(f"query key {k!r} is not {base} or {base}/<requester id>")
     return rest
+
+
+def student_key(fleet: str, robot: str) -> str:
+    """The token a student session holds while it may have requests out (§3 of protocol.md):
+    a teacher stops work for a requester whose token goes away."""
+    return f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/student"
+
+
+def student_pattern(fleet: str) -> str:
+    return f"{ROOT}/{check_id(fleet, 'fleet')}/*/student"
+
+
+def robot_of_student(key: str) -> str | None:
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "student" and is_id(parts[2]):
+        return parts[2]
+    return None

@@ -164,6 +164,9 @@ class MeshClient:
         """The result document of ``op`` on ``robot``, or the error as an exception."""
         import zenoh
 
+        if op == "transfer":
+            _hold_student_token(self.session, self.fleet, self.requester)
+
         rid = new_transfer_id()
         payload = encode_request(op, request_id=rid, requester=self.requester, body=body)
         key = keys.op_key(self.fleet, robot, op, self.requester if self.bind_requester else None)
@@ -206,6 +209,30 @@ class MeshClient:
                 f"the query, or the reply was too large{' (' + '; '.join(other) + ')' if other else ''}")
         raise PeerUnavailable(f"reply stream from {key} ended without an end marker "
                               f"({asm.frames} frame(s)); the teacher died mid-reply?")
+
+
+_TOKENS: dict[tuple[int, str, str], tuple[Any, Any]] = {}
+_TOKENS_LOCK = threading.Lock()
+
+
+def _hold_student_token(session: Any, fleet: str, requester: str) -> None:
+    """Declare ``owdl/<fleet>/<requester>/student`` once per session (protocol.md §3): it
+    lives as long as the session, so a teacher sees it go when the student's session closes
+    or dies, and stops that student's transfers instead of finishing them for nobody."""
+    key = (id(session), fleet, requester)
+    with _TOKENS_LOCK:
+        for k in [k for k, (s, _) in _TOKENS.items() if _closed(s)]:
+            del _TOKENS[k]  # closed sessions took their tokens with them
+        held = _TOKENS.get(key)
+        if held is not None and held[0] is session:
+            return
+        token = session.liveliness().declare_token(keys.student_key(fleet, requester))
+        _TOKENS[key] = (session, token)
+
+
+def _closed(session: Any) -> bool:
+    is_closed = getattr(session, "is_closed", None)
+    return bool(is_closed()) if callable(is_closed) else False
 
 
 class ZenohTeacher:

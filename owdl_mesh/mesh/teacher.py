@@ -180,6 +180,8 @@ class TeacherPeer:
         self._decls: list[Any] = []
         self._token: Any = None
         self._lock = threading.Lock()
+        # transfers queued or running, per requester: set when its student token goes away
+        self._inflight: dict[str, set[threading.Event]] = {}
         self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0}
 
     @property
@@ -216,6 +218,9 @@ class TeacherPeer:
         sweeper = threading.Thread(target=self._sweep, daemon=True, name=f"owdl-{self.robot_id}-sweep")
         sweeper.start()
         self._threads.append(sweeper)
+        # a student whose session closes takes its token with it: stop its work
+        self._decls.append(self.session.liveliness().declare_subscriber(
+            keys.student_pattern(self.fleet), self._on_student))
         for op in OPS:
             self._decls.append(self.session.declare_queryable(
                 keys.queryable_key(self.fleet, self.robot_id, op), self._callback(op)))
@@ -232,6 +237,32 @@ class TeacherPeer:
                     f"liveliness token {key} is alive on this network); start this teacher with "
                     f"another robot id, or stop the other one (a teacher that just died lapses "
                     f"within Zenoh's lease, 10 s by default)")
+
+    def _on_student(self, sample: Any) -> None:
+        import zenoh
+
+        robot = keys.robot_of_student(str(sample.key_expr))
+        if robot is None or sample.kind != zenoh.SampleKind.DELETE:
+            return
+        with self._lock:
+            gone = list(self._inflight.get(robot, ()))
+        for event in gone:
+            event.set()
+        if gone:
+            log.info("teacher %s: student %s left; stopping its %d transfer(s)", self.robot_id,
+                     robot, len(gone))
+
+    def _track(self, requester: str, event: threading.Event | None, *, add: bool) -> None:
+        if event is None:
+            return
+        with self._lock:
+            events = self._inflight.setdefault(requester, set())
+            if add:
+                events.add(event)
+            else:
+                events.discard(event)
+                if not events:
+                    del self._inflight[requester]
 
     def _callback(self, op: str) -> Any:
         def on_query(query: Any) -> None:
@@ -287,7 +318,9 @@ class TeacherPeer:
                 self._answer(query, request, self.service.handle(request, ctx))
                 query.drop()
                 return
+            self._track(ctx.requester, ctx.gone, add=True)
             if not self._queues[op].put(request.requester, (query, request, ctx)):
+                self._track(ctx.requester, ctx.gone, add=False)
                 self._count("busy")
                 q = self._queues[op]
                 raise Busy(f"teacher {self.robot_id!r} has no room for another {op} request "
@@ -329,7 +362,8 @@ class TeacherPeer:
                     raise AccessDenied(f"the key names requester {chunk!r} but the request "
                                        f"says {request.requester!r}")
                 bound = True
-        return Context(teacher_id=self.robot_id, requester=request.requester, bound=bound)
+        return Context(teacher_id=self.robot_id, requester=request.requester, bound=bound,
+                       gone=threading.Event() if op == "transfer" else None)
 
     # -- workers -----------------------------------------------------------------------
     def _work(self, op: str) -> None:
@@ -354,6 +388,7 @@ class TeacherPeer:
                                  OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))
             finally:
                 query.drop()
+                self._track(ctx.requester, ctx.gone, add=False)
                 with self._lock:
                     old = self._pace[op]
                     took = time.monotonic() - t0

@@ -55,6 +55,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,6 +66,7 @@ import numpy as np
 from owdl_mesh import wire
 from owdl_mesh.errors import (
     BudgetExceeded,
+    Cancelled,
     ConfigError,
     DataError,
     DecodeError,
@@ -176,18 +178,25 @@ class SandboxRunner:
 
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
             seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
-            codec: str = "plain") -> TransferResult:
+            codec: str = "plain", cancel: threading.Event | None = None) -> TransferResult:
+        """Run ``program`` in a sandbox child. ``cancel``: when set (the requester left), the
+        child is killed at once and the result fails with ``mesh.cancelled``."""
         t0 = time.monotonic()
         result = TransferResult(ok=False, questioner=program.name,
                                 questioner_sha256=program.sha256, budget=budget)
         record: QuestionRecord | None = None
         child: ChildProcess | None = None
         cpu0 = 0.0
+        watch: _CancelWatch | None = None
         try:
             record = QuestionRecord(teacher, budget, codec=codec)
             resolved = program.resolve_params(params)
             parse_source(program.source, program.origin)  # in the child a syntax error kills it
+            if cancel is not None and cancel.is_set():
+                raise Cancelled("the requester left before its transfer started")
             child, warm, limits = self._acquire(budget)
+            if cancel is not None:
+                watch = _CancelWatch(cancel, child)
             result.layers = child.layers
             result.extra.update(start="warm" if warm else "cold", pid=child.pid,
                                 startup_s=round(child.ready_s, 6),
@@ -219,10 +228,14 @@ class SandboxRunner:
             result.reply_bytes = samples.count_bytes(codec)
         except ChildDied as died:
             exc = self._death(died, child)
+            if cancel is not None and cancel.is_set():
+                exc = Cancelled("the requester left; its questioner was stopped")
             result.error_code, result.error_message = exc.code, str(exc)
         except OwdlError as exc:
             result.error_code, result.error_message = exc.code, str(exc)
         finally:
+            if watch is not None:
+                watch.end()
             if child is not None:
                 if result.think_s == 0.0 and child.returncode is None:
                     result.think_s = max(0.0, child.cpu_s() - cpu0) if cpu0 else 0.0
@@ -488,6 +501,40 @@ def _array(obj: Any, field: str, **kw: Any) -> np.ndarray:
         return wire.unpack_array(obj, field, **kw)
     except (DecodeError, OversizeError) as exc:
         raise SandboxProtocolError(f"bad array from the child: {exc}") from None
+
+
+class _CancelWatch:
+    """SIGKILLs the questioner of ``child`` when ``cancel`` is set, until :meth:`end`.
+
+    Only the signal is sent, from this thread: the run's own thread then sees the child die
+    where it waits and tears it down as after any death (closing the child's descriptors
+    here, under that thread, would break its wait). The lock makes :meth:`end` and the
+    signal exclusive, so no signal reaches a descriptor the run has already closed.
+    """
+
+    def __init__(self, cancel: threading.Event, child: ChildProcess) -> None:
+        self._cancel, self._child = cancel, child
+        self._done = False
+        self._lock = threading.Lock()
+        threading.Thread(target=self._watch, daemon=True, name=f"owdl-cancel-{child.pid}").start()
+
+    def _watch(self) -> None:
+        while True:
+            fired = self._cancel.wait(0.2)
+            with self._lock:
+                if self._done:
+                    return
+                if fired:
+                    fd = getattr(self._child, "_qpidfd", -1)
+                    try:
+                        signal.pidfd_send_signal(fd if fd >= 0 else self._child.pidfd, signal.SIGKILL)
+                    except OSError:  # already gone
+                        pass
+                    return
+
+    def end(self) -> None:
+        with self._lock:
+            self._done = True
 
 
 def _selection(obj: Any, record: QuestionRecord) -> dict[str, Any]:

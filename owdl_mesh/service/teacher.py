@@ -30,6 +30,7 @@ import numpy as np
 
 from owdl_mesh import faults, wire
 from owdl_mesh.errors import (
+    Cancelled,
     DataError,
     DecodeError,
     KindUnavailable,
@@ -216,8 +217,12 @@ class TeacherService:
             return TransferResult(ok=False, questioner="?", questioner_sha256=_sha(body.questioner_source),
                                   budget=body.budget, granted=False, error_code=exc.code,
                                   error_message=str(exc), layers=("refused",))
+        if ctx.gone is not None and ctx.gone.is_set():
+            raise Cancelled(f"requester {ctx.requester!r} left before transfer "
+                            f"{body.transfer_id} started")
         return serve_transfer(self.model, self.caps, self.card, self.runner, program, budget,
-                              seed=body.seed, params=dict(body.params), codec=body.codec)
+                              seed=body.seed, params=dict(body.params), codec=body.codec,
+                              cancel=ctx.gone)
 
     # -- delivery ------------------------------------------------------------------------
     def _receipt(self, request: Request, ctx: Context) -> Reply:

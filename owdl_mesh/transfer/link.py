@@ -28,6 +28,7 @@ Refusals come back as a :class:`~owdl_mesh.transfer.runner.TransferResult` with
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -236,11 +237,13 @@ def refusal(program: QuestionerProgram, budget: Budget, exc: OwdlError) -> Trans
 
 def serve_transfer(model: TeacherModel, caps: Budget, card: Card, runner: Runner,
                    program: QuestionerProgram, requested: Budget, *, seed: int = 0,
-                   params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
+                   params: dict[str, Any] | None = None, codec: str = "plain",
+                   cancel: threading.Event | None = None) -> TransferResult:
     """Serve one transfer request on the teacher's side (see the module docstring).
 
     Never raises for a refusal or a failing questioner; returns the result with the
-    *granted* budget (``requested`` clamped to ``caps``) in ``result.budget``.
+    *granted* budget (``requested`` clamped to ``caps``) in ``result.budget``. ``cancel``
+    (set when the requester is gone) is handed to the runner when given.
     """
     try:
         if requested.kind not in card.kinds:
@@ -261,7 +264,9 @@ def serve_transfer(model: TeacherModel, caps: Budget, card: Card, runner: Runner
                                   "grants max_replay_per_class=0 (ask for at least 1)")
     except OwdlError as exc:
         return refusal(program, requested, exc)
-    return runner.run(program, model, granted, seed=seed, params=params, k=card.k, codec=codec)
+    more: dict[str, Any] = {"cancel": cancel} if cancel is not None else {}
+    return runner.run(program, model, granted, seed=seed, params=params, k=card.k, codec=codec,
+                      **more)
 
 
 def __getattr__(name: str) -> Any:

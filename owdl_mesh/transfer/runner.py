@@ -14,6 +14,7 @@ The handle a questioner's ``run(teacher, rng)`` receives (:class:`TeacherHandle`
 
 from __future__ import annotations
 
+import threading
 import time
 import types
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from owdl_mesh.errors import OwdlError, QuestionerCrashed, SandboxTimeout
+from owdl_mesh.errors import Cancelled, OwdlError, QuestionerCrashed, SandboxTimeout
 from owdl_mesh.qkit import TeacherBase
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, parse_source
@@ -37,17 +38,21 @@ __all__ = ["TeacherHandle", "TransferResult", "Runner", "InProcessRunner"]
 class TeacherHandle(TeacherBase):
     """:class:`owdl_mesh.qkit.Teacher` in-process: asks and replays go to the host's record.
 
-    ``deadline`` (``time.monotonic()`` seconds) is checked at every ``ask``/``replay``.
+    ``deadline`` (``time.monotonic()`` seconds) and ``cancel`` (set when the requester has
+    gone) are checked at every ``ask``/``replay``.
     """
 
     def __init__(self, record: QuestionRecord, params: dict[str, Any], k: int,
-                 deadline: float | None = None) -> None:
+                 deadline: float | None = None, cancel: threading.Event | None = None) -> None:
         super().__init__(record.budget, n_inputs=record.n_inputs, n_classes=record.n_classes,
                          rank_depth=record.rank_depth, k=k, params=params)
         self._record = record
         self._deadline = deadline
+        self._cancel = cancel
 
     def _check_clock(self) -> None:
+        if self._cancel is not None and self._cancel.is_set():
+            raise Cancelled("the requester left; the transfer was stopped")
         if self._deadline is not None and time.monotonic() > self._deadline:
             raise SandboxTimeout(f"transfer exceeded wall_time_s={self.budget.wall_time_s}")
 
@@ -120,7 +125,12 @@ class TransferResult:
 
 
 class Runner(Protocol):
-    """Runs a questioner program against a teacher model under a granted budget."""
+    """Runs a questioner program against a teacher model under a granted budget.
+
+    Built-in runners also take ``cancel=`` (a :class:`threading.Event`): once it is set the
+    run stops as soon as it can and fails with ``mesh.cancelled``; callers pass it only when
+    they have one, so runners without it keep working.
+    """
 
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
             seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
@@ -151,7 +161,7 @@ class InProcessRunner:
 
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
             seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
-            codec: str = "plain") -> TransferResult:
+            codec: str = "plain", cancel: threading.Event | None = None) -> TransferResult:
         t0 = time.monotonic()
         c0 = time.thread_time()
         result = TransferResult(ok=False, questioner=program.name,
@@ -161,7 +171,8 @@ class InProcessRunner:
         try:
             record = QuestionRecord(teacher, budget, codec=codec)
             resolved = program.resolve_params(params)
-            handle = TeacherHandle(record, resolved, k, deadline=t0 + budget.wall_time_s)
+            handle = TeacherHandle(record, resolved, k, deadline=t0 + budget.wall_time_s,
+                                   cancel=cancel)
             namespace: dict[str, Any] = {"__name__": f"questioner_{program.name}"}
             code = self._compile(program)
             rng = np.random.default_rng(seed)

@@ -20,9 +20,10 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 _OCCASION = {"transfer_id", "time", "seq", "hash", "prev_hash"}
 
 
-def _row(ledger: Ledger) -> dict:
-    (entry,) = list(ledger.entries())
-    return {k: v for k, v in entry.to_dict().items() if k not in _OCCASION}
+def _row(ledger: Ledger) -> dict | list[dict]:
+    """The ledger's one row, or its rows when a transfer took more (served, delivered)."""
+    rows = [{k: v for k, v in e.to_dict().items() if k not in _OCCASION} for e in ledger.entries()]
+    return rows[0] if len(rows) == 1 else rows
 
 
 def _policy() -> BudgetPolicy:
@@ -60,7 +61,12 @@ def test_same_transfer_same_samples_and_rows_in_memory_and_over_zenoh(tmp_path, 
     assert mem.budget == zen.budget and mem.budget.max_per_class == 3  # the policy clamped both
     assert mem.questions_used == zen.questions_used and mem.reply_bytes == zen.reply_bytes
     assert rows["memory"] == rows["zenoh"]
-    teacher_row, student_row = rows["memory"]
+    teacher_rows, student_row = rows["memory"]
+    # the teacher served, the student's receipt came back: served then delivered, both ways
+    assert [r["outcome"] for r in teacher_rows] == ["served", "delivered"]
+    teacher_row = teacher_rows[-1]
+    assert student_row["outcome"] == "delivered"
+    assert teacher_row["reply_sha256"] == student_row["reply_sha256"]
     assert teacher_row["role"] == "teacher" and student_row["role"] == "student"
     assert teacher_row["samples"] == student_row["samples"] == len(mem.samples)
 
