@@ -328,6 +328,11 @@ class TeacherPeer:
                            detail={"op": op, "queue": q.capacity, "per_requester": q.per_requester,
                                    "retry_after_s": self._drain_s(op)})
             return  # the worker finishes the query
+        except MemoryError:  # a payload that decodes into more than this process can hold
+            self._count("bad")
+            self._send_error(query, request_id, OversizeError(
+                f"teacher {self.robot_id!r} ran out of memory decoding this request; send a "
+                f"smaller one (it was not served and is not in the teacher's ledger)"))
         except OwdlError as exc:
             if exc.code.startswith("wire") or isinstance(exc, AccessDenied):
                 self._count("bad")

@@ -35,6 +35,7 @@ from owdl_mesh.errors import (
     DecodeError,
     KindUnavailable,
     MeshTimeout,
+    OversizeError,
     OwdlError,
     ReceiptMismatch,
     ReceiptUnknown,
@@ -137,6 +138,12 @@ class TeacherService:
         """
         try:
             reply = self._handlers[request.op](request, ctx)
+        except MemoryError:  # what the request asked for does not fit: its fault, not a bug
+            log.warning("teacher %s: out of memory serving %s from %s", self.robot_id,
+                        request.op, ctx.requester)
+            reply = Reply.refuse(OversizeError(
+                f"teacher {self.robot_id!r} ran out of memory serving this {request.op} "
+                f"request; ask for less (fewer rows, a smaller budget)"))
         except Exception as exc:  # a bug below must not take the teacher down
             log.exception("teacher %s: internal error on %s", self.robot_id, request.op)
             reply = Reply.refuse(OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))

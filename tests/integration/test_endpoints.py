@@ -383,3 +383,18 @@ def test_a_wildcard_key_gets_one_clear_refusal(mesh, key, op):
     oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/{key}", payload)
     assert not oks and [e.code for e in errs] == ["wire.decode"]
     assert "wildcard" in errs[0].message and errs[0].request_id == "r1"
+
+
+def test_a_request_that_runs_the_teacher_out_of_memory_while_decoding_is_oversize(mesh, monkeypatch):
+    """Issue 12: a MemoryError while decoding answered the generic `error` code."""
+    import owdl_mesh.mesh.teacher as teacher_mod
+
+    def hungry(*a, **k):
+        raise MemoryError  # what a payload that decodes into too much does here
+
+    monkeypatch.setattr(teacher_mod, "decode_request", hungry)
+    payload = encode_request("card", request_id="r1", requester="s1", body={})
+    oks, errs = _raw(mesh["student_session"], f"owdl/{FLEET}/t1/card/s1", payload)
+    assert not oks and errs[0].code == "wire.oversize" and "out of memory" in errs[0].message
+    monkeypatch.undo()
+    assert ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1", timeout=10).card(refresh=True)

@@ -389,3 +389,19 @@ def test_the_card_publishes_the_localize_row_cap():
                          mods=[BudgetPolicy(PolicyConfig.model_validate({"default": {"max_localize_rows": 64}}))])
     assert svc.card.max_localize_rows == 64
     assert TeacherService("t1", _model(), CAPS, InProcessRunner()).card.max_localize_rows == 8 * 1024 * 1024 // 4 // 100
+
+
+def test_running_out_of_memory_is_an_oversize_refusal_with_a_row_not_an_internal_error(tmp_path):
+    """Issue 11.2 / 12: a MemoryError used to come back as the generic `error` code."""
+    rr = load_questioner("rr").source
+    with Ledger(tmp_path / "t.db") as led:
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led)
+
+        def hungry(*a, **k):
+            raise MemoryError  # what a huge grant or batch does to a small teacher
+
+        svc.runner.run = hungry  # isolates the service's handling of the error
+        r = _send(svc, "transfer", {"transfer_id": "m", "questioner_source": rr,
+                                    "budget": {"max_per_class": 2}})
+        assert r.error.code == "wire.oversize" and "out of memory" in str(r.error)
+        assert led.states()["m"].error_code == "wire.oversize"  # ledgered like any refusal
