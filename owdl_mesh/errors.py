@@ -209,6 +209,12 @@ class Busy(MeshError):
     code = "mesh.busy"
 
 
+class DuplicateRobot(MeshError):
+    """Two processes answered one request as the same robot id."""
+
+    code = "mesh.duplicate"
+
+
 class Cancelled(MeshError):
     """The teacher stopped a transfer whose requester left (its session closed)."""
 

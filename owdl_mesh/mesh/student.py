@@ -30,7 +30,14 @@ from typing import Any
 
 import numpy as np
 
-from owdl_mesh.errors import DecodeError, MeshTimeout, OwdlError, PeerUnavailable, WireError
+from owdl_mesh.errors import (
+    DecodeError,
+    DuplicateRobot,
+    MeshTimeout,
+    OwdlError,
+    PeerUnavailable,
+    WireError,
+)
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.client import (
@@ -176,8 +183,17 @@ class MeshClient:
         other: list[str] = []
         frame_cap = max_bytes + REPLY_SLACK
         t0 = time.monotonic()
+        repliers: set[str] = set()
         for reply in self.session.get(key, payload=payload, timeout=deadline,
                                       consolidation=zenoh.ConsolidationMode.NONE):
+            zid = getattr(reply, "replier_id", None)
+            if zid is not None:
+                repliers.add(str(zid))
+                if len(repliers) > 1:
+                    raise DuplicateRobot(
+                        f"two peers answered one {op} request as robot {robot!r} (Zenoh ids "
+                        f"{', '.join(sorted(repliers))}): two processes serve that robot id; "
+                        f"stop one, or give it another --robot")
             if reply.ok is not None:
                 asm.add(decode_frame(reply.ok.payload.to_bytes(), max_bytes=frame_cap))
                 continue

@@ -398,3 +398,26 @@ def test_a_request_that_runs_the_teacher_out_of_memory_while_decoding_is_oversiz
     assert not oks and errs[0].code == "wire.oversize" and "out of memory" in errs[0].message
     monkeypatch.undo()
     assert ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1", timeout=10).card(refresh=True)
+
+
+def test_two_teachers_serving_one_id_are_reported_as_such_to_the_student(tmp_path):
+    """Issue 11.8: two teachers that could not see each other at start-up both serve `t1`;
+    a student reaching both used to get 'frame after the end of the stream' (wire.decode)."""
+    from owdl_mesh.errors import DuplicateRobot
+
+    pa, pb = free_port(), free_port()
+    with session(listen=[endpoint(pa)]) as a, session(listen=[endpoint(pb)]) as b, \
+            TeacherPeer(a, fleet=FLEET, robot_id="t1", model=prototype_model(), caps=CAPS,
+                        runner=InProcessRunner(), alive_check_s=0.2), \
+            TeacherPeer(b, fleet=FLEET, robot_id="t1", model=prototype_model(), caps=CAPS,
+                        runner=InProcessRunner(), alive_check_s=0.2), \
+            session(connect=[endpoint(pa), endpoint(pb)]) as ss:
+        link = ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=5)
+        deadline = __import__("time").monotonic() + 20
+        while True:  # until the student's session has links to both
+            try:
+                link.card(refresh=True)
+            except DuplicateRobot as exc:
+                assert "two processes serve that robot id" in str(exc) and exc.code == "mesh.duplicate"
+                break
+            assert __import__("time").monotonic() < deadline, "never saw both teachers"
