@@ -221,14 +221,14 @@ def contention(a: argparse.Namespace, policy_name: str, retry: RetryPolicy) -> t
                 run.final_codes[r.error_code] += 1
     teacher_ledger = Ledger(tmp / "teacher.db", readonly=True)
     try:
-        run.teacher_rows = len(teacher_ledger.entries())
+        run.teacher_rows = len(teacher_ledger.states("teacher"))  # transfers, not rows
         for i in range(a.students):
             student_ledger = Ledger(tmp / f"student-{i}.db", readonly=True)
             try:
                 rows = student_ledger.entries()
-                run.first_refused.append(bool(rows) and rows[0].outcome != "ok")
+                run.first_refused.append(bool(rows) and not rows[0].delivered)
                 run.attempts += len(rows)
-                run.codes.update(e.error_code for e in rows if e.outcome != "ok")
+                run.codes.update(e.error_code for e in rows if not e.delivered)
                 rec = reconcile(teacher_ledger, student_ledger, teacher_id=TEACHER,
                                 student_id=f"student-{i}")
             finally:

@@ -265,8 +265,8 @@ def fleet(n: int, topology: str, a: argparse.Namespace, tmp: Path) -> Row:
             choice.append(met[0] - s_start)
         ledger = Ledger(d / f"{s.name}.db", readonly=True)
         try:
-            for e in ledger.entries():
-                if e.outcome == "ok":
+            for e in ledger.entries():  # the student's ledger: one row per attempt
+                if e.delivered:
                     row.transfers_ok += 1
                     row.bytes += e.bytes
                     used.add(e.teacher_id)
