@@ -4,11 +4,13 @@ Life of a child (one transfer, never reused)::
 
     child.py CONFIG                  CONFIG: JSON in argv (paths, limits; no secrets)
     ├── sys.path += CONFIG.paths     -S disabled site-packages; the host names the exact dirs
+    ├── enter_pid_namespace()        fork: the questioner goes on as pid 1 of its own PID
+    │                                namespace, the started process stays as its keeper
     ├── import numpy, math, msgpack, owdl_mesh.qkit, … (everything it will ever use)
     └── main(CONFIG)
         ├── warm_up()                    numpy's lazy parts, BLAS buffers, a pre-faulted heap
         ├── lock_down()                  rlimits, no_new_privs, uid, namespaces, seccomp
-        ├── → ready {layers, notes}
+        ├── → ready {layers, notes, host_pid}
         ├── ← start {source, params, seed, budget, …}   (only now does foreign code arrive)
         ├── run_questioner(start)
         │   ├── exec(source) under ImportGuard; run(ChildTeacher, rng)
@@ -44,6 +46,15 @@ if __name__ == "__main__":
     for _path in json.loads(sys.argv[1])["paths"]:
         if _path not in sys.path:
             sys.path.append(_path)
+    # Before numpy: the process the host started stays behind as the questioner's keeper,
+    # a small interpreter, and the questioner imports numpy into pages of its own (a fork
+    # after the imports cost ≈ 40 ms of copy-on-write faults per start).
+    from owdl_mesh.sandbox import lockdown as _lockdown
+
+    # (host pid, None), or (None, why not): main() reports it as the ``pidns`` layer
+    _PID_NS = _lockdown.enter_pid_namespace(tuple(json.loads(sys.argv[1]).get("skip", ())))
+else:
+    _PID_NS = (None, "not entered")
 
 # Everything the questioner or this runtime will ever import, imported now: after
 # lockdown an import that has to open a file kills the child.
@@ -330,13 +341,14 @@ def wait_to_be_killed() -> None:
 
 def main(cfg: dict[str, Any]) -> None:
     """One child's life after its imports: warm up, lock down, run one questioner, wait."""
+    skip = tuple(cfg.get("skip", ()))
+    host_pid, pidns = _PID_NS
     warm_up(int(cfg.get("prefault_mb", 0)))
     # print() in a questioner goes to the bounded stderr capture, never into the frames.
     sys.stdout = sys.stderr
     layers, notes = lockdown.lock_down(memory_mb=int(cfg["memory_mb"]), cpu_s=int(cfg["cpu_s"]),
-                                       skip=tuple(cfg.get("skip", ())),
-                                       trap_fd=cfg.get("trap_fd"))
-    send({"t": "ready", "layers": layers, "notes": notes, "pid": os.getpid()})
+                                       skip=skip, trap_fd=cfg.get("trap_fd"), pidns=pidns)
+    send({"t": "ready", "layers": layers, "notes": notes, "pid": os.getpid(), "host_pid": host_pid})
     start = recv()
     if start.get("t") != "start":
         os._exit(5)

@@ -131,7 +131,8 @@ class ChildProcess:
             os.close(self._trap_fd)
             raise
         self.pid = self.proc.pid
-        self.pidfd = os.pidfd_open(self.pid)
+        self.pidfd = os.pidfd_open(self.pid)  # the started process (the keeper, with pidns)
+        self._qpidfd = -1  # the questioner's own process, once adopted (pidns)
         assert self.proc.stdin is not None and self.proc.stdout is not None and self.proc.stderr is not None
         self._in = self.proc.stdin.fileno()  # all three are PIPEs, so never None
         self._out = self.proc.stdout.fileno()
@@ -184,8 +185,12 @@ class ChildProcess:
         if msg.get("t") != "ready" or not isinstance(layers, list) \
                 or not all(isinstance(x, str) for x in layers) or not isinstance(notes, dict):
             raise SandboxUnavailable(f"questioner child sent no valid ready frame (got {msg.get('t')!r})")
-        seen = self._kernel_view()
         claimed = set(layers)
+        if "pidns" in claimed:
+            self._adopt(msg.get("host_pid"))
+        seen = self._kernel_view()
+        if "pidns" in claimed and seen.get("pidns") is False:
+            raise SandboxUnavailable("the kernel's view of the child's PID namespace contradicts its report")
         if seen.get("seccomp") is not None and seen["seccomp"] != ("seccomp" in claimed):
             raise SandboxUnavailable("the kernel's seccomp status of the child contradicts its report")
         if seen.get("no_new_privs") is not None and seen["no_new_privs"] != ("no_new_privs" in claimed):
@@ -203,6 +208,35 @@ class ChildProcess:
             log.warning("RUNNING QUESTIONER CODE WITHOUT SECCOMP (allow_unconfined=True): %s; "
                         "layers: %s", why, ", ".join(self.layers))
 
+    def _adopt(self, host_pid: Any) -> None:
+        """Watch and kill the questioner itself, pid 1 of its PID namespace, whose host pid
+        the ``ready`` frame names; the started process is only its keeper from now on.
+
+        The pid must be the keeper's own child (its ``PPid``), checked after the pidfd is
+        open, so a pid reused in between cannot be adopted.
+        """
+        if type(host_pid) is not int or host_pid <= 0:
+            raise SandboxUnavailable(f"questioner child in a PID namespace sent no host pid "
+                                     f"(got {host_pid!r})")
+        try:
+            fd = os.pidfd_open(host_pid)
+        except OSError as exc:
+            raise SandboxUnavailable(f"questioner process {host_pid} is gone: {exc}") from None
+        ppid = None
+        try:
+            with open(f"/proc/{host_pid}/status", "rb") as f:
+                for line in f:
+                    if line.startswith(b"PPid:"):
+                        ppid = int(line.split()[1])
+        except (OSError, ValueError):
+            pass
+        if ppid != self.proc.pid:
+            os.close(fd)
+            raise SandboxUnavailable(f"process {host_pid} is not the questioner child's "
+                                     f"(its parent is {ppid}, not {self.proc.pid})")
+        self._qpidfd = fd
+        self.pid = host_pid
+
     def _kernel_view(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         try:
@@ -216,6 +250,9 @@ class ChildProcess:
                 out["seccomp"] = val.strip() == "2"
             elif key == "NoNewPrivs":
                 out["no_new_privs"] = val.strip() == "1"
+            elif key == "NSpid":  # host pid … pid inside: pid 1 of a nested namespace
+                ids = val.split()
+                out["pidns"] = len(ids) > 1 and ids[-1] == "1"
         return out
 
     def lower_limits(self, *, memory_mb: int, think_time_s: float) -> dict[str, Any]:
@@ -442,7 +479,10 @@ class ChildProcess:
             return self.returncode
         if self.returncode is None:
             try:
-                signal.pidfd_send_signal(self.pidfd, signal.SIGKILL)
+                # the questioner itself: its keeper reaps it and dies the same way (a keeper
+                # killed first would leave the questioner to be reaped by someone else)
+                signal.pidfd_send_signal(self._qpidfd if self._qpidfd >= 0 else self.pidfd,
+                                         signal.SIGKILL)
                 self.killed_by_host = True
             except ProcessLookupError:
                 pass
@@ -457,9 +497,21 @@ class ChildProcess:
                 self._state = "reaping"
                 REAPER.add(self)
                 return None
-            self.returncode = self.proc.wait()
+            self.returncode = self.wait_keeper()
         self._close()
         return self.returncode
+
+    def wait_keeper(self, timeout: float = 10.0) -> int:
+        """Reap the started process; a keeper that outlives its questioner by ``timeout``
+        seconds (it never should) is killed."""
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            try:
+                signal.pidfd_send_signal(self.pidfd, signal.SIGKILL)
+            except OSError:
+                pass
+            return self.proc.wait()
 
     def _close(self, drain: bool = True) -> None:
         if drain:  # the reaper does not: the runner may be reading the tail right now
@@ -481,6 +533,9 @@ class ChildProcess:
         if self.pidfd >= 0:
             os.close(self.pidfd)
             self.pidfd = -1
+        if self._qpidfd >= 0:
+            os.close(self._qpidfd)
+            self._qpidfd = -1
         if self._trap_fd >= 0:
             os.close(self._trap_fd)
             self._trap_fd = -1

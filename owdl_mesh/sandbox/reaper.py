@@ -44,7 +44,7 @@ class _Reaper:
                     self._cond.wait()
                 child = self._queue.pop(0)
             try:
-                child.returncode = child.proc.wait()
+                child.returncode = child.wait_keeper()
                 child._close(drain=False)
             finally:
                 with self._cond:

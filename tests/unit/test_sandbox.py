@@ -282,7 +282,10 @@ def test_config_rejects_bad_values(kw):
         SandboxConfig(**kw)
 
 
-def test_child_process_kill_is_idempotent_and_closes_fds():
+def test_child_process_kill_is_idempotent_and_closes_fds(runner):
+    # the module's pool refills in the background (a child it adopts opens a pidfd at
+    # ready); count once it is full and every used child is reaped
+    assert runner.pool.wait_full(60)
     before = len(os.listdir("/proc/self/fd"))
     child = ChildProcess(SandboxConfig())
     child.wait_ready(False)
