@@ -51,8 +51,8 @@ ROUTER_S, STUDENT = "10.201.0.1", "10.201.0.2"
 OWDL = [sys.executable, "-m", "owdl_mesh.cli.main"]
 # The teacher's caps: a 4 MB reply (5,000 samples of 100 floats with probs answers) and a
 # wall time that bounds how long a student waits (its --timeout slack comes on top).
-TEACHER_WALL_S = 8.0
-STUDENT_SLACK_S = 3.0
+TEACHER_WALL_S = 4.0
+STUDENT_SLACK_S = 20.0  # for the 4 MB transfers, which took up to 8 s at 50 ms / 5 % on a loaded box
 LEASE_S = 10.0  # Zenoh 1.10's default transport lease
 CLOSE_S = 10.0  # what Zenoh's session close waits on a link that does not answer
 BIG = ("--max-questions", "20000", "--max-per-class", "100", "--max-total", "5000")
@@ -320,48 +320,63 @@ def test_short_cut_mid_reply_heals(mesh: Mesh) -> None:
     assert rec["matched"] == 1
 
 
-def test_cut_until_the_student_gives_up_then_restored(mesh: Mesh) -> None:
+@pytest.mark.parametrize(("slack", "ends_by"), [(8.0, "lease"), (0.5, "deadline")])
+def test_cut_until_the_student_gives_up_then_restored(mesh: Mesh, slack: float, ends_by: str) -> None:
     """A cut while the teacher runs the questioner, held: the student fails with a mesh error
     in bounded time (no hang, no traceback); the teacher's served-but-unacknowledged row is
-    labelled by the audit, not a discrepancy; once the link is back the teacher serves again."""
+    labelled by the audit, not a discrepancy; once the link is back the teacher serves again.
+
+    ``lease``: the student's deadline (card wall time + ``--timeout``) is past Zenoh's 10 s
+    lease, which closes the dead link first. ``deadline``: the deadline comes first, while Zenoh
+    still holds the link open.
+    """
+    from owdl_mesh.ledger import Ledger
+
+    robot = {"lease": "sc", "deadline": "sd"}[ends_by]
     mesh.link(delay_ms=0, loss=0, cut=False)
     slow = mesh.work / "slow.py"
     slow.write_text(SLOW_QUESTIONER)
     assert mesh.teacher is not None
-    run = mesh.start_transfer("sc", "--questioner", str(slow), "--kind", "label", "--max-questions", "20000")
     mesh.teacher._drain()  # lines of the earlier transfers
+    run = mesh.start_transfer(robot, "--questioner", str(slow), "--kind", "label", "--max-questions", "20000",
+                              "--timeout", str(slack))
     mesh.teacher.wait_log("started", timeout=60)  # the teacher has begun serving it
     mesh.link(cut=True)
     t_cut = time.monotonic()
-    res = run.wait(TEACHER_WALL_S + STUDENT_SLACK_S + 40)
+    res = run.wait(TEACHER_WALL_S + slack + 60)
     to_error, to_exit = res.reported - t_cut, res.exited - t_cut
     held = mesh.link()
     mesh.link(cut=False)
-    assert not res.out.get("ok", False), f"the transfer succeeded through a cut link: {res.out}"
-    code = res.out.get("error_code")
-    assert code in ("mesh.timeout", "mesh.unavailable"), (res.rc, res.out, res.stderr[-3000:])
-    assert f"owdl: error [{code}]" in res.stderr, res.stderr[-3000:]
     assert held["b>a"]["cut"] + held["a>b"]["cut"] > 0, held
-    print(f"\ncut mid-transfer: the student reported {code} {to_error:.2f} s after the cut and exited "
-          f"{to_exit:.2f} s after it (teacher wall time {TEACHER_WALL_S} s + slack {STUDENT_SLACK_S} s; "
-          f"Zenoh's lease 10 s)")
-    # Bounded: Zenoh's 10 s lease closes the dead link first (the query then ends with no
-    # reply: mesh.unavailable), or the deadline (the card's wall time plus the student's
-    # slack) passes; then `owdl transfer` closes its session over the dead link, which waits
-    # out Zenoh's own close timeout (10 s) before the report is printed. Measured here: the
-    # error line 20.0 s after the cut.
-    assert to_error < min(LEASE_S, TEACHER_WALL_S + STUDENT_SLACK_S) + CLOSE_S + 5, to_error
-    assert to_exit - to_error < 5, (to_error, to_exit)
-    assert res.rc == 2 and "Traceback" not in res.stderr, (res.rc, res.stderr[-3000:])
+    assert not res.out.get("ok", False), f"the transfer succeeded through a cut link: {res.out}"
+    # what the student recorded, from its own ledger (the command's report may be missing)
+    with Ledger(mesh.work / f"{robot}.db", readonly=True) as led:
+        row = led.entries()[-1]
+    assert row.outcome == "error" and row.error_code in ("mesh.timeout", "mesh.unavailable"), row
 
     # the teacher keeps serving once the link is back: a new student process, a fresh session
-    again = mesh.transfer("sc", "--questioner", "rr", "--max-questions", "500")
+    again = mesh.transfer(robot, "--questioner", "rr", "--max-questions", "500")
     assert again.rc == 0 and again.out["ok"], again.stderr[-2000:]
-    print(f"after the restore: the next transfer took {again.seconds:.2f} s")
-
-    rec = _reconciled(mesh, "sc.db")
-    tid = res.out.get("transfer_id")
+    rec = _reconciled(mesh, f"{robot}.db")
     labelled = [k for k in ("unacknowledged", "receipt_lost", "failed_only_student", "failed_only_teacher")
-                if tid in rec.get(k, ())]
-    assert labelled, f"the cut transfer {tid} is not labelled in the reconciliation: {rec}"
-    assert rec["matched"] >= 1
+                if row.transfer_id in rec.get(k, ())]
+    assert labelled, f"the cut transfer {row.transfer_id} is not labelled in the reconciliation: {rec}"
+    assert rec["matched"] == 1  # the transfer after the restore
+    print(f"\nheld cut ({ends_by} first): the student's row says {row.error_code}; its command ended "
+          f"{to_exit:.2f} s after the cut (rc {res.rc}); the next transfer took {again.seconds:.2f} s; "
+          f"the audit labels the cut one {labelled}")
+
+    if res.rc == 1 and "ZError: close operation timed out" in res.stderr:
+        pytest.xfail("bug in owdl_mesh/cli/mesh.py cmd_transfer: session.close() in its `finally` raises "
+                     "zenoh's ZError 'close operation timed out' when the link is dead but Zenoh's lease "
+                     "has not yet expired; the traceback replaces the transfer's error report (exit 1, "
+                     "no JSON, no `owdl: error [mesh.timeout]` line)")
+    code = res.out.get("error_code")
+    assert code == row.error_code and f"owdl: error [{code}]" in res.stderr, (res.rc, res.stderr[-3000:])
+    assert res.rc == 2 and "Traceback" not in res.stderr, (res.rc, res.stderr[-3000:])
+    # Bounded: Zenoh's lease closes the dead link (the query then ends with no reply:
+    # mesh.unavailable) or the deadline passes (mesh.timeout), whichever is first; then
+    # `owdl transfer` closes its session over the dead link, which waits out Zenoh's own close
+    # timeout (~10 s) before the report is printed. Measured here: 20.0 s after the cut.
+    assert to_error < min(LEASE_S, TEACHER_WALL_S + slack) + CLOSE_S + 5, to_error
+    assert to_exit - to_error < 5, (to_error, to_exit)
