@@ -159,3 +159,17 @@ def test_a_keeper_killed_first_takes_its_questioner_along():
             time.sleep(0.01)
         assert state in (b"Z", b"X", b"gone")
         child.kill()
+
+
+def test_the_cpu_rlimit_still_ends_pid_1(teacher):
+    # as a namespace's init the questioner ignores RLIMIT_CPU's soft SIGXCPU; the hard limit
+    # (one second later) kills it, and that is still a timeout. The watchdog is set far
+    # away (20 s) so the 1 s rlimit of the pool's children is what ends it.
+    spin = QuestionerProgram(name="s", source="NAME = 's'\nACCEPTS = ('probs',)\n\n\n"
+                             "def run(teacher, rng):\n    while True:\n        pass\n",
+                             accepts=("probs",), uses_replay=False, origin="test:spin")
+    with SandboxRunner(pool_size=1, config=SandboxConfig(memory_mb=BUDGET.memory_mb, cpu_s=1)) as r:
+        assert r.pool.wait_full(60)
+        res = r.run(spin, teacher, BUDGET.replace(think_time_s=20.0, wall_time_s=30.0))
+    assert res.extra["start"] == "warm" and "pidns" in res.layers
+    assert res.error_code == "sandbox.timeout" and res.extra["exit"] == -9, (res.error_message, res.extra)
