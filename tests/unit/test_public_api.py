@@ -70,6 +70,7 @@ PINNED: dict[str, list[str]] = {
         'encode_result', 'error_frame', 'load_policy', 'new_transfer_id', 'run_transfer',
         'transfer_body',
     ],
+    "owdl_mesh.testing": [],
     "owdl_mesh.transfer": [
         'Budget', 'CODECS', 'Card', 'Codec', 'InProcessRunner', 'KINDS', 'KIND_RICHNESS',
         'QuestionRecord', 'QuestionerProgram', 'Runner', 'SampleSet', 'TeacherHandle',
