@@ -314,7 +314,8 @@ class SandboxRunner:
             x = _array(msg["x"], "ask.x", dtypes={"<f4"}, shape=(None, n_inputs))
             work.ask(int(x.shape[0]))
             try:
-                y = record.ask(x)
+                with np.errstate(all="ignore"):  # any localizer: no numpy warnings (host paths)
+                    y = record.ask(x)            # on the teacher's stderr; bad answers → data
             except (BudgetExceeded, DataError) as exc:
                 child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
                 return None
@@ -324,7 +325,8 @@ class SandboxRunner:
         if t == "replay":
             _keys(msg, {"t", "cls", "n"})
             try:
-                ids, x, y = record.replay(msg["cls"], msg["n"])
+                with np.errstate(all="ignore"):
+                    ids, x, y = record.replay(msg["cls"], msg["n"])
             except (KindUnavailable, SelectionError) as exc:
                 child.send({"t": "refused", "code": exc.code, "message": str(exc)}, deadline)
                 return None
