@@ -754,6 +754,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     summary["transfer_id"] = result.extra.get("transfer_id")
     summary["ledger_error"] = result.extra.get("ledger_error")
     if result.ok and args.out and result.samples is not None:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # e.g. runs/two_terminals/
         Path(args.out).write_bytes(result.samples.encode(args.codec))
         summary["out"] = args.out
     if args.format == "json":
