@@ -89,3 +89,16 @@ def test_zenoh_messages_lose_their_rust_source_paths():
                                   "pick another --listen (-l)")
     other = "cannot open zenoh session: Invalid endpoint at /root/.cargo/x/src/endpoint.rs:12."
     assert zenoh_message(other) == "cannot open zenoh session: Invalid endpoint"
+
+
+def test_transfer_out_makes_its_folder(tmp_path):
+    """The two-terminal recipe writes under runs/two_terminals/: --out made no folder."""
+    from mesh_peers import FLEET, TeacherProcess, endpoint
+
+    port = free_port()
+    with TeacherProcess("t1", port, tmp_path / "t1.db"):
+        r = _owdl(["transfer", "--from", "t1", "--fleet", FLEET, "--robot", "s1", "--questioner", "rr",
+                   "--max-per-class", "2", "--max-questions", "200", "--out", "runs/x/samples.owdl",
+                   "-e", endpoint(port), "--no-multicast-scouting"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "runs" / "x" / "samples.owdl").stat().st_size > 0
