@@ -13,7 +13,8 @@ Modules: :mod:`.runner` (the host's conversation with a child), :mod:`.process` 
 child process, host side), :mod:`.pool` (children started ahead of time), :mod:`.reaper`
 (reaping killed children off the transfer's path), :mod:`.config` (the sandbox's limits),
 :mod:`.child` (the program the child runs), :mod:`.lockdown` and :mod:`.seccomp` (what the
-child installs on itself), :mod:`.frames` (the framing).
+child installs on itself), :mod:`.trap` (the SIGSYS report that names a forbidden call) and
+:mod:`.syscalls` (their names), :mod:`.frames` (the framing).
 
 Exports are resolved lazily: the child imports :mod:`.lockdown` and :mod:`.frames` from
 this package and must not pay for (or be handed) the host's subprocess and thread machinery.
