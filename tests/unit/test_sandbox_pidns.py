@@ -119,8 +119,12 @@ def test_kill_timeouts_pool_and_reaper_leave_no_process(teacher):
 
 
 def test_killing_an_idle_child_kills_and_reaps_both_processes():
+    with open("/proc/self/mountinfo") as f:
+        mounts = f.read()
     with SandboxPool(0) as pool:
         child = pool.start_child()
+        with open("/proc/self/mountinfo") as f:  # the /proc remount stayed in the child's
+            assert f.read() == mounts           # mount namespace (made private first)
         qpid, keeper = child.pid, child.proc.pid
         assert qpid != keeper and "pidns" in child.layers
         with open(f"/proc/{qpid}/status") as f:
