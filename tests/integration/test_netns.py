@@ -194,6 +194,7 @@ def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mesh]:
     m = Mesh(tag, ns, str(work / "netem.sock"), work)
     relay: subprocess.Popen[str] | None = None
     made: list[str] = []
+    logs = {k: open(work / f"{k}.log", "w") for k in ("relay", "router")}  # closed in the finally
     try:
         for name in ns.values():
             done = _ip("netns", "add", name, check=False)
@@ -212,15 +213,17 @@ def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mesh]:
         relay = subprocess.Popen([sys.executable, "-m", "owdl_mesh.testing.netem", "link",
                                   "--a", f"{ns['s']}:{STUDENT}", "--b", f"{ns['r']}:{ROUTER_S}",
                                   "--dev-a", f"ow{short}a", "--dev-b", f"ow{short}b", "--seed", "13",
-                                  "--control", m.control], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  "--control", m.control], stdout=subprocess.PIPE, stderr=logs["relay"],
                                  text=True)
         line = relay.stdout.readline() if relay.stdout else ""
         if not line.startswith("{"):
-            err = relay.stderr.read() if relay.stderr else ""
+            relay.wait(timeout=30)
+            err = (work / "relay.log").read_text()
             pytest.skip(f"cannot set up the TUN relay: {err.strip() or line!r}")
+        # stderr to files, never an unread pipe (a full one would stall the process)
         router = subprocess.Popen(["ip", "netns", "exec", ns["r"], *OWDL, "router", "-l", f"tcp/0.0.0.0:{PORT}",
                                    "--no-multicast-scouting"], cwd=work, stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True)
+                                  stderr=logs["router"], text=True)
         m.procs.append(router)
         ready = router.stdout.readline() if router.stdout else ""
         assert ready.startswith("{") and json.loads(ready)["role"] == "router", ready
@@ -252,11 +255,12 @@ def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mesh]:
             except subprocess.TimeoutExpired:
                 relay.kill()
                 relay.wait(timeout=15)
-            for s in (relay.stdout, relay.stderr):
-                if s is not None:
-                    s.close()
+            if relay.stdout is not None:
+                relay.stdout.close()
         for name in made:
             _ip("netns", "del", name, check=False)
+        for f in logs.values():
+            f.close()
 
 
 def _reconciled(m: Mesh, student_db: str) -> dict[str, Any]:
