@@ -478,17 +478,7 @@ class ChildProcess:
         if self._state != "live":
             return self.returncode
         if self.returncode is None:
-            try:
-                # the questioner itself: its keeper reaps it and dies the same way (a keeper
-                # killed first would leave the questioner to be reaped by someone else)
-                signal.pidfd_send_signal(self._qpidfd if self._qpidfd >= 0 else self.pidfd,
-                                         signal.SIGKILL)
-                self.killed_by_host = True
-            except ProcessLookupError:
-                pass
-            except OSError as exc:
-                if exc.errno != errno.ESRCH:
-                    raise
+            self.send_kill()
             if not wait:
                 try:
                     self._drain_stderr()
@@ -500,6 +490,23 @@ class ChildProcess:
             self.returncode = self.wait_keeper()
         self._close()
         return self.returncode
+
+    def send_kill(self) -> None:
+        """SIGKILL the questioner's process and nothing more (no wait, no close): safe from
+        another thread while the owner waits on the child, which then sees it die.
+
+        With ``pidns`` that is the questioner itself: its keeper reaps it and dies the same
+        way (a keeper killed first would leave the questioner to be reaped by someone else).
+        """
+        try:
+            signal.pidfd_send_signal(self._qpidfd if self._qpidfd >= 0 else self.pidfd,
+                                     signal.SIGKILL)
+            self.killed_by_host = True
+        except ProcessLookupError:
+            pass
+        except OSError as exc:
+            if exc.errno not in (errno.ESRCH, errno.EBADF):
+                raise
 
     def wait_keeper(self, timeout: float = 10.0) -> int:
         """Reap the started process; a keeper that outlives its questioner by ``timeout``

@@ -527,11 +527,7 @@ class _CancelWatch:
                 if self._done:
                     return
                 if fired:
-                    fd = getattr(self._child, "_qpidfd", -1)
-                    try:
-                        signal.pidfd_send_signal(fd if fd >= 0 else self._child.pidfd, signal.SIGKILL)
-                    except OSError:  # already gone
-                        pass
+                    self._child.send_kill()  # the questioner itself (pidns), never its keeper
                     return
 
     def end(self) -> None:
