@@ -21,8 +21,9 @@ What it emulates, per direction and independently: a fixed one-way delay (``dela
 Bernoulli loss (``loss``, per packet), a cut (every packet dropped, those queued included) and a
 queue limit (``queue_limit`` packets waiting out their delay; past it, tail drop, like netem's
 ``limit``). What it does not: jitter, reordering, duplication, corruption, bandwidth limits; and
-it adds its own cost, a few tens of microseconds per packet in CPython (a few thousand packets
-per second on a busy core), which is noise beside a 50 ms delay but not beside a fast LAN.
+it adds its own cost, about 10 µs per packet in CPython (a clean link carried 4 MB, ~5,400
+packets both ways, in 0.04 s on an idle core here), noise beside a 50 ms delay but not beside
+a fast LAN; on a busy box it competes for CPU with the peers it carries.
 
 Controlled at run time through :meth:`TunLink.set`, or, from another process, through a Unix
 socket (:func:`serve_control` / :func:`control`; one JSON object per line each way).
