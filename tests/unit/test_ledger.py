@@ -256,7 +256,7 @@ def test_an_empty_student_ledger_does_not_reconcile_ok(tmp_path, capsys):
     assert "--student-id" in capsys.readouterr().err
     assert main([*args, "--student-id", "s1"]) == 2
     io = capsys.readouterr()
-    assert "3 only on the teacher" in io.err
+    assert "3 acknowledged deliveries only on the teacher" in io.err
     assert "failed transfers only the teacher recorded (not a discrepancy): r" in io.out
 
 
