@@ -381,6 +381,6 @@ def test_cut_until_the_student_gives_up_then_restored(mesh: Mesh, slack: float, 
     # Bounded: Zenoh's lease closes the dead link (the query then ends with no reply:
     # mesh.unavailable) or the deadline passes (mesh.timeout), whichever is first; then
     # `owdl transfer` closes its session over the dead link, which waits out Zenoh's own close
-    # timeout (~10 s) before the report is printed. Measured here: 20.0 s after the cut.
-    assert to_error < min(LEASE_S, TEACHER_WALL_S + slack) + CLOSE_S + 5, to_error
-    assert to_exit - to_error < 5, (to_error, to_exit)
+    # timeout (~10 s); today the report is printed after that close. Measured here: the error
+    # line and the exit 20.0–20.2 s after the cut (lease first).
+    assert to_error <= to_exit < min(LEASE_S, TEACHER_WALL_S + slack) + CLOSE_S + 8, (to_error, to_exit)
