@@ -219,6 +219,19 @@ def open_cli_session(options: Any) -> Any:
         raise ConfigError(zenoh_message(str(exc))) from None
 
 
+def close_session(session: Any) -> None:
+    """Close a command's Zenoh session; a close that fails is a warning, not a traceback.
+
+    Over a dead link whose lease has not lapsed, zenoh's ``close`` raises ``ZError: close
+    operation timed out``; raised from a ``finally`` it replaced the command's own report
+    (``owdl transfer`` exited 1 with a traceback instead of 2 with its error line and JSON).
+    """
+    try:
+        session.close()
+    except Exception as exc:  # zenoh raises its own ZError type
+        _log(f"owdl: warning: closing the zenoh session failed: {zenoh_message(str(exc))}")
+
+
 _IN_USE = re.compile(r"bound to (?P<ep>[a-z]+/\S+?): \[.*?(?:Address already in use|os error 98)", re.S)
 _RUST_PLACE = re.compile(r"\s+at /\S+\.rs:\d+\.?")
 
@@ -322,7 +335,7 @@ def cmd_teacher(args: argparse.Namespace) -> int:
             stop.wait()
             _log(f"owdl: teacher {args.robot} stopping ({peer.stats})")
     finally:
-        session.close()
+        close_session(session)
         ledger.close()
         close = getattr(runner, "close", None)
         if close is not None:
@@ -626,7 +639,7 @@ def cmd_student(args: argparse.Namespace) -> int:
     finally:
         if serving is not None:
             serving.close()
-        session.close()
+        close_session(session)
         ledger.close()
     return _report_student(args, stage0, reports, saved)
 
@@ -681,7 +694,7 @@ def cmd_router(args: argparse.Namespace) -> int:
         _log("owdl: router running (Ctrl-C to stop)")
         stop.wait()
     finally:
-        session.close()
+        close_session(session)
     return 0
 
 
@@ -701,7 +714,7 @@ def cmd_peers(args: argparse.Namespace) -> int:
             except OwdlError as exc:
                 rows.append({"robot": r, "error": f"[{exc.code}] {exc}"})
     finally:
-        session.close()
+        close_session(session)
     if args.format == "json":
         print(json.dumps({"fleet": args.fleet, "peers": rows}))
         return 0
@@ -747,7 +760,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         result = link.transfer(program, budget, seed=args.seed, params=params or None,
                                codec=args.codec)
     finally:
-        session.close()
+        close_session(session)
         if ledger is not None:
             ledger.close()
     summary = result.summary()

@@ -274,7 +274,10 @@ def test_a_student_becomes_a_teacher_with_its_lineage_on_the_card(tmp_path):
     assert r.ok and "seccomp" in r.layers  # a stranger's questioner runs in the sandbox
     assert len(r.samples) > 0  # (which places a random question lands on is this toy model's business)
     with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:  # both roles, one book
-        assert [(e.role, e.teacher_id) for e in led.entries()] == [("student", "ta"), ("teacher", "s")]
+        rows = [(e.role, e.teacher_id) for e in led.entries()]
+    # the teacher's rows of one transfer: served, then delivered once the receipt came
+    assert [r for r in rows if r[0] == "student"] == [("student", "ta")]
+    assert rows[0] == ("student", "ta") and set(rows[1:]) == {("teacher", "s")}, rows
 
 
 def test_a_following_student_serves_and_reserves_after_each_stage(tmp_path):

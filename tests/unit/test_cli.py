@@ -119,3 +119,17 @@ def test_every_option_of_every_command_has_help_and_shows_its_default():
                 no_default.append(f"{path} {name}")
     assert not missing, missing
     assert not no_default, no_default
+
+
+def test_a_session_that_fails_to_close_is_a_warning_not_a_traceback(capsys):
+    """Over a dead link zenoh's close raises 'close operation timed out'; raised from a
+    command's `finally` it replaced the command's own report (owdl transfer: exit 1)."""
+    from owdl_mesh.cli.mesh import close_session
+
+    class DeadLink:
+        def close(self):
+            raise RuntimeError("close operation timed out at /root/.cargo/x/src/session.rs:12.")
+
+    close_session(DeadLink())
+    err = capsys.readouterr().err
+    assert err.strip() == "owdl: warning: closing the zenoh session failed: close operation timed out"
