@@ -170,8 +170,8 @@ def leaves_no_empty_ledger(cmd: Callable[[argparse.Namespace], int], *,
     ``<robot>.ledger.db``; ``owdl transfer`` keeps one only when asked). When the handler
     raises (a port in use, an unreachable teacher, a bad flag found late, Ctrl-C), its
     ledger file did not exist before it started and it holds no row, the file (with its
-    ``-wal``/``-shm``) is removed. A ledger with rows, or one
-    that was there already, is always kept: it is evidence.
+    ``-wal``/``-shm``) is removed. A ledger with rows, or one that was there already, is
+    always kept: it is evidence.
     """
     @functools.wraps(cmd)
     def run(args: argparse.Namespace) -> int:
