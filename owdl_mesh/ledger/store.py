@@ -386,10 +386,14 @@ class Ledger:
                     seq = cur.lastrowid
                     self._db.execute("INSERT OR IGNORE INTO meta (key, value) "
                                      "VALUES ('robot', ?)", (entry.robot_id,))
-                    self._db.execute(
-                        "INSERT INTO meta (key, value) VALUES ('rows', "
-                        "(SELECT COUNT(*) FROM transfers)), ('head', ?) ON CONFLICT (key) "
-                        "DO UPDATE SET value = excluded.value", (h,))
+                    # the row count moves by one: counting the table on every append read
+                    # every page (O(rows) per append, and a page cache that grew with it)
+                    if self._db.execute("UPDATE meta SET value = CAST(value AS INTEGER) + 1 "
+                                        "WHERE key = 'rows'").rowcount == 0:
+                        self._db.execute("INSERT INTO meta (key, value) VALUES ('rows', "
+                                         "(SELECT COUNT(*) FROM transfers))")
+                    self._db.execute("INSERT INTO meta (key, value) VALUES ('head', ?) "
+                                     "ON CONFLICT (key) DO UPDATE SET value = excluded.value", (h,))
                     self._db.execute("COMMIT")
                 except BaseException:
                     # SQLite has already rolled back after SQLITE_FULL/IOERR; a ROLLBACK then
