@@ -23,6 +23,7 @@ undecodable frame                              :class:`DecodeError` / ``wire.*``
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Iterable
@@ -55,12 +56,15 @@ from owdl_mesh.service.envelope import (
     decode_frame,
     encode_request,
 )
+from owdl_mesh.service.inbox import Inbox, purchase_key
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
 
 __all__ = ["Discovery", "MeshClient", "ZenohTeacher", "alive_robots"]
+
+log = logging.getLogger("owdl_mesh.mesh.student")
 
 
 class Discovery:
@@ -265,17 +269,22 @@ class ZenohTeacher:
     ledger: the student's ledger; every transfer attempt is appended.
     retry: how transfers the teacher could not take (busy, unreachable, timed out) are
         retried (:class:`~owdl_mesh.service.client.RetryPolicy`; ``NO_RETRY`` for one try).
+    inbox: keeps every delivered sample set on disk until :meth:`Inbox.forget`; a transfer
+        whose purchase is already there (delivered, not yet learned: a restart) is answered
+        from it without asking the teacher (:mod:`owdl_mesh.service.inbox`).
     """
 
     def __init__(self, session: Any, fleet: str, robot_id: str, *, requester: str,
                  timeout: float = 30.0, ledger: Ledger | None = None,
-                 bind_requester: bool = True, retry: RetryPolicy | None = None) -> None:
+                 bind_requester: bool = True, retry: RetryPolicy | None = None,
+                 inbox: Inbox | None = None) -> None:
         self._robot_id = keys.check_id(robot_id, "robot id")
         self.client = MeshClient(session, fleet, requester, timeout=timeout,
                                  bind_requester=bind_requester)
         self.timeout = float(timeout)
         self.ledger = ledger
         self.retry = RetryPolicy() if retry is None else retry
+        self.inbox = inbox
         self._card: Card | None = None
 
     @property
@@ -317,6 +326,21 @@ class ZenohTeacher:
         wall = budget.wall_time_s if card is None else min(budget.wall_time_s, card.caps.wall_time_s)
         wait = wall + self.timeout
         features = card.features if card is not None else ()
+        keep = None
+        if self.inbox is not None and card is not None:
+            inbox = self.inbox
+            key = purchase_key(teacher=self._robot_id, card_digest=card.digest(),
+                               questioner_sha256=program.sha256, budget=budget, params=params,
+                               codec=codec)
+            kept = inbox.take(key)
+            if kept is not None:
+                log.info("student %s: %s's delivery %s is in the inbox (not learned before a "
+                         "restart); using it instead of buying again", self.client.requester,
+                         self._robot_id, kept.extra["transfer_id"])
+                return kept
+
+            def keep(result: TransferResult) -> None:
+                inbox.put(key, result, teacher=self._robot_id)
 
         def send(body: dict[str, Any]) -> Any:
             return self.client.request(self._robot_id, "transfer", body, timeout=wait,
@@ -331,4 +355,4 @@ class ZenohTeacher:
                             teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
                             ledger=self.ledger, student=self.client.requester, retry=self.retry,
                             deadline_s=wait if "deadline" in features else None,
-                            receipt=receipt if "receipt" in features else None)
+                            receipt=receipt if "receipt" in features else None, keep=keep)

@@ -24,6 +24,7 @@ from owdl_mesh.service.envelope import (
     encode_result,
     error_frame,
 )
+from owdl_mesh.service.inbox import Inbox
 from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.service.policy import (
     AllowList,
@@ -54,5 +55,5 @@ __all__ = [
     "AllowList", "RequireBound", "LocalizeRows", "PerTransfer", "Window",
     "Request", "Assembler", "decode_request", "encode_request", "encode_result", "error_frame",
     "decode_frame", "MAX_REQUEST_BYTES", "CHUNK_BYTES",
-    "new_transfer_id", "transfer_body", "run_transfer",
+    "new_transfer_id", "transfer_body", "run_transfer", "Inbox",
 ]

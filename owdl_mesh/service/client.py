@@ -144,7 +144,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  codec: str = "plain", teacher: str, n_inputs: Callable[[], int],
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
                  sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
-                 receipt: SendReceipt | None = None) -> TransferResult:
+                 receipt: SendReceipt | None = None,
+                 keep: Callable[[TransferResult], None] | None = None) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
     ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
@@ -165,13 +166,15 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     sha256; ``extra["receipt"]`` is then ``"acknowledged"`` or why it is not (the samples
     are kept either way; the teacher's row stays "sent, not acknowledged"). No receipt is
     sent for samples the student could not record. ``deadline_s`` goes into the request
-    (the teacher's ``deadline`` feature).
+    (the teacher's ``deadline`` feature). ``keep`` is called with a delivered result before
+    anything is recorded (an :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples on
+    disk there); if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
     """
     rng = random.Random()
     for attempt in range(1, retry.attempts + 1):
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
-                          deadline_s=deadline_s)
+                          deadline_s=deadline_s, keep=keep)
         result.extra["attempts"] = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
@@ -208,7 +211,8 @@ def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,
 def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
-             student: str, deadline_s: float | None) -> TransferResult:
+             student: str, deadline_s: float | None,
+             keep: Callable[[TransferResult], None] | None = None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
                          codec=codec, deadline_s=deadline_s)
@@ -227,6 +231,13 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
     result.extra["transfer_id"] = transfer_id
     if result.ok:
         faults.point("student.before_ledger")
+        if keep is not None:
+            try:
+                keep(result)
+            except (OSError, OwdlError) as exc:
+                log.warning("student %s: could not keep transfer %s on disk: %s", student,
+                            transfer_id, exc)
+                result.extra["keep_error"] = str(exc)
     if ledger is not None:
         try:
             ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,

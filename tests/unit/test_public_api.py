@@ -63,7 +63,7 @@ PINNED: dict[str, list[str]] = {
     ],
     "owdl_mesh.service": [
         'AllowList', 'Assembler', 'BudgetPolicy', 'CHUNK_BYTES', 'CallNext', 'Context',
-        'Handler', 'LocalTeacher', 'LocalizeReply', 'LocalizeRows', 'MAX_REQUEST_BYTES',
+        'Handler', 'Inbox', 'LocalTeacher', 'LocalizeReply', 'LocalizeRows', 'MAX_REQUEST_BYTES',
         'Mod', 'PerTransfer', 'PolicyConfig', 'Reply', 'Request', 'RequesterLimits',
         'RequireBound', 'TeacherService', 'TransferCaps', 'TransferReply', 'Usage',
         'Window', 'compose', 'decode_frame', 'decode_request', 'encode_request',
