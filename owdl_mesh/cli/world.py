@@ -119,7 +119,7 @@ def _not_built(args: argparse.Namespace, cfg: WorldConfig) -> str:
     have = [e.get("preset") or f"custom {e['cache_key']}" for e in cached_worlds(args.cache_dir)]
     cached = (f"cached: {', '.join(have)} (`owdl world info` lists them)" if have
               else "nothing is cached there yet")
-    return (f"world {cfg.cache_key()} ({what}) is not built in {cache_root(args.cache_dir)}; "
+    return (f"world {cfg.cache_key()} ({what}) is not built yet in {cache_root(args.cache_dir)}; "
             f"build it with `{_build_command(args)}`; {cached}")
 
 

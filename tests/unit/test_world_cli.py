@@ -43,7 +43,7 @@ def test_info_lists_in_json(cache, capsys):
 def test_a_world_not_built_names_its_preset_the_command_and_what_is_cached(cache, capsys):
     assert main(["world", "info", "--preset", "quick", "--cache-dir", str(cache)]) == 2
     err = capsys.readouterr().err
-    assert f"world {WorldConfig.quick().cache_key()} (preset 'quick') is not built in {cache}" in err
+    assert f"world {WorldConfig.quick().cache_key()} (preset 'quick') is not built yet in {cache}" in err
     assert f"`owdl world build --preset quick --cache-dir {cache}`" in err
     assert "cached: tiny" in err
 
