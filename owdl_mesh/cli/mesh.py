@@ -54,7 +54,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="run questioners in this process (trusted code only; default: sandbox)")
     t.add_argument("--sandbox-pool", type=int, default=1, metavar="N",
                    help="sandbox children kept started, so a transfer skips the cold start")
-    t.add_argument("--transfer-workers", type=int, default=1, help="transfers served at once")
+    t.add_argument("--transfer-workers", type=int, default=2,
+                   help="transfers served at once (each questioner in its own sandbox child)")
+    t.add_argument("--receipt-window", type=float, default=60.0, metavar="SECONDS",
+                   help="how long a sent reply waits for the student's delivery receipt before "
+                   "the ledger records it abandoned (docs/protocol.md §4.6)")
     t.add_argument("--localize-workers", type=int, default=2, help="threads answering localize queries")
     add_zenoh_arguments(t)
     t.set_defaults(func=leaves_no_empty_ledger(cmd_teacher))
@@ -83,7 +87,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                                    "that declare a 'prior' parameter (lookalike)")
     s.add_argument("--checkpoints", help="also keep every stage's model as DIR/stage-<i>.pt")
     s.add_argument("--out", help="where the student's latest model is written after every stage "
-                   "that learned (atomically; default <robot>.latest.pt)")
+                   "that learned (atomically; default <robot>.latest.pt); samples received "
+                   "but not yet learned wait in OUT.inbox/, so a restart does not buy them again")
     s.add_argument("--no-save", action="store_true", help="keep nothing (no --out file)")
     s.add_argument("--serve", action="store_true",
                    help="after learning, serve the learned model as a teacher (same robot id, same "
@@ -326,7 +331,8 @@ def cmd_teacher(args: argparse.Namespace) -> int:
                            model=TeacherModel(loc, replay), caps=caps, runner=runner,
                            classes=None if args.hide_classes else classes, middlewares=[policy],
                            ledger=ledger, transfer_workers=args.transfer_workers,
-                           localize_workers=args.localize_workers)
+                           localize_workers=args.localize_workers,
+                           receipt_window_s=args.receipt_window)
         with peer:
             _ready(role="teacher", robot=args.robot, fleet=args.fleet, zid=str(session.info.zid()),
                    kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())))
@@ -378,7 +384,7 @@ def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any
 
 def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argparse.Namespace,
             ledger: Any, candidates: list[Any], excluded: set[str], stop: threading.Event,
-            on_learned: Callable[[], None] | None = None) -> list[Any]:
+            on_learned: Callable[[], None] | None = None, inbox: Any = None) -> list[Any]:
     """``owdl peer student --follow``: meet ``first``, then every teacher that appears later,
     once per card (the model's lineage says which cards it learned from, so a restarted
     student does not buy them again), until ``stop`` is set. ``on_learned()`` is called
@@ -423,7 +429,8 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
         if not appeared or stop.is_set():
             continue
         links = {t: ZenohTeacher(session, args.fleet, t, requester=args.robot, timeout=args.timeout,
-                                 ledger=ledger, retry=_retry(args)) for t in appeared}
+                                 ledger=ledger, retry=_retry(args), inbox=inbox)
+                 for t in appeared}
         cards = []
         for t, link in links.items():
             try:
@@ -523,6 +530,7 @@ def cmd_student(args: argparse.Namespace) -> int:
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher
+    from owdl_mesh.service import Inbox
     from owdl_mesh.transfer.budget import Budget
 
     candidates = [load_named(q) for q in args.questioner.split(",") if q]
@@ -559,6 +567,16 @@ def cmd_student(args: argparse.Namespace) -> int:
                     max_total=args.max_per_class * student.n_classes,
                     wall_time_s=600.0, think_time_s=300.0)
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
+    # deliveries kept until the model that learned them is saved (a restart reuses them)
+    inbox = None if out_path is None else Inbox(Path(f"{out_path}.inbox"))
+    if inbox is not None:
+        forgotten = inbox.forget(_learned_ids(student))
+        if forgotten:
+            _log(f"owdl: inbox {inbox.path}: {forgotten} delivery(ies) already learned, dropped")
+        kept = inbox.entries()
+        if kept:
+            _log(f"owdl: inbox {inbox.path}: {len(kept)} delivery(ies) received but not learned "
+                 f"before the last run ended; they are used instead of buying again")
     session = open_cli_session(ZenohOptions.from_args(args))
     serving: _Serving | None = None
     try:
@@ -573,7 +591,8 @@ def cmd_student(args: argparse.Namespace) -> int:
                                 if args.discover > 0 else disc.alive) - excluded)
                 order = _choose(session, args, alive, student.meta.classes, candidates)
             links = [ZenohTeacher(session, args.fleet, t, requester=args.robot,
-                                  timeout=args.timeout, ledger=ledger, retry=_retry(args))
+                                  timeout=args.timeout, ledger=ledger, retry=_retry(args),
+                                  inbox=inbox)
                      for t in order]
 
             def progress(ev: Any) -> None:
@@ -602,6 +621,8 @@ def cmd_student(args: argparse.Namespace) -> int:
                     learner.student.save(out_path)
                     saved[ev.stage] = str(out_path)
                     _log(f"[stage {ev.stage}]   model saved to {out_path}")
+                    if inbox is not None:  # learned and saved: the kept delivery is done
+                        inbox.forget(_learned_ids(learner.student))
 
             if any("prior" in c.params for c in candidates):
                 _log(f"owdl: view prior from {len(own_views[1])} own views in {args.views}"
@@ -635,13 +656,19 @@ def cmd_student(args: argparse.Namespace) -> int:
                         serving.serve(learner.student)
 
                 reports = _follow(learner, links, disc, session, args, ledger, candidates,
-                                  excluded, stop, on_learned=on_learned)
+                                  excluded, stop, on_learned=on_learned, inbox=inbox)
     finally:
         if serving is not None:
             serving.close()
         close_session(session)
         ledger.close()
     return _report_student(args, stage0, reports, saved)
+
+
+def _learned_ids(model: Any) -> list[str]:
+    """Transfer ids the model has learned from (its lineage's stages)."""
+    return [str(st["transfer_id"]) for st in model.meta.extra.get("stages", [])
+            if st.get("transfer_id")]
 
 
 def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
@@ -674,7 +701,16 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
     for st in unrecorded:
         _log(f"owdl: error [ledger]: stage {st['stage']} ({st['teacher']}) is not in the "
              f"student's ledger: {st['ledger_error']}")
-    return 2 if unrecorded else 0
+    # meeting teachers and learning from none of them is a failed command (a student that
+    # moved on past a refusing teacher and learned from the next one is not), unless
+    # following: teachers come and go there, and it ends on a signal
+    stages = out["stages"]
+    nothing = bool(stages) and not args.follow and not any(st["ok"] for st in stages)
+    if nothing:
+        codes = ", ".join(f"{st['teacher']}: {st['error_code']}" for st in stages)
+        _log(printable(f"owdl: error [{stages[-1]['error_code']}]: the student learned from none "
+                       f"of the {len(stages)} teacher(s) it met ({codes}); it was kept unchanged"))
+    return 2 if unrecorded or nothing else 0
 
 
 # -- router / peers / transfer ------------------------------------------------------------

@@ -141,6 +141,8 @@ class TeacherPeer:
     queue_size, per_requester: bounds of each op's :class:`FairQueue`.
     max_request_bytes: requests larger than this are refused before decoding.
     chunk_bytes: bytes of the result document per data frame.
+    receipt_window_s: how long a served reply waits for the student's delivery receipt
+        before the ledger records it ``abandoned`` (:class:`TeacherService`).
     alive_check_s: at most how long :meth:`start` waits for liveliness replies when it
         checks that no other teacher serves ``robot_id`` (seconds; replies from connected
         peers come at once).
@@ -154,7 +156,8 @@ class TeacherPeer:
                  ledger: Ledger | None = None, service: TeacherService | None = None,
                  localize_workers: int = 2, transfer_workers: int = 2, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
-                 chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0) -> None:
+                 chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0,
+                 receipt_window_s: float = 60.0) -> None:
         self.session = session
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
@@ -163,7 +166,8 @@ class TeacherPeer:
                 raise ConfigError("TeacherPeer needs a service, or model, caps and runner")
             service = TeacherService(robot_id, model, caps, runner, k=k, classes=classes,
                                      mods=middlewares, ledger=ledger,
-                                     max_request_bytes=max_request_bytes)
+                                     max_request_bytes=max_request_bytes,
+                                     receipt_window_s=receipt_window_s)
         elif service.robot_id != robot_id:
             raise ConfigError(f"service is robot {service.robot_id!r}, peer is {robot_id!r}")
         self.service = service

@@ -335,3 +335,64 @@ def test_a_following_student_serves_and_reserves_after_each_stage(tmp_path):
         rows = [(e.role, e.teacher_id, e.student_id) for e in led.entries()]
     assert [r[1] for r in rows if r[0] == "student"] == ["ta", "tb"]
     assert {r for r in rows if r[0] == "teacher"} == {("teacher", "s", "next-robot")}
+
+
+def test_a_student_that_learns_from_no_teacher_exits_2_with_the_reason(tmp_path):
+    """It used to exit 0 when its only stage failed (issue 11: lost to mesh.busy, exit 0)."""
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 200, 100, 10), np.repeat([3, 7], 100), seed=0)
+    student.save(tmp_path / "s0.pt")
+    (tmp_path / "deny.toml").write_text("[policy.default]\nsamples_per_window = 0\n")
+    pa = free_port()
+    with TeacherProcess("ta", pa, tmp_path / "ta.db", extra=("--policy", str(tmp_path / "deny.toml"))):
+        r = subprocess.run(
+            [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+             "itest", "--model", str(tmp_path / "s0.pt"), "--teachers", "ta", "--questioner", "rr",
+             "--max-per-class", "5", "--max-questions", "500", "--ledger", str(tmp_path / "s.db"),
+             "--epochs", "1", "--format", "json", "-e", endpoint(pa), "--no-multicast-scouting"],
+            capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "learned from none of the 1 teacher(s) it met (ta: budget.exceeded)" in r.stderr
+    assert json.loads(r.stdout)["stages"][0]["ok"] is False  # the report is still printed
+
+
+@pytest.mark.slow
+def test_a_student_killed_between_delivery_and_learning_does_not_buy_again(tmp_path):
+    """Issue 11: delivered but not learned before a crash used to be bought again."""
+    import os
+    import signal
+
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 200, 100, 10), np.repeat([3, 7], 100), seed=0)
+    student.save(tmp_path / "s0.pt")
+    pa = free_port()
+    cmd = [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s",
+           "--fleet", "itest", "--model", str(tmp_path / "s0.pt"), "--teachers", "ta",
+           "--questioner", "rr", "--max-per-class", "5", "--max-questions", "500", "--ledger",
+           str(tmp_path / "s.db"), "--epochs", "1", "--format", "json", "-e", endpoint(pa),
+           "--no-multicast-scouting"]
+    with TeacherProcess("ta", pa, tmp_path / "ta.db", model="prototype:2:11,19"):
+        # killed right after its receipt was acknowledged: delivered, recorded, not learned
+        died = subprocess.run(cmd, capture_output=True, text=True, timeout=200, cwd=tmp_path,
+                              env=dict(os.environ, OWDL_FAULTS="student.after_receipt=kill"))
+        assert died.returncode == -signal.SIGKILL, died.stderr[-2000:]
+        assert not (tmp_path / "s.latest.pt").exists()
+        assert len(list((tmp_path / "s.latest.pt.inbox").glob("*.owdl"))) == 1
+        again = subprocess.run(cmd, capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "received but not learned" in again.stderr
+    (stage,) = json.loads(again.stdout)["stages"]
+    assert stage["ok"] and stage["bought"] > 0 and (tmp_path / "s.latest.pt").is_file()
+    with Ledger(tmp_path / "ta.db", readonly=True) as ta, Ledger(tmp_path / "s.db", readonly=True) as sl:
+        assert [e.outcome for e in ta.states().values()] == ["delivered"]  # bought once
+        bought = list(sl.states())
+    assert len(bought) == 1
+    learned = MLPLocalizer.load(tmp_path / "s.latest.pt").meta.extra["stages"]
+    assert [st["transfer_id"] for st in learned] == bought
+    assert list((tmp_path / "s.latest.pt.inbox").glob("*.owdl")) == []  # learned: dropped
