@@ -2,7 +2,7 @@
 
 One run, one table. The teacher is a real ``owdl peer teacher`` child process (its own
 interpreter, a Zenoh peer listening on 127.0.0.1, multicast scouting off, the CLI's
-defaults: one transfer worker, a fair queue of 16 with at most 4 per requester) serving a
+defaults: two transfer workers, a fair queue of 16 with at most 4 per requester) serving a
 small numpy prototype localizer. Each student is its own Zenoh session in *client* mode
 connected to the teacher (clients route through the teacher and never mesh with each other,
 so 32 students make 32 links rather than 32² gossip links) and lives in a thread of this
@@ -134,6 +134,7 @@ def _start_teacher(tmp: Path, a: argparse.Namespace) -> tuple[subprocess.Popen, 
            "--max-questions", str(a.questions), "--max-per-class", str(a.per_class),
            "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--format", "json"]
     cmd += ["--unsandboxed"] if a.unsandboxed else ["--sandbox-pool", str(a.sandbox_pool)]
+    cmd += ["--transfer-workers", str(a.transfer_workers)]
     teacher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
     line = teacher.stdout.readline()
@@ -298,6 +299,8 @@ def main() -> None:
                     help="sandbox children the teacher keeps warm (default 2)")
     ap.add_argument("--unsandboxed", action="store_true",
                     help="the teacher runs questioners in its own process")
+    ap.add_argument("--transfer-workers", type=int, default=2,
+                    help="the teacher's transfer workers (owdl peer teacher's default: 2)")
     ap.add_argument("--format", choices=("text", "json"), default="text")
     a = ap.parse_args()
     if a.students < 1 or a.transfers < 1:
@@ -321,12 +324,13 @@ def main() -> None:
         return
     print(f"bench_contention: {a.students} students (Zenoh client sessions, threads of this "
           f"process) × {a.transfers} transfers ({a.questioner}, T′={a.questions}, T={a.per_class}) "
-          f"on one teacher process ({a.model}, runner: {runner}; 1 transfer worker, queue 16, "
+          f"on one teacher process ({a.model}, runner: {runner}; {a.transfer_workers} transfer worker(s), queue 16, "
           f"4 per requester); {meta['cpus']} CPUs, load average {load0[0]:.1f} → {load1[0]:.1f}; "
           f"students' CPU {o['bench_cpu_s']:.1f} s in {o['wall_s']:.1f} s (retry), "
           f"{r['bench_cpu_s']:.1f} s in {r['wall_s']:.1f} s (no retry)")
     print(f"retry policy: {retry.attempts} attempts, {retry.base_s:g} s doubling to {retry.max_s:g} s, "
-          f"jitter ±{retry.jitter:.0%}, on {', '.join(retry.retry_on)}")
+          f"jitter ±{retry.jitter:.0%}, on {', '.join(retry.retry_on)}; mesh.busy retried as the "
+          f"teacher's hint says until {retry.max_busy_wait_s:g} s waited in all")
     print(f"{'row':<24} {'unit':<10} {'retry':>9} {'no retry':>9} {'ratio':>7}  note")
     for name, unit, x, y, note in _table(o, r):
         fmt = (lambda v: f"{v:9.2f}") if isinstance(x, float) or isinstance(y, float) else \

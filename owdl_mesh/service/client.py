@@ -114,6 +114,11 @@ class RetryPolicy:
     attempt is its own transfer id and its own ledger row. A timeout may hide a transfer
     the teacher did serve; its row stays "served" on the teacher and failed on the
     student, which ``owdl audit --against`` lists.
+
+    ``mesh.busy`` refusals cost the teacher almost nothing and say when to come back, so
+    they do not use up ``attempts``: a student refused busy keeps coming back, as the hint
+    says, until it has waited ``max_busy_wait_s`` in all (a fleet waking up together
+    drains one teacher's queue in turns instead of giving up after four refusals).
     """
 
     attempts: int = 4
@@ -123,6 +128,8 @@ class RetryPolicy:
     retry_on: tuple[str, ...] = ("mesh.busy", "mesh.unavailable", "mesh.timeout")
     #: The longest wait a teacher's ``retry_after_s`` hint may ask for.
     max_hint_s: float = 60.0
+    #: How long, in all, a student waits out ``mesh.busy`` refusals of one transfer.
+    max_busy_wait_s: float = 120.0
 
     def __post_init__(self) -> None:
         if self.attempts < 1 or self.base_s < 0 or self.max_s < 0 or not 0 <= self.jitter <= 1:
@@ -171,22 +178,35 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     disk there); if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
     """
     rng = random.Random()
-    for attempt in range(1, retry.attempts + 1):
+    attempt = failures = busy = 0
+    busy_waited = 0.0
+    while True:
+        attempt += 1
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
                           deadline_s=deadline_s, keep=keep)
         result.extra["attempts"] = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
-        if result.ok or result.error_code not in retry.retry_on or attempt == retry.attempts:
+        if result.ok or result.error_code not in retry.retry_on:
             return result
+        is_busy = result.error_code == "mesh.busy"
+        busy += is_busy
+        failures += not is_busy
         # the teacher's hint (how long its queue takes to drain) when it gave one, jittered
         hint = float(result.extra.get("retry_after_s") or 0.0)
-        wait = max(retry.delay(attempt, rng), min(retry.max_hint_s, hint * (1 + retry.jitter * rng.random())))
-        log.warning("student %s: transfer from %s failed [%s] (attempt %d of %d); retrying in "
-                    "%.2f s", student, teacher, result.error_code, attempt, retry.attempts, wait)
+        wait = max(retry.delay(max(1, failures if not is_busy else min(busy, 4)), rng),
+                   min(retry.max_hint_s, hint * (1 + retry.jitter * rng.random())))
+        if retry.attempts == 1 or failures >= retry.attempts or (
+                is_busy and (busy >= retry.attempts and busy_waited + wait > retry.max_busy_wait_s)):
+            return result
+        if is_busy:
+            busy_waited += wait
+        log.warning("student %s: transfer from %s failed [%s] (attempt %d; %s); retrying in "
+                    "%.2f s", student, teacher, result.error_code, attempt,
+                    f"busy {busy}, waited {busy_waited:.1f} of {retry.max_busy_wait_s:g} s"
+                    if is_busy else f"failure {failures} of {retry.attempts}", wait)
         sleep(wait)
-    raise AssertionError("unreachable")  # pragma: no cover - the loop always returns
 
 
 def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,

@@ -289,10 +289,35 @@ def test_a_busy_teachers_drain_hint_sets_the_wait():
         raise Busy("t1: full", detail={"retry_after_s": 3.0})
 
     r = run_transfer(send, load_questioner("rr"), Budget(), teacher="t1", n_inputs=lambda: 100,
-                     ledger=None, student="s1", retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5),
+                     ledger=None, student="s1",
+                     retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5, max_busy_wait_s=10),
                      sleep=waits.append)
     assert not r.ok and r.extra["attempts"] == 3 and r.extra["retry_after_s"] == 3.0
     assert len(waits) == 2 and all(3.0 <= w <= 4.5 for w in waits)
+    # busy refusals do not use up the attempts: the student keeps coming back as told,
+    # until it has waited max_busy_wait_s in all (32 students on one teacher: issue 11)
+    waits.clear()
+    r = run_transfer(send, load_questioner("rr"), Budget(), teacher="t1", n_inputs=lambda: 100,
+                     ledger=None, student="s1",
+                     retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5, max_busy_wait_s=60),
+                     sleep=waits.append)
+    assert not r.ok and r.extra["attempts"] > 3 and sum(waits) <= 60
+    assert r.extra["attempts"] == len(waits) + 1
+
+
+def test_unreachable_teachers_still_use_up_the_attempts():
+    from owdl_mesh.errors import PeerUnavailable
+    from owdl_mesh.service.client import RetryPolicy, run_transfer
+
+    waits = []
+
+    def send(body):
+        raise PeerUnavailable("t1: gone")
+
+    r = run_transfer(send, load_questioner("rr"), Budget(), teacher="t1", n_inputs=lambda: 100,
+                     ledger=None, student="s1", retry=RetryPolicy(attempts=3, base_s=0.5, jitter=0),
+                     sleep=waits.append)
+    assert not r.ok and r.extra["attempts"] == 3 and waits == [0.5, 1.0]
 
 
 # -- delivery receipts and deadlines (issue 11.1) -----------------------------------------
