@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pytest
 
+from owdl_mesh.errors import LedgerError
+
 from mesh_peers import FLEET, endpoint, free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
@@ -88,12 +90,19 @@ def _audit(tmp: Path) -> tuple[int, dict, str]:
 
 
 def _states(tmp: Path, name: str) -> list[str]:
+    from owdl_mesh.errors import LedgerTampered
     from owdl_mesh.ledger import Ledger
 
     path = tmp / name
     if not path.exists():
         return []
-    with Ledger(path, readonly=True) as led:
+    try:
+        led = Ledger(path, readonly=True)
+    except LedgerTampered:
+        raise
+    except LedgerError:  # its writer is creating it this instant (no tables yet)
+        return []
+    with led:
         led.verify()
         return [e.outcome for e in led.states().values()]
 
@@ -164,28 +173,45 @@ def test_a_kill_at_each_step_leaves_ledgers_that_tell_the_truth(tmp_path, fault,
     _serves_again(tmp_path, port)
 
 
+ROUTER_CASES = [
+    # (fault point held while the router dies, in which process, big reply, label)
+    ("teacher.before_ledger", "teacher", False, "unacknowledged"),
+    ("teacher.after_served", "teacher", False, "unacknowledged"),
+    ("teacher.mid_reply", "teacher", True, "unacknowledged"),
+    ("student.before_receipt", "student", False, "receipt_lost"),
+]
+
+
 @pytest.mark.slow
-def test_a_router_killed_while_the_reply_waits_is_labelled_and_the_next_transfer_delivers(tmp_path):
+@pytest.mark.parametrize("fault,who,big,label", ROUTER_CASES, ids=[c[0] for c in ROUTER_CASES])
+def test_a_router_killed_at_each_step_is_labelled_and_the_next_transfer_delivers(tmp_path, fault,
+                                                                                 who, big, label):
     rport = free_port()
     router_args = ["router", "-l", endpoint(rport), "--no-multicast-scouting"]
     router = Proc(router_args, cwd=tmp_path).ready()
     gate = tmp_path / "go"
-    teacher = _teacher(tmp_path, 0, faults=f"teacher.after_served=pause:{gate}", via_router=rport)
+    pause = f"{fault}=pause:{gate}"
+    teacher = _teacher(tmp_path, 0, faults=pause if who == "teacher" else "", via_router=rport)
     try:
-        student = _student(tmp_path, rport, via_router=True)
-        deadline = time.monotonic() + 30
-        while _states(tmp_path, "t1.db") != ["served"]:  # the reply is recorded and held back
-            assert time.monotonic() < deadline, "teacher never served"
+        student = _student(tmp_path, rport, via_router=True, big=big,
+                           faults=pause if who == "student" else "")
+        deadline = time.monotonic() + 60
+        while not _reached(tmp_path, fault, teacher):
+            assert time.monotonic() < deadline, f"never reached {fault}"
             time.sleep(0.1)
         router.stop()  # the only path between the two is gone
+        gate.touch()  # the held process goes on into a dead network
         rc, out, err = student.finish()
-        assert rc == 2 and json.loads(out)["error_code"] in ("mesh.unavailable", "mesh.timeout")
-        gate.touch()  # the teacher sends into the void and keeps serving
+        if who == "student":  # it has the samples; its receipt could not reach the teacher
+            assert rc == 0 and json.loads(out)["receipt"].startswith("failed [mesh."), err[-1500:]
+        else:
+            assert rc == 2 and json.loads(out)["error_code"] in ("mesh.unavailable", "mesh.timeout")
         router = Proc(router_args, cwd=tmp_path).ready()
         rc, rep, err = _audit(tmp_path)
         assert rc == 0, err
-        assert len(rep["reconciliation"]["unacknowledged"]) == 1
-        # the same teacher process, reconnected through the restarted router, delivers
+        assert len(rep["reconciliation"][label]) == 1, json.dumps(rep["reconciliation"])
+        # the same teacher process, reconnected through the restarted router, delivers (the
+        # gate stays open: its fault point is armed for the process's life)
         deadline = time.monotonic() + 40
         while True:
             rc, out, err = _student(tmp_path, rport, via_router=True).finish()
@@ -199,3 +225,27 @@ def test_a_router_killed_while_the_reply_waits_is_labelled_and_the_next_transfer
     finally:
         teacher.stop()
         router.stop()
+
+
+def _reached(tmp: Path, fault: str, teacher: Proc) -> bool:
+    """Whether the transfer is held at ``fault`` (judged from the ledgers it has written)."""
+    t, s = _states(tmp, "t1.db"), _states(tmp, "s1.db")
+    if fault == "teacher.before_ledger":  # the questioner ran; nothing recorded: give it time
+        return _log_has(teacher, "started")
+    if fault == "student.before_receipt":
+        return s == ["delivered"]
+    return t == ["served"]
+
+
+def _log_has(p: Proc, needle: str) -> bool:
+    """Whether the teacher logged ``needle`` (its stderr is read without blocking)."""
+    import select
+
+    buf = getattr(p, "_log", "")
+    while select.select([p.p.stderr], [], [], 0)[0]:
+        line = p.p.stderr.readline()
+        if not line:
+            break
+        buf += line
+    p._log = buf  # type: ignore[attr-defined]
+    return needle in buf
