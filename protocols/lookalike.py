@@ -24,6 +24,12 @@ rankings of that shape and keeps the ones the teacher answers most surely:
    than T near-copies of its extreme. ``spread = 0``: the T best, skipping near-duplicates
    (more than ``max_shared`` of k places in common with a kept one) while others remain.
    ``max_total`` binds class by class in turns.
+5. **Avoid.** ``avoid`` (text: comma-separated class ids, the student's own places; empty:
+   off) sinks below every other question of its class each question answered as a class
+   outside ``avoid`` that ranks an ``avoid`` class in its first ``avoid_rank`` places: the
+   teacher, which knows nothing of the student's places, answers such a question with all
+   its mass on its own place, and a student taught so drifts its real views of its own
+   places to the teacher's. Kept only where a class has nothing else.
 
 Parameters were chosen on the validation session (2012-03-17) of the default world, never
 on the test session (docs/results.md, "Ablation"): ``sweep`` 0.2, ``mix`` 0.1, ``spread``
@@ -42,7 +48,19 @@ NAME = "lookalike"
 ACCEPTS = ("probs", "ranks", "label")
 USES_REPLAY = False
 PARAMS = {"prior": "", "sweep": 0.2, "mix": 0.1, "sharpness": 1.0, "min_hits": 1,
-          "score": "confidence", "spread": 0.5, "spread_pool": 40, "max_shared": 3, "batch": 4096}
+          "score": "confidence", "spread": 0.5, "spread_pool": 40, "max_shared": 3, "batch": 4096,
+          "avoid": "", "avoid_rank": 2}
+
+
+def _avoided(text, rankings, cls, n_cls, depth):
+    """Questions answered as a class outside ``text`` (comma-separated class ids) that rank
+    one of those classes in their first ``depth`` places."""
+    ids = [int(v) for v in str(text).split(",") if v.strip()]
+    if not ids or depth <= 0:
+        return np.zeros(cls.size, bool)
+    mine = np.zeros(n_cls, bool)
+    mine[[i for i in ids if 0 <= i < n_cls]] = True
+    return ~mine[cls] & mine[rankings[:, :depth]].any(axis=1)
 
 
 def _spread(cls, score, per_class, frac, pool_per_sample):
@@ -104,6 +122,7 @@ def run(teacher, rng):
     else:
         score = qkit.consistency(x, y, kind)
     score = score + (cls == anchors)
+    score = score - 3.0 * _avoided(p["avoid"], rankings, cls, n_cls, int(p["avoid_rank"]))
     if float(p["spread"]) > 0:
         ids = _spread(cls, score, teacher.budget.max_per_class, float(p["spread"]),
                       int(p["spread_pool"]))

@@ -10,7 +10,10 @@ from typing import Any
 from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
 
-__all__ = ["LearningConfig"]
+__all__ = ["LearningConfig", "ANCHOR_MODES"]
+
+#: How the student's own views hold a new student (``LearningConfig.own_view_anchor``).
+ANCHOR_MODES = ("none", "ce", "kd", "logits")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,6 +58,22 @@ class LearningConfig:
         Merge each bought ``probs`` answer with the previous student's belief about its own
         places (:meth:`ContinualLearner.amalgamate`); off by default (an experiment on
         own-class forgetting, docs/results.md).
+    avoid_own_classes:
+        Send the student's own class ids (its stage-0 places) as the ``avoid`` parameter of
+        a questioner that declares one (``lookalike``), to the teachers and to self-replay:
+        questions answered as another place that rank one of them near the top are kept
+        last. Off by default; the ids travel with the request (``params_bytes``).
+    own_view_anchor:
+        Hold each new student to the student's own real views of its own places while it
+        distils (:func:`~owdl_mesh.learning.kd.anchor_loss`): ``ce`` (their true places),
+        ``kd`` (the previous student's soft answers on them, LwF), ``logits`` (L2 to the
+        previous student's logits), or ``none`` (default). Added to, not instead of,
+        self-replay; the views never leave the student.
+    own_view_anchor_weight:
+        Weight λ of that loss (per step: KD loss + λ · anchor loss on 32 own views).
+    own_class_weight:
+        Loss weight of rows whose pseudo label is one of the student's own places (1: the
+        balanced default).
     balance:
         Oversample rarer classes to the count of the most frequent one (DESIGN §4 step 3).
     max_steps:
@@ -76,6 +95,10 @@ class LearningConfig:
     self_replay_questioner: str = "lookalike"
     self_replay_own_views: bool = False
     amalgamate: bool = False
+    avoid_own_classes: bool = False
+    own_view_anchor: str = "none"
+    own_view_anchor_weight: float = 1.0
+    own_class_weight: float = 1.0
     balance: bool = True
     max_steps: int = 0
     seed: int = 0
@@ -99,6 +122,8 @@ class LearningConfig:
         num("alpha", 0.0, 1.0)
         num("lr", 0.0, lo_open=True)
         num("weight_decay", 0.0)
+        num("own_view_anchor_weight", 0.0)
+        num("own_class_weight", 0.0, lo_open=True)
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
                          ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
             integer(name, lo)
@@ -106,6 +131,11 @@ class LearningConfig:
             raise ConfigError(f"amalgamate must be true or false (got {self.amalgamate!r})")
         if not isinstance(self.self_replay_own_views, bool):
             raise ConfigError(f"self_replay_own_views must be true or false (got {self.self_replay_own_views!r})")
+        if not isinstance(self.avoid_own_classes, bool):
+            raise ConfigError(f"avoid_own_classes must be true or false (got {self.avoid_own_classes!r})")
+        if self.own_view_anchor not in ANCHOR_MODES:
+            raise ConfigError(f"own_view_anchor must be one of {', '.join(ANCHOR_MODES)} "
+                              f"(got {self.own_view_anchor!r})")
         if not isinstance(self.balance, bool):
             raise ConfigError(f"balance must be true or false (got {self.balance!r})")
         if not isinstance(self.self_replay_questioner, str) or not self.self_replay_questioner:

@@ -24,7 +24,7 @@ import numpy as np
 
 from owdl_mesh.errors import LearningError, OwdlError
 from owdl_mesh.learning.config import LearningConfig
-from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
+from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, Anchor, PseudoDataset, balance, distil
 from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.localizers.model_file import ModelMeta
@@ -173,6 +173,9 @@ class ContinualLearner:
                  prior: ViewPrior | None = None,
                  own_views: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.student = student
+        #: The student's own places (its stage-0 classes): ``avoid_own_classes``,
+        #: ``own_view_anchor`` and ``own_class_weight`` are about these.
+        self.own_classes: tuple[int, ...] = tuple(int(c) for c in student.meta.classes)
         refs = [questioner] if isinstance(questioner, (str, QuestionerProgram)) else list(questioner)
         if not refs:
             raise LearningError("the learner needs at least one questioner")
@@ -206,12 +209,15 @@ class ContinualLearner:
 
     def params_for(self, program: QuestionerProgram, given: dict[str, Any] | None = None) -> dict[str, Any]:
         """The parameters sent with ``program``: ``given``, plus the encoded view prior when
-        the program declares a ``prior`` parameter that ``given`` leaves unset."""
+        the program declares a ``prior`` parameter that ``given`` leaves unset, and (with
+        ``config.avoid_own_classes``) the student's own class ids as ``avoid``."""
         out = dict(given or {})
         if self.prior is not None and "prior" in program.params and "prior" not in out:
             if self._prior_text is None:
                 self._prior_text = self.prior.encode()
             out["prior"] = self._prior_text
+        if self.config.avoid_own_classes and "avoid" in program.params and "avoid" not in out:
+            out["avoid"] = ",".join(str(c) for c in self.own_classes)
         return out
 
     def _emit(self, name: str, stage: int, **data: Any) -> None:
@@ -234,7 +240,8 @@ class ContinualLearner:
             ├── self_replay(previous, classes, seed)  → SampleSet       (free: rr on the old student)
             ├── PseudoDataset.from_samples ×2 → concat
             ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
-            ├── distil(data, seed)                    → new MLPLocalizer (Hinton KD)
+            ├── anchor(previous, classes)             → Anchor | None   (own views; off by default)
+            ├── distil(data, seed, anchor)            → new MLPLocalizer (Hinton KD)
             ├── evaluate(student)                     → Evaluation
             └── checkpoint(student, i)                → path            (atomic)
 
@@ -317,7 +324,7 @@ class ContinualLearner:
         if self.config.balance:
             data = self.balance(data, seed=s_balance)
         self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
-        new, losses = self.distil(data, seed=s_distil)
+        new, losses = self.distil(data, seed=s_distil, anchor=self.anchor(self.student, keep))
         new.meta = self._lineage(new.meta, stage, teacher, plan, result)
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)
@@ -462,10 +469,34 @@ class ContinualLearner:
         """Class-balanced oversampling (:func:`owdl_mesh.learning.kd.balance`)."""
         return balance(data, np.random.default_rng(seed))
 
-    def distil(self, data: PseudoDataset, *, seed: int) -> tuple[MLPLocalizer, list[float]]:
-        """A new student distilled from ``data`` (:func:`owdl_mesh.learning.kd.distil`)."""
+    def anchor(self, previous: MLPLocalizer, classes: Sequence[int]) -> Anchor | None:
+        """The student's own views of its own places among ``classes`` (up to
+        ``self_replay_per_class`` each) with ``previous``'s logits on them, as the
+        :class:`~owdl_mesh.learning.kd.Anchor` of ``config.own_view_anchor`` (None: off,
+        or no such views)."""
+        if self.config.own_view_anchor == "none" or self.own_views is None:
+            return None
+        x, c = self.own_views
+        mine = [k for k in classes if k in set(self.own_classes)]
+        per = self.config.self_replay_per_class
+        rows = [np.flatnonzero(c == k)[:per] for k in mine]
+        idx = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        if idx.size == 0:
+            return None
+        return Anchor(x[idx], c[idx], np.asarray(previous.logits(x[idx]), np.float32),
+                      self.config.own_view_anchor, self.config.own_view_anchor_weight)
+
+    def distil(self, data: PseudoDataset, *, seed: int,
+               anchor: Anchor | None = None) -> tuple[MLPLocalizer, list[float]]:
+        """A new student distilled from ``data`` (:func:`owdl_mesh.learning.kd.distil`),
+        the student's own places weighted by ``config.own_class_weight``, held to ``anchor``."""
+        weight = None
+        if self.config.own_class_weight != 1.0:
+            weight = np.ones(self.student.n_classes, np.float32)
+            weight[np.asarray(self.own_classes, np.int64)] = self.config.own_class_weight
         new, losses = distil(data, self.config, n_inputs=self.student.n_inputs,
-                             n_classes=self.student.n_classes, seed=seed)
+                             n_classes=self.student.n_classes, seed=seed, class_weight=weight,
+                             anchor=anchor)
         new.meta = dataclasses.replace(new.meta, session=self.student.meta.session,
                                        lineage=self.student.meta.lineage + new.meta.lineage)
         return new, losses

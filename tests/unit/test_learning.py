@@ -244,3 +244,44 @@ def test_amalgamate_gives_own_places_back_the_mass_the_teacher_cannot_know():
     assert (out.cls == 5).all() and (out.x == bought.x).all()
     # places outside `keep` get nothing from the student
     assert out.y[:, 6:].sum() < 1e-6
+
+
+def test_avoid_own_classes_sends_the_students_places_to_teacher_and_self_replay():
+    student, teachers, test = _world()
+    x0, c0 = _own_views()
+    budget = Budget(max_questions=600, max_per_class=2, max_total=500)
+    spy = _Spy(teachers[0])
+    learner = ContinualLearner(student, "lookalike", budget, CFG.replace(avoid_own_classes=True),
+                               own_views=(x0, c0))
+    assert learner.own_classes == (0, 1, 2, 3)
+    learner.run([spy])
+    assert spy.sent[0]["avoid"] == "0,1,2,3"
+    assert learner.params_for(learner.self_replay_program)["avoid"] == "0,1,2,3"
+    # off by default, and never sent to a questioner that does not declare it
+    spy2 = _Spy(teachers[0])
+    ContinualLearner(student, "lookalike", budget, CFG, own_views=(x0, c0)).run([spy2])
+    assert "avoid" not in spy2.sent[0]
+    spy3 = _Spy(teachers[0])
+    ContinualLearner(student, "entropy", budget, CFG.replace(avoid_own_classes=True)).run([spy3])
+    assert "avoid" not in spy3.sent[0]
+
+
+def test_own_view_anchor_holds_the_new_student_to_its_own_views_of_kept_places():
+    student, teachers, test = _world()
+    x0, c0 = _own_views()
+    budget = Budget(max_questions=600, max_per_class=2, max_total=500)
+    off = ContinualLearner(student, "lookalike", budget, CFG, own_views=(x0, c0))
+    assert off.anchor(student, [0, 1, 2, 3]) is None
+    learner = ContinualLearner(student, "lookalike", budget,
+                               CFG.replace(own_view_anchor="kd", own_view_anchor_weight=0.5),
+                               own_views=(x0, c0))
+    a = learner.anchor(student, [1, 3, 5])  # 5 is not the student's own place
+    assert a is not None and a.mode == "kd" and a.weight == 0.5
+    assert sorted(set(a.cls.tolist())) == [1, 3] and len(a) == 40
+    np.testing.assert_allclose(a.target, student.logits(a.x), rtol=1e-5)
+    reports = learner.run(teachers)
+    assert [r.ok for r in reports] == [True, True]
+    with pytest.raises(ConfigError, match="own_view_anchor"):
+        LearningConfig(own_view_anchor="l1")
+    with pytest.raises(ConfigError, match="own_class_weight"):
+        LearningConfig(own_class_weight=0.0)

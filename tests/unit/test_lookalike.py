@@ -148,3 +148,22 @@ def test_spread_keeps_the_surest_first_then_typical_questions():
     # T = 4: spread reaches further down the class than the 4 best do
     assert conf(spread).mean() < conf(best).mean()
     assert len(spread) == len(best)
+
+
+def test_avoid_keeps_questions_that_rank_the_students_places_high_last():
+    loc = aligned_teacher(3, "probs")
+    # the student's places look like the teacher's: the prior puts them beside them
+    x, c = _views(0, classes=tuple(int(v) for v in loc.classes[:4]))
+    prior = ViewPrior.from_views(x, c, 10).encode()
+    own = [int(v) + 10 for v in loc.classes[:4]]
+
+    def share(avoid):
+        r = transfer("lookalike", loc, "probs", T=5, Tq=3000, params={"prior": prior, "avoid": avoid})
+        top = qkit.question_rankings(r.samples.x, 10)
+        return np.isin(top[:, :2], own).any(axis=1).mean(), r.samples.per_class_counts()
+
+    before, counts = share("")
+    after, counts_after = share(",".join(map(str, own)))
+    assert before > 0.1 and after == 0.0
+    assert counts_after == counts  # still T per class
+    assert load_questioner("lookalike").params["avoid"] == ""
