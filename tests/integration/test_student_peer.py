@@ -339,12 +339,7 @@ def test_a_following_student_serves_and_reserves_after_each_stage(tmp_path):
 
 def test_a_student_that_learns_from_no_teacher_exits_2_with_the_reason(tmp_path):
     """It used to exit 0 when its only stage failed (issue 11: lost to mesh.busy, exit 0)."""
-    from owdl_mesh.perception.rrf import random_rr
-
-    rng = np.random.default_rng(0)
-    student = MLPLocalizer(100, 100, 32, seed=0)
-    student.train_supervised(random_rr(rng, 200, 100, 10), np.repeat([3, 7], 100), seed=0)
-    student.save(tmp_path / "s0.pt")
+    _stage0_model(tmp_path / "s0.pt")
     (tmp_path / "deny.toml").write_text("[policy.default]\nsamples_per_window = 0\n")
     pa = free_port()
     with TeacherProcess("ta", pa, tmp_path / "ta.db", extra=("--policy", str(tmp_path / "deny.toml"))):
@@ -365,12 +360,7 @@ def test_a_student_killed_between_delivery_and_learning_does_not_buy_again(tmp_p
     import os
     import signal
 
-    from owdl_mesh.perception.rrf import random_rr
-
-    rng = np.random.default_rng(0)
-    student = MLPLocalizer(100, 100, 32, seed=0)
-    student.train_supervised(random_rr(rng, 200, 100, 10), np.repeat([3, 7], 100), seed=0)
-    student.save(tmp_path / "s0.pt")
+    _stage0_model(tmp_path / "s0.pt")
     pa = free_port()
     cmd = [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s",
            "--fleet", "itest", "--model", str(tmp_path / "s0.pt"), "--teachers", "ta",
@@ -396,3 +386,13 @@ def test_a_student_killed_between_delivery_and_learning_does_not_buy_again(tmp_p
     learned = MLPLocalizer.load(tmp_path / "s.latest.pt").meta.extra["stages"]
     assert [st["transfer_id"] for st in learned] == bought
     assert list((tmp_path / "s.latest.pt.inbox").glob("*.owdl")) == []  # learned: dropped
+
+
+def _stage0_model(path) -> None:
+    """A small stage-0 student (own places 3 and 7) saved at ``path``."""
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 200, 100, 10), np.repeat([3, 7], 100), seed=0)
+    student.save(path)
