@@ -23,6 +23,8 @@ service; requests that cannot even be decoded are not (they have no transfer id)
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
 import re
 import threading
@@ -61,6 +63,28 @@ log = logging.getLogger("owdl_mesh.mesh.teacher")
 BUSY_RETRY_AFTER_S = 0.5
 #: Weight of the newest request in the running mean of service time per op.
 _PACE_WEIGHT = 0.2
+
+
+#: How often a serving teacher hands freed heap memory back to the system (seconds).
+TRIM_EVERY_S = 30.0
+
+
+def _trim_heap() -> None:
+    """``malloc_trim(0)`` where the C library has it (glibc). A teacher decodes requests of
+    up to 8 MiB and answers in many threads; glibc keeps the pages of freed large buffers
+    mapped in each thread's arena, so the RSS of a teacher under hostile load kept the
+    high-water mark of its worst minute (issue 12's soak)."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM: Any = None
 
 
 class FairQueue:
@@ -404,11 +428,16 @@ class TeacherPeer:
                     self._pace[op] = took if old == 0 else old + _PACE_WEIGHT * (took - old)
 
     def _sweep(self) -> None:
-        """Abandon served replies whose receipt window has passed, about once a second."""
+        """Abandon served replies whose receipt window has passed, about once a second; and
+        every :data:`TRIM_EVERY_S` hand freed heap pages back to the system."""
         period = min(1.0, max(0.05, self.service.receipt_window_s / 4))
+        trim_at = time.monotonic() + TRIM_EVERY_S
         while not self._stop.wait(period):
             try:
                 self.service.sweep()
+                if time.monotonic() >= trim_at:
+                    trim_at = time.monotonic() + TRIM_EVERY_S
+                    _trim_heap()
             except Exception:  # keep sweeping whatever one pass hit
                 log.exception("teacher %s: receipt sweep failed", self.robot_id)
 
