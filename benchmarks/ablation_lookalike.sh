@@ -4,7 +4,11 @@
 # the VALIDATION session (a training session no robot of the run trains on), never on the
 # test session. Prints one table: stage-3 top-1 % (mean over the 6 students) per T.
 #
-#   bash benchmarks/ablation_lookalike.sh [OUT_DIR]        # ≈ 45 min on the 2-core box
+#   bash benchmarks/ablation_lookalike.sh [OUT_DIR]        # ≈ 75 min on the 2-core box
+#
+# The own-* rows are the levers tried against the own-class forgetting target (they are
+# off by default: each trades the teachers' classes for the student's own); the last
+# column is the student's own classes at stage 3, T = 10 (stage 0: 86.5 %).
 #
 # Variants that differ only in a questioner parameter are copies of protocols/lookalike.py
 # with that default changed (the experiment passes no per-scheme parameters):
@@ -58,13 +62,21 @@ row others-sr-oldlr '"entropy", "replay"' "self_replay_questioner = \"$V/best.py
 lr = 0.003
 batch_size = 256"
 row others-defaults '"entropy", "replay"' ''
+row own-avoid '"lookalike", "replay"' 'avoid_own_classes = true'
+row own-anchor-ce1 '"lookalike", "replay"' 'own_view_anchor = "ce"
+own_view_anchor_weight = 1.0'
+row own-anchor-ce02 '"lookalike", "replay"' 'own_view_anchor = "ce"
+own_view_anchor_weight = 0.2'
+row own-anchor-logits '"lookalike", "replay"' 'own_view_anchor = "logits"
+own_view_anchor_weight = 0.25'
+row own-weight2 '"lookalike", "replay"' 'own_class_weight = 2.0'
 
 .venv/bin/python - "$OUT" <<'EOF'
 import json, sys
 from pathlib import Path
 
 out = Path(sys.argv[1])
-print(f"{'row':<18} {'scheme':<26} {'T=1':>6} {'T=2':>6} {'T=5':>6} {'T=10':>6}")
+print(f"{'row':<18} {'scheme':<26} {'T=1':>6} {'T=2':>6} {'T=5':>6} {'T=10':>6} {'own T=10':>9}")
 for res in sorted(out.glob("*/results.json")):
     d = json.loads(res.read_text())
     for scheme in d["config"]["schemes"]:
@@ -72,5 +84,8 @@ for res in sorted(out.glob("*/results.json")):
         for t in (1, 2, 5, 10):
             s = [r for r in d["summary"] if r["scheme"] == scheme and r["T"] == t and r["stage"] == 3]
             cells.append(f"{100 * s[0]['top1_mean']:6.1f}" if s else "     —")
+        s = [r for r in d["summary"] if r["scheme"] == scheme and r["T"] == 10 and r["stage"] == 3]
+        cells.append(f"{100 * s[0]['acc_s0_mean']:9.1f}" if s and s[0].get("acc_s0_mean") is not None
+                     else "        —")
         print(f"{res.parent.name:<18} {Path(scheme).stem:<26} " + " ".join(cells))
 EOF
