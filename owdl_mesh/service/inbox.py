@@ -49,11 +49,10 @@ def purchase_key(*, teacher: str, card_digest: str, questioner_sha256: str, budg
 
 
 class Inbox:
-    """Undigested deliveries in folder ``path`` (created when missing)."""
+    """Undigested deliveries in folder ``path`` (created with the first delivery kept)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
 
     def put(self, key: str, result: TransferResult, *, teacher: str) -> Path:
         """Keep the samples of a delivered ``result`` (its ``extra["transfer_id"]``) under ``key``."""
@@ -61,6 +60,7 @@ class Inbox:
         if not is_id(tid) or result.samples is None:
             raise OwdlError(f"inbox: a delivery needs a transfer id and samples (got {tid!r})")
         blob = result.samples.encode("plain")
+        self.path.mkdir(parents=True, exist_ok=True)
         data = self.path / f"{tid}.owdl"
         _write(data, blob)
         meta = {"key": key, "teacher": teacher, "transfer_id": tid,
