@@ -4,7 +4,7 @@
 # the VALIDATION session (a training session no robot of the run trains on), never on the
 # test session. Prints one table: stage-3 top-1 % (mean over the 6 students) per T.
 #
-#   bash benchmarks/ablation_lookalike.sh [OUT_DIR]        # ≈ 75 min on the 2-core box
+#   bash benchmarks/ablation_lookalike.sh [OUT_DIR]        # ≈ 80 min on the 2-core box
 #
 # The own-* rows are the levers tried against the own-class forgetting target (they are
 # off by default: each trades the teachers' classes for the student's own); the last
@@ -67,6 +67,8 @@ row own-anchor-ce1 '"lookalike", "replay"' 'own_view_anchor = "ce"
 own_view_anchor_weight = 1.0'
 row own-anchor-ce02 '"lookalike", "replay"' 'own_view_anchor = "ce"
 own_view_anchor_weight = 0.2'
+row own-anchor-kd1 '"lookalike", "replay"' 'own_view_anchor = "kd"
+own_view_anchor_weight = 1.0'
 row own-anchor-logits '"lookalike", "replay"' 'own_view_anchor = "logits"
 own_view_anchor_weight = 0.25'
 row own-weight2 '"lookalike", "replay"' 'own_class_weight = 2.0'
