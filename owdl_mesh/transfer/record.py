@@ -76,7 +76,8 @@ class QuestionRecord:
                 f"asking {m} question(s) would exceed max_questions={self.budget.max_questions} "
                 f"({self.questions_used} used, {self.questions_left} left)")
         t0 = time.perf_counter()
-        y = self.teacher.localizer.answer(q, self.budget.kind)
+        with np.errstate(all="ignore"):  # any localizer: no numpy warnings (host paths) on stderr
+            y = self.teacher.localizer.answer(q, self.budget.kind)
         self.model_time_s += time.perf_counter() - t0
         y = validate_answers(y, self.budget.kind, m, self.n_classes, self.rank_depth)
         y.setflags(write=False)
@@ -105,8 +106,9 @@ class QuestionRecord:
         self._replay_read.setdefault(cls, set()).update(int(i) for i in ids)
         x = rb.x[ids]
         t0 = time.perf_counter()
-        y = self.teacher.localizer.answer(x, self.budget.kind) if len(ids) else \
-            SampleSet.empty(self.budget.kind, self.n_inputs, self.n_classes, self.rank_depth).y
+        with np.errstate(all="ignore"):
+            y = self.teacher.localizer.answer(x, self.budget.kind) if len(ids) else \
+                SampleSet.empty(self.budget.kind, self.n_inputs, self.n_classes, self.rank_depth).y
         self.model_time_s += time.perf_counter() - t0
         return ids.astype(np.int64), x, np.asarray(y)
 
@@ -151,7 +153,8 @@ class QuestionRecord:
                 raise SelectionError(f"replay ids {unread[:5]} were never read with replay()")
             rx = rb.x[r_ids]
             t0 = time.perf_counter()
-            ry = self.teacher.localizer.answer(rx, self.budget.kind)
+            with np.errstate(all="ignore"):
+                ry = self.teacher.localizer.answer(rx, self.budget.kind)
             self.model_time_s += time.perf_counter() - t0
             parts_x.append(rx)
             parts_y.append(np.asarray(ry))

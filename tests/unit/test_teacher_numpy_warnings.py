@@ -142,3 +142,28 @@ def test_a_sandboxed_transfer_runs_any_localizer_without_numpy_warnings():
             res = r.run(prog, model, Budget(max_questions=50, max_per_class=2, max_total=10))
     assert res.error_code == "data", (res.error_code, res.error_message)
     assert not [w for w in seen if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in seen]
+
+
+def test_an_unsandboxed_transfer_runs_any_localizer_without_numpy_warnings():
+    # owdl peer teacher --unsandboxed answers asks through the same record: its third-party
+    # localizer's overflow is a refused ask (data), not a RuntimeWarning on stderr
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+    from owdl_mesh.transfer.record import TeacherModel
+    from owdl_mesh.transfer.runner import InProcessRunner
+
+    class Overflowing(PrototypeLocalizer):
+        def answer(self, x, kind):
+            p = np.exp(np.asarray(x, np.float32) * 1e3)[:, :self.n_classes]
+            return p / p.sum(axis=1, keepdims=True)
+
+    base = PrototypeLocalizer.random(np.arange(5, 9), seed=2)
+    model = TeacherModel(Overflowing(base.prototypes, base.classes, base.n_classes))
+    src = ('NAME = "h"\nACCEPTS = ("probs",)\n\ndef run(teacher, rng):\n    import numpy as np\n'
+           '    teacher.ask(np.full((3, 100), 1e3, np.float32))\n    return {}\n')
+    prog = QuestionerProgram.from_source(src, origin="hostile")
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        res = InProcessRunner().run(prog, model, Budget(max_questions=50, max_per_class=2, max_total=10))
+    assert res.error_code == "data", (res.error_code, res.error_message)
+    assert not [w for w in seen if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in seen]
