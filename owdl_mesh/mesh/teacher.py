@@ -54,7 +54,7 @@ from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import Runner
 
-__all__ = ["FairQueue", "TeacherPeer"]
+__all__ = ["FairQueue", "TeacherPeer", "tune_heap"]
 
 log = logging.getLogger("owdl_mesh.mesh.teacher")
 
@@ -65,26 +65,28 @@ BUSY_RETRY_AFTER_S = 0.5
 _PACE_WEIGHT = 0.2
 
 
-#: How often a serving teacher hands freed heap memory back to the system (seconds).
-TRIM_EVERY_S = 30.0
+#: Allocations at least this large get their own mapping, returned to the system on free.
+MMAP_THRESHOLD = 128 * 1024
 
 
-def _trim_heap() -> None:
-    """``malloc_trim(0)`` where the C library has it (glibc). A teacher decodes requests of
-    up to 8 MiB and answers in many threads; glibc keeps the pages of freed large buffers
-    mapped in each thread's arena, so the RSS of a teacher under hostile load kept the
-    high-water mark of its worst minute (issue 12's soak)."""
-    global _MALLOC_TRIM
-    if _MALLOC_TRIM is None:
-        try:
-            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-        except (OSError, AttributeError):
-            _MALLOC_TRIM = False
-    if _MALLOC_TRIM:
-        _MALLOC_TRIM(0)
+def tune_heap() -> bool:
+    """Pin glibc's mmap threshold for a long-serving process; returns whether it applied.
 
-
-_MALLOC_TRIM: Any = None
+    glibc raises its threshold for giving an allocation its own mapping each time such a
+    block is freed (up to 32 MiB); after a few large requests (a teacher decodes payloads
+    up to 8 MiB, and answers and sample sets of every size, on ~25 threads) every later big
+    buffer comes from the thread arenas and stays mapped once freed, so RSS climbs with the
+    work done. Setting ``M_MMAP_THRESHOLD`` once fixes it at 128 KiB (glibc's default) and
+    turns the adjustment off: measured with the soak's fuzzer for 90 s in one process, RSS
+    grew +24 MB without it and +3 MB with it (issue 12). Process-wide, so the peer commands
+    call it at start; a library user decides for their own process. No-op elsewhere than
+    glibc.
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(-3, MMAP_THRESHOLD))  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
 
 
 class FairQueue:
@@ -428,16 +430,11 @@ class TeacherPeer:
                     self._pace[op] = took if old == 0 else old + _PACE_WEIGHT * (took - old)
 
     def _sweep(self) -> None:
-        """Abandon served replies whose receipt window has passed, about once a second; and
-        every :data:`TRIM_EVERY_S` hand freed heap pages back to the system."""
+        """Abandon served replies whose receipt window has passed, about once a second."""
         period = min(1.0, max(0.05, self.service.receipt_window_s / 4))
-        trim_at = time.monotonic() + TRIM_EVERY_S
         while not self._stop.wait(period):
             try:
                 self.service.sweep()
-                if time.monotonic() >= trim_at:
-                    trim_at = time.monotonic() + TRIM_EVERY_S
-                    _trim_heap()
             except Exception:  # keep sweeping whatever one pass hit
                 log.exception("teacher %s: receipt sweep failed", self.robot_id)
 
