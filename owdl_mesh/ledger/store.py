@@ -235,6 +235,13 @@ class LedgerEntry:
         return d
 
 
+def _entry(row: dict[str, Any], seq: int, h: str) -> LedgerEntry:
+    fields: dict[str, Any] = {c: row.get(c) for c in _COLUMNS if c != "prev_hash"}
+    fields["per_class"] = {int(k): int(v) for k, v in row["per_class"].items()}
+    fields["layers"] = tuple(row["layers"])
+    return LedgerEntry(**fields, seq=seq, hash=h)
+
+
 def _canonical(row: dict[str, Any]) -> bytes:
     return json.dumps(row, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
                       allow_nan=False).encode("utf-8")
@@ -327,10 +334,10 @@ class Ledger:
         self.schema_version = 2
         log.info("ledger %s: upgraded to schema 2 (delivery receipts)", self.path)
 
-    def _select(self) -> str:
+    def _select(self, where: str = "") -> str:
         cols = [c if c not in _OPTIONAL or self.schema_version != 1 else f"NULL AS {c}"
                 for c in _COLUMNS]
-        return f"SELECT seq, {', '.join(cols)}, hash FROM transfers ORDER BY seq"
+        return f"SELECT seq, {', '.join(cols)}, hash FROM transfers {where} ORDER BY seq"
 
     def _has_meta(self) -> bool:
         return self._db.execute("SELECT 1 FROM sqlite_master WHERE type='table' "
@@ -443,13 +450,18 @@ class Ledger:
 
     def entries(self) -> list[LedgerEntry]:
         """All rows, oldest first (not verified; call :meth:`verify` for that)."""
-        out = []
-        for row, seq, h in self._rows():
-            fields: dict[str, Any] = {c: row.get(c) for c in _COLUMNS if c != "prev_hash"}
-            fields["per_class"] = {int(k): int(v) for k, v in row["per_class"].items()}
-            fields["layers"] = tuple(row["layers"])
-            out.append(LedgerEntry(**fields, seq=seq, hash=h))
-        return out
+        return [_entry(row, seq, h) for row, seq, h in self._rows()]
+
+    def state(self, transfer_id: str, role: str) -> LedgerEntry | None:
+        """The newest row of one transfer on ``role``'s side (indexed; :meth:`states` for all)."""
+        with self._lock:
+            try:
+                rows = self._db.execute(self._select("WHERE transfer_id = ? AND role = ?"),
+                                        (transfer_id, role)).fetchall()
+            except sqlite3.Error as exc:
+                raise LedgerError(f"cannot read ledger {self.path}: {exc}") from None
+        last = list(self._rows(rows[-1:]))
+        return _entry(*last[0]) if last else None
 
     @property
     def robot_id(self) -> str | None:

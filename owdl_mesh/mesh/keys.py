@@ -54,8 +54,13 @@ def alive_pattern(fleet: str) -> str:
 
 
 def robot_of_alive(key: str) -> str | None:
+    return _robot_of(key, "alive")
+
+
+def _robot_of(key: str, token: str) -> str | None:
+    """The robot of a liveliness key ``owdl/<fleet>/<robot>/<token>``, else None."""
     parts = str(key).split("/")
-    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "alive" and is_id(parts[2]):
+    if len(parts) == 4 and parts[0] == ROOT and parts[3] == token and is_id(parts[2]):
         return parts[2]
     return None
 
@@ -86,7 +91,4 @@ def student_pattern(fleet: str) -> str:
 
 
 def robot_of_student(key: str) -> str | None:
-    parts = str(key).split("/")
-    if len(parts) == 4 and parts[0] == ROOT and parts[3] == "student" and is_id(parts[2]):
-        return parts[2]
-    return None
+    return _robot_of(key, "student")

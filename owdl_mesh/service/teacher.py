@@ -240,7 +240,7 @@ class TeacherService:
             return Reply(doc={"transfer_id": tid, "state": "delivered"})
         with self._lock:
             waiting = self._pending.get(tid)
-        row = waiting[0] if waiting is not None else self.ledger.states("teacher").get(tid)
+        row = waiting[0] if waiting is not None else self.ledger.state(tid, "teacher")
         if row is None or row.student_id != ctx.requester or row.reply_sha256 is None:
             raise ReceiptUnknown(f"teacher {self.robot_id!r} served no transfer {tid!r} to "
                                  f"{ctx.requester!r} that takes a receipt")

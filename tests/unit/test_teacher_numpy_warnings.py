@@ -118,35 +118,12 @@ def test_localize_runs_any_localizer_without_numpy_warnings():
     assert not seen, [str(w.message) for w in seen]
 
 
-def test_a_sandboxed_transfer_runs_any_localizer_without_numpy_warnings():
-    # the host answers the child's asks with the teacher's model: a third-party localizer's
-    # overflow is a refused ask (data), not a RuntimeWarning on the teacher's stderr
+@pytest.mark.parametrize("runner", ["sandbox", "in-process"])
+def test_a_transfer_runs_any_localizer_without_numpy_warnings(runner):
+    # the host answers the questioner's asks with the teacher's model, sandboxed or not
+    # (owdl peer teacher --unsandboxed): a third-party localizer's overflow is a refused ask
+    # (data), not a RuntimeWarning on the teacher's stderr
     from owdl_mesh.sandbox import SandboxRunner
-    from owdl_mesh.transfer.budget import Budget
-    from owdl_mesh.transfer.questioner import QuestionerProgram
-    from owdl_mesh.transfer.record import TeacherModel
-
-    class Overflowing(PrototypeLocalizer):
-        def answer(self, x, kind):
-            p = np.exp(np.asarray(x, np.float32) * 1e3)[:, :self.n_classes]
-            return p / p.sum(axis=1, keepdims=True)
-
-    base = PrototypeLocalizer.random(np.arange(5, 9), seed=2)
-    model = TeacherModel(Overflowing(base.prototypes, base.classes, base.n_classes))
-    src = ('NAME = "h"\nACCEPTS = ("probs",)\n\ndef run(teacher, rng):\n    import numpy as np\n'
-           '    teacher.ask(np.full((3, 100), 1e3, np.float32))\n    return {}\n')
-    prog = QuestionerProgram.from_source(src, origin="hostile")
-    with warnings.catch_warnings(record=True) as seen:
-        warnings.simplefilter("always")
-        with SandboxRunner(pool_size=0) as r:
-            res = r.run(prog, model, Budget(max_questions=50, max_per_class=2, max_total=10))
-    assert res.error_code == "data", (res.error_code, res.error_message)
-    assert not [w for w in seen if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in seen]
-
-
-def test_an_unsandboxed_transfer_runs_any_localizer_without_numpy_warnings():
-    # owdl peer teacher --unsandboxed answers asks through the same record: its third-party
-    # localizer's overflow is a refused ask (data), not a RuntimeWarning on stderr
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.questioner import QuestionerProgram
     from owdl_mesh.transfer.record import TeacherModel
@@ -162,8 +139,13 @@ def test_an_unsandboxed_transfer_runs_any_localizer_without_numpy_warnings():
     src = ('NAME = "h"\nACCEPTS = ("probs",)\n\ndef run(teacher, rng):\n    import numpy as np\n'
            '    teacher.ask(np.full((3, 100), 1e3, np.float32))\n    return {}\n')
     prog = QuestionerProgram.from_source(src, origin="hostile")
+    budget = Budget(max_questions=50, max_per_class=2, max_total=10)
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
-        res = InProcessRunner().run(prog, model, Budget(max_questions=50, max_per_class=2, max_total=10))
+        if runner == "sandbox":
+            with SandboxRunner(pool_size=0) as r:
+                res = r.run(prog, model, budget)
+        else:
+            res = InProcessRunner().run(prog, model, budget)
     assert res.error_code == "data", (res.error_code, res.error_message)
     assert not [w for w in seen if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in seen]
