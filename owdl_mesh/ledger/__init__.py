@@ -6,10 +6,12 @@ See :mod:`owdl_mesh.ledger.store` for the schema and the chain rule, and
 
 from owdl_mesh.ledger.store import (
     LEDGER_SCHEMA_VERSION,
+    VERDICTS,
     Ledger,
     LedgerEntry,
     Reconciliation,
     reconcile,
 )
 
-__all__ = ["LEDGER_SCHEMA_VERSION", "Ledger", "LedgerEntry", "Reconciliation", "reconcile"]
+__all__ = ["LEDGER_SCHEMA_VERSION", "VERDICTS", "Ledger", "LedgerEntry", "Reconciliation",
+           "reconcile"]

@@ -15,6 +15,10 @@ abandoned  teacher   no receipt came within the receipt window (student gone, li
 ok         both      ledgers of schema 1 (before receipts): delivered, unacknowledged
 ========== ========= ================================================================
 
+A student's ``delivered`` row may be followed by a second ``delivered`` row of the same
+transfer carrying its ``verdict`` (accept, down-weight, refuse) and ``evidence``: the trust
+checks it ran on the samples (docs/security.md, "A lying teacher").
+
 Only ``delivered`` (and schema-1 ``ok``) rows count as delivered in :meth:`Ledger.totals`;
 ``served``/``abandoned`` transfers are "sent, not acknowledged".
 
@@ -70,12 +74,12 @@ if TYPE_CHECKING:  # the ledger stays below transfer at run time; it only reads 
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.runner import TransferResult
 
-__all__ = ["LEDGER_SCHEMA_VERSION", "GENESIS", "LedgerEntry", "Ledger", "Reconciliation",
-           "reconcile"]
+__all__ = ["LEDGER_SCHEMA_VERSION", "GENESIS", "VERDICTS", "LedgerEntry", "Ledger",
+           "Reconciliation", "reconcile"]
 
 log = logging.getLogger("owdl_mesh.ledger")
 
-LEDGER_SCHEMA_VERSION = 2
+LEDGER_SCHEMA_VERSION = 3
 GENESIS = "0" * 64
 RECOVERY = ("Recovery (docs/deployment.md §5): keep the file as evidence (`owdl audit` it, "
             "reconcile it against the other side's ledger), move it aside and start the peer "
@@ -91,10 +95,17 @@ _COLUMNS = (
     "transfer_id", "time", "role", "robot_id", "teacher_id", "student_id", "questioner",
     "questioner_sha256", "requested", "granted", "questions_used", "samples", "per_class",
     "bytes", "layers", "outcome", "error_code", "error_message", "prev_hash", "reply_sha256",
+    "feature_space", "request_bytes", "verdict", "evidence",
 )
-#: Columns left out of a row's canonical JSON when NULL (added after schema 1).
-_OPTIONAL = ("reply_sha256",)
-_JSON_COLUMNS = ("requested", "granted", "per_class", "layers")
+#: Columns left out of a row's canonical JSON when NULL (added after schema 1), so rows
+#: written before a column existed keep their hashes.
+_OPTIONAL = ("reply_sha256", "feature_space", "request_bytes", "verdict", "evidence")
+#: Columns added by schema 3 (``ALTER TABLE ADD COLUMN``; SQL type of each).
+_ADDED_3 = {"feature_space": "TEXT", "request_bytes": "INTEGER", "verdict": "TEXT",
+            "evidence": "TEXT"}
+_JSON_COLUMNS = ("requested", "granted", "per_class", "layers", "evidence")
+#: Verdicts a student's row may carry (its trust checks on the samples it bought).
+VERDICTS = ("accept", "down-weight", "refuse")
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -120,7 +131,11 @@ CREATE TABLE IF NOT EXISTS transfers (
     error_message TEXT,
     prev_hash TEXT NOT NULL,
     hash TEXT NOT NULL UNIQUE,
-    reply_sha256 TEXT
+    reply_sha256 TEXT,
+    feature_space TEXT,
+    request_bytes INTEGER,
+    verdict TEXT,
+    evidence TEXT
 );
 CREATE INDEX IF NOT EXISTS transfers_tid ON transfers (transfer_id);
 INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', '{LEDGER_SCHEMA_VERSION}');
@@ -136,8 +151,12 @@ INSERT INTO transfers_v2 (seq, {", ".join(c for c in _COLUMNS if c not in _OPTIO
 DROP TABLE transfers;
 ALTER TABLE transfers_v2 RENAME TO transfers;
 CREATE INDEX IF NOT EXISTS transfers_tid ON transfers (transfer_id);
-UPDATE meta SET value = '2' WHERE key = 'schema_version';
+UPDATE meta SET value = '3' WHERE key = 'schema_version';
 """
+# Schema 2 → 3: four NULL-able columns (feature space, request bytes, the student's verdict
+# and its evidence); no CHECK changes, so ALTER TABLE suffices and every row keeps its hash.
+_MIGRATE_2_3 = "".join(f"ALTER TABLE transfers ADD COLUMN {c} {t};\n" for c, t in _ADDED_3.items()
+                       ) + "UPDATE meta SET value = '3' WHERE key = 'schema_version';\n"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -151,6 +170,14 @@ class LedgerEntry:
     isolation layers the questioner ran under (teacher side; the student copies what the
     teacher reported); ``reply_sha256`` the sha256 of the encoded sample set as sent (teacher)
     or received (student), the value a delivery receipt carries.
+
+    Schema 3 adds (each NULL where it does not apply, and then outside the row's hash):
+    ``feature_space``, the digest of the feature space the teacher's card declared
+    (:mod:`owdl_mesh.localizers.feature_space`); ``request_bytes``, the encoded size of what
+    the request carried (questioner source and parameters); and, on a student's rows only,
+    ``verdict`` (one of :data:`VERDICTS`) with ``evidence``, the trust checks' findings
+    (a JSON map: check name → measured figures and threshold), written as a follow-up row of
+    the ``delivered`` one once the student has judged the samples.
     """
 
     transfer_id: str
@@ -171,6 +198,10 @@ class LedgerEntry:
     error_code: str | None = None
     error_message: str | None = None
     reply_sha256: str | None = None
+    feature_space: str | None = None
+    request_bytes: int | None = None
+    verdict: str | None = None
+    evidence: dict[str, Any] | None = None
     time: float = field(default_factory=time.time)
     seq: int | None = None
     hash: str | None = None
@@ -182,6 +213,8 @@ class LedgerEntry:
             raise LedgerError(f"ledger outcome must be one of {OUTCOMES} (got {self.outcome!r})")
         if self.outcome in ("error", "abandoned") and not self.error_code:
             raise LedgerError(f"an {self.outcome} row needs an error_code")
+        if self.verdict is not None and self.verdict not in VERDICTS:
+            raise LedgerError(f"ledger verdict must be one of {VERDICTS} (got {self.verdict!r})")
         object.__setattr__(self, "per_class", {int(k): int(v) for k, v in self.per_class.items()})
         object.__setattr__(self, "layers", tuple(self.layers))
 
@@ -214,6 +247,18 @@ class LedgerEntry:
         return dataclasses.replace(self, outcome=outcome, error_code=error_code,
                                    error_message=error_message, time=time.time(), seq=None,
                                    hash=None)
+
+    def judged(self, verdict: str, evidence: dict[str, Any]) -> LedgerEntry:
+        """The student's verdict row on this delivered transfer (same outcome and fields).
+
+        A refused transfer stays ``delivered``: it was bought and paid for, so both ledgers
+        keep agreeing on it; the verdict says whether the student learned from it.
+        """
+        if self.role != "student" or not self.delivered:
+            raise LedgerError(f"only a student's delivered row is judged (got a {self.role} "
+                              f"{self.outcome} row)")
+        return dataclasses.replace(self, verdict=verdict, evidence=evidence, time=time.time(),
+                                   seq=None, hash=None)
 
     @property
     def delivered(self) -> bool:
@@ -294,12 +339,12 @@ class Ledger:
             raise LedgerError(f"cannot open ledger {self.path}: {exc}"
                               + ("" if readonly else f". {RECOVERY}")) from None
         self.schema_version = int(version[0]) if version is not None else None
-        if self.schema_version == 1 and not readonly:
-            self._migrate_1_2()
-        elif self.schema_version not in (1, LEDGER_SCHEMA_VERSION):
+        if self.schema_version in (1, 2) and not readonly:
+            self._migrate(self.schema_version)
+        elif self.schema_version not in (1, 2, LEDGER_SCHEMA_VERSION):
             self._db.close()
             raise LedgerError(f"ledger {self.path} has schema version "
-                              f"{version[0] if version else None!r} (expected 1 or "
+                              f"{version[0] if version else None!r} (expected 1 to "
                               f"{LEDGER_SCHEMA_VERSION}); a newer owdl wrote it")
         if not readonly:
             try:
@@ -308,8 +353,12 @@ class Ledger:
                 self._db.close()
                 raise type(exc)(f"{exc}; refusing to append to it. {RECOVERY}") from None
 
-    def _migrate_1_2(self) -> None:
-        """Rebuild a schema-1 table as schema 2 (receipt states); rows and hashes unchanged."""
+    def _migrate(self, version: int) -> None:
+        """Upgrade a schema-1 or -2 table to the current schema; rows and hashes unchanged.
+
+        Schema 1 → 3 rebuilds the table (receipt states change the outcome CHECK); 2 → 3
+        adds the NULL-able columns of :data:`_ADDED_3`.
+        """
         try:
             self.verify()  # never migrate (and so bless) a broken chain
         except LedgerError as exc:
@@ -318,7 +367,7 @@ class Ledger:
         try:
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                for stmt in _MIGRATE_1_2.split(";"):
+                for stmt in (_MIGRATE_1_2 if version == 1 else _MIGRATE_2_3).split(";"):
                     if stmt.strip():
                         self._db.execute(stmt)
                 self._db.execute("COMMIT")
@@ -328,15 +377,18 @@ class Ledger:
                 raise
         except sqlite3.Error as exc:
             self._db.close()
-            raise LedgerError(f"cannot upgrade ledger {self.path} to schema 2: {exc}; the file "
-                              f"is unchanged") from None
+            raise LedgerError(f"cannot upgrade ledger {self.path} to schema "
+                              f"{LEDGER_SCHEMA_VERSION}: {exc}; the file is unchanged") from None
         self._checkpoint()
-        self.schema_version = 2
-        log.info("ledger %s: upgraded to schema 2 (delivery receipts)", self.path)
+        self.schema_version = LEDGER_SCHEMA_VERSION
+        log.info("ledger %s: upgraded from schema %d to %d", self.path, version,
+                 LEDGER_SCHEMA_VERSION)
 
     def _select(self, where: str = "") -> str:
-        cols = [c if c not in _OPTIONAL or self.schema_version != 1 else f"NULL AS {c}"
-                for c in _COLUMNS]
+        # a read-only audit of an older file: the columns it lacks read as NULL
+        missing = set(_OPTIONAL) if self.schema_version == 1 else (
+            set(_ADDED_3) if self.schema_version == 2 else set())
+        cols = [f"NULL AS {c}" if c in missing else c for c in _COLUMNS]
         return f"SELECT seq, {', '.join(cols)}, hash FROM transfers {where} ORDER BY seq"
 
     def _has_meta(self) -> bool:
@@ -386,7 +438,8 @@ class Ledger:
                     row = entry._row(prev)
                     h = chain_hash(prev, row)
                     values = [json.dumps(row[c], sort_keys=True, separators=(",", ":"))
-                              if c in _JSON_COLUMNS else row.get(c) for c in _COLUMNS]
+                              if c in _JSON_COLUMNS and c in row else row.get(c)
+                              for c in _COLUMNS]
                     cur = self._db.execute(
                         f"INSERT INTO transfers ({', '.join(_COLUMNS)}, hash) "
                         f"VALUES ({', '.join('?' * (len(_COLUMNS) + 1))})", [*values, h])
@@ -442,6 +495,8 @@ class Ledger:
                 if row[c] is None:
                     del row[c]
             for c in _JSON_COLUMNS:
+                if c not in row:
+                    continue
                 try:
                     row[c] = json.loads(row[c])
                 except (TypeError, ValueError):

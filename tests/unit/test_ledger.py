@@ -316,12 +316,12 @@ def test_a_schema_1_ledger_is_read_as_is_and_upgraded_on_the_first_writable_open
         hashes = [e.hash for e in ro.entries()]
         assert ro.totals()["per_peer"]["s1"]["transfers"] == 1  # schema-1 "ok" is delivered
     with Ledger(path) as led:
-        assert led.schema_version == 2 and led.verify() == 2
+        assert led.schema_version == 3 and led.verify() == 2
         assert [e.hash for e in led.entries()] == hashes  # every row keeps its hash
         led.append(_entry("c", outcome="served", reply_sha256="cd" * 32))
         assert led.verify() == 3
     with Ledger(path, readonly=True) as ro:
-        assert ro.schema_version == 2 and ro.entries()[-1].reply_sha256 == "cd" * 32
+        assert ro.schema_version == 3 and ro.entries()[-1].reply_sha256 == "cd" * 32
 
 
 def test_a_tampered_schema_1_ledger_is_not_upgraded(tmp_path):
@@ -386,3 +386,49 @@ def test_reconcile_labels_each_delivery_fault_and_flags_only_real_discrepancies(
     assert rec.only_teacher == ("lost-student-row",) and rec.only_student == ()
     assert [m["transfer_id"] for m in rec.mismatches] == ["tampered"]
     assert not rec.ok
+
+
+def _v2_ledger(path, entries):
+    """A ledger as schema 2 wrote it (no feature_space/request_bytes/verdict/evidence)."""
+    with Ledger(path) as led:
+        for e in entries:
+            led.append(e)
+    db = sqlite3.connect(path, isolation_level=None)
+    for col in ("feature_space", "request_bytes", "verdict", "evidence"):
+        db.execute(f"ALTER TABLE transfers DROP COLUMN {col}")
+    db.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+    db.close()
+
+
+def test_a_schema_2_ledger_is_read_as_is_and_gains_the_schema_3_columns(tmp_path):
+    path = tmp_path / "v2.db"
+    _v2_ledger(path, [_entry("a"), _entry("b", outcome="served", reply_sha256="ab" * 32)])
+    with Ledger(path, readonly=True) as ro:
+        assert ro.schema_version == 2 and ro.verify() == 2
+        hashes = [e.hash for e in ro.entries()]
+        assert ro.entries()[0].verdict is None
+    with Ledger(path) as led:
+        assert led.schema_version == 3 and [e.hash for e in led.entries()] == hashes
+        judged = led.append(_entry("c", role="student").judged(
+            "refuse", {"anchor": {"agreement": 0.1, "threshold": 0.5}}))
+        assert led.verify() == 3
+    with Ledger(path, readonly=True) as ro:
+        last = ro.entries()[-1]
+        assert (last.verdict, last.evidence, last.hash) == (
+            "refuse", {"anchor": {"agreement": 0.1, "threshold": 0.5}}, judged.hash)
+
+
+def test_a_verdict_is_hash_chained_and_only_a_students_delivered_row_is_judged(tmp_path):
+    path = tmp_path / "s.db"
+    with Ledger(path) as led:
+        led.append(_entry("a", role="student").judged("accept", {"n": 1}))
+        with pytest.raises(LedgerError, match="only a student's delivered row"):
+            _entry("b", role="teacher", outcome="served").judged("accept", {})
+        with pytest.raises(LedgerError, match="verdict must be one of"):
+            _entry("b", role="student").judged("maybe", {})
+    db = sqlite3.connect(path)
+    db.execute("UPDATE transfers SET verdict = 'accept', evidence = '{\"n\": 2}'")
+    db.commit()
+    db.close()
+    with Ledger(path, readonly=True) as ro, pytest.raises(LedgerTampered, match="row 1"):
+        ro.verify()

@@ -36,7 +36,7 @@ PINNED: dict[str, list[str]] = {
         'choose_teachers', 'distil', 'evaluate', 'kd_loss', 'soft_targets',
     ],
     "owdl_mesh.ledger": [
-        'LEDGER_SCHEMA_VERSION', 'Ledger', 'LedgerEntry', 'Reconciliation', 'reconcile',
+        'LEDGER_SCHEMA_VERSION', 'Ledger', 'LedgerEntry', 'Reconciliation', 'VERDICTS', 'reconcile',
     ],
     "owdl_mesh.localizers": [
         'DEFAULT_RANK_DEPTH', 'LabelOnlyLocalizer', 'Localizer', 'MLPLocalizer',
