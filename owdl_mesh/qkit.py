@@ -527,7 +527,8 @@ def local_moves(rng: np.random.Generator, rankings: np.ndarray, n_inputs: int,
     if n == 0:
         return r
     rows = np.arange(n)
-    swap = rng.random(n) < swap_prob if k > 1 else np.zeros(n, bool)
+    # (np.less, not <: numpy 2.4's stubs type ``array < float`` as bool | ndarray)
+    swap = np.less(rng.random(n), swap_prob) if k > 1 else np.zeros(n, bool)
     if n_inputs <= k:
         swap[:] = k > 1
     if swap.any():
@@ -535,7 +536,7 @@ def local_moves(rng: np.random.Generator, rankings: np.ndarray, n_inputs: int,
         sr = rows[swap]
         a, b = r[sr, i].copy(), r[sr, i + 1].copy()
         r[sr, i], r[sr, i + 1] = b, a
-    sub = ~swap
+    sub = np.logical_not(swap)
     if sub.any():
         lo = min(int(tail_from * k), k - 1)
         pos = rng.integers(lo, k, size=int(sub.sum()))
