@@ -42,7 +42,10 @@ Tree (code in brackets)::
     │   └── RemoteError               [remote]            an error reply; ``code`` is the remote code
     ├── LedgerError                   [ledger]
     │   └── LedgerTampered            [ledger.tampered]   hash chain does not verify
-    └── LearningError                 [learning]          distillation could not run
+    ├── LearningError                 [learning]          distillation could not run
+    └── TrustError                    [trust]             the student will not learn from a teacher
+        ├── FeatureSpaceMismatch      [trust.feature_space]  the card's feature space is not the student's
+        └── TeacherRefused            [trust.refused]     the trust checks refused the samples
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ __all__ = [
     "SandboxMemory", "SandboxProtocolError",
     "MeshError", "PeerUnavailable", "MeshTimeout", "Busy", "AccessDenied", "RemoteError",
     "LedgerError", "LedgerTampered", "LearningError",
+    "TrustError", "FeatureSpaceMismatch", "TeacherRefused",
     "error_for_code",
 ]
 
@@ -259,6 +263,25 @@ class LedgerTampered(LedgerError):
 
 class LearningError(OwdlError):
     code = "learning"
+
+
+class TrustError(OwdlError):
+    """A student will not learn from a teacher (docs/security.md, "A lying teacher")."""
+
+    code = "trust"
+
+
+class FeatureSpaceMismatch(TrustError):
+    """The teacher's card declares another feature space than the student's model reads
+    (or none): refused before a single question is asked."""
+
+    code = "trust.feature_space"
+
+
+class TeacherRefused(TrustError):
+    """The student's trust checks refused what a teacher sold (paid for, not learned)."""
+
+    code = "trust.refused"
 
 
 def _all_classes() -> list[type[OwdlError]]:

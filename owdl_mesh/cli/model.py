@@ -48,6 +48,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--epochs", type=int, default=30, help="supervised training epochs")
     t.add_argument("--seed", type=int, default=0, help="seed of the class draw, view sample and weights")
     t.add_argument("--out", required=True, help="model file to write (atomically)")
+    t.add_argument("--feature-space", metavar="DIGEST",
+                   help="with --features: the feature-space digest your features live in "
+                        "(`owdl world info` prints a world's); students refuse teachers of "
+                        "another one")
     t.add_argument("--views-out", metavar="NPZ",
                    help="also write the training views (x, cls): `owdl peer student --views` "
                         "measures the robot's view prior on them")
@@ -68,12 +72,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def train_robot(x: np.ndarray, cls: np.ndarray, n_classes: int, *, hidden: int, epochs: int,
-                seed: int, session: str | None) -> MLPLocalizer:
-    """A robot's own model: an MLP trained on its labelled views ``(x, cls)``."""
+                seed: int, session: str | None, feature_space: str | None = None) -> MLPLocalizer:
+    """A robot's own model: an MLP trained on its labelled views ``(x, cls)``, which live in
+    ``feature_space`` (recorded in the model file)."""
+    import dataclasses
+
     from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
 
     model = MLPLocalizer(n_inputs=x.shape[1], n_classes=n_classes, hidden=hidden, seed=seed)
     model.train_supervised(x, cls, SupervisedConfig(epochs=epochs), seed=seed, session=session)
+    model.meta = dataclasses.replace(model.meta, feature_space=feature_space)
     return model
 
 
@@ -154,7 +162,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 raise ConfigError(f"{args.features} has no views of classes {classes}")
             x, cls = x[keep], cls[keep]
         session, n_classes = args.session, max(100, int(cls.max()) + 1)
-        source = args.features
+        source, feature_space = args.features, args.feature_space
     else:
         from owdl_mesh.world import WorldConfig, load_world
 
@@ -166,8 +174,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         x, cls, _ = robot_views(world, session, classes, args.n_classes, args.seed,
                                 np.random.SeedSequence([args.seed, 0]))
         n_classes, source = world.n_classes, f"world {args.world}, session {session}"
+        feature_space = world.feature_space
+        if args.feature_space is not None and args.feature_space != feature_space:
+            raise ConfigError(f"--feature-space {args.feature_space} is not world "
+                              f"{args.world!r}'s ({feature_space}); it is only for --features")
     model = train_robot(x, cls, n_classes, hidden=args.hidden, epochs=args.epochs, seed=args.seed,
-                        session=session)
+                        session=session, feature_space=feature_space)
     model.save(args.out)
     if args.views_out:
         np.savez(args.views_out, x=x, cls=cls)
@@ -193,7 +205,7 @@ def _describe(path: str) -> dict[str, Any]:
     return {"file": str(path), "kind": m.kind, "classes": list(m.classes), "session": m.session,
             "lineage": list(m.lineage), "n_inputs": m.n_inputs, "n_classes": m.n_classes,
             "hidden": m.hidden, "rank_depth": m.rank_depth, "kinds": list(m.kinds),
-            "stages": list(m.extra.get("stages", []))}
+            "feature_space": m.feature_space, "stages": list(m.extra.get("stages", []))}
 
 
 def _print(info: dict[str, Any], fmt: str) -> None:
@@ -204,11 +216,13 @@ def _print(info: dict[str, Any], fmt: str) -> None:
                                                f"→{info['n_classes']}"),
             ("classes", ",".join(map(str, info["classes"])) or "-"),
             ("session", info["session"] or "-"), ("lineage", " → ".join(info["lineage"]) or "-"),
-            ("answers", ", ".join(info["kinds"]) + f" (ranks of depth {info['rank_depth']})")]
+            ("answers", ", ".join(info["kinds"]) + f" (ranks of depth {info['rank_depth']})"),
+            ("features", info["feature_space"] or "unknown (no feature-space digest)")]
     for st in info["stages"]:
+        verdict = f", verdict {st['verdict']}" if st.get("verdict") else ""
         rows.append((f"stage {st['stage']}", f"{st['samples']} samples from {st['teacher']} by "
                      f"{st['questioner']} ({st['kind']}, T={st['T']}, T'={st['T_prime']}, "
-                     f"{st['reply_bytes']} B)"))
+                     f"{st['reply_bytes']} B{verdict})"))
     if "train_views" in info:
         rows += [("trained on", f"{info['train_views']} views ({info['source']}), "
                                 f"top-1 on them {info['train_top1']:.3f}")]

@@ -355,4 +355,5 @@ class ZenohTeacher:
                             teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
                             ledger=self.ledger, student=self.client.requester, retry=self.retry,
                             deadline_s=wait if "deadline" in features else None,
-                            receipt=receipt if "receipt" in features else None, keep=keep)
+                            receipt=receipt if "receipt" in features else None, keep=keep,
+                            feature_space=lambda: self.card().feature_space)
