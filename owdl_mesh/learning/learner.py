@@ -26,6 +26,7 @@ from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, LedgerError, O
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, Anchor, PseudoDataset, balance, distil
 from owdl_mesh.learning.prior import ViewPrior
+from owdl_mesh.learning.rejudge import keep_stage
 from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.localizers.mlp import MLPLocalizer
@@ -293,6 +294,8 @@ class ContinualLearner:
         verdict = self.judge(teacher, result)
         self._emit("judge", stage, teacher=teacher.robot_id, **verdict.to_dict())
         self._record_verdict(result, verdict)
+        if self.checkpoint_dir is not None:  # kept for re-judging (owdl_mesh.learning.rejudge)
+            keep_stage(self.checkpoint_dir, stage, teacher.card(), result, verdict.verdict)
         if verdict.refused:
             self.student.meta = self._lineage(self.student.meta, stage, teacher, plan, result,
                                               verdict)

@@ -258,3 +258,50 @@ def test_a_teacher_of_another_feature_space_is_refused_before_any_question(tmp_p
         ("error", "trust.feature_space", "fs1-" + "ef" * 16)]
     # no request ever reached the teacher
     assert t.service.ledger is None or not t.service.ledger.entries()
+
+
+# -- re-judging ----------------------------------------------------------------------------
+def test_rejudging_undoes_a_teacher_and_relearns_later_stages_without_buying(tmp_path):
+    from owdl_mesh.errors import LearningError
+    from owdl_mesh.learning.rejudge import kept_stages, rejudge
+
+    rng = np.random.default_rng(5)
+    student, own = _model(range(0, 6), 0, rng)
+    caps = Budget(max_questions=3000, max_per_class=5, max_total=200)
+    t_led = [Ledger(tmp_path / f"t{i}.db") for i in (1, 2, 3)]
+    teachers = [LocalTeacher(f"t{i}", TeacherModel(_model(range(6 * i, 6 * i + 6), i, rng)[0]), caps,
+                             k=K, classes=range(6 * i, 6 * i + 6), ledger=t_led[i - 1])
+                for i in (1, 2, 3)]
+    budget = Budget(max_questions=2000, max_per_class=5, max_total=200)
+    ckpt = tmp_path / "ckpt"
+    with Ledger(tmp_path / "s.db") as led:
+        for t in teachers:
+            t.student_ledger = led
+        learner = ContinualLearner(student, "lookalike", budget, CFG, own_views=own, ledger=led,
+                                   checkpoint_dir=ckpt)
+        assert all(r.ok for r in learner.run(teachers))
+        assert set(range(12, 18)) & set(learner.student.meta.classes)
+        bought3 = learner.reports[-1].bought
+        rows_before = [len(t.entries()) for t in t_led]
+        again = ContinualLearner(student, "lookalike", budget, CFG, own_views=own, ledger=led,
+                                 checkpoint_dir=ckpt)
+        (r3,) = rejudge(again, "t2", ckpt, stage0=student, reason="its owner reported it broken")
+        judged = {e.teacher_id: e for e in led.states("student").values()}
+    assert [len(t.entries()) for t in t_led] == rows_before  # nothing asked, nothing bought
+    assert r3.ok and r3.teacher == "t3" and r3.stage == 3 and r3.bought == bought3
+    m = again.student.meta
+    assert not set(range(12, 18)) & set(m.classes) and set(range(18, 24)) & set(m.classes)
+    assert set(range(6, 12)) & set(m.classes)  # stage 1 is kept
+    assert [s.rsplit(":", 1)[-1] for s in m.lineage if s.startswith("stage")] == [
+        "accept", "refuse", "accept"]
+    assert judged["t2"].verdict == "refuse" and judged["t2"].evidence["rejudged"] is True
+    assert judged["t2"].evidence["reason"] == "its owner reported it broken"
+    assert judged["t3"].verdict == "accept"
+    for t in t_led:
+        t.close()
+    # a kept stage whose samples were altered is never learned again
+    (ckpt / "stage-3.samples.owdl").write_bytes(b"\x00" + (ckpt / "stage-3.samples.owdl").read_bytes()[1:])
+    with pytest.raises(LearningError, match="do not match the recorded sha256"):
+        kept_stages(ckpt)
+    with pytest.raises(LearningError, match="no kept stage of teacher 'nobody'"):
+        rejudge(again, "nobody", tmp_path / "empty", stage0=student, reason="x")
