@@ -13,6 +13,7 @@ Every hook takes arguments and returns values; none mutate shared state except
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -28,9 +29,10 @@ from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, Anchor, PseudoDat
 from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.learning.rejudge import keep_stage
 from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
-from owdl_mesh.ledger import Ledger
+from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.localizers.model_file import ModelMeta
+from owdl_mesh.service.client import new_transfer_id
 from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card, TeacherLink, choose_questioner, pick_kind, refusal
@@ -38,6 +40,8 @@ from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import TransferResult
 from owdl_mesh.transfer.samples import SampleSet
+
+log = logging.getLogger("owdl_mesh.learning")
 
 __all__ = ["ContinualLearner", "LearnerEvent", "StageReport", "Evaluation", "Plan", "EVENTS"]
 
@@ -295,7 +299,11 @@ class ContinualLearner:
         self._emit("judge", stage, teacher=teacher.robot_id, **verdict.to_dict())
         self._record_verdict(result, verdict)
         if self.checkpoint_dir is not None:  # kept for re-judging (owdl_mesh.learning.rejudge)
-            keep_stage(self.checkpoint_dir, stage, teacher.card(), result, verdict.verdict)
+            try:
+                keep_stage(self.checkpoint_dir, stage, teacher.card(), result, verdict.verdict)
+            except OSError as exc:  # the stage still counts; only its re-judging is lost
+                log.warning("stage %d (%s): its samples could not be kept in %s for re-judging: "
+                            "%s", stage, teacher.robot_id, self.checkpoint_dir, exc)
         if verdict.refused:
             self.student.meta = self._lineage(self.student.meta, stage, teacher, plan, result,
                                               verdict)
@@ -326,12 +334,11 @@ class ContinualLearner:
         fresh: the teacher never saw a request)."""
         if self.ledger is None:
             return
-        from owdl_mesh.ledger import LedgerEntry
-        from owdl_mesh.service.client import new_transfer_id
-
         tid = new_transfer_id()
         result.extra["transfer_id"] = tid
-        me = self.ledger.robot_id or "student"
+        client = getattr(teacher, "client", None)  # a Zenoh link's client knows the requester
+        me = (getattr(teacher, "requester", None) or getattr(client, "requester", None)
+              or self.ledger.robot_id or "student")
         try:
             self.ledger.append(LedgerEntry.from_result(
                 result, role="student", transfer_id=tid, robot_id=me, teacher_id=teacher.robot_id,
