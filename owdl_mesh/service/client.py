@@ -186,8 +186,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         attempt += 1
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
-                          deadline_s=deadline_s, keep=keep,
-                          feature_space=None if feature_space is None else feature_space())
+                          deadline_s=deadline_s, keep=keep, feature_space=feature_space)
         result.extra["attempts"] = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
@@ -236,7 +235,7 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,
              keep: Callable[[TransferResult], None] | None = None,
-             feature_space: str | None = None) -> TransferResult:
+             feature_space: Callable[[], str | None] | None = None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
                          codec=codec, deadline_s=deadline_s)
@@ -264,10 +263,14 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
                 result.extra["keep_error"] = str(exc)
     if ledger is not None:
         try:
+            fs = feature_space() if feature_space is not None else None
+        except OwdlError:  # a teacher that refuses its card too: the row says it declared none
+            fs = None
+        try:
             ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
                                                   robot_id=student, teacher_id=teacher,
                                                   student_id=student, requested=requested,
-                                                  feature_space=feature_space))
+                                                  feature_space=fs))
         except LedgerError as exc:
             log.error("student %s: transfer %s from %s is not in its ledger: %s", student,
                       transfer_id, teacher, exc)

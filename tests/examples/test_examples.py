@@ -127,7 +127,8 @@ def test_demo_on_the_tiny_world(tmp_path, codec):
     assert all(0 < s["bought"] <= 5 * 16 for s in stages), stages  # T per predicted class
     for name, a in rep["audit"].items():
         assert a["verified"] and a["reconciled"] and a["transfers"] == 1, (name, a)
-    assert rep["student_ledger_rows"] == 3
+    assert rep["student_ledger_rows"] == 6  # each delivery, then the student's verdict on it
+    assert [s["verdict"]["verdict"] for s in stages] != ["refuse"] * 3
     assert rep["codec"] == codec and rep["student"]["codecs"] == [codec] * 3
     # the tiny world has 16 classes: float32 x + float32 probs is 128 B a sample; compact
     # sends k-hot questions as class ids and the top probabilities as float16

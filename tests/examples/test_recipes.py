@@ -141,7 +141,7 @@ def adapt(cmd: str, page: Page) -> str | None:
     cmd = re.sub(r"\btls/[a-z0-9-]+\.lab\b", "tls/localhost", cmd)
     cmd = cmd.replace("--world quick", "--world tiny")
     if re.search(r"\bowdl model train\b", cmd) and "--hidden" not in cmd:
-        cmd += " --hidden 64 --epochs 5"
+        cmd += " --hidden 64 --epochs 30"  # fewer leave a model at chance on its own views
     if re.search(r"\bowdl peer student\b", cmd) and "--epochs" not in cmd:
         cmd += " --epochs 2 --max-questions 2000"
     if re.search(r"\bowdl demo\b", cmd):

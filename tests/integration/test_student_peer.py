@@ -49,9 +49,9 @@ def test_student_moves_on_past_a_refusing_teacher(tmp_path):
     assert (tmp_path / "ckpt" / "stage-2.pt").is_file() and not (tmp_path / "ckpt" / "stage-1.pt").exists()
     assert MLPLocalizer.load(tmp_path / "ckpt" / "stage-2.pt").meta.classes  # a loadable model
     with Ledger(tmp_path / "s.db", readonly=True) as led:
-        assert led.verify() == 2
-        codes = [e.error_code for e in led.entries()]
-    assert codes == ["budget.exceeded", None]
+        assert led.verify() == 3  # the refusal, the delivery and the student's verdict on it
+        codes = [(e.error_code, e.verdict) for e in led.entries()]
+    assert codes == [("budget.exceeded", None), (None, None), (None, "accept")]
     from owdl_mesh.ledger import reconcile
 
     with Ledger(tmp_path / "ta.db", readonly=True) as ta, Ledger(tmp_path / "s.db", readonly=True) as sl:
@@ -113,7 +113,7 @@ def test_the_student_keeps_what_it_learns_and_says_when_nothing_is_evaluated(tmp
     assert "top-1 not evaluated (no --test)" in r.stdout and "None" not in r.stdout
     assert "model → s.latest.pt" in r.stdout and "model saved to s.latest.pt" in r.stderr
     learned = MLPLocalizer.load(tmp_path / "s.latest.pt").meta
-    assert {11, 19} & set(learned.classes) and learned.lineage[-1] == "stage1:rr@tb"
+    assert {11, 19} & set(learned.classes) and learned.lineage[-1] == "stage1:rr@tb:accept"
     (stage,) = learned.extra["stages"]
     assert (stage["teacher"], stage["questioner"], stage["T"]) == ("tb", "rr", 3)
 
@@ -226,7 +226,8 @@ def test_a_following_student_meets_teachers_as_they_appear_and_resumes_without_r
         assert (f"{t}: already learned from this card; not bought again" in said
                 or f"{t}: skipped, its 2 classes are all known" in said), said[-2000:]
     with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:
-        assert [e.teacher_id for e in led.entries()] == ["ta", "tb"]  # bought once each
+        # bought once each (each transfer's newest row: the verdict on its delivery)
+        assert [e.teacher_id for e in led.states("student").values()] == ["ta", "tb"]
 
 
 def test_a_student_becomes_a_teacher_with_its_lineage_on_the_card(tmp_path):
@@ -260,7 +261,7 @@ def test_a_student_becomes_a_teacher_with_its_lineage_on_the_card(tmp_path):
                 disc.wait_for(["s"], timeout=60)
                 link = ZenohTeacher(ss, FLEET, "s", requester="next-robot", timeout=30)
                 card = link.card()
-                assert card.lineage[0] == "supervised" and card.lineage[-1] == "stage1:rr@ta"
+                assert card.lineage[0] == "supervised" and card.lineage[-1] == "stage1:rr@ta:accept"
                 assert {11, 19} <= set(card.classes)
                 r = link.transfer(load_questioner("rr"), Budget(max_questions=500, max_per_class=3,
                                                                 max_total=30))
@@ -274,7 +275,8 @@ def test_a_student_becomes_a_teacher_with_its_lineage_on_the_card(tmp_path):
     assert r.ok and "seccomp" in r.layers  # a stranger's questioner runs in the sandbox
     assert len(r.samples) > 0  # (which places a random question lands on is this toy model's business)
     with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:  # both roles, one book
-        rows = [(e.role, e.teacher_id) for e in led.entries()]
+        rows = [(e.role, e.teacher_id) for e in led.entries() if e.verdict is None]
+        assert [e.verdict for e in led.entries() if e.role == "student"] == [None, "accept"]
     # the teacher's rows of one transfer: served, then delivered once the receipt came
     assert [r for r in rows if r[0] == "student"] == [("student", "ta")]
     assert rows[0] == ("student", "ta") and set(rows[1:]) == {("teacher", "s")}, rows
@@ -320,8 +322,8 @@ def test_a_following_student_serves_and_reserves_after_each_stage(tmp_path):
         try:
             rc, out, err, seen = _drive(cmd, tmp_path, [
                 "now teaches 2 classes", "[stage 1]   model saved", "again teaches", "following fleet",
-                lambda: card_now("stage1:rr@ta"), tb.start, "[stage 2]   model saved", "again teaches",
-                lambda: card_now("stage2:rr@tb")], signal.SIGTERM)
+                lambda: card_now("stage1:rr@ta:accept"), tb.start, "[stage 2]   model saved", "again teaches",
+                lambda: card_now("stage2:rr@tb:accept")], signal.SIGTERM)
         finally:
             tb.stop()
     assert rc == 0, err[-2000:]
@@ -332,7 +334,7 @@ def test_a_following_student_serves_and_reserves_after_each_stage(tmp_path):
     (r,) = bought
     assert r.ok and len(r.samples) > 0 and "seccomp" in r.layers
     with Ledger(tmp_path / "s.ledger.db", readonly=True) as led:  # learned twice, then taught
-        rows = [(e.role, e.teacher_id, e.student_id) for e in led.entries()]
+        rows = [(e.role, e.teacher_id, e.student_id) for e in led.entries() if e.verdict is None]
     assert [r[1] for r in rows if r[0] == "student"] == ["ta", "tb"]
     assert {r for r in rows if r[0] == "teacher"} == {("teacher", "s", "next-robot")}
 

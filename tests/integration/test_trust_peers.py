@@ -94,19 +94,21 @@ def test_a_lying_teacher_is_refused_paid_for_and_never_served(robots):
     assert (s1["teacher"], s1["ok"], s1["error_code"], s1["verdict"]["verdict"]) == (
         "tl", False, "trust.refused", "refuse")
     assert s1["bought"] > 0 and s1["verdict"]["evidence"]["claims"]["outside"] > 0.5
-    assert (s2["teacher"], s2["ok"], s2["verdict"]["verdict"]) == ("th", True, "accept")
-    assert "verdict on tl: refuse" in r.stderr and "verdict on th: accept" in r.stderr
+    # a small honest model answers some places it never saw: those samples are dropped, and it
+    # may count for less, but it is learned from
+    assert (s2["teacher"], s2["ok"]) == ("th", True) and s2["verdict"]["verdict"] != "refuse"
+    assert "verdict on tl: refuse" in r.stderr and "verdict on th: " in r.stderr
     # paid for: the liar's ledger and the student's agree it was delivered
     assert audit.returncode == 0, audit.stdout + audit.stderr
     with Ledger(d / "tl.db", readonly=True) as t:
         assert [e.outcome for e in t.entries()] == ["served", "delivered"]
     listed = json.loads(verdicts.stdout)["verdicts"]
-    assert [(v["teacher"], v["verdict"]) for v in listed] == [("tl", "refuse"), ("th", "accept")]
+    assert [(v["teacher"], v["verdict"] == "refuse") for v in listed] == [("tl", True), ("th", False)]
     assert listed[0]["reason"] and listed[0]["evidence"]["claims"]
     # never learned, so never served: the saved model knows none of the liar's places, and its
     # lineage (what a serving student's card shows) names each teacher with its verdict
     m = MLPLocalizer.load(d / "s.latest.pt").meta
     assert not {8, 9, 10, 11} & set(m.classes) and {4, 5, 6, 7} <= set(m.classes)
     assert [step.rsplit(":", 1)[-1] for step in m.lineage if step.startswith("stage")] == [
-        "refuse", "accept"]
+        "refuse", s2["verdict"]["verdict"]]
     assert m.feature_space == robots["fs0"]
