@@ -38,8 +38,9 @@ teacher is judged worse than the reference only when even the one-sided 95 % upp
 its share (:func:`upper_bound`) is below the threshold times the reference, so a handful of
 samples (T = 1 buys one per place) cannot condemn an honest teacher by chance: below
 ``refuse_below``, *refuse* (paid for, not learned); below ``full_above``, *down-weight*
-(learned with loss weight = reliability); else *accept*. The verdict is the strictest of the
-checks'. Each check's figures go into :attr:`Verdict.evidence`, which the student's ledger
+(learned with loss weight = reliability); else *accept*. Where several checks find the
+teacher short, its reliability is their product (an answer must survive each), refused below
+``refuse_below``. The verdict is the strictest of the checks'. Each check's figures go into :attr:`Verdict.evidence`, which the student's ledger
 keeps (hash-chained) and ``owdl audit`` lists; docs/security.md, "A lying teacher", says what
 this detects and what it does not.
 """
@@ -287,11 +288,28 @@ def judge(samples: SampleSet, *, card_classes: Sequence[int] | None,
                 outcomes.append((REFUSE, 0.0, f"on {int(on_known.sum())} samples of places the "
                                               f"student knows, it agrees {agree:.0%} (its own "
                                               f"views: {self_ref:.0%})"))
+            elif judged and hi_k < cfg.full_above * self_ref:
+                outcomes.append((DOWN_WEIGHT, rel_k, f"on {int(on_known.sum())} samples of places "
+                                                     f"the student knows, it agrees {agree:.0%} "
+                                                     f"(its own views: {self_ref:.0%})"))
+
+    # Checks that each find the teacher short compound: an answer has to survive every one of
+    # them, so the teacher's reliability is their product (a liar that keeps each figure just
+    # above a threshold does not keep the product there).
+    shorts = [o for o in outcomes if o[0] == DOWN_WEIGHT]
+    if len(shorts) > 1 and not any(o[0] == REFUSE for o in outcomes):
+        combined = float(np.prod([o[1] for o in shorts]))
+        evidence["combined"] = {"reliability": _r(combined), "checks": len(shorts)}
+        reason = "; ".join(o[2] for o in shorts)
+        if combined < cfg.refuse_below:
+            outcomes.append((REFUSE, 0.0, f"combined reliability {combined:.2f}: {reason}"))
+        else:
+            outcomes.append((DOWN_WEIGHT, combined, f"combined reliability {combined:.2f}: {reason}"))
 
     if not outcomes:
         dropped = evidence.get("claims", {}).get("dropped", 0)
         return Verdict(ACCEPT, 1.0, evidence, "every check passed" + (
             f"; {dropped} samples of places its card does not claim dropped" if dropped else ""),
             keep)
-    worst = max(outcomes, key=lambda o: (_ORDER[o[0]], -o[1]))
+    worst = max(outcomes, key=lambda o: (_ORDER[o[0]], -o[1]))  # the strictest, the lowest weight
     return Verdict(worst[0], worst[1], evidence, worst[2], None if worst[0] == REFUSE else keep)
