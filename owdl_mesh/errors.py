@@ -41,7 +41,9 @@ Tree (code in brackets)::
     │   ├── AccessDenied              [mesh.denied]       requester not allowed
     │   └── RemoteError               [remote]            an error reply; ``code`` is the remote code
     ├── LedgerError                   [ledger]
-    │   └── LedgerTampered            [ledger.tampered]   hash chain does not verify
+    │   ├── LedgerTampered            [ledger.tampered]   hash chain does not verify
+    │   └── LedgerCorrupt             [ledger.corrupt]    SQLite's integrity check fails (an index)
+    ├── InboxError                    [inbox]             a student's inbox entry cannot be kept
     └── LearningError                 [learning]          distillation could not run
 """
 
@@ -58,7 +60,8 @@ __all__ = [
     "SandboxError", "SandboxUnavailable", "SandboxViolation", "SandboxTimeout",
     "SandboxMemory", "SandboxProtocolError",
     "MeshError", "PeerUnavailable", "MeshTimeout", "Busy", "AccessDenied", "RemoteError",
-    "LedgerError", "LedgerTampered", "LearningError",
+    "LedgerError", "LedgerTampered", "LedgerCorrupt", "InboxError",
+    "LearningError",
     "error_for_code",
 ]
 
@@ -255,6 +258,18 @@ class LedgerError(OwdlError):
 
 class LedgerTampered(LedgerError):
     code = "ledger.tampered"
+
+
+class LedgerCorrupt(LedgerError):
+    """The rows' chain verifies but the file does not pass SQLite's integrity check."""
+
+    code = "ledger.corrupt"
+
+
+class InboxError(OwdlError):
+    """A delivery cannot be kept in (or read back from) a student's inbox."""
+
+    code = "inbox"
 
 
 class LearningError(OwdlError):

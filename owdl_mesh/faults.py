@@ -19,6 +19,7 @@ teacher.after_served      the ``served`` row is committed; no reply frame has le
 teacher.mid_reply         the first data frame of a multi-frame reply has left (Zenoh peer)
 teacher.on_receipt        a matching receipt arrived; ``delivered`` not yet recorded
 student.before_ledger     the reply arrived and passed its checks; nothing recorded yet
+student.after_inbox       the delivery is in the student's inbox; its ledger row is not
 student.before_receipt    the student's ``delivered`` row is committed; no receipt sent yet
 student.after_receipt     the teacher acknowledged the receipt
 ========================  ==================================================================
@@ -34,7 +35,8 @@ __all__ = ["ENV", "POINTS", "point"]
 
 ENV = "OWDL_FAULTS"
 POINTS = ("teacher.before_ledger", "teacher.after_served", "teacher.mid_reply",
-          "teacher.on_receipt", "student.before_ledger", "student.before_receipt",
+          "teacher.on_receipt", "student.before_ledger", "student.after_inbox",
+          "student.before_receipt",
           "student.after_receipt")
 
 

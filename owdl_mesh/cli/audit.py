@@ -4,14 +4,17 @@ totals, reconcile, and write a safe copy for an auditor.
 ``--export`` copies the ledger with SQLite's backup API (consistent while a peer appends;
 one self-contained file) and verifies the copy; copy a live ledger this way, not with ``cp``.
 
-Exit codes: 0 verified (and reconciled, with ``--against``); 2 tampered, unreadable, or the
-two ledgers disagree (the error line names the first problem).
+Exit codes: 0 verified (and reconciled, with ``--against``); 2 tampered, unreadable, failing
+SQLite's integrity check (``[ledger.corrupt]``, e.g. a damaged index), or the two ledgers
+disagree (the error line names the first problem).
 
 A reconciliation labels what faults leave behind without calling it a disagreement
 (docs/deployment.md, "After a fault"): replies *sent, not acknowledged* (the teacher served
 them, no receipt came and the student has no delivery: never delivered on either side),
-*receipt lost* (the student has them, its receipt did not reach the teacher), and failed
-transfers only one side saw. Disagreements are deliveries only one side records and rows
+*receipt lost* (the student has them, its receipt did not reach the teacher), transfers
+*failed on both sides, cancelled by a fault* (the teacher granted and began, a router, link
+or peer fault stopped it, the student never got a reply), and failed transfers only one
+side saw. Disagreements are deliveries only one side records and rows
 whose fields differ.
 """
 
@@ -118,6 +121,10 @@ def cmd_audit(args: argparse.Namespace) -> int:
             if rec["unacknowledged"]:
                 print(f"sent, not acknowledged (the student never recorded them; not delivered, "
                       f"not a discrepancy): {', '.join(rec['unacknowledged'])}")
+            if rec.get("cancelled"):
+                print(f"failed on both sides, cancelled by a fault (the teacher granted and "
+                      f"began, the student never got the reply; not delivered, not a "
+                      f"discrepancy): {', '.join(rec['cancelled'])}")
             if rec["receipt_lost"]:
                 print(f"delivered, receipt lost (the student has them; its receipt never reached "
                       f"the teacher): {', '.join(rec['receipt_lost'])}")

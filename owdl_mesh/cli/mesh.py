@@ -408,6 +408,7 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
             _log(f"owdl: {link.robot_id}: no card [{exc.code}] {exc}; skipped for now")
             return
         if key in learned:
+            link.send_pending_receipts()  # learned before a crash, its receipt still owed
             _log(f"owdl: {link.robot_id}: already learned from this card; not bought again")
             return
         stage += 1
@@ -573,15 +574,19 @@ def cmd_student(args: argparse.Namespace) -> int:
                     wall_time_s=600.0, think_time_s=300.0)
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     # deliveries kept until the model that learned them is saved (a restart reuses them)
-    inbox = None if out_path is None else Inbox(Path(f"{out_path}.inbox"))
+    inbox = None if out_path is None else Inbox(Path(f"{out_path}.inbox"), ledger)
     if inbox is not None:
         forgotten = inbox.forget(_learned_ids(student))
         if forgotten:
             _log(f"owdl: inbox {inbox.path}: {forgotten} delivery(ies) already learned, dropped")
-        kept = inbox.entries()
+        kept = inbox.entries()  # unusable entries are moved aside here, each with its line
         if kept:
+            owed = sum(r["receipt"] == "pending" for r in kept)
             _log(f"owdl: inbox {inbox.path}: {len(kept)} delivery(ies) received but not learned "
-                 f"before the last run ended; they are used instead of buying again")
+                 f"before the last run ended; a transfer of the same purchase (teacher, card, "
+                 f"questioner, budget) learns from them instead of buying again"
+                 + (f"; {owed} receipt(s) still owed are sent when their teacher is met"
+                    if owed else ""))
     session = open_cli_session(ZenohOptions.from_args(args))
     serving: _Serving | None = None
     try:
@@ -623,7 +628,15 @@ def cmd_student(args: argparse.Namespace) -> int:
                 elif ev.name == "evaluate" and ev.data.get("top1") is not None:
                     _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}")
                 elif ev.name == "stage_end" and ev.data.get("ok") and out_path is not None:
-                    learner.student.save(out_path)
+                    try:
+                        learner.student.save(out_path)
+                    except OSError as exc:  # a full disk: said in one line, the run goes on
+                        unsaved[ev.stage] = (f"cannot save the model to {out_path}: "
+                                             f"{exc.strerror or exc}")
+                        _log(f"owdl: error [model]: stage {ev.stage}: {unsaved[ev.stage]}; what "
+                             f"it learned stays in memory only (its delivery stays in the inbox, "
+                             f"if it was kept)")
+                        return
                     saved[ev.stage] = str(out_path)
                     _log(f"[stage {ev.stage}]   model saved to {out_path}")
                     if inbox is not None:  # learned and saved: the kept delivery is done
@@ -635,6 +648,7 @@ def cmd_student(args: argparse.Namespace) -> int:
                      "owdl: no --views: questioners that take a view prior (lookalike) use the "
                      "built-in rank prior and a uniform place affinity")
             saved: dict[int, str] = {}
+            unsaved: dict[int, str] = {}
             if evaluation is None:
                 _log("owdl: no --test set: stages are not evaluated (give --test FILE.npz with x, cls)")
             learner = ContinualLearner(student, candidates, budget, config,
@@ -645,7 +659,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             if stop is None:
                 reports = learner.run(links)
                 if serve_stop is not None:
-                    _report_student(args, stage0, reports, saved)
+                    _report_student(args, stage0, reports, saved, unsaved)
                     serving = _Serving(session, args, ledger)
                     serving.serve(learner.student)
                     serve_stop.wait()
@@ -667,7 +681,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             serving.close()
         close_session(session)
         ledger.close()
-    return _report_student(args, stage0, reports, saved)
+    return _report_student(args, stage0, reports, saved, unsaved)
 
 
 def _learned_ids(model: Any) -> list[str]:
@@ -677,7 +691,7 @@ def _learned_ids(model: Any) -> list[str]:
 
 
 def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
-                    saved: dict[int, str]) -> int:
+                    saved: dict[int, str], unsaved: dict[int, str] | None = None) -> int:
     """Print what the student did (text or json) and the exit code it earns."""
     out = {"robot": args.robot, "questioner": args.questioner, "T": args.max_per_class,
            "questioners": [r.questioner for r in reports],
@@ -689,7 +703,8 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
                        "questions": r.questions_used, "bytes": r.reply_bytes,
                        "checkpoint": r.checkpoint, "model": saved.get(r.stage),
                        "wall_s": round(r.wall_s, 3),
-                       "ledger_error": r.ledger_error} for r in reports]}
+                       "ledger_error": r.ledger_error,
+                       "save_error": (unsaved or {}).get(r.stage)} for r in reports]}
     if args.format == "json":
         print(json.dumps(out))
     else:
@@ -715,7 +730,7 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
         codes = ", ".join(f"{st['teacher']}: {st['error_code']}" for st in stages)
         _log(printable(f"owdl: error [{stages[-1]['error_code']}]: the student learned from none "
                        f"of the {len(stages)} teacher(s) it met ({codes}); it was kept unchanged"))
-    return 2 if unrecorded or nothing else 0
+    return 2 if unrecorded or nothing or unsaved else 0
 
 
 # -- router / peers / transfer ------------------------------------------------------------

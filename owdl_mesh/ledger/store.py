@@ -60,6 +60,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import secrets
 import sqlite3
 import threading
 import time
@@ -68,7 +69,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from owdl_mesh.errors import LedgerError, LedgerTampered
+from owdl_mesh.errors import LedgerCorrupt, LedgerError, LedgerTampered
 
 if TYPE_CHECKING:  # the ledger stays below transfer at run time; it only reads results
     from owdl_mesh.transfer.budget import Budget
@@ -567,7 +568,56 @@ class Ledger:
                 f"ledger {self.path} row {n + 1}: meta records {meta['rows']} rows ending in "
                 f"{str(meta.get('head'))[:12]}…, the file holds {n} ending in {prev[:12]}…: "
                 f"the newest rows were lost or removed")
+        problems = self.integrity()
+        if problems:
+            raise LedgerCorrupt(
+                f"ledger {self.path}: its {n} rows' hash chain verifies, but SQLite's integrity "
+                f"check found {len(problems)} problem(s) in the file: "
+                f"{'; '.join(problems[:3])}{' …' if len(problems) > 3 else ''} (lookups by "
+                f"transfer id may return wrong rows; an index can be rebuilt on a copy with "
+                f"`sqlite3 COPY.db REINDEX`)")
         return n
+
+    def integrity(self) -> list[str]:
+        """What SQLite's ``PRAGMA integrity_check`` finds wrong with the file (``[]``: nothing).
+
+        The hash chain covers the rows as a table scan reads them; this covers the rest of
+        the file — above all the ``transfers_tid`` index, through which a receipt, a
+        reused-id check and :meth:`state` find a transfer (a corrupted index answers those
+        with the wrong row, or none, while the chain still verifies). Every entry of every
+        index is checked against its table (``quick_check`` would not); about a second per
+        100,000 rows here. :meth:`verify` runs it, so ``owdl audit`` and every open for
+        writing do.
+        """
+        with self._lock:
+            try:
+                found = [str(r[0]) for r in self._db.execute("PRAGMA integrity_check(20)")]
+            except sqlite3.Error as exc:
+                return [f"the check itself failed: {exc}"]
+        return [] if found == ["ok"] else found
+
+    def secret(self, name: str) -> bytes:
+        """A random 32-byte key kept in this ledger's ``meta`` (made on first use).
+
+        Outside the hash chain and never in a row; the student's inbox authenticates its
+        records with ``secret("inbox")`` (:mod:`owdl_mesh.service.inbox`), so a record
+        only the student's own ledger can vouch for. A read-only ledger that has none
+        raises :class:`LedgerError`.
+        """
+        key = f"secret:{name}"
+        with self._lock:
+            try:
+                if not self.readonly:
+                    self._db.execute("INSERT OR IGNORE INTO meta (key, value) VALUES (?, ?)",
+                                     (key, secrets.token_hex(32)))
+                row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+            except sqlite3.Error as exc:
+                raise LedgerError(f"cannot read or keep a key in ledger {self.path}: {exc}") from None
+            if not self.readonly:
+                self._checkpoint()  # in the .db itself, like every committed row
+        if row is None:
+            raise LedgerError(f"ledger {self.path} holds no {name!r} key")
+        return bytes.fromhex(row[0])
 
     def export(self, dest: str | Path) -> int:
         """Copy the ledger to ``dest`` with SQLite's backup API; returns its verified rows.
@@ -665,7 +715,13 @@ class Reconciliation:
     - ``receipt_lost``: the student received and recorded the reply but its receipt never
       reached the teacher (the fields still agree, or it would be a mismatch);
     - ``failed_only_teacher``/``failed_only_student``: failed transfers only one side
-      recorded (a request that never reached the teacher, a refusal whose requester died).
+      recorded (a request that never reached the teacher, a refusal whose requester died);
+    - ``cancelled``: failed on both sides, where the two rows differ only in what a fault
+      leaves unequal — the teacher granted a budget and began (its row ``mesh.cancelled``
+      or another failure, with the grant and what it had used), the student never heard
+      back (``mesh.unavailable``/``mesh.timeout``, no grant, 0 bytes): "failed on both
+      sides, cancelled by a fault". Nothing was delivered; two failed rows that name other
+      robots or another questioner are still a mismatch.
     """
 
     teacher_id: str
@@ -678,6 +734,7 @@ class Reconciliation:
     failed_only_student: tuple[str, ...] = ()
     unacknowledged: tuple[str, ...] = ()
     receipt_lost: tuple[str, ...] = ()
+    cancelled: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -689,12 +746,17 @@ class Reconciliation:
                 "only_student": list(self.only_student), "mismatches": list(self.mismatches),
                 "unacknowledged": list(self.unacknowledged),
                 "receipt_lost": list(self.receipt_lost),
+                "cancelled": list(self.cancelled),
                 "failed_only_teacher": list(self.failed_only_teacher),
                 "failed_only_student": list(self.failed_only_student)}
 
 
 _AGREE = ("teacher_id", "student_id", "questioner_sha256", "granted", "samples", "per_class",
           "bytes", "reply_sha256")
+#: What two *failed* rows of one transfer must still agree on: the parties and the program.
+#: The rest (grant, bytes, samples) is what a fault leaves unequal: the teacher granted and
+#: began, the student never heard back.
+_AGREE_FAILED = ("teacher_id", "student_id", "questioner_sha256")
 
 
 def _owner(ledger: Ledger, given: str | None, role: str) -> str:
@@ -706,9 +768,10 @@ def _owner(ledger: Ledger, given: str | None, role: str) -> str:
     return robot
 
 
-def _differences(a: LedgerEntry, b: LedgerEntry) -> dict[str, Any]:
+def _differences(a: LedgerEntry, b: LedgerEntry,
+                 fields: tuple[str, ...] = _AGREE) -> dict[str, Any]:
     diff = {}
-    for f in _AGREE:
+    for f in fields:
         va, vb = getattr(a, f), getattr(b, f)
         if f == "reply_sha256" and (va is None or vb is None):
             continue  # schema-1 rows carry no reply hash
@@ -739,8 +802,8 @@ def reconcile(teacher: Ledger, student: Ledger, *, teacher_id: str | None = None
              if e.robot_id == s_id and e.teacher_id == t_id}
     mismatches: list[dict[str, Any]] = []
     out: dict[str, list[str]] = {k: [] for k in (
-        "only_teacher", "only_student", "unacknowledged", "receipt_lost", "failed_only_teacher",
-        "failed_only_student")}
+        "only_teacher", "only_student", "unacknowledged", "receipt_lost", "cancelled",
+        "failed_only_teacher", "failed_only_student")}
     matched = 0
     for tid in sorted(set(t_map) | set(s_map)):
         a, b = t_map.get(tid), s_map.get(tid)
@@ -761,6 +824,15 @@ def reconcile(teacher: Ledger, student: Ledger, *, teacher_id: str | None = None
         if a.delivered != b.delivered and not (a.outcome in UNACKNOWLEDGED and b.delivered):
             mismatches.append({"transfer_id": tid, "fields": {"outcome": {
                 "teacher": a.outcome, "student": b.outcome}}})
+            continue
+        if a.outcome == b.outcome == "error":  # failed on both sides: nothing was delivered
+            if _differences(a, b, _AGREE_FAILED):
+                mismatches.append({"transfer_id": tid,
+                                   "fields": _differences(a, b, _AGREE_FAILED)})
+            elif _differences(a, b):
+                out["cancelled"].append(tid)
+            else:
+                matched += 1
             continue
         diff = _differences(a, b)
         if diff:

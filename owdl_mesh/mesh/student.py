@@ -39,7 +39,7 @@ from owdl_mesh.errors import (
     PeerUnavailable,
     WireError,
 )
-from owdl_mesh.ledger import Ledger
+from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.client import (
     RetryPolicy,
@@ -327,8 +327,11 @@ class ZenohTeacher:
         wait = wall + self.timeout
         features = card.features if card is not None else ()
         keep = None
+        takes_receipts = "receipt" in features
         if self.inbox is not None and card is not None:
             inbox = self.inbox
+            if takes_receipts:
+                self.send_pending_receipts()
             key = purchase_key(teacher=self._robot_id, card_digest=card.digest(),
                                questioner_sha256=program.sha256, budget=budget, params=params,
                                codec=codec)
@@ -339,20 +342,50 @@ class ZenohTeacher:
                          self._robot_id, kept.extra["transfer_id"])
                 return kept
 
-            def keep(result: TransferResult) -> None:
-                inbox.put(key, result, teacher=self._robot_id)
+            def keep(result: TransferResult, row: LedgerEntry) -> None:
+                inbox.put(key, result, teacher=self._robot_id, row=row, receipt=takes_receipts)
 
         def send(body: dict[str, Any]) -> Any:
             return self.client.request(self._robot_id, "transfer", body, timeout=wait,
                                        max_bytes=budget.max_reply_bytes + REPLY_SLACK)
 
-        def receipt(transfer_id: str, sha: str) -> None:
-            send_receipt(lambda body: self.client.request(self._robot_id, "receipt", body,
-                                                          timeout=min(self.timeout, 10.0)),
-                         transfer_id, sha, teacher=self._robot_id)
+        result = run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
+                              teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
+                              ledger=self.ledger, student=self.client.requester,
+                              retry=self.retry,
+                              deadline_s=wait if "deadline" in features else None,
+                              receipt=self._receipt if takes_receipts else None, keep=keep)
+        if self.inbox is not None and result.extra.get("receipt") == "acknowledged":
+            self.inbox.acknowledged(result.extra["transfer_id"])
+        return result
 
-        return run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
-                            teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
-                            ledger=self.ledger, student=self.client.requester, retry=self.retry,
-                            deadline_s=wait if "deadline" in features else None,
-                            receipt=receipt if "receipt" in features else None, keep=keep)
+    def _receipt(self, transfer_id: str, sha: str) -> None:
+        send_receipt(lambda body: self.client.request(self._robot_id, "receipt", body,
+                                                      timeout=min(self.timeout, 10.0)),
+                     transfer_id, sha, teacher=self._robot_id)
+
+    def send_pending_receipts(self) -> int:
+        """Send the receipts this student still owes this teacher; returns how many went.
+
+        A student killed between its ``delivered`` row and its receipt (or before it heard
+        the answer) restarts with the receipt ``pending`` in its inbox
+        (:meth:`Inbox.pending_receipts`); each is sent once more, so the teacher's ledger
+        ends ``delivered`` (a late receipt turns ``abandoned`` into ``delivered``; one the
+        teacher had already taken is answered ``delivered`` again). One that fails stays
+        pending for the next transfer with this teacher.
+        """
+        if self.inbox is None:
+            return 0
+        sent = 0
+        for tid, sha in self.inbox.pending_receipts(self._robot_id):
+            try:
+                self._receipt(tid, sha)
+            except OwdlError as exc:
+                log.warning("student %s: the pending receipt for transfer %s did not reach %s "
+                            "[%s]: %s", self.client.requester, tid, self._robot_id, exc.code, exc)
+                continue
+            self.inbox.acknowledged(tid)
+            log.info("student %s: sent %s the receipt for transfer %s that an earlier run "
+                     "owed it", self.client.requester, self._robot_id, tid)
+            sent += 1
+        return sent

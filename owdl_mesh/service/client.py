@@ -78,20 +78,41 @@ def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: st
 SendReceipt = Callable[[str, str], None]
 
 
+#: How long, in all, a student waits out ``mesh.busy`` answers to one receipt: well inside
+#: the teacher's default receipt window (60 s), so a busy teacher still hears it in time.
+RECEIPT_BUSY_WAIT_S = 30.0
+
+
 def send_receipt(send: Callable[[dict[str, Any]], Any], transfer_id: str, reply_sha256: str, *,
-                 teacher: str, attempts: int = 3, sleep: Callable[[float], None] = time.sleep) -> None:
+                 teacher: str, attempts: int = 3, sleep: Callable[[float], None] = time.sleep,
+                 busy_wait_s: float = RECEIPT_BUSY_WAIT_S) -> None:
     """Acknowledge the reply of ``transfer_id`` through ``send`` (a ``receipt`` request).
 
-    Retried on ``mesh.unavailable``/``mesh.timeout`` (a receipt is idempotent on the
-    teacher); raises the last :class:`OwdlError` when it cannot be delivered.
+    Retried on ``mesh.unavailable``/``mesh.timeout`` (at most ``attempts`` tries; a receipt
+    is idempotent on the teacher), and on ``mesh.busy`` after the teacher's
+    ``retry_after_s`` hint (at least 0.25 s) until ``busy_wait_s`` have been waited in all:
+    a teacher flooded with receipts still records this one inside its receipt window.
+    Raises the last :class:`OwdlError` when it cannot be delivered.
     """
-    for attempt in range(1, attempts + 1):
+    failures = 0
+    waited = 0.0
+    while True:
         try:
             doc = send({"transfer_id": transfer_id, "reply_sha256": reply_sha256})
         except OwdlError as exc:
-            if exc.code not in ("mesh.unavailable", "mesh.timeout") or attempt == attempts:
+            if exc.code == "mesh.busy":
+                hint = exc.detail.get("retry_after_s")
+                wait = min(5.0, max(0.25, float(hint) if isinstance(hint, (int, float))
+                                    and not isinstance(hint, bool) and hint >= 0 else 0.25))
+                if waited + wait > busy_wait_s:
+                    raise
+                waited += wait
+                sleep(wait)
+                continue
+            failures += 1
+            if exc.code not in ("mesh.unavailable", "mesh.timeout") or failures >= attempts:
                 raise
-            sleep(0.25 * attempt)
+            sleep(0.25 * failures)
             continue
         if not isinstance(doc, dict) or doc.get("transfer_id") != transfer_id or \
                 doc.get("state") != "delivered":
@@ -152,7 +173,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
                  sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
                  receipt: SendReceipt | None = None,
-                 keep: Callable[[TransferResult], None] | None = None) -> TransferResult:
+                 keep: Callable[[TransferResult, LedgerEntry], None] | None = None
+                 ) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
     ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
@@ -173,9 +195,10 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     sha256; ``extra["receipt"]`` is then ``"acknowledged"`` or why it is not (the samples
     are kept either way; the teacher's row stays "sent, not acknowledged"). No receipt is
     sent for samples the student could not record. ``deadline_s`` goes into the request
-    (the teacher's ``deadline`` feature). ``keep`` is called with a delivered result before
-    anything is recorded (an :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples on
-    disk there); if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
+    (the teacher's ``deadline`` feature). ``keep`` is called with a delivered result and the
+    student row about to be written for it, before anything is recorded (an
+    :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples and the row on disk there);
+    if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
     """
     rng = random.Random()
     attempt = failures = busy = 0
@@ -232,7 +255,8 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,
-             keep: Callable[[TransferResult], None] | None = None) -> TransferResult:
+             keep: Callable[[TransferResult, LedgerEntry], None] | None = None
+             ) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
                          codec=codec, deadline_s=deadline_s)
@@ -249,20 +273,22 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
         if isinstance(hint, (int, float)) and not isinstance(hint, bool) and 0 <= hint < 3600:
             result.extra["retry_after_s"] = float(hint)
     result.extra["transfer_id"] = transfer_id
+    row = LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
+                                  robot_id=student, teacher_id=teacher, student_id=student,
+                                  requested=requested)
     if result.ok:
         faults.point("student.before_ledger")
         if keep is not None:
             try:
-                keep(result)
+                keep(result, row)
             except (OSError, OwdlError) as exc:
                 log.warning("student %s: could not keep transfer %s on disk: %s", student,
                             transfer_id, exc)
                 result.extra["keep_error"] = str(exc)
+            faults.point("student.after_inbox")
     if ledger is not None:
         try:
-            ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
-                                                  robot_id=student, teacher_id=teacher,
-                                                  student_id=student, requested=requested))
+            ledger.append(row)
         except LedgerError as exc:
             log.error("student %s: transfer %s from %s is not in its ledger: %s", student,
                       transfer_id, teacher, exc)

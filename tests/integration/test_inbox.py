@@ -23,7 +23,6 @@ def test_a_delivery_kept_in_the_inbox_is_used_instead_of_buying_again(tmp_path):
     port = free_port()
     rr = load_questioner("rr")
     budget = Budget(max_questions=400, max_per_class=3, kind="label")
-    inbox = Inbox(tmp_path / "s1.inbox")
     with session(listen=[endpoint(port)]) as ts, Ledger(tmp_path / "t.db") as tled, \
             Ledger(tmp_path / "s.db") as sled, \
             TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=prototype_model(), caps=CAPS,
@@ -31,6 +30,7 @@ def test_a_delivery_kept_in_the_inbox_is_used_instead_of_buying_again(tmp_path):
             session(connect=[endpoint(port)]) as ss:
         with Discovery(ss, FLEET) as d:
             d.wait_for(["t1"], timeout=20)
+        inbox = Inbox(tmp_path / "s1.inbox", sled)
 
         def link():  # a fresh link each time, as after a restart
             return ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=10, ledger=sled,
@@ -58,3 +58,4 @@ def test_a_delivery_kept_in_the_inbox_is_used_instead_of_buying_again(tmp_path):
         rebought = link().transfer(rr, budget)
         assert rebought.ok and not rebought.extra.get("from_inbox")
         assert len(tled.states("teacher")) == 4
+        assert (inbox.path / "rejected" / f"{bad}.owdl").is_file()  # moved aside, kept as evidence
