@@ -34,12 +34,21 @@ from collections.abc import Sequence
 from typing import Any
 
 from owdl_mesh import faults
-from owdl_mesh.errors import AccessDenied, Busy, ConfigError, DecodeError, OversizeError, OwdlError
+from owdl_mesh.errors import (
+    AccessDenied,
+    Busy,
+    ConfigError,
+    DecodeError,
+    OversizeError,
+    OwdlError,
+    ReceiptUnknown,
+)
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.envelope import (
     CHUNK_BYTES,
     MAX_REQUEST_BYTES,
+    ReceiptBody,
     Request,
     TransferBody,
     decode_request,
@@ -63,6 +72,12 @@ log = logging.getLogger("owdl_mesh.mesh.teacher")
 BUSY_RETRY_AFTER_S = 0.5
 #: Weight of the newest request in the running mean of service time per op.
 _PACE_WEIGHT = 0.2
+#: Receipts for transfers the teacher is not waiting on, answered per requester per second
+#: (more are dropped unanswered), and how many requesters a second get answers at all.
+UNKNOWN_RECEIPTS_PER_S = 20
+UNKNOWN_RECEIPT_REQUESTERS = 256
+#: How often a teacher logs the unknown receipts it refused, and from whom (seconds).
+RECEIPT_REPORT_S = 10.0
 
 
 #: Allocations at least this large get their own mapping, returned to the system on free.
@@ -212,7 +227,14 @@ class TeacherPeer:
         self._lock = threading.Lock()
         # transfers queued or running, per requester: set when its student token goes away
         self._inflight: dict[str, set[threading.Event]] = {}
-        self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0}
+        self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0, "receipt_unknown": 0,
+                      "receipt_dropped": 0}
+        # receipts for transfers not waiting on one: per requester, this second / since the
+        # last report (both bounded by UNKNOWN_RECEIPT_REQUESTERS)
+        self._unknown_window: dict[str, int] = {}
+        self._unknown_since = time.monotonic()
+        self._unknown_by: dict[str, int] = {}
+        self._unknown_reported = time.monotonic()
 
     @property
     def card(self) -> Card:
@@ -344,6 +366,11 @@ class TeacherPeer:
             if request.op != op:
                 raise DecodeError(f"request op {request.op!r} sent to the {op} key")
             ctx = self._context(key, op, request)
+            if isinstance(request.body, ReceiptBody) and not self.service.awaits_receipt(
+                    request.body.transfer_id, ctx.requester):
+                self._unknown_receipt(query, request.request_id, request.body.transfer_id,
+                                      ctx.requester)
+                return
             if op == "card":
                 self._answer(query, request, self.service.handle(request, ctx))
                 query.drop()
@@ -370,6 +397,52 @@ class TeacherPeer:
         except Exception as exc:  # a bug here must not kill the session's callback thread
             self._send_error(query, request_id, OwdlError(f"teacher internal error: "
                                                           f"{type(exc).__name__}: {exc}"))
+
+    def _unknown_receipt(self, query: Any, request_id: str, transfer_id: str,
+                         requester: str) -> None:
+        """Refuse a receipt for a transfer not waiting for one, from memory and inline.
+
+        Each requester gets :data:`UNKNOWN_RECEIPTS_PER_S` such refusals a second (and the
+        teacher :data:`UNKNOWN_RECEIPT_REQUESTERS` requesters with any); the rest are
+        dropped unanswered (the sender's query times out). Counted per requester and said
+        in one log line every :data:`RECEIPT_REPORT_S` seconds: the flood is charged to
+        the ids that sent it, and honest receipts (known ids) never wait behind it.
+        """
+        now = time.monotonic()
+        with self._lock:
+            if now - self._unknown_since >= 1.0:
+                self._unknown_window.clear()
+                self._unknown_since = now
+            n = self._unknown_window.get(requester, 0)
+            answer = n < UNKNOWN_RECEIPTS_PER_S and (
+                n > 0 or len(self._unknown_window) < UNKNOWN_RECEIPT_REQUESTERS)
+            if n > 0 or answer:
+                self._unknown_window[requester] = n + 1
+            self.stats["receipt_unknown"] += 1
+            self.stats["receipt_dropped"] += not answer
+            if len(self._unknown_by) < UNKNOWN_RECEIPT_REQUESTERS or requester in self._unknown_by:
+                self._unknown_by[requester] = self._unknown_by.get(requester, 0) + 1
+            report = now - self._unknown_reported >= RECEIPT_REPORT_S
+            if report:
+                by, self._unknown_by = self._unknown_by, {}
+                self._unknown_reported = now
+        if report:
+            top = sorted(by.items(), key=lambda kv: -kv[1])[:5]
+            log.warning("teacher %s: %d receipt(s) for transfers it is not waiting on from %d "
+                        "requester(s) in the last %g s (most: %s); refused from memory, %d "
+                        "dropped unanswered in all", self.robot_id, sum(by.values()), len(by),
+                        RECEIPT_REPORT_S, ", ".join(f"{r} {n}" for r, n in top),
+                        self.stats["receipt_dropped"])
+        if not answer:
+            query.drop()
+            return
+        try:  # the same refusal the service would give, without queueing or a ledger read
+            self._send_error(query, request_id, ReceiptUnknown(
+                f"teacher {self.robot_id!r} is not waiting for a receipt for transfer "
+                f"{transfer_id!r} from {requester!r} (never served to it, or acknowledged "
+                f"long ago)"))
+        except Exception:  # a gone querier: nothing to answer
+            pass
 
     @staticmethod
     def _answers_wildcard(key: str, op: str) -> bool:

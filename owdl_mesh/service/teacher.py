@@ -24,7 +24,9 @@ import hashlib
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -112,9 +114,22 @@ class TeacherService:
         self._lock = threading.Lock()
         # served replies waiting for their receipt: transfer id → (served row, abandon after)
         self._pending: dict[str, tuple[LedgerEntry, float]] = {}
+        # abandoned replies a late receipt may still turn delivered, and the newest
+        # acknowledged ones (a repeated receipt is answered "delivered" again): both bounded,
+        # so a receipt is judged from memory — one for an id in neither is refused without
+        # reading the ledger (a flood of made-up ids costs a dictionary lookup each)
+        self._late: OrderedDict[str, LedgerEntry] = OrderedDict()
+        self._acknowledged: OrderedDict[str, tuple[str, str]] = OrderedDict()
         if ledger is not None:  # replies served before a restart get one more window
             until = time.monotonic() + self.receipt_window_s
-            self._pending = {e.transfer_id: (e, until) for e in ledger.unacknowledged()}
+            for e in ledger.states("teacher").values():
+                if e.outcome == "served":
+                    self._pending[e.transfer_id] = (e, until)
+                elif e.outcome == "abandoned" and e.reply_sha256 is not None:
+                    self._remember(self._late, e.transfer_id, e)
+                elif e.outcome == "delivered" and e.reply_sha256 is not None:
+                    self._remember(self._acknowledged, e.transfer_id,
+                                   (e.student_id, e.reply_sha256))
         self._handlers: dict[str, Handler] = {
             op: compose(_refusing(h), self.mods) for op, h in
             (("card", self._card), ("localize", self._localize), ("transfer", self._transfer),
@@ -232,6 +247,33 @@ class TeacherService:
                               cancel=ctx.gone)
 
     # -- delivery ------------------------------------------------------------------------
+    #: How many abandoned replies (for late receipts) and acknowledged ones (for repeated
+    #: receipts) a teacher remembers, each; the oldest go first (about 20 MB at most).
+    RECEIPT_MEMORY = 50_000
+
+    def awaits_receipt(self, transfer_id: str, requester: str) -> bool:
+        """Whether a receipt from ``requester`` for ``transfer_id`` is one this teacher
+        can take: a reply served to it that waits (or waited: abandoned, or acknowledged
+        recently). Memory only, no ledger read: the transport answers the rest at once.
+        Without a ledger every receipt is taken (there is nothing to confirm)."""
+        if self.ledger is None:
+            return True
+        with self._lock:
+            waiting = self._pending.get(transfer_id)
+            if waiting is not None:
+                return waiting[0].student_id == requester
+            late = self._late.get(transfer_id)
+            if late is not None:
+                return late.student_id == requester
+            done = self._acknowledged.get(transfer_id)
+            return done is not None and done[0] == requester
+
+    def _remember(self, memory: OrderedDict[str, Any], key: str, value: Any) -> None:
+        memory[key] = value
+        memory.move_to_end(key)
+        while len(memory) > self.RECEIPT_MEMORY:
+            memory.popitem(last=False)
+
     def _receipt(self, request: Request, ctx: Context) -> Reply:
         body = request.body
         assert isinstance(body, ReceiptBody)
@@ -240,23 +282,37 @@ class TeacherService:
             return Reply(doc={"transfer_id": tid, "state": "delivered"})
         with self._lock:
             waiting = self._pending.get(tid)
-        row = waiting[0] if waiting is not None else self.ledger.state(tid, "teacher")
-        if row is None or row.student_id != ctx.requester or row.reply_sha256 is None:
-            raise ReceiptUnknown(f"teacher {self.robot_id!r} served no transfer {tid!r} to "
-                                 f"{ctx.requester!r} that takes a receipt")
-        if body.reply_sha256 != row.reply_sha256:
-            raise ReceiptMismatch(
-                f"receipt for transfer {tid} names reply {body.reply_sha256[:12]}…, but teacher "
-                f"{self.robot_id!r} sent {row.reply_sha256[:12]}… (the reply was altered in "
-                f"transit, or the receipt is for another reply)")
-        if row.outcome == "delivered":
+            row = waiting[0] if waiting is not None else self._late.get(tid)
+            done = self._acknowledged.get(tid)
+        if row is None and done is not None and done[0] == ctx.requester:
+            if body.reply_sha256 != done[1]:
+                raise ReceiptMismatch(_mismatch(tid, self.robot_id))
             return Reply(doc={"transfer_id": tid, "state": "delivered"})  # a repeated receipt
+        if row is None or row.student_id != ctx.requester or row.reply_sha256 is None:
+            raise ReceiptUnknown(f"teacher {self.robot_id!r} is not waiting for a receipt for "
+                                 f"transfer {tid!r} from {ctx.requester!r} (never served to it, "
+                                 f"or acknowledged long ago)")
+        if body.reply_sha256 != row.reply_sha256:
+            raise ReceiptMismatch(_mismatch(tid, self.robot_id))
         with self._lock:  # one delivered row even when two receipts race
-            if self._pending.pop(tid, None) is None and waiting is not None:
-                return Reply(doc={"transfer_id": tid, "state": "delivered"})
+            held = self._pending.pop(tid, None)
+            if held is not None:
+                row = held[0]
+            else:  # not waiting now: abandoned (perhaps by the sweep a moment ago), or taken
+                row = self._late.pop(tid, None)
+                if row is None:  # another receipt recorded it meanwhile
+                    return Reply(doc={"transfer_id": tid, "state": "delivered"})
             late = row.outcome == "abandoned"
             faults.point("teacher.on_receipt")
-            self.ledger.append(row.follow_up("delivered"))
+            try:
+                self.ledger.append(row.follow_up("delivered"))
+            except BaseException:  # not recorded: it still waits for a receipt
+                if held is not None:
+                    self._pending[tid] = held
+                else:
+                    self._late[tid] = row
+                raise
+            self._remember(self._acknowledged, tid, (row.student_id, row.reply_sha256))
         if late:
             log.info("teacher %s: late receipt for abandoned transfer %s: now delivered",
                      self.robot_id, tid)
@@ -271,8 +327,9 @@ class TeacherService:
             waiting = self._pending.pop(transfer_id, None)
             if waiting is None or self.ledger is None:
                 return False
-            self._append_quietly(waiting[0].follow_up("abandoned", error_code=code,
-                                                      error_message=reason))
+            row = waiting[0].follow_up("abandoned", error_code=code, error_message=reason)
+            self._append_quietly(row)
+            self._remember(self._late, transfer_id, row)
         return True
 
     def sweep(self, now: float | None = None) -> int:
@@ -282,10 +339,12 @@ class TeacherService:
             due = [tid for tid, (_, until) in self._pending.items() if until <= now]
             for tid in due:
                 row, _ = self._pending.pop(tid)
-                self._append_quietly(row.follow_up(
+                late = row.follow_up(
                     "abandoned", error_code="receipt.missing",
                     error_message=f"no delivery receipt from {row.student_id!r} within "
-                                  f"{self.receipt_window_s:g} s of serving"))
+                                  f"{self.receipt_window_s:g} s of serving")
+                self._append_quietly(late)
+                self._remember(self._late, tid, late)
         return len(due)
 
     @property
@@ -323,6 +382,13 @@ def _refusing(handler: Handler) -> Handler:
             return Reply.refuse(exc)
 
     return run
+
+
+def _mismatch(transfer_id: str, teacher: str) -> str:
+    # never the hash of the reply sent: a receipt.mismatch must not tell a guesser the answer
+    return (f"receipt for transfer {transfer_id} names a reply that is not the one teacher "
+            f"{teacher!r} sent (the reply was altered in transit, or the receipt is for "
+            f"another reply)")
 
 
 def _sha(text: str) -> str:
