@@ -532,6 +532,7 @@ def cmd_student(args: argparse.Namespace) -> int:
     import numpy as np
 
     from owdl_mesh.cli.model import load_views
+    from owdl_mesh.errors import OwdlError
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
@@ -630,9 +631,8 @@ def cmd_student(args: argparse.Namespace) -> int:
                 elif ev.name == "stage_end" and ev.data.get("ok") and out_path is not None:
                     try:
                         learner.student.save(out_path)
-                    except OSError as exc:  # a full disk: said in one line, the run goes on
-                        unsaved[ev.stage] = (f"cannot save the model to {out_path}: "
-                                             f"{exc.strerror or exc}")
+                    except OwdlError as exc:  # a full disk: said in one line, the run goes on
+                        unsaved[ev.stage] = f"cannot save the model: {exc}"
                         _log(f"owdl: error [model]: stage {ev.stage}: {unsaved[ev.stage]}; what "
                              f"it learned stays in memory only (its delivery stays in the inbox, "
                              f"if it was kept)")

@@ -135,7 +135,15 @@ def save_model_file(path: str | os.PathLike[str], meta: ModelMeta,
     payload = {"format": MODEL_FORMAT, "version": _VERSION,
                "meta": json.dumps(meta.to_dict(), sort_keys=True),
                "state": {k: v.detach().cpu().contiguous() for k, v in state.items()}}
-    return atomic_write(path, lambda f: torch.save(payload, f))
+    try:
+        return atomic_write(path, lambda f: torch.save(payload, f))
+    except (OSError, RuntimeError) as exc:  # torch's zip writer re-raises a full disk as RuntimeError
+        cause: BaseException | None = exc
+        while cause is not None and not isinstance(cause, OSError):
+            cause = cause.__context__
+        why = (cause.strerror or str(cause)) if isinstance(cause, OSError) else str(exc)
+        raise ModelError(f"cannot write model file {path}: {why} (the old file, if any, is "
+                         f"unchanged; nothing partial is left)") from None
 
 
 def load_model_file(path: str | os.PathLike[str],

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -249,3 +250,345 @@ def _log_has(p: Proc, needle: str) -> bool:
         buf += line
     p._log = buf  # type: ignore[attr-defined]
     return needle in buf
+
+
+# -- issue 19: the student's restart, a fault mid-questioner, floods, the inbox, the file ----
+
+def _stage0_model(path: Path) -> None:
+    """A small stage-0 student (own places 3 and 7) saved at ``path``."""
+    import numpy as np
+
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 200, 100, 10), np.repeat([3, 7], 100), seed=0)
+    student.save(path)
+
+
+def _peer_student(tmp: Path, port: int, *, faults: str = "", out: str = "s1.pt",
+                  wrap: list[str] | None = None) -> subprocess.CompletedProcess[str]:
+    """``owdl peer student`` s1 meeting t1 once (rr, T = 5), its model at ``out``."""
+    if not (tmp / "s0.pt").exists():
+        _stage0_model(tmp / "s0.pt")
+    cmd = [*OWDL, "peer", "student", "--robot", "s1", "--fleet", FLEET, "--model",
+           str(tmp / "s0.pt"), "--teachers", "t1", "--questioner", "rr", "--max-per-class", "5",
+           "--max-questions", "500", "--ledger", str(tmp / "s1.db"), "--out", str(tmp / out),
+           "--epochs", "1", "--format", "json", "-e", endpoint(port), "--no-multicast-scouting",
+           "--wait", "20"]
+    return subprocess.run([*(wrap or []), *cmd], capture_output=True, text=True, timeout=200,
+                          cwd=tmp, env=dict(os.environ, OWDL_FAULTS=faults))
+
+
+def _learned(model: Path) -> list[str]:
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+
+    return [st["transfer_id"] for st in MLPLocalizer.load(model).meta.extra["stages"]]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", ["student.after_inbox", "student.before_receipt"])
+def test_a_student_killed_before_its_row_or_its_receipt_records_and_acknowledges_on_restart(
+        tmp_path, fault):
+    """Findings 1 and 2: killed after its inbox write and before its ``delivered`` row (or
+    after the row, before the receipt), the restart learned from the inbox with no row of
+    its own and never sent the receipt: the teacher ended "sent, not acknowledged" for a
+    transfer the student's model lists as learned. Now the restart writes the missing row
+    from the authenticated inbox record, sends the owed receipt, and both sides say
+    delivered."""
+    port = free_port()
+    with Closing(_teacher(tmp_path, port)):
+        died = _peer_student(tmp_path, port, faults=f"{fault}=kill")
+        assert died.returncode == -signal.SIGKILL, died.stderr[-2000:]
+        assert _states(tmp_path, "s1.db") == ([] if fault == "student.after_inbox" else ["delivered"])
+        assert _states(tmp_path, "t1.db") == ["served"]
+        again = _peer_student(tmp_path, port)
+        assert again.returncode == 0, again.stderr[-2000:]
+        assert "received but not learned" in again.stderr
+    assert _states(tmp_path, "s1.db") == ["delivered"]
+    assert _states(tmp_path, "t1.db") == ["delivered"]  # the owed receipt arrived: bought once
+    from owdl_mesh.ledger import Ledger
+
+    with Ledger(tmp_path / "s1.db", readonly=True) as led:
+        assert _learned(tmp_path / "s1.pt") == list(led.states())  # learned what it recorded
+    rc, rep, err = _audit(tmp_path)
+    assert rc == 0 and rep["reconciliation"]["matched"] == 1, (err, rep.get("reconciliation"))
+    assert sum(t["transfers"] for t in rep["per_peer"].values()) == 1
+
+
+SLOW_WORK_QUESTIONER = '''
+"""One question at a time, with some arithmetic between: a questioner that is still running
+when the test cuts the path (it stops at its next ask once the teacher cancels it)."""
+import numpy as np
+
+NAME = "slowwork"
+ACCEPTS = ("label", "probs", "ranks")
+USES_REPLAY = False
+
+
+def run(teacher, rng):
+    m = rng.standard_normal((120, 120))
+    for _ in range(teacher.questions_left):
+        m = np.linalg.inv(m + 120 * np.eye(120))
+        x = np.zeros((1, teacher.n_inputs), np.float32)
+        x[0, rng.integers(teacher.n_inputs)] = 1.0
+        teacher.ask(x)
+    return {"history": [0]}
+'''
+
+
+@pytest.mark.slow
+def test_a_router_killed_while_the_questioner_runs_reconciles_as_cancelled_by_a_fault(tmp_path):
+    """Finding 3: the teacher records ``mesh.cancelled`` with the budget it granted (its
+    student's token went with the router), the student ``mesh.unavailable``/``timeout``
+    with no grant and 0 bytes. The audit used to exit 2 with "1 mismatching" — the verdict
+    the docs keep for a lost or altered file. Now it is labelled and exits 0."""
+    rport = free_port()
+    router_args = ["router", "-l", endpoint(rport), "--no-multicast-scouting"]
+    router = Proc(router_args, cwd=tmp_path).ready()
+    (tmp_path / "slow.py").write_text(SLOW_WORK_QUESTIONER)
+    teacher = _teacher(tmp_path, 0, via_router=rport)
+    try:
+        student = Proc(["transfer", "--from", "t1", "--questioner", str(tmp_path / "slow.py"),
+                        "--kind", "label", "--robot", "s1", "--fleet", FLEET, "--ledger",
+                        str(tmp_path / "s1.db"), "--timeout", "4", "--retries", "0", "--wait",
+                        "20", "--format", "json", "--no-multicast-scouting", "-m", "client",
+                        "-e", endpoint(rport), "--max-questions", "20000"], cwd=tmp_path)
+        deadline = time.monotonic() + 60
+        while not _log_has(teacher, "started"):
+            assert time.monotonic() < deadline, "the transfer never started"
+            time.sleep(0.05)
+        router.stop()  # the only path between the two is gone while the questioner runs
+        rc, out, err = student.finish()
+        assert rc == 2 and json.loads(out)["error_code"] in ("mesh.unavailable", "mesh.timeout")
+        deadline = time.monotonic() + 60
+        while _states(tmp_path, "t1.db") != ["error"]:  # the cancelled questioner's row
+            assert time.monotonic() < deadline, _states(tmp_path, "t1.db")
+            time.sleep(0.1)
+    finally:
+        teacher.stop()
+        router.stop()
+    from owdl_mesh.ledger import Ledger
+
+    with Ledger(tmp_path / "t1.db", readonly=True) as t:
+        (row,) = t.states("teacher").values()
+    assert row.error_code == "mesh.cancelled" and row.granted, row
+    rc, rep, err = _audit(tmp_path)
+    assert rc == 0, err  # an ordinary fault is labelled, never a disagreement
+    assert rep["reconciliation"]["cancelled"] == [row.transfer_id], rep["reconciliation"]
+    text = subprocess.run([*OWDL, "audit", "t1.db", "--against", "s1.db"], capture_output=True,
+                          text=True, cwd=tmp_path, timeout=60)
+    assert text.returncode == 0 and "failed on both sides, cancelled by a fault" in text.stdout
+
+
+FLOODER = '''
+"""Receipts for made-up transfer ids under {n} made-up requester ids, as fast as one
+process sends them, for {seconds} s; prints how many it sent and how many answers came."""
+import sys, threading, time, uuid
+from owdl_mesh.mesh import ZenohOptions, keys, open_session
+from owdl_mesh.service.envelope import encode_request
+
+session = open_session(ZenohOptions.loopback(connect=[sys.argv[1]]))
+answers = [0]
+lock = threading.Lock()
+
+def on_reply(reply):
+    with lock:
+        answers[0] += 1
+
+sent = 0
+end = time.monotonic() + {seconds}
+while time.monotonic() < end:
+    who = f"flood{{sent % {n}}}"
+    payload = encode_request("receipt", request_id=uuid.uuid4().hex, requester=who,
+                             body={{"transfer_id": uuid.uuid4().hex, "reply_sha256": "0" * 64}})
+    session.get(keys.op_key("{fleet}", "t1", "receipt", who), on_reply, payload=payload,
+                timeout=2.0)
+    sent += 1
+    if sent % 200 == 0:
+        time.sleep(0.001)  # let the replies in
+print(sent, answers[0], flush=True)
+session.close()
+'''
+
+
+@pytest.mark.slow
+def test_a_receipt_flood_under_made_up_ids_does_not_cost_an_honest_delivery(tmp_path):
+    """Finding 4: thousands of receipts a second for unknown transfer ids under 16 made-up
+    requesters kept the teacher's one receipt worker busy and its queue full; an honest
+    receipt got ``mesh.busy``, was not retried, and a delivered transfer was ledgered
+    ``abandoned``. Now unknown ids are refused from memory in the callback (never queued),
+    per requester at most 20 answers a second, and a busy receipt is retried inside the
+    receipt window: the honest transfer ends delivered on both sides, the audit exits 0."""
+    port = free_port()
+    with Closing(_teacher(tmp_path, port)) as teacher:
+        (tmp_path / "flood.py").write_text(FLOODER.format(n=16, seconds=12, fleet=FLEET))
+        flood = subprocess.Popen([sys.executable, str(tmp_path / "flood.py"), endpoint(port)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(2)  # the flood is running (a load, not a readiness wait)
+            results = [_student(tmp_path, port).finish() for _ in range(3)]
+            out, err = flood.communicate(timeout=60)
+        finally:
+            if flood.poll() is None:
+                flood.kill()
+                flood.wait()
+        sent, answered = map(int, out.split())
+        assert sent > 2000, (out, err[-1500:])  # it did flood
+        for rc, out, err in results:
+            assert rc == 0 and json.loads(out)["receipt"] == "acknowledged", err[-1500:]
+        assert teacher.p.poll() is None  # still serving
+        teacher.p.terminate()
+        log = getattr(teacher, "_log", "") + teacher.p.stderr.read()
+    # charged to the ids that sent it, in the teacher's log (every 10 s)
+    assert "receipt(s) for transfers it is not waiting on from 16 requester(s)" in log, log[-3000:]
+    assert _states(tmp_path, "t1.db") == ["delivered"] * 3
+    rc, rep, err = _audit(tmp_path)
+    assert rc == 0 and rep["reconciliation"]["matched"] == 3, err
+
+
+@pytest.mark.slow
+def test_a_receipt_mismatch_does_not_tell_the_hash_of_the_reply(tmp_path):
+    """Finding 5: ``receipt.mismatch`` echoed the first 12 hex digits of the real sha256 —
+    an oracle for whoever guesses receipts. Now it says only that they differ."""
+    from owdl_mesh.errors import ReceiptMismatch
+    from owdl_mesh.ledger import Ledger
+    from owdl_mesh.mesh import MeshClient, ZenohOptions, open_session
+
+    port = free_port()
+    with Closing(_teacher(tmp_path, port)):
+        rc, out, err = _student(tmp_path, port).finish()
+        assert rc == 0, err
+        tid = json.loads(out)["transfer_id"]
+        with Ledger(tmp_path / "t1.db", readonly=True) as t:
+            real = t.state(tid, "teacher").reply_sha256
+        session = open_session(ZenohOptions.loopback(connect=[endpoint(port)]))
+        try:
+            client = MeshClient(session, FLEET, "s1", timeout=10)
+            for tries in ("0" * 64, real[:12] + "0" * 52):  # acknowledged, then a guess
+                with pytest.raises(ReceiptMismatch) as caught:
+                    client.request("t1", "receipt", {"transfer_id": tid, "reply_sha256": tries})
+                assert real[:6] not in str(caught.value), str(caught.value)
+        finally:
+            session.close()
+    assert _states(tmp_path, "t1.db") == ["delivered"]
+    assert _audit(tmp_path)[0] == 0
+
+
+def _edit_record(path: Path, how: str) -> None:
+    """Change one kept inbox record the way finding 7's probe did."""
+    text = path.read_text()
+    if how == "key renamed":  # one byte: "teacher" → "teachez"
+        assert '"teacher":' in text
+        path.write_text(text.replace('"teacher":', '"teachez":', 1))
+    else:  # the granted T raised, 5 → 90 (the probe: 10 → 90)
+        doc = json.loads(text)
+        (doc["row"] if "row" in doc else doc)["granted"]["max_per_class"] = 90  # (older records)
+        path.write_text(json.dumps(doc, sort_keys=True))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["key renamed", "granted T raised"])
+def test_an_edited_inbox_record_is_moved_aside_with_one_line_and_never_learned(tmp_path, how):
+    """Finding 7: a one-byte key rename in an inbox record crashed ``owdl peer student``
+    with a KeyError traceback (exit 1) and the entry stayed; a raised grant was used
+    unchecked and the lineage recorded it. Now the record fails its authentication (an
+    HMAC with a key in the student's ledger), is moved to ``rejected/`` with one line, and
+    the student buys again; both ledgers reconcile."""
+    port = free_port()
+    with Closing(_teacher(tmp_path, port)):
+        died = _peer_student(tmp_path, port, faults="student.after_receipt=kill")
+        assert died.returncode == -signal.SIGKILL, died.stderr[-2000:]
+        inbox = tmp_path / "s1.pt.inbox"
+        (record,) = inbox.glob("*.json")
+        _edit_record(record, how)
+        again = _peer_student(tmp_path, port)
+    assert again.returncode == 0 and "Traceback" not in again.stderr, again.stderr[-3000:]
+    assert f"entry {record.stem} is not used: its record does not authenticate" in again.stderr
+    assert (inbox / "rejected" / record.name).is_file() and not record.exists()
+    (stage,) = json.loads(again.stdout)["stages"]
+    assert stage["ok"] and stage["bought"] == 20  # bought again, at the granted T = 5
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+
+    (learned,) = MLPLocalizer.load(tmp_path / "s1.pt").meta.extra["stages"]
+    assert learned["transfer_id"] != record.stem
+    rc, rep, err = _audit(tmp_path)
+    assert rc == 0 and rep["reconciliation"]["matched"] == 2, err
+
+
+@pytest.mark.slow
+def test_a_full_disk_during_the_inbox_write_leaves_no_temp_file_and_no_traceback(tmp_path):
+    """Finding 7: a full disk during the inbox write left a partial ``.<tid>.owdl.tmp`` that
+    kept the disk full; the model save then failed with a raw traceback. Now the temp file
+    is removed, the failure is one line, and the transfer is still recorded and
+    acknowledged. The student's --out folder is a 64 KiB tmpfs of its own mount namespace
+    (``unshare -rm``), nearly filled before it starts."""
+    if shutil.which("unshare") is None or subprocess.run(
+            ["unshare", "-rm", "true"], capture_output=True).returncode != 0:
+        pytest.skip("cannot make a mount namespace here (unshare -rm)")
+    small = tmp_path / "small"
+    small.mkdir()
+    listing = tmp_path / "listing.txt"
+    script = (f"mount -t tmpfs -o size=64k tmpfs {small} && "
+              f"head -c 60000 /dev/zero > {small}/filler && \"$@\"; rc=$?; "
+              f"ls -a {small} {small}/s1.pt.inbox > {listing} 2>&1; exit $rc")
+    port = free_port()
+    with Closing(_teacher(tmp_path, port)):
+        r = _peer_student(tmp_path, port, out="small/s1.pt",
+                          wrap=["unshare", "-rm", "sh", "-c", script, "sh"])
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    assert r.returncode in (0, 2), r.stderr[-3000:]
+    assert "could not keep transfer" in r.stderr and "No space left on device" in r.stderr
+    left = listing.read_text()
+    assert ".tmp" not in left, left  # nothing partial keeps the disk full
+    if r.returncode == 2:  # the model did not fit either: one line, not a traceback
+        assert "owdl: error [model]: stage 1: cannot save the model" in r.stderr
+        assert "No space left on device" in r.stderr.split("[model]")[1]
+    assert _states(tmp_path, "s1.db") == ["delivered"]
+    assert _states(tmp_path, "t1.db") == ["delivered"]
+    rc, rep, err = _audit(tmp_path)
+    assert rc == 0 and rep["reconciliation"]["matched"] == 1, err
+
+
+def _flip_in_index(db: Path, transfer_id: str) -> None:
+    """Change one hex digit of ``transfer_id`` where the ``transfers_tid`` index holds it."""
+    import sqlite3
+
+    con = sqlite3.connect(db)
+    try:
+        page_size = con.execute("PRAGMA page_size").fetchone()[0]
+        (root,) = con.execute("SELECT rootpage FROM sqlite_master WHERE name = 'transfers_tid'"
+                              ).fetchone()
+    finally:
+        con.close()
+    data = bytearray(db.read_bytes())
+    start = (root - 1) * page_size
+    at = data.find(transfer_id.encode(), start, start + page_size)
+    assert at >= 0, "the id is not in the index's root page"
+    data[at] = ord("0") if data[at] != ord("0") else ord("1")
+    db.write_bytes(bytes(data))
+
+
+@pytest.mark.slow
+def test_a_flipped_byte_in_the_ledger_index_fails_the_audit_and_the_open(tmp_path):
+    """Finding 8: a byte flipped in the ``transfers_tid`` index passed ``owdl audit`` ("chain
+    verified") while lookups by transfer id returned the wrong row. Now the audit and the
+    open for writing run SQLite's integrity check and stop with ``[ledger.corrupt]``."""
+    port = free_port()
+    with Closing(_teacher(tmp_path, port)):
+        outs = [_student(tmp_path, port).finish() for _ in range(2)]
+    assert all(rc == 0 for rc, _, _ in outs)
+    tid = json.loads(outs[0][1])["transfer_id"]
+    _flip_in_index(tmp_path / "t1.db", tid)
+    r = subprocess.run([*OWDL, "audit", "t1.db"], capture_output=True, text=True, cwd=tmp_path,
+                       timeout=60)
+    assert r.returncode == 2 and "owdl: error [ledger.corrupt]" in r.stderr, (r.stdout, r.stderr)
+    assert "transfers_tid" in r.stderr and "Traceback" not in r.stderr
+    rc, rep, err = _audit(tmp_path)
+    assert rc == 2 and "[ledger.corrupt]" in err  # the file was altered: the one exit-2 case
+    teacher = Proc(["peer", "teacher", "--robot", "t1", "--fleet", FLEET, "--model", MODEL,
+                    "--ledger", str(tmp_path / "t1.db"), "--unsandboxed",
+                    "--no-multicast-scouting", "-l", endpoint(free_port())], cwd=tmp_path)
+    rc, out, err = teacher.finish(timeout=60)
+    assert rc == 2 and "[ledger.corrupt]" in err and "refusing to append" in err, err[-2000:]
