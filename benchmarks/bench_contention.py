@@ -35,8 +35,17 @@ warm by ``--sandbox-pool 2``; ≈ 0.1 s on a 2-core box) is what sets how long t
 stays full. ``--unsandboxed`` runs questioners in the teacher's process (≈ 10 ms a
 transfer): the same queue, drained ten times faster.
 
+``--seconds S`` makes it steady load instead (issue 19): every student transfers again and
+again for S seconds, against a teacher with its waiting line (``--transfer-line 256``, the
+default: a student refused for want of room holds a place and is served in its turn) and
+one without (``--transfer-line 0``: whoever asks when room frees up gets it), both under
+the default retry policy. Rows: completed transfers, per student min / max and Jain's
+index, every transfer's wall time (retries included: what a student waits for one
+transfer) median and max, each student's longest transfer (median over students, the
+worst, and worst / median), the teacher's peak RSS.
+
 Run: ``.venv/bin/python benchmarks/bench_contention.py [--students 32] [--transfers 3]
-[--format json]``
+[--seconds 60] [--format json]``
 """
 
 from __future__ import annotations
@@ -47,6 +56,7 @@ import os
 import platform
 import resource
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -100,6 +110,9 @@ class Run:
     reconcile_notes: list[str] = field(default_factory=list)
     teacher_rows: int = 0
     cpu_s: float = 0.0
+    teacher_rss_mb: float = 0.0
+    #: each student's transfers' wall times (retries included), seconds
+    waits: list[list[float]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         spread = max(self.finish_s) - min(self.finish_s) if self.finish_s else 0.0
@@ -124,17 +137,30 @@ class Run:
                                               for c, f in zip(self.per_student, self.first_refused)
                                               if f),
                 "reconciled": self.reconciled, "reconcile_notes": self.reconcile_notes,
-                "teacher_rows": self.teacher_rows, "bench_cpu_s": self.cpu_s}
+                "teacher_rows": self.teacher_rows, "bench_cpu_s": self.cpu_s,
+                "teacher_peak_rss_mb": self.teacher_rss_mb, **self._waits()}
+
+    def _waits(self) -> dict[str, float]:
+        """Per transfer and per student (its longest transfer), median and worst."""
+        every = sorted(w for ws in self.waits for w in ws)
+        longest = sorted(max(ws) for ws in self.waits if ws)
+        if not every:
+            return {}
+        med = statistics.median(longest)
+        return {"wait_median_s": statistics.median(every), "wait_max_s": every[-1],
+                "student_longest_median_s": med, "student_longest_max_s": longest[-1],
+                "worst_over_median": longest[-1] / med if med else 0.0}
 
 
-def _start_teacher(tmp: Path, a: argparse.Namespace) -> tuple[subprocess.Popen, int, dict]:
+def _start_teacher(tmp: Path, a: argparse.Namespace,
+                   line: int = 256) -> tuple[subprocess.Popen, int, dict]:
     port = _port()
     cmd = [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "teacher", "--robot", TEACHER,
            "--fleet", FLEET, "--model", a.model, "--ledger", str(tmp / "teacher.db"),
            "--max-questions", str(a.questions), "--max-per-class", str(a.per_class),
            "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--format", "json"]
     cmd += ["--unsandboxed"] if a.unsandboxed else ["--sandbox-pool", str(a.sandbox_pool)]
-    cmd += ["--transfer-workers", str(a.transfer_workers)]
+    cmd += ["--transfer-workers", str(a.transfer_workers), "--transfer-line", str(line)]
     teacher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
     line = teacher.stdout.readline()
@@ -142,6 +168,17 @@ def _start_teacher(tmp: Path, a: argparse.Namespace) -> tuple[subprocess.Popen, 
         teacher.wait(timeout=30)
         raise RuntimeError(f"the teacher exited ({teacher.returncode}) before it was ready: {cmd}")
     return teacher, port, json.loads(line)
+
+
+def _peak_rss_mb(pid: int) -> float:
+    """The process's peak resident set (VmHWM), MB; 0 where /proc does not say."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
 
 
 def _stop_teacher(teacher: subprocess.Popen) -> None:
@@ -154,19 +191,23 @@ def _stop_teacher(teacher: subprocess.Popen) -> None:
     teacher.stdout.close()
 
 
-def contention(a: argparse.Namespace, policy_name: str, retry: RetryPolicy) -> tuple[Run, dict]:
-    """One run against a fresh teacher: every student does its stage under ``retry``."""
+def contention(a: argparse.Namespace, policy_name: str, retry: RetryPolicy,
+               line: int = 256) -> tuple[Run, dict]:
+    """One run against a fresh teacher (``--transfer-line line``): every student does its
+    stage under ``retry`` — ``a.transfers`` transfers, or with ``a.seconds`` as many as it
+    can until that many seconds have passed (steady load)."""
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-contention-{policy_name}-"))
     program = load_questioner(a.questioner)
     n_classes = len(a.model.rsplit(":", 1)[1].split(","))
     budget = Budget(max_questions=a.questions, max_per_class=a.per_class,
                     max_total=a.per_class * n_classes, kind="probs")
     run = Run(policy=policy_name, students=a.students, requested=a.students * a.transfers)
-    teacher, port, ready = _start_teacher(tmp, a)
+    teacher, port, ready = _start_teacher(tmp, a, line)
     sessions: list[Any] = []
     ledgers: list[Ledger] = []
     results: list[list[Any]] = [[] for _ in range(a.students)]
     finish = [0.0] * a.students
+    waits: list[list[float]] = [[] for _ in range(a.students)]
     try:
         opts = ZenohOptions.loopback(connect=[f"tcp/127.0.0.1:{port}"], mode="client")
         links = []
@@ -187,8 +228,12 @@ def contention(a: argparse.Namespace, policy_name: str, retry: RetryPolicy) -> t
 
         def student(i: int) -> None:
             start.wait()
-            for j in range(a.transfers):
+            j = 0
+            while (time.perf_counter() - t0 < a.seconds) if a.seconds else j < a.transfers:
+                t = time.perf_counter()
                 results[i].append(links[i].transfer(program, budget, seed=1000 * i + j))
+                waits[i].append(time.perf_counter() - t)
+                j += 1
             finish[i] = time.perf_counter() - t0
 
         threads = [threading.Thread(target=student, args=(i,), name=f"student-{i}")
@@ -203,6 +248,7 @@ def contention(a: argparse.Namespace, policy_name: str, retry: RetryPolicy) -> t
         run.wall_s = time.perf_counter() - t0
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         run.cpu_s = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
+        run.teacher_rss_mb = _peak_rss_mb(teacher.pid)
     finally:
         for s in sessions:
             s.close()
@@ -211,6 +257,9 @@ def contention(a: argparse.Namespace, policy_name: str, retry: RetryPolicy) -> t
             ledger.close()
 
     run.finish_s = finish
+    run.waits = waits
+    if a.seconds:
+        run.requested = sum(len(w) for w in waits)
     for rs in results:
         ok = sum(r.ok for r in rs)
         run.per_student.append(ok)
@@ -286,6 +335,35 @@ def _table(ours: dict, ref: dict) -> list[tuple[str, str, Any, Any, str]]:
     return rows
 
 
+def _steady_table(ours: dict, ref: dict) -> list[tuple[str, str, Any, Any, str]]:
+    """(row, unit, ours, reference, note) rows of a ``--seconds`` run."""
+    return [
+        ("students", "", ours["students"], ref["students"], ""),
+        ("transfers completed", "", ours["transfers_completed"], ref["transfers_completed"],
+         "in the same seconds; higher is better"),
+        ("per-student min", "transfers", ours["per_student_min"], ref["per_student_min"], ""),
+        ("per-student max", "transfers", ours["per_student_max"], ref["per_student_max"], ""),
+        ("fairness (Jain)", "", ours["jain"], ref["jain"], "1 = all equal; target >= 0.9"),
+        ("transfer wall, median", "s", ours["wait_median_s"], ref["wait_median_s"],
+         "retries included"),
+        ("transfer wall, max", "s", ours["wait_max_s"], ref["wait_max_s"], ""),
+        ("student's longest, median", "s", ours["student_longest_median_s"],
+         ref["student_longest_median_s"], "each student's longest transfer"),
+        ("student's longest, worst", "s", ours["student_longest_max_s"],
+         ref["student_longest_max_s"], ""),
+        ("worst / median", "", ours["worst_over_median"], ref["worst_over_median"],
+         "target <= 2"),
+        ("refused mesh.busy", "attempts", ours["refusals_by_code"].get("mesh.busy", 0),
+         ref["refusals_by_code"].get("mesh.busy", 0), "in the student ledgers"),
+        ("transfers failed", "", sum(ours["failed_transfers_by_code"].values()),
+         sum(ref["failed_transfers_by_code"].values()), ""),
+        ("teacher peak RSS", "MB", ours["teacher_peak_rss_mb"], ref["teacher_peak_rss_mb"],
+         "VmHWM"),
+        ("ledgers reconciled", "students", ours["reconciled"], ref["reconciled"],
+         f"teacher rows {ours['teacher_rows']} / {ref['teacher_rows']}"),
+    ]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--students", type=int, default=32)
@@ -301,14 +379,22 @@ def main() -> None:
                     help="the teacher runs questioners in its own process")
     ap.add_argument("--transfer-workers", type=int, default=2,
                     help="the teacher's transfer workers (owdl peer teacher's default: 2)")
+    ap.add_argument("--seconds", type=float, default=0.0, metavar="S",
+                    help="steady load instead of a stage: every student transfers again and "
+                    "again for S seconds; compares the teacher's waiting line (ours) with "
+                    "--transfer-line 0 (the reference), both under the default retry policy")
     ap.add_argument("--format", choices=("text", "json"), default="text")
     a = ap.parse_args()
     if a.students < 1 or a.transfers < 1:
         ap.error("--students and --transfers must be >= 1")
     load0 = os.getloadavg()
     retry = RetryPolicy()
-    ours, ready = contention(a, "retry", retry)
-    ref, _ = contention(a, "no-retry", NO_RETRY)
+    if a.seconds:
+        ours, ready = contention(a, "line", retry)
+        ref, _ = contention(a, "no-line", retry, line=0)
+    else:
+        ours, ready = contention(a, "retry", retry)
+        ref, _ = contention(a, "no-retry", NO_RETRY)
     load1 = os.getloadavg()
     o, r = ours.to_dict(), ref.to_dict()
     runner = "+".join(ready.get("layers", [])) or "in-process"
@@ -320,7 +406,26 @@ def main() -> None:
                              "max_s": retry.max_s, "jitter": retry.jitter,
                              "retry_on": list(retry.retry_on)}}
     if a.format == "json":
-        print(json.dumps({"meta": meta, "retry": o, "no_retry": r}, indent=2))
+        print(json.dumps({"meta": meta, ours.policy: o, ref.policy: r}, indent=2))
+        return
+    if a.seconds:
+        print(f"bench_contention --seconds {a.seconds:g}: {a.students} students (Zenoh client "
+              f"sessions, threads of this process) transfer again and again ({a.questioner}, "
+              f"T′={a.questions}, T={a.per_class}) on one teacher process ({a.model}, runner: "
+              f"{runner}; {a.transfer_workers} transfer worker(s), queue 16, 4 per requester); "
+              f"ours: its waiting line (--transfer-line 256), reference: none (--transfer-line "
+              f"0), both with the default retry policy; {meta['cpus']} CPUs, load average "
+              f"{load0[0]:.1f} → {load1[0]:.1f}; students' CPU {o['bench_cpu_s']:.1f} s "
+              f"(line), {r['bench_cpu_s']:.1f} s (no line)")
+        print(f"{'row':<26} {'unit':<10} {'line':>9} {'no line':>9} {'ratio':>7}  note")
+        for name, unit, x, y, note in _steady_table(o, r):
+            fmt = (lambda v: f"{v:9.2f}") if isinstance(x, float) or isinstance(y, float) \
+                else (lambda v: f"{v:9d}")
+            ratio = f"{x / y:7.2f}" if y else "      —"
+            print(f"{name:<26} {unit:<10} {fmt(x)} {fmt(y)} {ratio}  {note}")
+        for run in (ours, ref):
+            for note in run.reconcile_notes:
+                print(f"not reconciled ({run.policy}): {note}")
         return
     print(f"bench_contention: {a.students} students (Zenoh client sessions, threads of this "
           f"process) × {a.transfers} transfers ({a.questioner}, T′={a.questions}, T={a.per_class}) "

@@ -59,6 +59,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--receipt-window", type=float, default=60.0, metavar="SECONDS",
                    help="how long a sent reply waits for the student's delivery receipt before "
                    "the ledger records it abandoned (docs/protocol.md §4.6)")
+    t.add_argument("--queue-size", type=int, default=16, metavar="N",
+                   help="requests that wait for a worker, per op (at most 4 per student)")
+    t.add_argument("--transfer-line", type=int, default=256, metavar="N",
+                   help="students that can hold a place in line while the transfer queue is "
+                   "full (served first-come when room frees up; 0: no line, whoever asks when "
+                   "there is room gets it)")
     t.add_argument("--localize-workers", type=int, default=2, help="threads answering localize queries")
     add_zenoh_arguments(t)
     t.set_defaults(func=leaves_no_empty_ledger(cmd_teacher))
@@ -334,7 +340,8 @@ def cmd_teacher(args: argparse.Namespace) -> int:
                            classes=None if args.hide_classes else classes, middlewares=[policy],
                            ledger=ledger, transfer_workers=args.transfer_workers,
                            localize_workers=args.localize_workers,
-                           receipt_window_s=args.receipt_window)
+                           receipt_window_s=args.receipt_window,
+                           transfer_line=args.transfer_line, queue_size=args.queue_size)
         with peer:
             _ready(role="teacher", robot=args.robot, fleet=args.fleet, zid=str(session.info.zid()),
                    kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())))

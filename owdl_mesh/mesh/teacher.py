@@ -30,7 +30,7 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from owdl_mesh import faults
@@ -70,6 +70,10 @@ log = logging.getLogger("owdl_mesh.mesh.teacher")
 #: The least wait a ``mesh.busy`` refusal suggests (its ``detail["retry_after_s"]``), seconds;
 #: the hint itself is how long the queue ahead takes to drain at the recent pace.
 BUSY_RETRY_AFTER_S = 0.5
+#: The least wait a busy reply with a place in line suggests (seconds): a turn is near.
+TICKET_RETRY_AFTER_S = 0.2
+#: Requesters that can hold a place in line for a transfer worker (bounded memory).
+TRANSFER_LINE = 256
 #: Weight of the newest request in the running mean of service time per op.
 _PACE_WEIGHT = 0.2
 #: Receipts for transfers the teacher is not waiting on, answered per requester per second
@@ -105,36 +109,74 @@ def tune_heap() -> bool:
 
 
 class FairQueue:
-    """A bounded multi-requester queue served round-robin. Thread-safe.
+    """A bounded multi-requester queue served round-robin, with a waiting line. Thread-safe.
 
     ``put`` never blocks: it returns False when the queue holds ``capacity`` items or the
     requester already has ``per_requester`` waiting (the caller then answers busy).
+
+    With ``tickets`` > 0, a requester refused for want of room takes a place in a FIFO
+    waiting line of at most ``tickets`` requesters (:meth:`offer` says which): room that
+    frees up goes to the line's head first, so a student refused under steady load is
+    served in its turn instead of losing every race to whoever asks at the right moment
+    (issue 19: 32 students for 60 s got 1 to 18 transfers each). A place is held
+    ``hold_s(position)`` seconds (the peer: the wait its busy reply suggests, twice over,
+    plus a second) and renewed each time its requester asks again; one that lapses (a student
+    that gave up or died) is dropped. Memory: at most ``tickets`` entries.
     """
 
-    def __init__(self, capacity: int, per_requester: int) -> None:
-        if capacity <= 0 or per_requester <= 0:
-            raise ConfigError(f"queue capacity and per-requester limit must be > 0 "
-                              f"(got {capacity}, {per_requester})")
+    def __init__(self, capacity: int, per_requester: int, *, tickets: int = 0) -> None:
+        if capacity <= 0 or per_requester <= 0 or tickets < 0:
+            raise ConfigError(f"queue capacity and per-requester limit must be > 0, tickets "
+                              f">= 0 (got {capacity}, {per_requester}, {tickets})")
         self.capacity = capacity
         self.per_requester = per_requester
+        self.tickets = tickets
         self._queues: dict[str, deque[Any]] = {}
         self._order: deque[str] = deque()
+        self._line: dict[str, float] = {}  # requester → when its place lapses (FIFO order)
         self._size = 0
         self._closed = False
         self._cv = threading.Condition()
 
     def put(self, requester: str, item: Any) -> bool:
+        return self.offer(requester, item)[0]
+
+    def offer(self, requester: str, item: Any, *,
+              hold_s: Callable[[int], float] = lambda position: 5.0,
+              now: float | None = None) -> tuple[bool, int | None]:
+        """Queue ``item`` if there is room for ``requester`` now: ``(True, None)``; else
+        ``(False, position)`` — its 0-based place in the waiting line, held
+        ``hold_s(position)`` seconds, or None when it has no place (no line, the line is
+        full, or the requester already has ``per_requester`` queued)."""
+        now = time.monotonic() if now is None else now
         with self._cv:
+            for who in [w for w, until in self._line.items() if until <= now]:
+                del self._line[who]  # lapsed: its student gave up, or died
             q = self._queues.get(requester)
-            if self._closed or self._size >= self.capacity or (q is not None and len(q) >= self.per_requester):
-                return False
-            if q is None:
-                q = self._queues[requester] = deque()
-                self._order.append(requester)
-            q.append(item)
-            self._size += 1
-            self._cv.notify()
-            return True
+            if self._closed or (q is not None and len(q) >= self.per_requester):
+                return False, None
+            room = self.capacity - self._size
+            ahead = list(self._line).index(requester) if requester in self._line \
+                else len(self._line)
+            if ahead < room:  # its turn (or room beyond everyone waiting)
+                self._line.pop(requester, None)
+                if q is None:
+                    q = self._queues[requester] = deque()
+                    self._order.append(requester)
+                q.append(item)
+                self._size += 1
+                self._cv.notify()
+                return True, None
+            if requester not in self._line and len(self._line) >= self.tickets:
+                return False, None
+            self._line[requester] = now + hold_s(ahead)
+            return False, ahead
+
+    @property
+    def waiting(self) -> int:
+        """Requesters holding a place in the waiting line."""
+        with self._cv:
+            return len(self._line)
 
     def get(self) -> Any | None:
         """The next item, round-robin by requester; ``None`` once closed and drained."""
@@ -160,6 +202,7 @@ class FairQueue:
             left = [item for q in self._queues.values() for item in q]
             self._queues.clear()
             self._order.clear()
+            self._line.clear()
             self._size = 0
             self._cv.notify_all()
             return left
@@ -180,6 +223,8 @@ class TeacherPeer:
         sandbox child, and the policy's window reserves a transfer's most usage before it
         runs, so concurrent transfers cannot overspend an allowance).
     queue_size, per_requester: bounds of each op's :class:`FairQueue`.
+    transfer_line: how many requesters refused for want of room may hold a place in line
+        for the transfer queue (``0``: none; :class:`FairQueue`).
     max_request_bytes: requests larger than this are refused before decoding.
     chunk_bytes: bytes of the result document per data frame.
     receipt_window_s: how long a served reply waits for the student's delivery receipt
@@ -198,7 +243,7 @@ class TeacherPeer:
                  localize_workers: int = 2, transfer_workers: int = 2, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
                  chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0,
-                 receipt_window_s: float = 60.0) -> None:
+                 receipt_window_s: float = 60.0, transfer_line: int = TRANSFER_LINE) -> None:
         self.session = session
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
@@ -216,7 +261,8 @@ class TeacherPeer:
         self.chunk_bytes = chunk_bytes
         self.alive_check_s = alive_check_s
         self._queues = {"localize": FairQueue(queue_size, per_requester),
-                        "transfer": FairQueue(queue_size, per_requester),
+                        "transfer": FairQueue(queue_size, per_requester,
+                                              tickets=transfer_line),
                         "receipt": FairQueue(queue_size, per_requester)}
         self._n_workers = {"localize": localize_workers, "transfer": transfer_workers, "receipt": 1}
         self._pace = {op: 0.0 for op in self._queues}  # running mean seconds per request
@@ -376,14 +422,23 @@ class TeacherPeer:
                 query.drop()
                 return
             self._track(ctx.requester, ctx.gone, add=True)
-            if not self._queues[op].put(request.requester, (query, request, ctx)):
+            q = self._queues[op]
+            admitted, position = q.offer(request.requester, (query, request, ctx),
+                                         hold_s=self._hold_s(op))
+            if not admitted:
                 self._track(ctx.requester, ctx.gone, add=False)
                 self._count("busy")
-                q = self._queues[op]
+                wait = self._drain_s(op, position)
+                detail: dict[str, Any] = {"op": op, "queue": q.capacity,
+                                          "per_requester": q.per_requester,
+                                          "retry_after_s": wait}
+                if position is not None:  # its place in line, held until it comes back
+                    detail.update(position=position, waiting=q.waiting)
                 raise Busy(f"teacher {self.robot_id!r} has no room for another {op} request "
-                           f"(queue {q.capacity}, {q.per_requester} per requester); retry later",
-                           detail={"op": op, "queue": q.capacity, "per_requester": q.per_requester,
-                                   "retry_after_s": self._drain_s(op)})
+                           f"(queue {q.capacity}, {q.per_requester} per requester)"
+                           + (f"; you are number {position + 1} in line, come back in "
+                              f"{wait:g} s" if position is not None else "; retry later"),
+                           detail=detail)
             return  # the worker finishes the query
         except MemoryError:  # a payload that decodes into more than this process can hold
             self._count("bad")
@@ -511,12 +566,23 @@ class TeacherPeer:
             except Exception:  # keep sweeping whatever one pass hit
                 log.exception("teacher %s: receipt sweep failed", self.robot_id)
 
-    def _drain_s(self, op: str) -> float:
-        """Seconds until the requests queued for ``op`` are served at the recent pace."""
+    def _drain_s(self, op: str, position: int | None = None) -> float:
+        """Seconds a refused requester should wait at the recent pace: until its turn comes
+        (``position`` in the waiting line: that many ahead of it, and it) or, with no
+        place, until the whole queue has drained."""
         with self._lock:
             pace = self._pace[op]
+        workers = max(1, self._n_workers[op])
+        if position is not None:
+            return round(max(TICKET_RETRY_AFTER_S, (position + 1) * pace / workers), 3)
         waiting = self._queues[op].capacity  # refused because it is full (or the share is)
-        return round(max(BUSY_RETRY_AFTER_S, waiting * pace / max(1, self._n_workers[op])), 3)
+        return round(max(BUSY_RETRY_AFTER_S, waiting * pace / workers), 3)
+
+    def _hold_s(self, op: str) -> Callable[[int], float]:
+        """How long a place ``position`` in ``op``'s waiting line is held for a requester
+        told to come back: twice the wait it was told, plus a second (a student that died
+        holds up the line that long, once)."""
+        return lambda position: 2 * self._drain_s(op, position) + 1.0
 
     def _answer(self, query: Any, request: Request, reply: Reply) -> None:
         if reply.error is not None:

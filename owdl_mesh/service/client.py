@@ -136,6 +136,10 @@ class RetryPolicy:
     the teacher did serve; its row stays "served" on the teacher and failed on the
     student, which ``owdl audit --against`` lists.
 
+    A busy refusal that gives the student a place in the teacher's waiting line
+    (``detail["position"]``, protocol.md §5) is waited out as its hint says, jittered by at
+    most 10 % and with no backoff: the place is held only a little longer than the hint.
+
     ``mesh.busy`` refusals cost the teacher almost nothing and say when to come back, so
     they do not use up ``attempts``: a student refused busy keeps coming back, as the hint
     says, until it has waited ``max_busy_wait_s`` in all (a fleet waking up together
@@ -218,8 +222,12 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         failures += not is_busy
         # the teacher's hint (how long its queue takes to drain) when it gave one, jittered
         hint = float(result.extra.get("retry_after_s") or 0.0)
-        wait = max(retry.delay(max(1, failures if not is_busy else min(busy, 4)), rng),
-                   min(retry.max_hint_s, hint * (1 + retry.jitter * rng.random())))
+        if is_busy and "busy_position" in result.extra:
+            # a place in the teacher's line, held a little over the hint: come back on time
+            wait = min(retry.max_hint_s, hint * (1 + 0.1 * rng.random()))
+        else:
+            wait = max(retry.delay(max(1, failures if not is_busy else min(busy, 4)), rng),
+                       min(retry.max_hint_s, hint * (1 + retry.jitter * rng.random())))
         if retry.attempts == 1 or failures >= retry.attempts or (
                 is_busy and (busy >= retry.attempts and busy_waited + wait > retry.max_busy_wait_s)):
             return result
@@ -272,6 +280,9 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
         hint = exc.detail.get("retry_after_s")
         if isinstance(hint, (int, float)) and not isinstance(hint, bool) and 0 <= hint < 3600:
             result.extra["retry_after_s"] = float(hint)
+        place = exc.detail.get("position")
+        if isinstance(place, int) and not isinstance(place, bool) and place >= 0:
+            result.extra["busy_position"] = place
     result.extra["transfer_id"] = transfer_id
     row = LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
                                   robot_id=student, teacher_id=teacher, student_id=student,

@@ -243,11 +243,12 @@ def _log_has(p: Proc, needle: str) -> bool:
     import select
 
     buf = getattr(p, "_log", "")
-    while select.select([p.p.stderr], [], [], 0)[0]:
-        line = p.p.stderr.readline()
-        if not line:
+    fd = p.p.stderr.fileno()
+    while select.select([fd], [], [], 0)[0]:  # the fd itself: no lines hidden in a buffer
+        chunk = os.read(fd, 65536)
+        if not chunk:
             break
-        buf += line
+        buf += chunk.decode("utf-8", "replace")
     p._log = buf  # type: ignore[attr-defined]
     return needle in buf
 
@@ -592,3 +593,85 @@ def test_a_flipped_byte_in_the_ledger_index_fails_the_audit_and_the_open(tmp_pat
                     "--no-multicast-scouting", "-l", endpoint(free_port())], cwd=tmp_path)
     rc, out, err = teacher.finish(timeout=60)
     assert rc == 2 and "[ledger.corrupt]" in err and "refusing to append" in err, err[-2000:]
+
+
+@pytest.mark.slow
+def test_a_student_refused_busy_holds_its_place_in_line_against_newcomers(tmp_path):
+    """Finding 6: under steady load a refused student's retry raced every other student's
+    for the room that freed up, so some got 18 transfers and others 1 in the same minute.
+    Now a busy reply gives the refused student a place in line (``position``) that is held
+    for it: the room that frees up is its own, whoever asks first."""
+    from owdl_mesh.errors import Busy
+    from owdl_mesh.mesh import MeshClient, ZenohOptions, open_session
+    from owdl_mesh.service.client import new_transfer_id, transfer_body
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+
+    port = free_port()
+    slow = QuestionerProgram.from_source(SLOW_WORK_QUESTIONER, origin="slow.py")
+    teacher = Proc(["peer", "teacher", "--robot", "t1", "--fleet", FLEET, "--model", MODEL,
+                    "--ledger", str(tmp_path / "t1.db"), "--unsandboxed",
+                    "--no-multicast-scouting", "-l", endpoint(port), "--transfer-workers", "1",
+                    "--queue-size", "1", "--wall-time", "4"], cwd=tmp_path).ready()
+    session = open_session(ZenohOptions.loopback(connect=[endpoint(port)]))
+    try:
+        def client(who: str) -> MeshClient:
+            return MeshClient(session, FLEET, who, timeout=30)
+
+        def body() -> dict:
+            return transfer_body(slow, Budget(max_questions=20000, max_per_class=2,
+                                              kind="label"), transfer_id=new_transfer_id())
+
+        def ask(who: str) -> int | None:
+            """None: admitted (and served); else its place in line."""
+            try:
+                client(who).request("t1", "transfer", body(), timeout=30)
+            except Busy as exc:
+                assert exc.detail["retry_after_s"] > 0, exc.detail
+                return exc.detail.get("position", -1)
+            return None
+
+        import threading
+
+        served: dict[str, int | None] = {}
+        runs = [threading.Thread(target=lambda w=w: served.__setitem__(w, ask(w)))
+                for w in ("a", "b")]
+        runs[0].start()
+        deadline = time.monotonic() + 30
+        while not _log_has(teacher, "from a started"):  # a holds the one worker
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        runs[1].start()  # b takes the one queue slot
+        deadline = time.monotonic() + 30
+        while True:
+            first = ask("c")
+            if first is not None and first >= 0:  # queue full: c is in line
+                break
+            assert time.monotonic() < deadline, "c was never given a place in line"
+            time.sleep(0.05)
+        assert first == 0
+        assert ask("d") == 1 and ask("c") == 0  # places are kept in order, asked again
+        places: list[int | None] = []
+
+        def c_comes_back() -> None:  # as a student told to come back soon does
+            while True:
+                places.append(ask("c"))
+                if places[-1] is None:
+                    return
+                time.sleep(0.1)
+
+        late = threading.Thread(target=c_comes_back)
+        late.start()
+        deadline = time.monotonic() + 30
+        while not _log_has(teacher, "from b started"):  # a is done: b runs, a slot is free
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert ask("d") is not None  # the free slot is c's, whoever asks first
+        for t in (*runs, late):
+            t.join(timeout=60)
+        assert served == {"a": None, "b": None}, served
+        assert places[-1] is None and set(places[:-1]) <= {0}, places  # c: first in line, served
+    finally:
+        session.close()
+        teacher.stop()
+    assert _audit(tmp_path)[0] in (0, 2)  # (raw requests send no receipts: not audited here)
