@@ -432,3 +432,49 @@ def test_a_verdict_is_hash_chained_and_only_a_students_delivered_row_is_judged(t
     db.close()
     with Ledger(path, readonly=True) as ro, pytest.raises(LedgerTampered, match="row 1"):
         ro.verify()
+
+
+def test_a_transfer_failed_on_both_sides_by_a_fault_is_labelled_not_a_mismatch(tmp_path):
+    """Issue 19.3: the teacher granted and was cancelled, the student never heard back."""
+    with Ledger(tmp_path / "t.db") as t, Ledger(tmp_path / "s.db") as s:
+        t.append(_entry("cut", outcome="error", error_code="mesh.cancelled", samples=0,
+                        per_class={}, bytes=46))
+        s.append(_entry("cut", role="student", outcome="error", error_code="mesh.unavailable",
+                        samples=0, per_class={}, bytes=0, granted={}))
+        t.append(_entry("refused", outcome="error", error_code="budget.refused", granted={},
+                        samples=0, per_class={}, bytes=0))
+        s.append(_entry("refused", role="student", outcome="error", error_code="budget.refused",
+                        granted={}, samples=0, per_class={}, bytes=0))
+        t.append(_entry("other-program", outcome="error", error_code="mesh.cancelled"))
+        s.append(_entry("other-program", role="student", outcome="error",
+                        error_code="mesh.unavailable", questioner_sha256="cd" * 32))
+        rec = reconcile(t, s)
+    assert rec.cancelled == ("cut",) and rec.matched == 1
+    assert [m["transfer_id"] for m in rec.mismatches] == ["other-program"]  # still a mismatch
+    assert set(rec.mismatches[0]["fields"]) == {"questioner_sha256"}
+
+
+def test_a_corrupted_index_fails_verify_and_the_writable_open(tmp_path):
+    """Issue 19.8: the chain covers the table; SQLite's integrity check covers the index."""
+    from owdl_mesh.errors import LedgerCorrupt
+
+    path = tmp_path / "l.db"
+    with Ledger(path) as led:
+        for i in range(3):
+            led.append(_entry(f"{i:032x}", outcome="error", error_code="x"))
+    db = sqlite3.connect(path, isolation_level=None)
+    db.execute("PRAGMA writable_schema = ON")
+    # the index loses one entry: what a flipped byte in its page does to lookups
+    (root,) = db.execute("SELECT rootpage FROM sqlite_master WHERE name='transfers_tid'").fetchone()
+    db.close()
+    data = bytearray(path.read_bytes())
+    page = (root - 1) * 4096
+    at = data.find(f"{1:032x}".encode(), page, page + 4096)
+    data[at + 31] = ord("9")
+    path.write_bytes(bytes(data))
+    with Ledger(path, readonly=True) as ro:
+        assert ro.integrity() and ro.state(f"{1:032x}", "teacher") is None  # the wrong answer
+        with pytest.raises(LedgerCorrupt, match="transfers_tid"):
+            ro.verify()
+    with pytest.raises(LedgerCorrupt, match="refusing to append"):
+        Ledger(path)

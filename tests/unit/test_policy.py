@@ -137,6 +137,24 @@ def test_fair_queue_round_robin_and_bounds():
     assert q.close() == [1] and q.get() is None and not q.put("a", 2)
 
 
+def test_fair_queue_line_serves_refused_requesters_in_their_turn_and_stays_bounded():
+    """Issue 19.6: room that frees up goes to the head of the waiting line, whoever asks."""
+    q = FairQueue(capacity=1, per_requester=1, tickets=2)
+    hold = lambda position: 1.0  # noqa: E731
+    assert q.offer("a", "a0", hold_s=hold, now=0.0) == (True, None)
+    assert q.offer("b", "b0", hold_s=hold, now=0.0) == (False, 0)
+    assert q.offer("c", "c0", hold_s=hold, now=0.1) == (False, 1)
+    assert q.offer("d", "d0", hold_s=hold, now=0.1) == (False, None)  # the line is full
+    assert q.offer("a", "a1", hold_s=hold, now=0.2) == (False, None)  # its own share is full
+    assert q.get() == "a0"
+    assert q.offer("c", "c0", hold_s=hold, now=0.3) == (False, 1)  # the room is b's
+    assert q.offer("b", "b0", hold_s=hold, now=0.4) == (True, None) and q.waiting == 1
+    assert q.get() == "b0"
+    # c's place lapses unrenewed (its student gave up): the room goes to whoever asks
+    assert q.offer("d", "d0", hold_s=hold, now=1.5) == (True, None) and q.waiting == 0
+    assert not FairQueue(capacity=1, per_requester=1).offer("x", 1)[1]  # no line: no place
+
+
 def test_window_running_totals_match_the_charges_and_untracked_requesters_cost_nothing():
     clock = Clock()
     pol = BudgetPolicy(PolicyConfig.model_validate(

@@ -290,7 +290,7 @@ def test_a_busy_teachers_drain_hint_sets_the_wait():
 
     r = run_transfer(send, load_questioner("rr"), Budget(), teacher="t1", n_inputs=lambda: 100,
                      ledger=None, student="s1",
-                     retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5, max_busy_wait_s=10),
+                     retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5, max_busy_wait_s=8),
                      sleep=waits.append)
     assert not r.ok and r.extra["attempts"] == 3 and r.extra["retry_after_s"] == 3.0
     assert len(waits) == 2 and all(3.0 <= w <= 4.5 for w in waits)
@@ -430,3 +430,37 @@ def test_running_out_of_memory_is_an_oversize_refusal_with_a_row_not_an_internal
                                     "budget": {"max_per_class": 2}})
         assert r.error.code == "wire.oversize" and "out of memory" in str(r.error)
         assert led.states()["m"].error_code == "wire.oversize"  # ledgered like any refusal
+
+
+def test_unknown_receipts_are_judged_from_memory_and_a_busy_receipt_is_retried(tmp_path):
+    """Issue 19.4/19.5: an id the teacher is not waiting on costs no ledger read; a busy
+    receipt is sent again after the hint; a mismatch never names the reply's hash."""
+    from owdl_mesh.errors import Busy
+    from owdl_mesh.service.client import send_receipt
+
+    with Ledger(tmp_path / "t.db") as led:
+        svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led)
+        sha = _served(svc, "a")
+        assert svc.awaits_receipt("a", "s1") and not svc.awaits_receipt("a", "s2")
+        assert not svc.awaits_receipt("zz", "s1")
+        reads = []
+        led.state = lambda *a: reads.append(a)  # type: ignore[method-assign]
+        unknown = _send(svc, "receipt", {"transfer_id": "zz", "reply_sha256": sha})
+        assert unknown.error.code == "receipt.unknown" and reads == []  # memory only
+        bad = _send(svc, "receipt", {"transfer_id": "a", "reply_sha256": "0" * 64})
+        assert bad.error.code == "receipt.mismatch" and sha[:6] not in str(bad.error)
+    answers = [Busy("full", detail={"retry_after_s": 0.5}), Busy("full"),
+               {"transfer_id": "a", "state": "delivered"}]
+    slept: list[float] = []
+
+    def send(body):
+        a = answers.pop(0)
+        if isinstance(a, Exception):
+            raise a
+        return a
+
+    send_receipt(send, "a", sha, teacher="t1", sleep=slept.append)
+    assert slept == [0.5, 0.25] and not answers
+    answers[:] = [Busy("full", detail={"retry_after_s": 5.0})] * 10
+    with pytest.raises(Busy):  # not past its busy wait, well inside the receipt window
+        send_receipt(send, "a", sha, teacher="t1", sleep=slept.append, busy_wait_s=12)
