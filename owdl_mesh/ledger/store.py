@@ -574,8 +574,10 @@ class Ledger:
                 f"ledger {self.path}: its {n} rows' hash chain verifies, but SQLite's integrity "
                 f"check found {len(problems)} problem(s) in the file: "
                 f"{'; '.join(problems[:3])}{' …' if len(problems) > 3 else ''} (lookups by "
-                f"transfer id may return wrong rows; an index can be rebuilt on a copy with "
-                f"`sqlite3 COPY.db REINDEX`)")
+                f"transfer id may return wrong rows). Recovery (docs/deployment.md §5): stop "
+                f"the peer, copy the file and rebuild its indexes on the copy (python3 -c "
+                f"\"import sqlite3; sqlite3.connect('COPY.db').execute('REINDEX')\"), then "
+                f"`owdl audit` the copy")
         return n
 
     def integrity(self) -> list[str]:
@@ -585,9 +587,10 @@ class Ledger:
         the file — above all the ``transfers_tid`` index, through which a receipt, a
         reused-id check and :meth:`state` find a transfer (a corrupted index answers those
         with the wrong row, or none, while the chain still verifies). Every entry of every
-        index is checked against its table (``quick_check`` would not); about a second per
-        100,000 rows here. :meth:`verify` runs it, so ``owdl audit`` and every open for
-        writing do.
+        index is checked against its table (``quick_check`` does not, and passes an index
+        that lost entries): 6.1 s for 100,000 rows (44 MB) on a 2-core box at load average
+        40, against 1.3 s for ``quick_check``. :meth:`verify` runs it, so ``owdl audit`` and
+        every open for writing do.
         """
         with self._lock:
             try:

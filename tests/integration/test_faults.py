@@ -62,13 +62,14 @@ class Proc:
                 s.close()
 
 
-def _teacher(tmp: Path, port: int, *, faults: str = "", via_router: int | None = None) -> Proc:
+def _teacher(tmp: Path, port: int, *, faults: str = "", via_router: int | None = None,
+             extra: tuple[str, ...] = ()) -> Proc:
     net = (["-m", "client", "-e", endpoint(via_router)] if via_router is not None
            else ["-l", endpoint(port)])
     return Proc(["peer", "teacher", "--robot", "t1", "--fleet", FLEET, "--model", MODEL,
                  "--ledger", str(tmp / "t1.db"), "--unsandboxed", "--no-multicast-scouting",
                  "--max-per-class", "2500", "--max-total", "10000", "--max-questions", "20000",
-                 *net], faults=faults, cwd=tmp).ready()
+                 *net, *extra], faults=faults, cwd=tmp).ready()
 
 
 def _student(tmp: Path, port: int, *, faults: str = "", big: bool = False,
@@ -340,16 +341,20 @@ def run(teacher, rng):
 
 
 @pytest.mark.slow
-def test_a_router_killed_while_the_questioner_runs_reconciles_as_cancelled_by_a_fault(tmp_path):
+@pytest.mark.parametrize("fault", ["router killed", "teacher stopped"])
+def test_a_fault_while_the_questioner_runs_reconciles_as_cancelled_by_a_fault(tmp_path, fault):
     """Finding 3: the teacher records ``mesh.cancelled`` with the budget it granted (its
-    student's token went with the router), the student ``mesh.unavailable``/``timeout``
-    with no grant and 0 bytes. The audit used to exit 2 with "1 mismatching" — the verdict
-    the docs keep for a lost or altered file. Now it is labelled and exits 0."""
+    student's token went with the router, or the student gave up on a SIGSTOPped teacher),
+    the student ``mesh.unavailable``/``timeout`` with no grant and 0 bytes. The audit used
+    to exit 2 with "1 mismatching" — the verdict the docs keep for a lost or altered file.
+    Now it is labelled and exits 0."""
     rport = free_port()
     router_args = ["router", "-l", endpoint(rport), "--no-multicast-scouting"]
     router = Proc(router_args, cwd=tmp_path).ready()
     (tmp_path / "slow.py").write_text(SLOW_WORK_QUESTIONER)
-    teacher = _teacher(tmp_path, 0, via_router=rport)
+    # stopped: a short wall time, so the student gives up (its deadline) while it is stopped
+    teacher = _teacher(tmp_path, 0, via_router=rport,
+                       extra=("--wall-time", "3") if fault == "teacher stopped" else ())
     try:
         student = Proc(["transfer", "--from", "t1", "--questioner", str(tmp_path / "slow.py"),
                         "--kind", "label", "--robot", "s1", "--fleet", FLEET, "--ledger",
@@ -360,9 +365,14 @@ def test_a_router_killed_while_the_questioner_runs_reconciles_as_cancelled_by_a_
         while not _log_has(teacher, "started"):
             assert time.monotonic() < deadline, "the transfer never started"
             time.sleep(0.05)
-        router.stop()  # the only path between the two is gone while the questioner runs
+        if fault == "router killed":
+            router.stop()  # the only path between the two is gone while the questioner runs
+        else:
+            teacher.p.send_signal(signal.SIGSTOP)
         rc, out, err = student.finish()
         assert rc == 2 and json.loads(out)["error_code"] in ("mesh.unavailable", "mesh.timeout")
+        if fault == "teacher stopped":
+            teacher.p.send_signal(signal.SIGCONT)
         deadline = time.monotonic() + 60
         while _states(tmp_path, "t1.db") != ["error"]:  # the cancelled questioner's row
             assert time.monotonic() < deadline, _states(tmp_path, "t1.db")
@@ -374,7 +384,9 @@ def test_a_router_killed_while_the_questioner_runs_reconciles_as_cancelled_by_a_
 
     with Ledger(tmp_path / "t1.db", readonly=True) as t:
         (row,) = t.states("teacher").values()
-    assert row.error_code == "mesh.cancelled" and row.granted, row
+    assert row.granted, row  # it had granted a budget and begun
+    if fault == "router killed":
+        assert row.error_code == "mesh.cancelled", row
     rc, rep, err = _audit(tmp_path)
     assert rc == 0, err  # an ordinary fault is labelled, never a disagreement
     assert rep["reconciliation"]["cancelled"] == [row.transfer_id], rep["reconciliation"]
