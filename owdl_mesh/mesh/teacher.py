@@ -4,17 +4,22 @@ This module is plumbing only; what the teacher answers and records is the servic
 Threads and queues (DESIGN.md §6: a Zenoh callback must never block)::
 
     zenoh callback thread ── size cap, decode envelope, key/requester check ── card: answer inline
-          │ (cheap, bounded)                                                  else: FairQueue.put
-          ▼                                                                       │ full → mesh.busy
-    FairQueue per op (localize | transfer): one FIFO per requester, served round-robin,
-          │  at most ``queue_size`` waiting in all and ``per_requester`` per requester
+          │ (cheap, bounded)          receipt for an id not awaited: refuse inline, from memory
+          │                                                                   else: FairQueue.offer
+          ▼                                        full → mesh.busy (transfer: a place in line)
+    FairQueue per op (localize | transfer | receipt): one FIFO per requester, served
+          │  round-robin, at most ``queue_size`` waiting in all and ``per_requester`` per
+          │  requester; the transfer queue's room goes to its waiting line's head first
           ▼
     worker threads (``localize_workers`` / ``transfer_workers``; one for receipts) ──
           service.handle ── reply frames (data…, end | error) ── query.drop() in ``finally``
     sweeper thread ── service.sweep(): served replies whose receipt never came → abandoned
 
 Round-robin across requesters is what makes service fair: a student that floods the
-teacher waits behind its own requests, not in front of everyone else's.
+teacher waits behind its own requests, not in front of everyone else's; the waiting line
+makes admission fair too: a student refused under steady load is let in at its turn, not
+whenever its retry happens to find room (issue 19). Receipts for transfers the teacher is
+not waiting on cost a dictionary lookup each and never reach a queue.
 
 Every transfer request that reaches the service is written to the teacher's ledger by the
 service; requests that cannot even be decoded are not (they have no transfer id) and get a

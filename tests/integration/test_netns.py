@@ -362,7 +362,8 @@ def test_cut_until_the_student_gives_up_then_restored(mesh: Mesh, slack: float, 
     again = mesh.transfer(robot, "--questioner", "rr", "--max-questions", "500")
     assert again.rc == 0 and again.out["ok"], again.stderr[-2000:]
     rec = _reconciled(mesh, f"{robot}.db")
-    labelled = [k for k in ("unacknowledged", "receipt_lost", "failed_only_student", "failed_only_teacher")
+    labelled = [k for k in ("unacknowledged", "receipt_lost", "cancelled", "failed_only_student",
+                            "failed_only_teacher")
                 if row.transfer_id in rec.get(k, ())]
     assert labelled, f"the cut transfer {row.transfer_id} is not labelled in the reconciliation: {rec}"
     assert rec["matched"] == 1  # the transfer after the restore
