@@ -604,8 +604,8 @@ class Ledger:
 
         Outside the hash chain and never in a row; the student's inbox authenticates its
         records with ``secret("inbox")`` (:mod:`owdl_mesh.service.inbox`), so a record
-        only the student's own ledger can vouch for. A read-only ledger that has none
-        raises :class:`LedgerError`.
+        only the student's own ledger can vouch for. A copy of the file (``export``) holds
+        the key too. A read-only ledger that has none raises :class:`LedgerError`.
         """
         key = f"secret:{name}"
         with self._lock:
