@@ -34,8 +34,10 @@ self-contained copy with SQLite's backup API. Several processes may append to on
 (``BEGIN IMMEDIATE`` serialises them); within a process a :class:`Ledger` is safe to share
 between threads.
 
-Opening for writing verifies the whole chain and compares it with the row count and head
-hash kept in ``meta`` (updated in each row's transaction): a writable ledger never opens
+Opening for writing verifies the whole chain, compares it with the row count and head
+hash kept in ``meta`` (updated in each row's transaction) and runs SQLite's integrity check
+(:meth:`Ledger.integrity`: an index damaged below the rows, :class:`~owdl_mesh.errors.LedgerCorrupt`):
+a writable ledger never opens
 on a broken chain, on lost newest rows, or on a file that exists but holds no ledger
 tables, so a peer never silently starts a fresh chain where rows were
 (:class:`~owdl_mesh.errors.LedgerTampered` / :class:`~owdl_mesh.errors.LedgerError`,
