@@ -114,11 +114,12 @@ class Inbox:
                       "sha256": hashlib.sha256(blob).hexdigest(), "row": _row_doc(row),
                       "receipt": "pending" if receipt else "none"}
             self._write_record(record)
-        except OSError as exc:
+        except (OSError, OwdlError) as exc:  # a full disk; a ledger that cannot give the key
             data.unlink(missing_ok=True)
+            why = (exc.strerror or str(exc)) if isinstance(exc, OSError) else str(exc)
             raise InboxError(f"inbox {self.path}: cannot keep transfer {tid} on disk "
-                             f"({exc.strerror or exc}); nothing of it was left there, and a "
-                             f"crash before the model is saved will buy it again") from None
+                             f"({why}); nothing of it was left there, and a crash before the "
+                             f"model is saved will buy it again") from None
         return data
 
     def acknowledged(self, transfer_id: str) -> None:

@@ -258,15 +258,17 @@ class TeacherService:
         Without a ledger every receipt is taken (there is nothing to confirm)."""
         if self.ledger is None:
             return True
-        with self._lock:
-            waiting = self._pending.get(transfer_id)
-            if waiting is not None:
-                return waiting[0].student_id == requester
-            late = self._late.get(transfer_id)
-            if late is not None:
-                return late.student_id == requester
-            done = self._acknowledged.get(transfer_id)
-            return done is not None and done[0] == requester
+        # No lock: this runs in the Zenoh callback, and the lock is held across ledger appends
+        # (a sweep may write many). Each lookup is one atomic dictionary read; a receipt that
+        # races its transfer's state change is judged again, under the lock, by the handler.
+        waiting = self._pending.get(transfer_id)
+        if waiting is not None:
+            return waiting[0].student_id == requester
+        late = self._late.get(transfer_id)
+        if late is not None:
+            return late.student_id == requester
+        done = self._acknowledged.get(transfer_id)
+        return done is not None and done[0] == requester
 
     def _remember(self, memory: OrderedDict[str, Any], key: str, value: Any) -> None:
         memory[key] = value
@@ -324,12 +326,13 @@ class TeacherService:
         Returns whether a waiting ``served`` row was abandoned (False: none was waiting).
         """
         with self._lock:
-            waiting = self._pending.pop(transfer_id, None)
+            waiting = self._pending.get(transfer_id)
             if waiting is None or self.ledger is None:
                 return False
             row = waiting[0].follow_up("abandoned", error_code=code, error_message=reason)
+            self._remember(self._late, transfer_id, row)  # first: a receipt is never unawaited
+            del self._pending[transfer_id]
             self._append_quietly(row)
-            self._remember(self._late, transfer_id, row)
         return True
 
     def sweep(self, now: float | None = None) -> int:
@@ -338,13 +341,14 @@ class TeacherService:
         with self._lock:
             due = [tid for tid, (_, until) in self._pending.items() if until <= now]
             for tid in due:
-                row, _ = self._pending.pop(tid)
+                row = self._pending[tid][0]
                 late = row.follow_up(
                     "abandoned", error_code="receipt.missing",
                     error_message=f"no delivery receipt from {row.student_id!r} within "
                                   f"{self.receipt_window_s:g} s of serving")
+                self._remember(self._late, tid, late)  # first: a receipt is never unawaited
+                del self._pending[tid]
                 self._append_quietly(late)
-                self._remember(self._late, tid, late)
         return len(due)
 
     @property
