@@ -44,7 +44,10 @@ Tree (code in brackets)::
     │   ├── LedgerTampered            [ledger.tampered]   hash chain does not verify
     │   └── LedgerCorrupt             [ledger.corrupt]    SQLite's integrity check fails (an index)
     ├── InboxError                    [inbox]             a student's inbox entry cannot be kept
-    └── LearningError                 [learning]          distillation could not run
+    ├── LearningError                 [learning]          distillation could not run
+    └── TrustError                    [trust]             the student will not learn from a teacher
+        ├── FeatureSpaceMismatch      [trust.feature_space]  the card's feature space is not the student's
+        └── TeacherRefused            [trust.refused]     the trust checks refused the samples
 """
 
 from __future__ import annotations
@@ -60,8 +63,8 @@ __all__ = [
     "SandboxError", "SandboxUnavailable", "SandboxViolation", "SandboxTimeout",
     "SandboxMemory", "SandboxProtocolError",
     "MeshError", "PeerUnavailable", "MeshTimeout", "Busy", "AccessDenied", "RemoteError",
-    "LedgerError", "LedgerTampered", "LedgerCorrupt", "InboxError",
-    "LearningError",
+    "LedgerError", "LedgerTampered", "LedgerCorrupt", "InboxError", "LearningError",
+    "TrustError", "FeatureSpaceMismatch", "TeacherRefused",
     "error_for_code",
 ]
 
@@ -274,6 +277,25 @@ class InboxError(OwdlError):
 
 class LearningError(OwdlError):
     code = "learning"
+
+
+class TrustError(OwdlError):
+    """A student will not learn from a teacher (docs/security.md, "A lying teacher")."""
+
+    code = "trust"
+
+
+class FeatureSpaceMismatch(TrustError):
+    """The teacher's card declares another feature space than the student's model reads
+    (or none): refused before a single question is asked."""
+
+    code = "trust.feature_space"
+
+
+class TeacherRefused(TrustError):
+    """The student's trust checks refused what a teacher sold (paid for, not learned)."""
+
+    code = "trust.refused"
 
 
 def _all_classes() -> list[type[OwdlError]]:

@@ -24,6 +24,8 @@ import argparse
 import json
 from typing import Any
 
+from owdl_mesh.cli.safe_text import printable
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``audit`` to ``sub``."""
@@ -64,7 +66,8 @@ def audit(path: str, against: str | None = None, export: str | None = None, *,
         entries = led.entries()
         out: dict[str, Any] = {"ledger": path, "verified": True, "rows": rows,
                "robots": sorted({e.robot_id for e in entries}),
-               "roles": sorted({e.role for e in entries}), **led.totals()}
+               "roles": sorted({e.role for e in entries}), **led.totals(),
+               "verdicts": verdicts(entries)}
         if export is not None:
             out["export"] = {"ledger": export, "rows": led.export(export)}
         if against is not None:
@@ -74,6 +77,27 @@ def audit(path: str, against: str | None = None, export: str | None = None, *,
                 out["reconciliation"] = reconcile(t, s, teacher_id=teacher_id,
                                                   student_id=student_id).to_dict()
     return out
+
+
+def verdicts(entries: list[Any]) -> list[dict[str, Any]]:
+    """The student's trust verdicts in ``entries``, oldest first: each judged transfer (its
+    newest row carries the verdict) and each teacher refused for its feature space."""
+    newest = {(e.role, e.transfer_id): e for e in entries}
+    out = []
+    for e in newest.values():
+        if e.role != "student":
+            continue
+        if e.verdict is not None:
+            ev = dict(e.evidence or {})
+            out.append({"transfer_id": e.transfer_id, "time": e.time, "teacher": e.teacher_id,
+                        "verdict": e.verdict, "weight": ev.pop("weight", None),
+                        "reason": ev.pop("reason", ""), "samples": e.samples,
+                        "feature_space": e.feature_space, "evidence": ev})
+        elif e.error_code == "trust.feature_space":
+            out.append({"transfer_id": e.transfer_id, "time": e.time, "teacher": e.teacher_id,
+                        "verdict": "refuse", "weight": 0.0, "reason": e.error_message or "",
+                        "samples": 0, "feature_space": e.feature_space, "evidence": {}})
+    return sorted(out, key=lambda v: v["time"])
 
 
 def _sides(led: Any, roles: set[str], other: Any) -> tuple[Any, Any]:
@@ -112,6 +136,13 @@ def cmd_audit(args: argparse.Namespace) -> int:
             print(f"exported to {args.export}: chain verified, {report['export']['rows']} rows")
         if report["per_class"]:
             print("samples per class: " + ", ".join(f"{c}:{n}" for c, n in report["per_class"].items()))
+        if report["verdicts"]:
+            print("trust verdicts (the student's checks on what it bought; refused: paid for, "
+                  "not learned):")
+            for v in report["verdicts"]:
+                w = f" {v['weight']:.2f}" if v["verdict"] == "down-weight" else ""
+                print(printable(f"  {v['teacher']:<18} {v['verdict']}{w:<6} {v['samples']:>5} "
+                                f"samples  {v['transfer_id'][:12]}  {v['reason']}"))
         if rec is not None:
             print(f"reconciled teacher {rec['teacher_id']} with student {rec['student_id']} "
                   f"({args.against}): {rec['matched']} transfers agree"

@@ -132,7 +132,8 @@ def prepare(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         x, cls, classes = robot_views(world, session, None, args.classes, args.seed + j,
                                       np.random.SeedSequence([args.seed, j]))
         model = train_robot(x, cls, world.n_classes, hidden=args.hidden, epochs=args.epochs,
-                            seed=args.seed + j, session=session)
+                            seed=args.seed + j, session=session,
+                            feature_space=world.feature_space)
         path = work / f"{name}.pt"
         model.save(path)
         if j == 0:  # the student's own views: its view prior for questioners that take one

@@ -69,6 +69,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--paper-protocol", action="store_true",
                    help="self-replay through random RR questions with the earlier distillation "
                         "settings (LearningConfig.paper), as the paper's protocol ran before issue 9")
+    p.add_argument("--liar", metavar="MODE@STAGE", default=None,
+                   help="teacher STAGE of every student lies: shuffle, noise, poison, partial, "
+                        "adaptive, lazy (trained on one view per class) or absent (never met, the "
+                        "reference); adds top-1 on the honest robots' classes")
+    p.add_argument("--no-trust", action="store_true",
+                   help="turn the students' trust checks off (every transfer is learned)")
     p.add_argument("--seed", type=int, default=None, help="seed of the robots' class draws and training (default 0)")
     p.add_argument("--workers", type=int, default=None, help="processes (default 2)")
     p.add_argument("--out", type=Path, default=Path("results/experiment"),
@@ -113,6 +119,10 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
         changes["compare_routes"] = True
     if args.no_upper_bound:
         changes["upper_bound"] = False
+    if args.liar is not None:
+        changes["liar"] = args.liar
+    if args.no_trust:
+        changes["trust"] = cfg.trust.replace(enabled=False)
     return cfg.replace(**changes) if changes else cfg
 
 

@@ -49,6 +49,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--memory-mb", type=int, default=1024, help="memory cap of a questioner's sandbox, MiB")
     t.add_argument("--hide-classes", action="store_true",
                    help="do not advertise classes-in-charge on the card")
+    t.add_argument("--lie", metavar="MODE[:IDS]", default=None,
+                   help="rehearse a lying teacher (docs/security.md, 'A lying teacher'): answer "
+                        "as shuffle, noise, partial, or poison:IDS / adaptive:IDS (relabel as "
+                        "places IDS, e.g. poison:3,7); for testing students' trust checks only")
     t.add_argument("--policy", help="TOML file with a [policy] table (per-requester limits)")
     t.add_argument("--unsandboxed", action="store_true",
                    help="run questioners in this process (trusted code only; default: sandbox)")
@@ -283,6 +287,22 @@ def _load_model(spec: str) -> tuple[Any, tuple[int, ...] | None]:
     return mlp, tuple(mlp.meta.classes) or None
 
 
+def _lying(loc: Any, classes: tuple[int, ...] | None, spec: str) -> Any:
+    """``loc`` wrapped as ``--lie MODE[:IDS]`` says (:class:`~owdl_mesh.localizers.liar.LyingLocalizer`)."""
+    from owdl_mesh.localizers.liar import LIE_MODES, LyingLocalizer
+
+    mode, _, ids = spec.partition(":")
+    if mode not in LIE_MODES:
+        raise ConfigError(f"--lie mode must be one of {', '.join(LIE_MODES)} (got {mode!r})")
+    try:
+        targets = [int(c) for c in ids.split(",") if c.strip()]
+    except ValueError:
+        raise ConfigError(f"--lie {mode}:IDS takes comma-separated place ids (got {ids!r})") from None
+    if mode in ("poison", "adaptive") and not targets:
+        raise ConfigError(f"--lie {mode} needs the places to relabel as: --lie {mode}:3,7")
+    return LyingLocalizer(loc, mode, classes=classes or (), targets=targets, honest_on=targets)
+
+
 def _runner(unsandboxed: bool, pool_size: int = 0, memory_mb: int | None = None) -> Any:
     if unsandboxed:
         from owdl_mesh.transfer.runner import InProcessRunner
@@ -314,6 +334,10 @@ def cmd_teacher(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"owdl[{args.robot}] %(levelname)s %(message)s")
     loc, classes = _load_model(args.model)
+    if args.lie:
+        loc = _lying(loc, classes, args.lie)
+        _log(f"owdl: warning: teacher {args.robot} LIES ({args.lie}): a rehearsal of a broken "
+             f"robot (--lie)")
     replay = None
     if args.replay_per_class:
         if not args.replay_data:
@@ -425,6 +449,8 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
             learned.add(key)
             if on_learned is not None:
                 on_learned()
+        elif report.error_code in ("trust.refused", "trust.feature_space"):
+            learned.add(key)  # judged: that card is not bought again (its lineage says why)
 
     for link in first:
         if stop.is_set():
@@ -623,10 +649,17 @@ def cmd_student(args: argparse.Namespace) -> int:
                 elif ev.name == "transfer_failed" and ev.data.get("code") == "questioner.kind":
                     _log(f"[stage {ev.stage}]   no usable questioner: {ev.data.get('message')}; "
                          f"the student is kept")
+                elif ev.name == "transfer_failed" and ev.data.get("code") == "trust.feature_space":
+                    _log(printable(f"[stage {ev.stage}]   refused [trust.feature_space]: "
+                                   f"{ev.data.get('message')}"))
                 elif ev.name == "transfer":
                     _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
                          f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
                          f"{'' if ev.data.get('ok') else ' FAILED ' + str(ev.data.get('error_code'))}")
+                elif ev.name == "judge":
+                    w = f" {ev.data['weight']:.2f}" if ev.data["verdict"] == "down-weight" else ""
+                    _log(printable(f"[stage {ev.stage}]   verdict on {ev.data['teacher']}: "
+                                   f"{ev.data['verdict']}{w} ({ev.data['reason']})"))
                 elif ev.name == "self_replay":
                     _log(f"[stage {ev.stage}]   self-replay: {ev.data['samples']} samples of "
                          f"{ev.data['classes']} remembered classes")
@@ -635,6 +668,11 @@ def cmd_student(args: argparse.Namespace) -> int:
                     _log(f"[stage {ev.stage}]   distilled ({len(losses)} epochs, loss {losses[-1]:.3f})")
                 elif ev.name == "evaluate" and ev.data.get("top1") is not None:
                     _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}")
+                elif ev.name == "stage_end" and ev.data.get("verdict") == "refuse" \
+                        and out_path is not None:  # not learned; its lineage names the refusal
+                    learner.student.save(out_path)
+                    _log(f"[stage {ev.stage}]   samples paid for, not learned; the student is "
+                         f"kept ({out_path} records the refusal)")
                 elif ev.name == "stage_end" and ev.data.get("ok") and out_path is not None:
                     try:
                         learner.student.save(out_path)
@@ -661,7 +699,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             learner = ContinualLearner(student, candidates, budget, config,
                                        codec=codecs,
                                        evaluation=evaluation, checkpoint_dir=args.checkpoints,
-                                       on_event=progress, own_views=own_views)
+                                       on_event=progress, own_views=own_views, ledger=ledger)
             stage0 = learner.evaluate(student)
             if stop is None:
                 reports = learner.run(links)
@@ -709,7 +747,7 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
                        "bought": r.bought, "self_replay": r.self_replay,
                        "questions": r.questions_used, "bytes": r.reply_bytes,
                        "checkpoint": r.checkpoint, "model": saved.get(r.stage),
-                       "wall_s": round(r.wall_s, 3),
+                       "wall_s": round(r.wall_s, 3), "verdict": r.verdict,
                        "ledger_error": r.ledger_error,
                        "save_error": (unsaved or {}).get(r.stage)} for r in reports]}
     if args.format == "json":
@@ -721,9 +759,12 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
         print(f"stage 0 (own data): top-1 {acc(out['stage0'])}")
         for st in out["stages"]:
             kept = f", model → {st['model']}" if st["model"] else ", student kept"
+            v = st["verdict"]
+            judged = "" if v is None else f", verdict {v['verdict']}" + (
+                f" {v['weight']:.2f}" if v["verdict"] == "down-weight" else "")
             print(printable(f"stage {st['stage']} ({st['teacher']}): "
                             f"{'ok' if st['ok'] else st['error_code']}, top-1 {acc(st['top1'])}, "
-                            f"{st['bought']} samples bought, {st['bytes']} B{kept}"))
+                            f"{st['bought']} samples bought, {st['bytes']} B{judged}{kept}"))
     unrecorded = [st for st in out["stages"] if st["ledger_error"]]
     for st in unrecorded:
         _log(f"owdl: error [ledger]: stage {st['stage']} ({st['teacher']}) is not in the "
@@ -792,6 +833,7 @@ def cmd_peers(args: argparse.Namespace) -> int:
         print(f"{row['robot']}: kinds {','.join(c['kinds'])}; replay {'yes' if c['replay'] else 'no'}; "
               f"caps T'={caps['max_questions']} T={caps['max_per_class']} total={caps['max_total']}; "
               f"classes {c['classes'] if c['classes'] is not None else 'undisclosed'}; "
+              f"features {c.get('feature_space') or 'undeclared'}; "
               f"protocol v{c['protocol_version']}")
     return 0
 

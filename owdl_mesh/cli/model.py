@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -48,6 +49,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--epochs", type=int, default=30, help="supervised training epochs")
     t.add_argument("--seed", type=int, default=0, help="seed of the class draw, view sample and weights")
     t.add_argument("--out", required=True, help="model file to write (atomically)")
+    t.add_argument("--feature-space", metavar="DIGEST",
+                   help="with --features: the feature-space digest your features live in "
+                        "(`owdl world info` prints a world's); students refuse teachers of "
+                        "another one")
     t.add_argument("--views-out", metavar="NPZ",
                    help="also write the training views (x, cls): `owdl peer student --views` "
                         "measures the robot's view prior on them")
@@ -60,6 +65,30 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="text for people, json for scripts")
     i.set_defaults(func=cmd_info)
 
+    r = msub.add_parser("rejudge", help="undo a teacher found lying: roll back to the checkpoint "
+                        "before its stage and re-learn the later stages from their kept samples",
+                        description="Roll a student back to the checkpoint before TEACHER's stage "
+                        "and re-learn every later stage from the samples kept beside its "
+                        "checkpoints (owdl peer student --checkpoints DIR): no teacher is asked "
+                        "anything and nothing is bought again. The teacher's stage is recorded as "
+                        "refused, in the new model's lineage and in --ledger.")
+    r.add_argument("--checkpoints", required=True, metavar="DIR",
+                   help="the student's --checkpoints folder (stage-<i>.pt and kept stages)")
+    r.add_argument("--model", required=True, help="the student's own stage-0 model file")
+    r.add_argument("--refuse", required=True, metavar="TEACHER", help="the teacher to undo")
+    r.add_argument("--reason", default="found lying after its stage", help="why, for the ledger")
+    r.add_argument("--views", metavar="NPZ", help="the student's own views (its trust checks' "
+                   "reference and view prior, as for owdl peer student --views)")
+    r.add_argument("--test", metavar="NPZ", help="x, cls to evaluate every re-learned stage on")
+    r.add_argument("--ledger", help="the student's ledger (the verdicts are appended there)")
+    r.add_argument("--questioner", default="lookalike",
+                   help="questioner(s) the stages were bought with (for their lineage)")
+    r.add_argument("--epochs", type=int, default=None, help="KD epochs per stage")
+    r.add_argument("--out", required=True, help="model file to write (atomically)")
+    r.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
+    r.set_defaults(func=cmd_rejudge)
+
     def usage(args: argparse.Namespace) -> int:
         p.print_help(sys.stderr)
         return 2
@@ -68,12 +97,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def train_robot(x: np.ndarray, cls: np.ndarray, n_classes: int, *, hidden: int, epochs: int,
-                seed: int, session: str | None) -> MLPLocalizer:
-    """A robot's own model: an MLP trained on its labelled views ``(x, cls)``."""
+                seed: int, session: str | None, feature_space: str | None = None) -> MLPLocalizer:
+    """A robot's own model: an MLP trained on its labelled views ``(x, cls)``, which live in
+    ``feature_space`` (recorded in the model file)."""
+    import dataclasses
+
     from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
 
     model = MLPLocalizer(n_inputs=x.shape[1], n_classes=n_classes, hidden=hidden, seed=seed)
     model.train_supervised(x, cls, SupervisedConfig(epochs=epochs), seed=seed, session=session)
+    model.meta = dataclasses.replace(model.meta, feature_space=feature_space)
     return model
 
 
@@ -154,7 +187,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                 raise ConfigError(f"{args.features} has no views of classes {classes}")
             x, cls = x[keep], cls[keep]
         session, n_classes = args.session, max(100, int(cls.max()) + 1)
-        source = args.features
+        source, feature_space = args.features, args.feature_space
     else:
         from owdl_mesh.world import WorldConfig, load_world
 
@@ -166,8 +199,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         x, cls, _ = robot_views(world, session, classes, args.n_classes, args.seed,
                                 np.random.SeedSequence([args.seed, 0]))
         n_classes, source = world.n_classes, f"world {args.world}, session {session}"
+        feature_space = world.feature_space
+        if args.feature_space is not None and args.feature_space != feature_space:
+            raise ConfigError(f"--feature-space {args.feature_space} is not world "
+                              f"{args.world!r}'s ({feature_space}); it is only for --features")
     model = train_robot(x, cls, n_classes, hidden=args.hidden, epochs=args.epochs, seed=args.seed,
-                        session=session)
+                        session=session, feature_space=feature_space)
     model.save(args.out)
     if args.views_out:
         np.savez(args.views_out, x=x, cls=cls)
@@ -176,6 +213,61 @@ def cmd_train(args: argparse.Namespace) -> int:
                  "train_top1": float((model.answer(x, "label") == cls).mean()),
                  "views_out": args.views_out})
     _print(info, args.format)
+    return 0
+
+
+def cmd_rejudge(args: argparse.Namespace) -> int:
+
+    from owdl_mesh.cli.questioner import load_named
+    from owdl_mesh.learning import ContinualLearner, LearningConfig
+    from owdl_mesh.learning.rejudge import rejudge
+    from owdl_mesh.ledger import Ledger
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.transfer.budget import Budget
+
+    if not Path(args.model).is_file():
+        raise ConfigError(f"model file {args.model!r} does not exist")
+    if not Path(args.checkpoints).is_dir():
+        raise ConfigError(f"--checkpoints {args.checkpoints!r} is not a folder")
+    stage0 = MLPLocalizer.load(args.model)
+    own = load_views(args.views, stage0.n_inputs) if args.views else None
+    evaluation = None
+    if args.test:
+        ex, ec = load_views(args.test, stage0.n_inputs)
+        evaluation = (ex, ec)
+    overrides: dict[str, Any] = {"hidden": stage0.hidden}
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    programs = [load_named(q) for q in args.questioner.split(",") if q]
+    ledger = Ledger(args.ledger) if args.ledger else None
+    try:
+        learner = ContinualLearner(stage0, programs, Budget(max_questions=1, max_per_class=1,
+                                                            max_total=1),
+                                   LearningConfig(**overrides), evaluation=evaluation,
+                                   own_views=own, checkpoint_dir=args.checkpoints, ledger=ledger)
+        reports = rejudge(learner, args.refuse, Path(args.checkpoints), stage0=stage0,
+                          reason=args.reason)
+        learner.student.save(args.out)
+    finally:
+        if ledger is not None:
+            ledger.close()
+    out = {"out": args.out, "refused": args.refuse, "lineage": list(learner.student.meta.lineage),
+           "classes": list(learner.student.meta.classes),
+           "stages": [{"stage": r.stage, "teacher": r.teacher, "ok": r.ok,
+                       "error_code": r.error_code,
+                       "verdict": None if r.verdict is None else r.verdict["verdict"],
+                       "top1": None if r.evaluation is None else r.evaluation.top1}
+                      for r in reports]}
+    if args.format == "json":
+        print(json.dumps(out))
+    else:
+        print(printable(f"undid {args.refuse}'s stage; re-learned {len(reports)} later stage(s) "
+                        f"from kept samples (nothing bought): model → {args.out}"))
+        for st in out["stages"]:
+            top = "" if st["top1"] is None else f", top-1 {st['top1']:.3f}"
+            print(printable(f"  stage {st['stage']} ({st['teacher']}): "
+                            f"{'ok' if st['ok'] else st['error_code']}, verdict {st['verdict']}{top}"))
+        print(printable("lineage    " + " → ".join(out["lineage"])))
     return 0
 
 
@@ -193,7 +285,7 @@ def _describe(path: str) -> dict[str, Any]:
     return {"file": str(path), "kind": m.kind, "classes": list(m.classes), "session": m.session,
             "lineage": list(m.lineage), "n_inputs": m.n_inputs, "n_classes": m.n_classes,
             "hidden": m.hidden, "rank_depth": m.rank_depth, "kinds": list(m.kinds),
-            "stages": list(m.extra.get("stages", []))}
+            "feature_space": m.feature_space, "stages": list(m.extra.get("stages", []))}
 
 
 def _print(info: dict[str, Any], fmt: str) -> None:
@@ -204,11 +296,13 @@ def _print(info: dict[str, Any], fmt: str) -> None:
                                                f"→{info['n_classes']}"),
             ("classes", ",".join(map(str, info["classes"])) or "-"),
             ("session", info["session"] or "-"), ("lineage", " → ".join(info["lineage"]) or "-"),
-            ("answers", ", ".join(info["kinds"]) + f" (ranks of depth {info['rank_depth']})")]
+            ("answers", ", ".join(info["kinds"]) + f" (ranks of depth {info['rank_depth']})"),
+            ("features", info["feature_space"] or "unknown (no feature-space digest)")]
     for st in info["stages"]:
+        verdict = f", verdict {st['verdict']}" if st.get("verdict") else ""
         rows.append((f"stage {st['stage']}", f"{st['samples']} samples from {st['teacher']} by "
                      f"{st['questioner']} ({st['kind']}, T={st['T']}, T'={st['T_prime']}, "
-                     f"{st['reply_bytes']} B)"))
+                     f"{st['reply_bytes']} B{verdict})"))
     if "train_views" in info:
         rows += [("trained on", f"{info['train_views']} views ({info['source']}), "
                                 f"top-1 on them {info['train_top1']:.3f}")]

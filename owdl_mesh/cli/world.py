@@ -169,6 +169,7 @@ def _print(info: dict[str, Any], fmt: str) -> None:
     print(f"classes    {info['n_classes']} ({g['rows']}×{g['cols']} grid over "
           f"x {g['x_min']:.1f}..{g['x_max']:.1f} m, y {g['y_min']:.1f}..{g['y_max']:.1f} m); "
           f"k-hot RRF k={info['k']}")
+    print(f"features   {info['feature_space']}  (feature space: embedding GCN, RRF N/k, grid)")
     print(f"embedding  {info['embedding_session']}    test {info['test_session']}    "
           f"training sessions {len(info['training_sessions'])}")
     t = info.get("timings_s") or {}

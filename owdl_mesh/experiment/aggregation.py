@@ -29,7 +29,7 @@ import numpy as np
 if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
     from owdl_mesh.experiment.results import ExperimentResults
 
-__all__ = ["mean_std", "class_groups", "summary", "final_stage", "reference", "routes",
+__all__ = ["mean_std", "main_rows", "class_groups", "summary", "final_stage", "reference", "routes",
            "forgetting_t", "drops", "forgetting", "group_drift"]
 
 
@@ -44,6 +44,17 @@ def mean_std(values: list[float | None]) -> tuple[float | None, float | None, in
     return float(np.mean(v)), float(np.std(v)), len(v)
 
 
+def main_rows(res: ExperimentResults) -> list[dict[str, Any]]:
+    """The rows the main tables are made of: with ``liar`` set, those of its ``honest``
+    mode when it ran, else of its first mode (the trust table shows every mode)."""
+    modes = [m.strip() for m in str(res.config.get("liar") or "").partition("@")[0].split(",")
+             if m.strip()]
+    if not modes:
+        return res.rows
+    mode = "honest" if "honest" in modes else modes[0]
+    return [r for r in res.rows if r.get("liar", mode) == mode]
+
+
 def class_groups(res: ExperimentResults) -> list[str]:
     """``["acc_s0", …, "acc_s<stages>"]``: accuracy on the classes first brought at stage g."""
     return [f"acc_s{g}" for g in range(res.stages + 1)]
@@ -55,7 +66,8 @@ def summary(res: ExperimentResults) -> list[dict[str, Any]]:
     for scheme in res.config["schemes"]:
         for t in res.config["t_values"]:
             for stage in range(1, res.stages + 1):
-                sel = [r for r in res.rows if r["scheme"] == scheme and r["T"] == t and r["stage"] == stage]
+                sel = [r for r in main_rows(res) if r["scheme"] == scheme and r["T"] == t
+                       and r["stage"] == stage]
                 if not sel:
                     continue
                 m, s, n = mean_std([r["top1"] for r in sel])
@@ -108,7 +120,7 @@ def drops(res: ExperimentResults, scheme: str, t: int) -> list[tuple[int, float]
     last = res.stages
     out = []
     for p in res.prepared:
-        rows = {r["stage"]: r for r in res.rows
+        rows = {r["stage"]: r for r in main_rows(res)
                 if r["student"] == p["student"] and r["scheme"] == scheme and r["T"] == t}
         if last not in rows:
             continue

@@ -10,16 +10,20 @@ from typing import Any
 from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
 from owdl_mesh.learning.config import LearningConfig
+from owdl_mesh.learning.trust import TrustConfig
 from owdl_mesh.localizers.mlp import SupervisedConfig
 from owdl_mesh.world.config import WorldConfig
 
-__all__ = ["ExperimentConfig", "TEACHER_TYPES", "INIT_ROUTES", "PAPER_SCHEMES", "DEFAULT_SCHEMES"]
+__all__ = ["ExperimentConfig", "TEACHER_TYPES", "INIT_ROUTES", "PAPER_SCHEMES", "DEFAULT_SCHEMES",
+           "LIAR_MODES"]
 
 TEACHER_TYPES = ("mlp", "retrieval", "label")
 INIT_ROUTES = ("supervised", "gcn")
 PAPER_SCHEMES = ("random", "rr", "entropy", "mixup", "replay")
 #: The default sweep: the paper's five schemes and the project's data-free ``lookalike``.
 DEFAULT_SCHEMES = PAPER_SCHEMES + ("lookalike",)
+#: ``ExperimentConfig.liar`` modes: the lying teachers, ``lazy`` and the ``absent`` reference.
+LIAR_MODES = ("honest", "absent", "shuffle", "noise", "poison", "partial", "adaptive", "lazy")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -73,6 +77,18 @@ class ExperimentConfig:
         Processes (spawn) over the work units; 1 runs in this process.
     learning / supervised:
         KD and supervised training settings.
+    trust:
+        The students' trust checks (:class:`~owdl_mesh.learning.trust.TrustConfig`).
+    liar:
+        ``MODE[,MODE…]@STAGE``: teacher ``STAGE`` of every student lies as ``MODE`` does,
+        each mode a chain of its own (:data:`LIAR_MODES`: ``shuffle``, ``noise``,
+        ``poison``, ``partial``, ``adaptive`` of
+        :class:`~owdl_mesh.localizers.liar.LyingLocalizer`, where ``adaptive`` also claims
+        its targets on its card; ``lazy``: an honest teacher trained on one view per class;
+        ``absent``: the student never meets that teacher, the reference a liar's damage is
+        measured against; ``honest``: no lie, for the same table). Empty: every teacher is
+        honest. Rows then carry ``liar`` (the mode) and ``acc_honest``, the top-1 on the
+        classes of the student and of the other teachers.
     """
 
     world: WorldConfig = field(default_factory=WorldConfig.default)
@@ -96,6 +112,8 @@ class ExperimentConfig:
     workers: int = 2
     learning: LearningConfig = field(default_factory=LearningConfig)
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
+    trust: TrustConfig = field(default_factory=TrustConfig)
+    liar: str = ""
 
     def __post_init__(self) -> None:
         def ints(name: str, lo: int) -> tuple[int, ...]:
@@ -126,8 +144,15 @@ class ExperimentConfig:
                               f"(got {self.eval_session!r})")
         if self.init_route not in INIT_ROUTES:
             raise ConfigError(f"init_route must be one of {', '.join(INIT_ROUTES)} (got {self.init_route!r})")
+        if self.liar:
+            modes, stage = self.liar_spec()
+            if not modes or any(m not in LIAR_MODES for m in modes) or len(set(modes)) != len(modes) \
+                    or not 1 <= stage <= self.stages:
+                raise ConfigError(f"liar must be MODE[,MODE…]@STAGE with distinct modes from "
+                                  f"{', '.join(LIAR_MODES)} and STAGE in 1..{self.stages} "
+                                  f"(got {self.liar!r})")
         for name, typ in (("world", WorldConfig), ("learning", LearningConfig),
-                          ("supervised", SupervisedConfig)):
+                          ("supervised", SupervisedConfig), ("trust", TrustConfig)):
             if not isinstance(getattr(self, name), typ):
                 raise ConfigError(f"{name} must be a {typ.__name__} (got {type(getattr(self, name)).__name__})")
 
@@ -150,11 +175,21 @@ class ExperimentConfig:
     def replace(self, **changes: Any) -> ExperimentConfig:
         return dataclasses.replace(self, **changes)
 
+    def liar_spec(self) -> tuple[tuple[str, ...], int]:
+        """``(modes, stage)`` of :attr:`liar` (``((), 0)`` when every teacher is honest)."""
+        if not self.liar:
+            return (), 0
+        modes, sep, stage = str(self.liar).partition("@")
+        if not sep or not stage.isdigit():
+            raise ConfigError(f"liar must be MODE[,MODE…]@STAGE, e.g. noise@2 (got {self.liar!r})")
+        return tuple(m.strip() for m in modes.split(",") if m.strip()), int(stage)
+
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["world"] = self.world.to_dict()
         d["learning"] = self.learning.to_dict()
         d["supervised"] = dataclasses.asdict(self.supervised)
+        d["trust"] = self.trust.to_dict()
         for k in ("students", "schemes", "t_values"):
             d[k] = list(d[k])
         return d
@@ -170,6 +205,8 @@ class ExperimentConfig:
         if "supervised" in fields and isinstance(fields["supervised"], dict):
             fields["supervised"] = SupervisedConfig(
                 **known_fields(SupervisedConfig, fields["supervised"], "supervised setting"))
+        if "trust" in fields and isinstance(fields["trust"], dict):
+            fields["trust"] = TrustConfig.from_dict(fields["trust"])
         for k in ("students", "schemes", "t_values"):
             if k in fields:
                 if not isinstance(fields[k], (list, tuple)):

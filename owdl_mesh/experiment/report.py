@@ -29,6 +29,7 @@ from owdl_mesh.experiment.aggregation import (
     forgetting,
     forgetting_t,
     group_drift,
+    mean_std,
     reference,
     routes,
     summary,
@@ -37,8 +38,8 @@ from owdl_mesh.experiment.aggregation import (
 if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
     from owdl_mesh.experiment.results import ExperimentResults
 
-__all__ = ["TARGET_SCHEMES", "fmt_pct", "table", "forgetting_table", "claims", "claims_text",
-           "targets", "targets_text"]
+__all__ = ["TARGET_SCHEMES", "fmt_pct", "table", "forgetting_table", "trust_table", "claims",
+           "claims_text", "targets", "targets_text"]
 
 #: Data-free schemes the quality targets are judged for (issue 9), when run.
 TARGET_SCHEMES = ("lookalike",)
@@ -82,6 +83,7 @@ def table(res: ExperimentResults) -> str:
     out.append("")
     out += _references_text(res)
     out.append(forgetting_table(res))
+    out.append(trust_table(res))
     text = claims_text(res)
     if text:
         out.append("paper's claims on this run:")
@@ -120,6 +122,39 @@ def forgetting_table(res: ExperimentResults) -> str:
         if r is None:
             continue
         lines.append(scheme.ljust(10) + "".join(f"{fmt_pct(r[g + '_mean'], r[g + '_std']):>16}" for g in groups))
+    return "\n".join(lines)
+
+
+def trust_table(res: ExperimentResults) -> str:
+    """The students' trust verdicts per scheme × T (and liar mode): with ``liar`` set, the
+    final top-1 (%) on the honest robots' classes (the student's and the other teachers')
+    and overall, and the verdicts at the liar's stage; else the verdicts of every stage."""
+    liar = str(res.config.get("liar") or "")
+    modes_text, _, lie_stage = liar.partition("@")
+    modes = [m.strip() for m in modes_text.split(",") if m.strip()] or [""]
+    title = f"teacher {lie_stage} lies" if liar else "every teacher honest"
+    lines = [f"trust checks ({title}):"]
+    head = "scheme".ljust(10) + f"{'T':>5}" + (
+        f"{'liar':>10}{'honest classes %':>18}{'overall %':>16}" if liar else "")
+    lines.append(head + "   verdicts accept / down-weight / refuse" +
+                 (f" at stage {lie_stage}" if liar else ", every stage"))
+    for scheme in res.config["schemes"]:
+        for t in res.config["t_values"]:
+            for mode in modes:
+                sel = [r for r in res.rows if r["scheme"] == scheme and r["T"] == t
+                       and r.get("liar", "") == mode]
+                if not sel:
+                    continue
+                fin = [max((r for r in sel if r["student"] == s), key=lambda r: r["stage"])
+                       for s in sorted({r["student"] for r in sel})]
+                judged = [r for r in sel if r.get("verdict") and (not liar or str(r["stage"]) == lie_stage)]
+                counts = [sum(r["verdict"] == v for r in judged) for v in ("accept", "down-weight", "refuse")]
+                cells = scheme.ljust(10) + f"{t:>5}"
+                if liar:
+                    hm, hs, _ = mean_std([r.get("acc_honest") for r in fin])
+                    om, os_, _ = mean_std([r["top1"] for r in fin])
+                    cells += f"{mode:>10}{fmt_pct(hm, hs):>18}{fmt_pct(om, os_):>16}"
+                lines.append(cells + f"   {counts[0]} / {counts[1]} / {counts[2]}")
     return "\n".join(lines)
 
 

@@ -27,7 +27,8 @@ from owdl_mesh.experiment import aggregation, plots, report
 __all__ = ["ExperimentResults"]
 
 _CSV_FIELDS_HEAD = ["student", "scheme", "T", "stage", "teacher", "ok", "error_code", "top1"]
-_CSV_FIELDS_TAIL = ["bought", "self_replay", "train_size", "reply_bytes", "params_bytes",
+_CSV_FIELDS_TAIL = ["liar", "acc_honest", "verdict", "trust_weight", "bought", "self_replay", "train_size",
+                    "reply_bytes", "params_bytes",
                     "questions_used", "wall_s"]
 
 

@@ -117,7 +117,8 @@ def _audit(link: Any, student_ledger: Any) -> None:
                               f"{rec.to_dict()}")
 
 
-def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str) -> list[dict[str, Any]]:
+def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str,
+           lie: str = "") -> list[dict[str, Any]]:
     from owdl_mesh.learning.learner import ContinualLearner
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
@@ -133,21 +134,33 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
     n_cls = world.n_classes
     t_max = max(config.t_values)
     # every chain keeps both sides' ledgers, as robots on the mesh would, and audits them
-    ledger_dir = Path(workdir) / "ledgers" / f"student-{student}" / f"{scheme}-T{t}"
+    ledger_dir = Path(workdir) / "ledgers" / f"student-{student}" / (
+        f"{scheme}-T{t}" + (f"-{lie}" if lie else ""))
     shutil.rmtree(ledger_dir, ignore_errors=True)
     stack = contextlib.ExitStack()
     student_ledger = stack.enter_context(Ledger(ledger_dir / f"{robots[0].name}.db"))
-    teachers = []
+    teachers, met = [], []
+    lie_stage = config.liar_spec()[1] if lie and lie != "honest" else 0
     for j, r in enumerate(robots[1:], start=1):
+        if j == lie_stage and lie == "absent":
+            continue  # the reference run: this student never meets that teacher
         mlp = MLPLocalizer.load(_model_path(workdir, student, f"teacher-{j}"))
+        if j == lie_stage and lie == "lazy":
+            mlp = scenario.lazy_teacher(world, config, r)
         loc, replay = scenario.teacher_localizer(mlp, world, config, r)
+        claims = r.classes
+        if j == lie_stage and lie not in ("lazy", "absent"):
+            loc = scenario.lying_teacher(loc, config, robots, j, student, lie)
+            if lie == "adaptive":  # it knows the checks: its card claims what it answers
+                claims = tuple(sorted(set(r.classes) | set(scenario.liar_targets(robots, j))))
+        met.append(j)
         richest = next(k for k in KINDS if k in loc.kinds)
         caps = Budget(max_questions=config.questions, max_per_class=t_max, max_total=t_max * n_cls,
                       max_replay_per_class=config.replay_per_class if replay is not None else 0,
                       kind=richest, wall_time_s=3600.0, think_time_s=3600.0,
                       max_reply_bytes=1 << 30)
         teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
-                                     classes=r.classes, codecs=(config.codec,),
+                                     classes=claims, codecs=(config.codec,),
                                      mods=[BudgetPolicy()],
                                      ledger=stack.enter_context(Ledger(ledger_dir / f"{r.name}.db")),
                                      requester=robots[0].name, student_ledger=student_ledger))
@@ -157,22 +170,32 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
         Budget(max_questions=config.questions, max_per_class=t, max_total=t * n_cls,
                wall_time_s=3600.0, think_time_s=3600.0, max_reply_bytes=1 << 30),
         config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct),
-        own_views=scenario.own_views(world, robots[0]))
+        own_views=scenario.own_views(world, robots[0]), trust=config.trust, ledger=student_ledger)
+    # the honest robots' classes: the student's and every teacher's but the liar's stage
+    liar_stage = config.liar_spec()[1] if lie else 0
+    honest = sorted({c for j, r in enumerate(robots) if j != liar_stage for c in r.classes})
     rows = []
     with stack:
         reports = learner.run(teachers)
         for link in teachers:
             _audit(link, student_ledger)
     for rep in reports:
-        row = {"student": student, "scheme": scheme, "T": t, "stage": rep.stage, "teacher": rep.teacher,
+        # (rows keep the teacher's own stage number when the liar's stage is absent)
+        row = {"student": student, "scheme": scheme, "T": t, "stage": met[rep.stage - 1],
+               "teacher": rep.teacher,
                "ok": rep.ok, "error_code": rep.error_code, "error_message": rep.error_message,
                "bought": rep.bought,
                "self_replay": rep.self_replay, "train_size": rep.train_size,
                "reply_bytes": rep.reply_bytes, "params_bytes": rep.params_bytes,
                "questions_used": rep.questions_used,
-               "wall_s": round(rep.wall_s, 3)}
+               "wall_s": round(rep.wall_s, 3),
+               "verdict": None if rep.verdict is None else rep.verdict["verdict"],
+               "trust_weight": None if rep.verdict is None else rep.verdict["weight"]}
         assert rep.evaluation is not None  # the learner has evaluation=(xt, ct): every stage is evaluated
         row.update(_eval_row(rep.evaluation, groups))
+        if lie:
+            row["liar"] = lie
+            row["acc_honest"] = rep.evaluation.accuracy_on(honest)
         rows.append(row)
     return rows
 
@@ -192,7 +215,9 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
         workdir = tmp.name
     workdir = str(workdir)
     os.makedirs(workdir, exist_ok=True)
-    chains = [(s, sc, t) for s in config.students for sc in config.schemes for t in config.t_values]
+    lies = config.liar_spec()[0] or ("",)
+    chains = [(s, sc, t, lie) for s in config.students for sc in config.schemes
+              for t in config.t_values for lie in lies]
     total = len(config.students) + len(chains)
     bar = None
     if progress is True:
@@ -211,14 +236,14 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
             progress(done, total)
 
     prepared: dict[int, dict[str, Any]] = {}
-    rows: dict[tuple[int, str, int], list[dict[str, Any]]] = {}
+    rows: dict[tuple[int, str, int, str], list[dict[str, Any]]] = {}
     try:
         if config.workers == 1:
             for s in config.students:
                 prepared[s] = _prepare(config, s, workdir)
                 tick()
-            for s, sc, t in chains:
-                rows[(s, sc, t)] = _chain(config, s, sc, t, workdir)
+            for s, sc, t, lie in chains:
+                rows[(s, sc, t, lie)] = _chain(config, s, sc, t, workdir, lie)
                 tick()
         else:
             ctx = multiprocessing.get_context("spawn")
@@ -228,7 +253,8 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
                 for f in as_completed(futs):
                     prepared[futs[f]] = f.result()
                     tick()
-                cfuts = {pool.submit(_chain, config, s, sc, t, workdir): (s, sc, t) for s, sc, t in chains}
+                cfuts = {pool.submit(_chain, config, s, sc, t, workdir, lie): (s, sc, t, lie)
+                         for s, sc, t, lie in chains}
                 for cf in as_completed(cfuts):
                     rows[cfuts[cf]] = cf.result()
                     tick()

@@ -9,6 +9,7 @@ in every run; it keeps ``samples_per_class`` supervised views per class.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -27,7 +28,8 @@ if TYPE_CHECKING:
     from owdl_mesh.world import World
 
 __all__ = ["Robot", "robots_of", "session_of_teacher", "train_initial", "teacher_localizer",
-           "test_set", "eval_session", "own_views", "stage_groups"]
+           "test_set", "eval_session", "own_views", "stage_groups", "lying_teacher", "lazy_teacher",
+           "liar_targets"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,7 @@ def train_initial(world: World, config: ExperimentConfig, robot: Robot, route: s
     if route == "supervised":
         m = MLPLocalizer(n_in, n_cls, config.learning.hidden, seed=seed)
         m.train_supervised(x, cls, config.supervised, seed=seed, session=robot.session)
+        m.meta = dataclasses.replace(m.meta, feature_space=world.feature_space)
         return m
     if route == "gcn":  # the paper's route: a per-robot GCN on its own scene graphs → MLP
         from owdl_mesh.perception.gcn import predict_probs, train_gcn
@@ -104,7 +107,8 @@ def train_initial(world: World, config: ExperimentConfig, robot: Robot, route: s
         data = PseudoDataset(x, cls, soft, has, np.full(len(cls), ORIGIN_TEACHER, np.uint8))
         m, _ = distil(data, config.learning.replace(epochs=config.supervised.epochs), n_inputs=n_in,
                       n_classes=n_cls, seed=seed)
-        m.meta = m.meta.evolve(session=robot.session, step="gcn-distil")
+        m.meta = dataclasses.replace(m.meta.evolve(session=robot.session, step="gcn-distil"),
+                                     feature_space=world.feature_space)
         return m
     raise ConfigError(f"unknown init route {route!r}")
 
@@ -118,8 +122,35 @@ def teacher_localizer(mlp: MLPLocalizer, world: World, config: ExperimentConfig,
     if config.teacher_type == "mlp":
         return mlp, replay
     if config.teacher_type == "retrieval":
-        return RetrievalLocalizer(x, cls, world.n_classes), replay
+        return RetrievalLocalizer(x, cls, world.n_classes, feature_space=world.feature_space), replay
     return LabelOnlyLocalizer(mlp), replay
+
+
+def liar_targets(robots: list[Robot], stage: int) -> list[int]:
+    """The places a poisoning teacher ``stage`` relabels its answers as: the student's and
+    every earlier teacher's."""
+    return [c for r in robots[:stage] for c in r.classes]
+
+
+def lying_teacher(loc: Localizer, config: ExperimentConfig, robots: list[Robot], stage: int,
+                  student: int, mode: str) -> Localizer:
+    """Teacher ``stage``'s localizer lying as ``mode`` (a :data:`LIE_MODES` of the liar module).
+
+    ``poison`` and ``adaptive`` relabel its answers as :func:`liar_targets`; ``adaptive``
+    answers honestly on questions anchored on the student's places.
+    """
+    from owdl_mesh.localizers.liar import LyingLocalizer
+
+    targets = liar_targets(robots, stage)
+    seed = int(np.random.SeedSequence([config.seed, 6, student, stage]).generate_state(1)[0])
+    return LyingLocalizer(loc, mode, classes=robots[stage].classes, targets=targets,
+                          honest_on=robots[0].classes, seed=seed)
+
+
+def lazy_teacher(world: World, config: ExperimentConfig, robot: Robot) -> MLPLocalizer:
+    """``lazy``: an honest teacher trained on one of its views per class."""
+    one = config.replace(samples_per_class=1)
+    return train_initial(world, one, _robot(world, one, robot.session_index), one.init_route)
 
 
 def all_real_data(world: World, robots: list[Robot]) -> tuple[np.ndarray, np.ndarray]:

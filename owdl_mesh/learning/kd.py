@@ -137,7 +137,8 @@ class PseudoDataset:
     ``x`` float32 ``(n, N)``; ``cls`` int64 ``(n,)`` pseudo labels; ``soft`` float32
     ``(n, C)`` soft targets at τ (zeros where ``has_soft`` is false); ``origin`` uint8
     ``(n,)``: :data:`ORIGIN_TEACHER` (bought from a teacher) or :data:`ORIGIN_SELF`
-    (cost-free replay of the previous student).
+    (cost-free replay of the previous student); ``weight`` float32 ``(n,)`` each row's loss
+    weight (``None``: all 1; a down-weighted teacher's rows carry its reliability).
     """
 
     x: np.ndarray
@@ -145,26 +146,34 @@ class PseudoDataset:
     soft: np.ndarray
     has_soft: np.ndarray
     origin: np.ndarray
+    weight: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
 
     @classmethod
-    def from_samples(cls, samples: SampleSet, tau: float, origin: int) -> PseudoDataset:
+    def from_samples(cls, samples: SampleSet, tau: float, origin: int,
+                     weight: float = 1.0) -> PseudoDataset:
         soft, has = soft_targets(samples, tau)
-        return cls(samples.x, samples.cls, soft, has, np.full(len(samples), origin, np.uint8))
+        w = None if weight == 1.0 else np.full(len(samples), weight, np.float32)
+        return cls(samples.x, samples.cls, soft, has, np.full(len(samples), origin, np.uint8), w)
 
     @classmethod
     def concat(cls, parts: list[PseudoDataset]) -> PseudoDataset:
         parts = [p for p in parts if len(p)]
         if not parts:
             raise LearningError("the pseudo-dataset is empty: nothing to distil")
-        return cls(*(np.concatenate([getattr(p, f) for p in parts])
-                     for f in ("x", "cls", "soft", "has_soft", "origin")))
+        arrays = [np.concatenate([getattr(p, f) for p in parts])
+                  for f in ("x", "cls", "soft", "has_soft", "origin")]
+        weight = None
+        if any(p.weight is not None for p in parts):
+            weight = np.concatenate([p.weight if p.weight is not None
+                                     else np.ones(len(p), np.float32) for p in parts])
+        return cls(arrays[0], arrays[1], arrays[2], arrays[3], arrays[4], weight)
 
     def take(self, index: np.ndarray) -> PseudoDataset:
         return PseudoDataset(self.x[index], self.cls[index], self.soft[index], self.has_soft[index],
-                             self.origin[index])
+                             self.origin[index], None if self.weight is None else self.weight[index])
 
     def per_class_counts(self) -> dict[int, int]:
         u, c = np.unique(self.cls, return_counts=True)
@@ -201,7 +210,8 @@ def distil(data: PseudoDataset, config: LearningConfig, *, n_inputs: int, n_clas
     Adam, ``config.epochs`` passes in minibatches of ``config.batch_size`` (at most
     ``config.max_steps`` steps when set). Deterministic for ``seed`` and a fixed thread
     count. ``meta.classes`` of the result are the classes of ``data``. ``class_weight``
-    ``(C,)``: each row's loss is weighted by its pseudo label's entry; ``anchor``: every step
+    ``(C,)``: each row's loss is weighted by its pseudo label's entry (times the row's own
+    ``data.weight``); ``anchor``: every step
     also adds ``anchor.weight ·`` :func:`anchor_loss` on a minibatch of its views.
     """
     if not len(data):
@@ -215,8 +225,10 @@ def distil(data: PseudoDataset, config: LearningConfig, *, n_inputs: int, n_clas
     y = torch.from_numpy(np.ascontiguousarray(data.cls, np.int64))
     soft = torch.from_numpy(np.ascontiguousarray(data.soft, np.float32))
     has = torch.from_numpy(np.ascontiguousarray(data.has_soft, bool))
-    w_row = None if class_weight is None else torch.from_numpy(
-        np.ascontiguousarray(np.asarray(class_weight, np.float32)[data.cls]))
+    w = None if class_weight is None else np.asarray(class_weight, np.float32)[data.cls]
+    if data.weight is not None:
+        w = data.weight.astype(np.float32) if w is None else w * data.weight
+    w_row = None if w is None else torch.from_numpy(np.ascontiguousarray(w, np.float32))
     if anchor is not None and len(anchor):
         ax = torch.from_numpy(np.ascontiguousarray(anchor.x, np.float32))
         ay = torch.from_numpy(np.ascontiguousarray(anchor.cls, np.int64))

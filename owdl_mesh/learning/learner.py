@@ -22,10 +22,13 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from owdl_mesh.errors import LearningError, OwdlError
+from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, LedgerError, OwdlError, TeacherRefused
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, Anchor, PseudoDataset, balance, distil
 from owdl_mesh.learning.prior import ViewPrior
+from owdl_mesh.learning.rejudge import keep_stage
+from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
+from owdl_mesh.ledger import Ledger
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.localizers.model_file import ModelMeta
 from owdl_mesh.service.local import LocalTeacher
@@ -39,8 +42,8 @@ from owdl_mesh.transfer.samples import SampleSet
 __all__ = ["ContinualLearner", "LearnerEvent", "StageReport", "Evaluation", "Plan", "EVENTS"]
 
 #: Event names emitted by :class:`ContinualLearner`, in loop order.
-EVENTS: tuple[str, ...] = ("stage_start", "plan", "transfer", "self_replay", "balance", "distil",
-                           "evaluate", "checkpoint", "stage_end")
+EVENTS: tuple[str, ...] = ("stage_start", "plan", "transfer", "judge", "self_replay", "balance",
+                           "distil", "evaluate", "checkpoint", "stage_end")
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,9 @@ class StageReport:
     #: Why the student's ledger has no row for this stage's transfer (``None``: recorded);
     #: see :func:`owdl_mesh.service.client.run_transfer`.
     ledger_error: str | None = None
+    #: The trust checks' verdict on the bought samples (:meth:`Verdict.to_dict`; ``None``:
+    #: nothing was bought, so nothing was judged).
+    verdict: dict[str, Any] | None = None
 
     @property
     def reply_bytes(self) -> int:
@@ -159,8 +165,15 @@ class ContinualLearner:
         ``own_views`` when they are given.
     own_views:
         The student's own labelled real views ``(x (n, N), cls (n,))``; used for the
-        default ``prior`` and, with ``config.self_replay_own_views``, for self-replay of
-        its own places. They never leave the student.
+        default ``prior``, as the reference of the trust checks and, with
+        ``config.self_replay_own_views``, for self-replay of its own places. They never
+        leave the student.
+    trust:
+        Thresholds of the trust checks run on every transfer's samples before they are
+        learned (:mod:`owdl_mesh.learning.trust`; default on).
+    ledger:
+        The student's ledger: each judged transfer's verdict and evidence is appended there
+        as a follow-up of its ``delivered`` row (the row the link wrote).
     """
 
     def __init__(self, student: MLPLocalizer,
@@ -171,8 +184,11 @@ class ContinualLearner:
                  checkpoint_dir: str | Path | None = None,
                  on_event: Callable[[LearnerEvent], None] | None = None,
                  prior: ViewPrior | None = None,
-                 own_views: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 own_views: tuple[np.ndarray, np.ndarray] | None = None,
+                 trust: TrustConfig | None = None, ledger: Ledger | None = None) -> None:
         self.student = student
+        self.trust = trust or TrustConfig()
+        self.ledger = ledger
         #: The student's own places (its stage-0 classes): ``avoid_own_classes``,
         #: ``own_view_anchor`` and ``own_class_weight`` are about these.
         self.own_classes: tuple[int, ...] = tuple(int(c) for c in student.meta.classes)
@@ -234,9 +250,11 @@ class ContinualLearner:
         Call tree of one stage (:meth:`stage`)::
 
             stage(teacher, i)
-            ├── plan(card)                            → Plan            (questioner, kind, codec)
+            ├── plan(card)                            → Plan            (feature space, questioner, kind, codec)
             ├── transfer_from(teacher, seed, plan)    → TransferResult  (T per class, counted)
             │     └── on failure: evaluate, keep the student, report ok=False, next stage
+            ├── judge(teacher, result)                → Verdict         (trust checks; ledgered)
+            │     └── refuse: paid for, not learned: keep the student, report ok=False
             ├── self_replay(previous, classes, seed)  → SampleSet       (free: rr on the old student)
             ├── PseudoDataset.from_samples ×2 → concat
             ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
@@ -259,9 +277,11 @@ class ContinualLearner:
         self._emit("stage_start", stage, teacher=teacher.robot_id)
         try:
             plan = self.plan(teacher.card())
-        except OwdlError as exc:  # no questioner fits, or the card is unreachable
+        except OwdlError as exc:  # another feature space, no questioner fits, no card
             result = refusal(self.program, self.budget, exc)
             self._emit("transfer", stage, **result.summary())
+            if isinstance(exc, FeatureSpaceMismatch):
+                self._record_refusal(teacher, result, exc)
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
         self._emit("plan", stage, teacher=teacher.robot_id, questioner=plan.program.name,
                    kind=plan.kind, codec=plan.codec)
@@ -271,11 +291,22 @@ class ContinualLearner:
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0,
                                 plan)
         bought = result.samples
+        verdict = self.judge(teacher, result)
+        self._emit("judge", stage, teacher=teacher.robot_id, **verdict.to_dict())
+        self._record_verdict(result, verdict)
+        if self.checkpoint_dir is not None:  # kept for re-judging (owdl_mesh.learning.rejudge)
+            keep_stage(self.checkpoint_dir, stage, teacher.card(), result, verdict.verdict)
+        if verdict.refused:
+            self.student.meta = self._lineage(self.student.meta, stage, teacher, plan, result,
+                                              verdict)
+            return self._failed(stage, teacher, result, TeacherRefused.code,
+                                f"teacher {teacher.robot_id} refused by the trust checks: "
+                                f"{verdict.reason}", t0, plan, verdict)
         try:
-            new, data, remembered, losses, ev, path = self._learn(teacher, stage, result,
-                                                                   (s_self, s_balance, s_distil), plan)
+            new, data, remembered, losses, ev, path = self._learn(
+                teacher, stage, result, (s_self, s_balance, s_distil), plan, verdict)
         except LearningError as exc:  # nothing to distil / diverged: keep the student
-            return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan)
+            return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan, verdict)
         self.student = new
         report = StageReport(stage, teacher.robot_id, True, result.summary(), bought=len(bought),
                              self_replay=len(remembered), train_size=len(data), classes=data.classes,
@@ -283,13 +314,51 @@ class ContinualLearner:
                              losses=losses, wall_s=time.monotonic() - t0,
                              params_bytes=int(result.extra.get("params_bytes", 0)),
                              questioner=plan.program.name, codec=plan.codec,
-                             ledger_error=result.extra.get("ledger_error"))
+                             ledger_error=result.extra.get("ledger_error"),
+                             verdict=verdict.to_dict())
         self.reports.append(report)
-        self._emit("stage_end", stage, ok=True)
+        self._emit("stage_end", stage, ok=True, verdict=verdict.verdict)
         return report
 
+    def _record_refusal(self, teacher: TeacherLink, result: TransferResult,
+                        exc: FeatureSpaceMismatch) -> None:
+        """A student-only error row for a teacher refused before any question (its id is
+        fresh: the teacher never saw a request)."""
+        if self.ledger is None:
+            return
+        from owdl_mesh.ledger import LedgerEntry
+        from owdl_mesh.service.client import new_transfer_id
+
+        tid = new_transfer_id()
+        result.extra["transfer_id"] = tid
+        me = self.ledger.robot_id or "student"
+        try:
+            self.ledger.append(LedgerEntry.from_result(
+                result, role="student", transfer_id=tid, robot_id=me, teacher_id=teacher.robot_id,
+                student_id=me, requested=self.budget, feature_space=exc.detail.get("teacher")))
+        except LedgerError as err:
+            result.extra["ledger_error"] = str(err)
+
+    def _record_verdict(self, result: TransferResult, verdict: Verdict) -> None:
+        """Append the verdict to the student's ledger as a follow-up of its delivered row."""
+        tid = result.extra.get("transfer_id")
+        if self.ledger is None or not isinstance(tid, str):
+            return
+        try:
+            row = self.ledger.state(tid, "student")
+            if row is None or not row.delivered:
+                result.extra.setdefault("ledger_error", f"no delivered row of transfer {tid} "
+                                                        f"to judge")
+                return
+            self.ledger.append(row.judged(verdict.verdict, {**verdict.evidence,
+                                                            "weight": round(verdict.weight, 4),
+                                                            "reason": verdict.reason}))
+        except LedgerError as exc:  # the verdict still holds; the caller reports the ledger
+            result.extra.setdefault("ledger_error", str(exc))
+
     def _failed(self, stage: int, teacher: TeacherLink, result: TransferResult, code: str | None,
-                message: str | None, t0: float, plan: Plan | None = None) -> StageReport:
+                message: str | None, t0: float, plan: Plan | None = None,
+                verdict: Verdict | None = None) -> StageReport:
         """Report a stage that changed nothing: the previous student stays and is evaluated."""
         self._emit("transfer_failed", stage, code=code, message=message)
         report = StageReport(stage, teacher.robot_id, False, result.summary(), error_code=code,
@@ -299,16 +368,20 @@ class ContinualLearner:
                              wall_s=time.monotonic() - t0,
                              questioner=None if plan is None else plan.program.name,
                              codec=None if plan is None else plan.codec,
-                             ledger_error=result.extra.get("ledger_error"))
+                             ledger_error=result.extra.get("ledger_error"),
+                             verdict=None if verdict is None else verdict.to_dict())
         self.reports.append(report)
-        self._emit("stage_end", stage, ok=False)
+        self._emit("stage_end", stage, ok=False,
+                   verdict=None if verdict is None else verdict.verdict)
         return report
 
     def _learn(self, teacher: TeacherLink, stage: int, result: TransferResult,
-               seeds: tuple[int, int, int], plan: Plan) -> tuple[Any, ...]:
+               seeds: tuple[int, int, int], plan: Plan, verdict: Verdict) -> tuple[Any, ...]:
         s_self, s_balance, s_distil = seeds
         assert result.samples is not None
         bought = result.samples
+        if verdict.keep is not None:  # samples a trust check dropped are not learned
+            bought = bought.select(np.flatnonzero(verdict.keep))
         covered = set(int(c) for c in np.unique(bought.cls))
         card_classes = teacher.card().classes
         if card_classes is not None:
@@ -318,14 +391,14 @@ class ContinualLearner:
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
         if self.config.amalgamate and bought.kind == "probs" and keep:
             bought = self.amalgamate(self.student, bought, keep)
-        parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER),
+        parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER, verdict.weight),
                  PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)
         if self.config.balance:
             data = self.balance(data, seed=s_balance)
         self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
         new, losses = self.distil(data, seed=s_distil, anchor=self.anchor(self.student, keep))
-        new.meta = self._lineage(new.meta, stage, teacher, plan, result)
+        new.meta = self._lineage(new.meta, stage, teacher, plan, result, verdict)
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)
         self._emit("evaluate", stage, top1=None if ev is None else ev.top1)
@@ -334,18 +407,23 @@ class ContinualLearner:
         return new, data, remembered, losses, ev, path
 
     def _lineage(self, meta: ModelMeta, stage: int, teacher: TeacherLink, plan: Plan,
-                 result: TransferResult) -> ModelMeta:
-        """``meta`` with this stage in its lineage: a step name, and in ``extra["stages"]``
-        the record of what was bought from whom (teacher, questioner, budget, bytes)."""
+                 result: TransferResult, verdict: Verdict) -> ModelMeta:
+        """``meta`` with this stage in its lineage: a step name (ending in the verdict), and
+        in ``extra["stages"]`` the record of what was bought from whom (teacher, questioner,
+        budget, bytes) and what the student judged of it. A refused stage is recorded too
+        (its samples were paid for, not learned), so the student's own students see whom it
+        did not trust."""
         record = {"stage": stage, "teacher": teacher.robot_id, "questioner": plan.program.name,
                   "questioner_sha256": plan.program.sha256, "kind": plan.kind, "codec": plan.codec,
                   "T": result.budget.max_per_class, "T_prime": result.budget.max_questions,
                   "samples": len(result.samples) if result.samples is not None else 0,
                   "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
                   "transfer_id": result.extra.get("transfer_id"),
-                  "card_sha256": teacher.card().digest()}
+                  "card_sha256": teacher.card().digest(), "verdict": verdict.verdict,
+                  "weight": round(verdict.weight, 4), "feature_space": teacher.card().feature_space}
         stages = [*self.student.meta.extra.get("stages", []), record]
-        meta = meta.evolve(step=f"stage{stage}:{plan.program.name}@{teacher.robot_id}")
+        meta = meta.evolve(step=f"stage{stage}:{plan.program.name}@{teacher.robot_id}"
+                                f":{verdict.verdict}")
         return dataclasses.replace(meta, extra={**meta.extra, "stages": stages})
 
     # -- hooks ------------------------------------------------------------------------------
@@ -356,6 +434,7 @@ class ContinualLearner:
         and the first of :attr:`codecs` the card offers (else ``plain``). Raises
         :class:`~owdl_mesh.errors.KindUnavailable` when no questioner fits, naming why.
         """
+        self.check_feature_space(card)
         if len(self.questioners) == 1:
             program, kind = self.program, pick_kind(card, self.program)
         else:
@@ -363,6 +442,60 @@ class ContinualLearner:
         codec = next((c for c in self.codecs if c in card.codecs),
                      "plain" if "plain" in card.codecs else self.codecs[0])
         return Plan(program, kind, codec)
+
+    def check_feature_space(self, card: Card) -> None:
+        """Refuse a teacher whose card declares another feature space than the student's.
+
+        Runs before a single question is asked. A student whose model records no feature
+        space (a model file made before digests, or from a user's own features without
+        one) cannot check and accepts any card. Raises
+        :class:`~owdl_mesh.errors.FeatureSpaceMismatch` (``trust.feature_space``) naming
+        both digests.
+        """
+        mine = self.student.meta.feature_space
+        if mine is None or card.feature_space == mine:
+            return
+        theirs = card.feature_space or "none declared"
+        raise FeatureSpaceMismatch(
+            f"teacher {card.robot_id} answers in feature space {theirs}, the student reads "
+            f"{mine}: its answers would name other places for the same vectors; refused "
+            f"before asking any question", detail={"teacher": card.feature_space,
+                                                    "student": mine})
+
+    def judge(self, teacher: TeacherLink, result: TransferResult) -> Verdict:
+        """The trust checks' verdict on ``result``'s samples (:func:`~owdl_mesh.learning.trust.judge`).
+
+        Evidence: the card's claimed classes, the student's own views, the previous
+        student and the places it knows.
+        """
+        assert result.samples is not None
+        card = teacher.card()
+        if not self.trust.enabled:
+            return judge(result.samples, card_classes=None, own_views=None, previous=None,
+                         known=(), config=self.trust)
+        return judge(result.samples, card_classes=card.classes, own_views=self.own_views,
+                     previous=self.student, known=self.student.meta.classes, k=card.k,
+                     reference=self.reference(result), config=self.trust)
+
+    def reference(self, result: TransferResult) -> SampleSet | None:
+        """What an honest localizer sells the questioner of ``result``: the same program and
+        parameters run in-process on the previous student (free; at most
+        ``TrustConfig.reference_questions`` questions), the yardstick of the ``consistency``
+        check. ``None`` for programs that need replay (the student's views are the
+        yardstick then) or when the run fails."""
+        program = next((q for q in (*self.questioners, self.program)
+                        if q.sha256 == result.questioner_sha256), None)
+        if program is None or program.uses_replay:
+            return None
+        prev = self.student
+        b = result.budget
+        caps = Budget(max_questions=max(1, min(b.max_questions, self.trust.reference_questions)),
+                      max_per_class=b.max_per_class, max_total=b.max_per_class * prev.n_classes,
+                      kind=b.kind, wall_time_s=600.0, think_time_s=600.0)
+        link = LocalTeacher("previous-student", TeacherModel(prev), caps)
+        params = self.params_for(program, self.params)
+        ref = link.transfer(program, caps, seed=0, params=params or None)
+        return ref.samples if ref.ok else None
 
     def transfer_from(self, teacher: TeacherLink, *, seed: int, plan: Plan | None = None) -> TransferResult:
         """Ask ``teacher`` for samples under this learner's budget, as ``plan`` says.
@@ -498,7 +631,8 @@ class ContinualLearner:
                              n_classes=self.student.n_classes, seed=seed, class_weight=weight,
                              anchor=anchor)
         new.meta = dataclasses.replace(new.meta, session=self.student.meta.session,
-                                       lineage=self.student.meta.lineage + new.meta.lineage)
+                                       lineage=self.student.meta.lineage + new.meta.lineage,
+                                       feature_space=self.student.meta.feature_space)
         return new, losses
 
     def evaluate(self, student: MLPLocalizer) -> Evaluation | None:

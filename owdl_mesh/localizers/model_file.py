@@ -43,7 +43,10 @@ class ModelMeta:
     (its known classes); ``session`` the data session of its own training data, if any;
     ``lineage`` the steps that made it, oldest first (e.g. ``("supervised",
     "distil:teacher-7")``); ``n_inputs``/``n_classes``/``hidden``/``rank_depth`` its shape;
-    ``kinds`` the answer kinds it offers; ``extra`` free JSON-able notes.
+    ``kinds`` the answer kinds it offers; ``feature_space`` the digest of the feature
+    space its inputs live in (:mod:`owdl_mesh.perception.feature_space`; ``None``: not
+    known, e.g. a model trained on a user's own features without one); ``extra`` free
+    JSON-able notes.
     """
 
     kind: str
@@ -55,6 +58,7 @@ class ModelMeta:
     classes: tuple[int, ...] = ()
     session: str | None = None
     lineage: tuple[str, ...] = ()
+    feature_space: str | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def evolve(self, *, classes: tuple[int, ...] | None = None, session: str | None = None,

@@ -32,6 +32,8 @@ class RetrievalLocalizer:
     cls: int ``(m,)`` global class of each view.
     n_classes: size of the global class space.
     rank_depth: length r of ``ranks`` answers.
+    feature_space: the digest of the feature space its descriptors live in (shown on its card;
+        :mod:`owdl_mesh.perception.feature_space`).
     """
 
     kinds = frozenset({"ranks", "label"})
@@ -39,7 +41,8 @@ class RetrievalLocalizer:
     _starts: np.ndarray  # first column of each class in _d (for reduceat); set by add()
 
     def __init__(self, descriptors: Any, cls: Any, n_classes: int = 100, *,
-                 rank_depth: int = DEFAULT_RANK_DEPTH) -> None:
+                 rank_depth: int = DEFAULT_RANK_DEPTH, feature_space: str | None = None) -> None:
+        self.feature_space = feature_space
         d = np.asarray(descriptors, dtype=np.float32)
         if d.ndim != 2 or d.shape[0] == 0:
             raise ConfigError(f"descriptors must be a non-empty (m, N) array (got {d.shape})")
@@ -108,6 +111,7 @@ class LabelOnlyLocalizer:
         self.n_inputs = int(inner.n_inputs)
         self.n_classes = int(inner.n_classes)
         self.rank_depth = int(getattr(inner, "rank_depth", DEFAULT_RANK_DEPTH))
+        self.meta = getattr(inner, "meta", None)  # its lineage and feature space are the inner's
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
         if kind != "label":

@@ -354,7 +354,8 @@ class ZenohTeacher:
                               ledger=self.ledger, student=self.client.requester,
                               retry=self.retry,
                               deadline_s=wait if "deadline" in features else None,
-                              receipt=self._receipt if takes_receipts else None, keep=keep)
+                              receipt=self._receipt if takes_receipts else None, keep=keep,
+                              feature_space=lambda: self.card().feature_space)
         if self.inbox is not None and result.extra.get("receipt") == "acknowledged":
             self.inbox.acknowledged(result.extra["transfer_id"])
         return result

@@ -177,8 +177,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
                  sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
                  receipt: SendReceipt | None = None,
-                 keep: Callable[[TransferResult, LedgerEntry], None] | None = None
-                 ) -> TransferResult:
+                 keep: Callable[[TransferResult, LedgerEntry], None] | None = None,
+                 feature_space: Callable[[], str | None] | None = None) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
     ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
@@ -203,6 +203,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     student row about to be written for it, before anything is recorded (an
     :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples and the row on disk there);
     if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
+    ``feature_space()`` gives the digest on the teacher's card, for the student's rows.
     """
     rng = random.Random()
     attempt = failures = busy = 0
@@ -211,7 +212,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         attempt += 1
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
-                          deadline_s=deadline_s, keep=keep)
+                          deadline_s=deadline_s, keep=keep,
+                          feature_space=None if feature_space is None else feature_space())
         result.extra["attempts"] = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
@@ -263,8 +265,8 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,
-             keep: Callable[[TransferResult, LedgerEntry], None] | None = None
-             ) -> TransferResult:
+             keep: Callable[[TransferResult, LedgerEntry], None] | None = None,
+             feature_space: str | None = None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
                          codec=codec, deadline_s=deadline_s)
@@ -286,7 +288,7 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
     result.extra["transfer_id"] = transfer_id
     row = LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
                                   robot_id=student, teacher_id=teacher, student_id=student,
-                                  requested=requested)
+                                  requested=requested, feature_space=feature_space)
     if result.ok:
         faults.point("student.before_ledger")
         if keep is not None:

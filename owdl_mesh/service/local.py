@@ -115,7 +115,8 @@ class LocalTeacher:
         return run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
                             teacher=self.robot_id, n_inputs=lambda: self.card().n_inputs,
                             ledger=self.student_ledger, student=self.requester,
-                            receipt=receipt if "receipt" in self.card().features else None)
+                            receipt=receipt if "receipt" in self.card().features else None,
+                            feature_space=lambda: self.card().feature_space)
 
     def _call(self, op: str, body: dict[str, Any], *, max_bytes: int = env.MAX_SMALL_RESULT) -> Any:
         """The result document of ``op``, or the teacher's refusal raised as on the mesh."""

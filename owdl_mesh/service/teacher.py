@@ -214,7 +214,8 @@ class TeacherService:
         if self.ledger is not None:
             row = self.ledger.append(LedgerEntry.from_result(
                 result, role="teacher", transfer_id=body.transfer_id, robot_id=self.robot_id,
-                teacher_id=self.robot_id, student_id=ctx.requester, requested=body.budget))
+                teacher_id=self.robot_id, student_id=ctx.requester, requested=body.budget,
+                feature_space=self.card.feature_space))
             if row.outcome == "served":
                 with self._lock:
                     self._pending[row.transfer_id] = (row, time.monotonic() + self.receipt_window_s)

@@ -28,6 +28,7 @@ Refusals come back as a :class:`~owdl_mesh.transfer.runner.TransferResult` with
 from __future__ import annotations
 
 import dataclasses
+import re
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,6 +42,9 @@ from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import Runner, TransferResult
 from owdl_mesh.transfer.samples import CODECS
+
+#: A feature-space digest on a card (owdl_mesh.perception.feature_space: ``fs1-`` + 32 hex).
+_FEATURE_SPACE = re.compile(r"fs[0-9]{1,3}-[0-9a-f]{16,64}")
 
 __all__ = ["PROTOCOL_VERSION", "Card", "TeacherLink", "serve_transfer", "pick_kind",
            "choose_questioner", "refusal"]
@@ -77,6 +81,9 @@ class Card:
     #: The most rows one ``localize`` request may carry (its size cap, or a policy's lower
     #: ``max_localize_rows``); ``None``: not published.
     max_localize_rows: int | None = None
+    #: The digest of the feature space the teacher's model reads
+    #: (:mod:`owdl_mesh.perception.feature_space`); ``None``: not declared.
+    feature_space: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot_id, str) or not self.robot_id:
@@ -112,6 +119,10 @@ class Card:
         m = self.max_localize_rows
         if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m <= 0):
             raise ConfigError(f"max_localize_rows must be an integer > 0 or absent (got {m!r})")
+        fs = self.feature_space
+        if fs is not None and (not isinstance(fs, str) or not _FEATURE_SPACE.fullmatch(fs)):
+            raise ConfigError(f"feature_space must be a digest like fs1-<32 hex digits> or absent "
+                              f"(got {str(fs)[:40]!r})")
 
     @classmethod
     def for_model(cls, robot_id: str, model: TeacherModel, caps: Budget, *, k: int = 10,
@@ -123,8 +134,11 @@ class Card:
         meta = getattr(loc, "meta", None)  # a distilled student's model knows where it came from
         lineage = (tuple(meta.lineage) if meta is not None and getattr(meta, "extra", {}).get("stages")
                    else None)
+        # a model file records its feature space; other localizers may carry one themselves
+        fs = getattr(loc, "feature_space", None) or (
+            getattr(meta, "feature_space", None) if meta is not None else None)
         return cls(robot_id=robot_id, kinds=tuple(k_ for k_ in KINDS if k_ in loc.kinds), caps=caps,
-                   lineage=lineage,
+                   lineage=lineage, feature_space=fs if isinstance(fs, str) else None,
                    replay=model.replay is not None and len(model.replay) > 0 and caps.max_replay_per_class > 0,
                    n_inputs=int(loc.n_inputs), n_classes=int(loc.n_classes),
                    rank_depth=int(getattr(loc, "rank_depth", 10)), k=k,
@@ -146,8 +160,9 @@ class Card:
             d["features"] = list(self.features)
         else:
             del d["features"]
-        if self.max_localize_rows is None:
-            del d["max_localize_rows"]
+        for name in ("max_localize_rows", "feature_space"):
+            if d[name] is None:
+                del d[name]
         return d
 
     def digest(self) -> str:

@@ -269,6 +269,25 @@ class World:
         model.eval()
         return model
 
+    @property
+    def feature_space(self) -> str:
+        """The digest of this world's feature space (:mod:`owdl_mesh.perception.feature_space`).
+
+        Written into ``meta.json`` when the world is built; computed from ``gcn.pt`` (once
+        per process) for a cache built before digests existed.
+        """
+        fs = self.meta.get("feature_space")
+        if not isinstance(fs, str):
+            import torch
+
+            from owdl_mesh.perception.feature_space import feature_space_digest
+
+            blob = torch.load(self.path / "gcn.pt", weights_only=True)
+            fs = feature_space_digest(gcn_hparams=blob["hparams"], gcn_state=blob["state"],
+                                      grid=self.meta["grid"], k=self.k)
+            self.meta["feature_space"] = fs
+        return fs
+
     def info(self) -> dict[str, Any]:
         """Sessions, classes, sizes and accuracy, as plain data (``owdl world info``)."""
         sizes = self.meta.get("sizes", {})
@@ -276,7 +295,7 @@ class World:
             "path": str(self.path), "source": self.meta.get("source", "synthetic"),
             "cache_key": self.meta.get("cache_key"),
             "n_classes": self.n_classes, "grid": self.meta["grid"], "k": self.k,
-            "sessions": self.sessions, "test_session": self.test_session,
+            "feature_space": self.feature_space, "sessions": self.sessions, "test_session": self.test_session,
             "embedding_session": self.embedding_session,
             "training_sessions": self.training_sessions,
             "views": {s: int(sizes.get(s, 0)) for s in self.sessions},
@@ -317,10 +336,15 @@ def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.nd
     if t0 is not None:
         times["total"] = round(time.perf_counter() - t0, 2)
     torch.save({"hparams": model.hparams(), "state": model.state_dict()}, out / "gcn.pt")
+    from owdl_mesh.perception.feature_space import feature_space_digest
+
+    grid_d = {"x_min": grid.x_min, "y_min": grid.y_min, "x_max": grid.x_max,
+              "y_max": grid.y_max, "rows": grid.rows, "cols": grid.cols}
     meta = {
         "format": FORMAT_VERSION, "source": source, "cache_key": cache_key, "config": config,
-        "grid": {"x_min": grid.x_min, "y_min": grid.y_min, "x_max": grid.x_max,
-                 "y_max": grid.y_max, "rows": grid.rows, "cols": grid.cols},
+        "grid": grid_d,
+        "feature_space": feature_space_digest(gcn_hparams=model.hparams(),
+                                              gcn_state=model.state_dict(), grid=grid_d, k=k),
         "sessions": sorted(data), "test_session": test_session,
         "embedding_session": embedding_session, "training_sessions": training_sessions,
         "k": k, "gcn_accuracy": acc, "sizes": sizes, "populated": populated,

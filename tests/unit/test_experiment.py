@@ -10,6 +10,7 @@ import pytest
 from owdl_mesh.errors import ConfigError
 from owdl_mesh.experiment import ExperimentConfig, ExperimentResults, run_experiment
 from owdl_mesh.learning import LearningConfig
+from owdl_mesh.learning.trust import TrustConfig
 from owdl_mesh.localizers.mlp import SupervisedConfig
 from owdl_mesh.world import WorldConfig
 
@@ -25,7 +26,11 @@ def _one_torch_thread():
 
 
 def _cfg(**kw):
-    base = ExperimentConfig(world=WorldConfig.tiny(), students=(0,), classes_per_robot=4, stages=2,
+    # a smoke run: its teachers (3 supervised epochs on 8 views per class) answer mostly places
+    # they never saw, which the students' trust checks rightly refuse (tests/unit/test_trust.py
+    # covers the checks); here the pipeline's shape is under test, so they are off
+    base = ExperimentConfig(trust=TrustConfig(enabled=False), world=WorldConfig.tiny(), students=(0,),
+                            classes_per_robot=4, stages=2,
                             samples_per_class=8, schemes=("rr", "entropy", "replay"), t_values=(1, 3),
                             questions=400, replay_per_class=4, workers=1,
                             learning=LearningConfig(hidden=32, epochs=2, self_replay_per_class=10,

@@ -57,8 +57,11 @@ def test_reads_matches_and_reports_skips(tmp_path):
     assert np.array_equal(np.bincount(f.cls), [12, 12, 12, 12])
     assert np.array_equal(w.grid.class_of(f.pose[:, 0], f.pose[:, 1]), f.cls)
     assert set(w.gcn_accuracy) == set(SESSIONS)
+    # an NCLT import is a feature space of its own (its own embedding GCN), recorded in its cache
+    assert w.feature_space.startswith("fs1-") and info["feature_space"] == w.feature_space
+    assert w.meta["feature_space"] == w.feature_space
     again = load_nclt(root, small(), cache_dir=tmp_path / "cache", progress=False)
-    assert again.path == w.path
+    assert again.path == w.path and again.feature_space == w.feature_space
     # Changed data invalidates the cache.
     (root / "labels" / "2012-08-04" / "Cam1" / "README.txt").write_text("changed!")
     assert load_nclt(root, small(), cache_dir=tmp_path / "cache", progress=False).path != w.path

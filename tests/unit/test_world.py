@@ -208,3 +208,18 @@ def test_cli_build_and_info(world, cache, capsys):
     assert main(["world", "info", "--preset", "tiny", "--seed", "77", "--cache-dir",
                  str(cache)]) == 2
     assert "not built yet" in capsys.readouterr().err
+
+
+def test_the_world_records_its_feature_space_digest(world):
+    import torch
+
+    from owdl_mesh.perception.feature_space import feature_space_digest
+
+    blob = torch.load(world.path / "gcn.pt", weights_only=True)
+    want = feature_space_digest(gcn_hparams=blob["hparams"], gcn_state=blob["state"],
+                                grid=world.meta["grid"], k=world.k)
+    assert world.meta["feature_space"] == want == world.feature_space == world.info()["feature_space"]
+    # a cache written before digests existed computes it from its gcn.pt
+    old = type(world)(world.path, world.config)
+    del old.meta["feature_space"]
+    assert old.feature_space == want
