@@ -63,6 +63,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--receipt-window", type=float, default=60.0, metavar="SECONDS",
                    help="how long a sent reply waits for the student's delivery receipt before "
                    "the ledger records it abandoned (docs/protocol.md §4.6)")
+    t.add_argument("--queue-size", type=int, default=16, metavar="N",
+                   help="requests that wait for a worker, per op (at most 4 per student)")
+    t.add_argument("--transfer-line", type=int, default=256, metavar="N",
+                   help="students that can hold a place in line while the transfer queue is "
+                   "full (served first-come when room frees up; 0: no line, whoever asks when "
+                   "there is room gets it)")
     t.add_argument("--localize-workers", type=int, default=2, help="threads answering localize queries")
     add_zenoh_arguments(t)
     t.set_defaults(func=leaves_no_empty_ledger(cmd_teacher))
@@ -358,7 +364,8 @@ def cmd_teacher(args: argparse.Namespace) -> int:
                            classes=None if args.hide_classes else classes, middlewares=[policy],
                            ledger=ledger, transfer_workers=args.transfer_workers,
                            localize_workers=args.localize_workers,
-                           receipt_window_s=args.receipt_window)
+                           receipt_window_s=args.receipt_window,
+                           transfer_line=args.transfer_line, queue_size=args.queue_size)
         with peer:
             _ready(role="teacher", robot=args.robot, fleet=args.fleet, zid=str(session.info.zid()),
                    kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())))
@@ -432,6 +439,7 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
             _log(f"owdl: {link.robot_id}: no card [{exc.code}] {exc}; skipped for now")
             return
         if key in learned:
+            link.send_pending_receipts()  # learned before a crash, its receipt still owed
             _log(f"owdl: {link.robot_id}: already learned from this card; not bought again")
             return
         stage += 1
@@ -557,6 +565,7 @@ def cmd_student(args: argparse.Namespace) -> int:
     import numpy as np
 
     from owdl_mesh.cli.model import load_views
+    from owdl_mesh.errors import OwdlError
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
@@ -599,15 +608,19 @@ def cmd_student(args: argparse.Namespace) -> int:
                     wall_time_s=600.0, think_time_s=300.0)
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     # deliveries kept until the model that learned them is saved (a restart reuses them)
-    inbox = None if out_path is None else Inbox(Path(f"{out_path}.inbox"))
+    inbox = None if out_path is None else Inbox(Path(f"{out_path}.inbox"), ledger)
     if inbox is not None:
         forgotten = inbox.forget(_learned_ids(student))
         if forgotten:
             _log(f"owdl: inbox {inbox.path}: {forgotten} delivery(ies) already learned, dropped")
-        kept = inbox.entries()
+        kept = inbox.entries()  # unusable entries are moved aside here, each with its line
         if kept:
+            owed = sum(r["receipt"] == "pending" for r in kept)
             _log(f"owdl: inbox {inbox.path}: {len(kept)} delivery(ies) received but not learned "
-                 f"before the last run ended; they are used instead of buying again")
+                 f"before the last run ended; a transfer of the same purchase (teacher, card, "
+                 f"questioner, budget) learns from them instead of buying again"
+                 + (f"; {owed} receipt(s) still owed are sent when their teacher is met"
+                    if owed else ""))
     session = open_cli_session(ZenohOptions.from_args(args))
     serving: _Serving | None = None
     try:
@@ -661,7 +674,14 @@ def cmd_student(args: argparse.Namespace) -> int:
                     _log(f"[stage {ev.stage}]   samples paid for, not learned; the student is "
                          f"kept ({out_path} records the refusal)")
                 elif ev.name == "stage_end" and ev.data.get("ok") and out_path is not None:
-                    learner.student.save(out_path)
+                    try:
+                        learner.student.save(out_path)
+                    except OwdlError as exc:  # a full disk: said in one line, the run goes on
+                        unsaved[ev.stage] = f"cannot save the model: {exc}"
+                        _log(f"owdl: error [model]: stage {ev.stage}: {unsaved[ev.stage]}; what "
+                             f"it learned stays in memory only (its delivery stays in the inbox, "
+                             f"if it was kept)")
+                        return
                     saved[ev.stage] = str(out_path)
                     _log(f"[stage {ev.stage}]   model saved to {out_path}")
                     if inbox is not None:  # learned and saved: the kept delivery is done
@@ -673,6 +693,7 @@ def cmd_student(args: argparse.Namespace) -> int:
                      "owdl: no --views: questioners that take a view prior (lookalike) use the "
                      "built-in rank prior and a uniform place affinity")
             saved: dict[int, str] = {}
+            unsaved: dict[int, str] = {}
             if evaluation is None:
                 _log("owdl: no --test set: stages are not evaluated (give --test FILE.npz with x, cls)")
             learner = ContinualLearner(student, candidates, budget, config,
@@ -683,7 +704,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             if stop is None:
                 reports = learner.run(links)
                 if serve_stop is not None:
-                    _report_student(args, stage0, reports, saved)
+                    _report_student(args, stage0, reports, saved, unsaved)
                     serving = _Serving(session, args, ledger)
                     serving.serve(learner.student)
                     serve_stop.wait()
@@ -705,7 +726,7 @@ def cmd_student(args: argparse.Namespace) -> int:
             serving.close()
         close_session(session)
         ledger.close()
-    return _report_student(args, stage0, reports, saved)
+    return _report_student(args, stage0, reports, saved, unsaved)
 
 
 def _learned_ids(model: Any) -> list[str]:
@@ -715,7 +736,7 @@ def _learned_ids(model: Any) -> list[str]:
 
 
 def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
-                    saved: dict[int, str]) -> int:
+                    saved: dict[int, str], unsaved: dict[int, str] | None = None) -> int:
     """Print what the student did (text or json) and the exit code it earns."""
     out = {"robot": args.robot, "questioner": args.questioner, "T": args.max_per_class,
            "questioners": [r.questioner for r in reports],
@@ -727,7 +748,8 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
                        "questions": r.questions_used, "bytes": r.reply_bytes,
                        "checkpoint": r.checkpoint, "model": saved.get(r.stage),
                        "wall_s": round(r.wall_s, 3), "verdict": r.verdict,
-                       "ledger_error": r.ledger_error} for r in reports]}
+                       "ledger_error": r.ledger_error,
+                       "save_error": (unsaved or {}).get(r.stage)} for r in reports]}
     if args.format == "json":
         print(json.dumps(out))
     else:
@@ -756,7 +778,7 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
         codes = ", ".join(f"{st['teacher']}: {st['error_code']}" for st in stages)
         _log(printable(f"owdl: error [{stages[-1]['error_code']}]: the student learned from none "
                        f"of the {len(stages)} teacher(s) it met ({codes}); it was kept unchanged"))
-    return 2 if unrecorded or nothing else 0
+    return 2 if unrecorded or nothing or unsaved else 0
 
 
 # -- router / peers / transfer ------------------------------------------------------------

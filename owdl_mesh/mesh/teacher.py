@@ -4,17 +4,22 @@ This module is plumbing only; what the teacher answers and records is the servic
 Threads and queues (DESIGN.md §6: a Zenoh callback must never block)::
 
     zenoh callback thread ── size cap, decode envelope, key/requester check ── card: answer inline
-          │ (cheap, bounded)                                                  else: FairQueue.put
-          ▼                                                                       │ full → mesh.busy
-    FairQueue per op (localize | transfer): one FIFO per requester, served round-robin,
-          │  at most ``queue_size`` waiting in all and ``per_requester`` per requester
+          │ (cheap, bounded)          receipt for an id not awaited: refuse inline, from memory
+          │                                                                   else: FairQueue.offer
+          ▼                                        full → mesh.busy (transfer: a place in line)
+    FairQueue per op (localize | transfer | receipt): one FIFO per requester, served
+          │  round-robin, at most ``queue_size`` waiting in all and ``per_requester`` per
+          │  requester; the transfer queue's room goes to its waiting line's head first
           ▼
     worker threads (``localize_workers`` / ``transfer_workers``; one for receipts) ──
           service.handle ── reply frames (data…, end | error) ── query.drop() in ``finally``
     sweeper thread ── service.sweep(): served replies whose receipt never came → abandoned
 
 Round-robin across requesters is what makes service fair: a student that floods the
-teacher waits behind its own requests, not in front of everyone else's.
+teacher waits behind its own requests, not in front of everyone else's; the waiting line
+makes admission fair too: a student refused under steady load is let in at its turn, not
+whenever its retry happens to find room (issue 19). Receipts for transfers the teacher is
+not waiting on cost a dictionary lookup each and never reach a queue.
 
 Every transfer request that reaches the service is written to the teacher's ledger by the
 service; requests that cannot even be decoded are not (they have no transfer id) and get a
@@ -30,16 +35,25 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from owdl_mesh import faults
-from owdl_mesh.errors import AccessDenied, Busy, ConfigError, DecodeError, OversizeError, OwdlError
+from owdl_mesh.errors import (
+    AccessDenied,
+    Busy,
+    ConfigError,
+    DecodeError,
+    OversizeError,
+    OwdlError,
+    ReceiptUnknown,
+)
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.envelope import (
     CHUNK_BYTES,
     MAX_REQUEST_BYTES,
+    ReceiptBody,
     Request,
     TransferBody,
     decode_request,
@@ -61,8 +75,18 @@ log = logging.getLogger("owdl_mesh.mesh.teacher")
 #: The least wait a ``mesh.busy`` refusal suggests (its ``detail["retry_after_s"]``), seconds;
 #: the hint itself is how long the queue ahead takes to drain at the recent pace.
 BUSY_RETRY_AFTER_S = 0.5
+#: The least wait a busy reply with a place in line suggests (seconds): a turn is near.
+TICKET_RETRY_AFTER_S = 0.2
+#: Requesters that can hold a place in line for a transfer worker (bounded memory).
+TRANSFER_LINE = 256
 #: Weight of the newest request in the running mean of service time per op.
 _PACE_WEIGHT = 0.2
+#: Receipts for transfers the teacher is not waiting on, answered per requester per second
+#: (more are dropped unanswered), and how many requesters a second get answers at all.
+UNKNOWN_RECEIPTS_PER_S = 20
+UNKNOWN_RECEIPT_REQUESTERS = 256
+#: How often a teacher logs the unknown receipts it refused, and from whom (seconds).
+RECEIPT_REPORT_S = 10.0
 
 
 #: Allocations at least this large get their own mapping, returned to the system on free.
@@ -90,36 +114,74 @@ def tune_heap() -> bool:
 
 
 class FairQueue:
-    """A bounded multi-requester queue served round-robin. Thread-safe.
+    """A bounded multi-requester queue served round-robin, with a waiting line. Thread-safe.
 
     ``put`` never blocks: it returns False when the queue holds ``capacity`` items or the
     requester already has ``per_requester`` waiting (the caller then answers busy).
+
+    With ``tickets`` > 0, a requester refused for want of room takes a place in a FIFO
+    waiting line of at most ``tickets`` requesters (:meth:`offer` says which): room that
+    frees up goes to the line's head first, so a student refused under steady load is
+    served in its turn instead of losing every race to whoever asks at the right moment
+    (issue 19: 32 students for 60 s got 1 to 18 transfers each). A place is held
+    ``hold_s(position)`` seconds (the peer: the wait its busy reply suggests, twice over,
+    plus a second) and renewed each time its requester asks again; one that lapses (a student
+    that gave up or died) is dropped. Memory: at most ``tickets`` entries.
     """
 
-    def __init__(self, capacity: int, per_requester: int) -> None:
-        if capacity <= 0 or per_requester <= 0:
-            raise ConfigError(f"queue capacity and per-requester limit must be > 0 "
-                              f"(got {capacity}, {per_requester})")
+    def __init__(self, capacity: int, per_requester: int, *, tickets: int = 0) -> None:
+        if capacity <= 0 or per_requester <= 0 or tickets < 0:
+            raise ConfigError(f"queue capacity and per-requester limit must be > 0, tickets "
+                              f">= 0 (got {capacity}, {per_requester}, {tickets})")
         self.capacity = capacity
         self.per_requester = per_requester
+        self.tickets = tickets
         self._queues: dict[str, deque[Any]] = {}
         self._order: deque[str] = deque()
+        self._line: dict[str, float] = {}  # requester → when its place lapses (FIFO order)
         self._size = 0
         self._closed = False
         self._cv = threading.Condition()
 
     def put(self, requester: str, item: Any) -> bool:
+        return self.offer(requester, item)[0]
+
+    def offer(self, requester: str, item: Any, *,
+              hold_s: Callable[[int], float] = lambda position: 5.0,
+              now: float | None = None) -> tuple[bool, int | None]:
+        """Queue ``item`` if there is room for ``requester`` now: ``(True, None)``; else
+        ``(False, position)`` — its 0-based place in the waiting line, held
+        ``hold_s(position)`` seconds, or None when it has no place (no line, the line is
+        full, or the requester already has ``per_requester`` queued)."""
+        now = time.monotonic() if now is None else now
         with self._cv:
+            for who in [w for w, until in self._line.items() if until <= now]:
+                del self._line[who]  # lapsed: its student gave up, or died
             q = self._queues.get(requester)
-            if self._closed or self._size >= self.capacity or (q is not None and len(q) >= self.per_requester):
-                return False
-            if q is None:
-                q = self._queues[requester] = deque()
-                self._order.append(requester)
-            q.append(item)
-            self._size += 1
-            self._cv.notify()
-            return True
+            if self._closed or (q is not None and len(q) >= self.per_requester):
+                return False, None
+            room = self.capacity - self._size
+            ahead = list(self._line).index(requester) if requester in self._line \
+                else len(self._line)
+            if ahead < room:  # its turn (or room beyond everyone waiting)
+                self._line.pop(requester, None)
+                if q is None:
+                    q = self._queues[requester] = deque()
+                    self._order.append(requester)
+                q.append(item)
+                self._size += 1
+                self._cv.notify()
+                return True, None
+            if requester not in self._line and len(self._line) >= self.tickets:
+                return False, None
+            self._line[requester] = now + hold_s(ahead)
+            return False, ahead
+
+    @property
+    def waiting(self) -> int:
+        """Requesters holding a place in the waiting line."""
+        with self._cv:
+            return len(self._line)
 
     def get(self) -> Any | None:
         """The next item, round-robin by requester; ``None`` once closed and drained."""
@@ -145,6 +207,7 @@ class FairQueue:
             left = [item for q in self._queues.values() for item in q]
             self._queues.clear()
             self._order.clear()
+            self._line.clear()
             self._size = 0
             self._cv.notify_all()
             return left
@@ -165,6 +228,8 @@ class TeacherPeer:
         sandbox child, and the policy's window reserves a transfer's most usage before it
         runs, so concurrent transfers cannot overspend an allowance).
     queue_size, per_requester: bounds of each op's :class:`FairQueue`.
+    transfer_line: how many requesters refused for want of room may hold a place in line
+        for the transfer queue (``0``: none; :class:`FairQueue`).
     max_request_bytes: requests larger than this are refused before decoding.
     chunk_bytes: bytes of the result document per data frame.
     receipt_window_s: how long a served reply waits for the student's delivery receipt
@@ -183,7 +248,7 @@ class TeacherPeer:
                  localize_workers: int = 2, transfer_workers: int = 2, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
                  chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0,
-                 receipt_window_s: float = 60.0) -> None:
+                 receipt_window_s: float = 60.0, transfer_line: int = TRANSFER_LINE) -> None:
         self.session = session
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
@@ -201,7 +266,8 @@ class TeacherPeer:
         self.chunk_bytes = chunk_bytes
         self.alive_check_s = alive_check_s
         self._queues = {"localize": FairQueue(queue_size, per_requester),
-                        "transfer": FairQueue(queue_size, per_requester),
+                        "transfer": FairQueue(queue_size, per_requester,
+                                              tickets=transfer_line),
                         "receipt": FairQueue(queue_size, per_requester)}
         self._n_workers = {"localize": localize_workers, "transfer": transfer_workers, "receipt": 1}
         self._pace = {op: 0.0 for op in self._queues}  # running mean seconds per request
@@ -212,7 +278,14 @@ class TeacherPeer:
         self._lock = threading.Lock()
         # transfers queued or running, per requester: set when its student token goes away
         self._inflight: dict[str, set[threading.Event]] = {}
-        self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0}
+        self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0, "receipt_unknown": 0,
+                      "receipt_dropped": 0}
+        # receipts for transfers not waiting on one: per requester, this second / since the
+        # last report (both bounded by UNKNOWN_RECEIPT_REQUESTERS)
+        self._unknown_window: dict[str, int] = {}
+        self._unknown_since = time.monotonic()
+        self._unknown_by: dict[str, int] = {}
+        self._unknown_reported = time.monotonic()
 
     @property
     def card(self) -> Card:
@@ -344,19 +417,33 @@ class TeacherPeer:
             if request.op != op:
                 raise DecodeError(f"request op {request.op!r} sent to the {op} key")
             ctx = self._context(key, op, request)
+            if isinstance(request.body, ReceiptBody) and not self.service.awaits_receipt(
+                    request.body.transfer_id, ctx.requester):
+                self._unknown_receipt(query, request.request_id, request.body.transfer_id,
+                                      ctx.requester)
+                return
             if op == "card":
                 self._answer(query, request, self.service.handle(request, ctx))
                 query.drop()
                 return
             self._track(ctx.requester, ctx.gone, add=True)
-            if not self._queues[op].put(request.requester, (query, request, ctx)):
+            q = self._queues[op]
+            admitted, position = q.offer(request.requester, (query, request, ctx),
+                                         hold_s=self._hold_s(op))
+            if not admitted:
                 self._track(ctx.requester, ctx.gone, add=False)
                 self._count("busy")
-                q = self._queues[op]
+                wait = self._drain_s(op, position)
+                detail: dict[str, Any] = {"op": op, "queue": q.capacity,
+                                          "per_requester": q.per_requester,
+                                          "retry_after_s": wait}
+                if position is not None:  # its place in line, held until it comes back
+                    detail.update(position=position, waiting=q.waiting)
                 raise Busy(f"teacher {self.robot_id!r} has no room for another {op} request "
-                           f"(queue {q.capacity}, {q.per_requester} per requester); retry later",
-                           detail={"op": op, "queue": q.capacity, "per_requester": q.per_requester,
-                                   "retry_after_s": self._drain_s(op)})
+                           f"(queue {q.capacity}, {q.per_requester} per requester)"
+                           + (f"; you are number {position + 1} in line, come back in "
+                              f"{wait:g} s" if position is not None else "; retry later"),
+                           detail=detail)
             return  # the worker finishes the query
         except MemoryError:  # a payload that decodes into more than this process can hold
             self._count("bad")
@@ -370,6 +457,52 @@ class TeacherPeer:
         except Exception as exc:  # a bug here must not kill the session's callback thread
             self._send_error(query, request_id, OwdlError(f"teacher internal error: "
                                                           f"{type(exc).__name__}: {exc}"))
+
+    def _unknown_receipt(self, query: Any, request_id: str, transfer_id: str,
+                         requester: str) -> None:
+        """Refuse a receipt for a transfer not waiting for one, from memory and inline.
+
+        Each requester gets :data:`UNKNOWN_RECEIPTS_PER_S` such refusals a second (and the
+        teacher :data:`UNKNOWN_RECEIPT_REQUESTERS` requesters with any); the rest are
+        dropped unanswered (the sender's query times out). Counted per requester and said
+        in one log line every :data:`RECEIPT_REPORT_S` seconds: the flood is charged to
+        the ids that sent it, and honest receipts (known ids) never wait behind it.
+        """
+        now = time.monotonic()
+        with self._lock:
+            if now - self._unknown_since >= 1.0:
+                self._unknown_window.clear()
+                self._unknown_since = now
+            n = self._unknown_window.get(requester, 0)
+            answer = n < UNKNOWN_RECEIPTS_PER_S and (
+                n > 0 or len(self._unknown_window) < UNKNOWN_RECEIPT_REQUESTERS)
+            if n > 0 or answer:
+                self._unknown_window[requester] = n + 1
+            self.stats["receipt_unknown"] += 1
+            self.stats["receipt_dropped"] += not answer
+            if len(self._unknown_by) < UNKNOWN_RECEIPT_REQUESTERS or requester in self._unknown_by:
+                self._unknown_by[requester] = self._unknown_by.get(requester, 0) + 1
+            report = now - self._unknown_reported >= RECEIPT_REPORT_S
+            if report:
+                by, self._unknown_by = self._unknown_by, {}
+                self._unknown_reported = now
+        if report:
+            top = sorted(by.items(), key=lambda kv: -kv[1])[:5]
+            log.warning("teacher %s: %d receipt(s) for transfers it is not waiting on from %d "
+                        "requester(s) in the last %g s (most: %s); refused from memory, %d "
+                        "dropped unanswered in all", self.robot_id, sum(by.values()), len(by),
+                        RECEIPT_REPORT_S, ", ".join(f"{r} {n}" for r, n in top),
+                        self.stats["receipt_dropped"])
+        if not answer:
+            query.drop()
+            return
+        try:  # the same refusal the service would give, without queueing or a ledger read
+            self._send_error(query, request_id, ReceiptUnknown(
+                f"teacher {self.robot_id!r} is not waiting for a receipt for transfer "
+                f"{transfer_id!r} from {requester!r} (never served to it, or acknowledged "
+                f"long ago)"))
+        except Exception:  # a gone querier: nothing to answer
+            pass
 
     @staticmethod
     def _answers_wildcard(key: str, op: str) -> bool:
@@ -438,12 +571,23 @@ class TeacherPeer:
             except Exception:  # keep sweeping whatever one pass hit
                 log.exception("teacher %s: receipt sweep failed", self.robot_id)
 
-    def _drain_s(self, op: str) -> float:
-        """Seconds until the requests queued for ``op`` are served at the recent pace."""
+    def _drain_s(self, op: str, position: int | None = None) -> float:
+        """Seconds a refused requester should wait at the recent pace: until its turn comes
+        (``position`` in the waiting line: that many ahead of it, and it) or, with no
+        place, until the whole queue has drained."""
         with self._lock:
             pace = self._pace[op]
+        workers = max(1, self._n_workers[op])
+        if position is not None:
+            return round(max(TICKET_RETRY_AFTER_S, (position + 1) * pace / workers), 3)
         waiting = self._queues[op].capacity  # refused because it is full (or the share is)
-        return round(max(BUSY_RETRY_AFTER_S, waiting * pace / max(1, self._n_workers[op])), 3)
+        return round(max(BUSY_RETRY_AFTER_S, waiting * pace / workers), 3)
+
+    def _hold_s(self, op: str) -> Callable[[int], float]:
+        """How long a place ``position`` in ``op``'s waiting line is held for a requester
+        told to come back: twice the wait it was told, plus a second (a student that died
+        holds up the line that long, once)."""
+        return lambda position: 2 * self._drain_s(op, position) + 1.0
 
     def _answer(self, query: Any, request: Request, reply: Reply) -> None:
         if reply.error is not None:

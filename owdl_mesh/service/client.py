@@ -78,20 +78,41 @@ def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: st
 SendReceipt = Callable[[str, str], None]
 
 
+#: How long, in all, a student waits out ``mesh.busy`` answers to one receipt: well inside
+#: the teacher's default receipt window (60 s), so a busy teacher still hears it in time.
+RECEIPT_BUSY_WAIT_S = 30.0
+
+
 def send_receipt(send: Callable[[dict[str, Any]], Any], transfer_id: str, reply_sha256: str, *,
-                 teacher: str, attempts: int = 3, sleep: Callable[[float], None] = time.sleep) -> None:
+                 teacher: str, attempts: int = 3, sleep: Callable[[float], None] = time.sleep,
+                 busy_wait_s: float = RECEIPT_BUSY_WAIT_S) -> None:
     """Acknowledge the reply of ``transfer_id`` through ``send`` (a ``receipt`` request).
 
-    Retried on ``mesh.unavailable``/``mesh.timeout`` (a receipt is idempotent on the
-    teacher); raises the last :class:`OwdlError` when it cannot be delivered.
+    Retried on ``mesh.unavailable``/``mesh.timeout`` (at most ``attempts`` tries; a receipt
+    is idempotent on the teacher), and on ``mesh.busy`` after the teacher's
+    ``retry_after_s`` hint (at least 0.25 s) until ``busy_wait_s`` have been waited in all:
+    a teacher flooded with receipts still records this one inside its receipt window.
+    Raises the last :class:`OwdlError` when it cannot be delivered.
     """
-    for attempt in range(1, attempts + 1):
+    failures = 0
+    waited = 0.0
+    while True:
         try:
             doc = send({"transfer_id": transfer_id, "reply_sha256": reply_sha256})
         except OwdlError as exc:
-            if exc.code not in ("mesh.unavailable", "mesh.timeout") or attempt == attempts:
+            if exc.code == "mesh.busy":
+                hint = exc.detail.get("retry_after_s")
+                wait = min(5.0, max(0.25, float(hint) if isinstance(hint, (int, float))
+                                    and not isinstance(hint, bool) and hint >= 0 else 0.25))
+                if waited + wait > busy_wait_s:
+                    raise
+                waited += wait
+                sleep(wait)
+                continue
+            failures += 1
+            if exc.code not in ("mesh.unavailable", "mesh.timeout") or failures >= attempts:
                 raise
-            sleep(0.25 * attempt)
+            sleep(0.25 * failures)
             continue
         if not isinstance(doc, dict) or doc.get("transfer_id") != transfer_id or \
                 doc.get("state") != "delivered":
@@ -114,6 +135,10 @@ class RetryPolicy:
     attempt is its own transfer id and its own ledger row. A timeout may hide a transfer
     the teacher did serve; its row stays "served" on the teacher and failed on the
     student, which ``owdl audit --against`` lists.
+
+    A busy refusal that gives the student a place in the teacher's waiting line
+    (``detail["position"]``, protocol.md §5) is waited out as its hint says, jittered by at
+    most 10 % and with no backoff: the place is held only a little longer than the hint.
 
     ``mesh.busy`` refusals cost the teacher almost nothing and say when to come back, so
     they do not use up ``attempts``: a student refused busy keeps coming back, as the hint
@@ -152,7 +177,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
                  sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
                  receipt: SendReceipt | None = None,
-                 keep: Callable[[TransferResult], None] | None = None,
+                 keep: Callable[[TransferResult, LedgerEntry], None] | None = None,
                  feature_space: Callable[[], str | None] | None = None) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
@@ -174,9 +199,10 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     sha256; ``extra["receipt"]`` is then ``"acknowledged"`` or why it is not (the samples
     are kept either way; the teacher's row stays "sent, not acknowledged"). No receipt is
     sent for samples the student could not record. ``deadline_s`` goes into the request
-    (the teacher's ``deadline`` feature). ``keep`` is called with a delivered result before
-    anything is recorded (an :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples on
-    disk there); if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
+    (the teacher's ``deadline`` feature). ``keep`` is called with a delivered result and the
+    student row about to be written for it, before anything is recorded (an
+    :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples and the row on disk there);
+    if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
     ``feature_space()`` gives the digest on the teacher's card, for the student's rows.
     """
     rng = random.Random()
@@ -197,8 +223,12 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         failures += not is_busy
         # the teacher's hint (how long its queue takes to drain) when it gave one, jittered
         hint = float(result.extra.get("retry_after_s") or 0.0)
-        wait = max(retry.delay(max(1, failures if not is_busy else min(busy, 4)), rng),
-                   min(retry.max_hint_s, hint * (1 + retry.jitter * rng.random())))
+        if is_busy and "busy_position" in result.extra:
+            # a place in the teacher's line, held a little over the hint: come back on time
+            wait = min(retry.max_hint_s, hint * (1 + 0.1 * rng.random()))
+        else:
+            wait = max(retry.delay(max(1, failures if not is_busy else min(busy, 4)), rng),
+                       min(retry.max_hint_s, hint * (1 + retry.jitter * rng.random())))
         if retry.attempts == 1 or failures >= retry.attempts or (
                 is_busy and (busy >= retry.attempts and busy_waited + wait > retry.max_busy_wait_s)):
             return result
@@ -234,7 +264,7 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,
-             keep: Callable[[TransferResult], None] | None = None,
+             keep: Callable[[TransferResult, LedgerEntry], None] | None = None,
              feature_space: Callable[[], str | None] | None = None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
@@ -251,26 +281,30 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
         hint = exc.detail.get("retry_after_s")
         if isinstance(hint, (int, float)) and not isinstance(hint, bool) and 0 <= hint < 3600:
             result.extra["retry_after_s"] = float(hint)
+        place = exc.detail.get("position")
+        if isinstance(place, int) and not isinstance(place, bool) and place >= 0:
+            result.extra["busy_position"] = place
     result.extra["transfer_id"] = transfer_id
+    try:
+        fs = feature_space() if feature_space is not None else None
+    except OwdlError:  # a teacher that refuses its card too: the row says it declared none
+        fs = None
+    row = LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
+                                  robot_id=student, teacher_id=teacher, student_id=student,
+                                  requested=requested, feature_space=fs)
     if result.ok:
         faults.point("student.before_ledger")
         if keep is not None:
             try:
-                keep(result)
+                keep(result, row)
             except (OSError, OwdlError) as exc:
                 log.warning("student %s: could not keep transfer %s on disk: %s", student,
                             transfer_id, exc)
                 result.extra["keep_error"] = str(exc)
+            faults.point("student.after_inbox")
     if ledger is not None:
         try:
-            fs = feature_space() if feature_space is not None else None
-        except OwdlError:  # a teacher that refuses its card too: the row says it declared none
-            fs = None
-        try:
-            ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
-                                                  robot_id=student, teacher_id=teacher,
-                                                  student_id=student, requested=requested,
-                                                  feature_space=fs))
+            ledger.append(row)
         except LedgerError as exc:
             log.error("student %s: transfer %s from %s is not in its ledger: %s", student,
                       transfer_id, teacher, exc)
