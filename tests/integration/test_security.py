@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from owdl_mesh.errors import AccessDenied, PeerUnavailable
+from owdl_mesh.ledger import Ledger, reconcile
 from owdl_mesh.mesh import BudgetPolicy, Discovery, TeacherPeer, ZenohOptions, ZenohTeacher, load_policy, open_session
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import load_questioner
@@ -68,7 +69,13 @@ def _s(path: Path) -> str:
 
 
 @pytest.fixture(scope="module")
-def secure_teacher(certs):
+def teacher_ledger(tmp_path_factory):
+    with Ledger(tmp_path_factory.mktemp("ledgers") / "teacher-1.ledger.db") as led:
+        yield led
+
+
+@pytest.fixture(scope="module")
+def secure_teacher(certs, teacher_ledger):
     port = free_port()
     opts = ZenohOptions(config_file=str(EXAMPLES / "teacher.json5"), cfg=(
         f"listen/endpoints:{json.dumps([f'tls/127.0.0.1:{port}'])}",
@@ -82,7 +89,8 @@ def secure_teacher(certs):
     session = open_session(opts)
     try:
         with TeacherPeer(session, fleet="lab", robot_id="teacher-1", model=prototype_model(),
-                         caps=CAPS, runner=InProcessRunner(), middlewares=[policy]):
+                         caps=CAPS, runner=InProcessRunner(), middlewares=[policy],
+                         ledger=teacher_ledger):
             yield port
     finally:
         session.close()
@@ -112,15 +120,24 @@ def _link_up(session, timeout: float = 20) -> bool:
         listener.undeclare()
 
 
-def test_student_with_the_right_certificate_is_served(certs, secure_teacher):
+def test_student_with_the_right_certificate_is_served(certs, secure_teacher, teacher_ledger, tmp_path):
     s = _student(certs, secure_teacher, "student-a")
     try:
         with Discovery(s, "lab") as d:
             d.wait_for(["teacher-1"], timeout=30)
-        link = ZenohTeacher(s, "lab", "teacher-1", requester="student-a", timeout=10)
-        assert link.card().robot_id == "teacher-1"
-        res = link.transfer(load_questioner("rr"), Budget(max_questions=200, kind="label"))
-        assert res.ok, res.error_message
+        with Ledger(tmp_path / "student-a.ledger.db") as mine:
+            link = ZenohTeacher(s, "lab", "teacher-1", requester="student-a", timeout=10,
+                                ledger=mine)
+            assert link.card().robot_id == "teacher-1"
+            res = link.transfer(load_questioner("rr"), Budget(max_questions=200, kind="label"))
+            assert res.ok, res.error_message
+            # the ACL lets the delivery receipt through: the teacher's row is delivered, not
+            # "sent, not acknowledged" (the receipt is answered before transfer() returns)
+            tid = res.extra["transfer_id"]
+            assert res.extra.get("receipt") == "acknowledged", res.extra.get("receipt")
+            assert teacher_ledger.state(tid, "teacher").outcome == "delivered"
+            rec = reconcile(teacher_ledger, mine)
+            assert (rec.ok, rec.matched, rec.unacknowledged) == (True, 1, ())
         # the ACL passes only keys bound to the certificate's name; the bare key is refused
         # before the teacher sees it (nothing comes back), and so is another student's key
         bare = ZenohTeacher(s, "lab", "teacher-1", requester="student-a", timeout=3,
