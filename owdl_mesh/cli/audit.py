@@ -4,6 +4,9 @@ totals, reconcile, and write a safe copy for an auditor.
 ``--export`` copies the ledger with SQLite's backup API (consistent while a peer appends;
 one self-contained file) and verifies the copy; copy a live ledger this way, not with ``cp``.
 
+``--transfers`` lists one row per transfer instead (:mod:`owdl_mesh.cli.audit_transfers`,
+``--since``/``--peer`` filters, ``--format json|csv``).
+
 Exit codes: 0 verified (and reconciled, with ``--against``); 2 tampered, unreadable, or the
 two ledgers disagree (the error line names the first problem).
 
@@ -36,8 +39,17 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    "needed when the student's ledger is empty or was lost)")
     p.add_argument("--export", metavar="OUT.db",
                    help="write a verified, self-contained copy of LEDGER to a new file")
-    p.add_argument("--format", choices=("text", "json"), default="text",
-                   help="text for people, json for scripts")
+    p.add_argument("--transfers", action="store_true",
+                   help="one row per transfer instead of totals: when, with whom, questioner, "
+                   "granted budget, questions used (failed transfers too), samples, outcome")
+    p.add_argument("--since", metavar="WHEN",
+                   help="with --transfers: only transfers started since WHEN (30m, 2h, 7d, "
+                   "2026-12-19, 2026-12-19T21:00 UTC, or POSIX seconds)")
+    p.add_argument("--peer", metavar="ROBOT",
+                   help="with --transfers: only transfers with ROBOT (the student on a "
+                   "teacher's ledger, the teacher on a student's)")
+    p.add_argument("--format", choices=("text", "json", "csv"), default="text",
+                   help="text for people, json for scripts, csv (with --transfers) for spreadsheets")
     p.set_defaults(func=cmd_audit)
 
 
@@ -73,6 +85,20 @@ def audit(path: str, against: str | None = None, export: str | None = None, *,
     return out
 
 
+def _cmd_transfers(args: argparse.Namespace) -> int:
+    """``--transfers`` (:mod:`owdl_mesh.cli.audit_transfers`): a listing, not a reconciliation."""
+    from owdl_mesh.cli.audit_transfers import list_transfers, print_transfers
+    from owdl_mesh.errors import ConfigError
+
+    if not args.transfers:
+        flag = "--format csv" if args.format == "csv" else "--since" if args.since is not None else "--peer"
+        raise ConfigError(f"{flag} lists transfers: add --transfers")
+    if args.against or args.export:
+        raise ConfigError("--transfers lists one ledger; run --against/--export without it")
+    print_transfers(list_transfers(args.ledger, since=args.since, peer=args.peer), args.format)
+    return 0
+
+
 def _sides(led: Any, roles: set[str], other: Any) -> tuple[Any, Any]:
     """(teacher's ledger, student's ledger): by the rows each holds, else argument order.
 
@@ -90,6 +116,8 @@ def _sides(led: Any, roles: set[str], other: Any) -> tuple[Any, Any]:
 def cmd_audit(args: argparse.Namespace) -> int:
     from owdl_mesh.errors import LedgerError
 
+    if args.transfers or args.since is not None or args.peer is not None or args.format == "csv":
+        return _cmd_transfers(args)
     report = audit(args.ledger, args.against, args.export, teacher_id=args.teacher_id,
                    student_id=args.student_id)
     rec = report.get("reconciliation")
