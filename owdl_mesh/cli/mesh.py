@@ -136,7 +136,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     x.add_argument("--param", action="append", metavar="NAME=VALUE", help="questioner parameter")
     x.add_argument("--codec", default="plain", help="sample-set codec of the reply (plain, compact, compact8)")
     x.add_argument("--out", help="write the sample set here (owdl sample-set bytes)")
-    x.add_argument("--ledger", help="append this transfer to a ledger (SQLite)")
+    x.add_argument("--ledger", help="the buyer's ledger this transfer is appended to (SQLite; "
+                   "default: <robot>.ledger.db in the cwd, as for owdl peer student)")
     x.add_argument("--timeout", type=float, default=30.0,
                    help="seconds the transfer may take end to end beyond its wall-time budget (default 30)")
     x.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the teacher")
@@ -144,7 +145,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     x.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     add_zenoh_arguments(x)
-    x.set_defaults(func=leaves_no_empty_ledger(cmd_transfer, default=False))
+    x.set_defaults(func=leaves_no_empty_ledger(cmd_transfer))
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -172,7 +173,8 @@ def leaves_no_empty_ledger(cmd: Callable[[argparse.Namespace], int], *,
     """A command that fails before it recorded anything leaves no ledger file behind.
 
     Wraps a command handler whose ledger is ``--ledger`` (or, with ``default``,
-    ``<robot>.ledger.db``; ``owdl transfer`` keeps one only when asked). When the handler
+    ``<robot>.ledger.db``: every command that buys keeps the buyer's ledger, so an audit of
+    the teacher's against it agrees). When the handler
     raises (a port in use, an unreachable teacher, a bad flag found late, Ctrl-C), its
     ledger file did not exist before it started and it holds no row, the file (with its
     ``-wal``/``-shm``) is removed. A ledger with rows, or one that was there already, is
@@ -787,7 +789,9 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         if not eq:
             raise ConfigError(f"--param takes NAME=VALUE (got {item!r})")
         params[name] = _scalar(value)
-    ledger = Ledger(args.ledger) if args.ledger else None
+    # the buyer's own record, by default as for `owdl peer student`: without it the teacher's
+    # delivered rows had no counterpart and `owdl audit --against` said DISAGREE
+    ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     session = open_cli_session(ZenohOptions.from_args(args))
     try:
         with Discovery(session, args.fleet) as disc:
@@ -802,8 +806,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
                                codec=args.codec)
     finally:
         close_session(session)
-        if ledger is not None:
-            ledger.close()
+        ledger.close()
     summary = result.summary()
     summary["transfer_id"] = result.extra.get("transfer_id")
     summary["ledger_error"] = result.extra.get("ledger_error")

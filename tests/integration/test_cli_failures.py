@@ -5,6 +5,7 @@ Real processes in a temporary working directory, real sockets on 127.0.0.1.
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import sys
@@ -91,7 +92,7 @@ def test_zenoh_messages_lose_their_rust_source_paths():
     assert zenoh_message(other) == "cannot open zenoh session: Invalid endpoint"
 
 
-def test_transfer_out_makes_its_folder(tmp_path):
+def test_transfer_out_makes_its_folder_and_keeps_the_buyers_ledger(tmp_path):
     """The two-terminal recipe writes under runs/two_terminals/: --out made no folder."""
     from mesh_peers import FLEET, TeacherProcess, endpoint
 
@@ -100,5 +101,11 @@ def test_transfer_out_makes_its_folder(tmp_path):
         r = _owdl(["transfer", "--from", "t1", "--fleet", FLEET, "--robot", "s1", "--questioner", "rr",
                    "--max-per-class", "2", "--max-questions", "200", "--out", "runs/x/samples.owdl",
                    "-e", endpoint(port), "--no-multicast-scouting"], tmp_path)
-    assert r.returncode == 0, r.stderr
+        assert r.returncode == 0, r.stderr
+        audit = _owdl(["audit", "t1.db", "--against", "s1.ledger.db", "--format", "json"], tmp_path)
     assert (tmp_path / "runs" / "x" / "samples.owdl").stat().st_size > 0
+    # a command that buys keeps the buyer's ledger by default, so the teacher's audit agrees
+    # (without it: "DISAGREE — delivered only on the teacher", exit 2)
+    assert audit.returncode == 0, audit.stdout + audit.stderr
+    rec = json.loads(audit.stdout)["reconciliation"]
+    assert (rec["ok"], rec["matched"], rec["unacknowledged"]) == (True, 1, [])
