@@ -612,10 +612,17 @@ def cmd_student(args: argparse.Namespace) -> int:
                 elif ev.name == "transfer_failed" and ev.data.get("code") == "questioner.kind":
                     _log(f"[stage {ev.stage}]   no usable questioner: {ev.data.get('message')}; "
                          f"the student is kept")
+                elif ev.name == "transfer" and ev.data.get("from_inbox"):
+                    _log(f"[stage {ev.stage}]   kept delivery: {ev.data.get('samples')} samples "
+                         f"received before the last run ended; learned from kept samples, "
+                         f"nothing bought")
                 elif ev.name == "transfer":
+                    # a failure says why, as `owdl transfer` does (the questioner's exception
+                    # and its line, e.g. "raised NameError … remote:s9:16 in run")
                     _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
                          f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
-                         f"{'' if ev.data.get('ok') else ' FAILED ' + str(ev.data.get('error_code'))}")
+                         + ("" if ev.data.get("ok") else f" FAILED [{ev.data.get('error_code')}]: "
+                            f"{ev.data.get('error_message')}"))
                 elif ev.name == "self_replay":
                     _log(f"[stage {ev.stage}]   self-replay: {ev.data['samples']} samples of "
                          f"{ev.data['classes']} remembered classes")
@@ -687,7 +694,10 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
            "stage0": None if stage0 is None else stage0.top1,
            "stages": [{"stage": r.stage, "teacher": r.teacher, "ok": r.ok,
                        "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,
-                       "bought": r.bought, "self_replay": r.self_replay,
+                       "error_message": r.error_message,
+                       "bought": 0 if r.transfer.get("from_inbox") else r.bought,
+                       "learned_from_kept": r.bought if r.transfer.get("from_inbox") else 0,
+                       "self_replay": r.self_replay,
                        "questions": r.questions_used, "bytes": r.reply_bytes,
                        "checkpoint": r.checkpoint, "model": saved.get(r.stage),
                        "wall_s": round(r.wall_s, 3),
@@ -701,9 +711,13 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
         print(f"stage 0 (own data): top-1 {acc(out['stage0'])}")
         for st in out["stages"]:
             kept = f", model → {st['model']}" if st["model"] else ", student kept"
+            got = (f"learned from {st['learned_from_kept']} kept samples; nothing bought"
+                   if st["learned_from_kept"] else f"{st['bought']} samples bought, {st['bytes']} B")
             print(printable(f"stage {st['stage']} ({st['teacher']}): "
                             f"{'ok' if st['ok'] else st['error_code']}, top-1 {acc(st['top1'])}, "
-                            f"{st['bought']} samples bought, {st['bytes']} B{kept}"))
+                            f"{got}{kept}"))
+            if not st["ok"] and st["error_message"]:
+                print(printable("  " + st["error_message"].replace("\n", "\n  ")))
     unrecorded = [st for st in out["stages"] if st["ledger_error"]]
     for st in unrecorded:
         _log(f"owdl: error [ledger]: stage {st['stage']} ({st['teacher']}) is not in the "

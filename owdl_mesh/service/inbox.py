@@ -112,7 +112,10 @@ class Inbox:
         return out
 
     def forget(self, transfer_ids: Iterable[str]) -> int:
-        """Drop the entries of ``transfer_ids`` (learned); returns how many were there."""
+        """Drop the entries of ``transfer_ids`` (learned); returns how many were there.
+
+        The folder itself goes once it is empty (it comes back with the next delivery kept).
+        """
         n = 0
         for tid in transfer_ids:
             if not is_id(tid):
@@ -121,6 +124,10 @@ class Inbox:
             for suffix in (".json", ".owdl"):  # the record first: a half-removed entry is gone
                 (self.path / f"{tid}{suffix}").unlink(missing_ok=True)
             n += existed
+        try:  # nothing left to learn: no empty OUT.inbox/ stays beside the model
+            self.path.rmdir()
+        except OSError:  # not there, or still holds entries (or a file we did not write)
+            pass
         return n
 
 

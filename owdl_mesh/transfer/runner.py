@@ -110,8 +110,11 @@ class TransferResult:
 
         ``receipt`` (a student's result from a teacher that takes delivery receipts):
         ``"acknowledged"``, or why the teacher's ledger will not say delivered.
+        ``from_inbox``: ``True`` when the samples are a delivery the student kept from an
+        earlier run (:mod:`owdl_mesh.service.inbox`), not bought by this transfer.
         """
-        extra: dict[str, Any] = {k: self.extra[k] for k in ("receipt", "reply_sha256") if k in self.extra}
+        extra: dict[str, Any] = {k: self.extra[k] for k in ("receipt", "reply_sha256", "from_inbox")
+                                 if k in self.extra}
         return {**extra,
             "ok": self.ok, "questioner": self.questioner, "sha256": self.questioner_sha256,
             "error_code": self.error_code, "error_message": self.error_message,

@@ -116,6 +116,41 @@ def test_the_student_keeps_what_it_learns_and_says_when_nothing_is_evaluated(tmp
     assert {11, 19} & set(learned.classes) and learned.lineage[-1] == "stage1:rr@tb"
     (stage,) = learned.extra["stages"]
     assert (stage["teacher"], stage["questioner"], stage["T"]) == ("tb", "rr", 3)
+    # learned and saved: nothing waits in the inbox, and no empty folder is left (issue 25)
+    assert not (tmp_path / "s.latest.pt.inbox").exists(), list((tmp_path / "s.latest.pt.inbox").iterdir())
+
+
+CRASHING = '''
+NAME = "crash"
+ACCEPTS = ("label", "probs", "ranks")
+USES_REPLAY = False
+
+
+def run(teacher, rng):
+    return undefined_name
+'''
+
+
+def test_a_crashed_questioner_says_why_and_where_in_the_student(tmp_path):
+    """`owdl peer student` printed only "FAILED questioner.crashed"; `owdl transfer` gave the
+    cause and the line (issue 25)."""
+    _stage0_model(tmp_path / "s0.pt")
+    (tmp_path / "crash.py").write_text(CRASHING)
+    pa = free_port()
+    with TeacherProcess("ta", pa, tmp_path / "ta.db"):
+        r = subprocess.run(
+            [sys.executable, "-m", "owdl_mesh.cli.main", "peer", "student", "--robot", "s", "--fleet",
+             "itest", "--model", str(tmp_path / "s0.pt"), "--teachers", "ta", "--questioner",
+             str(tmp_path / "crash.py"), "--max-per-class", "5", "--max-questions", "500",
+             "--ledger", str(tmp_path / "s.db"), "--epochs", "1", "-e", endpoint(pa),
+             "--no-multicast-scouting"], capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr[-2000:]
+    cause = "questioner 'crash' raised NameError: name 'undefined_name' is not defined"
+    assert f"FAILED [questioner.crashed]: {cause}" in r.stderr, r.stderr[-2000:]
+    # (a sandboxed teacher's message also carries the line, "remote:s1:7 in run: …"; this
+    # teacher runs unsandboxed, whose message is the exception alone)
+    report = r.stdout.splitlines()
+    assert report[1].startswith("stage 1 (ta): questioner.crashed") and cause in report[2], r.stdout
 
 
 def test_a_student_chooses_its_teachers_by_their_cards(tmp_path):
@@ -377,15 +412,18 @@ def test_a_student_killed_between_delivery_and_learning_does_not_buy_again(tmp_p
         again = subprocess.run(cmd, capture_output=True, text=True, timeout=200, cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-2000:]
     assert "received but not learned" in again.stderr
+    # it did not buy again, and does not say it did (it said "30 samples bought")
+    assert "learned from kept samples, nothing bought" in again.stderr, again.stderr[-2000:]
     (stage,) = json.loads(again.stdout)["stages"]
-    assert stage["ok"] and stage["bought"] > 0 and (tmp_path / "s.latest.pt").is_file()
+    assert stage["ok"] and stage["bought"] == 0 and stage["learned_from_kept"] > 0
+    assert (tmp_path / "s.latest.pt").is_file()
     with Ledger(tmp_path / "ta.db", readonly=True) as ta, Ledger(tmp_path / "s.db", readonly=True) as sl:
         assert [e.outcome for e in ta.states().values()] == ["delivered"]  # bought once
         bought = list(sl.states())
     assert len(bought) == 1
     learned = MLPLocalizer.load(tmp_path / "s.latest.pt").meta.extra["stages"]
     assert [st["transfer_id"] for st in learned] == bought
-    assert list((tmp_path / "s.latest.pt.inbox").glob("*.owdl")) == []  # learned: dropped
+    assert not (tmp_path / "s.latest.pt.inbox").exists()  # learned: dropped, folder and all
 
 
 def _stage0_model(path) -> None:
