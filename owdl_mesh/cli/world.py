@@ -25,7 +25,7 @@ if TYPE_CHECKING:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``world build`` and ``world info`` to ``sub``."""
+    """Add ``world build``, ``world info`` and ``world export`` to ``sub``."""
     p = sub.add_parser("world", help="build and inspect the world datasets (synthetic campus or NCLT)",
                        description="Build and inspect the per-session datasets the pipeline learns from.")
     wsub = p.add_subparsers(dest="world_command", metavar="VERB")
@@ -45,6 +45,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     i.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     i.set_defaults(func=_info)
+
+    e = wsub.add_parser("export", help="write one session's views (x, cls) to an .npz: the --test "
+                        "file of `owdl peer student`, or --views/--features",
+                        description="Write a session's RRF views and classes to FILE.npz (arrays x, "
+                                    "cls), building the world first if it is not cached.")
+    _selection(e, preset_default="quick")
+    e.add_argument("--session", default="test",
+                   help="a session name, or test / embedding (default: test, the world's test session)")
+    e.add_argument("--classes", help="only these classes, e.g. 3,7,11 (default: every class the "
+                   "session has views of)")
+    e.add_argument("--out", required=True, help=".npz file to write (atomically)")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar while building")
+    e.add_argument("--format", choices=("text", "json"), default="text",
+                   help="text for people, json for scripts")
+    e.set_defaults(func=_export)
 
     def usage(args: argparse.Namespace) -> int:
         p.print_help(sys.stderr)
@@ -208,6 +223,58 @@ def _info(args: argparse.Namespace) -> int:
     if not _selected(args):
         return _list_cache(args)
     return _emit(_with_preset(_open(args, build=False).info()), args.format)
+
+
+def _export(args: argparse.Namespace) -> int:
+    """``owdl world export``: a session's views as ``x`` (n, N) float32 and ``cls`` (n,) int64."""
+    import os
+    from pathlib import Path
+
+    import numpy as np
+
+    from owdl_mesh.errors import ConfigError
+
+    w = _open(args, build=True, progress=not args.no_progress)
+    session = {"test": w.test_session, "embedding": w.embedding_session}.get(args.session, args.session)
+    feats = w.features(session)  # an unknown name: WorldError listing the sessions
+    populated = sorted(int(c) for c in np.unique(feats.cls))
+    if args.classes:
+        try:
+            wanted = sorted({int(c) for c in args.classes.split(",") if c.strip()})
+        except ValueError:
+            raise ConfigError(f"--classes takes class ids like 3,7,11 (got {args.classes!r})") from None
+        missing = sorted(set(wanted) - set(populated))
+        if not wanted or missing:
+            raise ConfigError(f"session {session} has no views of class(es) {missing or wanted} "
+                              f"(it has {len(populated)} classes: {_ranges(populated)})")
+        feats = feats.of_classes(np.asarray(wanted, np.int64))
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ConfigError(f"--out must end in .npz (got {args.out!r})")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp.npz")
+    np.savez(tmp, x=np.asarray(feats.x, np.float32), cls=np.asarray(feats.cls, np.int64))
+    os.replace(tmp, out)
+    classes = sorted(int(c) for c in np.unique(feats.cls))
+    info = {"out": str(out), "session": session, "views": len(feats.cls), "classes": classes,
+            "n_inputs": int(feats.x.shape[1]), "cache_key": w.info().get("cache_key")}
+    if args.format == "json":
+        print(json.dumps(info))
+    else:
+        print(f"wrote {out}: {info['views']} views of {len(classes)} classes ({_ranges(classes)}) "
+              f"of session {session}; evaluate a student on it with `owdl peer student … --test {out}`")
+    return 0
+
+
+def _ranges(classes: list[int]) -> str:
+    """``0-3,7,9-10`` for ``[0, 1, 2, 3, 7, 9, 10]``."""
+    out: list[str] = []
+    for c in classes:
+        if out and out[-1].split("-")[-1] == str(c - 1):
+            out[-1] = f"{out[-1].split('-')[0]}-{c}"
+        else:
+            out.append(str(c))
+    return ",".join(out)
 
 
 def _with_preset(info: dict[str, Any]) -> dict[str, Any]:

@@ -57,3 +57,28 @@ def test_info_of_a_world_says_its_preset(cache, capsys):
 def test_an_empty_cache_says_how_to_build(tmp_path, capsys):
     assert main(["world", "info", "--cache-dir", str(tmp_path / "none")]) == 0
     assert "owdl world build --preset quick" in capsys.readouterr().out
+
+
+def test_export_writes_a_sessions_views_as_the_students_test_file(cache, tmp_path, capsys):
+    """Every student said "give --test FILE.npz" and no command made one (issue 25)."""
+    import numpy as np
+
+    from owdl_mesh.cli.model import load_views
+
+    out = tmp_path / "eval" / "test.npz"
+    assert main(["world", "export", "--preset", "tiny", "--cache-dir", str(cache), "--session", "test",
+                 "--classes", "3,1,2", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    world = tiny_world()
+    want = world.features(world.test_session).of_classes(np.asarray([1, 2, 3]))
+    x, cls = load_views(str(out), world.features(world.test_session).x.shape[1])  # the --test format
+    assert np.array_equal(x, want.x) and np.array_equal(cls, want.cls)
+    assert f"of session {world.test_session}" in said and f"--test {out}" in said
+    assert main(["world", "export", "--preset", "tiny", "--cache-dir", str(cache), "--out",
+                 str(tmp_path / "all.npz"), "--format", "json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["classes"] == list(range(16)) and doc["session"] == world.test_session
+    assert main(["world", "export", "--preset", "tiny", "--cache-dir", str(cache), "--classes", "1,99",
+                 "--out", str(tmp_path / "x.npz")]) == 2
+    assert "has no views of class(es) [99]" in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists()
