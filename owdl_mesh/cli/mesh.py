@@ -15,6 +15,7 @@ import re
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -209,6 +210,39 @@ def _remove_if_empty(path: Path) -> None:
     if empty:
         for extra in ("", "-wal", "-shm"):
             Path(f"{path}{extra}").unlink(missing_ok=True)
+
+
+def wait_for_teachers(disc: Any, fleet: str, wait: float, robots: list[str] | None = None,
+                      count: int = 1) -> frozenset[str]:
+    """Wait up to ``wait`` s for ``robots`` (or ``count`` robots) to be alive, saying so.
+
+    It says at once what it waits for (whose liveliness token, in which fleet, how long,
+    which flag changes it) and counts down on stderr while it waits (every 10 s, more often
+    for short waits): a student pinned to a teacher that is not there used to be silent for
+    the whole ``--wait``. Raises :class:`~owdl_mesh.errors.PeerUnavailable` at the end,
+    naming what is missing, as :meth:`Discovery.wait_for` does.
+    """
+    from owdl_mesh.errors import PeerUnavailable
+
+    what = (f"teacher{'s' if len(robots) > 1 else ''} {', '.join(robots)}" if robots
+            else f"{count} teacher{'s' if count != 1 else ''}")
+    _log(f"owdl: waiting up to {wait:g} s for {what} in fleet {fleet!r} (their liveliness "
+         f"tokens on owdl/{fleet}/*/alive; --wait sets how long)")
+    deadline = time.monotonic() + wait
+    step = min(10.0, max(1.0, wait / 3))
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            return frozenset(disc.wait_for(robots or (), count=count, timeout=max(0.0, min(step, left))))
+        except PeerUnavailable:
+            left = deadline - time.monotonic()
+            alive = sorted(disc.alive)
+            if left <= 0.05:
+                missing = sorted(set(robots) - set(alive)) if robots else f"{count - len(alive)} more"
+                raise PeerUnavailable(f"no liveliness token from {missing} in fleet {fleet!r} "
+                                      f"within {wait:g} s (alive: {alive})") from None
+            _log(f"owdl: still waiting for {what}: {left:.0f} s left (alive now: "
+                 f"{', '.join(alive) or 'none'})")
 
 
 def open_cli_session(options: Any) -> Any:
@@ -591,10 +625,10 @@ def cmd_student(args: argparse.Namespace) -> int:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
             if args.teachers:
                 order = [t for t in args.teachers.split(",") if t]
-                disc.wait_for(order, timeout=args.wait)
+                wait_for_teachers(disc, args.fleet, args.wait, order)
                 _log(f"owdl: student {args.robot} meets the pinned teachers {', '.join(order)}")
             else:
-                alive = sorted((disc.wait_for(count=args.discover, timeout=args.wait)
+                alive = sorted((wait_for_teachers(disc, args.fleet, args.wait, count=args.discover)
                                 if args.discover > 0 else disc.alive) - excluded)
                 order = _choose(session, args, alive, student.meta.classes, candidates)
             links = [ZenohTeacher(session, args.fleet, t, requester=args.robot,
@@ -809,7 +843,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     session = open_cli_session(ZenohOptions.from_args(args))
     try:
         with Discovery(session, args.fleet) as disc:
-            disc.wait_for([args.teacher], timeout=args.wait)
+            wait_for_teachers(disc, args.fleet, args.wait, [args.teacher])
         link = ZenohTeacher(session, args.fleet, args.teacher, requester=args.robot,
                             timeout=args.timeout, ledger=ledger, retry=_retry(args))
         kind = args.kind or pick_kind(link.card(), program)

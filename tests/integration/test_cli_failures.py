@@ -6,6 +6,7 @@ Real processes in a temporary working directory, real sockets on 127.0.0.1.
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -109,3 +110,18 @@ def test_transfer_out_makes_its_folder_and_keeps_the_buyers_ledger(tmp_path):
     assert audit.returncode == 0, audit.stdout + audit.stderr
     rec = json.loads(audit.stdout)["reconciliation"]
     assert (rec["ok"], rec["matched"], rec["unacknowledged"]) == (True, 1, [])
+
+
+def test_a_student_waiting_for_a_teacher_says_for_whom_at_once_and_counts_down(tmp_path):
+    """`--teachers nobody` was silent for the whole --wait (60 s) before it said no token came."""
+    ep = ["-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting"]
+    st = _owdl(["peer", "student", "--robot", "s1", "--fleet", "lab", "--model",
+                str(_model(tmp_path / "s.pt")), "--teachers", "nobody", "--wait", "3", *ep], tmp_path)
+    lines = [ln for ln in st.stderr.splitlines() if ln.startswith("owdl: ") and "view" not in ln]
+    assert st.returncode == 2, st.stderr
+    assert lines[0] == ("owdl: waiting up to 3 s for teacher nobody in fleet 'lab' (their liveliness "
+                        "tokens on owdl/lab/*/alive; --wait sets how long)"), st.stderr
+    assert any(re.fullmatch(r"owdl: still waiting for teacher nobody: [12] s left \(alive now: none\)", ln)
+               for ln in lines), st.stderr
+    assert lines[-1] == ("owdl: error [mesh.unavailable]: no liveliness token from ['nobody'] in "
+                         "fleet 'lab' within 3 s (alive: [])"), st.stderr
