@@ -138,6 +138,25 @@ def save_model_file(path: str | os.PathLike[str], meta: ModelMeta,
     return atomic_write(path, lambda f: torch.save(payload, f))
 
 
+def _not_a_model_file(p: Path, exc: Exception) -> str:
+    """Why ``p`` did not load, in owdl's words: torch's own message for a file that is not a
+    weights-only archive advises ``weights_only=False``, which would run the file's code."""
+    where = str(p) if p.is_absolute() else f"{p} ({p.resolve()})"
+    try:
+        with open(p, "rb") as f:
+            head = f.read(4)
+    except OSError as err:
+        return f"model file {where} cannot be read: {err.strerror or err}"
+    if head != b"PK\x03\x04":  # torch.save writes a zip archive
+        why = "it is not a PyTorch archive at all"
+    elif type(exc).__name__ == "UnpicklingError":
+        why = "it holds Python objects besides tensors, which a model file never does (not loaded)"
+    else:
+        why = f"the archive does not read as one ({type(exc).__name__})"
+    return (f"{where} is not an owdl model file: {why}. Model files are written by `owdl model "
+            f"train` (or `owdl peer student --out`); `owdl model info FILE` checks one")
+
+
 def load_model_file(path: str | os.PathLike[str],
                     expect_kind: str | None = None) -> tuple[ModelMeta, dict[str, torch.Tensor]]:
     """Read a model file; raise :class:`ModelError` for anything that is not one of ours."""
@@ -147,8 +166,7 @@ def load_model_file(path: str | os.PathLike[str],
     except FileNotFoundError:
         raise ModelError(f"model file {p} does not exist") from None
     except Exception as exc:  # the restricted unpickler refuses anything but tensors/containers
-        raise ModelError(f"{p} is not a loadable model file: {type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
+        raise ModelError(_not_a_model_file(p, exc)) from None
     if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT:
         raise ModelError(f"{p} is not an owdl model file (expected format {MODEL_FORMAT!r})")
     if payload.get("version") != _VERSION:

@@ -49,3 +49,23 @@ def test_train_refuses_bad_input_with_one_line(tmp_path, capsys, argv, msg):
     assert main(["model", "train", *argv, "--out", str(tmp_path / "x.pt")]) == 2
     err = capsys.readouterr().err
     assert msg in err and "Traceback" not in err and not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.parametrize("content, why", [
+    (b"# owdl_mesh\n\nA robot that arrives somewhere new", "it is not a PyTorch archive at all"),
+    (None, "it holds Python objects besides tensors"),
+])
+def test_a_file_that_is_not_a_model_says_so_with_its_path(tmp_path, capsys, monkeypatch, content, why):
+    """`--model README.md` answered with PyTorch's advice to set weights_only=False (issue 25)."""
+    import torch
+
+    monkeypatch.chdir(tmp_path)
+    if content is None:
+        torch.save({"format": "owdl.model", "state": object}, tmp_path / "README.md")
+    else:
+        (tmp_path / "README.md").write_bytes(content)
+    assert main(["model", "info", "README.md"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"owdl: error [model]: README.md ({tmp_path / 'README.md'}) is not an owdl "
+                          f"model file: {why}"), err
+    assert "owdl model train" in err and "weights_only" not in err and len(err.splitlines()) == 1
