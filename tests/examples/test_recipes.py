@@ -11,9 +11,12 @@ What changes between the page and the run, and why (applied by :func:`adapt`, no
 - a mesh command that relies on multicast discovery (no ``-e``, no ``-c``) gets
   ``--no-multicast-scouting`` and ``-e`` for the endpoints the page's running peers listen
   on: tests never scout by multicast (STYLE.md), and other test runs share this host;
-- the quick world becomes the tiny one, with small widths and few epochs (``owdl model
-  train``, ``owdl peer student``, ``owdl demo``): the same commands in seconds, on the world
-  the tests have cached;
+- the quick world becomes the tiny one (``--world quick``, ``--preset quick``), with small
+  widths and few epochs (``owdl model train``, ``owdl peer student``, ``owdl demo``): the
+  same commands in seconds, on the world the tests have cached;
+- ``source .venv/bin/activate`` is not run in a shell of its own but puts the clone's
+  ``.venv/bin`` on the ``PATH`` of the page's later commands, as it would in the reader's
+  shell (a page starts without it: bare ``owdl`` runs only after the page says how);
 - ``bash setup.sh &&`` is dropped (the venv the tests run in is the one it made) and
   ``pip install`` installs into a temporary folder (``--target``, then ``PYTHONPATH``) rather
   than into that venv; the test suite itself (``python -m pytest``) and the bad-links
@@ -23,7 +26,15 @@ Long-running commands (``owdl peer teacher``, ``owdl router``, a student with ``
 ``--follow``) start in the background; the next command runs once they print their ready
 line. A peer that listens where a later command listens is stopped first (the page moves
 on), and every one is stopped (SIGTERM, exit 0) when the page ends. Any other command must
-exit 0.
+exit 0 without an ``owdl: error`` or a ``did not reach`` on its stderr.
+
+An exit code is not the promise, though: a student whose receipts an ACL dropped exits 0,
+and so does the audit that then labels every transfer "sent, not acknowledged". So after
+its commands each page's promises are checked (:data:`PROMISES`): the ledger pairs it
+creates reconcile with every transfer delivered on both sides and acknowledged, no
+student that was given ``--test`` left its stages unevaluated, and the folder (a git
+repository with the project's ``.gitignore``) has no untracked file — what a reader who
+runs the page from the repository root would find in ``git status``.
 """
 
 from __future__ import annotations
@@ -47,6 +58,15 @@ PAGES = ["README.md", "docs/deployment.md", "examples/two_terminals/README.md",
          "examples/questioner_plugin/README.md", "examples/multi_machine/README.md"]
 #: a page whose commands need another page's long-running peers first
 NEEDS = {"examples/questioner_plugin/README.md": "examples/two_terminals/README.md"}
+#: What each page promises beyond exit codes: (teacher ledger, student ledger, at least this
+#: many transfers delivered on both sides, receipts acknowledged).
+PROMISES: dict[str, list[tuple[str, str, int]]] = {
+    "docs/deployment.md": [("t1.ledger.db", "s1.ledger.db", 2),  # §1 and §2
+                           ("teacher-1.ledger.db", "student-a.ledger.db", 1)],  # §3, mTLS + ACL
+    "examples/two_terminals/README.md": [("runs/two_terminals/t1.db", "runs/two_terminals/s1.db", 1)],
+    "examples/questioner_plugin/README.md": [("runs/two_terminals/t1.db", "runs/two_terminals/s1.db", 2)],
+}
+ACTIVATE = "source .venv/bin/activate"
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -139,7 +159,7 @@ def adapt(cmd: str, page: Page) -> str | None:
     cmd = cmd.replace("0.0.0.0", "127.0.0.1")
     cmd = re.sub(r"\btcp/[a-z0-9-]+\.lab\b", "tcp/127.0.0.1", cmd)
     cmd = re.sub(r"\btls/[a-z0-9-]+\.lab\b", "tls/localhost", cmd)
-    cmd = cmd.replace("--world quick", "--world tiny")
+    cmd = cmd.replace("--world quick", "--world tiny").replace("--preset quick", "--preset tiny")
     if re.search(r"\bowdl model train\b", cmd) and "--hidden" not in cmd:
         cmd += " --hidden 64 --epochs 5"
     if re.search(r"\bowdl peer student\b", cmd) and "--epochs" not in cmd:
@@ -214,6 +234,10 @@ def _stop(item: Background) -> None:
 def run_page(page_name: str, page: Page) -> None:
     for block in blocks(page_name):
         for written in commands(block):
+            if written == ACTIVATE:
+                page.env["PATH"] = f"{page.cwd / '.venv' / 'bin'}{os.pathsep}{page.env['PATH']}"
+                page.ran.append(written)
+                continue
             cmd = adapt(written, page)
             if cmd is None:
                 continue
@@ -222,22 +246,58 @@ def run_page(page_name: str, page: Page) -> None:
             else:
                 r = subprocess.run(["bash", "-c", cmd], cwd=page.cwd, env=page.env, text=True,
                                    capture_output=True, timeout=240)
-                assert r.returncode == 0, (f"{page_name}: {written!r}\nran as {cmd!r}: exit "
-                                           f"{r.returncode}\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
+                said = f"{page_name}: {written!r}\nran as {cmd!r}: exit {r.returncode}\n" \
+                       f"{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+                assert r.returncode == 0, said
+                assert "owdl: error" not in r.stderr and "did not reach" not in r.stderr, said
+                if re.search(r"\bowdl peer student\b.* --test ", cmd):
+                    assert "not evaluated" not in r.stdout + r.stderr, said
             page.ran.append(written)
+
+
+def check_promises(page_name: str, page: Page) -> None:
+    """What ``page_name`` promises (:data:`PROMISES`), checked on what its commands left."""
+    for teacher, student, n in PROMISES.get(page_name, []):
+        r = subprocess.run([sys.executable, "-m", "owdl_mesh.cli.main", "audit", teacher, "--against",
+                            student, "--format", "json"], cwd=page.cwd, capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 0, f"{page_name}: audit {teacher} --against {student}: {r.stderr}"
+        rec = json.loads(r.stdout)["reconciliation"]
+        lost = {k: rec[k] for k in ("unacknowledged", "receipt_lost", "failed_only_teacher",
+                                    "failed_only_student") if rec[k]}
+        assert rec["ok"] and rec["matched"] >= n and not lost, (
+            f"{page_name}: {teacher} against {student}: {rec['matched']} of at least {n} "
+            f"transfers delivered and acknowledged on both sides; {lost or rec}")
+        for ledger in (teacher, student):  # and each one says so on its own
+            r = subprocess.run([sys.executable, "-m", "owdl_mesh.cli.main", "audit", ledger,
+                                "--transfers", "--format", "json"], cwd=page.cwd,
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0, r.stderr
+            rows = json.loads(r.stdout)["transfers"]
+            assert sum(t["status"] == "delivered" and t["samples"] > 0 for t in rows) >= n, rows
+    untracked = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"],
+                               cwd=page.cwd, capture_output=True, text=True, check=True).stdout
+    left = [line[3:] for line in untracked.splitlines()
+            if line[3:].split("/")[0] not in (".gitignore", ".venv", "examples")]
+    assert not left, f"{page_name}: run from the repository root, it leaves untracked files: {left}"
 
 
 @pytest.fixture
 def clone(tmp_path):
-    """A folder laid out like a fresh clone: examples/ and .venv as the repository's."""
+    """A folder laid out like a fresh clone: examples/ and .venv as the repository's, the
+    project's .gitignore in a git repository of its own, and no venv on PATH."""
     cwd = tmp_path / "clone"
     cwd.mkdir()
     (cwd / "examples").symlink_to(ROOT / "examples", target_is_directory=True)
-    (cwd / ".venv").symlink_to(Path(sys.executable).resolve().parents[1]
-                               if not (ROOT / ".venv").exists() else ROOT / ".venv",
-                               target_is_directory=True)
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
-    env.pop("PYTHONPATH", None)
+    venv = Path(sys.executable).parents[1] if not (ROOT / ".venv").exists() else ROOT / ".venv"
+    (cwd / ".venv").symlink_to(venv, target_is_directory=True)
+    (cwd / ".gitignore").write_text((ROOT / ".gitignore").read_text())
+    subprocess.run(["git", "init", "-q"], cwd=cwd, check=True)
+    bins = {str(venv / "bin"), str(Path(sys.executable).parent)}
+    path = os.pathsep.join(p for p in os.environ["PATH"].split(os.pathsep) if p not in bins)
+    env = {**os.environ, "PATH": path}
+    for name in ("PYTHONPATH", "VIRTUAL_ENV"):
+        env.pop(name, None)
     return Page(cwd=cwd, env=env)
 
 
@@ -254,10 +314,12 @@ def test_the_documented_commands_run_as_written(page_name, clone):
     finally:
         for item in reversed(clone.running):
             _stop(item)
+    check_promises(page_name, clone)
     if page_name == "docs/deployment.md":  # the mTLS pair ran too, with the shipped configs
         assert any("student.json5" in c and "peer student" in c for c in clone.ran), clone.ran
     if page_name == "examples/two_terminals/README.md":  # everything under the work dir
-        assert sorted(p.name for p in clone.cwd.iterdir()) == [".venv", "examples", "runs"]
+        assert sorted(p.name for p in clone.cwd.iterdir()) == [".git", ".gitignore", ".venv",
+                                                               "examples", "runs"]
         assert (clone.cwd / "runs" / "two_terminals" / "samples.owdl").is_file()
 
 
