@@ -10,7 +10,8 @@ numbers from :mod:`.aggregation` (mean ± std over students):
     top-1 per scheme by the stage that first brought the class, at
     :func:`~.aggregation.forgetting_t`.
 ``top1_vs_bytes.png``
-    top-1 against the reply bytes per transfer (log axis) with the run's codec.
+    top-1 (mean ± std) against the reply bytes per transfer (log axis) with the run's codec,
+    each point labelled with its T.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from owdl_mesh.experiment.aggregation import class_groups, forgetting_t, referen
 if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
     from owdl_mesh.experiment.results import ExperimentResults
 
-__all__ = ["plot"]
+__all__ = ["plot", "forgetting_figure", "top1_vs_bytes_figure"]
 
 
 def plot(res: ExperimentResults, out_dir: str | Path) -> list[Path]:
@@ -68,15 +69,27 @@ def _top1_vs_t(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -
 
 
 def _forgetting(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+    fig, ax = forgetting_figure(res, summ)
+    return _finish(fig, ax, path, grid_axis="y", legend=False)
+
+
+def forgetting_figure(res: ExperimentResults, summ: list[dict[str, Any]]) -> tuple[Any, Any]:
+    """``forgetting.png``'s figure and axes, not yet saved.
+
+    Every bar carries its value above it, so a class group a scheme forgot entirely (0 %)
+    still shows (a zero-height bar is otherwise invisible); the legend sits below the axes,
+    where it cannot cover a bar.
+    """
     import matplotlib.pyplot as plt
 
     last = res.stages
     t = forgetting_t(res)
     groups = class_groups(res)
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
     schemes = [s for s in res.config["schemes"]
                if any(r["scheme"] == s and r["T"] == t and r["stage"] == last for r in summ)]
     width = 0.8 / max(1, len(groups))
+    top = 0.0
     for gi, g in enumerate(groups):
         vals, errs = [], []
         for s in schemes:
@@ -84,36 +97,59 @@ def _forgetting(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) 
             vals.append(100 * (r[g + "_mean"] or 0.0))
             errs.append(100 * (r[g + "_std"] or 0.0))
         xs = np.arange(len(schemes)) + (gi - (len(groups) - 1) / 2) * width
-        ax.bar(xs, vals, width, yerr=errs, capsize=2, label=f"classes of stage {g[-1]}")
+        bars = ax.bar(xs, vals, width, yerr=errs, capsize=2, label=f"classes of stage {g[-1]}",
+                      edgecolor="black", linewidth=0.6)
+        ax.bar_label(bars, labels=[f"{v:.0f}" for v in vals], padding=2, fontsize=7)
+        top = max([top, *(v + e for v, e in zip(vals, errs))])
+    ax.set_ylim(0, max(10.0, top * 1.12 + 4))  # room for the value labels
     ax.set_xticks(np.arange(len(schemes)), schemes)
     ax.set_ylabel(f"top-1 at stage {last} (%)")
     ax.set_title(f"Forgetting: stage-{last} top-1 by the stage that brought the class (T = {t})", fontsize=10)
-    return _finish(fig, ax, path, grid_axis="y")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=max(1, len(groups)),
+              frameon=False)
+    return fig, ax
 
 
 def _top1_vs_bytes(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+    fig, ax = top1_vs_bytes_figure(res, summ)
+    return _finish(fig, ax, path)
+
+
+def top1_vs_bytes_figure(res: ExperimentResults, summ: list[dict[str, Any]]) -> tuple[Any, Any]:
+    """``top1_vs_bytes.png``'s figure and axes, not yet saved: top-1 mean ± std over the
+    students (error bars) against the mean reply bytes, each point labelled with its T."""
     import matplotlib.pyplot as plt
 
     last = res.stages
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    at: dict[tuple[float, int], None] = {}
     for scheme in res.config["schemes"]:
         rs = [r for r in summ if r["scheme"] == scheme and r["stage"] == last
               and r["top1_mean"] is not None and r["reply_bytes_mean"]]
         if rs:
-            ax.plot([r["reply_bytes_mean"] for r in rs], [100 * r["top1_mean"] for r in rs],
-                    marker="o", label=scheme)
+            xs, ys = [r["reply_bytes_mean"] for r in rs], [100 * r["top1_mean"] for r in rs]
+            ax.errorbar(xs, ys, yerr=[100 * (r["top1_std"] or 0.0) for r in rs], marker="o",
+                        capsize=3, label=scheme)
+            at.update({(round(x), r["T"]): None for x, r in zip(xs, rs)})
+    for x, t in at:  # schemes that send the same bytes at a T share one label, on the x axis
+        ax.annotate(f"T={t}", (x, 0), xycoords=("data", "axes fraction"), xytext=(0, 4),
+                    textcoords="offset points", ha="center", fontsize=7, color="dimgrey")
     ax.set_xscale("log")
+    ax.margins(x=0.08)
     ax.set_xlabel(f"reply bytes per transfer (codec {res.config.get('codec', 'plain')})")
     ax.set_ylabel(f"top-1 after stage {last} (%)")
-    return _finish(fig, ax, path)
+    ax.set_title(f"Top-1 vs bytes per transfer (mean ± std over {len(res.prepared)} students)")
+    return fig, ax
 
 
-def _finish(fig: Any, ax: Any, path: Path, grid_axis: str = "both") -> Path:
-    """The common tail of every plot: light grid, small legend, tight layout, PNG, close."""
+def _finish(fig: Any, ax: Any, path: Path, grid_axis: str = "both", legend: bool = True) -> Path:
+    """The common tail of every plot: light grid, small legend (unless the figure placed its
+    own), tight layout, PNG, close."""
     import matplotlib.pyplot as plt
 
     ax.grid(alpha=0.3, axis=grid_axis)
-    ax.legend(fontsize=8)
+    if legend:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

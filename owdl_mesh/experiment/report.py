@@ -37,7 +37,7 @@ from owdl_mesh.experiment.aggregation import (
 if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
     from owdl_mesh.experiment.results import ExperimentResults
 
-__all__ = ["TARGET_SCHEMES", "fmt_pct", "table", "forgetting_table", "claims", "claims_text",
+__all__ = ["TARGET_SCHEMES", "fmt_pct", "table", "forgetting_table", "claims", "claims_text", "smoke_run",
            "targets", "targets_text"]
 
 #: Data-free schemes the quality targets are judged for (issue 9), when run.
@@ -84,7 +84,11 @@ def table(res: ExperimentResults) -> str:
     out.append(forgetting_table(res))
     text = claims_text(res)
     if text:
-        out.append("paper's claims on this run:")
+        smaller = smoke_run(res)
+        out.append("paper's claims on this run:" if smaller is None else
+                   f"paper's claims on this run — {smaller}, so its numbers are not expected to "
+                   f"meet them; a claim that does not hold here says nothing about the paper "
+                   f"(the full `owdl experiment` is the run they are judged on, docs/results.md):")
         out.append(text)
     text = targets_text(res)
     if text:
@@ -92,6 +96,22 @@ def table(res: ExperimentResults) -> str:
         out.append(text)
     out.append(f"wall time: {res.wall_s:.1f} s")
     return "\n".join(out)
+
+
+def smoke_run(res: ExperimentResults) -> str | None:
+    """How this run is smaller than the full ``owdl experiment`` the claims are judged on
+    (another world, fewer students: ``--quick`` is both), or ``None`` when it is not."""
+    from owdl_mesh.experiment.config import ExperimentConfig
+
+    full = ExperimentConfig().to_dict()
+    world, students = res.config.get("world"), res.config.get("students")
+    why = []
+    if world is not None and world != full["world"]:
+        why.append("a smaller world" if world.get("views_per_class", 0) < full["world"]["views_per_class"]
+                   else "another world")
+    if students is not None and len(students) < len(full["students"]):
+        why.append(f"{len(students)} of the full run's {len(full['students'])} students")
+    return f"a smoke run ({', '.join(why)})" if why else None
 
 
 def _references_text(res: ExperimentResults) -> list[str]:

@@ -194,3 +194,48 @@ def test_targets_are_judged_by_fixed_rules(results):
     gap = got[">= replay at every T >= 2"]["numbers"]["T=3"]
     assert got[">= replay at every T >= 2"]["holds"] == (gap >= 0)
     assert "quality targets" in res.table()
+
+
+def test_plots_show_every_bar_keep_the_legend_off_them_and_title_the_bytes_plot(results, tmp_path):
+    """forgetting.png's legend covered a bar and a 0 % bar was invisible; top1_vs_bytes.png had
+    no title and no error bars (issue 25)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.container import BarContainer, ErrorbarContainer
+
+    from owdl_mesh.experiment.aggregation import summary
+    from owdl_mesh.experiment.plots import forgetting_figure, top1_vs_bytes_figure
+
+    # one scheme forgot the first stage's classes entirely: its bar is 0 %
+    rows = [dict(r, acc_s1=0.0) if r["scheme"] == "rr" else r for r in results.rows]
+    res = ExperimentResults(config=results.config, prepared=results.prepared, rows=rows, wall_s=0.0)
+    fig, ax = forgetting_figure(res, summary(res))
+    fig.canvas.draw()
+    bars = [b for c in ax.containers if isinstance(c, BarContainer) for b in c]
+    labels = [t.get_text() for t in ax.texts]
+    assert len(labels) == len(bars) and "0" in labels  # every bar says its value, zero too
+    legend = ax.get_legend().get_window_extent()
+    assert not any(b.get_window_extent().overlaps(legend) for b in bars)
+    assert legend.y1 <= ax.get_window_extent().y0  # below the axes, not over the bars
+    plt.close(fig)
+    fig, ax = top1_vs_bytes_figure(res, summary(res))
+    assert ax.get_title().startswith("Top-1 vs bytes per transfer (mean ± std over")
+    assert sum(isinstance(c, ErrorbarContainer) for c in ax.containers) == len(res.config["schemes"])
+    plt.close(fig)
+
+
+def test_a_smoke_run_says_the_claims_are_not_expected_to_hold(results):
+    """--quick printed "does not hold" lines without saying a quick run is not expected to
+    meet the paper's claims (issue 25)."""
+    from owdl_mesh.experiment.config import ExperimentConfig
+    from owdl_mesh.experiment.report import smoke_run
+
+    text = results.table()
+    assert "paper's claims on this run — a smoke run (a smaller world" in text
+    assert "its numbers are not expected to meet them" in text
+    full = ExperimentResults(config=ExperimentConfig().to_dict(), prepared=[], rows=[], wall_s=0.0)
+    assert smoke_run(full) is None
+    quick = ExperimentResults(config=ExperimentConfig.quick().to_dict(), prepared=[], rows=[], wall_s=0.0)
+    assert smoke_run(quick) == "a smoke run (a smaller world, 2 of the full run's 6 students)"
