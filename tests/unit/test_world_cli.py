@@ -82,3 +82,18 @@ def test_export_writes_a_sessions_views_as_the_students_test_file(cache, tmp_pat
                  "--out", str(tmp_path / "x.npz")]) == 2
     assert "has no views of class(es) [99]" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_the_readme_says_where_the_world_cache_goes_and_how_to_move_it(monkeypatch):
+    """The quick start built a 40 MB world somewhere it did not name (issue 25)."""
+    from pathlib import Path
+
+    from owdl_mesh.world.cache import default_cache_dir
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    quick_start = readme.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    monkeypatch.delenv("OWDL_CACHE")
+    default = "~/" + str(default_cache_dir().relative_to(Path.home())) + "/"
+    assert f"`{default}`" in quick_start
+    monkeypatch.setenv("OWDL_CACHE", "/data/owdl")
+    assert default_cache_dir() == Path("/data/owdl") and "`OWDL_CACHE=/data/owdl" in quick_start
