@@ -15,6 +15,12 @@ What it does (each step prints progress on stderr)::
                  ledger against the student's; print accuracy per stage and budget per teacher
 
 Everything lands in ``--workdir`` (default ``./runs/demo``, git-ignored): models, ledgers, checkpoints.
+
+Its figures are meant to be the README's on any machine: the demo and every peer it starts
+compute with pinned numerics (:data:`PINNED_NUMERICS`: one intra-op thread, MKL's
+conditional numerical reproducibility, ATen's baseline CPU kernels), because the thread
+count alone changed the trained weights' bits here (1 and 2 threads differ), and so the
+figures, between machines.
 """
 
 from __future__ import annotations
@@ -97,6 +103,24 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+#: The environment ``owdl demo`` runs itself and its peers under: results that do not depend
+#: on the machine's core count or vector unit. MKL_CBWR=COMPATIBLE makes MKL take the same
+#: code path on every x86-64 CPU; ATEN_CPU_CAPABILITY=default does the same for PyTorch's own
+#: kernels; one thread fixes the order of every reduction. (Measured: with them the weights
+#: of a trained robot model are bit-identical at 1 and 2 threads; without them, not.)
+PINNED_NUMERICS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                   "MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default"}
+
+
+def pin_numerics() -> None:
+    """Set :data:`PINNED_NUMERICS` for this process (before torch computes) and its children."""
+    os.environ.update(PINNED_NUMERICS)
+    if "torch" in sys.modules:  # imported already: its thread pool has read the old value
+        import torch
+
+        torch.set_num_threads(1)
 
 
 def _free_port() -> int:
@@ -212,6 +236,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     unsandboxed = args.unsandboxed
     check_args(args)
+    pin_numerics()  # the same figures on every machine (the README's); children inherit it
     if not unsandboxed:
         _require_sandbox()  # before anything is written or trained
     work = Path(args.workdir).resolve()

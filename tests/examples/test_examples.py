@@ -43,8 +43,8 @@ class _Teacher:
         self.proc.stdout.close()
 
 
-def _run(args, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([*OWDL, *args], capture_output=True, text=True, timeout=120, **kw)
+def _run(args, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([*OWDL, *args], capture_output=True, text=True, timeout=timeout, **kw)
 
 
 def test_two_terminals(tmp_path):
@@ -111,20 +111,49 @@ def test_questioner_plugin_by_entry_point(tmp_path):
     assert max(out["per_class"].values()) <= 3
 
 
+#: How far a figure the README quotes may be from a fresh run's. The demo pins its numerics
+#: (owdl_mesh.cli.demo.PINNED_NUMERICS), so on this machine a rerun is bit-identical; the
+#: tolerance is for other CPUs and torch builds, where that is designed but not measured.
+README_TOLERANCE = 0.02
+
+
+def readme_tiny_figures() -> tuple[float, int]:
+    """(final top-1, bytes per transfer) the README's table quotes for `owdl demo --world tiny`."""
+    readme = (ROOT / "README.md").read_text()
+    row = next(line for line in readme.splitlines() if line.startswith("| `owdl demo --world tiny` |"))
+    top1 = re.search(r"final top-1 (0\.\d+)", row)
+    compact = next(line for line in readme.splitlines()
+                   if line.startswith("| `owdl demo --world tiny --codec compact` |"))
+    plain = re.search(r"instead of ([\d,]+) B", compact)
+    assert top1 and plain, (row, compact)
+    return float(top1[1]), int(plain[1].replace(",", ""))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("codec", ["plain", "compact"])
 def test_demo_on_the_tiny_world(tmp_path, codec):
-    r = _run(["demo", "--world", "tiny", "--hidden", "64", "--epochs", "5", "--kd-epochs", "2",
-              "--classes", "4", "--questions", "2000", "--T", "5", "--workdir", str(tmp_path / "d"),
+    """plain: the README's own command, `owdl demo --world tiny`, from an empty cache as on a
+    fresh clone; its figures must be the README's (issue 25: they had drifted silently).
+    compact: small knobs, the codec's bytes."""
+    small = ["--hidden", "64", "--epochs", "5", "--kd-epochs", "2", "--classes", "4",
+             "--questions", "2000", "--T", "5"] if codec == "compact" else []
+    r = _run(["demo", "--world", "tiny", *small, "--workdir", str(tmp_path / "d"),
               "--codec", codec, "--format", "json"],
-             env={**os.environ, "OWDL_CACHE": str(tmp_path / "cache")})
+             env={**os.environ, "OWDL_CACHE": str(tmp_path / "cache")}, timeout=280)
     assert r.returncode == 0, r.stderr[-3000:]
     rep = json.loads(r.stdout)
     assert rep["sandboxed"]  # the demo never falls back to in-process questioners
     stages = rep["student"]["stages"]
     assert [s["teacher"] for s in stages] == ["teacher-1", "teacher-2", "teacher-3"]
     assert all(s["ok"] for s in stages), stages
-    assert all(0 < s["bought"] <= 5 * 16 for s in stages), stages  # T per predicted class
+    t = 5 if codec == "compact" else 10
+    assert all(0 < s["bought"] <= t * 16 for s in stages), stages  # T per predicted class
+    if codec == "plain":
+        top1, per_transfer = readme_tiny_figures()
+        assert abs(stages[-1]["top1"] - top1) <= README_TOLERANCE, (
+            f"README says `owdl demo --world tiny` ends at {top1}; this run: {stages[-1]['top1']:.3f}; "
+            f"update the README's figures (and say the machine) if the change is meant")
+        assert {a["bytes"] for a in rep["audit"].values()} == {per_transfer}, rep["audit"]
     for name, a in rep["audit"].items():
         assert a["verified"] and a["reconciled"] and a["transfers"] == 1, (name, a)
     assert rep["student_ledger_rows"] == 3
