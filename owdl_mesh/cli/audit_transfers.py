@@ -99,7 +99,7 @@ def print_transfers(report: dict[str, Any], fmt: str, out: TextIO | None = None)
     verdicts = any(r.get("verdict") for r in items)
     print(f"{'started (UTC)':<20} {'role':<7} {'peer':<14} {'questioner':<12} {'status':<14} "
           f"{'granted':>11} {'questions':>9} {'samples':>7} {'bytes':>9}  "
-          + ("verdict  " if verdicts else "") + "got / why", file=out)
+          + (f"{'verdict':<11} " if verdicts else "") + "got / why", file=out)
     for r in items:
         g = r["granted"]
         granted = f"{g['max_questions']}/{g['max_per_class']}" if g else "-"
@@ -113,7 +113,7 @@ def print_transfers(report: dict[str, Any], fmt: str, out: TextIO | None = None)
         print(printable(
             f"{r['started_utc']:<20} {r['role']:<7} {r['peer']:<14} {r['questioner']:<12} "
             f"{r['status']:<14} {granted:>11} {r['questions_used']:>9} {r['samples']:>7} "
-            f"{r['bytes']:>9}  " + (f"{r.get('verdict') or '-':<8} " if verdicts else "") + got),
+            f"{r['bytes']:>9}  " + (f"{r.get('verdict') or '-':<11} " if verdicts else "") + got),
             file=out)
     t = report["totals"]
     print(f"total: {t['transfers']} transfers ({t['delivered']} delivered, {t['unacknowledged']} "

@@ -127,11 +127,15 @@ def transfer_rows(ledger: Ledger, *, since: float | None = None, peer: str | Non
     first: dict[tuple[str, str], LedgerEntry] = {}
     last: dict[tuple[str, str], LedgerEntry] = {}
     count: dict[tuple[str, str], int] = {}
+    extra: dict[tuple[str, str], dict[str, Any]] = {}
     for e in ledger.entries():
         key = (e.role, e.transfer_id)
         first.setdefault(key, e)
         last[key] = e
         count[key] = count.get(key, 0) + 1
+        # a verdict is written as a follow-up row; the newest value of each field holds
+        extra.setdefault(key, {}).update({k: getattr(e, k) for k in OPTIONAL_FIELDS
+                                          if getattr(e, k, None) is not None})
     out = []
     for key, e in last.items():
         other = e.student_id if e.role == "teacher" else e.teacher_id
@@ -147,6 +151,6 @@ def transfer_rows(ledger: Ledger, *, since: float | None = None, peer: str | Non
             questions_used=e.questions_used, samples=e.samples, per_class=dict(e.per_class),
             bytes=e.bytes,
             error_code=e.error_code, error_message=e.error_message, rows=count[key],
-            extra={k: getattr(e, k) for k in OPTIONAL_FIELDS if hasattr(e, k)}))
+            extra=extra[key]))
     out.sort(key=lambda r: (r.started, r.transfer_id))
     return out

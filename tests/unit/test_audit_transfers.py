@@ -101,3 +101,28 @@ def test_since_forms():
     assert parse_since("2026-12-19T17:06:40") == T0
     assert parse_since("2026-12-19T18:06:40+01:00") == T0
     assert parse_since(str(T0)) == T0
+
+
+def test_a_students_verdicts_show_per_transfer(tmp_path, capsys):
+    """Ledger schema 3: the student's trust verdict, a follow-up row of the delivery, is listed."""
+    path = tmp_path / "s1.ledger.db"
+    with Ledger(path) as led:
+        for tid, t, verdict in (("a", T0, "down-weight"), ("b", T0 + 60, None)):
+            row = LedgerEntry(transfer_id=tid, role="student", robot_id="s1", teacher_id="t1",
+                              student_id="s1", questioner="lookalike", questioner_sha256="ab" * 32,
+                              outcome="delivered", requested=GRANT, granted=GRANT, time=t,
+                              questions_used=10_000, samples=30, per_class={3: 30}, bytes=900)
+            led.append(row)
+            if verdict:
+                led.append(row.judged(verdict, {"checks": ["agreement"]}))
+    with Ledger(path, readonly=True) as led:
+        rows = transfer_rows(led)
+    assert [(r.transfer_id, r.rows, r.extra.get("verdict")) for r in rows] == [("a", 2, "down-weight"),
+                                                                               ("b", 1, None)]
+    assert main(["audit", str(path), "--transfers"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "verdict" in lines[1] and " down-weight " in lines[2] and lines[3].split()[9] == "-"
+    assert main(["audit", str(path), "--transfers", "--format", "json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [t["verdict"] for t in doc["transfers"]] == ["down-weight", None]
+    assert doc["transfers"][0]["evidence"] == {"checks": ["agreement"]}
