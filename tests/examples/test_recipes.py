@@ -10,7 +10,7 @@ What changes between the page and the run, and why (applied by :func:`adapt`, no
   the "machines" are processes on one box;
 - a mesh command that relies on multicast discovery (no ``-e``, no ``-c``) gets
   ``--no-multicast-scouting`` and ``-e`` for the endpoints the page's running peers listen
-  on: tests never scout by multicast (STYLE.md), and other test runs share this host;
+  on: tests never scout by multicast, and other test runs share this host;
 - the quick world becomes the tiny one (``--world quick``, ``--preset quick``), with small
   widths and few epochs (``owdl model train``, ``owdl peer student``, ``owdl demo``): the
   same commands in seconds, on the world the tests have cached;
@@ -252,6 +252,9 @@ def run_page(page_name: str, page: Page) -> None:
                 assert "owdl: error" not in r.stderr and "did not reach" not in r.stderr, said
                 if re.search(r"\bowdl peer student\b.* --test ", cmd):
                     assert "not evaluated" not in r.stdout + r.stderr, said
+                if re.search(r"\bowdl demo\b", cmd):  # what the README shows it ends with
+                    assert r.stdout.count("verified+reconciled") == 3, said
+                    assert re.search(r"^3 +teacher-3 +0\.\d+ .* ok$", r.stdout, flags=re.M), said
             page.ran.append(written)
 
 
