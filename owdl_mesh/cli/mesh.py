@@ -15,6 +15,7 @@ import re
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -146,7 +147,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     x.add_argument("--param", action="append", metavar="NAME=VALUE", help="questioner parameter")
     x.add_argument("--codec", default="plain", help="sample-set codec of the reply (plain, compact, compact8)")
     x.add_argument("--out", help="write the sample set here (owdl sample-set bytes)")
-    x.add_argument("--ledger", help="append this transfer to a ledger (SQLite)")
+    x.add_argument("--ledger", help="the buyer's ledger this transfer is appended to (SQLite; "
+                   "default: <robot>.ledger.db in the cwd, as for owdl peer student)")
     x.add_argument("--timeout", type=float, default=30.0,
                    help="seconds the transfer may take end to end beyond its wall-time budget (default 30)")
     x.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the teacher")
@@ -154,7 +156,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     x.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     add_zenoh_arguments(x)
-    x.set_defaults(func=leaves_no_empty_ledger(cmd_transfer, default=False))
+    x.set_defaults(func=leaves_no_empty_ledger(cmd_transfer))
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -182,7 +184,8 @@ def leaves_no_empty_ledger(cmd: Callable[[argparse.Namespace], int], *,
     """A command that fails before it recorded anything leaves no ledger file behind.
 
     Wraps a command handler whose ledger is ``--ledger`` (or, with ``default``,
-    ``<robot>.ledger.db``; ``owdl transfer`` keeps one only when asked). When the handler
+    ``<robot>.ledger.db``: every command that buys keeps the buyer's ledger, so an audit of
+    the teacher's against it agrees). When the handler
     raises (a port in use, an unreachable teacher, a bad flag found late, Ctrl-C), its
     ledger file did not exist before it started and it holds no row, the file (with its
     ``-wal``/``-shm``) is removed. A ledger with rows, or one that was there already, is
@@ -217,6 +220,39 @@ def _remove_if_empty(path: Path) -> None:
     if empty:
         for extra in ("", "-wal", "-shm"):
             Path(f"{path}{extra}").unlink(missing_ok=True)
+
+
+def wait_for_teachers(disc: Any, fleet: str, wait: float, robots: list[str] | None = None,
+                      count: int = 1) -> frozenset[str]:
+    """Wait up to ``wait`` s for ``robots`` (or ``count`` robots) to be alive, saying so.
+
+    It says at once what it waits for (whose liveliness token, in which fleet, how long,
+    which flag changes it) and counts down on stderr while it waits (every 10 s, more often
+    for short waits): a student pinned to a teacher that is not there used to be silent for
+    the whole ``--wait``. Raises :class:`~owdl_mesh.errors.PeerUnavailable` at the end,
+    naming what is missing, as :meth:`Discovery.wait_for` does.
+    """
+    from owdl_mesh.errors import PeerUnavailable
+
+    what = (f"teacher{'s' if len(robots) > 1 else ''} {', '.join(robots)}" if robots
+            else f"{count} teacher{'s' if count != 1 else ''}")
+    _log(f"owdl: waiting up to {wait:g} s for {what} in fleet {fleet!r} (their liveliness "
+         f"tokens on owdl/{fleet}/*/alive; --wait sets how long)")
+    deadline = time.monotonic() + wait
+    step = min(10.0, max(1.0, wait / 3))
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            return frozenset(disc.wait_for(robots or (), count=count, timeout=max(0.0, min(step, left))))
+        except PeerUnavailable:
+            left = deadline - time.monotonic()
+            alive = sorted(disc.alive)
+            if left <= 0.05:
+                missing = sorted(set(robots) - set(alive)) if robots else f"{count - len(alive)} more"
+                raise PeerUnavailable(f"no liveliness token from {missing} in fleet {fleet!r} "
+                                      f"within {wait:g} s (alive: {alive})") from None
+            _log(f"owdl: still waiting for {what}: {left:.0f} s left (alive now: "
+                 f"{', '.join(alive) or 'none'})")
 
 
 def open_cli_session(options: Any) -> Any:
@@ -628,10 +664,10 @@ def cmd_student(args: argparse.Namespace) -> int:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
             if args.teachers:
                 order = [t for t in args.teachers.split(",") if t]
-                disc.wait_for(order, timeout=args.wait)
+                wait_for_teachers(disc, args.fleet, args.wait, order)
                 _log(f"owdl: student {args.robot} meets the pinned teachers {', '.join(order)}")
             else:
-                alive = sorted((disc.wait_for(count=args.discover, timeout=args.wait)
+                alive = sorted((wait_for_teachers(disc, args.fleet, args.wait, count=args.discover)
                                 if args.discover > 0 else disc.alive) - excluded)
                 order = _choose(session, args, alive, student.meta.classes, candidates)
             links = [ZenohTeacher(session, args.fleet, t, requester=args.robot,
@@ -652,10 +688,17 @@ def cmd_student(args: argparse.Namespace) -> int:
                 elif ev.name == "transfer_failed" and ev.data.get("code") == "trust.feature_space":
                     _log(printable(f"[stage {ev.stage}]   refused [trust.feature_space]: "
                                    f"{ev.data.get('message')}"))
+                elif ev.name == "transfer" and ev.data.get("from_inbox"):
+                    _log(f"[stage {ev.stage}]   kept delivery: {ev.data.get('samples')} samples "
+                         f"received before the last run ended; learned from kept samples, "
+                         f"nothing bought")
                 elif ev.name == "transfer":
+                    # a failure says why, as `owdl transfer` does (the questioner's exception
+                    # and its line, e.g. "raised NameError … remote:s9:16 in run")
                     _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
                          f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
-                         f"{'' if ev.data.get('ok') else ' FAILED ' + str(ev.data.get('error_code'))}")
+                         + ("" if ev.data.get("ok") else f" FAILED [{ev.data.get('error_code')}]: "
+                            f"{ev.data.get('error_message')}"))
                 elif ev.name == "judge":
                     w = f" {ev.data['weight']:.2f}" if ev.data["verdict"] == "down-weight" else ""
                     _log(printable(f"[stage {ev.stage}]   verdict on {ev.data['teacher']}: "
@@ -744,7 +787,10 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
            "stage0": None if stage0 is None else stage0.top1,
            "stages": [{"stage": r.stage, "teacher": r.teacher, "ok": r.ok,
                        "error_code": r.error_code, "top1": None if r.evaluation is None else r.evaluation.top1,
-                       "bought": r.bought, "self_replay": r.self_replay,
+                       "error_message": r.error_message,
+                       "bought": 0 if r.transfer.get("from_inbox") else r.bought,
+                       "learned_from_kept": r.bought if r.transfer.get("from_inbox") else 0,
+                       "self_replay": r.self_replay,
                        "questions": r.questions_used, "bytes": r.reply_bytes,
                        "checkpoint": r.checkpoint, "model": saved.get(r.stage),
                        "wall_s": round(r.wall_s, 3), "verdict": r.verdict,
@@ -762,9 +808,13 @@ def _report_student(args: argparse.Namespace, stage0: Any, reports: list[Any],
             v = st["verdict"]
             judged = "" if v is None else f", verdict {v['verdict']}" + (
                 f" {v['weight']:.2f}" if v["verdict"] == "down-weight" else "")
+            got = (f"learned from {st['learned_from_kept']} kept samples; nothing bought"
+                   if st["learned_from_kept"] else f"{st['bought']} samples bought, {st['bytes']} B")
             print(printable(f"stage {st['stage']} ({st['teacher']}): "
                             f"{'ok' if st['ok'] else st['error_code']}, top-1 {acc(st['top1'])}, "
-                            f"{st['bought']} samples bought, {st['bytes']} B{judged}{kept}"))
+                            f"{got}{judged}{kept}"))
+            if not st["ok"] and st["error_message"]:
+                print(printable("  " + st["error_message"].replace("\n", "\n  ")))
     unrecorded = [st for st in out["stages"] if st["ledger_error"]]
     for st in unrecorded:
         _log(f"owdl: error [ledger]: stage {st['stage']} ({st['teacher']}) is not in the "
@@ -851,11 +901,13 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         if not eq:
             raise ConfigError(f"--param takes NAME=VALUE (got {item!r})")
         params[name] = _scalar(value)
-    ledger = Ledger(args.ledger) if args.ledger else None
+    # the buyer's own record, by default as for `owdl peer student`: without it the teacher's
+    # delivered rows had no counterpart and `owdl audit --against` said DISAGREE
+    ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
     session = open_cli_session(ZenohOptions.from_args(args))
     try:
         with Discovery(session, args.fleet) as disc:
-            disc.wait_for([args.teacher], timeout=args.wait)
+            wait_for_teachers(disc, args.fleet, args.wait, [args.teacher])
         link = ZenohTeacher(session, args.fleet, args.teacher, requester=args.robot,
                             timeout=args.timeout, ledger=ledger, retry=_retry(args))
         kind = args.kind or pick_kind(link.card(), program)
@@ -866,8 +918,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
                                codec=args.codec)
     finally:
         close_session(session)
-        if ledger is not None:
-            ledger.close()
+        ledger.close()
     summary = result.summary()
     summary["transfer_id"] = result.extra.get("transfer_id")
     summary["ledger_error"] = result.extra.get("ledger_error")

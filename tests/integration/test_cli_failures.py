@@ -5,6 +5,8 @@ Real processes in a temporary working directory, real sockets on 127.0.0.1.
 
 from __future__ import annotations
 
+import json
+import re
 import socket
 import subprocess
 import sys
@@ -91,7 +93,7 @@ def test_zenoh_messages_lose_their_rust_source_paths():
     assert zenoh_message(other) == "cannot open zenoh session: Invalid endpoint"
 
 
-def test_transfer_out_makes_its_folder(tmp_path):
+def test_transfer_out_makes_its_folder_and_keeps_the_buyers_ledger(tmp_path):
     """The two-terminal recipe writes under runs/two_terminals/: --out made no folder."""
     from mesh_peers import FLEET, TeacherProcess, endpoint
 
@@ -100,5 +102,26 @@ def test_transfer_out_makes_its_folder(tmp_path):
         r = _owdl(["transfer", "--from", "t1", "--fleet", FLEET, "--robot", "s1", "--questioner", "rr",
                    "--max-per-class", "2", "--max-questions", "200", "--out", "runs/x/samples.owdl",
                    "-e", endpoint(port), "--no-multicast-scouting"], tmp_path)
-    assert r.returncode == 0, r.stderr
+        assert r.returncode == 0, r.stderr
+        audit = _owdl(["audit", "t1.db", "--against", "s1.ledger.db", "--format", "json"], tmp_path)
     assert (tmp_path / "runs" / "x" / "samples.owdl").stat().st_size > 0
+    # a command that buys keeps the buyer's ledger by default, so the teacher's audit agrees
+    # (without it: "DISAGREE — delivered only on the teacher", exit 2)
+    assert audit.returncode == 0, audit.stdout + audit.stderr
+    rec = json.loads(audit.stdout)["reconciliation"]
+    assert (rec["ok"], rec["matched"], rec["unacknowledged"]) == (True, 1, [])
+
+
+def test_a_student_waiting_for_a_teacher_says_for_whom_at_once_and_counts_down(tmp_path):
+    """`--teachers nobody` was silent for the whole --wait (60 s) before it said no token came."""
+    ep = ["-e", f"tcp/127.0.0.1:{free_port()}", "--no-multicast-scouting"]
+    st = _owdl(["peer", "student", "--robot", "s1", "--fleet", "lab", "--model",
+                str(_model(tmp_path / "s.pt")), "--teachers", "nobody", "--wait", "3", *ep], tmp_path)
+    lines = [ln for ln in st.stderr.splitlines() if ln.startswith("owdl: ") and "view" not in ln]
+    assert st.returncode == 2, st.stderr
+    assert lines[0] == ("owdl: waiting up to 3 s for teacher nobody in fleet 'lab' (their liveliness "
+                        "tokens on owdl/lab/*/alive; --wait sets how long)"), st.stderr
+    assert any(re.fullmatch(r"owdl: still waiting for teacher nobody: [12] s left \(alive now: none\)", ln)
+               for ln in lines), st.stderr
+    assert lines[-1] == ("owdl: error [mesh.unavailable]: no liveliness token from ['nobody'] in "
+                         "fleet 'lab' within 3 s (alive: [])"), st.stderr
