@@ -13,7 +13,9 @@ Tree (code in brackets)::
     ├── DataError                     [data]              input data is not what it must be
     │   ├── LabelMapError             [data.label_map]    wrong dtype/shape/unknown label ids
     │   ├── WorldError                [data.world]        world build/cache problems
-    │   └── NCLTError                 [data.nclt]         NCLT-format reader problems
+    │   ├── NCLTError                 [data.nclt]         NCLT-format reader problems
+    │   └── ImageError                [data.image]        an image is unreadable or not RGB uint8
+    ├── SegmenterError                [segmenter]         cannot load a segmenter, or it broke its contract
     ├── ModelError                    [model]             model file/shape/metadata problems
     ├── WireError                     [wire]              a payload cannot be decoded
     │   ├── DecodeError               [wire.decode]       malformed msgpack/envelope/array
@@ -51,6 +53,7 @@ from typing import Any
 
 __all__ = [
     "OwdlError", "ConfigError", "DataError", "LabelMapError", "WorldError", "NCLTError",
+    "ImageError", "SegmenterError",
     "ModelError", "WireError", "DecodeError", "OversizeError", "VersionError",
     "BudgetError", "BudgetRefused", "BudgetExceeded",
     "QuestionerError", "QuestionerLoadError", "QuestionerCheckError", "KindUnavailable",
@@ -111,6 +114,14 @@ class WorldError(DataError):
 
 class NCLTError(DataError):
     code = "data.nclt"
+
+
+class ImageError(DataError):
+    code = "data.image"
+
+
+class SegmenterError(OwdlError):
+    code = "segmenter"
 
 
 class ModelError(OwdlError):

@@ -257,6 +257,19 @@ class World:
             self._campus = Campus(self.config)
         return render_view(self.config, session, c, v, self._campus)[0]
 
+    def image(self, session: str, index: int, style: str = "textured") -> np.ndarray:
+        """The camera image ``(H, W, 3)`` uint8 of view ``index`` of a synthetic session.
+
+        Drawn from :meth:`label_map` by :func:`owdl_mesh.world.images.render_images`
+        (``style`` ``textured`` or ``flat``); deterministic from the world's seeds.
+        """
+        from owdl_mesh.world.images import image_rng, render_images
+
+        lm = self.label_map(session, index)
+        c, v = divmod(int(index), self.config.views_in(session))
+        return render_images(lm[None], seed=self.config.seed, session=session,
+                             rngs=[image_rng(self.config.seed, session, c, v)], style=style)[0]  # type: ignore[arg-type]
+
     def gcn(self) -> GCN:
         """The frozen embedding GCN (imports torch)."""
         import torch
