@@ -32,6 +32,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     b = wsub.add_parser("build", help="render views, build scene graphs, train the embedding GCN, cache",
                         description="Build the world (or load it if it is cached already).")
     _selection(b)
+    b.add_argument("--segmenter", metavar="NAME|FILE",
+                   help="with --nclt: segment the camera images under ROOT/images/<date>/[lb3/]<camera>/ "
+                   "with this segmenter (palette, segformer[:MODEL], a file, module:attr or entry point) "
+                   "and cache the label maps, instead of reading ROOT/labels/")
     b.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.add_argument("--format", choices=("text", "json"), default="text",
@@ -84,8 +88,13 @@ def _open(args: argparse.Namespace, build: bool, workers: int | None = None, pro
     if args.nclt:
         from owdl_mesh.world.nclt import NCLTConfig, load_nclt
 
+        labels = _segment_nclt(args, progress) if getattr(args, "segmenter", None) else None
         return load_nclt(args.nclt, NCLTConfig(camera=args.camera), cache_dir=args.cache_dir,
-                         progress=progress)
+                         progress=progress, labels_dir=labels)
+    if getattr(args, "segmenter", None):
+        from owdl_mesh.errors import ConfigError
+
+        raise ConfigError("--segmenter goes with --nclt ROOT (the synthetic world draws its own label maps)")
     from owdl_mesh.world import cached_world, load_world
 
     cfg = _config(args)
@@ -95,6 +104,29 @@ def _open(args: argparse.Namespace, build: bool, workers: int | None = None, pro
     if w is None:
         raise WorldError(_not_built(args, cfg))
     return w
+
+
+def _segment_nclt(args: argparse.Namespace, progress: bool) -> Any:
+    """Segment the NCLT camera images into the label-map cache; the folder load_nclt reads."""
+    from pathlib import Path
+
+    from owdl_mesh.errors import NCLTError
+    from owdl_mesh.perception.segment import load_segmenter
+    from owdl_mesh.world.cache import cache_root
+    from owdl_mesh.world.nclt import discover_sessions
+    from owdl_mesh.world.nclt_images import segment_nclt_images
+
+    root = Path(args.nclt).expanduser()
+    if not root.is_dir():
+        raise NCLTError(f"NCLT root {root} is not a directory")
+    sessions = discover_sessions(root)
+    if not sessions:
+        raise NCLTError(f"no groundtruth_<date>.csv under {root} or {root / 'ground_truth'}")
+    segmenter = load_segmenter(args.segmenter)
+    report = segment_nclt_images(root, segmenter, sessions, camera=args.camera,
+                                 cache_dir=cache_root(args.cache_dir), progress=progress)
+    print(f"owdl: {report.summary()}", file=sys.stderr, flush=True)
+    return report.labels_dir
 
 
 def _build_command(args: argparse.Namespace) -> str:

@@ -86,8 +86,8 @@ TRAIN_ID_OF_CATEGORY: dict[str, int] = {
     "sky": 10, "tree": 8, "building": 2, "pole": 5, "road": 0, "sign": 7, "others": 13,
 }
 _CATEGORY_LUT = np.full(256, VOID, dtype=np.uint8)
-for _ci, _name in enumerate(CATEGORIES):
-    _CATEGORY_LUT[_ci] = TRAIN_ID_OF_CATEGORY[_name]
+for _ci, _cat in enumerate(CATEGORIES):
+    _CATEGORY_LUT[_ci] = TRAIN_ID_OF_CATEGORY[_cat]
 
 _VALID = {"train_ids": np.zeros(256, dtype=bool), "categories": np.zeros(256, dtype=bool)}
 _VALID["train_ids"][list(TRAIN_IDS)] = True
@@ -178,7 +178,8 @@ def segment(segmenter: Segmenter, images: np.ndarray) -> np.ndarray:
             raise SegmenterError(f"segmenter {_name(segmenter)} failed: {type(exc).__name__}: {exc}") from exc
         out[s:s + step] = _checked(segmenter, got, part.shape[:3], kind)
     if kind == "categories":
-        out = _CATEGORY_LUT[out]
+        mapped: np.ndarray = _CATEGORY_LUT[out]
+        return mapped
     return out
 
 
@@ -207,7 +208,8 @@ def _checked(segmenter: object, got: Any, shape: tuple[int, ...], kind: str) -> 
         want = "trainIds 0..18" if kind == "train_ids" else "categories 0..6"
         raise SegmenterError(f"segmenter {_name(segmenter)} returned labels {bad[:8].tolist()} "
                              f"(expected {want} or 255)")
-    return got
+    labels: np.ndarray = got
+    return labels
 
 
 # ---------------------------------------------------------------------------------------
@@ -365,8 +367,9 @@ class SegFormerSegmenter(TorchSegmenter):
         import torch
         from transformers import SegformerConfig, SegformerForSemanticSegmentation
 
-        cfg = SegformerConfig(num_labels=19, id2label={i: TRAIN_IDS[i] for i in range(19)},
-                              label2id={TRAIN_IDS[i]: i for i in range(19)}, **config)
+        settings: dict[str, Any] = {"num_labels": 19, "id2label": {i: TRAIN_IDS[i] for i in range(19)},
+                                    "label2id": {TRAIN_IDS[i]: i for i in range(19)}, **config}
+        cfg = SegformerConfig(**settings)
         torch.manual_seed(seed)
         net = SegformerForSemanticSegmentation(cfg)
         return TorchSegmenter(net, name="segformer:random", identity=f"segformer:random:{seed}",

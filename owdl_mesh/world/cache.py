@@ -267,8 +267,9 @@ class World:
 
         lm = self.label_map(session, index)
         c, v = divmod(int(index), self.config.views_in(session))
-        return render_images(lm[None], seed=self.config.seed, session=session,
+        image: np.ndarray = render_images(lm[None], seed=self.config.seed, session=session,
                              rngs=[image_rng(self.config.seed, session, c, v)], style=style)[0]  # type: ignore[arg-type]
+        return image
 
     def gcn(self) -> GCN:
         """The frozen embedding GCN (imports torch)."""

@@ -52,7 +52,7 @@ from owdl_mesh.world.sessions import EMBEDDING_SESSION, TEST_SESSION, TRAINING_S
 if TYPE_CHECKING:
     from owdl_mesh.world.cache import World
 
-__all__ = ["NCLTConfig", "load_nclt", "read_groundtruth", "match_utimes"]
+__all__ = ["NCLTConfig", "load_nclt", "read_groundtruth", "match_utimes", "discover_sessions"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -176,7 +176,8 @@ def _read_png(path: Path) -> np.ndarray:
         raise LabelMapError(f"{path}: {exc}") from None
 
 
-def _discover_sessions(root: Path) -> list[str]:
+def discover_sessions(root: Path) -> list[str]:
+    """The dates that have a ground-truth file under ``root`` (or ``root/ground_truth``), sorted."""
     found = set()
     for d in (root / "ground_truth", root):
         if d.is_dir():
@@ -185,14 +186,14 @@ def _discover_sessions(root: Path) -> list[str]:
     return sorted(found)
 
 
-def _fingerprint(root: Path, sessions: list[str], camera: str) -> str:
+def _fingerprint(root: Path, sessions: list[str], camera: str, labels: Path) -> str:
     h = hashlib.sha256()
     for s in sessions:
         gt = _gt_path(root, s)
         if gt is not None:
             st = gt.stat()
             h.update(f"{gt}:{st.st_size}:{st.st_mtime_ns}".encode())
-        d = root / "labels" / s / camera
+        d = labels / s / camera
         if d.is_dir():
             for p in sorted(d.iterdir()):
                 st = p.stat()
@@ -201,8 +202,13 @@ def _fingerprint(root: Path, sessions: list[str], camera: str) -> str:
 
 
 def load_nclt(root: str | Path, config: NCLTConfig | None = None,
-              cache_dir: str | Path | None = None, progress: bool = True) -> World:
+              cache_dir: str | Path | None = None, progress: bool = True,
+              labels_dir: str | Path | None = None) -> World:
     """A :class:`~owdl_mesh.world.World` from NCLT-format data under ``root``.
+
+    ``labels_dir`` is where the ``<date>/<camera>/<utime>.png`` label maps are (default
+    ``root/labels``; :func:`owdl_mesh.world.nclt_images.segment_nclt_images` makes one from
+    the camera images).
 
     Builds (scene graphs, embedding GCN on ``config.embedding_session``, features) on first
     use and caches the result under ``cache_dir`` keyed by the settings and the files' names,
@@ -222,18 +228,22 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
     rt = Path(root).expanduser()
     if not rt.is_dir():
         raise NCLTError(f"NCLT root {rt} is not a directory")
-    sessions = list(cfg.sessions) if cfg.sessions is not None else _discover_sessions(rt)
+    labels = Path(labels_dir).expanduser() if labels_dir is not None else rt / "labels"
+    sessions = list(cfg.sessions) if cfg.sessions is not None else discover_sessions(rt)
     if not sessions:
         raise NCLTError(f"no groundtruth_<date>.csv under {rt} or {rt / 'ground_truth'}")
     for s in sessions:
         if _gt_path(rt, s) is None:
             raise NCLTError(f"session {s}: missing {rt / 'ground_truth' / f'groundtruth_{s}.csv'}")
-        if not (rt / "labels" / s / cfg.camera).is_dir():
-            raise NCLTError(f"session {s}: missing label-map folder {rt / 'labels' / s / cfg.camera}")
+        if not (labels / s / cfg.camera).is_dir():
+            raise NCLTError(f"session {s}: missing label-map folder {labels / s / cfg.camera}")
     if cfg.embedding_session not in sessions:
         raise NCLTError(f"the embedding session {cfg.embedding_session} is not among {sessions}")
-    key_blob = json.dumps({"format": FORMAT_VERSION, "nclt": cfg.to_dict(), "root": str(rt.resolve()),
-                           "files": _fingerprint(rt, sessions, cfg.camera)}, sort_keys=True)
+    blob: dict[str, Any] = {"format": FORMAT_VERSION, "nclt": cfg.to_dict(), "root": str(rt.resolve()),
+                            "files": _fingerprint(rt, sessions, cfg.camera, labels)}
+    if labels_dir is not None:  # keys of worlds read from root/labels stay what they were
+        blob["labels"] = str(labels.resolve())
+    key_blob = json.dumps(blob, sort_keys=True)
     key = hashlib.sha256(key_blob.encode()).hexdigest()[:16]
     croot = cache_root(cache_dir)
     final = croot / f"nclt-{key}"
@@ -241,7 +251,7 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
         croot.mkdir(parents=True, exist_ok=True)
         tmp = croot / f".nclt-{key}.tmp-{os.getpid()}-{time.time_ns()}"
         try:
-            _build(rt, cfg, sessions, tmp, key, progress)
+            _build(rt, cfg, sessions, tmp, key, progress, labels)
             publish_dir(tmp, final)
         finally:
             if tmp.exists():
@@ -250,7 +260,7 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
 
 
 def _build(root: Path, cfg: NCLTConfig, sessions: list[str], out: Path, key: str,
-           progress: bool) -> None:
+           progress: bool, labels: Path) -> None:
     from tqdm import tqdm
 
     from owdl_mesh.world.build import train_embedding
@@ -264,7 +274,7 @@ def _build(root: Path, cfg: NCLTConfig, sessions: list[str], out: Path, key: str
         if gt is None:  # load_nclt checked it; the file went away since
             raise NCLTError(f"session {s}: missing {root / 'ground_truth' / f'groundtruth_{s}.csv'}")
         gt_u, gt_pose, skips = read_groundtruth(gt)
-        folder = root / "labels" / s / cfg.camera
+        folder = labels / s / cfg.camera
         files, utimes, other = [], [], 0
         for p in sorted(folder.iterdir()):
             if p.suffix.lower() == ".png" and p.stem.isdigit():
