@@ -49,6 +49,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     i.add_argument("--format", choices=("text", "json"), default="text",
                    help="text for people, json for scripts")
     i.set_defaults(func=_info)
+    from owdl_mesh.cli.world_show import add_show
+
+    add_show(wsub)
 
     def usage(args: argparse.Namespace) -> int:
         p.print_help(sys.stderr)

@@ -79,13 +79,23 @@ class FrontEnd:
     def from_label_maps(self, label_maps: np.ndarray,
                         seconds: dict[str, float] | None = None) -> FrontEndOutput:
         """The stages after segmentation, for label maps ``(B, H, W)`` of trainIds."""
+        import torch
+
         from owdl_mesh.perception.gcn import predict_probs
 
         sec = dict(seconds or {})
         t0 = time.perf_counter()
         graphs = build_scene_graphs(label_maps)
         t1 = time.perf_counter()
-        probs = predict_probs(self.gcn, graphs)
+        # One thread: a scene graph has tens of nodes, and at that size a thread pool's
+        # hand-offs cost more than the arithmetic (one graph: 0.9 ms on one thread, about
+        # 100 ms on two of a busy 2-core box). The world's own features are made this way too.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            probs = predict_probs(self.gcn, graphs)
+        finally:
+            torch.set_num_threads(threads)
         t2 = time.perf_counter()
         x = khot_rrf(probs, self.k) if len(probs) else np.zeros_like(probs)
         t3 = time.perf_counter()

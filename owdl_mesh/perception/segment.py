@@ -29,11 +29,13 @@ Built-ins (:func:`load_segmenter` names)
 ``palette``
     Nearest colour of the Cityscapes palette (:data:`PALETTE`). Exact on images drawn in
     flat palette colours (the synthetic world's ``flat`` style); a baseline, not a model.
-``segformer[:MODEL]``
+``segformer[:MODEL][@WxH]``
     SegFormer through Hugging Face ``transformers`` (``pip install -e '.[images]'``);
     ``MODEL`` is a hub id or a local directory, default :data:`SEGFORMER_DEFAULT`
     (SegFormer-B0 fine-tuned on Cityscapes, 3.7 M parameters). The weights come by the
-    library's own download on first use, or from the local directory.
+    library's own download on first use, or from the local directory. ``@WxH`` resizes
+    images to ``W×H`` before the network (e.g. ``segformer@320x240``: about four times
+    faster than 640×480 on a CPU); label maps come back at the image's own size.
 
 A custom segmenter plugs in the way questioners do: a ``.py`` file, ``module:attr``, or an
 entry point of group :data:`ENTRY_POINT_GROUP`. The object found is a :class:`Segmenter`
@@ -263,22 +265,32 @@ class TorchSegmenter:
     module: the network; put in eval mode here.
     name, identity: see :class:`Segmenter`.
     input_size: ``(width, height)`` to resize images to before the network, or None.
+    upsample: ``"logits"`` resizes the logits to the image (bilinear) before ``argmax``, as
+        the networks' own post-processing does; ``"labels"`` takes ``argmax`` at the
+        network's output size and resizes the labels (nearest): C times less to resize, and
+        region boundaries a few pixels coarser (the scene graph's 3×3 bearings and size
+        classes hardly notice).
     threads: torch intra-op threads while it runs (None: leave torch's setting).
     """
 
     def __init__(self, module: torch.nn.Module, *, name: str, identity: str,
                  outputs: Literal["train_ids", "categories"] = "train_ids",
                  input_size: tuple[int, int] | None = None, batch_size: int = 4,
-                 threads: int | None = None, device: str = "cpu") -> None:
+                 threads: int | None = None, device: str = "cpu",
+                 upsample: Literal["logits", "labels"] = "logits") -> None:
+        if upsample not in ("logits", "labels"):
+            raise SegmenterError(f"upsample must be 'logits' or 'labels' (got {upsample!r})")
         self.module = module.eval().to(device)
         self.name, self.identity, self.outputs = name, identity, outputs
+        self.upsample = upsample
         self.input_size = input_size
         self.batch_size = batch_size
         self.threads = threads
         self.device = device
 
-    def logits(self, images: np.ndarray) -> torch.Tensor:
-        """Logits at the image size, ``(B, C, H, W)`` float32 (no grad)."""
+    def logits(self, images: np.ndarray, *, resize: bool = True) -> torch.Tensor:
+        """Logits ``(B, C, H, W)`` float32 at the image size (``resize``) or as the network
+        gives them (no grad)."""
         import torch
         import torch.nn.functional as F
 
@@ -294,7 +306,7 @@ class TorchSegmenter:
         with torch.inference_mode():
             y = self.module(x)
             y = getattr(y, "logits", y)
-            if tuple(y.shape[-2:]) != (h, w):
+            if resize and tuple(y.shape[-2:]) != (h, w):
                 y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
         out: torch.Tensor = y.float()
         return out
@@ -306,11 +318,16 @@ class TorchSegmenter:
         if self.threads is not None:
             torch.set_num_threads(self.threads)
         try:
-            lab = self.logits(images).argmax(dim=1)
+            lab = self.logits(images, resize=self.upsample == "logits").argmax(dim=1)
         finally:
             if self.threads is not None:
                 torch.set_num_threads(before)
         out: np.ndarray = lab.to(torch.uint8).cpu().numpy()
+        h, w = images.shape[1:3]
+        if out.shape[1:] != (h, w):  # nearest: pixel centre -> the output cell it falls in
+            rows = ((np.arange(h) + 0.5) * out.shape[1] / h).astype(np.intp)
+            cols = ((np.arange(w) + 0.5) * out.shape[2] / w).astype(np.intp)
+            out = np.ascontiguousarray(out[:, rows[:, None], cols[None, :]])
         return out
 
 
@@ -333,7 +350,7 @@ class SegFormerSegmenter(TorchSegmenter):
 
     def __init__(self, model: str = SEGFORMER_DEFAULT, *, input_size: tuple[int, int] | None = None,
                  batch_size: int = 2, threads: int | None = None, device: str = "cpu",
-                 local_files_only: bool = False) -> None:
+                 local_files_only: bool = False, upsample: Literal["logits", "labels"] = "logits") -> None:
         try:
             from transformers import SegformerForSemanticSegmentation
         except ImportError:
@@ -344,8 +361,11 @@ class SegFormerSegmenter(TorchSegmenter):
         except (OSError, ValueError) as exc:
             raise SegmenterError(f"cannot load SegFormer weights {model!r}: {exc}") from None
         self._check_labels(net, model)
-        super().__init__(net, name=f"segformer:{model}", identity=f"segformer:{model}",
-                         input_size=input_size, batch_size=batch_size, threads=threads, device=device)
+        size = "" if input_size is None else f"@{input_size[0]}x{input_size[1]}"
+        super().__init__(net, name=f"segformer:{model}{size}",
+                         identity=f"segformer:{model}{size}|upsample={upsample}",
+                         input_size=input_size, batch_size=batch_size, threads=threads, device=device,
+                         upsample=upsample)
 
     @staticmethod
     def _check_labels(net: Any, model: str) -> None:
@@ -359,7 +379,8 @@ class SegFormerSegmenter(TorchSegmenter):
 
     @classmethod
     def random(cls, seed: int = 0, *, input_size: tuple[int, int] | None = None,
-               threads: int | None = None, **config: Any) -> TorchSegmenter:
+               threads: int | None = None, upsample: Literal["logits", "labels"] = "logits",
+               **config: Any) -> TorchSegmenter:
         """A SegFormer with B0's shape (or ``config`` overrides) and random weights.
 
         No download: for tests of the plumbing and for timing the real network's shape.
@@ -373,14 +394,15 @@ class SegFormerSegmenter(TorchSegmenter):
         torch.manual_seed(seed)
         net = SegformerForSemanticSegmentation(cfg)
         return TorchSegmenter(net, name="segformer:random", identity=f"segformer:random:{seed}",
-                              input_size=input_size, threads=threads)
+                              input_size=input_size, threads=threads, upsample=upsample)
 
 
 def builtin_segmenters() -> dict[str, str]:
     """Built-in segmenter names and what each is (``owdl world build --segmenter``)."""
     return {"palette": "nearest Cityscapes palette colour (exact on flat synthetic images)",
             "segformer": f"SegFormer through transformers; segformer:MODEL for another hub id or "
-                         f"a local directory (default {SEGFORMER_DEFAULT})"}
+                         f"a local directory (default {SEGFORMER_DEFAULT}), @WxH for the size "
+                         f"the network sees"}
 
 
 def load_segmenter(ref: str | Segmenter) -> Segmenter:
@@ -408,8 +430,8 @@ def load_segmenter(ref: str | Segmenter) -> Segmenter:
     head, _, arg = text.partition(":")
     if head == "palette" and not arg:
         return PaletteSegmenter()
-    if head == "segformer":
-        return SegFormerSegmenter(arg or SEGFORMER_DEFAULT)
+    if head == "segformer" or head.startswith("segformer@"):
+        return _segformer_spec(text)
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         if ep.name == text:
             try:
@@ -427,6 +449,17 @@ def load_segmenter(ref: str | Segmenter) -> Segmenter:
     raise SegmenterError(
         f"unknown segmenter {text!r}: not a file, not a built-in ({', '.join(builtin_segmenters())}), "
         f"not an entry point in {ENTRY_POINT_GROUP!r}, not module:attr")
+
+
+def _segformer_spec(text: str) -> Segmenter:
+    """``segformer[:MODEL][@WxH]``: the hub id or directory, and the size the network sees."""
+    m = re.match(r"^segformer(?::(?P<model>.+?))?(?:@(?P<w>\d+)x(?P<h>\d+))?$", text)
+    if m is None:
+        raise SegmenterError(f"segmenter {text!r}: expected segformer[:MODEL][@WIDTHxHEIGHT]")
+    size = (int(m["w"]), int(m["h"])) if m["w"] else None
+    if size is not None and min(size) < 32:
+        raise SegmenterError(f"segmenter {text!r}: the input size must be at least 32x32")
+    return SegFormerSegmenter(m["model"] or SEGFORMER_DEFAULT, input_size=size)
 
 
 def _from_file(path: Path) -> Segmenter:

@@ -117,3 +117,36 @@ def test_a_small_network_trained_on_rendered_images_gives_features_close_to_the_
     assert tv(got.probs) < 0.25
     assert (got.probs.argmax(1) == ref.probs.argmax(1)).mean() >= 0.70
     assert tv(base.probs) > 0.3
+
+
+def test_world_show_draws_the_image_its_label_map_and_its_scene_graph(tmp_path, capsys):
+    from PIL import Image
+
+    from owdl_mesh.cli.main import main
+    from owdl_mesh.cli.world_show import _centroids
+    from owdl_mesh.perception.scene_graph import build_scene_graph
+
+    out = tmp_path / "show.png"
+    assert main(["world", "show", "--preset", "tiny", "--resolution", "160x120", "--style", "flat",
+                 "--place", "3", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    with Image.open(out) as im:
+        assert im.width > 1000 and im.height > 200
+    # an image file through a segmenter: the same picture of the same view
+    flat = tmp_path / "flat.png"
+    import dataclasses
+
+    from owdl_mesh.world import WorldConfig
+    from owdl_mesh.world.images import render_images
+    from owdl_mesh.world.synthetic import Campus, render_view
+
+    cfg = dataclasses.replace(WorldConfig.tiny(), resolution=(160, 120))
+    lm, _ = render_view(cfg, "2012-08-04", 3, 3, Campus(cfg))
+    Image.fromarray(render_images(lm[None], seed=0, session="2012-08-04", rngs=[], style="flat")[0]).save(flat)
+    assert main(["world", "show", "--image", str(flat), "--segmenter", "palette", "--out", str(out)]) == 0
+    g = build_scene_graph(lm)
+    assert f"{g.n_nodes} nodes, {len(g.edges)} edges" in said
+    assert said.split(": ", 1)[1] == capsys.readouterr().out.split(": ", 1)[1]
+    assert len(_centroids(lm)) == g.n_nodes
+    assert main(["world", "show", "--resolution", "640", "--out", str(out)]) == 2
+    assert "--resolution is WIDTHxHEIGHT" in capsys.readouterr().err
