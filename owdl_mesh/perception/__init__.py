@@ -1,4 +1,4 @@
-"""Perception (DESIGN.md §2.2–§2.4): label maps → scene graphs → GCN → RRF.
+"""Perception (DESIGN.md §2.2–§2.4): camera images → label maps → scene graphs → GCN → RRF.
 
 Import-light on purpose: sandboxed questioners import :mod:`owdl_mesh.perception.rrf`, so
 this package imports nothing at import time (its exports resolve lazily); torch is imported
@@ -12,6 +12,7 @@ __all__ = [
     "SceneGraph", "Thresholds", "build_scene_graph", "build_scene_graphs",
     "GCN", "train_gcn", "predict_probs",
     "khot_rrf", "khot_from_ranking", "random_rr",
+    "Segmenter", "segment", "load_segmenter", "FrontEnd",
 ]
 # (the function ``rrf`` is not exported here: the name is its module's, ``perception.rrf``)
 
@@ -21,4 +22,6 @@ __getattr__ = exports(__name__, {
                     "owdl_mesh.perception.scene_graph"),
     **dict.fromkeys(["GCN", "train_gcn", "predict_probs"], "owdl_mesh.perception.gcn"),
     **dict.fromkeys(["khot_rrf", "khot_from_ranking", "random_rr"], "owdl_mesh.perception.rrf"),
+    **dict.fromkeys(["Segmenter", "segment", "load_segmenter"], "owdl_mesh.perception.segment"),
+    "FrontEnd": "owdl_mesh.perception.frontend",
 })

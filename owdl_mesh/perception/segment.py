@@ -335,11 +335,10 @@ class SegFormerSegmenter(TorchSegmenter):
     """SegFormer (Xie et al., 2021) through Hugging Face ``transformers``.
 
     Why this network: SegFormer-B0 fine-tuned on Cityscapes has 3.7 M parameters (DeepLabV3+
-    with a ResNet-101, the paper's network, has about 60 M) and reaches 76.2 % mIoU on
-    Cityscapes val at 1024×1024 (DeepLabV3+/R101: 80 %, MobileNetV3-DeepLabV3 in torchvision
-    ships only VOC classes). Its all-MLP decoder runs at 1/4 resolution, so at 640×480 it is
-    a few hundred milliseconds per image on two CPU cores (benchmarks/bench_frontend.py), and
-    its classes are Cityscapes' 19 trainIds in order, so no remapping is needed.
+    with a ResNet-101, the paper's network, about 60 M); its authors report 76.2 % mIoU on
+    Cityscapes val (DeepLabV3+/R101: about 80 %); its all-MLP decoder runs at 1/4
+    resolution; and its classes are Cityscapes' 19 trainIds in order, so no remapping is
+    needed (checked on load). Its CPU speed is measured by benchmarks/bench_frontend.py.
 
     Parameters
     ----------

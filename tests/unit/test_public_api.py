@@ -51,9 +51,9 @@ PINNED: dict[str, list[str]] = {
         'load_policy', 'open_session',
     ],
     "owdl_mesh.perception": [
-        'CATEGORIES', 'GCN', 'SceneGraph', 'Thresholds', 'build_scene_graph',
+        'CATEGORIES', 'FrontEnd', 'GCN', 'SceneGraph', 'Segmenter', 'Thresholds', 'build_scene_graph',
         'build_scene_graphs', 'category_map', 'check_label_map', 'khot_from_ranking',
-        'khot_rrf', 'predict_probs', 'random_rr', 'train_gcn',
+        'khot_rrf', 'load_segmenter', 'predict_probs', 'random_rr', 'segment', 'train_gcn',
     ],
     "owdl_mesh.places": [
         'PlaceGrid', 'draw_classes_in_charge',
