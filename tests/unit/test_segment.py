@@ -171,6 +171,10 @@ def test_segformer_plumbing_with_random_weights():
     assert segment(small, imgs).shape == (3, 48, 64)   # back at the image's size
     with pytest.raises(SegmenterError, match="cannot load SegFormer weights"):
         SegFormerSegmenter("/nonexistent/segformer", local_files_only=True)
+    with pytest.raises(SegmenterError, match="cannot load SegFormer weights '/nonexistent/dir'"):
+        load_segmenter("segformer:/nonexistent/dir@320x240")
+    with pytest.raises(SegmenterError, match="at least 32x32"):
+        load_segmenter("segformer@16x12")
 
 
 def _hub_reachable() -> bool:
