@@ -14,7 +14,9 @@ instead (``upsample="labels"``), and the network at 320×240 (``segformer@320x24
 GCN is the quick world's if it is cached, else a fresh one of the same shape (100 places,
 width 256, 2 layers), run on one thread as :class:`FrontEnd` runs it. The reference row is
 the target: 1 s per image for the whole front end; ``ratio`` is our time over it (below 1
-meets it).
+meets it). ``CPU ms`` is this process's CPU time per image (all its threads together):
+on a busy box the wall time includes waiting for a core, the CPU time hardly does, so with
+one thread (``--threads 1``) it is what one free core would take.
 """
 
 from __future__ import annotations
@@ -56,11 +58,14 @@ def _gcn():
     return GCN(100, width=256, layers=2).eval(), 10, "fresh, quick-world shape"
 
 
-def _timed(fn, reps: int) -> float:
+def _timed(fn, reps: int, cpu: list[float] | None = None) -> float:
+    """Wall seconds per call; appends this process's CPU seconds per call to ``cpu``."""
     fn()  # warm-up: first calls pay allocations and kernel selection
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(reps):
         fn()
+    if cpu is not None:
+        cpu.append((time.process_time() - c0) / reps)
     return (time.perf_counter() - t0) / reps
 
 
@@ -103,21 +108,23 @@ def main() -> None:
 
     rows = []
     for name, seg in segmenters:
-        t_seg = _timed(lambda seg=seg: segment(seg, imgs), args.reps) / n
-        rows.append((name, t_seg))
+        cpu: list[float] = []
+        t_seg = _timed(lambda seg=seg: segment(seg, imgs), args.reps, cpu) / n
+        rows.append((name, t_seg, cpu[0] / n))
     # whole front end, one image at a time (what `owdl localize` does), with the default network
-    fe = FrontEnd(segmenters[0][1], gcn, k)
-    t_whole = _timed(lambda: [fe(img) for img in imgs], args.reps) / n
-    fe_fast = FrontEnd(segmenters[2][1], gcn, k)
-    t_fast = _timed(lambda: [fe_fast(img) for img in imgs], args.reps) / n
+    whole = []
+    for seg in (segmenters[0][1], segmenters[2][1]):
+        fe = FrontEnd(seg, gcn, k)
+        cpu = []
+        whole.append((_timed(lambda fe=fe: [fe(img) for img in imgs], args.reps, cpu) / n, cpu[0] / n))
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"# bench_frontend: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
           f"torch {torch.__version__}, {args.threads} torch threads, load avg {load:.1f}; "
           f"{n} images 640x480, mean of {args.reps} after a warm-up; GCN {gcn_note}")
-    print(f"{'stage':<48} {'images/s':>9} {'ms/image':>9}")
-    for name, t in rows:
-        print(f"{'segment: ' + name:<48} {1 / t:>9.2f} {1000 * t:>9.1f}")
+    print(f"{'stage':<48} {'images/s':>9} {'ms/image':>9} {'CPU ms':>8}")
+    for name, t, c in rows:
+        print(f"{'segment: ' + name:<48} {1 / t:>9.2f} {1000 * t:>9.1f} {1000 * c:>8.1f}")
     print(f"{'scene graph (640x480 label map)':<48} {1 / t_graph:>9.1f} {1000 * t_graph:>9.2f}")
     print(f"{'GCN, batch of ' + str(n):<48} {1 / t_gcn_batch:>9.1f} {1000 * t_gcn_batch:>9.2f}")
     print(f"{'GCN, one image per call':<48} {1 / t_gcn_one:>9.1f} {1000 * t_gcn_one:>9.2f}")
@@ -125,9 +132,10 @@ def main() -> None:
           f"{1 / t_gcn_pool:>9.1f} {1000 * t_gcn_pool:>9.2f}")
     print(f"{'k-hot RRF':<48} {1 / t_rrf:>9.0f} {1000 * t_rrf:>9.3f}")
     print()
-    print(f"{'whole front end, one image per call':<48} {'ours ms':>9} {'target ms':>9} {'ratio':>6}")
-    for name, t in (("SegFormer-B0 at 640x480", t_whole), ("SegFormer-B0 at 320x240", t_fast)):
-        print(f"{name:<48} {1000 * t:>9.1f} {1000.0:>9.1f} {t / 1.0:>6.2f}")
+    print(f"{'whole front end, one image per call':<48} {'ours ms':>9} {'target ms':>9} {'ratio':>6} "
+          f"{'CPU ms':>8}")
+    for name, (t, c) in zip(("SegFormer-B0 at 640x480", "SegFormer-B0 at 320x240"), whole):
+        print(f"{name:<48} {1000 * t:>9.1f} {1000.0:>9.1f} {t / 1.0:>6.2f} {1000 * c:>8.1f}")
 
 
 if __name__ == "__main__":
