@@ -10,8 +10,10 @@ centre of each place's cell.
 
 The fleet's feature space is the world the models were trained on (``--world`` preset, or
 ``--embedding DIR`` for any built world's cache directory, an NCLT world included): its GCN
-and its ``k``. A teacher whose card says another input size is refused before any question
-is asked (``config``): its answers to our ``x`` would be noise.
+and its ``k`` (its :attr:`~owdl_mesh.world.World.feature_space` digest). A teacher whose card
+declares another digest, or none, is refused before any question is asked
+(``trust.feature_space``): its answers to our ``x`` would be noise. So is a model file that
+records another one (a model file made before digests records none and is not checked).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import ConfigError, ImageError
@@ -96,27 +98,42 @@ def _feature_world(args: argparse.Namespace) -> World:
     return w
 
 
-def _check_card(card: Any, n_inputs: int, k: int) -> None:
-    """Refuse a teacher whose inputs cannot be this front end's features.
+def check_feature_space(mine: str, theirs: str | None, who: str) -> None:
+    """Refuse answers from a feature space other than this front end's.
 
-    The card's input size must be the front end's number of places. (Its ``k`` is not
-    compared: ``owdl peer teacher`` advertises k=10 whatever its model was trained on.)
+    ``mine`` is the front end's digest (its world's
+    :attr:`~owdl_mesh.world.World.feature_space`), ``theirs`` what the teacher's card or the
+    model file declares. A card that declares none is refused (its vectors could mean
+    anything); the rule is the student's (:meth:`~owdl_mesh.learning.Learner.check_feature_space`)
+    seen from the other side, where this robot's own space is always known.
+
+    Raises
+    ------
+    FeatureSpaceMismatch
+        ``trust.feature_space``, naming both digests.
     """
-    if card.n_inputs != n_inputs:
-        raise ConfigError(
-            f"teacher {card.robot_id!r} reads {card.n_inputs}-place k-hot RRF, but this front end "
-            f"makes {n_inputs} places (k={k}): not the same feature space (pick the world the "
-            f"fleet trained on with --world or --embedding)")
+    from owdl_mesh.errors import FeatureSpaceMismatch
+
+    if theirs == mine:
+        return
+    raise FeatureSpaceMismatch(
+        f"{who} answers in feature space {theirs or 'none declared'}, this front end makes "
+        f"{mine}: its places for these images would be noise; refused before asking (pick the "
+        f"world the fleet trained on with --world or --embedding)",
+        detail={"theirs": theirs, "mine": mine})
 
 
-def _answers(args: argparse.Namespace, x: np.ndarray, n_inputs: int, k: int) -> tuple[str, np.ndarray, str]:
-    """(kind, answers, who answered) for features ``x``."""
+def _answers(args: argparse.Namespace, x: np.ndarray, n_inputs: int,
+             feature_space: str) -> tuple[str, np.ndarray, str]:
+    """(kind, answers, who answered) for features ``x`` of ``feature_space``."""
     if args.model:
         from owdl_mesh.localizers.mlp import MLPLocalizer
 
         if not Path(args.model).is_file():
             raise ConfigError(f"model file {args.model!r} does not exist")
         mlp = MLPLocalizer.load(args.model)
+        if mlp.meta.feature_space is not None:  # a model file made before digests cannot say
+            check_feature_space(feature_space, mlp.meta.feature_space, f"model {args.model}")
         if mlp.n_inputs != n_inputs:
             raise ConfigError(f"model {args.model} reads {mlp.n_inputs} inputs, but this front end "
                               f"makes {n_inputs} (pick its world with --world or --embedding)")
@@ -131,7 +148,7 @@ def _answers(args: argparse.Namespace, x: np.ndarray, n_inputs: int, k: int) -> 
             disc.wait_for([args.teacher], timeout=args.wait)
         link = ZenohTeacher(session, args.fleet, args.teacher, requester=args.robot, timeout=args.timeout)
         card = link.card()
-        _check_card(card, n_inputs, k)
+        check_feature_space(feature_space, card.feature_space, f"teacher {args.teacher}")
         kind = args.kind or next((kd for kd in ("probs", "ranks", "label") if kd in card.kinds), card.kinds[0])
         return kind, link.localize(x, kind), f"teacher {args.teacher}"
     finally:
@@ -170,19 +187,26 @@ def cmd_localize(args: argparse.Namespace) -> int:
     seconds["front_end"] = time.perf_counter() - t0
     x = np.concatenate([o.x for o in outs])
     t1 = time.perf_counter()
-    kind, answers, who = _answers(args, x, front.n_classes, front.k)
+    kind, answers, who = _answers(args, x, front.n_classes, world.feature_space)
     seconds["localize"] = time.perf_counter() - t1
     places = _top_places(kind, answers, args.top)
     grid = world.grid
+
+    def centre(c: int) -> tuple[float | None, float | None]:
+        # a model may know more classes than this world has cells: no place on its ground
+        if not 0 <= c < grid.n_classes:
+            return None, None
+        x_c, y_c = grid.cell_center(c)
+        return round(float(x_c), 2), round(float(y_c), 2)
+
     rows = []
     for path, out, top in zip(args.images, outs, places):
         rows.append({"image": path, "nodes": int(out.graphs.node_ptr[-1]),
-                     "places": [{"place": c, "score": round(s, 6),
-                                 "x": round(float(grid.cell_center(c)[0]), 2),
-                                 "y": round(float(grid.cell_center(c)[1]), 2)} for c, s in top]})
+                     "places": [{"place": c, "score": round(s, 6), "x": centre(c)[0], "y": centre(c)[1]}
+                                for c, s in top]})
     if args.format == "json":
         print(json.dumps({"answered_by": who, "kind": kind, "segmenter": front.segmenter.name,
-                          "world": str(world.path), "images": rows,
+                          "world": str(world.path), "feature_space": world.feature_space, "images": rows,
                           "seconds": {k: round(v, 4) for k, v in seconds.items()}}))
         return 0
     print(printable(f"{who} answered {len(rows)} image(s) ({kind}; segmenter {front.segmenter.name}; "
@@ -191,7 +215,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
     for row in rows:
         name = printable(row["image"])[-28:]
         for i, pl in enumerate(row["places"]):
-            print(f"{name if i == 0 else '':<28} {i + 1:>4} {pl['place']:>5} {pl['score']:>7.3f} "
-                  f"{pl['x']:>8.1f} {pl['y']:>8.1f}")
+            where = "       -        -" if pl["x"] is None else f"{pl['x']:>8.1f} {pl['y']:>8.1f}"
+            print(f"{name if i == 0 else '':<28} {i + 1:>4} {pl['place']:>5} {pl['score']:>7.3f} {where}")
     sys.stdout.flush()
     return 0

@@ -57,19 +57,38 @@ def test_localize_images_through_a_teacher_matches_the_model_file_and_the_world(
 
 
 def test_localize_refuses_a_teacher_of_another_feature_space(tmp_path, capsys):
+    """Same shape, other space: a model of 16 places whose features came from another
+    embedding (its file says so) is refused before any question, as is a card with no
+    digest; the teacher keeps serving."""
     world = tiny_world()
     p = tmp_path / "v.png"
     Image.fromarray(world.image(world.test_session, 3, style="flat")).save(p)
+    f = world.features(world.training_sessions[0])
+    np.savez(tmp_path / "own.npz", x=f.x, cls=f.cls)
+    other = "fs1-" + "0" * 32
+    model = tmp_path / "other.pt"
+    assert main(["model", "train", "--features", str(tmp_path / "own.npz"), "--feature-space", other,
+                 "--hidden", "32", "--epochs", "2", "--out", str(model)]) == 0
+    capsys.readouterr()
+    args = ["localize", str(p), "--world", "tiny", "--segmenter", "palette"]
     port = free_port()
-    # a 100-place prototype teacher: the tiny world's front end makes 16 places
-    with TeacherProcess("t1", port, tmp_path / "t1.db") as t:
-        rc = main(["localize", str(p), "--from", "t1", "--world", "tiny", "--segmenter", "palette",
-                   "--fleet", FLEET, "-e", endpoint(port), "--no-multicast-scouting"])
+    with TeacherProcess("t1", port, tmp_path / "t1.db", model=str(model)) as t:
+        rc = main([*args, "--from", "t1", "--fleet", FLEET, "-e", endpoint(port), "--no-multicast-scouting"])
         assert t.proc.poll() is None
     assert rc == 2
     err = capsys.readouterr().err
-    assert "owdl: error [config]: teacher 't1' reads 100-place k-hot RRF" in err
-    assert "not the same feature space" in err
+    assert f"owdl: error [trust.feature_space]: teacher t1 answers in feature space {other}" in err
+    assert world.feature_space in err and "refused before asking" in err
+    # a card with no digest (a prototype teacher) is refused too
+    port = free_port()
+    with TeacherProcess("t2", port, tmp_path / "t2.db", model="prototype:0:1,2,3") as t:
+        rc = main([*args, "--from", "t2", "--fleet", FLEET, "-e", endpoint(port), "--no-multicast-scouting"])
+        assert t.proc.poll() is None
+    assert rc == 2
+    assert "teacher t2 answers in feature space none declared" in capsys.readouterr().err
+    # and the robot's own model file, when it records another space
+    assert main([*args, "--model", str(model)]) == 2
+    assert f"model {model} answers in feature space {other}" in capsys.readouterr().err
 
 
 def test_localize_input_errors_are_one_line(tmp_path, capsys):
@@ -86,3 +105,25 @@ def test_localize_input_errors_are_one_line(tmp_path, capsys):
     assert main(["localize", str(tmp_path / "ok.png"), "--model", "m.pt", "--world", "tiny",
                  "--segmenter", "nosuch"]) == 2
     assert "owdl: error [segmenter]: unknown segmenter 'nosuch'" in capsys.readouterr().err
+
+
+def test_a_model_with_more_places_than_the_world_prints_them_without_a_centre(tmp_path, capsys):
+    """A model file made from one's own features (100 classes) that declares the world's
+    feature space: its places beyond the grid are printed, without a cell centre."""
+    world = tiny_world()
+    p = tmp_path / "v.png"
+    Image.fromarray(world.image(world.test_session, 3, style="flat")).save(p)
+    f = world.features(world.training_sessions[0])
+    np.savez(tmp_path / "own.npz", x=f.x, cls=f.cls)
+    model = tmp_path / "m.pt"
+    assert main(["model", "train", "--features", str(tmp_path / "own.npz"), "--feature-space",
+                 world.feature_space, "--hidden", "32", "--epochs", "1", "--out", str(model)]) == 0
+    capsys.readouterr()
+    assert main(["localize", str(p), "--model", str(model), "--world", "tiny", "--segmenter", "palette",
+                 "--top", "100", "--format", "json"]) == 0
+    places = json.loads(capsys.readouterr().out)["images"][0]["places"]
+    assert len(places) == 100
+    assert all((pl["x"] is None) == (pl["place"] >= 16) for pl in places)
+    assert main(["localize", str(p), "--model", str(model), "--world", "tiny", "--segmenter", "palette",
+                 "--top", "100"]) == 0
+    assert "       -        -" in capsys.readouterr().out
