@@ -124,3 +124,11 @@ def test_segmenting_errors_are_clear(tmp_path):
     with pytest.raises(SegmenterError, match="returned shape"):
         segment_nclt_images(root, Broken(), list(SESSIONS), cache_dir=tmp_path / "c", progress=False,
                             say=lambda _: None)
+
+
+def test_the_progress_bar_shows_images_per_second(tmp_path, capsys):
+    root = images_fixture(tmp_path / "nclt", views=2)
+    segment_nclt_images(root, PaletteSegmenter(), list(SESSIONS), cache_dir=tmp_path / "c",
+                        progress=True, say=lambda _: None)
+    err = capsys.readouterr().err
+    assert "segmenting Cam1 (palette)" in err and "img/s" in err
