@@ -154,6 +154,7 @@ def test_custom_segmenters_plug_in_by_file_module_attr_and_entry_point(tmp_path,
     sys.modules.pop("skyseg", None)
 
 
+@pytest.mark.slow  # importing transformers' SegFormer takes seconds
 def test_segformer_plumbing_with_random_weights():
     pytest.importorskip("transformers")
     from owdl_mesh.perception.segment import SegFormerSegmenter
