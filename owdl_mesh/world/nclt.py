@@ -236,7 +236,9 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
         if _gt_path(rt, s) is None:
             raise NCLTError(f"session {s}: missing {rt / 'ground_truth' / f'groundtruth_{s}.csv'}")
         if not (labels / s / cfg.camera).is_dir():
-            raise NCLTError(f"session {s}: missing label-map folder {labels / s / cfg.camera}")
+            hint = ("; it has camera images: `owdl world build --nclt ROOT --segmenter NAME` "
+                    "segments them" if labels_dir is None and (rt / "images" / s).is_dir() else "")
+            raise NCLTError(f"session {s}: missing label-map folder {labels / s / cfg.camera}{hint}")
     if cfg.embedding_session not in sessions:
         raise NCLTError(f"the embedding session {cfg.embedding_session} is not among {sessions}")
     blob: dict[str, Any] = {"format": FORMAT_VERSION, "nclt": cfg.to_dict(), "root": str(rt.resolve()),

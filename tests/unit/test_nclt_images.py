@@ -113,6 +113,8 @@ def test_world_build_segments_nclt_images_from_the_command_line(tmp_path, capsys
 
 def test_segmenting_errors_are_clear(tmp_path):
     root = images_fixture(tmp_path / "nclt", views=2)
+    with pytest.raises(NCLTError, match="it has camera images: `owdl world build --nclt ROOT --segmenter NAME`"):
+        load_nclt(root, small(), cache_dir=tmp_path / "c", progress=False)
     with pytest.raises(NCLTError, match="no camera images in"):
         segment_nclt_images(root, PaletteSegmenter(), ["2012-01-08"], cache_dir=tmp_path / "c",
                             progress=False)
