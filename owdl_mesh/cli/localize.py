@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                       help="a built world's cache directory instead (e.g. an NCLT world from `owdl world info`)")
     p.add_argument("--cache-dir", help="world cache (default: $OWDL_CACHE or ~/.cache/owdl_mesh)")
     p.add_argument("--top", type=int, default=5, metavar="K", help="places to print per image")
+    p.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="torch threads for the front end (on a shared 2-core box one thread was "
+                   "2.7x faster than two: docs/performance.md)")
     p.add_argument("--kind", choices=("probs", "ranks", "label"),
                    help="answer kind to ask for (default: the richest the teacher offers)")
     p.add_argument("--fleet", default="default", help="fleet namespace (owdl/<fleet>/…)")
@@ -178,11 +181,20 @@ def cmd_localize(args: argparse.Namespace) -> int:
 
     if args.top < 1:
         raise ConfigError(f"--top must be >= 1 (got {args.top})")
+    if args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1 (got {args.threads})")
     images = [read_image(p) for p in args.images]      # every file is checked before any work
     world = _feature_world(args)
+    import torch
+
     front = FrontEnd.of_world(world, load_segmenter(args.segmenter))
-    t0 = time.perf_counter()
-    outs = [front(img) for img in images]             # images may differ in size: one at a time
+    before = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        t0 = time.perf_counter()
+        outs = [front(img) for img in images]         # images may differ in size: one at a time
+    finally:
+        torch.set_num_threads(before)                 # in-process callers (tests) keep theirs
     seconds = {stage: sum(o.seconds.get(stage, 0.0) for o in outs) for stage in outs[0].seconds}
     seconds["front_end"] = time.perf_counter() - t0
     x = np.concatenate([o.x for o in outs])
