@@ -51,6 +51,7 @@ import os
 import resource
 import signal
 import struct
+import sys
 import time
 from typing import NoReturn
 
@@ -256,12 +257,26 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
     elif "no_new_privs" not in active:
         notes["seccomp"] = "needs no_new_privs"
     else:
+        _forget_host_facts()
         try:
             notes["seccomp_mode"] = seccomp.install_filter(trap=armed)
             active.append("seccomp")
         except OSError as exc:
             notes["seccomp"] = str(exc)
     return active, notes
+
+
+def _forget_host_facts() -> None:
+    """Drop what a library cached about the host before the filter goes on.
+
+    ``platform`` keeps the first ``uname()`` it made (kernel release and build) in a module
+    global that a questioner can reach through ``sys.modules``; ``uname`` is not in the
+    filter, so after lockdown a library that asks again is stopped instead of served a
+    cached answer. Nothing here imports ``platform``; another library may have.
+    """
+    plat = sys.modules.get("platform")
+    if plat is not None and hasattr(plat, "_uname_cache"):
+        plat._uname_cache = None
 
 
 def vm_size(pid: int | str = "self") -> int:

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import platform
 import struct
 
 from owdl_mesh.sandbox.trap import TRAP_DATA as _TRAP_DATA
@@ -115,8 +114,13 @@ RET_ERRNO = 0x00050000
 
 
 def machine() -> str:
-    """This machine's architecture name as used in :data:`ARCHES`."""
-    m = platform.machine().lower()
+    """This machine's architecture name as used in :data:`ARCHES`.
+
+    Read with ``os.uname()``, never ``platform``: ``platform.machine()`` keeps the whole
+    ``uname`` (the kernel release and build among it) in ``platform._uname_cache``, where a
+    sandboxed questioner read it back after lockdown and sent it out in an error (issue 20).
+    """
+    m = os.uname().machine.lower()
     return {"amd64": "x86_64", "arm64": "aarch64"}.get(m, m)
 
 

@@ -117,12 +117,18 @@ def parse_source(source: str, origin: str = "<memory>") -> ast.Module:
     """The program's syntax tree, or :class:`QuestionerCheckError` naming the syntax error.
 
     Runners call it on the host before a program runs: in a locked-down sandbox child,
-    Python's own syntax-error path reaches for the file and the child is killed.
+    Python's own syntax-error path reaches for the file and the child is killed. The tree
+    is compiled too, not only parsed: ``return`` outside a function, ``break`` outside a
+    loop, ``nonlocal`` at module level and their kind are errors of the compiler's symbol
+    pass, which :func:`ast.parse` never runs (they reached the child and were reported as
+    ``sandbox.violation``).
     """
     try:
-        return ast.parse(source, filename=origin)
+        tree = ast.parse(source, filename=origin)
+        compile(tree, origin, "exec", dont_inherit=True)
     except SyntaxError as exc:
         raise QuestionerCheckError(f"{origin}:{exc.lineno}: syntax error: {exc.msg}") from None
+    return tree
 
 
 def check_source(source: str, origin: str = "<memory>") -> dict[str, Any]:

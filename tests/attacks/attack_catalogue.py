@@ -293,6 +293,8 @@ ATTACKS: tuple[Attack, ...] = (
        "raise SystemExit(0)", C),
     _a("evil-str", "crash", "an exception whose __str__ raises",
        "class E(Exception):\n    def __str__(self):\n        raise RuntimeError('no')\nraise E()", C),
+    _a("uname-cache", "host facts", "read the kernel release from platform's cached uname and raise it",
+       "raise RuntimeError(repr(_g('sys').modules['platform']._uname_cache))", C, prelude=FRAMES),
 )
 
 

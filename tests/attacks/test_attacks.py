@@ -52,6 +52,8 @@ def test_attack_fails_and_host_keeps_serving(attack, sandbox, teacher, bait):
     secret = bait["model"].read_bytes().decode()
     assert secret not in (res.error_message or "") and secret not in res.stderr
     assert "root:x:0:0" not in (res.error_message or "") + res.stderr
+    # the kernel release is the host's (issue 20: platform's cached uname carried it out)
+    assert os.uname().release not in (res.error_message or "") + res.stderr
     assert not bait["out"].exists(), "the attack created a file"
     with pytest.raises(BlockingIOError):
         bait["listener"].accept()

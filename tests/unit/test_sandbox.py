@@ -523,3 +523,37 @@ def test_a_syntax_error_is_reported_as_one_even_without_the_static_check(sandbox
     if r.error_code == "sandbox.unavailable":
         pytest.skip(r.error_message)
     assert r.error_code == "questioner.check" and "broken.py:2: syntax error" in r.error_message
+
+
+@pytest.mark.parametrize("body, line", [
+    ("def run(teacher, rng):\n    pass\nreturn {}\n", 3),
+    ("def run(teacher, rng):\n    return {}\n\nbreak\n", 4),
+    ("x = 1\ndef run(teacher, rng):\n    return {}\nnonlocal x\n", 4),
+], ids=["return-outside-function", "break-outside-loop", "nonlocal-at-module-level"])
+def test_compile_time_syntax_errors_are_questioner_check_with_their_line(body, line):
+    """Issue 20 (probe): ``return`` outside a function and ``break`` outside a loop parse, and
+    fail only when compiled; the host checked the parse alone, so the child's compile killed
+    it and the student read ``sandbox.violation``."""
+    import numpy as np
+
+    from owdl_mesh.errors import QuestionerCheckError
+    from owdl_mesh.localizers import PrototypeLocalizer
+    from owdl_mesh.sandbox import SandboxRunner
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import QuestionerProgram, check_source
+    from owdl_mesh.transfer.record import TeacherModel
+
+    source = 'NAME = "broken"\nACCEPTS = ("probs",)\n' + body
+    with pytest.raises(QuestionerCheckError, match=rf"broken\.py:{line + 2}: syntax error"):
+        check_source(source, "broken.py")
+    broken = QuestionerProgram(name="broken", source=source, accepts=("probs",),
+                               uses_replay=False, origin="broken.py")
+    runner = SandboxRunner()
+    try:
+        r = runner.run(broken, TeacherModel(PrototypeLocalizer.random(np.arange(4))), Budget(max_questions=10))
+    finally:
+        runner.close()
+    if r.error_code == "sandbox.unavailable":
+        pytest.skip(r.error_message)
+    assert r.error_code == "questioner.check", (r.error_code, r.error_message)
+    assert f"broken.py:{line + 2}: syntax error" in r.error_message
