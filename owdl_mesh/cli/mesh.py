@@ -60,6 +60,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="how long a sent reply waits for the student's delivery receipt before "
                    "the ledger records it abandoned (docs/protocol.md §4.6)")
     t.add_argument("--localize-workers", type=int, default=2, help="threads answering localize queries")
+    _ops_arguments(t, per_requester=True)
     add_zenoh_arguments(t)
     t.set_defaults(func=leaves_no_empty_ledger(cmd_teacher))
 
@@ -103,10 +104,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--timeout", type=float, default=30.0, help="seconds of slack per request")
     _retries_argument(s)
     s.add_argument("--wait", type=float, default=60.0, help="seconds to wait for teachers")
+    _ops_arguments(s, per_requester=True)
     add_zenoh_arguments(s)
     s.set_defaults(func=leaves_no_empty_ledger(cmd_student))
 
     r = sub.add_parser("router", help="run a Zenoh router (a Python session in router mode)")
+    r.add_argument("--robot", default="router", help="this router's name in its logs and metrics")
+    r.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet named in its logs and metrics")
+    _ops_arguments(r)
     add_zenoh_arguments(r)
     r.set_defaults(func=cmd_router)
 
@@ -155,9 +160,36 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="text for people, json for scripts")
 
 
-def _log(msg: str) -> None:
+def _ops_arguments(p: argparse.ArgumentParser, *, per_requester: bool = False) -> None:
+    """``--metrics`` and ``--log-format``: what an operator watches a long-running peer by."""
+    p.add_argument("--metrics", metavar="HOST:PORT",
+                   help="serve Prometheus metrics on http://HOST:PORT/metrics (port 0: a free one, "
+                        "named in the ready line; docs/deployment.md, Watching a fleet)")
+    if per_requester:
+        p.add_argument("--metrics-per-requester", action="store_true",
+                       help="also label served transfers by requester id (unbounded: only for a "
+                            "fleet of few, known students)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="stderr lines for people (text) or one JSON object per event (json)")
+
+
+def _log(msg: str, event: str = "log", **fields: Any) -> None:
     # what peers log carries remote text (teacher ids, refusal messages): never raw to a tty
-    print(printable(msg), file=sys.stderr, flush=True)
+    # (cli_log escapes it in text, json.dumps in json)
+    from owdl_mesh.cli.logs import cli_log
+
+    cli_log(msg, event=event, **fields)
+
+
+def _metrics_server(args: argparse.Namespace, registry: Any) -> Any:
+    """The ``--metrics`` endpoint of ``registry`` (``None`` without the flag)."""
+    if not getattr(args, "metrics", None):
+        return None
+    from owdl_mesh.mesh.metrics import serve_metrics
+
+    server = serve_metrics(registry, args.metrics)
+    _log(f"owdl: metrics on http://{server.address}/metrics", event="metrics", op=server.address)
+    return server
 
 
 def _stop_event() -> threading.Event:
@@ -297,16 +329,14 @@ def _runner(unsandboxed: bool, pool_size: int = 0, memory_mb: int | None = None)
 
 
 def cmd_teacher(args: argparse.Namespace) -> int:
-    import logging
-
+    from owdl_mesh.cli.logs import configure
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy
     from owdl_mesh.mesh.teacher import tune_heap
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.record import TeacherModel
 
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format=f"owdl[{args.robot}] %(levelname)s %(message)s")
+    configure(args.log_format, robot=args.robot, fleet=args.fleet)
     loc, classes = _load_model(args.model)
     replay = None
     if args.replay_per_class:
@@ -327,6 +357,13 @@ def cmd_teacher(args: argparse.Namespace) -> int:
     runner = _runner(args.unsandboxed, args.sandbox_pool, memory_mb=args.memory_mb)
     stop = _stop_event()
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
+    metrics = None
+    if args.metrics:
+        from owdl_mesh.mesh.metrics import TeacherMetrics
+
+        metrics = TeacherMetrics(robot=args.robot, fleet=args.fleet,
+                                 per_requester=args.metrics_per_requester)
+    server = None
     session = open_cli_session(ZenohOptions.from_args(args))
     try:
         peer = TeacherPeer(session, fleet=args.fleet, robot_id=args.robot,
@@ -334,15 +371,21 @@ def cmd_teacher(args: argparse.Namespace) -> int:
                            classes=None if args.hide_classes else classes, middlewares=[policy],
                            ledger=ledger, transfer_workers=args.transfer_workers,
                            localize_workers=args.localize_workers,
-                           receipt_window_s=args.receipt_window)
+                           receipt_window_s=args.receipt_window, observer=metrics)
+        if metrics is not None:
+            metrics.watch(peer)
+            server = _metrics_server(args, metrics.registry)
         with peer:
             _ready(role="teacher", robot=args.robot, fleet=args.fleet, zid=str(session.info.zid()),
-                   kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())))
+                   kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())),
+                   **({"metrics": server.address} if server is not None else {}))
             _log(f"owdl: teacher {args.robot} serving owdl/{args.fleet}/{args.robot}/* "
-                 f"(Ctrl-C to stop)")
+                 f"(Ctrl-C to stop)", event="serving")
             stop.wait()
-            _log(f"owdl: teacher {args.robot} stopping ({peer.stats})")
+            _log(f"owdl: teacher {args.robot} stopping ({peer.stats})", event="stopping")
     finally:
+        if server is not None:
+            server.close()
         close_session(session)
         ledger.close()
         close = getattr(runner, "close", None)
@@ -462,10 +505,18 @@ class _Serving:
     stays as it was served.
     """
 
-    def __init__(self, session: Any, args: argparse.Namespace, ledger: Any) -> None:
+    def __init__(self, session: Any, args: argparse.Namespace, ledger: Any,
+                 student_metrics: Any = None) -> None:
         from owdl_mesh.mesh.teacher import tune_heap
 
         self.session, self.args, self.ledger = session, args, ledger
+        self.metrics = None
+        if student_metrics is not None:  # its teacher metrics beside the student's, one endpoint
+            from owdl_mesh.mesh.metrics import TeacherMetrics
+
+            self.metrics = TeacherMetrics(robot=args.robot, fleet=args.fleet,
+                                          per_requester=args.metrics_per_requester,
+                                          registry=student_metrics.registry)
         tune_heap()  # it serves for as long as the student runs (issue 12)
         self.runner = _runner(False)
         self.peer: Any = None
@@ -485,7 +536,9 @@ class _Serving:
                            classes=model.meta.classes, middlewares=[BudgetPolicy()],
                            ledger=self.ledger,
                            # the id was checked at the first start; a re-serve replaces our own token
-                           alive_check_s=2.0 if self.served == 0 else 0.0)
+                           alive_check_s=2.0 if self.served == 0 else 0.0, observer=self.metrics)
+        if self.metrics is not None:
+            self.metrics.watch(peer)
         self.peer = peer.start()
         self.served += 1
         _log(f"owdl: student {args.robot} {'now' if self.served == 1 else 'again'} teaches "
@@ -530,6 +583,7 @@ def _codec_preferences(text: str) -> list[str]:
 def cmd_student(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from owdl_mesh.cli.logs import configure
     from owdl_mesh.cli.model import load_views
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.ledger import Ledger
@@ -538,10 +592,16 @@ def cmd_student(args: argparse.Namespace) -> int:
     from owdl_mesh.service import Inbox
     from owdl_mesh.transfer.budget import Budget
 
+    configure(args.log_format, robot=args.robot, fleet=args.fleet)
     candidates = [load_named(q) for q in args.questioner.split(",") if q]
     if not candidates:
         raise ConfigError("--questioner needs at least one questioner")
     codecs = _codec_preferences(args.codec)
+    metrics = None
+    if args.metrics:
+        from owdl_mesh.mesh.metrics import StudentMetrics
+
+        metrics = StudentMetrics(robot=args.robot, fleet=args.fleet)
     if not Path(args.model).is_file():
         raise ConfigError(f"model file {args.model!r} does not exist")
     student = MLPLocalizer.load(args.model)
@@ -584,7 +644,10 @@ def cmd_student(args: argparse.Namespace) -> int:
                  f"before the last run ended; they are used instead of buying again")
     session = open_cli_session(ZenohOptions.from_args(args))
     serving: _Serving | None = None
+    server = None
     try:
+        if metrics is not None:
+            server = _metrics_server(args, metrics.registry)
         with Discovery(session, args.fleet) as disc:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
             if args.teachers:
@@ -601,31 +664,41 @@ def cmd_student(args: argparse.Namespace) -> int:
                      for t in order]
 
             def progress(ev: Any) -> None:
+                if metrics is not None:
+                    metrics.on_event(ev)
                 if ev.name == "stage_start":
                     _log(f"[stage {ev.stage}] meeting {ev.data['teacher']}: transfer, "
-                         f"T={args.max_per_class}")
+                         f"T={args.max_per_class}", event="stage_start", stage=ev.stage,
+                         teacher=ev.data["teacher"])
                 elif ev.name == "plan":
                     _log(f"[stage {ev.stage}] {ev.data['teacher']} gets {ev.data['questioner']} "
-                         f"({ev.data['kind']} answers, {ev.data['codec']} codec)")
+                         f"({ev.data['kind']} answers, {ev.data['codec']} codec)", event="plan",
+                         stage=ev.stage, teacher=ev.data["teacher"])
                 elif ev.name == "transfer_failed" and ev.data.get("code") == "questioner.kind":
                     _log(f"[stage {ev.stage}]   no usable questioner: {ev.data.get('message')}; "
-                         f"the student is kept")
+                         f"the student is kept", event="transfer_failed", stage=ev.stage,
+                         code=ev.data.get("code"))
                 elif ev.name == "transfer":
                     _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
                          f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
-                         f"{'' if ev.data.get('ok') else ' FAILED ' + str(ev.data.get('error_code'))}")
+                         f"{'' if ev.data.get('ok') else ' FAILED ' + str(ev.data.get('error_code'))}",
+                         event="transfer", stage=ev.stage, transfer_id=ev.data.get("transfer_id"),
+                         code=ev.data.get("error_code"))
                 elif ev.name == "self_replay":
                     _log(f"[stage {ev.stage}]   self-replay: {ev.data['samples']} samples of "
-                         f"{ev.data['classes']} remembered classes")
+                         f"{ev.data['classes']} remembered classes", event="self_replay", stage=ev.stage)
                 elif ev.name == "distil":
                     losses = ev.data.get("losses") or [float("nan")]
-                    _log(f"[stage {ev.stage}]   distilled ({len(losses)} epochs, loss {losses[-1]:.3f})")
+                    _log(f"[stage {ev.stage}]   distilled ({len(losses)} epochs, loss {losses[-1]:.3f})",
+                         event="distil", stage=ev.stage)
                 elif ev.name == "evaluate" and ev.data.get("top1") is not None:
-                    _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}")
+                    _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}", event="evaluate",
+                         stage=ev.stage)
                 elif ev.name == "stage_end" and ev.data.get("ok") and out_path is not None:
                     learner.student.save(out_path)
                     saved[ev.stage] = str(out_path)
-                    _log(f"[stage {ev.stage}]   model saved to {out_path}")
+                    _log(f"[stage {ev.stage}]   model saved to {out_path}", event="stage_end",
+                         stage=ev.stage)
                     if inbox is not None:  # learned and saved: the kept delivery is done
                         inbox.forget(_learned_ids(learner.student))
 
@@ -646,14 +719,14 @@ def cmd_student(args: argparse.Namespace) -> int:
                 reports = learner.run(links)
                 if serve_stop is not None:
                     _report_student(args, stage0, reports, saved)
-                    serving = _Serving(session, args, ledger)
+                    serving = _Serving(session, args, ledger, metrics)
                     serving.serve(learner.student)
                     serve_stop.wait()
                     return 0
             else:
                 on_learned = None
                 if args.serve:  # teach what it knows now, and again after every stage it learns
-                    serving = _Serving(session, args, ledger)
+                    serving = _Serving(session, args, ledger, metrics)
                     serving.serve(learner.student)
 
                     def on_learned() -> None:
@@ -665,6 +738,8 @@ def cmd_student(args: argparse.Namespace) -> int:
     finally:
         if serving is not None:
             serving.close()
+        if server is not None:
+            server.close()
         close_session(session)
         ledger.close()
     return _report_student(args, stage0, reports, saved)
@@ -728,13 +803,25 @@ def cmd_router(args: argparse.Namespace) -> int:
         opts = ZenohOptions(mode="router", connect=opts.connect, listen=opts.listen,
                             config_file=opts.config_file, cfg=opts.cfg,
                             multicast_scouting=opts.multicast_scouting)
+    from owdl_mesh.cli.logs import configure
+
+    configure(args.log_format, robot=args.robot, fleet=args.fleet)
     stop = _stop_event()
     session = open_cli_session(opts)
+    server = None
     try:
-        _ready(role="router", zid=str(session.info.zid()), listen=list(opts.listen))
-        _log("owdl: router running (Ctrl-C to stop)")
+        if args.metrics:
+            from owdl_mesh.mesh.metrics import RouterMetrics
+
+            server = _metrics_server(args, RouterMetrics(session, robot=args.robot,
+                                                         fleet=args.fleet).registry)
+        _ready(role="router", zid=str(session.info.zid()), listen=list(opts.listen),
+               **({"metrics": server.address} if server is not None else {}))
+        _log("owdl: router running (Ctrl-C to stop)", event="serving")
         stop.wait()
     finally:
+        if server is not None:
+            server.close()
         close_session(session)
     return 0
 

@@ -463,6 +463,14 @@ class Ledger:
         last = list(self._rows(rows[-1:]))
         return _entry(*last[0]) if last else None
 
+    def row_count(self) -> int:
+        """How many rows the ledger holds (one ``COUNT``, unverified: for metrics)."""
+        with self._lock:
+            try:
+                return int(self._db.execute("SELECT COUNT(*) FROM transfers").fetchone()[0])
+            except sqlite3.Error as exc:
+                raise LedgerError(f"cannot read ledger {self.path}: {exc}") from None
+
     @property
     def robot_id(self) -> str | None:
         """The robot that owns this ledger: ``meta``'s ``robot`` (set by the first append),

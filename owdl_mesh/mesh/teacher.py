@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
 import logging
 import re
 import threading
@@ -138,6 +139,11 @@ class FairQueue:
                 del self._queues[who]
             return item
 
+    def __len__(self) -> int:
+        """Items waiting, all requesters together."""
+        with self._cv:
+            return self._size
+
     def close(self) -> list[Any]:
         """Stop accepting; return what was still waiting (the caller answers it)."""
         with self._cv:
@@ -172,6 +178,9 @@ class TeacherPeer:
     alive_check_s: at most how long :meth:`start` waits for liveliness replies when it
         checks that no other teacher serves ``robot_id`` (seconds; replies from connected
         peers come at once).
+    observer: told of every request as it is served (``request(op, nbytes)``,
+        ``refused_busy(op)``, ``served(op, seconds, reply, requester)``); a
+        :class:`~owdl_mesh.mesh.metrics.TeacherMetrics` counts them for Prometheus.
 
     Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
     """
@@ -183,8 +192,9 @@ class TeacherPeer:
                  localize_workers: int = 2, transfer_workers: int = 2, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
                  chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0,
-                 receipt_window_s: float = 60.0) -> None:
+                 receipt_window_s: float = 60.0, observer: Any = None) -> None:
         self.session = session
+        self.observer = observer
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
         if service is None:
@@ -205,6 +215,8 @@ class TeacherPeer:
                         "receipt": FairQueue(queue_size, per_requester)}
         self._n_workers = {"localize": localize_workers, "transfer": transfer_workers, "receipt": 1}
         self._pace = {op: 0.0 for op in self._queues}  # running mean seconds per request
+        self._running = {op: 0 for op in self._queues}
+        self._started: deque[float] = deque()  # when recent transfers started (for load())
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._decls: list[Any] = []
@@ -338,6 +350,8 @@ class TeacherPeer:
             request = decode_request(payload.to_bytes() if payload is not None else None,
                                      max_bytes=self.max_request_bytes)
             request_id = request.request_id
+            if self.observer is not None:
+                self.observer.request(op, size)
             if "*" in key:
                 raise DecodeError(f"request keys must name one robot and one op "
                                   f"(owdl/<fleet>/<robot>/<op>[/<requester>]); {key!r} is a wildcard")
@@ -345,13 +359,18 @@ class TeacherPeer:
                 raise DecodeError(f"request op {request.op!r} sent to the {op} key")
             ctx = self._context(key, op, request)
             if op == "card":
-                self._answer(query, request, self.service.handle(request, ctx))
+                reply = self.service.handle(request, ctx)
+                if reply.ok:  # the load rides beside the card: not in it, so not in its digest
+                    reply = dataclasses.replace(reply, doc={**reply.document(), "load": self.load_doc()})
+                self._answer(query, request, reply)
                 query.drop()
                 return
             self._track(ctx.requester, ctx.gone, add=True)
             if not self._queues[op].put(request.requester, (query, request, ctx)):
                 self._track(ctx.requester, ctx.gone, add=False)
                 self._count("busy")
+                if self.observer is not None:
+                    self.observer.refused_busy(op)
                 q = self._queues[op]
                 raise Busy(f"teacher {self.robot_id!r} has no room for another {op} request "
                            f"(queue {q.capacity}, {q.per_requester} per requester); retry later",
@@ -409,6 +428,11 @@ class TeacherPeer:
                 return
             query, request, ctx = item
             t0 = time.monotonic()
+            with self._lock:
+                self._running[op] += 1
+                if op == "transfer":
+                    self._started.append(t0)
+            reply: Reply | None = None
             try:
                 tid = request.body.transfer_id if isinstance(request.body, TransferBody) else None
                 if tid is not None:
@@ -418,6 +442,8 @@ class TeacherPeer:
                     log.info("transfer %s from %s finished: %s", tid, ctx.requester,
                              "sent" if reply.error is None else reply.error.code)
                 self._answer(query, request, reply)
+                if self.observer is not None:
+                    self.observer.served(op, time.monotonic() - t0, reply, ctx.requester)
             except Exception as exc:  # keep serving whatever one request did
                 self._send_error(query, request.request_id,
                                  OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))
@@ -425,6 +451,7 @@ class TeacherPeer:
                 query.drop()
                 self._track(ctx.requester, ctx.gone, add=False)
                 with self._lock:
+                    self._running[op] -= 1
                     old = self._pace[op]
                     took = time.monotonic() - t0
                     self._pace[op] = took if old == 0 else old + _PACE_WEIGHT * (took - old)
@@ -437,6 +464,34 @@ class TeacherPeer:
                 self.service.sweep()
             except Exception:  # keep sweeping whatever one pass hit
                 log.exception("teacher %s: receipt sweep failed", self.robot_id)
+
+    #: The span of :meth:`load_doc`'s ``recent`` count, seconds.
+    RECENT_S = 60.0
+
+    def load(self) -> dict[str, dict[str, int]]:
+        """Per op: requests ``queued``, being served (``running``), and ``workers``."""
+        with self._lock:
+            running = dict(self._running)
+        return {op: {"queued": len(q), "running": running[op], "workers": self._n_workers[op]}
+                for op, q in self._queues.items()}
+
+    def load_doc(self) -> dict[str, Any]:
+        """The transfer load this teacher announces beside its card (protocol.md §4.1):
+        ``queued`` and ``running`` transfers, ``workers``, ``drain_s`` (seconds until a new
+        transfer would start at the recent pace) and ``recent`` (transfers started in the
+        last :attr:`RECENT_S` seconds). Students break ties between equal teachers by it."""
+        now = time.monotonic()
+        with self._lock:
+            while self._started and self._started[0] < now - self.RECENT_S:
+                self._started.popleft()
+            recent = len(self._started)
+            running = self._running["transfer"]
+            pace = self._pace["transfer"]
+        queued = len(self._queues["transfer"])
+        workers = self._n_workers["transfer"]
+        ahead = max(0, queued + running - workers + 1)
+        return {"queued": queued, "running": running, "workers": workers,
+                "drain_s": round(ahead * pace / max(1, workers), 3), "recent": recent}
 
     def _drain_s(self, op: str) -> float:
         """Seconds until the requests queued for ``op`` are served at the recent pace."""

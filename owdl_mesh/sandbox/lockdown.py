@@ -276,7 +276,7 @@ def _forget_host_facts() -> None:
     """
     plat = sys.modules.get("platform")
     if plat is not None and hasattr(plat, "_uname_cache"):
-        plat._uname_cache = None
+        setattr(plat, "_uname_cache", None)  # noqa: B010 - a private global mypy does not know
 
 
 def vm_size(pid: int | str = "self") -> int:

@@ -319,6 +319,16 @@ class Window:
             acct.expire(self._clock() - lim.window_s)
             return acct.total(), len(acct.charges)
 
+    def total_used(self) -> tuple[Usage, int]:
+        """Usage and request count in every tracked requester's current window, summed
+        (a fleet-wide figure for metrics: no requester id in it)."""
+        total, n = Usage(), 0
+        with self._lock:
+            for who, acct in self._accounts.items():
+                acct.expire(self._clock() - self.config.limits_for(who).window_s)
+                total, n = total + acct.total(), n + len(acct.charges)
+        return total, n
+
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
         lim = self.config.limits_for(ctx.requester)
         if request.op in ("card", "receipt") or not lim.has_window_limit:
