@@ -27,4 +27,16 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
     fi
 fi
 "${PIP[@]}" install -q -e '.[test]'
+# Prometheus (Debian's package) for the monitoring tests: a real server scrapes live peers
+# there, and promtool checks examples/monitoring. Installed where this runs as root with apt
+# (CI); elsewhere those tests skip and say why. OWDL_NO_PROMETHEUS=1 leaves it out.
+if ! command -v prometheus >/dev/null 2>&1 && [ -z "${OWDL_NO_PROMETHEUS:-}" ] \
+        && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get update -qq >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends prometheus >/dev/null
+    # the package starts its own daemon where an init system runs; ours start their own
+    if command -v systemctl >/dev/null 2>&1 && systemctl is-active --quiet prometheus 2>/dev/null; then
+        systemctl stop prometheus || true
+    fi
+fi
 .venv/bin/owdl --version

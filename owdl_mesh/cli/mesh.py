@@ -120,8 +120,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--robot", default="owdl-cli", help="requester id for the card queries")
     p.add_argument("--timeout", type=float, default=3.0,
                    help="seconds to wait for liveliness tokens and cards (default 3)")
-    p.add_argument("--format", choices=("text", "json"), default="text",
-                   help="text for people, json for scripts")
+    p.add_argument("--format", choices=("text", "json", "prometheus-sd"), default="text",
+                   help="text for people, json for scripts, prometheus-sd: a Prometheus file_sd "
+                        "targets list of the teachers that announce --metrics")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_peers)
 
@@ -366,15 +367,17 @@ def cmd_teacher(args: argparse.Namespace) -> int:
     server = None
     session = open_cli_session(ZenohOptions.from_args(args))
     try:
+        if metrics is not None:
+            server = _metrics_server(args, metrics.registry)
         peer = TeacherPeer(session, fleet=args.fleet, robot_id=args.robot,
                            model=TeacherModel(loc, replay), caps=caps, runner=runner,
                            classes=None if args.hide_classes else classes, middlewares=[policy],
                            ledger=ledger, transfer_workers=args.transfer_workers,
                            localize_workers=args.localize_workers,
-                           receipt_window_s=args.receipt_window, observer=metrics)
+                           receipt_window_s=args.receipt_window, observer=metrics,
+                           metrics_address=None if server is None else server.address)
         if metrics is not None:
             metrics.watch(peer)
-            server = _metrics_server(args, metrics.registry)
         with peer:
             _ready(role="teacher", robot=args.robot, fleet=args.fleet, zid=str(session.info.zid()),
                    kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())),
@@ -506,11 +509,12 @@ class _Serving:
     """
 
     def __init__(self, session: Any, args: argparse.Namespace, ledger: Any,
-                 student_metrics: Any = None) -> None:
+                 student_metrics: Any = None, server: Any = None) -> None:
         from owdl_mesh.mesh.teacher import tune_heap
 
         self.session, self.args, self.ledger = session, args, ledger
         self.metrics = None
+        self.metrics_address = None if server is None else server.address
         if student_metrics is not None:  # its teacher metrics beside the student's, one endpoint
             from owdl_mesh.mesh.metrics import TeacherMetrics
 
@@ -536,7 +540,8 @@ class _Serving:
                            classes=model.meta.classes, middlewares=[BudgetPolicy()],
                            ledger=self.ledger,
                            # the id was checked at the first start; a re-serve replaces our own token
-                           alive_check_s=2.0 if self.served == 0 else 0.0, observer=self.metrics)
+                           alive_check_s=2.0 if self.served == 0 else 0.0, observer=self.metrics,
+                           metrics_address=self.metrics_address)
         if self.metrics is not None:
             self.metrics.watch(peer)
         self.peer = peer.start()
@@ -719,14 +724,14 @@ def cmd_student(args: argparse.Namespace) -> int:
                 reports = learner.run(links)
                 if serve_stop is not None:
                     _report_student(args, stage0, reports, saved)
-                    serving = _Serving(session, args, ledger, metrics)
+                    serving = _Serving(session, args, ledger, metrics, server)
                     serving.serve(learner.student)
                     serve_stop.wait()
                     return 0
             else:
                 on_learned = None
                 if args.serve:  # teach what it knows now, and again after every stage it learns
-                    serving = _Serving(session, args, ledger, metrics)
+                    serving = _Serving(session, args, ledger, metrics, server)
                     serving.serve(learner.student)
 
                     def on_learned() -> None:
@@ -836,15 +841,19 @@ def cmd_peers(args: argparse.Namespace) -> int:
         rows: list[dict[str, Any]] = []
         for r in robots:
             try:
-                card = ZenohTeacher(session, args.fleet, r, requester=args.robot,
-                                    timeout=args.timeout).card()
-                rows.append({"robot": r, "card": card.to_dict()})
+                link = ZenohTeacher(session, args.fleet, r, requester=args.robot, timeout=args.timeout)
+                card = link.card()
+                rows.append({"robot": r, "card": card.to_dict(), "load": link.load,
+                             "metrics": link.metrics_address})
             except OwdlError as exc:
                 rows.append({"robot": r, "error": f"[{exc.code}] {exc}"})
     finally:
         close_session(session)
     if args.format == "json":
         print(json.dumps({"fleet": args.fleet, "peers": rows}))
+        return 0
+    if args.format == "prometheus-sd":
+        print(json.dumps(prometheus_targets(args.fleet, rows), indent=2))
         return 0
     if not rows:
         print(f"no teachers alive in fleet {args.fleet!r}")
@@ -857,8 +866,24 @@ def cmd_peers(args: argparse.Namespace) -> int:
         print(f"{row['robot']}: kinds {','.join(c['kinds'])}; replay {'yes' if c['replay'] else 'no'}; "
               f"caps T'={caps['max_questions']} T={caps['max_per_class']} total={caps['max_total']}; "
               f"classes {c['classes'] if c['classes'] is not None else 'undisclosed'}; "
-              f"protocol v{c['protocol_version']}")
+              f"protocol v{c['protocol_version']}" + _load_text(row.get("load")))
     return 0
+
+
+def _load_text(load: dict[str, float] | None) -> str:
+    if load is None:
+        return ""
+    return (f"; load {load['queued']:g} queued, {load['running']:g}/{load['workers']:g} running, "
+            f"{load['recent']:g} in the last minute")
+
+
+def prometheus_targets(fleet: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """A Prometheus ``file_sd`` targets list from ``owdl peers`` rows (its ``--format json``
+    ``peers``): one entry per teacher that announces a metrics endpoint, labelled with its
+    robot id and fleet. Teachers without ``--metrics`` are left out."""
+    return [{"targets": [row["metrics"]], "labels": {"robot": row["robot"], "fleet": fleet,
+                                                     "role": "teacher"}}
+            for row in rows if row.get("metrics")]
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:

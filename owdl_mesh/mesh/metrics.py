@@ -59,7 +59,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, disable_created_metrics
 from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.exposition import start_http_server
 from prometheus_client.process_collector import ProcessCollector
@@ -67,6 +67,7 @@ from prometheus_client.registry import Collector
 
 from owdl_mesh import errors
 from owdl_mesh.errors import ConfigError, OwdlError
+from owdl_mesh.spec import OPS
 
 __all__ = ["TeacherMetrics", "StudentMetrics", "RouterMetrics", "MetricsServer", "serve_metrics",
            "parse_address", "known_code"]
@@ -74,6 +75,8 @@ __all__ = ["TeacherMetrics", "StudentMetrics", "RouterMetrics", "MetricsServer",
 #: Service-time buckets, seconds: a localize batch takes milliseconds, a transfer up to minutes.
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0,
                    10.0, 30.0, 60.0, 120.0, 300.0, 600.0)
+#: Why a teacher stops a questioner child: the sandbox's codes, or its student left.
+KILL_REASONS = ("sandbox.timeout", "sandbox.memory", "sandbox.violation", "sandbox.protocol", "cancelled")
 #: How often a scrape may re-verify the ledger's whole hash chain, seconds.
 VERIFY_EVERY_S = 300.0
 
@@ -94,7 +97,7 @@ def parse_address(text: str) -> tuple[str, int]:
     """``HOST:PORT`` (``[::1]:PORT`` for IPv6) of ``--metrics``; ConfigError otherwise."""
     host, sep, port = text.rpartition(":")
     host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
         raise ConfigError(f"--metrics takes HOST:PORT, e.g. 127.0.0.1:9464 (got {text!r})")
     return host, int(port)
 
@@ -125,6 +128,7 @@ def serve_metrics(registry: CollectorRegistry, address: str) -> MetricsServer:
 def _registry(role: str, robot: str, fleet: str) -> CollectorRegistry:
     from owdl_mesh import __version__
 
+    disable_created_metrics()  # type: ignore[no-untyped-call]  # no ``*_created`` series: Prometheus gets a counter's start from its resets
     reg = CollectorRegistry(auto_describe=True)
     ProcessCollector(registry=reg)
     info = Gauge("owdl_info", "This process: its robot id, fleet, role and owdl version (always 1).",
@@ -175,8 +179,12 @@ class TeacherMetrics:
                                     buckets=LATENCY_BUCKETS, registry=r)
         self.transfer_s = Histogram("owdl_teacher_transfer_seconds", "Service time of a transfer request.",
                                     buckets=LATENCY_BUCKETS, registry=r)
-        for op in ("localize", "transfer", "receipt"):
-            self.busy.labels(op)
+        for op in OPS:  # every series present (at 0) from the first scrape
+            self.requests.labels(op)
+            if op != "card":
+                self.busy.labels(op)
+        for reason in KILL_REASONS:
+            self.kills.labels(reason)
         self.verify_failures = Counter("owdl_ledger_verify_failures",
                                        "Verifications of the ledger's hash chain that failed.", registry=r)
         self.verify_every_s = float(verify_every_s)
@@ -314,6 +322,7 @@ class StudentMetrics:
         self.refusals = Counter("owdl_student_refusals",
                                 "Transfers a teacher refused or that failed, by error code.", ["code"],
                                 registry=r)
+        self.refusals.labels("other")
         self.samples = Counter("owdl_student_samples_learned", "Samples bought and distilled.", registry=r)
         self.top1 = Gauge("owdl_student_top1", "Top-1 accuracy on --test after the latest stage.",
                           registry=r)

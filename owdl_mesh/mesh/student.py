@@ -24,6 +24,7 @@ undecodable frame                              :class:`DecodeError` / ``wire.*``
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 from collections.abc import Iterable
@@ -231,6 +232,34 @@ class MeshClient:
                               f"({asm.frames} frame(s)); the teacher died mid-reply?")
 
 
+_LOAD_FIELDS = ("queued", "running", "workers", "drain_s", "recent")
+_ADDRESS = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253}):[0-9]{1,5}$")
+
+
+def teacher_load(doc: Any) -> dict[str, float] | None:
+    """The ``load`` a teacher announced beside its card (protocol.md §4.1), checked: each of
+    ``queued``, ``running``, ``workers``, ``drain_s``, ``recent`` a finite number in
+    [0, 10⁹]; anything else (absent, malformed, another type) is ``None``, i.e. unknown —
+    a teacher cannot steer students by announcing nonsense, only by announcing load."""
+    if not isinstance(doc, dict):
+        return None
+    out: dict[str, float] = {}
+    for name in _LOAD_FIELDS:
+        v = doc.get(name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1e9:
+            return None  # NaN fails the range test too
+        out[name] = float(v)
+    return out
+
+
+def metrics_address(value: Any) -> str | None:
+    """A teacher's announced ``HOST:PORT`` metrics endpoint, or ``None`` when absent or not
+    of that form (it ends up in a Prometheus targets file)."""
+    if isinstance(value, str) and len(value) <= 260 and _ADDRESS.fullmatch(value):
+        return value
+    return None
+
+
 _TOKENS: dict[tuple[int, str, str], tuple[Any, Any]] = {}
 _TOKENS_LOCK = threading.Lock()
 
@@ -286,6 +315,10 @@ class ZenohTeacher:
         self.retry = RetryPolicy() if retry is None else retry
         self.inbox = inbox
         self._card: Card | None = None
+        #: The load the teacher announced beside its card when it was last fetched
+        #: (:func:`teacher_load`), and where it serves its metrics; ``None``: not announced.
+        self.load: dict[str, float] | None = None
+        self.metrics_address: str | None = None
 
     @property
     def robot_id(self) -> str:
@@ -302,6 +335,8 @@ class ZenohTeacher:
             if card.robot_id != self._robot_id:
                 raise DecodeError(f"card from {self._robot_id} names robot {card.robot_id!r}")
             self._card = card
+            self.load = teacher_load(doc.get("load"))
+            self.metrics_address = metrics_address(doc.get("metrics"))
         return self._card
 
     def localize(self, x: np.ndarray, kind: str = "probs") -> np.ndarray:

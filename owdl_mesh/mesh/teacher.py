@@ -181,6 +181,8 @@ class TeacherPeer:
     observer: told of every request as it is served (``request(op, nbytes)``,
         ``refused_busy(op)``, ``served(op, seconds, reply, requester)``); a
         :class:`~owdl_mesh.mesh.metrics.TeacherMetrics` counts them for Prometheus.
+    metrics_address: ``HOST:PORT`` of this peer's Prometheus endpoint, announced beside
+        the card (``owdl peers --format prometheus-sd`` turns it into scrape targets).
 
     Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
     """
@@ -192,9 +194,11 @@ class TeacherPeer:
                  localize_workers: int = 2, transfer_workers: int = 2, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
                  chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0,
-                 receipt_window_s: float = 60.0, observer: Any = None) -> None:
+                 receipt_window_s: float = 60.0, observer: Any = None,
+                 metrics_address: str | None = None) -> None:
         self.session = session
         self.observer = observer
+        self.metrics_address = metrics_address
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
         if service is None:
@@ -361,7 +365,10 @@ class TeacherPeer:
             if op == "card":
                 reply = self.service.handle(request, ctx)
                 if reply.ok:  # the load rides beside the card: not in it, so not in its digest
-                    reply = dataclasses.replace(reply, doc={**reply.document(), "load": self.load_doc()})
+                    extra: dict[str, Any] = {"load": self.load_doc()}
+                    if self.metrics_address is not None:
+                        extra["metrics"] = self.metrics_address
+                    reply = dataclasses.replace(reply, doc={**reply.document(), **extra})
                 self._answer(query, request, reply)
                 query.drop()
                 return
@@ -436,11 +443,16 @@ class TeacherPeer:
             try:
                 tid = request.body.transfer_id if isinstance(request.body, TransferBody) else None
                 if tid is not None:
-                    log.info("transfer %s from %s started", tid, ctx.requester)
+                    log.info("transfer %s from %s started", tid, ctx.requester,
+                             extra={"event": "transfer_started", "transfer_id": tid,
+                                    "requester": ctx.requester})
                 reply = self.service.handle(request, ctx)
                 if tid is not None:
+                    code = reply.error.code if reply.error is not None else getattr(reply.doc, "error_code", None)
                     log.info("transfer %s from %s finished: %s", tid, ctx.requester,
-                             "sent" if reply.error is None else reply.error.code)
+                             "sent" if reply.error is None else reply.error.code,
+                             extra={"event": "transfer_finished", "transfer_id": tid,
+                                    "requester": ctx.requester, "code": code})
                 self._answer(query, request, reply)
                 if self.observer is not None:
                     self.observer.served(op, time.monotonic() - t0, reply, ctx.requester)

@@ -1,0 +1,171 @@
+"""A real Prometheus server watches a live teacher and student (issue 20, "Watching a fleet").
+
+The teacher is ``owdl peer teacher --metrics``, found by Prometheus through a file_sd
+targets file that ``owdl peers --format prometheus-sd`` wrote, as examples/monitoring does;
+the student is ``owdl peer student --follow --metrics``, a static target. After the
+student's one transfer, Prometheus's own HTTP API shows the counters moved by exactly one.
+
+Prometheus is Debian's ``prometheus`` package (setup.sh installs it when run as root). Where
+the binary is missing the test skips with the reason; under CI it fails instead.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import urllib.parse
+import urllib.request
+
+import numpy as np
+import pytest
+
+from mesh_peers import TeacherProcess, endpoint, free_port
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+OWDL = [sys.executable, "-m", "owdl_mesh.cli.main"]
+
+
+def _prometheus() -> str:
+    found = shutil.which("prometheus")
+    if found is None:
+        if os.environ.get("CI"):
+            pytest.fail("the prometheus binary is not installed; setup.sh installs Debian's package")
+        pytest.skip("the prometheus binary is not installed (Debian package prometheus; setup.sh "
+                    "installs it when run as root)")
+    return found
+
+
+class _Lines:
+    """A child's stderr, line by line, read by a thread; :meth:`wait` for one that matches."""
+
+    def __init__(self, stream) -> None:
+        self.q: queue.Queue[str] = queue.Queue()
+        self.seen: list[str] = []
+        threading.Thread(target=self._pump, args=(stream,), daemon=True).start()
+
+    def _pump(self, stream) -> None:
+        with stream:
+            for line in stream:
+                self.q.put(line.rstrip("\n"))
+
+    def wait(self, needle: str, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                line = self.q.get(timeout=left)
+            except queue.Empty:
+                break
+            self.seen.append(line)
+            if needle in line:
+                return line
+        raise TimeoutError(f"never logged {needle!r}; last lines: {self.seen[-8:]}")
+
+
+def _query(port: int, promql: str) -> list[dict]:
+    url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": promql})
+    with urllib.request.urlopen(url, timeout=10) as r:
+        doc = json.load(r)
+    assert doc["status"] == "success", doc
+    return doc["data"]["result"]
+
+
+def _until(port: int, promql: str, want, timeout: float = 60.0) -> list[dict]:
+    """Ask Prometheus until ``want(result)`` holds. Prometheus is an outside server that
+    scrapes on its own clock (every second here): its API can only be asked again."""
+    deadline = time.monotonic() + timeout
+    result: list[dict] = []
+    while time.monotonic() < deadline:
+        result = _query(port, promql)
+        if want(result):
+            return result
+        time.sleep(0.25)
+    raise AssertionError(f"{promql}: {result}")
+
+
+def _value(result: list[dict]) -> float | None:
+    return float(result[0]["value"][1]) if len(result) == 1 else None
+
+
+@pytest.mark.slow
+def test_a_real_prometheus_scrapes_a_teacher_and_a_student_and_counts_one_transfer(tmp_path):
+    binary = _prometheus()
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.perception.rrf import random_rr
+
+    rng = np.random.default_rng(0)
+    student = MLPLocalizer(100, 100, 32, seed=0)
+    student.train_supervised(random_rr(rng, 100, 100, 10), np.repeat([3, 7], 50), seed=0)
+    student.save(tmp_path / "s0.pt")
+    zport, t_metrics, s_metrics, p_port = free_port(), free_port(), free_port(), free_port()
+    (tmp_path / "targets").mkdir()
+    (tmp_path / "targets" / "students.json").write_text(json.dumps(
+        [{"targets": [f"127.0.0.1:{s_metrics}"], "labels": {"robot": "s", "fleet": "itest"}}]))
+    (tmp_path / "prometheus.yml").write_text("""
+global: {scrape_interval: 1s, evaluation_interval: 1s}
+scrape_configs:
+  - job_name: owdl-teachers
+    file_sd_configs: [{files: [targets/teachers.json], refresh_interval: 1s}]
+  - job_name: owdl-students
+    file_sd_configs: [{files: [targets/students.json], refresh_interval: 1s}]
+""")
+    teacher = TeacherProcess("ta", zport, tmp_path / "ta.db", model="prototype:1:11,19",
+                             extra=("--metrics", f"127.0.0.1:{t_metrics}"))
+    prom = student_proc = None
+    with teacher:
+        assert teacher.ready["metrics"] == f"127.0.0.1:{t_metrics}"
+        # the example's path: owdl peers --format prometheus-sd → file_sd targets
+        sd = subprocess.run([*OWDL, "peers", "--fleet", "itest", "--format", "prometheus-sd",
+                             "-e", endpoint(zport), "--no-multicast-scouting"],
+                            capture_output=True, text=True, timeout=60)
+        assert sd.returncode == 0, sd.stderr
+        targets = json.loads(sd.stdout)
+        assert targets == [{"targets": [f"127.0.0.1:{t_metrics}"],
+                            "labels": {"robot": "ta", "fleet": "itest", "role": "teacher"}}]
+        (tmp_path / "targets" / "teachers.json").write_text(sd.stdout)
+        try:
+            prom = subprocess.Popen(
+                [binary, f"--config.file={tmp_path / 'prometheus.yml'}",
+                 f"--storage.tsdb.path={tmp_path / 'tsdb'}", f"--web.listen-address=127.0.0.1:{p_port}"],
+                cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            _Lines(prom.stderr).wait("Server is ready to receive web requests", timeout=60)
+            # scraped before any transfer: the teacher's counters stand at 0
+            served = 'owdl_teacher_transfers_total{job="owdl-teachers",outcome="served",code="none"}'
+            _until(p_port, served, lambda r: _value(r) == 0.0)
+            student_proc = subprocess.Popen(
+                [*OWDL, "peer", "student", "--robot", "s", "--fleet", "itest", "--model", "s0.pt",
+                 "--follow", "--questioner", "rr", "--max-per-class", "2", "--max-questions", "300",
+                 "--epochs", "1", "--metrics", f"127.0.0.1:{s_metrics}", "-e", endpoint(zport),
+                 "--no-multicast-scouting"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE, text=True)
+            _Lines(student_proc.stderr).wait("[stage 1]   model saved", timeout=120)
+            # after one transfer, each counter moved by exactly one
+            assert _value(_until(p_port, served, lambda r: _value(r) == 1.0)) == 1.0
+            learned = 'owdl_student_stages_total{job="owdl-students",outcome="learned"}'
+            assert _value(_until(p_port, learned, lambda r: _value(r) == 1.0)) == 1.0
+            assert _value(_query(p_port, f"increase({served}[2m])")) == pytest.approx(1.0, abs=0.5)
+            assert _value(_query(p_port, "owdl_teacher_requests_total{op=\"transfer\"}")) == 1.0
+            assert _value(_query(p_port, "owdl_teacher_transfer_seconds_count")) == 1.0
+            assert _value(_query(p_port, "owdl_student_teachers_met_total")) == 1.0
+            assert _value(_query(p_port, "owdl_teacher_questions_answered_total")) == 300.0
+            assert _value(_query(p_port, "owdl_student_samples_learned_total")) == 4.0  # T=2, 2 classes
+            assert _value(_query(p_port, 'sum(owdl_teacher_busy_refusals_total)')) == 0.0
+            assert _value(_query(p_port, "owdl_teacher_request_bytes_total")) > 0
+            # the receipt came: two ledger rows (served, delivered), none waiting
+            _until(p_port, "owdl_teacher_ledger_rows", lambda r: _value(r) == 2.0)
+            assert _value(_query(p_port, "owdl_teacher_unacknowledged_replies")) == 0.0
+            assert _value(_query(p_port, "owdl_ledger_verify_ok")) == 1.0
+            up = _query(p_port, "up")
+            assert sorted((r["metric"]["job"], r["value"][1]) for r in up) == [
+                ("owdl-students", "1"), ("owdl-teachers", "1")]
+        finally:
+            for proc in (student_proc, prom):
+                if proc is not None:
+                    proc.terminate()
+                    proc.wait(timeout=30)
