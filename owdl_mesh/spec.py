@@ -11,7 +11,7 @@ import re
 from typing import Any
 
 __all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "FEATURES", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
-           "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "is_id"]
+           "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "MAX_PARAMS_BYTES", "is_id"]
 
 #: Magic of every envelope and frame (``{"proto": "owdl", ...}``).
 PROTO = "owdl"
@@ -21,8 +21,9 @@ PROTOCOL_VERSION = 1
 OPS: tuple[str, ...] = ("localize", "transfer", "card", "receipt")
 #: What a teacher of this revision supports beyond protocol version 1's first form, listed on
 #: its card (``features``): ``receipt`` — it ledgers a reply as ``served`` and expects a
-#: delivery receipt; ``deadline`` — it honours a transfer's ``deadline_s``.
-FEATURES: tuple[str, ...] = ("receipt", "deadline")
+#: delivery receipt; ``deadline`` — it honours a transfer's ``deadline_s``; ``token`` — a
+#: transfer names its student token (``student_token``), and only that token's end cancels it.
+FEATURES: tuple[str, ...] = ("receipt", "deadline", "token")
 #: Answer kinds, richest first.
 KINDS: tuple[str, ...] = ("probs", "ranks", "label")
 #: Higher is richer: a teacher that offers probs can also answer ranks and labels.
@@ -43,3 +44,7 @@ def is_id(value: Any) -> bool:
 MAX_QUESTION_ABS = 1e6
 #: The largest questioner program, in bytes of UTF-8 (the one unit everywhere it is checked).
 MAX_SOURCE_BYTES = 256 * 1024
+#: The largest parameter map of a transfer, in bytes of its msgpack encoding. The biggest
+#: built-in parameter, lookalike's view prior, is ≈ 6.5 KB; a probe sent a 7.9 MiB "prior"
+#: and every one of 16 queued requests held its copy (issue 20).
+MAX_PARAMS_BYTES = 64 * 1024

@@ -925,10 +925,11 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         summary["out"] = args.out
     if args.format == "json":
         print(json.dumps(summary))
-    elif result.ok:
-        print(f"{args.teacher}: {summary['samples']} samples of {len(summary['per_class'])} classes, "
-              f"{summary['questions_used']} questions, {summary['reply_bytes']} bytes "
-              f"(layers: {', '.join(summary['layers'])})" + (f" → {args.out}" if args.out else ""))
+    elif result.ok:  # the layers are the teacher's words: escaped (issue 20: an OSC 52 write)
+        print(printable(f"{args.teacher}: {summary['samples']} samples of {len(summary['per_class'])} "
+                        f"classes, {summary['questions_used']} questions, {summary['reply_bytes']} "
+                        f"bytes (layers: {', '.join(summary['layers'])})"
+                        + (f" → {args.out}" if args.out else "")))
     if not result.ok:
         print(printable(f"owdl: error [{result.error_code}]: {result.error_message}"), file=sys.stderr)
         return 2

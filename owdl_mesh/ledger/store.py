@@ -220,11 +220,13 @@ class LedgerEntry:
 
     @classmethod
     def from_result(cls, result: TransferResult, *, role: str, transfer_id: str, robot_id: str,
-                    teacher_id: str, student_id: str, requested: Budget) -> LedgerEntry:
+                    teacher_id: str, student_id: str, requested: Budget,
+                    request_bytes: int | None = None) -> LedgerEntry:
         """The row ``role`` writes for ``result`` (either side of one transfer, same fields).
 
         ``granted`` is the granted budget, or ``{}`` when the transfer was refused before a
-        grant; ``samples``/``per_class`` count what the result carries.
+        grant; ``samples``/``per_class`` count what the result carries; ``request_bytes``
+        what the request carried (:func:`owdl_mesh.service.envelope.request_bytes`).
         """
         s = result.samples if result.ok else None
         delivered = "served" if role == "teacher" else "delivered"
@@ -239,7 +241,8 @@ class LedgerEntry:
                    bytes=result.reply_bytes, layers=result.layers,
                    error_code=result.error_code or (None if result.ok else "error"),
                    error_message=result.error_message,
-                   reply_sha256=sha if isinstance(sha, str) else None)
+                   reply_sha256=sha if isinstance(sha, str) else None,
+                   request_bytes=request_bytes)
 
     def follow_up(self, outcome: str, *, error_code: str | None = None,
                   error_message: str | None = None) -> LedgerEntry:

@@ -7,7 +7,7 @@ key                                          what
 ``owdl/<fleet>/<robot>/transfer[/<req>]``    queryable: questioner + budget → sample set
 ``owdl/<fleet>/<robot>/card[/<req>]``        queryable: what the teacher offers
 ``owdl/<fleet>/<robot>/alive``               liveliness token of a serving teacher
-``owdl/<fleet>/<robot>/student``             liveliness token of a robot asking as a student
+``owdl/<fleet>/<robot>/student/<token>``     liveliness token of a robot asking as a student
 ===========================================  ===============================================
 
 The optional last chunk ``<req>`` is the requester id. When present it must equal the
@@ -80,14 +80,20 @@ def requester_of_key(key: str, fleet: str, robot: str, op: str) -> str | None:
     return rest
 
 
-def student_key(fleet: str, robot: str) -> str:
-    """The token a student session holds while it may have requests out (§3 of protocol.md):
-    a teacher stops work for a requester whose token goes away."""
-    return f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/student"
+def student_key(fleet: str, robot: str, token: str | None = None) -> str:
+    """The token a student session holds while it may have requests out (§3 of protocol.md).
+
+    ``token`` is the session's own random chunk, named in its transfer requests
+    (``student_token``): a teacher stops a transfer only when *that* token goes away, so a
+    stranger that declares and withdraws a token with the student's id cancels nothing
+    (issue 20). Without it, the bare key of older students."""
+    base = f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/student"
+    return base if token is None else f"{base}/{check_id(token, 'student token')}"
 
 
 def student_pattern(fleet: str) -> str:
-    return f"{ROOT}/{check_id(fleet, 'fleet')}/*/student"
+    """Every student token of ``fleet``, bare or with its session's chunk."""
+    return f"{ROOT}/{check_id(fleet, 'fleet')}/*/student/**"
 
 
 def robot_of_student(key: str) -> str | None:

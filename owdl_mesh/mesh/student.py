@@ -27,6 +27,7 @@ import logging
 import re
 import threading
 import time
+import uuid
 from collections.abc import Iterable
 from typing import Any
 
@@ -177,7 +178,7 @@ class MeshClient:
         import zenoh
 
         if op == "transfer":
-            _hold_student_token(self.session, self.fleet, self.requester)
+            hold_student_token(self.session, self.fleet, self.requester)
 
         rid = new_transfer_id()
         payload = encode_request(op, request_id=rid, requester=self.requester, body=body)
@@ -260,23 +261,28 @@ def metrics_address(value: Any) -> str | None:
     return None
 
 
-_TOKENS: dict[tuple[int, str, str], tuple[Any, Any]] = {}
+_TOKENS: dict[tuple[int, str, str], tuple[Any, Any, str]] = {}
 _TOKENS_LOCK = threading.Lock()
 
 
-def _hold_student_token(session: Any, fleet: str, requester: str) -> None:
-    """Declare ``owdl/<fleet>/<requester>/student`` once per session (protocol.md §3): it
-    lives as long as the session, so a teacher sees it go when the student's session closes
-    or dies, and stops that student's transfers instead of finishing them for nobody."""
+def hold_student_token(session: Any, fleet: str, requester: str) -> str:
+    """Declare ``owdl/<fleet>/<requester>/student/<chunk>`` once per session (protocol.md
+    §3) and return its random ``chunk``, which the session's transfer requests name
+    (``student_token``). The token lives as long as the session, so a teacher sees it go
+    when the student's session closes or dies, and stops that student's transfers instead
+    of finishing them for nobody; a token of another session, even with this student's id,
+    stops nothing (issue 20)."""
     key = (id(session), fleet, requester)
     with _TOKENS_LOCK:
-        for k in [k for k, (s, _) in _TOKENS.items() if _closed(s)]:
+        for k in [k for k, (s, _, _) in _TOKENS.items() if _closed(s)]:
             del _TOKENS[k]  # closed sessions took their tokens with them
         held = _TOKENS.get(key)
         if held is not None and held[0] is session:
-            return
-        token = session.liveliness().declare_token(keys.student_key(fleet, requester))
-        _TOKENS[key] = (session, token)
+            return held[2]
+        chunk = uuid.uuid4().hex
+        token = session.liveliness().declare_token(keys.student_key(fleet, requester, chunk))
+        _TOKENS[key] = (session, token, chunk)
+        return chunk
 
 
 def _closed(session: Any) -> bool:
@@ -390,4 +396,7 @@ class ZenohTeacher:
                             teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
                             ledger=self.ledger, student=self.client.requester, retry=self.retry,
                             deadline_s=wait if "deadline" in features else None,
+                            student_token=(hold_student_token(self.client.session, self.client.fleet,
+                                                              self.client.requester)
+                                           if "token" in features else None),
                             receipt=receipt if "receipt" in features else None, keep=keep)

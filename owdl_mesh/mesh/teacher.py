@@ -226,8 +226,10 @@ class TeacherPeer:
         self._decls: list[Any] = []
         self._token: Any = None
         self._lock = threading.Lock()
-        # transfers queued or running, per requester: set when its student token goes away
+        # transfers queued or running, per the student token their request named: set when
+        # that token goes away (and no session holds it any more)
         self._inflight: dict[str, set[threading.Event]] = {}
+        self._rechecking: set[str] = set()
         self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0}
 
     @property
@@ -285,30 +287,55 @@ class TeacherPeer:
                     f"within Zenoh's lease, 10 s by default)")
 
     def _on_student(self, sample: Any) -> None:
+        """A student token went away: if transfers named it, check (off this callback) that no
+        session holds it still, then stop them. A stranger that copies a token's key and
+        withdraws its copy ends nothing while the student's own is alive (issue 20)."""
         import zenoh
 
-        robot = keys.robot_of_student(str(sample.key_expr))
-        if robot is None or sample.kind != zenoh.SampleKind.DELETE:
+        key = str(sample.key_expr)
+        if sample.kind != zenoh.SampleKind.DELETE:
             return
         with self._lock:
-            gone = list(self._inflight.get(robot, ()))
+            if key not in self._inflight or key in self._rechecking:
+                return
+            self._rechecking.add(key)
+        threading.Thread(target=self._recheck, args=(key,), daemon=True,
+                         name=f"owdl-{self.robot_id}-token").start()
+
+    def _recheck(self, key: str) -> None:
+        try:
+            held = any(reply.ok is not None for reply in
+                       self.session.liveliness().get(key, timeout=self.alive_check_s))
+        except Exception:  # a closing session: nothing to stop any more
+            held = True
+        with self._lock:
+            self._rechecking.discard(key)
+            gone = [] if held else list(self._inflight.get(key, ()))
         for event in gone:
             event.set()
         if gone:
-            log.info("teacher %s: student %s left; stopping its %d transfer(s)", self.robot_id,
-                     robot, len(gone))
+            log.info("teacher %s: student token %s went away; stopping %d transfer(s)", self.robot_id,
+                     key, len(gone), extra={"event": "student_left"})
 
-    def _track(self, requester: str, event: threading.Event | None, *, add: bool) -> None:
-        if event is None:
+    def _token_key(self, request: Request) -> str | None:
+        """The student token a transfer request named (feature ``token``), else ``None``:
+        such a transfer is never cancelled, whatever token comes or goes."""
+        body = request.body
+        if isinstance(body, TransferBody) and body.student_token is not None:
+            return keys.student_key(self.fleet, request.requester, body.student_token)
+        return None
+
+    def _track(self, token: str | None, event: threading.Event | None, *, add: bool) -> None:
+        if event is None or token is None:
             return
         with self._lock:
-            events = self._inflight.setdefault(requester, set())
+            events = self._inflight.setdefault(token, set())
             if add:
                 events.add(event)
             else:
                 events.discard(event)
                 if not events:
-                    del self._inflight[requester]
+                    del self._inflight[token]
 
     def _callback(self, op: str) -> Any:
         def on_query(query: Any) -> None:
@@ -372,9 +399,10 @@ class TeacherPeer:
                 self._answer(query, request, reply)
                 query.drop()
                 return
-            self._track(ctx.requester, ctx.gone, add=True)
+            token = self._token_key(request)
+            self._track(token, ctx.gone, add=True)
             if not self._queues[op].put(request.requester, (query, request, ctx)):
-                self._track(ctx.requester, ctx.gone, add=False)
+                self._track(token, ctx.gone, add=False)
                 self._count("busy")
                 if self.observer is not None:
                     self.observer.refused_busy(op)
@@ -461,7 +489,7 @@ class TeacherPeer:
                                  OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))
             finally:
                 query.drop()
-                self._track(ctx.requester, ctx.gone, add=False)
+                self._track(self._token_key(request), ctx.gone, add=False)
                 with self._lock:
                     self._running[op] -= 1
                     old = self._pace[op]

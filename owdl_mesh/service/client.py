@@ -26,6 +26,7 @@ import numpy as np
 from owdl_mesh import faults, wire
 from owdl_mesh.errors import ConfigError, DecodeError, LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.service.envelope import request_bytes
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
@@ -60,17 +61,20 @@ def new_transfer_id() -> str:
 
 def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: str, seed: int = 0,
                   params: dict[str, Any] | None = None, codec: str = "plain",
-                  deadline_s: float | None = None) -> dict[str, Any]:
+                  deadline_s: float | None = None, student_token: str | None = None) -> dict[str, Any]:
     """The ``body`` map of a transfer request (protocol.md §4.3).
 
     ``deadline_s``: how long the student will wait, for a teacher whose card lists the
-    ``deadline`` feature (left out otherwise: older teachers refuse unknown fields).
+    ``deadline`` feature (left out otherwise: older teachers refuse unknown fields);
+    ``student_token``: the sending session's token chunk, for a teacher with ``token``.
     """
     body = {"transfer_id": transfer_id, "questioner_source": program.source,
             "budget": budget.to_dict(), "seed": int(seed), "params": dict(params or {}),
             "codec": codec}
     if deadline_s is not None:
         body["deadline_s"] = float(deadline_s)
+    if student_token is not None:
+        body["student_token"] = student_token
     return body
 
 
@@ -152,7 +156,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
                  sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
                  receipt: SendReceipt | None = None,
-                 keep: Callable[[TransferResult], None] | None = None) -> TransferResult:
+                 keep: Callable[[TransferResult], None] | None = None,
+                 student_token: str | None = None) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
     ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
@@ -176,6 +181,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     (the teacher's ``deadline`` feature). ``keep`` is called with a delivered result before
     anything is recorded (an :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples on
     disk there); if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
+    ``student_token`` goes into the request too (the teacher's ``token`` feature).
     """
     rng = random.Random()
     attempt = failures = busy = 0
@@ -184,7 +190,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         attempt += 1
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
-                          deadline_s=deadline_s, keep=keep)
+                          deadline_s=deadline_s, keep=keep, student_token=student_token)
         result.extra["attempts"] = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
@@ -232,10 +238,11 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,
-             keep: Callable[[TransferResult], None] | None = None) -> TransferResult:
+             keep: Callable[[TransferResult], None] | None = None,
+             student_token: str | None = None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
-                         codec=codec, deadline_s=deadline_s)
+                         codec=codec, deadline_s=deadline_s, student_token=student_token)
     t0 = time.monotonic()
     try:
         doc = send(body)
@@ -260,9 +267,10 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
                 result.extra["keep_error"] = str(exc)
     if ledger is not None:
         try:
-            ledger.append(LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
-                                                  robot_id=student, teacher_id=teacher,
-                                                  student_id=student, requested=requested))
+            ledger.append(LedgerEntry.from_result(
+                result, role="student", transfer_id=transfer_id, robot_id=student,
+                teacher_id=teacher, student_id=student, requested=requested,
+                request_bytes=request_bytes(program.source, body["params"])))
         except LedgerError as exc:
             log.error("student %s: transfer %s from %s is not in its ledger: %s", student,
                       transfer_id, teacher, exc)

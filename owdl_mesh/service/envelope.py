@@ -44,7 +44,16 @@ from owdl_mesh.errors import (
     VersionError,
     error_for_code,
 )
-from owdl_mesh.spec import ID_PATTERN, KINDS, MAX_SOURCE_BYTES, OPS, PROTO, PROTOCOL_VERSION, is_id
+from owdl_mesh.spec import (
+    ID_PATTERN,
+    KINDS,
+    MAX_PARAMS_BYTES,
+    MAX_SOURCE_BYTES,
+    OPS,
+    PROTO,
+    PROTOCOL_VERSION,
+    is_id,
+)
 from owdl_mesh.transfer.budget import Budget
 
 __all__ = [
@@ -52,7 +61,7 @@ __all__ = [
     "MAX_SMALL_RESULT", "REPLY_SLACK", "remote_error", "make_request",
     "LocalizeBody", "TransferBody", "CardBody", "ReceiptBody", "Request", "DataFrame", "EndFrame",
     "ErrorFrame", "decode_request", "encode_request", "encode_result", "error_frame",
-    "decode_frame", "Assembler",
+    "decode_frame", "Assembler", "params_bytes", "request_bytes",
 ]
 
 #: Default cap on one request payload on the teacher (a 1024×100 float32 batch is 400 KiB;
@@ -107,6 +116,10 @@ class TransferBody(BaseModel):
     #: How long the student waits for the reply, seconds from sending (feature ``deadline``):
     #: a request still queued past it is dropped, and the run gets at most what is left.
     deadline_s: Annotated[float, Field(gt=0, le=86400, allow_inf_nan=False)] | None = None
+    #: The last chunk of the student token the sending session holds (feature ``token``):
+    #: the teacher cancels the transfer when ``owdl/<fleet>/<requester>/student/<token>``
+    #: goes away, and for nothing else. Absent: the transfer is not cancelled.
+    student_token: _Id | None = None
 
     @field_validator("questioner_source")
     @classmethod
@@ -204,10 +217,36 @@ def decode_request(payload: bytes | None, *, max_bytes: int = MAX_REQUEST_BYTES)
     return _validate_request(obj)
 
 
+def params_bytes(params: Any) -> int:
+    """The size of a transfer's parameter map: the bytes of its msgpack encoding."""
+    return len(wire.packb(params)) if params else 0
+
+
+def request_bytes(source: str, params: Any) -> int:
+    """What a transfer request carries besides its budget, in bytes: the questioner source
+    (UTF-8) plus its parameters (:func:`params_bytes`). Both ledgers record it
+    (``request_bytes``) and a teacher's window charges it as bytes (protocol.md §4.3)."""
+    return len(source.encode("utf-8", "surrogatepass")) + params_bytes(params)
+
+
+def _check_params_size(obj: dict[str, Any]) -> None:
+    """Refuse a transfer whose parameters pass :data:`MAX_PARAMS_BYTES`, before the schema
+    (the cost of a refusal stays that of measuring the map once)."""
+    body = obj.get("body")
+    params = body.get("params") if isinstance(body, dict) else None
+    if isinstance(params, dict) and params:
+        n = params_bytes(params)
+        if n > MAX_PARAMS_BYTES:
+            raise OversizeError(f"transfer parameters of {n} bytes exceed the cap of "
+                                f"{MAX_PARAMS_BYTES} bytes (the card's max_params_bytes)")
+
+
 def _validate_request(obj: dict[str, Any]) -> Request:
     op = obj.get("op")
     if not isinstance(op, str) or op not in _BODIES:
         raise DecodeError(f"request op must be one of {', '.join(OPS)} (got {_short(op)})")
+    if op == "transfer":
+        _check_params_size(obj)
     fast = _fast_localize(obj) if op == "localize" else None
     if fast is not None:
         return fast

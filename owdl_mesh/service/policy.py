@@ -47,7 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from owdl_mesh.config import read_toml
 from owdl_mesh.errors import AccessDenied, BudgetExceeded, BudgetRefused, ConfigError, OwdlError
-from owdl_mesh.service.envelope import LocalizeBody, Request, TransferBody
+from owdl_mesh.service.envelope import LocalizeBody, Request, TransferBody, request_bytes
 from owdl_mesh.transfer.budget import Budget
 
 __all__ = ["Context", "Usage", "Reply", "Handler", "CallNext", "Mod", "Middleware", "compose",
@@ -339,8 +339,12 @@ class Window:
                 return admitted
             request, acct, charge = admitted
         reply = call_next(request, ctx)
+        used = reply.usage
+        body = request.body
+        if not reply.ok and isinstance(body, TransferBody):  # refused: the request still came
+            used = Usage(bytes=request_bytes(body.questioner_source, body.params))
         with self._lock:
-            acct.settle(charge, reply.usage)  # the reservation becomes what was really consumed
+            acct.settle(charge, used)  # the reservation becomes what was really consumed
         return reply
 
     def _admit(self, request: Request, who: str,
@@ -365,14 +369,20 @@ class Window:
                     f"questions left in this {lim.window_s:g} s window (asked {rows})"))
             reserved = Usage(questions=rows)
         elif isinstance(body, TransferBody):
+            carried = request_bytes(body.questioner_source, body.params)
             empty = [name for name, n in left.items() if n is not None and n <= 0]
+            if not empty and left["bytes"] is not None and carried >= left["bytes"]:
+                empty = ["bytes"]  # the request alone uses up what is left (issue 20)
             if empty:
                 return Reply.refuse(BudgetExceeded(
-                    f"requester {who!r} has no {empty[0]} left in this {lim.window_s:g} s window"))
+                    f"requester {who!r} has no {empty[0]} left in this {lim.window_s:g} s window"
+                    + (f" (this request carries {carried} bytes)" if empty[0] == "bytes" else "")))
+            reply_left = None if left["bytes"] is None else left["bytes"] - carried
             b = TransferCaps(max_questions=left["questions"], max_total=left["samples"],
-                             max_reply_bytes=left["bytes"]).apply(body.budget)
+                             max_reply_bytes=reply_left).apply(body.budget)
             request = _with_budget(request, body, b)
-            reserved = Usage(questions=b.max_questions, samples=b.max_total, bytes=b.max_reply_bytes)
+            reserved = Usage(questions=b.max_questions, samples=b.max_total,
+                             bytes=b.max_reply_bytes + carried)
         else:  # pragma: no cover - the envelope admits no other op
             reserved = Usage()
         return request, acct, acct.charge(self._clock(), reserved)

@@ -31,6 +31,13 @@ __all__ = ["TransferReply", "LocalizeReply"]
 
 _NonNeg = Annotated[int, Field(ge=0)]
 _Secs = Annotated[float, Field(ge=0)]
+# Every field a teacher writes is bounded on receipt (issue 20: an ok reply carrying a 100 KB
+# error_message was kept in the inbox): names and codes as long as the ids and codes this
+# code base makes, messages as long as an error frame's, layers a short list of short names.
+_Name = Annotated[str, Field(max_length=64)]
+_Message = Annotated[str, Field(max_length=4096)]
+_Layers = Annotated[list[Annotated[str, Field(max_length=32)]], Field(max_length=16)]
+_BudgetMap = Annotated[dict[str, Any], Field(max_length=32)]
 
 
 class TransferReply(BaseModel):
@@ -43,23 +50,23 @@ class TransferReply(BaseModel):
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-    transfer_id: str
-    teacher: str
+    transfer_id: _Name
+    teacher: _Name
     ok: bool
-    questioner: str
-    sha256: str
-    requested: dict[str, Any]
-    granted: dict[str, Any]
-    error_code: str | None
-    error_message: str | None
+    questioner: _Name
+    sha256: Annotated[str, Field(max_length=64)]
+    requested: _BudgetMap
+    granted: _BudgetMap
+    error_code: _Name | None
+    error_message: _Message | None
     questions_used: _NonNeg
     reply_bytes: _NonNeg
     wall_s: _Secs
     think_s: _Secs
     model_s: _Secs
-    layers: list[str]
-    per_class: dict[str, _NonNeg]
-    codec: str
+    layers: _Layers
+    per_class: Annotated[dict[Annotated[str, Field(max_length=12)], _NonNeg], Field(max_length=1 << 16)]
+    codec: Annotated[str, Field(max_length=32)]
     samples: bytes | None
 
     @classmethod
@@ -71,7 +78,8 @@ class TransferReply(BaseModel):
                    questioner=result.questioner, sha256=result.questioner_sha256,
                    requested=requested.to_dict(),
                    granted=result.budget.to_dict() if result.granted else {},
-                   error_code=result.error_code, error_message=result.error_message,
+                   error_code=result.error_code,
+                   error_message=None if result.error_message is None else result.error_message[:4096],
                    questions_used=result.questions_used, reply_bytes=result.reply_bytes,
                    wall_s=float(result.wall_s), think_s=float(result.think_s),
                    model_s=float(result.model_s), layers=list(result.layers),

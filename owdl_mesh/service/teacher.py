@@ -48,10 +48,11 @@ from owdl_mesh.service.envelope import (
     ReceiptBody,
     Request,
     TransferBody,
+    request_bytes,
 )
 from owdl_mesh.service.policy import Context, Handler, LocalizeRows, Mod, Reply, Usage, compose
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
-from owdl_mesh.spec import FEATURES
+from owdl_mesh.spec import FEATURES, MAX_PARAMS_BYTES, MAX_SOURCE_BYTES
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card, serve_transfer
 from owdl_mesh.transfer.questioner import QuestionerProgram
@@ -105,7 +106,8 @@ class TeacherService:
         self.mods = tuple(mods)
         self.card = Card.for_model(robot_id, model, caps, k=k, classes=classes, codecs=codecs,
                                    features=FEATURES,
-                                   max_localize_rows=self._localize_rows(model, max_request_bytes))
+                                   max_localize_rows=self._localize_rows(model, max_request_bytes),
+                                   max_source_bytes=MAX_SOURCE_BYTES, max_params_bytes=MAX_PARAMS_BYTES)
         self.ledger = ledger
         self.max_request_bytes = max_request_bytes
         self.receipt_window_s = float(receipt_window_s)
@@ -196,17 +198,20 @@ class TeacherService:
         if reply.samples is not None:
             result.extra["reply_sha256"] = hashlib.sha256(reply.samples).hexdigest()
         faults.point("teacher.before_ledger")
+        carried = request_bytes(body.questioner_source, body.params)
         if self.ledger is not None:
             row = self.ledger.append(LedgerEntry.from_result(
                 result, role="teacher", transfer_id=body.transfer_id, robot_id=self.robot_id,
-                teacher_id=self.robot_id, student_id=ctx.requester, requested=body.budget))
+                teacher_id=self.robot_id, student_id=ctx.requester, requested=body.budget,
+                request_bytes=carried))
             if row.outcome == "served":
                 with self._lock:
                     self._pending[row.transfer_id] = (row, time.monotonic() + self.receipt_window_s)
         faults.point("teacher.after_served")
         n = len(result.samples) if result.ok and result.samples is not None else 0
+        # bytes both ways count against the window: what the request carried and the reply
         return Reply(doc=reply, usage=Usage(questions=result.questions_used, samples=n,
-                                            bytes=result.reply_bytes))
+                                            bytes=result.reply_bytes + carried))
 
     def _serve(self, body: TransferBody, ctx: Context) -> TransferResult:
         budget = body.budget
@@ -310,7 +315,7 @@ class TeacherService:
             teacher_id=self.robot_id, student_id=ctx.requester, questioner="?",
             questioner_sha256=_sha(body.questioner_source), outcome="error",
             requested=body.budget.to_dict(), error_code=exc.code, error_message=str(exc),
-            layers=("refused",)))
+            layers=("refused",), request_bytes=request_bytes(body.questioner_source, body.params)))
 
 
 def _refusing(handler: Handler) -> Handler:

@@ -77,6 +77,11 @@ class Card:
     #: The most rows one ``localize`` request may carry (its size cap, or a policy's lower
     #: ``max_localize_rows``); ``None``: not published.
     max_localize_rows: int | None = None
+    #: The largest questioner source and parameter map a transfer request may carry, in bytes
+    #: (UTF-8; msgpack): what the teacher refuses unserved (``wire.oversize``); ``None``: not
+    #: published (an older teacher; the protocol's own caps apply).
+    max_source_bytes: int | None = None
+    max_params_bytes: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot_id, str) or not self.robot_id:
@@ -109,15 +114,17 @@ class Card:
         if not all(isinstance(f, str) for f in self.features):
             raise ConfigError("card features must be a list of strings")
         object.__setattr__(self, "features", tuple(self.features))
-        m = self.max_localize_rows
-        if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m <= 0):
-            raise ConfigError(f"max_localize_rows must be an integer > 0 or absent (got {m!r})")
+        for name in ("max_localize_rows", "max_source_bytes", "max_params_bytes"):
+            m = getattr(self, name)
+            if m is not None and (not isinstance(m, int) or isinstance(m, bool) or m <= 0):
+                raise ConfigError(f"{name} must be an integer > 0 or absent (got {m!r})")
 
     @classmethod
     def for_model(cls, robot_id: str, model: TeacherModel, caps: Budget, *, k: int = 10,
                   classes: Sequence[int] | None = None,
                   codecs: Sequence[str] | None = None, features: Sequence[str] = (),
-                  max_localize_rows: int | None = None) -> Card:
+                  max_localize_rows: int | None = None, max_source_bytes: int | None = None,
+                  max_params_bytes: int | None = None) -> Card:
         """The card of a local model: its kinds, replay, shape; ``caps`` as given."""
         loc = model.localizer
         meta = getattr(loc, "meta", None)  # a distilled student's model knows where it came from
@@ -130,7 +137,8 @@ class Card:
                    rank_depth=int(getattr(loc, "rank_depth", 10)), k=k,
                    classes=None if classes is None else tuple(int(c) for c in classes),
                    codecs=tuple(codecs) if codecs is not None else tuple(sorted(CODECS)),
-                   features=tuple(features), max_localize_rows=max_localize_rows)
+                   features=tuple(features), max_localize_rows=max_localize_rows,
+                   max_source_bytes=max_source_bytes, max_params_bytes=max_params_bytes)
 
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -146,8 +154,9 @@ class Card:
             d["features"] = list(self.features)
         else:
             del d["features"]
-        if self.max_localize_rows is None:
-            del d["max_localize_rows"]
+        for name in ("max_localize_rows", "max_source_bytes", "max_params_bytes"):
+            if d[name] is None:
+                del d[name]
         return d
 
     def digest(self) -> str:
