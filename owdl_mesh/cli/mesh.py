@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import random
 import re
 import signal
 import sys
@@ -405,6 +406,11 @@ def _rich(kind: str) -> int:
 
 # -- student ----------------------------------------------------------------------------
 
+#: This student process's own order of equal teachers, drawn once from the OS's entropy:
+#: students alike in everything else spread over equal teachers (issue 20).
+_TIE_BREAK = random.Random()
+
+
 def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any,
             candidates: list[Any]) -> list[str]:
     """The discovered teachers to meet, in order, chosen by their cards; each verdict logged."""
@@ -412,15 +418,16 @@ def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any
     from owdl_mesh.learning.choice import choose_teachers
     from owdl_mesh.mesh import ZenohTeacher
 
-    cards = []
+    cards, loads = [], {}
     for t in alive:
         try:
-            cards.append(ZenohTeacher(session, args.fleet, t, requester=args.robot,
-                                      timeout=args.timeout).card())
+            link = ZenohTeacher(session, args.fleet, t, requester=args.robot, timeout=args.timeout)
+            cards.append(link.card())
+            loads[t] = link.load
         except OwdlError as exc:
-            _log(f"owdl: {t}: skipped, no card [{exc.code}] {exc}")
+            _log(f"owdl: {t}: skipped, no card [{exc.code}] {exc}", code=exc.code, teacher=t)
     choices = choose_teachers(cards, known=known, questioners=candidates, limit=args.max_teachers,
-                              student=args.robot)
+                              student=args.robot, loads=loads, tie_break=_TIE_BREAK)
     for c in choices:
         _log(f"owdl: {c.reason}")
     order = [c.robot_id for c in choices if c.chosen]
@@ -487,9 +494,10 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
                     continue
                 cards.append(link.card())
             except OwdlError as exc:
-                _log(f"owdl: {t}: appeared, but no card [{exc.code}] {exc}")
+                _log(f"owdl: {t}: appeared, but no card [{exc.code}] {exc}", code=exc.code, teacher=t)
         for choice in choose_teachers(cards, known=learner.student.meta.classes, questioners=candidates,
-                                      student=args.robot):
+                                      student=args.robot, tie_break=_TIE_BREAK,
+                                      loads={t: link.load for t, link in links.items()}):
             _log(f"owdl: {choice.reason}")
             if choice.chosen and not stop.is_set():
                 meet(links[choice.robot_id])

@@ -11,17 +11,22 @@ every card, chosen or not::
     links = [links_by_id[c.robot_id] for c in choices if c.chosen]
 
 Ties go to the richer answer kind, then the larger per-class cap (more samples for the same
-transfer), then an order of the teachers that is each student's own (a hash of the student's
-and the teacher's ids): students that know the same places spread over equal teachers
-instead of all queueing at the one whose id sorts first. A teacher that discloses no
-classes is met after every teacher that adds a disclosed one (it may teach anything or
-nothing). A teacher no questioner of the student can serve is skipped with the reason.
+transfer), then the lighter load the teacher announced beside its card (transfers queued and
+running per worker, then transfers started in the last minute; issue 20), then an order of
+the teachers that is each student's own — drawn at random per student (``tie_break``), or
+without one a hash of the student's and the teacher's ids: students that know the same
+places spread over equal teachers instead of all queueing at the one whose id sorts first,
+and a student that chooses after others avoids the teachers they keep busy. A teacher that
+announces no load counts as idle. A teacher that discloses no classes is met after every
+teacher that adds a disclosed one (it may teach anything or nothing). A teacher no
+questioner of the student can serve is skipped with the reason.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterable, Sequence
+import random
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 from owdl_mesh.errors import KindUnavailable
@@ -43,24 +48,48 @@ class TeacherChoice:
     order: int | None = None
 
 
-def _rank(card: Card, covered: set[int], student: str) -> tuple[int, int, int, int, str, str]:
+def _load_key(load: Mapping[str, float] | None) -> tuple[float, float]:
+    """(transfers queued and running per worker, transfers started recently); idle when unknown."""
+    if not load:
+        return (0.0, 0.0)
+    return ((load.get("queued", 0.0) + load.get("running", 0.0)) / max(1.0, load.get("workers", 1.0)),
+            load.get("recent", 0.0))
+
+
+def _load_note(load: Mapping[str, float] | None) -> str:
+    if not load:
+        return ""
+    return (f"; load {load.get('queued', 0):g} queued, {load.get('running', 0):g} running, "
+            f"{load.get('recent', 0):g} in the last minute")
+
+
+def _rank(card: Card, covered: set[int], spread: str,
+          load: Mapping[str, float] | None) -> tuple[int, int, int, int, tuple[float, float], str, str]:
     """Sort key (smaller first): most new classes, disclosed before undisclosed, richer
-    kind, larger per-class cap, then this student's own order of the teachers, then id."""
+    kind, larger per-class cap, lighter load, then this student's own order, then id."""
     new = len(set(card.classes or ()) - covered)
-    spread = hashlib.sha256(f"{student}\0{card.robot_id}".encode()).hexdigest()
     return (-new, 0 if card.classes is not None else 1, -max(KIND_RICHNESS[k] for k in card.kinds),
-            -card.caps.max_per_class, spread, card.robot_id)
+            -card.caps.max_per_class, _load_key(load), spread, card.robot_id)
 
 
 def choose_teachers(cards: Sequence[Card], *, known: Iterable[int],
                     questioners: Sequence[QuestionerProgram], limit: int | None = None,
-                    student: str = "") -> list[TeacherChoice]:
+                    student: str = "", loads: Mapping[str, Mapping[str, float] | None] | None = None,
+                    tie_break: random.Random | None = None) -> list[TeacherChoice]:
     """The order to meet ``cards`` in, and why each is met or skipped (see the module docstring).
 
     ``known``: the classes the student knows already. ``limit``: meet at most this many.
-    ``student``: the student's id, which orders otherwise equal teachers (its own order).
+    ``loads``: teacher id → the load it announced beside its card
+    (:func:`owdl_mesh.mesh.student.teacher_load`; missing or ``None``: idle).
+    ``tie_break``: draws this student's own order of otherwise equal teachers (a
+    ``random.Random()`` per student process); without it the order is a hash of
+    ``student`` and each teacher's id (reproducible).
     Returns one :class:`TeacherChoice` per card, the chosen ones first in meeting order.
     """
+    loads = loads or {}
+    spread = {c.robot_id: (f"{tie_break.random():.17f}" if tie_break is not None else
+                           hashlib.sha256(f"{student}\0{c.robot_id}".encode()).hexdigest())
+              for c in cards}
     covered = {int(c) for c in known}
     servable: dict[str, tuple[Card, str]] = {}
     skipped: list[TeacherChoice] = []
@@ -73,7 +102,7 @@ def choose_teachers(cards: Sequence[Card], *, known: Iterable[int],
         servable[card.robot_id] = (card, f"{program.name} on {kind} answers")
     chosen: list[TeacherChoice] = []
     while servable and (limit is None or len(chosen) < limit):
-        robot = min(servable, key=lambda r: _rank(servable[r][0], covered, student))
+        robot = min(servable, key=lambda r: _rank(servable[r][0], covered, spread[r], loads.get(r)))
         card, how = servable[robot]
         del servable[robot]
         if card.classes is None:
@@ -88,7 +117,8 @@ def choose_teachers(cards: Sequence[Card], *, known: Iterable[int],
         covered |= set(new)
         chosen.append(TeacherChoice(robot, True, f"{robot}: met {len(chosen) + 1}, {len(new)} new "
                                     f"class{'' if len(new) == 1 else 'es'} of {len(card.classes)} ({how}, T ≤ "
-                                    f"{card.caps.max_per_class})", new, len(chosen) + 1))
+                                    f"{card.caps.max_per_class}{_load_note(loads.get(robot))})", new,
+                                    len(chosen) + 1))
     for robot in servable:  # over the limit
         skipped.append(TeacherChoice(robot, False, f"{robot}: skipped, the student meets at most "
                                      f"{limit} teachers"))

@@ -169,3 +169,38 @@ scrape_configs:
                 if proc is not None:
                     proc.terminate()
                     proc.wait(timeout=30)
+
+
+def test_a_teacher_announces_its_load_beside_its_card(tmp_path):
+    """Issue 20: a student reads a teacher's load without asking for more than the card:
+    transfers running and started recently ride beside it, outside its digest."""
+    from owdl_mesh.mesh import Discovery, TeacherPeer, ZenohTeacher
+    from owdl_mesh.transfer.budget import Budget
+    from owdl_mesh.transfer.questioner import QuestionerProgram
+    from owdl_mesh.transfer.runner import InProcessRunner
+
+    from mesh_peers import FLEET, SLOW_QUESTIONER, prototype_model, session
+
+    port = free_port()
+    slow = QuestionerProgram.from_source(SLOW_QUESTIONER, origin="slow.py")
+    caps = Budget(max_questions=10_000_000, max_per_class=10, max_total=200, wall_time_s=30.0)
+    with session(listen=[endpoint(port)]) as ts, \
+            TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=prototype_model(), caps=caps,
+                        runner=InProcessRunner(), transfer_workers=1) as peer, \
+            session(connect=[endpoint(port)]) as ss:
+        with Discovery(ss, FLEET) as d:
+            d.wait_for(["t1"], timeout=20)
+        idle = ZenohTeacher(ss, FLEET, "t1", requester="probe", timeout=10)
+        digest = idle.card().digest()
+        assert idle.load == {"queued": 0.0, "running": 0.0, "workers": 1.0, "drain_s": 0.0, "recent": 0.0}
+        link = ZenohTeacher(ss, FLEET, "t1", requester="s", timeout=10)
+        worker = threading.Thread(target=lambda: link.transfer(
+            slow, Budget(max_questions=30_000, kind="label", wall_time_s=30)), daemon=True)
+        worker.start()
+        deadline = time.monotonic() + 30
+        while peer.load()["transfer"]["running"] == 0:  # the peer's own state
+            assert time.monotonic() < deadline, "the transfer never started"
+            time.sleep(0.02)
+        assert idle.card(refresh=True).digest() == digest  # the load is not in the card
+        assert idle.load["running"] == 1.0 and idle.load["recent"] == 1.0
+        worker.join(timeout=60)

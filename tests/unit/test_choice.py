@@ -53,3 +53,36 @@ def test_students_spread_over_equal_teachers():
     assert len(firsts) >= 8  # each student its own order
     again = choose_teachers(cards, known=(), questioners=QS, limit=1, student="s3")[0].robot_id
     assert again == choose_teachers(cards, known=(), questioners=QS, limit=1, student="s3")[0].robot_id
+
+
+def test_equal_teachers_are_chosen_by_the_load_they_announce():
+    """Issue 20: the load a teacher announces beside its card orders equal teachers — queued
+    and running per worker first, then transfers started in the last minute — and a teacher
+    that announces none counts as idle; a more useful teacher still wins whatever its load."""
+    cards = [_card("busy", (1,)), _card("warm", (2,)), _card("idle", (3,)), _card("old", (4,)),
+             _card("useful", (5, 6))]
+    loads = {"busy": {"queued": 3, "running": 2, "workers": 2, "drain_s": 4.0, "recent": 9},
+             "warm": {"queued": 0, "running": 0, "workers": 2, "drain_s": 0.0, "recent": 5},
+             "idle": {"queued": 0, "running": 0, "workers": 2, "drain_s": 0.0, "recent": 0},
+             "useful": {"queued": 8, "running": 2, "workers": 2, "drain_s": 9.0, "recent": 30},
+             "old": None}
+    import random
+
+    for seed in range(5):  # whatever the student's own draw
+        got = choose_teachers(cards, known=(), questioners=QS, loads=loads, tie_break=random.Random(seed))
+        order = [c.robot_id for c in got if c.chosen]
+        assert order[0] == "useful" and order[-2:] == ["warm", "busy"], order
+        assert set(order[1:3]) == {"idle", "old"}
+    assert any("load 3 queued, 2 running, 9 in the last minute" in c.reason for c in got)
+
+
+def test_a_random_tie_break_is_the_students_own_draw():
+    """Issue 20: with a per-student random draw, alike students (even with the same id)
+    spread over equal, equally loaded teachers."""
+    import random
+
+    cards = [_card(f"t{i}", (40 + i,)) for i in range(25)]
+    picks = [c.robot_id for j in range(25)
+             for c in choose_teachers(cards, known=(), questioners=QS, limit=2, student="same",
+                                      tie_break=random.Random(j))[:2]]
+    assert len(set(picks)) >= 15  # 50 picks over 25 teachers; by id alone: 2
