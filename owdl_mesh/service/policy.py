@@ -21,9 +21,10 @@ mod (in chain order)   rule                                     refusal code
                        ``per_transfer`` (only the fields set)
 :class:`Window`        ≤ ``requests_per_window`` requests;      ``budget.exceeded``
                        localize rows + transfer questions,
-                       transfer samples and reply bytes within
-                       their ``*_per_window`` allowance; a
-                       transfer is clamped to what is left
+                       transfer samples and bytes (request +
+                       reply) within their ``*_per_window``
+                       allowance; a transfer is clamped to
+                       what is left
 =====================  ======================================  ========================
 
 Cards pass every mod except the identity checks. A localize row is a question like any

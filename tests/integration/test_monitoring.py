@@ -89,6 +89,16 @@ def _until(port: int, promql: str, want, timeout: float = 60.0) -> list[dict]:
     raise AssertionError(f"{promql}: {result}")
 
 
+def _check_json_lines(lines: list[str], *, robot: str, fleet: str) -> list[dict]:
+    """Every line one JSON object with the fields docs/deployment.md promises."""
+    events = [json.loads(line) for line in lines]
+    assert events
+    for e in events:
+        assert {"ts", "level", "robot", "fleet", "event", "message"} <= set(e), e
+        assert e["robot"] == robot and e["fleet"] == fleet and e["ts"].endswith("Z"), e
+    return events
+
+
 def _value(result: list[dict]) -> float | None:
     return float(result[0]["value"][1]) if len(result) == 1 else None
 
@@ -142,9 +152,12 @@ scrape_configs:
                 [*OWDL, "peer", "student", "--robot", "s", "--fleet", "itest", "--model", "s0.pt",
                  "--follow", "--questioner", "rr", "--max-per-class", "2", "--max-questions", "300",
                  "--epochs", "1", "--metrics", f"127.0.0.1:{s_metrics}", "-e", endpoint(zport),
-                 "--no-multicast-scouting"], cwd=tmp_path, stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE, text=True)
-            _Lines(student_proc.stderr).wait("[stage 1]   model saved", timeout=120)
+                 "--no-multicast-scouting", "--log-format", "json"], cwd=tmp_path,
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            said = _Lines(student_proc.stderr)
+            said.wait("[stage 1]   model saved", timeout=120)
+            _check_json_lines(said.seen, robot="s", fleet="itest")
+            assert any(e["event"] == "transfer" and e.get("transfer_id") for e in map(json.loads, said.seen))
             # after one transfer, each counter moved by exactly one
             assert _value(_until(p_port, served, lambda r: _value(r) == 1.0)) == 1.0
             learned = 'owdl_student_stages_total{job="owdl-students",outcome="learned"}'
@@ -204,3 +217,31 @@ def test_a_teacher_announces_its_load_beside_its_card(tmp_path):
         assert idle.card(refresh=True).digest() == digest  # the load is not in the card
         assert idle.load["running"] == 1.0 and idle.load["recent"] == 1.0
         worker.join(timeout=60)
+
+
+def test_json_logs_of_a_teacher_carry_transfer_ids_and_codes(tmp_path):
+    """Issue 20: --log-format json: one JSON object per event on stderr, with the
+    transfer's id and, where one applies, its code; text stays the default."""
+    zport = free_port()
+    teacher = TeacherProcess("tj", zport, tmp_path / "tj.db", model="prototype:1:11,19",
+                             extra=("--log-format", "json"))
+    with teacher:
+        for questioner, rc in (("rr", 0), ("entropy", 2)):  # entropy needs probs: refused, a code
+            r = subprocess.run([*OWDL, "transfer", "--from", "tj", "--fleet", "itest",
+                                "--questioner", questioner, "--max-questions", "300", "--kind", "label",
+                                "-e", endpoint(zport), "--no-multicast-scouting"],
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == rc, r.stderr
+    teacher.proc.wait(timeout=30)  # stopped: its stderr is closed and read to the end
+    lines = []
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not any("stopping" in line for line in lines):
+        try:
+            lines.append(teacher.lines.get(timeout=1))
+        except queue.Empty:
+            continue
+    events = _check_json_lines(lines, robot="tj", fleet="itest")
+    finished = [e for e in events if e["event"] == "transfer_finished"]
+    assert len(finished) == 2 and all(e.get("transfer_id") for e in finished), finished
+    assert [e.get("code") for e in finished] == [None, "questioner.kind"]
+    assert {"serving", "stopping"} <= {e["event"] for e in events}
