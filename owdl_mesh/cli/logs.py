@@ -74,9 +74,18 @@ class TextFormatter(logging.Formatter):
         return printable(text)
 
 
+class _Stderr(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to whatever ``sys.stderr`` is at the time of each record (a test, or a caller
+    that redirected it after :func:`configure`, still gets the lines)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
+
+
 def configure(log_format: str, *, robot: str, fleet: str) -> None:
     """Send every log record of this process to stderr in ``log_format`` (``text``/``json``)."""
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _Stderr(sys.stderr)
     handler.setFormatter(JsonFormatter(robot, fleet) if log_format == "json" else TextFormatter(robot))
     root = logging.getLogger()
     for old in list(root.handlers):
@@ -84,16 +93,16 @@ def configure(log_format: str, *, robot: str, fleet: str) -> None:
     root.addHandler(handler)
     root.setLevel(logging.INFO)
     logging.getLogger(CLI_LOGGER).propagate = True
-    _configured[0] = True
+    _configured[0] = handler
 
 
-_configured = [False]
+_configured: list[logging.Handler | None] = [None]
 
 
 def cli_log(message: str, *, event: str = "log", level: int = logging.INFO, **fields: Any) -> None:
     """One line of the CLI: through the configured format, or (a short command that set none)
     printed to stderr, escaped."""
-    if not _configured[0]:
+    if _configured[0] is None or _configured[0] not in logging.getLogger().handlers:
         print(printable(message), file=sys.stderr, flush=True)
         return
     logging.getLogger(CLI_LOGGER).log(level, "%s", message, extra={"event": event, **fields})

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 from collections.abc import Sequence
 from typing import Any
 
 from owdl_mesh import __version__
-from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import OwdlError
 
 COMMAND_MODULES: tuple[str, ...] = (
@@ -84,7 +84,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(func(args) or 0)
     except OwdlError as exc:
-        print(f"owdl: error [{exc.code}]: {printable(exc)}", file=sys.stderr)  # may quote a stranger
+        from owdl_mesh.cli.logs import cli_log
+
+        # may quote a stranger: escaped in text, encoded in --log-format json
+        cli_log(f"owdl: error [{exc.code}]: {exc}", event="error", level=logging.ERROR, code=exc.code)
         return 2
     except KeyboardInterrupt:
         print("owdl: interrupted", file=sys.stderr)

@@ -148,7 +148,8 @@ PINNED_MODULES: dict[str, list[str]] = {
         "khot_from_ranking", "local_moves", "lookalike_rankings", "promote", "question_rankings",
         "random_rr", "rank_in_class", "round_robin", "top1",
     ],
-    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES",
+    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES", "MAX_QUESTION_ABS",
+                       "MAX_SOURCE_BYTES",
                        "OPS", "PROTO", "PROTOCOL_VERSION", "is_id"],
 }
 
