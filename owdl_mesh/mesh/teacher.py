@@ -467,7 +467,8 @@ class TeacherPeer:
                 self._running[op] += 1
                 if op == "transfer":
                     self._started.append(t0)
-            reply: Reply | None = None
+                    while self._started[0] < t0 - self.RECENT_S:  # bounded by a minute's starts
+                        self._started.popleft()
             try:
                 tid = request.body.transfer_id if isinstance(request.body, TransferBody) else None
                 if tid is not None:
