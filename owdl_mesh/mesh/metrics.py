@@ -361,7 +361,8 @@ class RouterMetrics:
         self.registry.register(_Live(self._collect))
 
     def _collect(self) -> Iterator[Metric]:
-        g = GaugeMetricFamily("owdl_router_sessions", "Zenoh sessions linked to this router, by kind.",
+        g = GaugeMetricFamily("owdl_router_sessions",
+                              "Peer and router sessions linked to this router (Zenoh lists no clients).",
                               labels=["kind"])
         info = self.session.info
         g.add_metric(["peer"], len(list(info.peers_zid())))

@@ -245,3 +245,22 @@ def test_json_logs_of_a_teacher_carry_transfer_ids_and_codes(tmp_path):
     assert len(finished) == 2 and all(e.get("transfer_id") for e in finished), finished
     assert [e.get("code") for e in finished] == [None, "questioner.kind"]
     assert {"serving", "stopping"} <= {e["event"] for e in events}
+
+
+def test_a_routers_metrics_count_the_sessions_linked_to_it():
+    from prometheus_client import generate_latest
+
+    from owdl_mesh.mesh.metrics import RouterMetrics
+
+    from mesh_peers import session
+
+    port = free_port()
+    with session(listen=[endpoint(port)], mode="router") as router, \
+            session(connect=[endpoint(port)]):  # a peer (Zenoh lists no clients)
+        deadline = time.monotonic() + 20
+        text = ""
+        while 'owdl_router_sessions{kind="peer"} 1.0' not in text:  # the link comes up on its own
+            assert time.monotonic() < deadline, text
+            text = generate_latest(RouterMetrics(router, robot="r", fleet="itest").registry).decode()
+            time.sleep(0.05)
+        assert 'owdl_info{fleet="itest",robot="r",role="router",version=' in text
