@@ -1,5 +1,5 @@
 # Five alerts that matter for an owdl fleet (docs/deployment.md, "Watching a fleet").
-# `promtool check rules rules.yml` checks them; tests/examples/test_monitoring.py runs it.
+# `promtool check rules rules.yml` checks them; tests/examples/test_monitoring_example.py runs it.
 groups:
   - name: owdl
     rules:
