@@ -261,12 +261,12 @@ class ContinualLearner:
             plan = self.plan(teacher.card())
         except OwdlError as exc:  # no questioner fits, or the card is unreachable
             result = refusal(self.program, self.budget, exc)
-            self._emit("transfer", stage, **result.summary())
+            self._emit("transfer", stage, **result.summary(), transfer_id=result.extra.get("transfer_id"))
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
         self._emit("plan", stage, teacher=teacher.robot_id, questioner=plan.program.name,
                    kind=plan.kind, codec=plan.codec)
         result = self.transfer_from(teacher, seed=s_transfer, plan=plan)
-        self._emit("transfer", stage, **result.summary())
+        self._emit("transfer", stage, **result.summary(), transfer_id=result.extra.get("transfer_id"))
         if not result.ok or result.samples is None:
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0,
                                 plan)

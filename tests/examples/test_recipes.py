@@ -4,7 +4,8 @@ command, as real processes in a temporary folder laid out like a fresh clone.
 
 What changes between the page and the run, and why (applied by :func:`adapt`, nothing else):
 
-- ports 7447/7448 become free ports (one per documented port and page), ``0.0.0.0`` becomes
+- ports 7447/7448 and the metrics ports 9464-9466 become free ports (one per documented port
+  and page), ``0.0.0.0`` becomes
   ``127.0.0.1``, and the lab's host names become loopback (``tcp/router.lab`` →
   ``tcp/127.0.0.1``, ``tls/teacher-1.lab`` → ``tls/localhost``, a name in its certificate):
   the "machines" are processes on one box;
@@ -135,7 +136,7 @@ def adapt(cmd: str, page: Page) -> str | None:
             page.skipped.append(cmd)
             return None
     cmd = re.sub(r"^bash setup\.sh && ", "", cmd)
-    cmd = re.sub(r":(744[78])\b", lambda m: ":" + page.port(m[1]), cmd)
+    cmd = re.sub(r":(744[78]|946[4-6])\b", lambda m: ":" + page.port(m[1]), cmd)
     cmd = cmd.replace("0.0.0.0", "127.0.0.1")
     cmd = re.sub(r"\btcp/[a-z0-9-]+\.lab\b", "tcp/127.0.0.1", cmd)
     cmd = re.sub(r"\btls/[a-z0-9-]+\.lab\b", "tls/localhost", cmd)
