@@ -399,4 +399,5 @@ class ZenohTeacher:
                             student_token=(hold_student_token(self.client.session, self.client.fleet,
                                                               self.client.requester)
                                            if "token" in features else None),
-                            receipt=receipt if "receipt" in features else None, keep=keep)
+                            receipt=receipt if "receipt" in features else None, keep=keep,
+                            feature_space=lambda: self.card().feature_space)

@@ -157,7 +157,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
                  receipt: SendReceipt | None = None,
                  keep: Callable[[TransferResult], None] | None = None,
-                 student_token: str | None = None) -> TransferResult:
+                 student_token: str | None = None,
+                 feature_space: Callable[[], str | None] | None = None) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
     ``send(body)`` delivers a transfer request with ``body`` (:func:`transfer_body`, a
@@ -182,6 +183,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     anything is recorded (an :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples on
     disk there); if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
     ``student_token`` goes into the request too (the teacher's ``token`` feature).
+    ``feature_space()`` gives the digest on the teacher's card, for the student's rows.
     """
     rng = random.Random()
     attempt = failures = busy = 0
@@ -190,7 +192,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         attempt += 1
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
-                          deadline_s=deadline_s, keep=keep, student_token=student_token)
+                          deadline_s=deadline_s, keep=keep, student_token=student_token,
+                          feature_space=None if feature_space is None else feature_space())
         result.extra["attempts"] = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
@@ -239,7 +242,8 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,
              keep: Callable[[TransferResult], None] | None = None,
-             student_token: str | None = None) -> TransferResult:
+             student_token: str | None = None,
+             feature_space: str | None = None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
                          codec=codec, deadline_s=deadline_s, student_token=student_token)
@@ -270,6 +274,7 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
             ledger.append(LedgerEntry.from_result(
                 result, role="student", transfer_id=transfer_id, robot_id=student,
                 teacher_id=teacher, student_id=student, requested=requested,
+                feature_space=feature_space,
                 request_bytes=request_bytes(program.source, body["params"])))
         except LedgerError as exc:
             log.error("student %s: transfer %s from %s is not in its ledger: %s", student,
