@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import random
 import re
 import signal
 import sys
@@ -71,6 +72,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    "full (served first-come when room frees up; 0: no line, whoever asks when "
                    "there is room gets it)")
     t.add_argument("--localize-workers", type=int, default=2, help="threads answering localize queries")
+    _ops_arguments(t, per_requester=True)
     add_zenoh_arguments(t)
     t.set_defaults(func=leaves_no_empty_ledger(cmd_teacher))
 
@@ -114,10 +116,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     s.add_argument("--timeout", type=float, default=30.0, help="seconds of slack per request")
     _retries_argument(s)
     s.add_argument("--wait", type=float, default=60.0, help="seconds to wait for teachers")
+    _ops_arguments(s, per_requester=True)
     add_zenoh_arguments(s)
     s.set_defaults(func=leaves_no_empty_ledger(cmd_student))
 
     r = sub.add_parser("router", help="run a Zenoh router (a Python session in router mode)")
+    r.add_argument("--robot", default="router", help="this router's name in its logs and metrics")
+    r.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet named in its logs and metrics")
+    _ops_arguments(r)
     add_zenoh_arguments(r)
     r.set_defaults(func=cmd_router)
 
@@ -126,8 +132,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--robot", default="owdl-cli", help="requester id for the card queries")
     p.add_argument("--timeout", type=float, default=3.0,
                    help="seconds to wait for liveliness tokens and cards (default 3)")
-    p.add_argument("--format", choices=("text", "json"), default="text",
-                   help="text for people, json for scripts")
+    p.add_argument("--format", choices=("text", "json", "prometheus-sd"), default="text",
+                   help="text for people, json for scripts, prometheus-sd: a Prometheus file_sd "
+                        "targets list of the teachers that announce --metrics")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_peers)
 
@@ -167,9 +174,36 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="text for people, json for scripts")
 
 
-def _log(msg: str) -> None:
+def _ops_arguments(p: argparse.ArgumentParser, *, per_requester: bool = False) -> None:
+    """``--metrics`` and ``--log-format``: what an operator watches a long-running peer by."""
+    p.add_argument("--metrics", metavar="HOST:PORT",
+                   help="serve Prometheus metrics on http://HOST:PORT/metrics (port 0: a free one, "
+                        "named in the ready line; docs/deployment.md, Watching a fleet)")
+    if per_requester:
+        p.add_argument("--metrics-per-requester", action="store_true",
+                       help="also label served transfers by requester id (unbounded: only for a "
+                            "fleet of few, known students)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="stderr lines for people (text) or one JSON object per event (json)")
+
+
+def _log(msg: str, event: str = "log", **fields: Any) -> None:
     # what peers log carries remote text (teacher ids, refusal messages): never raw to a tty
-    print(printable(msg), file=sys.stderr, flush=True)
+    # (cli_log escapes it in text, json.dumps in json)
+    from owdl_mesh.cli.logs import cli_log
+
+    cli_log(msg, event=event, **fields)
+
+
+def _metrics_server(args: argparse.Namespace, registry: Any) -> Any:
+    """The ``--metrics`` endpoint of ``registry`` (``None`` without the flag)."""
+    if not getattr(args, "metrics", None):
+        return None
+    from owdl_mesh.mesh.metrics import serve_metrics
+
+    server = serve_metrics(registry, args.metrics)
+    _log(f"owdl: metrics on http://{server.address}/metrics", event="metrics", op=server.address)
+    return server
 
 
 def _stop_event() -> threading.Event:
@@ -359,16 +393,14 @@ def _runner(unsandboxed: bool, pool_size: int = 0, memory_mb: int | None = None)
 
 
 def cmd_teacher(args: argparse.Namespace) -> int:
-    import logging
-
+    from owdl_mesh.cli.logs import configure
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy
     from owdl_mesh.mesh.teacher import tune_heap
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.record import TeacherModel
 
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
-                        format=f"owdl[{args.robot}] %(levelname)s %(message)s")
+    configure(args.log_format, robot=args.robot, fleet=args.fleet)
     loc, classes = _load_model(args.model)
     if args.lie:
         loc = _lying(loc, classes, args.lie)
@@ -393,23 +425,39 @@ def cmd_teacher(args: argparse.Namespace) -> int:
     runner = _runner(args.unsandboxed, args.sandbox_pool, memory_mb=args.memory_mb)
     stop = _stop_event()
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")
+    metrics = None
+    if args.metrics:
+        from owdl_mesh.mesh.metrics import TeacherMetrics
+
+        metrics = TeacherMetrics(robot=args.robot, fleet=args.fleet,
+                                 per_requester=args.metrics_per_requester)
+    server = None
     session = open_cli_session(ZenohOptions.from_args(args))
     try:
+        if metrics is not None:
+            server = _metrics_server(args, metrics.registry)
         peer = TeacherPeer(session, fleet=args.fleet, robot_id=args.robot,
                            model=TeacherModel(loc, replay), caps=caps, runner=runner,
                            classes=None if args.hide_classes else classes, middlewares=[policy],
                            ledger=ledger, transfer_workers=args.transfer_workers,
                            localize_workers=args.localize_workers,
                            receipt_window_s=args.receipt_window,
-                           transfer_line=args.transfer_line, queue_size=args.queue_size)
+                           transfer_line=args.transfer_line, queue_size=args.queue_size,
+                           observer=metrics,
+                           metrics_address=None if server is None else server.address)
+        if metrics is not None:
+            metrics.watch(peer)
         with peer:
             _ready(role="teacher", robot=args.robot, fleet=args.fleet, zid=str(session.info.zid()),
-                   kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())))
+                   kinds=list(peer.card.kinds), layers=list(getattr(runner, "layers", ())),
+                   **({"metrics": server.address} if server is not None else {}))
             _log(f"owdl: teacher {args.robot} serving owdl/{args.fleet}/{args.robot}/* "
-                 f"(Ctrl-C to stop)")
+                 f"(Ctrl-C to stop)", event="serving")
             stop.wait()
-            _log(f"owdl: teacher {args.robot} stopping ({peer.stats})")
+            _log(f"owdl: teacher {args.robot} stopping ({peer.stats})", event="stopping")
     finally:
+        if server is not None:
+            server.close()
         close_session(session)
         ledger.close()
         close = getattr(runner, "close", None)
@@ -426,6 +474,11 @@ def _rich(kind: str) -> int:
 
 # -- student ----------------------------------------------------------------------------
 
+#: This student process's own order of equal teachers, drawn once from the OS's entropy:
+#: students alike in everything else spread over equal teachers (issue 20).
+_TIE_BREAK = random.Random()
+
+
 def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any,
             candidates: list[Any]) -> list[str]:
     """The discovered teachers to meet, in order, chosen by their cards; each verdict logged."""
@@ -433,15 +486,16 @@ def _choose(session: Any, args: argparse.Namespace, alive: list[str], known: Any
     from owdl_mesh.learning.choice import choose_teachers
     from owdl_mesh.mesh import ZenohTeacher
 
-    cards = []
+    cards, loads = [], {}
     for t in alive:
         try:
-            cards.append(ZenohTeacher(session, args.fleet, t, requester=args.robot,
-                                      timeout=args.timeout).card())
+            link = ZenohTeacher(session, args.fleet, t, requester=args.robot, timeout=args.timeout)
+            cards.append(link.card())
+            loads[t] = link.load
         except OwdlError as exc:
-            _log(f"owdl: {t}: skipped, no card [{exc.code}] {exc}")
+            _log(f"owdl: {t}: skipped, no card [{exc.code}] {exc}", code=exc.code, teacher=t)
     choices = choose_teachers(cards, known=known, questioners=candidates, limit=args.max_teachers,
-                              student=args.robot)
+                              student=args.robot, loads=loads, tie_break=_TIE_BREAK)
     for c in choices:
         _log(f"owdl: {c.reason}")
     order = [c.robot_id for c in choices if c.chosen]
@@ -511,9 +565,10 @@ def _follow(learner: Any, first: list[Any], disc: Any, session: Any, args: argpa
                     continue
                 cards.append(link.card())
             except OwdlError as exc:
-                _log(f"owdl: {t}: appeared, but no card [{exc.code}] {exc}")
+                _log(f"owdl: {t}: appeared, but no card [{exc.code}] {exc}", code=exc.code, teacher=t)
         for choice in choose_teachers(cards, known=learner.student.meta.classes, questioners=candidates,
-                                      student=args.robot):
+                                      student=args.robot, tie_break=_TIE_BREAK,
+                                      loads={t: link.load for t, link in links.items()}):
             _log(f"owdl: {choice.reason}")
             if choice.chosen and not stop.is_set():
                 meet(links[choice.robot_id])
@@ -532,10 +587,19 @@ class _Serving:
     stays as it was served.
     """
 
-    def __init__(self, session: Any, args: argparse.Namespace, ledger: Any) -> None:
+    def __init__(self, session: Any, args: argparse.Namespace, ledger: Any,
+                 student_metrics: Any = None, server: Any = None) -> None:
         from owdl_mesh.mesh.teacher import tune_heap
 
         self.session, self.args, self.ledger = session, args, ledger
+        self.metrics = None
+        self.metrics_address = None if server is None else server.address
+        if student_metrics is not None:  # its teacher metrics beside the student's, one endpoint
+            from owdl_mesh.mesh.metrics import TeacherMetrics
+
+            self.metrics = TeacherMetrics(robot=args.robot, fleet=args.fleet,
+                                          per_requester=args.metrics_per_requester,
+                                          registry=student_metrics.registry)
         tune_heap()  # it serves for as long as the student runs (issue 12)
         self.runner = _runner(False)
         self.peer: Any = None
@@ -555,7 +619,10 @@ class _Serving:
                            classes=model.meta.classes, middlewares=[BudgetPolicy()],
                            ledger=self.ledger,
                            # the id was checked at the first start; a re-serve replaces our own token
-                           alive_check_s=2.0 if self.served == 0 else 0.0)
+                           alive_check_s=2.0 if self.served == 0 else 0.0, observer=self.metrics,
+                           metrics_address=self.metrics_address)
+        if self.metrics is not None:
+            self.metrics.watch(peer)
         self.peer = peer.start()
         self.served += 1
         _log(f"owdl: student {args.robot} {'now' if self.served == 1 else 'again'} teaches "
@@ -600,6 +667,7 @@ def _codec_preferences(text: str) -> list[str]:
 def cmd_student(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from owdl_mesh.cli.logs import configure
     from owdl_mesh.cli.model import load_views
     from owdl_mesh.errors import OwdlError
     from owdl_mesh.learning import ContinualLearner, LearningConfig
@@ -609,10 +677,16 @@ def cmd_student(args: argparse.Namespace) -> int:
     from owdl_mesh.service import Inbox
     from owdl_mesh.transfer.budget import Budget
 
+    configure(args.log_format, robot=args.robot, fleet=args.fleet)
     candidates = [load_named(q) for q in args.questioner.split(",") if q]
     if not candidates:
         raise ConfigError("--questioner needs at least one questioner")
     codecs = _codec_preferences(args.codec)
+    metrics = None
+    if args.metrics:
+        from owdl_mesh.mesh.metrics import StudentMetrics
+
+        metrics = StudentMetrics(robot=args.robot, fleet=args.fleet)
     if not Path(args.model).is_file():
         raise ConfigError(f"model file {args.model!r} does not exist")
     student = MLPLocalizer.load(args.model)
@@ -659,7 +733,10 @@ def cmd_student(args: argparse.Namespace) -> int:
                     if owed else ""))
     session = open_cli_session(ZenohOptions.from_args(args))
     serving: _Serving | None = None
+    server = None
     try:
+        if metrics is not None:
+            server = _metrics_server(args, metrics.registry)
         with Discovery(session, args.fleet) as disc:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
             if args.teachers:
@@ -676,46 +753,58 @@ def cmd_student(args: argparse.Namespace) -> int:
                      for t in order]
 
             def progress(ev: Any) -> None:
+                if metrics is not None:
+                    metrics.on_event(ev)
                 if ev.name == "stage_start":
                     _log(f"[stage {ev.stage}] meeting {ev.data['teacher']}: transfer, "
-                         f"T={args.max_per_class}")
+                         f"T={args.max_per_class}", event="stage_start", stage=ev.stage,
+                         teacher=ev.data["teacher"])
                 elif ev.name == "plan":
                     _log(f"[stage {ev.stage}] {ev.data['teacher']} gets {ev.data['questioner']} "
-                         f"({ev.data['kind']} answers, {ev.data['codec']} codec)")
+                         f"({ev.data['kind']} answers, {ev.data['codec']} codec)", event="plan",
+                         stage=ev.stage, teacher=ev.data["teacher"])
                 elif ev.name == "transfer_failed" and ev.data.get("code") == "questioner.kind":
                     _log(f"[stage {ev.stage}]   no usable questioner: {ev.data.get('message')}; "
-                         f"the student is kept")
+                         f"the student is kept", event="transfer_failed", stage=ev.stage,
+                         code=ev.data.get("code"))
                 elif ev.name == "transfer_failed" and ev.data.get("code") == "trust.feature_space":
-                    _log(printable(f"[stage {ev.stage}]   refused [trust.feature_space]: "
-                                   f"{ev.data.get('message')}"))
+                    _log(f"[stage {ev.stage}]   refused [trust.feature_space]: "
+                         f"{ev.data.get('message')}", event="transfer_failed", stage=ev.stage,
+                         code=ev.data.get("code"))
                 elif ev.name == "transfer" and ev.data.get("from_inbox"):
                     _log(f"[stage {ev.stage}]   kept delivery: {ev.data.get('samples')} samples "
                          f"received before the last run ended; learned from kept samples, "
-                         f"nothing bought")
+                         f"nothing bought", event="transfer", stage=ev.stage,
+                         transfer_id=ev.data.get("transfer_id"))
                 elif ev.name == "transfer":
                     # a failure says why, as `owdl transfer` does (the questioner's exception
                     # and its line, e.g. "raised NameError … remote:s9:16 in run")
                     _log(f"[stage {ev.stage}]   transfer: {ev.data.get('samples')} samples, "
                          f"{ev.data.get('questions_used')} questions, {ev.data.get('reply_bytes')} B"
                          + ("" if ev.data.get("ok") else f" FAILED [{ev.data.get('error_code')}]: "
-                            f"{ev.data.get('error_message')}"))
+                            f"{ev.data.get('error_message')}"),
+                         event="transfer", stage=ev.stage, transfer_id=ev.data.get("transfer_id"),
+                         code=ev.data.get("error_code"))
                 elif ev.name == "judge":
                     w = f" {ev.data['weight']:.2f}" if ev.data["verdict"] == "down-weight" else ""
-                    _log(printable(f"[stage {ev.stage}]   verdict on {ev.data['teacher']}: "
-                                   f"{ev.data['verdict']}{w} ({ev.data['reason']})"))
+                    _log(f"[stage {ev.stage}]   verdict on {ev.data['teacher']}: "
+                         f"{ev.data['verdict']}{w} ({ev.data['reason']})", event="judge",
+                         stage=ev.stage, teacher=ev.data["teacher"])
                 elif ev.name == "self_replay":
                     _log(f"[stage {ev.stage}]   self-replay: {ev.data['samples']} samples of "
-                         f"{ev.data['classes']} remembered classes")
+                         f"{ev.data['classes']} remembered classes", event="self_replay", stage=ev.stage)
                 elif ev.name == "distil":
                     losses = ev.data.get("losses") or [float("nan")]
-                    _log(f"[stage {ev.stage}]   distilled ({len(losses)} epochs, loss {losses[-1]:.3f})")
+                    _log(f"[stage {ev.stage}]   distilled ({len(losses)} epochs, loss {losses[-1]:.3f})",
+                         event="distil", stage=ev.stage)
                 elif ev.name == "evaluate" and ev.data.get("top1") is not None:
-                    _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}")
+                    _log(f"[stage {ev.stage}]   top-1 accuracy {ev.data['top1']:.3f}", event="evaluate",
+                         stage=ev.stage)
                 elif ev.name == "stage_end" and ev.data.get("verdict") == "refuse" \
                         and out_path is not None:  # not learned; its lineage names the refusal
                     learner.student.save(out_path)
                     _log(f"[stage {ev.stage}]   samples paid for, not learned; the student is "
-                         f"kept ({out_path} records the refusal)")
+                         f"kept ({out_path} records the refusal)", event="stage_end", stage=ev.stage)
                 elif ev.name == "stage_end" and ev.data.get("ok") and out_path is not None:
                     try:
                         learner.student.save(out_path)
@@ -726,7 +815,8 @@ def cmd_student(args: argparse.Namespace) -> int:
                              f"if it was kept)")
                         return
                     saved[ev.stage] = str(out_path)
-                    _log(f"[stage {ev.stage}]   model saved to {out_path}")
+                    _log(f"[stage {ev.stage}]   model saved to {out_path}", event="stage_end",
+                         stage=ev.stage)
                     if inbox is not None:  # learned and saved: the kept delivery is done
                         inbox.forget(_learned_ids(learner.student))
 
@@ -748,14 +838,14 @@ def cmd_student(args: argparse.Namespace) -> int:
                 reports = learner.run(links)
                 if serve_stop is not None:
                     _report_student(args, stage0, reports, saved, unsaved)
-                    serving = _Serving(session, args, ledger)
+                    serving = _Serving(session, args, ledger, metrics, server)
                     serving.serve(learner.student)
                     serve_stop.wait()
                     return 0
             else:
                 on_learned = None
                 if args.serve:  # teach what it knows now, and again after every stage it learns
-                    serving = _Serving(session, args, ledger)
+                    serving = _Serving(session, args, ledger, metrics, server)
                     serving.serve(learner.student)
 
                     def on_learned() -> None:
@@ -767,6 +857,8 @@ def cmd_student(args: argparse.Namespace) -> int:
     finally:
         if serving is not None:
             serving.close()
+        if server is not None:
+            server.close()
         close_session(session)
         ledger.close()
     return _report_student(args, stage0, reports, saved, unsaved)
@@ -841,13 +933,25 @@ def cmd_router(args: argparse.Namespace) -> int:
         opts = ZenohOptions(mode="router", connect=opts.connect, listen=opts.listen,
                             config_file=opts.config_file, cfg=opts.cfg,
                             multicast_scouting=opts.multicast_scouting)
+    from owdl_mesh.cli.logs import configure
+
+    configure(args.log_format, robot=args.robot, fleet=args.fleet)
     stop = _stop_event()
     session = open_cli_session(opts)
+    server = None
     try:
-        _ready(role="router", zid=str(session.info.zid()), listen=list(opts.listen))
-        _log("owdl: router running (Ctrl-C to stop)")
+        if args.metrics:
+            from owdl_mesh.mesh.metrics import RouterMetrics
+
+            server = _metrics_server(args, RouterMetrics(session, robot=args.robot,
+                                                         fleet=args.fleet).registry)
+        _ready(role="router", zid=str(session.info.zid()), listen=list(opts.listen),
+               **({"metrics": server.address} if server is not None else {}))
+        _log("owdl: router running (Ctrl-C to stop)", event="serving")
         stop.wait()
     finally:
+        if server is not None:
+            server.close()
         close_session(session)
     return 0
 
@@ -862,15 +966,19 @@ def cmd_peers(args: argparse.Namespace) -> int:
         rows: list[dict[str, Any]] = []
         for r in robots:
             try:
-                card = ZenohTeacher(session, args.fleet, r, requester=args.robot,
-                                    timeout=args.timeout).card()
-                rows.append({"robot": r, "card": card.to_dict()})
+                link = ZenohTeacher(session, args.fleet, r, requester=args.robot, timeout=args.timeout)
+                card = link.card()
+                rows.append({"robot": r, "card": card.to_dict(), "load": link.load,
+                             "metrics": link.metrics_address})
             except OwdlError as exc:
                 rows.append({"robot": r, "error": f"[{exc.code}] {exc}"})
     finally:
         close_session(session)
     if args.format == "json":
         print(json.dumps({"fleet": args.fleet, "peers": rows}))
+        return 0
+    if args.format == "prometheus-sd":
+        print(json.dumps(prometheus_targets(args.fleet, rows), indent=2))
         return 0
     if not rows:
         print(f"no teachers alive in fleet {args.fleet!r}")
@@ -884,8 +992,24 @@ def cmd_peers(args: argparse.Namespace) -> int:
               f"caps T'={caps['max_questions']} T={caps['max_per_class']} total={caps['max_total']}; "
               f"classes {c['classes'] if c['classes'] is not None else 'undisclosed'}; "
               f"features {c.get('feature_space') or 'undeclared'}; "
-              f"protocol v{c['protocol_version']}")
+              f"protocol v{c['protocol_version']}" + _load_text(row.get("load")))
     return 0
+
+
+def _load_text(load: dict[str, float] | None) -> str:
+    if load is None:
+        return ""
+    return (f"; load {load['queued']:g} queued, {load['running']:g}/{load['workers']:g} running, "
+            f"{load['recent']:g} in the last minute")
+
+
+def prometheus_targets(fleet: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """A Prometheus ``file_sd`` targets list from ``owdl peers`` rows (its ``--format json``
+    ``peers``): one entry per teacher that announces a metrics endpoint, labelled with its
+    robot id and fleet. Teachers without ``--metrics`` are left out."""
+    return [{"targets": [row["metrics"]], "labels": {"robot": row["robot"], "fleet": fleet,
+                                                     "role": "teacher"}}
+            for row in rows if row.get("metrics")]
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
@@ -928,10 +1052,11 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         summary["out"] = args.out
     if args.format == "json":
         print(json.dumps(summary))
-    elif result.ok:
-        print(f"{args.teacher}: {summary['samples']} samples of {len(summary['per_class'])} classes, "
-              f"{summary['questions_used']} questions, {summary['reply_bytes']} bytes "
-              f"(layers: {', '.join(summary['layers'])})" + (f" → {args.out}" if args.out else ""))
+    elif result.ok:  # the layers are the teacher's words: escaped (issue 20: an OSC 52 write)
+        print(printable(f"{args.teacher}: {summary['samples']} samples of {len(summary['per_class'])} "
+                        f"classes, {summary['questions_used']} questions, {summary['reply_bytes']} "
+                        f"bytes (layers: {', '.join(summary['layers'])})"
+                        + (f" → {args.out}" if args.out else "")))
     if not result.ok:
         print(printable(f"owdl: error [{result.error_code}]: {result.error_message}"), file=sys.stderr)
         return 2

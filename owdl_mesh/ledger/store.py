@@ -224,12 +224,14 @@ class LedgerEntry:
     @classmethod
     def from_result(cls, result: TransferResult, *, role: str, transfer_id: str, robot_id: str,
                     teacher_id: str, student_id: str, requested: Budget,
-                    feature_space: str | None = None) -> LedgerEntry:
+                    feature_space: str | None = None,
+                    request_bytes: int | None = None) -> LedgerEntry:
         """The row ``role`` writes for ``result`` (either side of one transfer, same fields).
 
         ``granted`` is the granted budget, or ``{}`` when the transfer was refused before a
         grant; ``samples``/``per_class`` count what the result carries; ``feature_space``
-        the digest on the teacher's card.
+        the digest on the teacher's card; ``request_bytes`` what the request carried
+        (:func:`owdl_mesh.service.envelope.request_bytes`).
         """
         s = result.samples if result.ok else None
         delivered = "served" if role == "teacher" else "delivered"
@@ -244,7 +246,8 @@ class LedgerEntry:
                    bytes=result.reply_bytes, layers=result.layers,
                    error_code=result.error_code or (None if result.ok else "error"),
                    error_message=result.error_message,
-                   reply_sha256=sha if isinstance(sha, str) else None, feature_space=feature_space)
+                   reply_sha256=sha if isinstance(sha, str) else None, feature_space=feature_space,
+                   request_bytes=request_bytes)
 
     def follow_up(self, outcome: str, *, error_code: str | None = None,
                   error_message: str | None = None) -> LedgerEntry:
@@ -522,6 +525,14 @@ class Ledger:
                 raise LedgerError(f"cannot read ledger {self.path}: {exc}") from None
         last = list(self._rows(rows[-1:]))
         return _entry(*last[0]) if last else None
+
+    def row_count(self) -> int:
+        """How many rows the ledger holds (one ``COUNT``, unverified: for metrics)."""
+        with self._lock:
+            try:
+                return int(self._db.execute("SELECT COUNT(*) FROM transfers").fetchone()[0])
+            except sqlite3.Error as exc:
+                raise LedgerError(f"cannot read ledger {self.path}: {exc}") from None
 
     @property
     def robot_id(self) -> str | None:

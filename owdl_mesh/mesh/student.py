@@ -24,8 +24,10 @@ undecodable frame                              :class:`DecodeError` / ``wire.*``
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
+import uuid
 from collections.abc import Iterable
 from typing import Any
 
@@ -176,7 +178,7 @@ class MeshClient:
         import zenoh
 
         if op == "transfer":
-            _hold_student_token(self.session, self.fleet, self.requester)
+            hold_student_token(self.session, self.fleet, self.requester)
 
         rid = new_transfer_id()
         payload = encode_request(op, request_id=rid, requester=self.requester, body=body)
@@ -231,23 +233,56 @@ class MeshClient:
                               f"({asm.frames} frame(s)); the teacher died mid-reply?")
 
 
-_TOKENS: dict[tuple[int, str, str], tuple[Any, Any]] = {}
+_LOAD_FIELDS = ("queued", "running", "workers", "drain_s", "recent")
+_ADDRESS = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253}):[0-9]{1,5}$")
+
+
+def teacher_load(doc: Any) -> dict[str, float] | None:
+    """The ``load`` a teacher announced beside its card (protocol.md §4.1), checked: each of
+    ``queued``, ``running``, ``workers``, ``drain_s``, ``recent`` a finite number in
+    [0, 10⁹]; anything else (absent, malformed, another type) is ``None``, i.e. unknown —
+    a teacher cannot steer students by announcing nonsense, only by announcing load."""
+    if not isinstance(doc, dict):
+        return None
+    out: dict[str, float] = {}
+    for name in _LOAD_FIELDS:
+        v = doc.get(name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1e9:
+            return None  # NaN fails the range test too
+        out[name] = float(v)
+    return out
+
+
+def metrics_address(value: Any) -> str | None:
+    """A teacher's announced ``HOST:PORT`` metrics endpoint, or ``None`` when absent or not
+    of that form (it ends up in a Prometheus targets file)."""
+    if isinstance(value, str) and len(value) <= 260 and _ADDRESS.fullmatch(value):
+        return value
+    return None
+
+
+_TOKENS: dict[tuple[int, str, str], tuple[Any, Any, str]] = {}
 _TOKENS_LOCK = threading.Lock()
 
 
-def _hold_student_token(session: Any, fleet: str, requester: str) -> None:
-    """Declare ``owdl/<fleet>/<requester>/student`` once per session (protocol.md §3): it
-    lives as long as the session, so a teacher sees it go when the student's session closes
-    or dies, and stops that student's transfers instead of finishing them for nobody."""
+def hold_student_token(session: Any, fleet: str, requester: str) -> str:
+    """Declare ``owdl/<fleet>/<requester>/student/<chunk>`` once per session (protocol.md
+    §3) and return its random ``chunk``, which the session's transfer requests name
+    (``student_token``). The token lives as long as the session, so a teacher sees it go
+    when the student's session closes or dies, and stops that student's transfers instead
+    of finishing them for nobody; a token of another session, even with this student's id,
+    stops nothing (issue 20)."""
     key = (id(session), fleet, requester)
     with _TOKENS_LOCK:
-        for k in [k for k, (s, _) in _TOKENS.items() if _closed(s)]:
+        for k in [k for k, (s, _, _) in _TOKENS.items() if _closed(s)]:
             del _TOKENS[k]  # closed sessions took their tokens with them
         held = _TOKENS.get(key)
         if held is not None and held[0] is session:
-            return
-        token = session.liveliness().declare_token(keys.student_key(fleet, requester))
-        _TOKENS[key] = (session, token)
+            return held[2]
+        chunk = uuid.uuid4().hex
+        token = session.liveliness().declare_token(keys.student_key(fleet, requester, chunk))
+        _TOKENS[key] = (session, token, chunk)
+        return chunk
 
 
 def _closed(session: Any) -> bool:
@@ -286,6 +321,10 @@ class ZenohTeacher:
         self.retry = RetryPolicy() if retry is None else retry
         self.inbox = inbox
         self._card: Card | None = None
+        #: The load the teacher announced beside its card when it was last fetched
+        #: (:func:`teacher_load`), and where it serves its metrics; ``None``: not announced.
+        self.load: dict[str, float] | None = None
+        self.metrics_address: str | None = None
 
     @property
     def robot_id(self) -> str:
@@ -302,6 +341,8 @@ class ZenohTeacher:
             if card.robot_id != self._robot_id:
                 raise DecodeError(f"card from {self._robot_id} names robot {card.robot_id!r}")
             self._card = card
+            self.load = teacher_load(doc.get("load"))
+            self.metrics_address = metrics_address(doc.get("metrics"))
         return self._card
 
     def localize(self, x: np.ndarray, kind: str = "probs") -> np.ndarray:
@@ -354,6 +395,10 @@ class ZenohTeacher:
                               ledger=self.ledger, student=self.client.requester,
                               retry=self.retry,
                               deadline_s=wait if "deadline" in features else None,
+                              student_token=(hold_student_token(self.client.session,
+                                                                self.client.fleet,
+                                                                self.client.requester)
+                                             if "token" in features else None),
                               receipt=self._receipt if takes_receipts else None, keep=keep,
                               feature_space=lambda: self.card().feature_space)
         if self.inbox is not None and result.extra.get("receipt") == "acknowledged":

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
 import logging
 import re
 import threading
@@ -200,6 +201,11 @@ class FairQueue:
                 del self._queues[who]
             return item
 
+    def __len__(self) -> int:
+        """Items waiting, all requesters together."""
+        with self._cv:
+            return self._size
+
     def close(self) -> list[Any]:
         """Stop accepting; return what was still waiting (the caller answers it)."""
         with self._cv:
@@ -237,6 +243,11 @@ class TeacherPeer:
     alive_check_s: at most how long :meth:`start` waits for liveliness replies when it
         checks that no other teacher serves ``robot_id`` (seconds; replies from connected
         peers come at once).
+    observer: told of every request as it is served (``request(op, nbytes)``,
+        ``refused_busy(op)``, ``served(op, seconds, reply, requester)``); a
+        :class:`~owdl_mesh.mesh.metrics.TeacherMetrics` counts them for Prometheus.
+    metrics_address: ``HOST:PORT`` of this peer's Prometheus endpoint, announced beside
+        the card (``owdl peers --format prometheus-sd`` turns it into scrape targets).
 
     Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
     """
@@ -248,8 +259,11 @@ class TeacherPeer:
                  localize_workers: int = 2, transfer_workers: int = 2, queue_size: int = 16,
                  per_requester: int = 4, max_request_bytes: int = MAX_REQUEST_BYTES,
                  chunk_bytes: int = CHUNK_BYTES, alive_check_s: float = 2.0,
-                 receipt_window_s: float = 60.0, transfer_line: int = TRANSFER_LINE) -> None:
+                 receipt_window_s: float = 60.0, transfer_line: int = TRANSFER_LINE,
+                 observer: Any = None, metrics_address: str | None = None) -> None:
         self.session = session
+        self.observer = observer
+        self.metrics_address = metrics_address
         self.fleet = keys.check_id(fleet, "fleet")
         self.robot_id = keys.check_id(robot_id, "robot id")
         if service is None:
@@ -271,12 +285,15 @@ class TeacherPeer:
                         "receipt": FairQueue(queue_size, per_requester)}
         self._n_workers = {"localize": localize_workers, "transfer": transfer_workers, "receipt": 1}
         self._pace = {op: 0.0 for op in self._queues}  # running mean seconds per request
+        self._running = {op: 0 for op in self._queues}
+        self._started: deque[float] = deque()  # when recent transfers started (for load())
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._decls: list[Any] = []
         self._token: Any = None
         self._lock = threading.Lock()
-        # transfers queued or running, per requester: set when its student token goes away
+        # transfers queued or running, per the student token their request named: set when
+        # that token goes away (and no session holds it any more)
         self._inflight: dict[str, set[threading.Event]] = {}
         self.stats = {"served": 0, "refused": 0, "busy": 0, "bad": 0, "receipt_unknown": 0,
                       "receipt_dropped": 0}
@@ -286,6 +303,7 @@ class TeacherPeer:
         self._unknown_since = time.monotonic()
         self._unknown_by: dict[str, int] = {}
         self._unknown_reported = time.monotonic()
+        self._rechecking: set[str] = set()
 
     @property
     def card(self) -> Card:
@@ -342,30 +360,55 @@ class TeacherPeer:
                     f"within Zenoh's lease, 10 s by default)")
 
     def _on_student(self, sample: Any) -> None:
+        """A student token went away: if transfers named it, check (off this callback) that no
+        session holds it still, then stop them. A stranger that copies a token's key and
+        withdraws its copy ends nothing while the student's own is alive (issue 20)."""
         import zenoh
 
-        robot = keys.robot_of_student(str(sample.key_expr))
-        if robot is None or sample.kind != zenoh.SampleKind.DELETE:
+        key = str(sample.key_expr)
+        if sample.kind != zenoh.SampleKind.DELETE:
             return
         with self._lock:
-            gone = list(self._inflight.get(robot, ()))
+            if key not in self._inflight or key in self._rechecking:
+                return
+            self._rechecking.add(key)
+        threading.Thread(target=self._recheck, args=(key,), daemon=True,
+                         name=f"owdl-{self.robot_id}-token").start()
+
+    def _recheck(self, key: str) -> None:
+        try:
+            held = any(reply.ok is not None for reply in
+                       self.session.liveliness().get(key, timeout=self.alive_check_s))
+        except Exception:  # a closing session: nothing to stop any more
+            held = True
+        with self._lock:
+            self._rechecking.discard(key)
+            gone = [] if held else list(self._inflight.get(key, ()))
         for event in gone:
             event.set()
         if gone:
-            log.info("teacher %s: student %s left; stopping its %d transfer(s)", self.robot_id,
-                     robot, len(gone))
+            log.info("teacher %s: student token %s went away; stopping %d transfer(s)", self.robot_id,
+                     key, len(gone), extra={"event": "student_left"})
 
-    def _track(self, requester: str, event: threading.Event | None, *, add: bool) -> None:
-        if event is None:
+    def _token_key(self, request: Request) -> str | None:
+        """The student token a transfer request named (feature ``token``), else ``None``:
+        such a transfer is never cancelled, whatever token comes or goes."""
+        body = request.body
+        if isinstance(body, TransferBody) and body.student_token is not None:
+            return keys.student_key(self.fleet, request.requester, body.student_token)
+        return None
+
+    def _track(self, token: str | None, event: threading.Event | None, *, add: bool) -> None:
+        if event is None or token is None:
             return
         with self._lock:
-            events = self._inflight.setdefault(requester, set())
+            events = self._inflight.setdefault(token, set())
             if add:
                 events.add(event)
             else:
                 events.discard(event)
                 if not events:
-                    del self._inflight[requester]
+                    del self._inflight[token]
 
     def _callback(self, op: str) -> Any:
         def on_query(query: Any) -> None:
@@ -411,6 +454,8 @@ class TeacherPeer:
             request = decode_request(payload.to_bytes() if payload is not None else None,
                                      max_bytes=self.max_request_bytes)
             request_id = request.request_id
+            if self.observer is not None:
+                self.observer.request(op, size)
             if "*" in key:
                 raise DecodeError(f"request keys must name one robot and one op "
                                   f"(owdl/<fleet>/<robot>/<op>[/<requester>]); {key!r} is a wildcard")
@@ -423,16 +468,25 @@ class TeacherPeer:
                                       ctx.requester)
                 return
             if op == "card":
-                self._answer(query, request, self.service.handle(request, ctx))
+                reply = self.service.handle(request, ctx)
+                if reply.ok:  # the load rides beside the card: not in it, so not in its digest
+                    extra: dict[str, Any] = {"load": self.load_doc()}
+                    if self.metrics_address is not None:
+                        extra["metrics"] = self.metrics_address
+                    reply = dataclasses.replace(reply, doc={**reply.document(), **extra})
+                self._answer(query, request, reply)
                 query.drop()
                 return
-            self._track(ctx.requester, ctx.gone, add=True)
+            token = self._token_key(request)
+            self._track(token, ctx.gone, add=True)
             q = self._queues[op]
             admitted, position = q.offer(request.requester, (query, request, ctx),
                                          hold_s=self._hold_s(op))
             if not admitted:
-                self._track(ctx.requester, ctx.gone, add=False)
+                self._track(token, ctx.gone, add=False)
                 self._count("busy")
+                if self.observer is not None:
+                    self.observer.refused_busy(op)
                 wait = self._drain_s(op, position)
                 detail: dict[str, Any] = {"op": op, "queue": q.capacity,
                                           "per_requester": q.per_requester,
@@ -542,22 +596,36 @@ class TeacherPeer:
                 return
             query, request, ctx = item
             t0 = time.monotonic()
+            with self._lock:
+                self._running[op] += 1
+                if op == "transfer":
+                    self._started.append(t0)
+                    while self._started[0] < t0 - self.RECENT_S:  # bounded by a minute's starts
+                        self._started.popleft()
             try:
                 tid = request.body.transfer_id if isinstance(request.body, TransferBody) else None
                 if tid is not None:
-                    log.info("transfer %s from %s started", tid, ctx.requester)
+                    log.info("transfer %s from %s started", tid, ctx.requester,
+                             extra={"event": "transfer_started", "transfer_id": tid,
+                                    "requester": ctx.requester})
                 reply = self.service.handle(request, ctx)
                 if tid is not None:
+                    code = reply.error.code if reply.error is not None else getattr(reply.doc, "error_code", None)
                     log.info("transfer %s from %s finished: %s", tid, ctx.requester,
-                             "sent" if reply.error is None else reply.error.code)
+                             "sent" if reply.error is None else reply.error.code,
+                             extra={"event": "transfer_finished", "transfer_id": tid,
+                                    "requester": ctx.requester, "code": code})
                 self._answer(query, request, reply)
+                if self.observer is not None:
+                    self.observer.served(op, time.monotonic() - t0, reply, ctx.requester)
             except Exception as exc:  # keep serving whatever one request did
                 self._send_error(query, request.request_id,
                                  OwdlError(f"teacher internal error: {type(exc).__name__}: {exc}"))
             finally:
                 query.drop()
-                self._track(ctx.requester, ctx.gone, add=False)
+                self._track(self._token_key(request), ctx.gone, add=False)
                 with self._lock:
+                    self._running[op] -= 1
                     old = self._pace[op]
                     took = time.monotonic() - t0
                     self._pace[op] = took if old == 0 else old + _PACE_WEIGHT * (took - old)
@@ -570,6 +638,34 @@ class TeacherPeer:
                 self.service.sweep()
             except Exception:  # keep sweeping whatever one pass hit
                 log.exception("teacher %s: receipt sweep failed", self.robot_id)
+
+    #: The span of :meth:`load_doc`'s ``recent`` count, seconds.
+    RECENT_S = 60.0
+
+    def load(self) -> dict[str, dict[str, int]]:
+        """Per op: requests ``queued``, being served (``running``), and ``workers``."""
+        with self._lock:
+            running = dict(self._running)
+        return {op: {"queued": len(q), "running": running[op], "workers": self._n_workers[op]}
+                for op, q in self._queues.items()}
+
+    def load_doc(self) -> dict[str, Any]:
+        """The transfer load this teacher announces beside its card (protocol.md §4.1):
+        ``queued`` and ``running`` transfers, ``workers``, ``drain_s`` (seconds until a new
+        transfer would start at the recent pace) and ``recent`` (transfers started in the
+        last :attr:`RECENT_S` seconds). Students break ties between equal teachers by it."""
+        now = time.monotonic()
+        with self._lock:
+            while self._started and self._started[0] < now - self.RECENT_S:
+                self._started.popleft()
+            recent = len(self._started)
+            running = self._running["transfer"]
+            pace = self._pace["transfer"]
+        queued = len(self._queues["transfer"])
+        workers = self._n_workers["transfer"]
+        ahead = max(0, queued + running - workers + 1)
+        return {"queued": queued, "running": running, "workers": workers,
+                "drain_s": round(ahead * pace / max(1, workers), 3), "recent": recent}
 
     def _drain_s(self, op: str, position: int | None = None) -> float:
         """Seconds a refused requester should wait at the recent pace: until its turn comes

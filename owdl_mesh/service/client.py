@@ -26,6 +26,7 @@ import numpy as np
 from owdl_mesh import faults, wire
 from owdl_mesh.errors import ConfigError, DecodeError, LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.service.envelope import request_bytes
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
@@ -60,17 +61,20 @@ def new_transfer_id() -> str:
 
 def transfer_body(program: QuestionerProgram, budget: Budget, *, transfer_id: str, seed: int = 0,
                   params: dict[str, Any] | None = None, codec: str = "plain",
-                  deadline_s: float | None = None) -> dict[str, Any]:
+                  deadline_s: float | None = None, student_token: str | None = None) -> dict[str, Any]:
     """The ``body`` map of a transfer request (protocol.md §4.3).
 
     ``deadline_s``: how long the student will wait, for a teacher whose card lists the
-    ``deadline`` feature (left out otherwise: older teachers refuse unknown fields).
+    ``deadline`` feature (left out otherwise: older teachers refuse unknown fields);
+    ``student_token``: the sending session's token chunk, for a teacher with ``token``.
     """
     body = {"transfer_id": transfer_id, "questioner_source": program.source,
             "budget": budget.to_dict(), "seed": int(seed), "params": dict(params or {}),
             "codec": codec}
     if deadline_s is not None:
         body["deadline_s"] = float(deadline_s)
+    if student_token is not None:
+        body["student_token"] = student_token
     return body
 
 
@@ -178,6 +182,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
                  receipt: SendReceipt | None = None,
                  keep: Callable[[TransferResult, LedgerEntry], None] | None = None,
+                 student_token: str | None = None,
                  feature_space: Callable[[], str | None] | None = None) -> TransferResult:
     """Run one transfer through ``send``, retrying as ``retry`` says; never raises for its failure.
 
@@ -203,6 +208,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     student row about to be written for it, before anything is recorded (an
     :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples and the row on disk there);
     if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
+    ``student_token`` goes into the request too (the teacher's ``token`` feature).
     ``feature_space()`` gives the digest on the teacher's card, for the student's rows.
     """
     rng = random.Random()
@@ -212,7 +218,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         attempt += 1
         result = _attempt(send, program, requested, seed=seed, params=params, codec=codec,
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
-                          deadline_s=deadline_s, keep=keep, feature_space=feature_space)
+                          deadline_s=deadline_s, keep=keep, student_token=student_token,
+                          feature_space=feature_space)
         result.extra["attempts"] = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
@@ -265,10 +272,11 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,
              keep: Callable[[TransferResult, LedgerEntry], None] | None = None,
+             student_token: str | None = None,
              feature_space: Callable[[], str | None] | None = None) -> TransferResult:
     transfer_id = new_transfer_id()
     body = transfer_body(program, requested, transfer_id=transfer_id, seed=seed, params=params,
-                         codec=codec, deadline_s=deadline_s)
+                         codec=codec, deadline_s=deadline_s, student_token=student_token)
     t0 = time.monotonic()
     try:
         doc = send(body)
@@ -291,7 +299,8 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
         fs = None
     row = LedgerEntry.from_result(result, role="student", transfer_id=transfer_id,
                                   robot_id=student, teacher_id=teacher, student_id=student,
-                                  requested=requested, feature_space=fs)
+                                  requested=requested, feature_space=fs,
+                                  request_bytes=request_bytes(program.source, body["params"]))
     if result.ok:
         faults.point("student.before_ledger")
         if keep is not None:
