@@ -40,9 +40,9 @@ samples (T = 1 buys one per place) cannot condemn an honest teacher by chance: b
 ``refuse_below``, *refuse* (paid for, not learned); below ``full_above``, *down-weight*
 (learned with loss weight = reliability); else *accept*. Where several checks find the
 teacher short, its reliability is their product (an answer must survive each), refused below
-``refuse_below``. The verdict is the strictest of the checks'. Each check's figures go into :attr:`Verdict.evidence`, which the student's ledger
-keeps (hash-chained) and ``owdl audit`` lists; docs/security.md, "A lying teacher", says what
-this detects and what it does not.
+``refuse_below``. The verdict is the strictest of the checks'. Each check's figures go into
+:attr:`Verdict.evidence`, which the student's ledger keeps (hash-chained) and ``owdl audit``
+lists; docs/security.md, "A lying teacher", says what this detects and what it does not.
 """
 
 from __future__ import annotations
