@@ -181,14 +181,16 @@ def test_an_ok_reply_with_an_oversized_field_is_refused_and_not_kept(tmp_path):
     """Issue 20: an ok reply carrying a 100 KB ``error_message`` was stored in the inbox.
     Every reply field is bounded on receipt; such a reply is a decode failure."""
     port = free_port()
-    inbox = Inbox(tmp_path / "inbox")
-    with session(listen=[endpoint(port)]) as ts, \
+    ledger = Ledger(tmp_path / "s.db")
+    inbox = Inbox(tmp_path / "inbox", ledger)
+    with ledger, session(listen=[endpoint(port)]) as ts, \
             TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=prototype_model(), caps=CAPS,
                         runner=InProcessRunner(), middlewares=[_hostile(error_message="E" * 100_000)]), \
             session(connect=[endpoint(port)]) as ss:
         with Discovery(ss, FLEET) as d:
             d.wait_for(["t1"], timeout=20)
-        link = ZenohTeacher(ss, FLEET, "t1", requester="s", timeout=10, retry=NO_RETRY, inbox=inbox)
+        link = ZenohTeacher(ss, FLEET, "t1", requester="s", timeout=10, retry=NO_RETRY, inbox=inbox,
+                            ledger=ledger)
         r = link.transfer(load_questioner("rr"), Budget(max_questions=300, kind="label"))
     assert not r.ok and r.error_code == "wire.decode", (r.error_code, r.error_message)
     assert "error_message" in r.error_message
