@@ -26,14 +26,7 @@ CFG = LearningConfig(hidden=64, epochs=4, batch_size=64, self_replay_per_class=1
                      self_replay_question_factor=5)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _views(classes, n, rng):
