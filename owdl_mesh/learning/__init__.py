@@ -16,7 +16,9 @@ from owdl_mesh.learning.learner import (
     evaluate,
 )
 from owdl_mesh.learning.prior import ViewPrior
+from owdl_mesh.learning.rejudge import rejudge
+from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
 
 __all__ = ["LearningConfig", "PseudoDataset", "balance", "distil", "kd_loss", "soft_targets",
            "ContinualLearner", "Evaluation", "LearnerEvent", "StageReport", "Plan", "EVENTS", "evaluate", "ViewPrior",
-           "TeacherChoice", "choose_teachers"]
+           "TeacherChoice", "choose_teachers", "TrustConfig", "Verdict", "judge", "rejudge"]

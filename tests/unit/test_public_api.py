@@ -32,8 +32,9 @@ PINNED: dict[str, list[str]] = {
     ],
     "owdl_mesh.learning": [
         'ContinualLearner', 'EVENTS', 'Evaluation', 'LearnerEvent', 'LearningConfig',
-        'Plan', 'PseudoDataset', 'StageReport', 'TeacherChoice', 'ViewPrior', 'balance',
-        'choose_teachers', 'distil', 'evaluate', 'kd_loss', 'soft_targets',
+        'Plan', 'PseudoDataset', 'StageReport', 'TeacherChoice', 'TrustConfig', 'Verdict',
+        'ViewPrior', 'balance', 'choose_teachers', 'distil', 'evaluate', 'judge', 'kd_loss',
+        'rejudge', 'soft_targets',
     ],
     "owdl_mesh.ledger": [
         'LEDGER_SCHEMA_VERSION', 'Ledger', 'LedgerEntry', 'Reconciliation', 'VERDICTS', 'reconcile',
