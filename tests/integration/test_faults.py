@@ -63,10 +63,10 @@ class Proc:
 
 
 def _teacher(tmp: Path, port: int, *, faults: str = "", via_router: int | None = None,
-             extra: tuple[str, ...] = ()) -> Proc:
+             extra: tuple[str, ...] = (), fleet: str = FLEET) -> Proc:
     net = (["-m", "client", "-e", endpoint(via_router)] if via_router is not None
            else ["-l", endpoint(port)])
-    return Proc(["peer", "teacher", "--robot", "t1", "--fleet", FLEET, "--model", MODEL,
+    return Proc(["peer", "teacher", "--robot", "t1", "--fleet", fleet, "--model", MODEL,
                  "--ledger", str(tmp / "t1.db"), "--unsandboxed", "--no-multicast-scouting",
                  "--max-per-class", "2500", "--max-total", "10000", "--max-questions", "20000",
                  *net, *extra], faults=faults, cwd=tmp).ready()
@@ -352,12 +352,15 @@ def test_a_fault_while_the_questioner_runs_reconciles_as_cancelled_by_a_fault(tm
     router_args = ["router", "-l", endpoint(rport), "--no-multicast-scouting"]
     router = Proc(router_args, cwd=tmp_path).ready()
     (tmp_path / "slow.py").write_text(SLOW_WORK_QUESTIONER)
-    # stopped: a short wall time, so the student gives up (its deadline) while it is stopped
-    teacher = _teacher(tmp_path, 0, via_router=rport,
+    # stopped: a short wall time, so the student gives up (its deadline) while it is stopped.
+    # A fleet of its own: a t1 another test left reconnecting to a reused port must not
+    # answer too (the student would see mesh.duplicate, seen once in a whole-suite run)
+    fleet = f"faults-{tmp_path.name[-24:]}".replace("_", "-")
+    teacher = _teacher(tmp_path, 0, via_router=rport, fleet=fleet,
                        extra=("--wall-time", "3") if fault == "teacher stopped" else ())
     try:
         student = Proc(["transfer", "--from", "t1", "--questioner", str(tmp_path / "slow.py"),
-                        "--kind", "label", "--robot", "s1", "--fleet", FLEET, "--ledger",
+                        "--kind", "label", "--robot", "s1", "--fleet", fleet, "--ledger",
                         str(tmp_path / "s1.db"), "--timeout", "4", "--retries", "0", "--wait",
                         "20", "--format", "json", "--no-multicast-scouting", "-m", "client",
                         "-e", endpoint(rport), "--max-questions", "20000"], cwd=tmp_path)
