@@ -658,6 +658,12 @@ def test_a_student_refused_busy_holds_its_place_in_line_against_newcomers(tmp_pa
             time.sleep(0.05)
         runs[1].start()  # b takes the one queue slot
         deadline = time.monotonic() + 30
+        # wait until b really waits in the queue (the load the teacher announces beside its
+        # card), or c could take the slot itself and be served instead of placed in line
+        while client("probe").request("t1", "card", {}, timeout=10).get(
+                "load", {}).get("queued", 0) < 1:
+            assert time.monotonic() < deadline, "b never waited in the queue"
+            time.sleep(0.05)
         while True:
             first = ask("c")
             if first is not None and first >= 0:  # queue full: c is in line
