@@ -305,7 +305,7 @@ class ContinualLearner:
                 log.warning("stage %d (%s): its samples could not be kept in %s for re-judging: "
                             "%s", stage, teacher.robot_id, self.checkpoint_dir, exc)
         if verdict.refused:
-            self.student.meta = self._lineage(self.student.meta, stage, teacher, plan, result,
+            self.student.meta = self.record_stage(self.student.meta, stage, teacher, plan, result,
                                               verdict)
             return self._failed(stage, teacher, result, TeacherRefused.code,
                                 f"teacher {teacher.robot_id} refused by the trust checks: "
@@ -405,7 +405,7 @@ class ContinualLearner:
             data = self.balance(data, seed=s_balance)
         self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
         new, losses = self.distil(data, seed=s_distil, anchor=self.anchor(self.student, keep))
-        new.meta = self._lineage(new.meta, stage, teacher, plan, result, verdict)
+        new.meta = self.record_stage(new.meta, stage, teacher, plan, result, verdict)
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)
         self._emit("evaluate", stage, top1=None if ev is None else ev.top1)
@@ -413,7 +413,7 @@ class ContinualLearner:
         self._emit("checkpoint", stage, path=None if path is None else str(path))
         return new, data, remembered, losses, ev, path
 
-    def _lineage(self, meta: ModelMeta, stage: int, teacher: TeacherLink, plan: Plan,
+    def record_stage(self, meta: ModelMeta, stage: int, teacher: TeacherLink, plan: Plan,
                  result: TransferResult, verdict: Verdict) -> ModelMeta:
         """``meta`` with this stage in its lineage: a step name (ending in the verdict), and
         in ``extra["stages"]`` the record of what was bought from whom (teacher, questioner,

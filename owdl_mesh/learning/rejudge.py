@@ -155,7 +155,7 @@ def rejudge(learner: ContinualLearner, teacher: str, directory: Path, *, stage0:
         if k.teacher == teacher:
             link = KeptTeacher(k)
             plan = learner.plan(link.card())
-            learner.student.meta = learner._lineage(learner.student.meta, k.stage, link, plan,
+            learner.student.meta = learner.record_stage(learner.student.meta, k.stage, link, plan,
                                                     k.result, verdict)
             continue
         reports.append(learner.stage(KeptTeacher(k), k.stage))
