@@ -414,7 +414,7 @@ class ContinualLearner:
         return new, data, remembered, losses, ev, path
 
     def record_stage(self, meta: ModelMeta, stage: int, teacher: TeacherLink, plan: Plan,
-                 result: TransferResult, verdict: Verdict) -> ModelMeta:
+                     result: TransferResult, verdict: Verdict) -> ModelMeta:
         """``meta`` with this stage in its lineage: a step name (ending in the verdict), and
         in ``extra["stages"]`` the record of what was bought from whom (teacher, questioner,
         budget, bytes) and what the student judged of it. A refused stage is recorded too
