@@ -11,7 +11,8 @@ import re
 from typing import Any
 
 __all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "FEATURES", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
-           "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "MAX_PARAMS_BYTES", "is_id"]
+           "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "MAX_PARAMS_BYTES", "RRF_K", "RANK_DEPTH",
+           "RECEIPT_WINDOW_S", "is_id"]
 
 #: Magic of every envelope and frame (``{"proto": "owdl", ...}``).
 PROTO = "owdl"
@@ -24,6 +25,14 @@ OPS: tuple[str, ...] = ("localize", "transfer", "card", "receipt")
 #: delivery receipt; ``deadline`` — it honours a transfer's ``deadline_s``; ``token`` — a
 #: transfer names its student token (``student_token``), and only that token's end cancels it.
 FEATURES: tuple[str, ...] = ("receipt", "deadline", "token")
+#: How many top-ranked places a reciprocal-rank question keeps (the k of the k-hot RRF), and
+#: the k a teacher advertises on its card unless it is configured otherwise.
+RRF_K = 10
+#: How many places a ``ranks`` answer lists.
+RANK_DEPTH = 10
+#: How long a teacher keeps a ``served`` transfer open for its delivery receipt, in seconds;
+#: after that a missing receipt counts as not delivered.
+RECEIPT_WINDOW_S = 60.0
 #: Answer kinds, richest first.
 KINDS: tuple[str, ...] = ("probs", "ranks", "label")
 #: Higher is richer: a teacher that offers probs can also answer ranks and labels.
