@@ -8,8 +8,9 @@ localize, transfer) through its policy mods and writes its ledger;
 
 Modules: :mod:`.envelope` (the versioned msgpack envelopes and reply frames),
 :mod:`.policy` (context, reply, mods, :class:`BudgetPolicy`), :mod:`.replies` (typed
-result documents), :mod:`.teacher` (:class:`TeacherService`), :mod:`.client` (the student
-side of one transfer, shared by every link), :mod:`.local` (:class:`LocalTeacher`).
+result documents), :mod:`.serving` (the transfer rules: :func:`serve_transfer`),
+:mod:`.teacher` (:class:`TeacherService`), :mod:`.client` (the student side of one transfer,
+shared by every link), :mod:`.local` (:class:`LocalTeacher`).
 """
 
 from owdl_mesh.service.client import new_transfer_id, run_transfer, transfer_body
@@ -46,6 +47,7 @@ from owdl_mesh.service.policy import (
     load_policy,
 )
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
+from owdl_mesh.service.serving import serve_transfer
 from owdl_mesh.service.teacher import TeacherService
 
 __all__ = [
@@ -55,5 +57,5 @@ __all__ = [
     "AllowList", "RequireBound", "LocalizeRows", "PerTransfer", "Window",
     "Request", "Assembler", "decode_request", "encode_request", "encode_result", "error_frame",
     "decode_frame", "MAX_REQUEST_BYTES", "CHUNK_BYTES",
-    "new_transfer_id", "transfer_body", "run_transfer", "Inbox",
+    "new_transfer_id", "transfer_body", "run_transfer", "Inbox", "serve_transfer",
 ]

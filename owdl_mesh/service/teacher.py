@@ -56,7 +56,8 @@ from owdl_mesh.service.policy import Context, Handler, LocalizeRows, Mod, Reply,
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
 from owdl_mesh.spec import FEATURES, MAX_PARAMS_BYTES, MAX_SOURCE_BYTES
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import Card, serve_transfer
+from owdl_mesh.service.serving import serve_transfer
+from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import Runner, TransferResult

@@ -5,7 +5,7 @@ through a :class:`Runner` (:class:`InProcessRunner` here, the sandbox's drop-in 
 :mod:`owdl_mesh.sandbox`) while the host's :class:`QuestionRecord` validates and charges
 every question; the selection becomes a :class:`SampleSet`, encoded by a registered codec.
 :class:`Card` and :class:`TeacherLink` are what a student sees of a teacher; the service
-that serves them is :mod:`owdl_mesh.service`.
+that serves them, and its transfer rules, are :mod:`owdl_mesh.service`.
 
 Exports resolve lazily, so importing this package costs nothing until a name is used.
 """
@@ -18,7 +18,7 @@ __all__ = [
     "QuestionRecord", "TeacherModel",
     "TeacherHandle", "TransferResult", "Runner", "InProcessRunner",
     "SampleSet", "Codec", "CODECS", "register_codec",
-    "Card", "TeacherLink", "serve_transfer", "pick_kind", "choose_questioner", "refusal",
+    "Card", "TeacherLink", "pick_kind", "choose_questioner", "refusal",
 ]
 
 __getattr__ = exports(__name__, {
@@ -29,6 +29,6 @@ __getattr__ = exports(__name__, {
     **dict.fromkeys(["TeacherHandle", "TransferResult", "Runner", "InProcessRunner"],
                     "owdl_mesh.transfer.runner"),
     **dict.fromkeys(["SampleSet", "Codec", "CODECS", "register_codec"], "owdl_mesh.transfer.samples"),
-    **dict.fromkeys(["Card", "TeacherLink", "serve_transfer", "pick_kind", "choose_questioner",
-                     "refusal"], "owdl_mesh.transfer.link"),
+    **dict.fromkeys(["Card", "TeacherLink", "pick_kind", "choose_questioner", "refusal"],
+                    "owdl_mesh.transfer.link"),
 })

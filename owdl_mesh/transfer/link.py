@@ -1,4 +1,4 @@
-"""The teacher link: what a student talks to, and the transfer rules every teacher applies.
+"""What a student sees of a teacher: its card, the link, and how a questioner is matched to it.
 
 A student sees a teacher only through :class:`TeacherLink`::
 
@@ -8,46 +8,36 @@ A student sees a teacher only through :class:`TeacherLink`::
 
 :class:`~owdl_mesh.service.LocalTeacher` implements it in memory (experiments, the
 student's own previous model, unit tests) and :class:`~owdl_mesh.mesh.ZenohTeacher` over
-the network; both reach a :class:`~owdl_mesh.service.TeacherService`, which serves every
-transfer with :func:`serve_transfer`, so the refusal rules and budget clamping live in one
-place:
+the network; both run the same student-side client (:mod:`owdl_mesh.service.client`) against
+a :class:`~owdl_mesh.service.TeacherService`, whose transfer rules live in
+:mod:`owdl_mesh.service.serving`.
 
-1. the requested answer kind must be offered by the card and accepted by the program,
-   else ``questioner.kind``;
-2. a program that uses replay needs a teacher with replay, else ``questioner.kind``;
-3. the codec must be one the card advertises, else ``budget.refused``;
-4. the request is clamped field by field to the teacher's caps
-   (:meth:`~owdl_mesh.transfer.budget.Budget.clamp`, refusals ``budget.refused``);
-5. the runner runs the program under the granted budget and never raises for the
-   questioner's failures.
-
-Refusals come back as a :class:`~owdl_mesh.transfer.runner.TransferResult` with
-``ok=False`` and the stable code, never as an exception.
+A refusal the student decides itself (no questioner fits the card) is a
+:class:`~owdl_mesh.transfer.runner.TransferResult` with ``ok=False`` and the stable code
+(:func:`refusal`), never an exception.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import re
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 from owdl_mesh.config import known_fields
-from owdl_mesh.errors import BudgetRefused, ConfigError, KindUnavailable, OwdlError
+from owdl_mesh.errors import ConfigError, KindUnavailable, OwdlError
 from owdl_mesh.spec import KIND_RICHNESS, KINDS, PROTOCOL_VERSION
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.record import TeacherModel
-from owdl_mesh.transfer.runner import Runner, TransferResult
+from owdl_mesh.transfer.runner import TransferResult
 from owdl_mesh.transfer.samples import CODECS
 
 #: A feature-space digest on a card (owdl_mesh.perception.feature_space: ``fs1-`` + 32 hex).
 _FEATURE_SPACE = re.compile(r"fs[0-9]{1,3}-[0-9a-f]{16,64}")
 
-__all__ = ["PROTOCOL_VERSION", "Card", "TeacherLink", "serve_transfer", "pick_kind",
-           "choose_questioner", "refusal"]
+__all__ = ["PROTOCOL_VERSION", "Card", "TeacherLink", "pick_kind", "choose_questioner", "refusal"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -256,47 +246,3 @@ def refusal(program: QuestionerProgram, budget: Budget, exc: OwdlError) -> Trans
     return TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
                           budget=budget, granted=False, error_code=exc.code, error_message=str(exc),
                           layers=("refused",))
-
-
-def serve_transfer(model: TeacherModel, caps: Budget, card: Card, runner: Runner,
-                   program: QuestionerProgram, requested: Budget, *, seed: int = 0,
-                   params: dict[str, Any] | None = None, codec: str = "plain",
-                   cancel: threading.Event | None = None) -> TransferResult:
-    """Serve one transfer request on the teacher's side (see the module docstring).
-
-    Never raises for a refusal or a failing questioner; returns the result with the
-    *granted* budget (``requested`` clamped to ``caps``) in ``result.budget``. ``cancel``
-    (set when the requester is gone) is handed to the runner when given.
-    """
-    try:
-        if requested.kind not in card.kinds:
-            raise KindUnavailable(f"teacher {card.robot_id!r} does not answer kind "
-                                  f"{requested.kind!r} (offers {', '.join(card.kinds)})")
-        if requested.kind not in program.accepts:
-            raise KindUnavailable(f"questioner {program.name!r} does not accept kind {requested.kind!r} "
-                                  f"(accepts {', '.join(program.accepts)})")
-        if program.uses_replay and not card.replay:
-            raise KindUnavailable(f"questioner {program.name!r} needs replay samples, but teacher "
-                                  f"{card.robot_id!r} offers no replay")
-        if codec not in card.codecs or codec not in CODECS:
-            raise BudgetRefused(f"codec {codec!r} is not offered by teacher {card.robot_id!r} "
-                                f"(offers {', '.join(c for c in card.codecs if c in CODECS)})")
-        granted = requested.clamp(caps, offered_kinds=set(card.kinds))
-        if program.uses_replay and granted.max_replay_per_class == 0:
-            raise KindUnavailable(f"questioner {program.name!r} needs replay samples but the request "
-                                  "grants max_replay_per_class=0 (ask for at least 1)")
-    except OwdlError as exc:
-        return refusal(program, requested, exc)
-    more: dict[str, Any] = {"cancel": cancel} if cancel is not None else {}
-    return runner.run(program, model, granted, seed=seed, params=params, k=card.k, codec=codec,
-                      **more)
-
-
-def __getattr__(name: str) -> Any:
-    # LocalTeacher moved up to owdl_mesh.service (it runs the whole teacher service); the
-    # old import path keeps working without transfer importing the layer above it at load
-    if name == "LocalTeacher":
-        from owdl_mesh.service.local import LocalTeacher
-
-        return LocalTeacher
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

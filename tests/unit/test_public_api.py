@@ -69,7 +69,7 @@ PINNED: dict[str, list[str]] = {
         'RequireBound', 'TeacherService', 'TransferCaps', 'TransferReply', 'Usage',
         'Window', 'compose', 'decode_frame', 'decode_request', 'encode_request',
         'encode_result', 'error_frame', 'load_policy', 'new_transfer_id', 'run_transfer',
-        'transfer_body',
+        'serve_transfer', 'transfer_body',
     ],
     "owdl_mesh.testing": [],
     "owdl_mesh.transfer": [
@@ -77,7 +77,6 @@ PINNED: dict[str, list[str]] = {
         'QuestionRecord', 'QuestionerProgram', 'Runner', 'SampleSet', 'TeacherHandle',
         'TeacherLink', 'TeacherModel', 'TransferResult', 'builtin_questioners',
         'choose_questioner', 'load_questioner', 'pick_kind', 'refusal', 'register_codec',
-        'serve_transfer',
     ],
     "owdl_mesh.world": [
         'ALL_SESSIONS', 'EMBEDDING_SESSION', 'FeatureSet', 'NCLTConfig', 'TEST_SESSION',
@@ -132,12 +131,11 @@ def test_every_package_ships_in_the_wheel():
     assert on_disk - listed == set()
 
 
-def test_moved_names_keep_their_old_import_paths():
+def test_the_mesh_reexports_the_services_policy():
     from owdl_mesh.mesh import BudgetPolicy as A
-    from owdl_mesh.service import BudgetPolicy, LocalTeacher
-    from owdl_mesh.transfer.link import LocalTeacher as B
+    from owdl_mesh.service import BudgetPolicy
 
-    assert A is BudgetPolicy and B is LocalTeacher
+    assert A is BudgetPolicy
 
 
 #: Modules whose names are a contract of their own: qkit for questioner authors (it runs
@@ -149,9 +147,9 @@ PINNED_MODULES: dict[str, list[str]] = {
         "khot_from_ranking", "local_moves", "lookalike_rankings", "promote", "question_rankings",
         "random_rr", "rank_in_class", "round_robin", "top1",
     ],
-    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES", "MAX_QUESTION_ABS",
-                       "MAX_SOURCE_BYTES",
-                       "OPS", "PROTO", "PROTOCOL_VERSION", "is_id"],
+    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES",
+                       "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "OPS", "PROTO", "PROTOCOL_VERSION",
+                       "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K", "is_id"],
 }
 
 
