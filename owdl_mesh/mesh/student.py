@@ -1,13 +1,12 @@
 """The student side of the mesh: discovery, a request/reply client, and :class:`ZenohTeacher`.
 
-:class:`ZenohTeacher` implements :class:`~owdl_mesh.transfer.link.TeacherLink` over Zenoh,
-so the continual-learning manager drives a remote teacher exactly like a
-:class:`~owdl_mesh.service.LocalTeacher`. Like it, ``transfer`` never raises for a
-failed transfer: the outcome (refusal, dead peer, timeout, bad reply) is in the returned
-:class:`~owdl_mesh.transfer.runner.TransferResult` with its stable code, and is written to
-the student's ledger.
+:class:`ZenohTeacher` is the transport-neutral
+:class:`~owdl_mesh.service.client.StudentClient` over Zenoh, the same client a
+:class:`~owdl_mesh.service.LocalTeacher` runs in memory, so the continual-learning manager
+drives a remote teacher exactly like a local one. Only the transport lives here: the
+request's key, its reply stream, and the student's liveliness token.
 
-How a reply stream ends (DESIGN.md §6; docs/protocol.md §5) and what the client makes of it:
+How a reply stream ends (docs/protocol.md §5) and what the client makes of it:
 
 =============================================  ===========================================
 stream                                          result
@@ -24,31 +23,28 @@ undecodable frame                              :class:`DecodeError` / ``wire.*``
 from __future__ import annotations
 
 import logging
-import re
+import random
 import threading
 import time
 import uuid
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
-
-import numpy as np
 
 from owdl_mesh.errors import (
     DecodeError,
     DuplicateRobot,
     MeshTimeout,
-    OwdlError,
     PeerUnavailable,
     WireError,
 )
-from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import keys
 from owdl_mesh.service.client import (
     RetryPolicy,
+    StudentClient,
+    metrics_address,
     new_transfer_id,
-    run_localize,
-    run_transfer,
-    send_receipt,
+    teacher_load,
 )
 from owdl_mesh.service.envelope import (
     MAX_SMALL_RESULT,
@@ -58,13 +54,10 @@ from owdl_mesh.service.envelope import (
     decode_frame,
     encode_request,
 )
-from owdl_mesh.service.inbox import Inbox, purchase_key
-from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import Card
-from owdl_mesh.transfer.questioner import QuestionerProgram
-from owdl_mesh.transfer.runner import TransferResult
+from owdl_mesh.service.inbox import Inbox
 
-__all__ = ["Discovery", "MeshClient", "ZenohTeacher", "alive_robots"]
+__all__ = ["Discovery", "MeshClient", "ZenohTeacher", "alive_robots", "hold_student_token",
+           "teacher_load", "metrics_address"]
 
 log = logging.getLogger("owdl_mesh.mesh.student")
 
@@ -233,34 +226,6 @@ class MeshClient:
                               f"({asm.frames} frame(s)); the teacher died mid-reply?")
 
 
-_LOAD_FIELDS = ("queued", "running", "workers", "drain_s", "recent")
-_ADDRESS = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253}):[0-9]{1,5}$")
-
-
-def teacher_load(doc: Any) -> dict[str, float] | None:
-    """The ``load`` a teacher announced beside its card (protocol.md §4.1), checked: each of
-    ``queued``, ``running``, ``workers``, ``drain_s``, ``recent`` a finite number in
-    [0, 10⁹]; anything else (absent, malformed, another type) is ``None``, i.e. unknown —
-    a teacher cannot steer students by announcing nonsense, only by announcing load."""
-    if not isinstance(doc, dict):
-        return None
-    out: dict[str, float] = {}
-    for name in _LOAD_FIELDS:
-        v = doc.get(name)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1e9:
-            return None  # NaN fails the range test too
-        out[name] = float(v)
-    return out
-
-
-def metrics_address(value: Any) -> str | None:
-    """A teacher's announced ``HOST:PORT`` metrics endpoint, or ``None`` when absent or not
-    of that form (it ends up in a Prometheus targets file)."""
-    if isinstance(value, str) and len(value) <= 260 and _ADDRESS.fullmatch(value):
-        return value
-    return None
-
-
 _TOKENS: dict[tuple[int, str, str], tuple[Any, Any, str]] = {}
 _TOKENS_LOCK = threading.Lock()
 
@@ -290,148 +255,49 @@ def _closed(session: Any) -> bool:
     return bool(is_closed()) if callable(is_closed) else False
 
 
-class ZenohTeacher:
-    """A remote teacher as a :class:`~owdl_mesh.transfer.link.TeacherLink`.
+class ZenohTeacher(StudentClient):
+    """A remote teacher as a :class:`~owdl_mesh.transfer.link.TeacherLink`: the shared
+    :class:`~owdl_mesh.service.client.StudentClient` over a Zenoh session.
 
     Parameters
     ----------
     session: an open ``zenoh.Session``.
     fleet, robot_id: the teacher's namespace and id.
     requester: this (student) robot's id.
-    timeout: deadline for card/localize requests, and the slack added to a transfer's
-        ``wall_time_s`` for its deadline (seconds). A transfer waits at most the smaller of
-        the asked and the card's ``wall_time_s`` plus this, never a fixed long wait.
-    ledger: the student's ledger; every transfer attempt is appended.
-    retry: how transfers the teacher could not take (busy, unreachable, timed out) are
-        retried (:class:`~owdl_mesh.service.client.RetryPolicy`; ``NO_RETRY`` for one try).
-    inbox: keeps every delivered sample set on disk until :meth:`Inbox.forget`; a transfer
-        whose purchase is already there (delivered, not yet learned: a restart) is answered
-        from it without asking the teacher (:mod:`owdl_mesh.service.inbox`).
+    timeout, ledger, inbox: as for :class:`~owdl_mesh.service.client.StudentClient`.
+    bind_requester: put the requester id in the key (:class:`MeshClient`).
+    retry: how transfers the teacher could not take are retried (default
+        :class:`~owdl_mesh.service.client.RetryPolicy`; ``NO_RETRY`` for one try).
+    sleep, rng: how retries wait and draw their jitter (a test scripts them).
     """
 
     def __init__(self, session: Any, fleet: str, robot_id: str, *, requester: str,
                  timeout: float = 30.0, ledger: Ledger | None = None,
                  bind_requester: bool = True, retry: RetryPolicy | None = None,
-                 inbox: Inbox | None = None) -> None:
-        self._robot_id = keys.check_id(robot_id, "robot id")
+                 inbox: Inbox | None = None, sleep: Callable[[float], None] = time.sleep,
+                 rng: random.Random | None = None) -> None:
         self.client = MeshClient(session, fleet, requester, timeout=timeout,
                                  bind_requester=bind_requester)
-        self.timeout = float(timeout)
-        self.ledger = ledger
-        self.retry = RetryPolicy() if retry is None else retry
-        self.inbox = inbox
-        self._card: Card | None = None
-        #: The load the teacher announced beside its card when it was last fetched
-        #: (:func:`teacher_load`), and where it serves its metrics; ``None``: not announced.
-        self.load: dict[str, float] | None = None
-        self.metrics_address: str | None = None
+        super().__init__(_ZenohTransport(self.client, keys.check_id(robot_id, "robot id")),
+                         timeout=timeout, ledger=ledger,
+                         retry=RetryPolicy() if retry is None else retry, inbox=inbox,
+                         sleep=sleep, rng=rng)
+
+
+class _ZenohTransport:
+    """One teacher's requests through a :class:`MeshClient` (a :class:`Transport`)."""
+
+    def __init__(self, client: MeshClient, teacher: str) -> None:
+        self.client = client
+        self.teacher = teacher
 
     @property
-    def robot_id(self) -> str:
-        return self._robot_id
+    def requester(self) -> str:
+        return self.client.requester
 
-    def card(self, *, refresh: bool = False) -> Card:
-        """The teacher's card (fetched once, then cached). Raises MeshError / WireError."""
-        if self._card is None or refresh:
-            doc = self.client.request(self._robot_id, "card", {})
-            try:
-                card = Card.from_dict(doc)
-            except OwdlError as exc:
-                raise DecodeError(f"card from {self._robot_id}: {exc}") from None
-            if card.robot_id != self._robot_id:
-                raise DecodeError(f"card from {self._robot_id} names robot {card.robot_id!r}")
-            self._card = card
-            self.load = teacher_load(doc.get("load"))
-            self.metrics_address = metrics_address(doc.get("metrics"))
-        return self._card
+    def request(self, op: str, body: dict[str, Any], *, timeout: float,
+                max_bytes: int = MAX_SMALL_RESULT) -> Any:
+        return self.client.request(self.teacher, op, body, timeout=timeout, max_bytes=max_bytes)
 
-    def localize(self, x: np.ndarray, kind: str = "probs") -> np.ndarray:
-        """The teacher's answers for ``x`` (float32 ``(n, N)``). Raises on any failure."""
-        card = self.card()
-        return run_localize(lambda body: self.client.request(self._robot_id, "localize", body), x,
-                            kind, card=card, teacher=self._robot_id)
-
-    def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
-                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
-        """Run ``program`` on the teacher under ``budget``; never raises for its failure.
-
-        With a teacher whose card lists them, the request carries the student's deadline
-        (``deadline_s``: the teacher drops or cuts work nobody waits for any more) and the
-        samples are acknowledged with a delivery receipt once they are in the ledger.
-        """
-        try:
-            card: Card | None = self.card()
-        except OwdlError:
-            card = None  # the attempt itself reports the teacher's state
-        # the teacher grants at most its card's wall time: do not wait for more than that
-        wall = budget.wall_time_s if card is None else min(budget.wall_time_s, card.caps.wall_time_s)
-        wait = wall + self.timeout
-        features = card.features if card is not None else ()
-        keep = None
-        takes_receipts = "receipt" in features
-        if self.inbox is not None and card is not None:
-            inbox = self.inbox
-            if takes_receipts:
-                self.send_pending_receipts()
-            key = purchase_key(teacher=self._robot_id, card_digest=card.digest(),
-                               questioner_sha256=program.sha256, budget=budget, params=params,
-                               codec=codec)
-            kept = inbox.take(key)
-            if kept is not None:
-                log.info("student %s: %s's delivery %s is in the inbox (not learned before a "
-                         "restart); using it instead of buying again", self.client.requester,
-                         self._robot_id, kept.extra["transfer_id"])
-                return kept
-
-            def keep(result: TransferResult, row: LedgerEntry) -> None:
-                inbox.put(key, result, teacher=self._robot_id, row=row, receipt=takes_receipts)
-
-        def send(body: dict[str, Any]) -> Any:
-            return self.client.request(self._robot_id, "transfer", body, timeout=wait,
-                                       max_bytes=budget.max_reply_bytes + REPLY_SLACK)
-
-        result = run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
-                              teacher=self._robot_id, n_inputs=lambda: self.card().n_inputs,
-                              ledger=self.ledger, student=self.client.requester,
-                              retry=self.retry,
-                              deadline_s=wait if "deadline" in features else None,
-                              student_token=(hold_student_token(self.client.session,
-                                                                self.client.fleet,
-                                                                self.client.requester)
-                                             if "token" in features else None),
-                              receipt=self._receipt if takes_receipts else None, keep=keep,
-                              feature_space=lambda: self.card().feature_space)
-        if self.inbox is not None and result.extra.get("receipt") == "acknowledged":
-            self.inbox.acknowledged(result.extra["transfer_id"])
-        return result
-
-    def _receipt(self, transfer_id: str, sha: str) -> None:
-        send_receipt(lambda body: self.client.request(self._robot_id, "receipt", body,
-                                                      timeout=min(self.timeout, 10.0)),
-                     transfer_id, sha, teacher=self._robot_id)
-
-    def send_pending_receipts(self) -> int:
-        """Send the receipts this student still owes this teacher; returns how many went.
-
-        A student killed between its ``delivered`` row and its receipt (or before it heard
-        the answer) restarts with the receipt ``pending`` in its inbox
-        (:meth:`Inbox.pending_receipts`); each is sent once more, so the teacher's ledger
-        ends ``delivered`` (a late receipt turns ``abandoned`` into ``delivered``; one the
-        teacher had already taken is answered ``delivered`` again). One that fails stays
-        pending for the next transfer with this teacher.
-        """
-        if self.inbox is None:
-            return 0
-        sent = 0
-        for tid, sha in self.inbox.pending_receipts(self._robot_id):
-            try:
-                self._receipt(tid, sha)
-            except OwdlError as exc:
-                log.warning("student %s: the pending receipt for transfer %s did not reach %s "
-                            "[%s]: %s", self.client.requester, tid, self._robot_id, exc.code, exc)
-                continue
-            self.inbox.acknowledged(tid)
-            log.info("student %s: sent %s the receipt for transfer %s that an earlier run "
-                     "owed it", self.client.requester, self._robot_id, tid)
-            sent += 1
-        return sent
+    def student_token(self) -> str | None:
+        return hold_student_token(self.client.session, self.client.fleet, self.client.requester)

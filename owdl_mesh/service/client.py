@@ -1,40 +1,48 @@
-"""The student side of one transfer, shared by every link (Zenoh or in memory).
+"""The student side, shared by every transport (Zenoh or in memory).
 
-A link only knows how to move a request and bring back its result document; building the
-request body, checking the reply against what was asked, turning failures into results
-and writing the student's ledger row happen here, the same way for every transport::
+A transport only knows how to move one request to one teacher and bring back its result
+document (:class:`Transport`). Everything else a student does happens here, the same way for
+every transport: :class:`StudentClient` fetches and checks the card, builds the request body,
+answers a purchase from the inbox instead of buying it again, waits out busy and unreachable
+teachers (:class:`RetryPolicy`), sends the deadline and the student token to teachers that
+take them, checks the reply against what was asked, writes the student's ledger row, and
+acknowledges the samples with a delivery receipt::
 
-    result = run_transfer(send, program, budget, seed=..., params=..., codec=...,
-                          teacher=..., n_inputs=..., ledger=..., student=...)
+    client = StudentClient(transport, ledger=ledger, retry=RetryPolicy(), inbox=inbox)
+    result = client.transfer(program, budget, seed=..., params=..., codec=...)
 
-where ``send(body)`` delivers a transfer request with that body and returns the decoded
-result document.
+:class:`~owdl_mesh.mesh.ZenohTeacher` and :class:`~owdl_mesh.service.LocalTeacher` are this
+client over their transports, so experiments and tests run the code a fleet student runs.
 """
 
 from __future__ import annotations
 
 import logging
 import random
+import re
 import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from owdl_mesh import faults, wire
 from owdl_mesh.errors import ConfigError, DecodeError, LedgerError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
-from owdl_mesh.service.envelope import request_bytes
+from owdl_mesh.service.envelope import MAX_SMALL_RESULT, REPLY_SLACK, request_bytes
+from owdl_mesh.service.inbox import Inbox, purchase_key
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
+from owdl_mesh.spec import RECEIPT_WINDOW_S
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
 
-__all__ = ["new_transfer_id", "transfer_body", "run_transfer", "run_localize", "send_receipt",
-           "SendReceipt", "RetryPolicy", "NO_RETRY"]
+__all__ = ["StudentClient", "Transport", "new_transfer_id", "transfer_body", "run_transfer",
+           "run_localize", "send_receipt", "SendReceipt", "RetryPolicy", "NO_RETRY",
+           "teacher_load", "metrics_address"]
 
 log = logging.getLogger("owdl_mesh.service.client")
 
@@ -83,8 +91,8 @@ SendReceipt = Callable[[str, str], None]
 
 
 #: How long, in all, a student waits out ``mesh.busy`` answers to one receipt: well inside
-#: the teacher's default receipt window (60 s), so a busy teacher still hears it in time.
-RECEIPT_BUSY_WAIT_S = 30.0
+#: the teacher's default receipt window, so a busy teacher still hears it in time.
+RECEIPT_BUSY_WAIT_S = RECEIPT_WINDOW_S / 2
 
 
 def send_receipt(send: Callable[[dict[str, Any]], Any], transfer_id: str, reply_sha256: str, *,
@@ -127,7 +135,7 @@ def send_receipt(send: Callable[[dict[str, Any]], Any], transfer_id: str, reply_
 
 @dataclass(frozen=True, kw_only=True)
 class RetryPolicy:
-    """How a student retries a transfer the teacher could not take (DESIGN §6, issue 11).
+    """How a student retries a transfer the teacher could not take.
 
     Only failures where the teacher ran nothing for this attempt — ``mesh.busy`` (its
     queue was full), ``mesh.unavailable`` (no reply: gone, restarting, a router blip) —
@@ -179,7 +187,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                  requested: Budget, *, seed: int = 0, params: dict[str, Any] | None = None,
                  codec: str = "plain", teacher: str, n_inputs: Callable[[], int],
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
-                 sleep: Callable[[float], None] = time.sleep, deadline_s: float | None = None,
+                 sleep: Callable[[float], None] = time.sleep, rng: random.Random | None = None,
+                 deadline_s: float | None = None,
                  receipt: SendReceipt | None = None,
                  keep: Callable[[TransferResult, LedgerEntry], None] | None = None,
                  student_token: str | None = None,
@@ -191,27 +200,29 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     :class:`OwdlError` for a refusal or a transport failure. ``n_inputs()`` gives the
     teacher's question width (its card), read only when samples arrive. The outcome —
     samples, refusal, dead peer, timeout, bad reply — is the returned result (its
-    ``extra["transfer_id"]`` set, and ``extra["attempts"]``) and, when ``ledger`` is
-    given, one student row per attempt.
+    ``transfer_id`` and ``attempts`` set) and, when ``ledger`` is given, one student row per
+    attempt.
 
     A student row that cannot be written (disk full, read-only file) does not raise either:
     the result keeps what arrived (its samples were sent and billed) and carries the
-    :class:`LedgerError` message in ``extra["ledger_error"]``, which callers must treat as
+    :class:`LedgerError` message in ``ledger_error``, which callers must treat as
     a failure to report (the CLI exits non-zero).
 
     ``receipt`` (for a teacher whose card lists ``receipt``): called once the samples are
     checked and the student's ``delivered`` row is committed, to acknowledge them with their
-    sha256; ``extra["receipt"]`` is then ``"acknowledged"`` or why it is not (the samples
+    sha256; ``receipt`` is then ``"acknowledged"`` or why it is not (the samples
     are kept either way; the teacher's row stays "sent, not acknowledged"). No receipt is
     sent for samples the student could not record. ``deadline_s`` goes into the request
     (the teacher's ``deadline`` feature). ``keep`` is called with a delivered result and the
     student row about to be written for it, before anything is recorded (an
     :class:`~owdl_mesh.service.inbox.Inbox` keeps the samples and the row on disk there);
-    if it raises, the delivery goes on and ``extra["keep_error"]`` says why.
+    if it raises, the delivery goes on and ``keep_error`` says why.
     ``student_token`` goes into the request too (the teacher's ``token`` feature).
     ``feature_space()`` gives the digest on the teacher's card, for the student's rows.
+    ``rng`` draws the retry jitter (a fresh unseeded one by default; seed it to replay the
+    same waits).
     """
-    rng = random.Random()
+    rng = rng if rng is not None else random.Random()
     attempt = failures = busy = 0
     busy_waited = 0.0
     while True:
@@ -220,7 +231,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
                           teacher=teacher, n_inputs=n_inputs, ledger=ledger, student=student,
                           deadline_s=deadline_s, keep=keep, student_token=student_token,
                           feature_space=feature_space)
-        result.extra["attempts"] = attempt
+        result.attempts = attempt
         if result.ok and receipt is not None:
             _acknowledge(result, receipt, teacher=teacher, student=student)
         if result.ok or result.error_code not in retry.retry_on:
@@ -229,8 +240,8 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
         busy += is_busy
         failures += not is_busy
         # the teacher's hint (how long its queue takes to drain) when it gave one, jittered
-        hint = float(result.extra.get("retry_after_s") or 0.0)
-        if is_busy and "busy_position" in result.extra:
+        hint = float(result.retry_after_s or 0.0)
+        if is_busy and result.busy_position is not None:
             # a place in the teacher's line, held a little over the hint: come back on time
             wait = min(retry.max_hint_s, hint * (1 + 0.1 * rng.random()))
         else:
@@ -250,9 +261,9 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
 
 def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,
                  student: str) -> None:
-    tid, sha = result.extra["transfer_id"], result.extra.get("reply_sha256")
-    if "ledger_error" in result.extra or not isinstance(sha, str):
-        result.extra["receipt"] = "not sent: the delivery is not in the student's ledger"
+    tid, sha = result.transfer_id, result.reply_sha256
+    if result.ledger_error is not None or sha is None or tid is None:
+        result.receipt = "not sent: the delivery is not in the student's ledger"
         return
     faults.point("student.before_receipt")
     try:
@@ -261,9 +272,9 @@ def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,
         log.warning("student %s: receipt for transfer %s did not reach %s [%s]: %s; the "
                     "samples are kept, the teacher's ledger will say sent, not acknowledged",
                     student, tid, teacher, exc.code, exc)
-        result.extra["receipt"] = f"failed [{exc.code}]: {exc}"
+        result.receipt = f"failed [{exc.code}]: {exc}"
         return
-    result.extra["receipt"] = "acknowledged"
+    result.receipt = "acknowledged"
     faults.point("student.after_receipt")
 
 
@@ -288,11 +299,11 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
                                 error_message=str(exc), wall_s=time.monotonic() - t0)
         hint = exc.detail.get("retry_after_s")
         if isinstance(hint, (int, float)) and not isinstance(hint, bool) and 0 <= hint < 3600:
-            result.extra["retry_after_s"] = float(hint)
+            result.retry_after_s = float(hint)
         place = exc.detail.get("position")
         if isinstance(place, int) and not isinstance(place, bool) and place >= 0:
-            result.extra["busy_position"] = place
-    result.extra["transfer_id"] = transfer_id
+            result.busy_position = place
+    result.transfer_id = transfer_id
     try:
         fs = feature_space() if feature_space is not None else None
     except OwdlError:  # a teacher that refuses its card too: the row says it declared none
@@ -309,7 +320,7 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
             except (OSError, OwdlError) as exc:
                 log.warning("student %s: could not keep transfer %s on disk: %s", student,
                             transfer_id, exc)
-                result.extra["keep_error"] = str(exc)
+                result.keep_error = str(exc)
             faults.point("student.after_inbox")
     if ledger is not None:
         try:
@@ -317,5 +328,214 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
         except LedgerError as exc:
             log.error("student %s: transfer %s from %s is not in its ledger: %s", student,
                       transfer_id, teacher, exc)
-            result.extra["ledger_error"] = str(exc)
+            result.ledger_error = str(exc)
     return result
+
+
+class Transport(Protocol):
+    """How a student's requests reach one teacher: Zenoh, or a service in memory.
+
+    ``request`` returns the decoded result document of ``op`` or raises the teacher's
+    refusal or the transport's failure as an :class:`OwdlError` (``mesh.busy``,
+    ``mesh.unavailable``, ``mesh.timeout``, …). ``student_token`` is the token chunk the
+    student's session holds for a teacher with the ``token`` feature (``None``: none).
+    """
+
+    @property
+    def teacher(self) -> str: ...
+
+    @property
+    def requester(self) -> str: ...
+
+    def request(self, op: str, body: dict[str, Any], *, timeout: float,
+                max_bytes: int = MAX_SMALL_RESULT) -> Any: ...
+
+    def student_token(self) -> str | None: ...
+
+
+class StudentClient:
+    """One teacher as a student sees it, over any :class:`Transport`; a
+    :class:`~owdl_mesh.transfer.link.TeacherLink`.
+
+    Parameters
+    ----------
+    transport:
+        Carries the requests to the teacher.
+    timeout:
+        Deadline of card, localize and receipt requests, and the slack added to a
+        transfer's ``wall_time_s`` for its deadline (seconds): a transfer waits at most the
+        smaller of the asked and the card's ``wall_time_s`` plus this.
+    ledger:
+        The student's ledger; every transfer attempt is appended.
+    retry:
+        How transfers the teacher could not take (busy, unreachable, timed out) are retried.
+    inbox:
+        Keeps every delivered sample set on disk until :meth:`Inbox.forget`; a transfer
+        whose purchase is already there (delivered, not yet learned: a restart) is answered
+        from it without asking the teacher (:mod:`owdl_mesh.service.inbox`).
+    sleep, rng:
+        How retries wait and draw their jitter (a test scripts them).
+
+    ``transfer`` never raises for a failed transfer: the outcome (refusal, dead peer,
+    timeout, bad reply) is in the returned :class:`TransferResult` with its stable code, and
+    in the student's ledger.
+    """
+
+    def __init__(self, transport: Transport, *, timeout: float = 30.0,
+                 ledger: Ledger | None = None, retry: RetryPolicy = NO_RETRY,
+                 inbox: Inbox | None = None, sleep: Callable[[float], None] = time.sleep,
+                 rng: random.Random | None = None) -> None:
+        self.transport = transport
+        self.timeout = float(timeout)
+        self.ledger = ledger
+        self.retry = retry
+        self.inbox = inbox
+        self.sleep = sleep
+        self.rng = rng
+        self._card: Card | None = None
+        #: The load the teacher announced beside its card when it was last fetched
+        #: (:func:`teacher_load`), and where it serves its metrics; ``None``: not announced.
+        self.load: dict[str, float] | None = None
+        self.metrics_address: str | None = None
+
+    @property
+    def robot_id(self) -> str:
+        return self.transport.teacher
+
+    @property
+    def requester(self) -> str:
+        return self.transport.requester
+
+    def card(self, *, refresh: bool = False) -> Card:
+        """The teacher's card (fetched once, then cached). Raises MeshError / WireError."""
+        if self._card is None or refresh:
+            doc = self.transport.request("card", {}, timeout=self.timeout)
+            try:
+                card = Card.from_dict(doc)
+            except OwdlError as exc:
+                raise DecodeError(f"card from {self.robot_id}: {exc}") from None
+            if card.robot_id != self.robot_id:
+                raise DecodeError(f"card from {self.robot_id} names robot {card.robot_id!r}")
+            self._card = card
+            self.load = teacher_load(doc.get("load"))
+            self.metrics_address = metrics_address(doc.get("metrics"))
+        return self._card
+
+    def localize(self, x: np.ndarray, kind: str = "probs") -> np.ndarray:
+        """The teacher's answers for ``x`` (float32 ``(n, N)``). Raises on any failure."""
+        card = self.card()
+        return run_localize(lambda body: self.transport.request("localize", body,
+                                                                timeout=self.timeout),
+                            x, kind, card=card, teacher=self.robot_id)
+
+    def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
+                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
+        """Run ``program`` on the teacher under ``budget``; never raises for its failure.
+
+        With a teacher whose card lists them, the request carries the student's deadline
+        (``deadline_s``: the teacher drops or cuts work nobody waits for any more) and its
+        token, and the samples are acknowledged with a delivery receipt once they are in
+        the ledger.
+        """
+        try:
+            card: Card | None = self.card()
+        except OwdlError:
+            card = None  # the attempt itself reports the teacher's state
+        # the teacher grants at most its card's wall time: do not wait for more than that
+        wall = budget.wall_time_s if card is None else min(budget.wall_time_s, card.caps.wall_time_s)
+        wait = wall + self.timeout
+        features = card.features if card is not None else ()
+        takes_receipts = "receipt" in features
+        keep = None
+        if self.inbox is not None and card is not None:
+            inbox = self.inbox
+            if takes_receipts:
+                self.send_pending_receipts()
+            key = purchase_key(teacher=self.robot_id, card_digest=card.digest(),
+                               questioner_sha256=program.sha256, budget=budget, params=params,
+                               codec=codec)
+            kept = inbox.take(key)
+            if kept is not None:
+                log.info("student %s: %s's delivery %s is in the inbox (not learned before a "
+                         "restart); using it instead of buying again", self.requester,
+                         self.robot_id, kept.transfer_id)
+                return kept
+
+            def keep(result: TransferResult, row: LedgerEntry) -> None:
+                inbox.put(key, result, teacher=self.robot_id, row=row, receipt=takes_receipts)
+
+        def send(body: dict[str, Any]) -> Any:
+            return self.transport.request("transfer", body, timeout=wait,
+                                          max_bytes=budget.max_reply_bytes + REPLY_SLACK)
+
+        result = run_transfer(send, program, budget, seed=seed, params=params, codec=codec,
+                              teacher=self.robot_id, n_inputs=lambda: self.card().n_inputs,
+                              ledger=self.ledger, student=self.requester, retry=self.retry,
+                              sleep=self.sleep, rng=self.rng,
+                              deadline_s=wait if "deadline" in features else None,
+                              student_token=(self.transport.student_token()
+                                             if "token" in features else None),
+                              receipt=self._receipt if takes_receipts else None, keep=keep,
+                              feature_space=lambda: self.card().feature_space)
+        if self.inbox is not None and result.receipt == "acknowledged" and result.transfer_id:
+            self.inbox.acknowledged(result.transfer_id)
+        return result
+
+    def _receipt(self, transfer_id: str, sha: str) -> None:
+        send_receipt(lambda body: self.transport.request("receipt", body,
+                                                         timeout=min(self.timeout, 10.0)),
+                     transfer_id, sha, teacher=self.robot_id, sleep=self.sleep)
+
+    def send_pending_receipts(self) -> int:
+        """Send the receipts this student still owes this teacher; returns how many went.
+
+        A student killed between its ``delivered`` row and its receipt (or before it heard
+        the answer) restarts with the receipt ``pending`` in its inbox
+        (:meth:`Inbox.pending_receipts`); each is sent once more, so the teacher's ledger
+        ends ``delivered`` (a late receipt turns ``abandoned`` into ``delivered``; one the
+        teacher had already taken is answered ``delivered`` again). One that fails stays
+        pending for the next transfer with this teacher.
+        """
+        if self.inbox is None:
+            return 0
+        sent = 0
+        for tid, sha in self.inbox.pending_receipts(self.robot_id):
+            try:
+                self._receipt(tid, sha)
+            except OwdlError as exc:
+                log.warning("student %s: the pending receipt for transfer %s did not reach %s "
+                            "[%s]: %s", self.requester, tid, self.robot_id, exc.code, exc)
+                continue
+            self.inbox.acknowledged(tid)
+            log.info("student %s: sent %s the receipt for transfer %s that an earlier run "
+                     "owed it", self.requester, self.robot_id, tid)
+            sent += 1
+        return sent
+
+
+_LOAD_FIELDS = ("queued", "running", "workers", "drain_s", "recent")
+_ADDRESS = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253}):[0-9]{1,5}$")
+
+
+def teacher_load(doc: Any) -> dict[str, float] | None:
+    """The ``load`` a teacher announced beside its card (protocol.md §4.1), checked: each of
+    ``queued``, ``running``, ``workers``, ``drain_s``, ``recent`` a finite number in
+    [0, 10⁹]; anything else (absent, malformed, another type) is ``None``, i.e. unknown —
+    a teacher cannot steer students by announcing nonsense, only by announcing load."""
+    if not isinstance(doc, dict):
+        return None
+    out: dict[str, float] = {}
+    for name in _LOAD_FIELDS:
+        v = doc.get(name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1e9:
+            return None  # NaN fails the range test too
+        out[name] = float(v)
+    return out
+
+
+def metrics_address(value: Any) -> str | None:
+    """A teacher's announced ``HOST:PORT`` metrics endpoint, or ``None`` when absent or not
+    of that form (it ends up in a Prometheus targets file)."""
+    if isinstance(value, str) and len(value) <= 260 and _ADDRESS.fullmatch(value):
+        return value
+    return None

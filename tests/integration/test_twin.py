@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
+import random
+
 import pytest
 
+from owdl_mesh.errors import Busy
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.mesh import Discovery, TeacherPeer, ZenohTeacher
 from owdl_mesh.perception.rrf import random_rr
-from owdl_mesh.service import BudgetPolicy, LocalTeacher, PolicyConfig, TeacherService
+from owdl_mesh.service import BudgetPolicy, Inbox, LocalTeacher, PolicyConfig, Reply, TeacherService
+from owdl_mesh.service.client import RetryPolicy
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import load_questioner
 from owdl_mesh.transfer.runner import InProcessRunner
@@ -110,3 +115,84 @@ def test_localize_is_the_same_both_ways():
             disc.wait_for(["t1"], timeout=20)
             remote = ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20).localize(x, "ranks")
     assert (local == remote).all() and local.dtype == remote.dtype
+
+
+class _BusyFirst:
+    """A teacher mod that refuses its first ``n`` transfer requests ``mesh.busy`` with a
+    drain hint, then lets them through: a scripted busy teacher."""
+
+    def __init__(self, n: int) -> None:
+        self.left = n
+
+    def __call__(self, request, ctx, call_next):
+        if request.op == "transfer" and self.left > 0:
+            self.left -= 1
+            return Reply.refuse(Busy(f"{ctx.teacher_id}: no room for another transfer (scripted)"),
+                                {"retry_after_s": 0.7})
+        return call_next(request, ctx)
+
+
+def test_the_student_side_is_the_same_both_ways(tmp_path):
+    """One StudentClient, two transports: a scripted busy teacher gets the same retry
+    decisions (waits, attempts, one row per attempt on both sides), the delivery is kept in
+    the inbox and acknowledged, and a restarted student takes it from the inbox without
+    asking the teacher again, in memory and over Zenoh alike."""
+    program = load_questioner("rr")
+    budget = Budget(max_questions=200, max_per_class=3, max_total=60)
+    retry = RetryPolicy(attempts=4, base_s=0.3, max_s=2.0, jitter=0.5)
+    model = prototype_model()
+    out = {}
+
+    def run(name, make_link):
+        waits = []
+        with Ledger(tmp_path / f"{name}-t.db") as tled, Ledger(tmp_path / f"{name}-s.db") as sled:
+            inbox = Inbox(tmp_path / f"{name}-inbox", sled)
+            with make_link(tled, sled, inbox, waits) as (first, again):
+                r = first.transfer(program, budget, seed=5)
+                kept = again.transfer(program, budget, seed=5)  # a restart, before learning
+            out[name] = {
+                "waits": waits, "attempts": r.attempts, "ok": r.ok,
+                "receipt": r.receipt, "samples": r.samples.encode("plain"),
+                "kept": (kept.from_inbox, kept.transfer_id == r.transfer_id,
+                         kept.samples.encode("plain")),
+                "inbox": [{k: e[k] for k in ("receipt", "teacher")} for e in inbox.entries()],
+                "teacher_rows": _row(tled), "student_rows": _row(sled)}
+
+    @contextlib.contextmanager
+    def memory(tled, sled, inbox, waits):
+        service = TeacherService("t1", model, CAPS, InProcessRunner(), mods=[_BusyFirst(2)],
+                                 ledger=tled)
+
+        def link():
+            return LocalTeacher.serving(service, requester="s1", student_ledger=sled,
+                                        round_trip=True, retry=retry, inbox=inbox,
+                                        sleep=waits.append, rng=random.Random(3))
+        yield link(), link()
+
+    @contextlib.contextmanager
+    def zenoh(tled, sled, inbox, waits):
+        port = free_port()
+        with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
+            with TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
+                             runner=InProcessRunner(), middlewares=[_BusyFirst(2)], ledger=tled), \
+                    Discovery(ss, FLEET) as disc:
+                disc.wait_for(["t1"], timeout=20)
+
+                def link():
+                    return ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20, ledger=sled,
+                                        retry=retry, inbox=inbox, sleep=waits.append,
+                                        rng=random.Random(3))
+                yield link(), link()
+
+    run("memory", memory)
+    run("zenoh", zenoh)
+    assert out["memory"] == out["zenoh"]
+    mem = out["memory"]
+    assert mem["ok"] and mem["attempts"] == 3 and len(mem["waits"]) == 2
+    assert all(0.7 <= w <= 1.05 for w in mem["waits"])  # the hint, jittered by at most 50 %
+    assert mem["receipt"] == "acknowledged" and mem["kept"][:2] == (True, True)
+    assert mem["inbox"] == [{"receipt": "acknowledged", "teacher": "t1"}]
+    # two busy refusals and one delivery on each side, and no second purchase
+    assert [r["outcome"] for r in mem["student_rows"]] == ["error", "error", "delivered"]
+    assert [r["error_code"] for r in mem["teacher_rows"]][:2] == ["mesh.busy", "mesh.busy"]
+    assert [r["outcome"] for r in mem["teacher_rows"]][-2:] == ["served", "delivered"]
