@@ -16,7 +16,7 @@ succeeded.
 The same run is made twice in one invocation, each against a fresh teacher: with the
 default :class:`~owdl_mesh.service.client.RetryPolicy` (ours) and with ``NO_RETRY`` (the
 reference). Rows: transfers requested / completed, every refused or failed attempt by code
-(as the student ledgers record them), retries used (``extra["attempts"] − 1`` summed),
+(as the student ledgers record them), retries used (``attempts − 1`` summed),
 per-student completed transfers min / max, Jain's fairness index over those counts
 (``(Σx)² / (n·Σx²)``: 1 when all equal, 1/n when one student got everything), the spread
 of per-student finish times, wall time, completed transfers per minute, and how many
@@ -266,7 +266,7 @@ def contention(a: argparse.Namespace, policy_name: str, retry: RetryPolicy,
         run.completed += ok
         run.stage_complete += ok == a.transfers
         for r in rs:
-            run.retries += r.extra.get("attempts", 1) - 1
+            run.retries += (r.attempts or 1) - 1
             if not r.ok:
                 run.final_codes[r.error_code] += 1
     teacher_ledger = Ledger(tmp / "teacher.db", readonly=True)

@@ -195,8 +195,8 @@ def main() -> None:
             res = sb.run(asker, echo, budget, params={"asks": a.asks, "rows": rows_})
             _ok(empty)
             _ok(res)
-            return (res.extra["ask_cycle_s"]["median"],
-                    (res.extra["serve_s"] - empty.extra["serve_s"]) / a.asks)
+            return (res.sandbox.ask_cycle_s["median"],
+                    (res.sandbox.serve_s - empty.sandbox.serve_s) / a.asks)
 
         def handle_asks(rows_: int) -> tuple[float, float]:
             rec = QuestionRecord(echo, budget)

@@ -137,8 +137,8 @@ def _check(args: argparse.Namespace) -> int:
         "questions_used": res.questions_used, "max_questions": budget.max_questions,
         "samples": s["samples"], "per_class": s["per_class"], "max_per_class": budget.max_per_class,
         "reply_bytes": res.reply_bytes, "wall_s": s["wall_s"], "think_s": s["think_s"],
-        "model_s": s["model_s"], "start_s": res.extra.get("startup_s"),
-        "layers": list(res.layers), "layer_notes": res.extra.get("layer_notes", {}),
+        "model_s": s["model_s"], "start_s": res.sandbox.startup_s if res.sandbox else None,
+        "layers": list(res.layers), "layer_notes": res.sandbox.layer_notes if res.sandbox else {},
         "stderr_tail": res.stderr[-2000:],
     }
     _emit(info, args.format)

@@ -283,14 +283,14 @@ class ContinualLearner:
             plan = self.plan(teacher.card())
         except OwdlError as exc:  # another feature space, no questioner fits, no card
             result = refusal(self.program, self.budget, exc)
-            self._emit("transfer", stage, **result.summary(), transfer_id=result.extra.get("transfer_id"))
+            self._emit("transfer", stage, **result.summary())
             if isinstance(exc, FeatureSpaceMismatch):
                 self._record_refusal(teacher, result, exc)
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
         self._emit("plan", stage, teacher=teacher.robot_id, questioner=plan.program.name,
                    kind=plan.kind, codec=plan.codec)
         result = self.transfer_from(teacher, seed=s_transfer, plan=plan)
-        self._emit("transfer", stage, **result.summary(), transfer_id=result.extra.get("transfer_id"))
+        self._emit("transfer", stage, **result.summary())
         if not result.ok or result.samples is None:
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0,
                                 plan)
@@ -320,9 +320,9 @@ class ContinualLearner:
                              self_replay=len(remembered), train_size=len(data), classes=data.classes,
                              evaluation=ev, checkpoint=None if path is None else str(path),
                              losses=losses, wall_s=time.monotonic() - t0,
-                             params_bytes=int(result.extra.get("params_bytes", 0)),
+                             params_bytes=int(result.params_bytes),
                              questioner=plan.program.name, codec=plan.codec,
-                             ledger_error=result.extra.get("ledger_error"),
+                             ledger_error=result.ledger_error,
                              verdict=verdict.to_dict())
         self.reports.append(report)
         self._emit("stage_end", stage, ok=True, verdict=verdict.verdict)
@@ -335,7 +335,7 @@ class ContinualLearner:
         if self.ledger is None:
             return
         tid = new_transfer_id()
-        result.extra["transfer_id"] = tid
+        result.transfer_id = tid
         client = getattr(teacher, "client", None)  # a Zenoh link's client knows the requester
         me = (getattr(teacher, "requester", None) or getattr(client, "requester", None)
               or self.ledger.robot_id or "student")
@@ -344,24 +344,24 @@ class ContinualLearner:
                 result, role="student", transfer_id=tid, robot_id=me, teacher_id=teacher.robot_id,
                 student_id=me, requested=self.budget, feature_space=exc.detail.get("teacher")))
         except LedgerError as err:
-            result.extra["ledger_error"] = str(err)
+            result.ledger_error = str(err)
 
     def _record_verdict(self, result: TransferResult, verdict: Verdict) -> None:
         """Append the verdict to the student's ledger as a follow-up of its delivered row."""
-        tid = result.extra.get("transfer_id")
+        tid = result.transfer_id
         if self.ledger is None or not isinstance(tid, str):
             return
         try:
             row = self.ledger.state(tid, "student")
             if row is None or not row.delivered:
-                result.extra.setdefault("ledger_error", f"no delivered row of transfer {tid} "
+                result.ledger_error = result.ledger_error or (f"no delivered row of transfer {tid} "
                                                         f"to judge")
                 return
             self.ledger.append(row.judged(verdict.verdict, {**verdict.evidence,
                                                             "weight": round(verdict.weight, 4),
                                                             "reason": verdict.reason}))
         except LedgerError as exc:  # the verdict still holds; the caller reports the ledger
-            result.extra.setdefault("ledger_error", str(exc))
+            result.ledger_error = result.ledger_error or (str(exc))
 
     def _failed(self, stage: int, teacher: TeacherLink, result: TransferResult, code: str | None,
                 message: str | None, t0: float, plan: Plan | None = None,
@@ -375,7 +375,7 @@ class ContinualLearner:
                              wall_s=time.monotonic() - t0,
                              questioner=None if plan is None else plan.program.name,
                              codec=None if plan is None else plan.codec,
-                             ledger_error=result.extra.get("ledger_error"),
+                             ledger_error=result.ledger_error,
                              verdict=None if verdict is None else verdict.to_dict())
         self.reports.append(report)
         self._emit("stage_end", stage, ok=False,
@@ -425,7 +425,7 @@ class ContinualLearner:
                   "T": result.budget.max_per_class, "T_prime": result.budget.max_questions,
                   "samples": len(result.samples) if result.samples is not None else 0,
                   "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
-                  "transfer_id": result.extra.get("transfer_id"),
+                  "transfer_id": result.transfer_id,
                   "card_sha256": teacher.card().digest(), "verdict": verdict.verdict,
                   "weight": round(verdict.weight, 4), "feature_space": teacher.card().feature_space}
         stages = [*self.student.meta.extra.get("stages", []), record]
@@ -525,7 +525,7 @@ class ContinualLearner:
             params = self.params_for(program, self.params)
             result = teacher.transfer(program, budget, seed=seed, params=params or None,
                                       codec=plan.codec)
-            result.extra["params_bytes"] = len(msgpack.packb(params)) if params else 0
+            result.params_bytes = len(msgpack.packb(params)) if params else 0
             return result
         except OwdlError as exc:  # a networked link may raise (timeouts, busy peers)
             return refusal(program, budget, exc)

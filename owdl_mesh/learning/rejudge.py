@@ -63,7 +63,7 @@ def keep_stage(directory: Path, stage: int, card: Card, result: TransferResult,
               "card": card.to_dict(), "questioner": result.questioner,
               "questioner_sha256": result.questioner_sha256, "budget": result.budget.to_dict(),
               "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
-              "transfer_id": result.extra.get("transfer_id"), "verdict": verdict,
+              "transfer_id": result.transfer_id, "verdict": verdict,
               "samples_sha256": hashlib.sha256(blob).hexdigest()}
     text = json.dumps(record, indent=1).encode()
     return atomic_write(directory / f"stage-{stage}.kept.json", lambda f: f.write(text))
@@ -86,7 +86,7 @@ def kept_stages(directory: Path) -> list[KeptStage]:
                                     budget=Budget.from_dict(rec["budget"]), samples=samples,
                                     questions_used=int(rec["questions_used"]),
                                     reply_bytes=int(rec["reply_bytes"]),
-                                    extra={"transfer_id": rec["transfer_id"], "kept": True})
+                                    transfer_id=rec["transfer_id"], from_inbox=True)
             out.append(KeptStage(int(rec["stage"]), str(rec["teacher"]),
                                  Card.from_dict(rec["card"]), result, rec.get("verdict")))
         except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -111,7 +111,7 @@ class KeptTeacher:
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
         r = self.kept.result
-        return dataclasses.replace(r, extra=dict(r.extra))
+        return dataclasses.replace(r)
 
 
 def rejudge(learner: ContinualLearner, teacher: str, directory: Path, *, stage0: MLPLocalizer,
@@ -139,7 +139,7 @@ def rejudge(learner: ContinualLearner, teacher: str, directory: Path, *, stage0:
     verdict = Verdict(REFUSE, 0.0, {"rejudged": True, "reason": reason},
                       f"re-judged: {reason}")
     for k in bad:
-        tid = k.result.extra.get("transfer_id")
+        tid = k.result.transfer_id
         if learner.ledger is not None and isinstance(tid, str):
             row = learner.ledger.state(tid, "student")
             if row is not None and row.delivered:

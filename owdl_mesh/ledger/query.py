@@ -22,7 +22,8 @@ from datetime import datetime, timezone
 from typing import Any
 
 from owdl_mesh.errors import ConfigError
-from owdl_mesh.ledger.store import DELIVERED, UNACKNOWLEDGED, Ledger, LedgerEntry
+from owdl_mesh.ledger.entry import DELIVERED, UNACKNOWLEDGED, LedgerEntry
+from owdl_mesh.ledger.store import Ledger
 
 __all__ = ["TransferRow", "transfer_rows", "parse_since", "status_of"]
 

@@ -41,7 +41,8 @@ code                       when
 Times: ``wall_s`` is the whole call (start-up included); ``wall_time_s`` of the budget is
 enforced from the moment the program is sent. ``think_s`` is the child's CPU time after
 it received the program (the model's time is spent in the host and not counted);
-``model_s`` is the host's time in the localizer. ``extra`` has the start kind
+``model_s`` is the host's time in the localizer. ``sandbox`` (a
+:class:`~owdl_mesh.transfer.runner.SandboxReport`) has the start kind
 (``warm``/``cold``), the start-up time, the child's pid and exit status, notes on layers
 that did not take, the limits in force, and ``serve_s`` / ``asks`` / ``frames``: the time
 from handing over the program to receiving the selection, and what was exchanged.
@@ -88,7 +89,7 @@ from owdl_mesh.sandbox.process import CHILD_ENV, ChildDied, ChildProcess, child_
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram, parse_source
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
-from owdl_mesh.transfer.runner import TransferResult
+from owdl_mesh.transfer.runner import SandboxReport, TransferResult
 
 __all__ = ["SandboxRunner", "CHILD_CODES"]
 
@@ -182,8 +183,9 @@ class SandboxRunner:
         """Run ``program`` in a sandbox child. ``cancel``: when set (the requester left), the
         child is killed at once and the result fails with ``mesh.cancelled``."""
         t0 = time.monotonic()
+        report = SandboxReport()
         result = TransferResult(ok=False, questioner=program.name,
-                                questioner_sha256=program.sha256, budget=budget)
+                                questioner_sha256=program.sha256, budget=budget, sandbox=report)
         record: QuestionRecord | None = None
         child: ChildProcess | None = None
         cpu0 = 0.0
@@ -198,15 +200,14 @@ class SandboxRunner:
             if cancel is not None:
                 watch = _CancelWatch(cancel, child)
             result.layers = child.layers
-            result.extra.update(start="warm" if warm else "cold", pid=child.pid,
-                                startup_s=round(child.ready_s, 6),
-                                acquire_s=round(time.monotonic() - t0, 6))
-            if child.notes:
-                result.extra["layer_notes"] = dict(child.notes)
+            report.start, report.pid = ("warm" if warm else "cold"), child.pid
+            report.startup_s = round(child.ready_s, 6)
+            report.acquire_s = round(time.monotonic() - t0, 6)
+            report.layer_notes = dict(child.notes)
             if "seccomp" not in child.layers:
                 log.warning("questioner %r runs WITHOUT seccomp (allow_unconfined=True)",
                             program.name)
-            result.extra["limits"] = limits
+            report.limits = limits
             child.frame_cap = self._frame_cap(budget, record)
             deadline = time.monotonic() + budget.wall_time_s
             child.send({"t": "start", "source": program.source, "origin": program.origin,
@@ -218,8 +219,8 @@ class SandboxRunner:
                        deadline, stage="sending the program")
             cpu0 = child.start_watch(budget.think_time_s)
             t_serve = time.perf_counter()
-            selection = self._serve(child, record, deadline, result.extra)
-            result.extra["serve_s"] = round(time.perf_counter() - t_serve, 6)
+            selection = self._serve(child, record, deadline, report)
+            report.serve_s = round(time.perf_counter() - t_serve, 6)
             result.think_s = max(0.0, child.cpu_s() - cpu0)
             child.kill(wait=False)  # dead now; the reaper tears it down off this path
             samples = record.build_reply(selection)
@@ -241,8 +242,9 @@ class SandboxRunner:
                     result.think_s = max(0.0, child.cpu_s() - cpu0) if cpu0 else 0.0
                 child.kill()  # no-op when already handed to the reaper
                 result.stderr = child.stderr_text()
-                result.extra.update(exit="killed after the result" if child.returncode is None
-                                    else child.returncode, stderr_bytes=child.stderr_total)
+                report.exit = ("killed after the result" if child.returncode is None
+                               else child.returncode)
+                report.stderr_bytes = child.stderr_total
             if result.error_message is not None:
                 log.info("questioner %r failed (%s): %s", program.name, result.error_code,
                          result.error_message)  # the full text stays in the teacher's log
@@ -266,25 +268,25 @@ class SandboxRunner:
 
     # -- the conversation --------------------------------------------------------------
     def _serve(self, child: ChildProcess, record: QuestionRecord, deadline: float,
-               stats: dict[str, Any]) -> dict[str, Any]:
+               stats: SandboxReport) -> dict[str, Any]:
         """Answer the child's frames until it sends a result; return the decoded selection.
 
-        ``stats`` gets ``asks`` and ``frames`` (counts) and ``ask_cycle_s`` (median, p90,
-        mean of the time from one answer written to the next: the questioner's round trip
-        plus whatever it computes between asks), for ledgers and benchmarks.
+        ``stats`` gets ``asks`` and ``frames`` (counts), the rows sent, and ``ask_cycle_s``
+        (median, p90, mean of the time from one answer written to the next: the questioner's
+        round trip plus whatever it computes between asks), for logs and benchmarks.
         """
         n_inputs = record.n_inputs
         work = _Work.of(record)
-        stats["asks"] = stats["frames"] = 0
+        stats.asks = stats.frames = 0
         cycles: list[float] = []
         last_answer: float | None = None
         try:
             while True:
                 msg = child.recv(deadline)
-                stats["frames"] += 1
+                stats.frames += 1
                 work.frame()
                 if msg["t"] == "ask":
-                    stats["asks"] += 1
+                    stats.asks += 1
                     result = self._frame(child, record, msg, n_inputs, deadline, work)
                     now = time.perf_counter()
                     if last_answer is not None:
@@ -296,10 +298,10 @@ class SandboxRunner:
                 if result is not None:
                     return result
         finally:
-            stats["rows_sent"], stats["replay_rows"] = work.rows, work.replay_rows
+            stats.rows_sent, stats.replay_rows = work.rows, work.replay_rows
             if cycles:
                 cycles.sort()
-                stats["ask_cycle_s"] = {"median": round(cycles[len(cycles) // 2], 7),
+                stats.ask_cycle_s = {"median": round(cycles[len(cycles) // 2], 7),
                                         "p90": round(cycles[int(len(cycles) * 0.9)], 7),
                                         "mean": round(sum(cycles) / len(cycles), 7)}
 
@@ -452,7 +454,7 @@ class _Work:
       (a zero-row ask or an empty replay read still costs a round trip).
 
     Past a cap the transfer ends: ``budget.exceeded`` for rows, ``sandbox.protocol`` for
-    frames. The caps are in the report's ``extra`` (``rows_sent``, ``replay_rows``).
+    frames. What was used is in the run's :class:`SandboxReport` (``rows_sent``, ``replay_rows``).
     """
 
     rows_cap: int

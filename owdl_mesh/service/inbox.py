@@ -54,7 +54,7 @@ from owdl_mesh.errors import InboxError, OwdlError
 from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.spec import is_id
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.runner import TransferResult
+from owdl_mesh.transfer.runner import TransferResult, result_fields
 from owdl_mesh.transfer.samples import SampleSet
 
 __all__ = ["Inbox", "purchase_key"]
@@ -90,7 +90,7 @@ class Inbox:
     # -- writing ---------------------------------------------------------------------
     def put(self, key: str, result: TransferResult, *, teacher: str, row: LedgerEntry,
             receipt: bool = True) -> Path:
-        """Keep the samples of a delivered ``result`` (its ``extra["transfer_id"]``) under
+        """Keep the samples of a delivered ``result`` (its ``transfer_id``) under
         ``key``, with ``row``, the ledger row the student is about to write for it.
 
         ``receipt``: the teacher takes a delivery receipt (the record starts ``pending``).
@@ -101,7 +101,7 @@ class Inbox:
             When the entry cannot be written (a full disk, a read-only folder); nothing of
             it is left behind.
         """
-        tid = result.extra.get("transfer_id")
+        tid = result.transfer_id
         if not is_id(tid) or result.samples is None or row.transfer_id != tid:
             raise InboxError(f"inbox: a delivery needs a transfer id, samples and its row "
                              f"(got {tid!r})")
@@ -158,8 +158,8 @@ class Inbox:
         """The newest usable delivery of purchase ``key`` as a result, or None.
 
         The result is built from the student's ledger row (not from the record) and
-        carries ``extra["transfer_id"]`` of the original delivery, ``extra["from_inbox"] =
-        True`` and ``extra["receipt"]`` (``"acknowledged earlier"`` or ``"pending"``); it
+        carries the ``transfer_id`` of the original delivery, ``from_inbox=True`` and
+        ``receipt`` (``"acknowledged earlier"`` or ``"pending"``); it
         stays in the inbox until :meth:`forget`.
         """
         for record in sorted(self.entries(), key=lambda m: m["time"], reverse=True):
@@ -270,17 +270,12 @@ class Inbox:
         except (OSError, ValueError, OwdlError) as exc:
             self._reject(tid, str(exc))
             return None
-        result = TransferResult(ok=True, questioner=row.questioner,
-                                questioner_sha256=row.questioner_sha256,
-                                budget=Budget.from_dict(row.granted), granted=True,
-                                questions_used=row.questions_used, reply_bytes=row.bytes,
-                                layers=row.layers, samples=samples)
-        result.extra.update(transfer_id=tid, from_inbox=True,
-                            receipt="pending" if record["receipt"] == "pending"
-                            else "acknowledged earlier")
-        if row.reply_sha256 is not None:
-            result.extra["reply_sha256"] = row.reply_sha256
-        return result
+        # what the ledger row holds of the result (TransferResult's own definitions)
+        shared = {name: getattr(row, column) for name, column in result_fields("ledger").items()}
+        return TransferResult(ok=True, budget=Budget.from_dict(row.granted), granted=True,
+                              samples=samples, transfer_id=tid, from_inbox=True,
+                              receipt="pending" if record["receipt"] == "pending"
+                              else "acknowledged earlier", **shared)
 
     def _reject(self, name: str, why: str) -> None:
         aside = self.path / REJECTED

@@ -1,30 +1,33 @@
 """Typed result documents: what a teacher's handlers return and a student's link reads back.
 
-Each reply type is defined once, here, and is both sides of its wire form::
+Each reply type is defined once and is both sides of its wire form::
 
     TransferReply.from_result(result, ...)  → reply.to_doc()  ═ wire ═  TransferReply.from_doc(doc)
                                                                             → reply.to_result(...)
 
-so adding a field to a reply is one edit (its field here) plus its test; the teacher
-service, the Zenoh client and the in-memory link all go through these classes.
+:class:`TransferReply` is derived from the wire fields of
+:class:`~owdl_mesh.transfer.runner.TransferResult`, so a new field on a transfer's result is
+one edit there plus its test; the teacher service, the Zenoh client and the in-memory link
+all go through these classes.
 ``docs/protocol.md`` §4 is the normative description of the documents.
 """
 
 from __future__ import annotations
 
 import hashlib
+import typing
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, OwdlError
 from owdl_mesh.localizers.base import validate_answers
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
-from owdl_mesh.transfer.runner import TransferResult
+from owdl_mesh.transfer.runner import TransferResult, result_fields
 from owdl_mesh.transfer.samples import SampleSet
 
 __all__ = ["TransferReply", "LocalizeReply"]
@@ -40,31 +43,28 @@ _Layers = Annotated[list[Annotated[str, Field(max_length=32)]], Field(max_length
 _BudgetMap = Annotated[dict[str, Any], Field(max_length=32)]
 
 
-class TransferReply(BaseModel):
-    """The result document of a ``transfer`` request (protocol.md §4.4).
+#: Bounds of the wire fields that need tighter ones than their type's (names and codes as
+#: long as the ids and codes this code base makes); every other field gets its type's.
+_WIRE_BOUNDS: dict[str, Any] = {
+    "questioner": _Name, "sha256": Annotated[str, Field(max_length=64)],
+    "error_code": _Name | None, "layers": _Layers,
+}
+#: A wire field's bounds from its Python type, for fields without an entry above.
+_TYPE_BOUNDS: dict[Any, Any] = {
+    bool: bool, int: _NonNeg, float: _Secs, str: _Message, str | None: _Message | None,
+    int | None: _NonNeg | None, float | None: _Secs | None, tuple[str, ...]: _Layers,
+}
 
-    ``requested``/``granted`` are budget maps; ``granted`` is ``{}`` when the transfer was
-    refused before anything was granted. ``samples`` is the encoded sample set (codec
-    ``codec``) of an ``ok`` transfer, else ``None``; ``reply_bytes`` is its length and
-    ``per_class`` its samples per class (class ids as decimal strings).
-    """
+
+class _TransferReplyBase(BaseModel):
+    """The fields only the reply document has; :class:`TransferReply` adds one per wire
+    field of :class:`TransferResult` (:func:`~owdl_mesh.transfer.runner.result_fields`)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
     transfer_id: _Name
     teacher: _Name
-    ok: bool
-    questioner: _Name
-    sha256: Annotated[str, Field(max_length=64)]
     requested: _BudgetMap
     granted: _BudgetMap
-    error_code: _Name | None
-    error_message: _Message | None
-    questions_used: _NonNeg
-    reply_bytes: _NonNeg
-    wall_s: _Secs
-    think_s: _Secs
-    model_s: _Secs
-    layers: _Layers
     per_class: Annotated[dict[Annotated[str, Field(max_length=12)], _NonNeg], Field(max_length=1 << 16)]
     codec: Annotated[str, Field(max_length=32)]
     samples: bytes | None
@@ -74,17 +74,15 @@ class TransferReply(BaseModel):
                     requested: Budget, codec: str) -> TransferReply:
         """The reply a teacher sends for ``result`` (the samples encoded with ``codec``)."""
         s = result.samples if result.ok else None
-        return cls(transfer_id=transfer_id, teacher=teacher, ok=result.ok,
-                   questioner=result.questioner, sha256=result.questioner_sha256,
-                   requested=requested.to_dict(),
-                   granted=result.budget.to_dict() if result.granted else {},
-                   error_code=result.error_code,
-                   error_message=None if result.error_message is None else result.error_message[:4096],
-                   questions_used=result.questions_used, reply_bytes=result.reply_bytes,
-                   wall_s=float(result.wall_s), think_s=float(result.think_s),
-                   model_s=float(result.model_s), layers=list(result.layers),
-                   per_class={str(c): n for c, n in (s.per_class_counts() if s is not None else {}).items()},
-                   codec=codec, samples=s.encode(codec) if s is not None else None)
+        shared = {there: _to_wire(getattr(result, name))
+                  for name, there in result_fields("wire").items()}
+        if shared.get("error_message") is not None:
+            shared["error_message"] = shared["error_message"][:4096]
+        return TransferReply(
+            transfer_id=transfer_id, teacher=teacher, requested=requested.to_dict(),
+            granted=result.budget.to_dict() if result.granted else {},
+            per_class={str(c): n for c, n in (s.per_class_counts() if s is not None else {}).items()},
+            codec=codec, samples=s.encode(codec) if s is not None else None, **shared)
 
     def to_doc(self) -> dict[str, Any]:
         return self.model_dump()
@@ -95,12 +93,12 @@ class TransferReply(BaseModel):
         if not isinstance(doc, dict):
             raise DecodeError(f"transfer reply from {teacher} must be a map (got {type(doc).__name__})")
         try:
-            return cls.model_validate(doc)
+            return TransferReply.model_validate(doc)
         except ValidationError as exc:
             bad = "; ".join(f"{'.'.join(map(str, e['loc'])) or '(root)'}: {e['msg']}"
                             for e in exc.errors()[:4])
             raise DecodeError(f"transfer reply from {teacher} does not match the schema "
-                              f"(fields {sorted(cls.model_fields)}): {bad}") from None
+                              f"(fields {sorted(TransferReply.model_fields)}): {bad}") from None
 
     def to_result(self, program: QuestionerProgram, requested: Budget, *, transfer_id: str,
                   teacher: str, n_inputs: int) -> TransferResult:
@@ -117,12 +115,10 @@ class TransferReply(BaseModel):
             granted = Budget.from_dict(self.granted) if self.granted else None
         except OwdlError as exc:
             raise DecodeError(f"granted budget from {teacher}: {exc}") from None
-        r = TransferResult(ok=self.ok, questioner=self.questioner, questioner_sha256=self.sha256,
-                           budget=granted or requested, granted=granted is not None,
-                           error_code=self.error_code, error_message=self.error_message,
-                           questions_used=self.questions_used, reply_bytes=self.reply_bytes,
-                           wall_s=self.wall_s, think_s=self.think_s, model_s=self.model_s,
-                           layers=tuple(self.layers))
+        shared = {name: _from_wire(name, getattr(self, there))
+                  for name, there in result_fields("wire").items()}
+        r = TransferResult(budget=granted or requested, granted=granted is not None,
+                           transfer_id=transfer_id, **shared)
         if not r.ok:
             if not r.error_code:
                 raise DecodeError(f"failed transfer from {teacher} carries no error code")
@@ -145,8 +141,38 @@ class TransferReply(BaseModel):
         if len(samples) > granted.max_total or any(n > granted.max_per_class for n in counts.values()):
             raise DecodeError(f"teacher {teacher} sent more samples than it granted")
         r.samples = samples
-        r.extra["reply_sha256"] = hashlib.sha256(blob).hexdigest()  # what a receipt names
+        r.reply_sha256 = hashlib.sha256(blob).hexdigest()  # what a receipt names
         return r
+
+
+def _to_wire(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _from_wire(name: str, value: Any) -> Any:
+    return tuple(value) if _RESULT_TYPES[name] == tuple[str, ...] else value
+
+
+def _wire_fields() -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, there in result_fields("wire").items():
+        bound = _WIRE_BOUNDS.get(there, _TYPE_BOUNDS.get(_RESULT_TYPES[name]))
+        if bound is None:
+            raise TypeError(f"TransferResult.{name}: no wire bounds for its type "
+                            f"{_RESULT_TYPES[name]!r}; add them to service/replies.py")
+        out[there] = (bound, ...)
+    return out
+
+
+_RESULT_TYPES = typing.get_type_hints(TransferResult)
+
+#: The result document of a ``transfer`` request (protocol.md §4.4): the reply-only fields
+#: of its base (``requested``/``granted`` budget maps, ``granted`` ``{}`` when the transfer
+#: was refused before anything was granted; ``samples`` the encoded sample set of an ``ok``
+#: transfer, ``reply_bytes`` its length, ``per_class`` its samples per class with class ids
+#: as decimal strings), and one field per wire field of :class:`TransferResult`.
+TransferReply = create_model("TransferReply", __base__=_TransferReplyBase,
+                             __module__=__name__, **_wire_fields())
 
 
 @dataclass(frozen=True)

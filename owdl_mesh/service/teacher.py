@@ -54,9 +54,9 @@ from owdl_mesh.service.envelope import (
 )
 from owdl_mesh.service.policy import Context, Handler, LocalizeRows, Mod, Reply, Usage, compose
 from owdl_mesh.service.replies import LocalizeReply, TransferReply
+from owdl_mesh.service.serving import serve_transfer
 from owdl_mesh.spec import FEATURES, MAX_PARAMS_BYTES, MAX_SOURCE_BYTES
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.service.serving import serve_transfer
 from owdl_mesh.transfer.link import Card
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.record import TeacherModel
@@ -212,7 +212,7 @@ class TeacherService:
                                           teacher=self.robot_id, requested=body.budget,
                                           codec=body.codec)
         if reply.samples is not None:
-            result.extra["reply_sha256"] = hashlib.sha256(reply.samples).hexdigest()
+            result.reply_sha256 = hashlib.sha256(reply.samples).hexdigest()
         faults.point("teacher.before_ledger")
         carried = request_bytes(body.questioner_source, body.params)
         if self.ledger is not None:

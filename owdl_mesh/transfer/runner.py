@@ -17,7 +17,7 @@ from __future__ import annotations
 import threading
 import time
 import types
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -32,7 +32,8 @@ from owdl_mesh.transfer.samples import SampleSet
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-__all__ = ["TeacherHandle", "TransferResult", "Runner", "InProcessRunner"]
+__all__ = ["TeacherHandle", "TransferResult", "SandboxReport", "Runner", "InProcessRunner",
+           "result_fields"]
 
 
 class TeacherHandle(TeacherBase):
@@ -72,30 +73,98 @@ class TeacherHandle(TeacherBase):
         return self._record.questions_left
 
 
+def _part(default: Any = None, *, required: bool = False, wire: bool | str = False, summary: str | None = None,
+          ledger: str | None = None, when_set: bool = False) -> Any:
+    """A :class:`TransferResult` field and where it travels (its ``metadata``):
+
+    ``wire``: in the ``transfer`` reply document (:class:`~owdl_mesh.service.TransferReply`
+    is derived from these fields, one wire field each, under the field's name or the one
+    given);
+    ``summary``: the key of :meth:`TransferResult.summary` (the CLI's and the learner's
+    JSON), left out when ``when_set`` and the value is ``None``/``False``; ``ledger``: the
+    :class:`~owdl_mesh.ledger.LedgerEntry` field it is written to, and read back from by the
+    inbox.
+    """
+    meta = {"wire": wire, "summary": summary, "ledger": ledger, "when_set": when_set}
+    if required:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class SandboxReport:
+    """What the sandbox runner measured of one run, for logs, benchmarks and ``owdl
+    questioner``: the start kind (``warm``/``cold``), the child's pid, start-up and acquire
+    times, notes on layers that did not take, the limits in force, ``serve_s`` (program
+    handed over → selection received), the frames and asks exchanged, the rows the child
+    made the teacher evaluate, the ask cycle (median/p90/mean seconds), and how the child
+    ended (exit status, stderr bytes it wrote)."""
+
+    start: str | None = None
+    pid: int | None = None
+    startup_s: float | None = None
+    acquire_s: float | None = None
+    layer_notes: dict[str, str] = field(default_factory=dict)
+    limits: dict[str, Any] = field(default_factory=dict)
+    serve_s: float | None = None
+    asks: int = 0
+    frames: int = 0
+    rows_sent: int = 0
+    replay_rows: int = 0
+    ask_cycle_s: dict[str, float] | None = None
+    exit: int | str | None = None
+    stderr_bytes: int = 0
+
+
 @dataclass
 class TransferResult:
     """Outcome of one questioner run. ``samples`` is set only when ``ok``.
 
     ``budget`` is the granted budget, or the requested one when ``granted`` is False (the
     transfer was refused before the teacher granted anything).
+
+    Every field is defined once, here, with where it travels (:func:`_part`): the reply
+    document, the ledger row, the inbox's rebuilt result and :meth:`summary` are derived
+    from these definitions, so a new field is one edit plus its tests
+    (``tests/unit/test_result_fields.py`` fails where it is not).
+
+    The delivery fields are the student's: ``transfer_id`` (the join key of both ledgers),
+    ``attempts`` (tries, retries included), ``receipt`` (``"acknowledged"``, or why the
+    teacher's ledger will not say delivered), ``from_inbox`` (the samples are a delivery
+    kept from an earlier run, not bought by this transfer), ``retry_after_s`` and
+    ``busy_position`` (a busy teacher's hint and place in line), ``keep_error`` (the inbox
+    could not keep the samples) and ``ledger_error`` (the student's row could not be
+    written: a failure callers must report). ``params_bytes`` is what the questioner's
+    parameters weighed on the request.
     """
 
-    ok: bool
-    questioner: str
-    questioner_sha256: str
-    budget: Budget
-    granted: bool = True
-    samples: SampleSet | None = None
-    error_code: str | None = None
-    error_message: str | None = None
-    questions_used: int = 0
-    reply_bytes: int = 0
-    wall_s: float = 0.0
-    think_s: float = 0.0
-    model_s: float = 0.0
-    layers: tuple[str, ...] = ()
-    stderr: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
+    ok: bool = _part(required=True, wire=True, summary="ok")
+    questioner: str = _part(required=True, wire=True, summary="questioner", ledger="questioner")
+    questioner_sha256: str = _part(required=True, wire="sha256", summary="sha256",
+                                   ledger="questioner_sha256")
+    budget: Budget = _part(required=True, summary="budget")
+    granted: bool = _part(True)
+    samples: SampleSet | None = _part(summary="samples")
+    error_code: str | None = _part(wire=True, summary="error_code")
+    error_message: str | None = _part(wire=True, summary="error_message", ledger="error_message")
+    questions_used: int = _part(0, wire=True, summary="questions_used", ledger="questions_used")
+    reply_bytes: int = _part(0, wire=True, summary="reply_bytes", ledger="bytes")
+    wall_s: float = _part(0.0, wire=True, summary="wall_s")
+    think_s: float = _part(0.0, wire=True, summary="think_s")
+    model_s: float = _part(0.0, wire=True, summary="model_s")
+    layers: tuple[str, ...] = _part((), wire=True, summary="layers", ledger="layers")
+    stderr: str = _part("")
+    transfer_id: str | None = _part(summary="transfer_id")
+    reply_sha256: str | None = _part(summary="reply_sha256", ledger="reply_sha256", when_set=True)
+    attempts: int | None = _part(summary="attempts", when_set=True)
+    receipt: str | None = _part(summary="receipt", when_set=True)
+    from_inbox: bool = _part(False, summary="from_inbox", when_set=True)
+    retry_after_s: float | None = _part(summary="retry_after_s", when_set=True)
+    busy_position: int | None = _part(summary="busy_position", when_set=True)
+    keep_error: str | None = _part(summary="keep_error", when_set=True)
+    ledger_error: str | None = _part(summary="ledger_error", when_set=True)
+    params_bytes: int = _part(0)
+    sandbox: SandboxReport | None = _part()
 
     def raise_for_error(self) -> SampleSet:
         """The samples, or the error as an exception of the right class."""
@@ -105,26 +174,52 @@ class TransferResult:
 
         raise error_for_code(self.error_code or "error", self.error_message or "transfer failed")
 
-    def summary(self) -> dict[str, Any]:
-        """JSON-ready summary (no arrays): what ledgers and CLIs print.
+    @classmethod
+    def failed(cls, program_name: str, program_sha256: str, budget: Budget, exc: OwdlError,
+               **fields: Any) -> TransferResult:
+        """A transfer that ended in ``exc`` before any grant (``granted`` False)."""
+        return cls(ok=False, questioner=program_name, questioner_sha256=program_sha256,
+                   budget=budget, granted=False, error_code=exc.code, error_message=str(exc),
+                   **fields)
 
-        ``receipt`` (a student's result from a teacher that takes delivery receipts):
-        ``"acknowledged"``, or why the teacher's ledger will not say delivered.
-        ``from_inbox``: ``True`` when the samples are a delivery the student kept from an
-        earlier run (:mod:`owdl_mesh.service.inbox`), not bought by this transfer.
-        """
-        extra: dict[str, Any] = {k: self.extra[k] for k in ("receipt", "reply_sha256", "from_inbox")
-                                 if k in self.extra}
-        return {**extra,
-            "ok": self.ok, "questioner": self.questioner, "sha256": self.questioner_sha256,
-            "error_code": self.error_code, "error_message": self.error_message,
-            "questions_used": self.questions_used,
-            "samples": len(self.samples) if self.samples is not None else 0,
-            "per_class": self.samples.per_class_counts() if self.samples is not None else {},
-            "reply_bytes": self.reply_bytes, "wall_s": round(self.wall_s, 6),
-            "think_s": round(self.think_s, 6), "model_s": round(self.model_s, 6),
-            "layers": list(self.layers), "budget": self.budget.to_dict(),
-        }
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary (no arrays): what ledgers, the learner's events and CLIs print,
+        one key per field that has a ``summary`` name (:func:`_part`)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            key = f.metadata.get("summary")
+            if key is None:
+                continue
+            value = getattr(self, f.name)
+            if f.metadata["when_set"] and (value is None or value is False):
+                continue
+            out[key] = _summary_value(value)
+        s = self.samples
+        out["per_class"] = s.per_class_counts() if s is not None else {}
+        return out
+
+
+def _summary_value(value: Any) -> Any:
+    if isinstance(value, Budget):
+        return value.to_dict()
+    if isinstance(value, SampleSet):
+        return len(value)
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, float):
+        return round(value, 6)
+    return value
+
+
+def result_fields(where: str) -> dict[str, str]:
+    """``{field: name there}`` of the :class:`TransferResult` fields that travel ``where``
+    (``"wire"``, ``"summary"`` or ``"ledger"``)."""
+    out = {}
+    for f in fields(TransferResult):
+        there = f.metadata.get(where)
+        if there:
+            out[f.name] = f.name if there is True else there
+    return out
 
 
 class Runner(Protocol):

@@ -37,25 +37,25 @@ def test_a_delivery_kept_in_the_inbox_is_used_instead_of_buying_again(tmp_path):
                                 inbox=inbox)
 
         first = link().transfer(rr, budget, seed=1)
-        assert first.ok and first.extra["receipt"] == "acknowledged"
-        tid = first.extra["transfer_id"]
+        assert first.ok and first.receipt == "acknowledged"
+        tid = first.transfer_id
         assert [e["transfer_id"] for e in inbox.entries()] == [tid]
         # the student "restarted" before learning: the same purchase comes from the inbox
         again = link().transfer(rr, budget, seed=2)  # the seed is not part of the purchase
-        assert again.ok and again.extra["from_inbox"] and again.extra["transfer_id"] == tid
+        assert again.ok and again.from_inbox and again.transfer_id == tid
         assert again.samples.encode("plain") == first.samples.encode("plain")
         assert len(tled.states("teacher")) == 1 and len(sled.states()) == 1  # nothing bought
         # another purchase (another T) is bought
         other = link().transfer(rr, budget.replace(max_per_class=2))
-        assert other.ok and not other.extra.get("from_inbox")
+        assert other.ok and not other.from_inbox
         # learned (the model is saved): forgotten, so the next run buys afresh
         assert inbox.forget([tid]) == 1 and inbox.forget([tid]) == 0
         fresh = link().transfer(rr, budget)
-        assert fresh.ok and not fresh.extra.get("from_inbox") and fresh.extra["transfer_id"] != tid
+        assert fresh.ok and not fresh.from_inbox and fresh.transfer_id != tid
         # a kept sample set that does not match its record is never learned from
-        bad = fresh.extra["transfer_id"]
+        bad = fresh.transfer_id
         (inbox.path / f"{bad}.owdl").write_bytes(b"\x00" * 10)
         rebought = link().transfer(rr, budget)
-        assert rebought.ok and not rebought.extra.get("from_inbox")
+        assert rebought.ok and not rebought.from_inbox
         assert len(tled.states("teacher")) == 4
         assert (inbox.path / "rejected" / f"{bad}.owdl").is_file()  # moved aside, kept as evidence

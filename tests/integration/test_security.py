@@ -133,8 +133,8 @@ def test_student_with_the_right_certificate_is_served(certs, secure_teacher, tea
             assert res.ok, res.error_message
             # the ACL lets the delivery receipt through: the teacher's row is delivered, not
             # "sent, not acknowledged" (the receipt is answered before transfer() returns)
-            tid = res.extra["transfer_id"]
-            assert res.extra.get("receipt") == "acknowledged", res.extra.get("receipt")
+            tid = res.transfer_id
+            assert res.receipt == "acknowledged", res.receipt
             assert teacher_ledger.state(tid, "teacher").outcome == "delivered"
             rec = reconcile(teacher_ledger, mine)
             assert (rec.ok, rec.matched, rec.unacknowledged) == (True, 1, ())

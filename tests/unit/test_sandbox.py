@@ -160,8 +160,8 @@ def test_pool_children_are_warm_and_never_reused(teacher):
         for _ in range(3):
             res = r.run(load_questioner("rr"), teacher, BUDGET)
             assert res.ok
-            pids.append(res.extra["pid"])
-            starts.append(res.extra["start"])
+            pids.append(res.sandbox.pid)
+            starts.append(res.sandbox.start)
         assert starts[0] == "warm"
         assert len(set(pids)) == 3
         assert REAPER.drain(30)  # used children are killed at once and reaped off the path
@@ -181,7 +181,7 @@ def test_concurrent_runs(runner, teacher):
     for t in threads:
         t.join()
     assert [r.ok for r in results] == [True] * 3
-    assert len({r.extra["pid"] for r in results}) == 3
+    assert len({r.sandbox.pid for r in results}) == 3
 
 
 # -- watchdogs, output, errors -------------------------------------------------------------
@@ -211,7 +211,7 @@ def test_stderr_is_bounded_and_print_does_not_break_frames(runner, teacher):
     res = runner.run(prog, teacher, BUDGET)
     assert res.ok, (res.error_code, res.error_message)
     assert len(res.stderr) <= runner.config.stderr_bytes
-    assert res.extra["stderr_bytes"] > runner.config.stderr_bytes
+    assert res.sandbox.stderr_bytes > runner.config.stderr_bytes
     assert "line 199" in res.stderr
 
 
@@ -319,7 +319,7 @@ def test_memory_mb_is_the_questioners_allowance(teacher):
         ok = r.run(fits, teacher, budget)
         bad = r.run(too_big, teacher, budget)
     assert ok.ok, (ok.error_code, ok.error_message)
-    assert "runtime" in ok.extra["layer_notes"]["rlimit_as"]
+    assert "runtime" in ok.sandbox.layer_notes["rlimit_as"]
     assert bad.error_code == "sandbox.memory"
 
 
@@ -408,7 +408,7 @@ def test_uncharged_work_ends_the_transfer_long_before_its_wall_time(loop, runner
     assert res.error_code in ("budget.exceeded", "sandbox.protocol"), (res.error_code, res.error_message)
     assert "allow" in res.error_message
     assert took < 5, f"{loop} kept the teacher busy for {took:.1f} s"
-    assert res.extra["frames"] <= budget.max_questions + 100 * 3 + 64 + 1  # + the one refused
+    assert res.sandbox.frames <= budget.max_questions + 100 * 3 + 64 + 1  # + the one refused
 
 
 # -- what an error message may carry out ---------------------------------------------------
@@ -496,7 +496,7 @@ def test_a_warm_child_never_lets_a_questioner_past_its_granted_memory():
     if r.error_code == "sandbox.unavailable":
         pytest.skip(r.error_message)
     assert not r.ok and r.error_code == "sandbox.memory", (r.error_code, r.error_message)
-    assert r.extra["limits"]["memory_mb"] == 64
+    assert r.sandbox.limits["memory_mb"] == 64
 
 
 @pytest.mark.parametrize("sandboxed", [False, True])

@@ -72,11 +72,11 @@ def _zombies_of_this_process() -> list[int]:
 def test_the_questioner_is_pid_1_of_its_own_namespace(teacher):
     with SandboxRunner(pool_size=0) as r:
         res = r.run(_prog("raise RuntimeError(f'pid={_g(\"os\").getpid()}')"), teacher, BUDGET)
-    assert "pidns" in res.layers, res.extra.get("layer_notes")
+    assert "pidns" in res.layers, res.sandbox.layer_notes
     assert res.layers.index("utsns") < res.layers.index("pidns") < res.layers.index("rlimits")
     assert set(res.layers) <= set(LAYERS)
     assert res.error_code == "questioner.crashed" and "pid=1" in (res.error_message or ""), res.error_message
-    assert res.extra["pid"] != 1  # the host knows the questioner by its host pid
+    assert res.sandbox.pid != 1  # the host knows the questioner by its host pid
 
 
 def test_without_the_filter_it_still_sees_no_host_pid(teacher):
@@ -91,7 +91,7 @@ def test_without_the_filter_it_still_sees_no_host_pid(teacher):
     assert "pidns" in res.layers and "seccomp" not in res.layers
     msg = res.error_message or ""
     assert "ppid=0" in msg and "teacher=none" in msg, msg
-    if "remounted" in res.extra.get("layer_notes", {}).get("proc", ""):
+    if "remounted" in res.sandbox.layer_notes.get("proc", ""):
         assert "pids=[1]" in msg, msg
     assert len(os.listdir("/proc")) > 3  # the host's /proc is untouched
 
@@ -111,10 +111,10 @@ def test_kill_timeouts_pool_and_reaper_leave_no_process(teacher):
         assert [x.error_code for x in results] == ["sandbox.timeout", "sandbox.timeout",
                                                   "sandbox.violation", None], \
             [(x.error_code, x.error_message) for x in results]
-        assert ok.ok and ok.extra["start"] == "warm" and "pidns" in ok.layers
+        assert ok.ok and ok.sandbox.start == "warm" and "pidns" in ok.layers
         assert REAPER.drain(30)
         for x in results:
-            assert not os.path.exists(f"/proc/{x.extra['pid']}")  # reaped by its keeper
+            assert not os.path.exists(f"/proc/{x.sandbox.pid}")  # reaped by its keeper
     assert set(_zombies_of_this_process()) <= before  # and every keeper reaped by the host
 
 
@@ -138,8 +138,8 @@ def test_pidns_can_be_skipped_and_is_then_reported_as_such(teacher):
     with SandboxRunner(pool_size=0, _skip_layers=("pidns",)) as r:
         res = r.run(_prog("raise RuntimeError(f'pid={_g(\"os\").getpid()}')"), teacher, BUDGET)
     assert "pidns" not in res.layers
-    assert res.extra["layer_notes"]["pidns"] == "skipped on request"
-    assert f"pid={res.extra['pid']}" in (res.error_message or "")
+    assert res.sandbox.layer_notes["pidns"] == "skipped on request"
+    assert f"pid={res.sandbox.pid}" in (res.error_message or "")
 
 
 def test_a_keeper_killed_first_takes_its_questioner_along():
@@ -175,5 +175,5 @@ def test_the_cpu_rlimit_still_ends_pid_1(teacher):
     with SandboxRunner(pool_size=1, config=SandboxConfig(memory_mb=BUDGET.memory_mb, cpu_s=1)) as r:
         assert r.pool.wait_full(60)
         res = r.run(spin, teacher, BUDGET.replace(think_time_s=20.0, wall_time_s=30.0))
-    assert res.extra["start"] == "warm" and "pidns" in res.layers
-    assert res.error_code == "sandbox.timeout" and res.extra["exit"] == -9, (res.error_message, res.extra)
+    assert res.sandbox.start == "warm" and "pidns" in res.layers
+    assert res.error_code == "sandbox.timeout" and res.sandbox.exit == -9, (res.error_message, res.sandbox)

@@ -92,7 +92,7 @@ def test_nothing_runs_after_the_trapped_call(runner, teacher):
     res = _run(runner, teacher, "_libc().socket(2, 1, 0)\n_g('os').write(2, b'STILL-HERE')\n"
                                 "return {'history': [0]}")
     assert "STILL-HERE" not in res.stderr
-    assert res.extra["exit"] == 31
+    assert res.sandbox.exit == 31
 
 
 def test_the_handler_cannot_be_replaced_or_ignored(runner, teacher):
@@ -111,7 +111,7 @@ def test_blocking_sigsys_still_ends_the_child(runner, teacher):
                                 "_libc().socket(2, 1, 0)\n_g('os').write(2, b'STILL-HERE')\n"
                                 "return {'history': [0]}")
     assert "STILL-HERE" not in res.stderr
-    assert res.extra["exit"] == -31
+    assert res.sandbox.exit == -31
 
 
 def test_rt_sigaction_rule_guards_only_setting_sigsys():

@@ -166,8 +166,8 @@ def test_local_teacher_runs_the_policy_and_both_ledgers(tmp_path):
         assert [e.role for e in sl.entries()] == ["student", "student"]
         # the teacher's rows: each transfer once, plus "delivered" when its receipt came
         assert list(tl.states("teacher")) == [e.transfer_id for e in sl.entries()]
-        assert tl.states("teacher")[first.extra["transfer_id"]].outcome == "delivered"
-        assert first.extra["receipt"] == "acknowledged"
+        assert tl.states("teacher")[first.transfer_id].outcome == "delivered"
+        assert first.receipt == "acknowledged"
 
 
 def test_localize_refuses_questions_that_overflow_the_model():
@@ -221,9 +221,9 @@ def test_a_ledger_that_cannot_be_written_is_loud_on_both_sides(tmp_path):
         r = LocalTeacher.serving(TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=tl),
                                  student_ledger=_readonly(sl), requester="s1").transfer(rr, budget)
         assert r.ok and len(r.samples) > 0
-        assert "readonly database" in r.extra["ledger_error"]
+        assert "readonly database" in r.ledger_error
         # a delivery the student could not record is not acknowledged
-        assert r.extra["receipt"].startswith("not sent")
+        assert r.receipt.startswith("not sent")
         assert [e.outcome for e in tl.entries()] == ["served"]
 
 
@@ -258,7 +258,7 @@ def test_transfers_the_teacher_could_not_take_are_retried_with_backoff(tmp_path)
         calls.append(body["transfer_id"])
         if len(calls) <= 2:
             raise Busy("t1: no room for another transfer request; retry later")
-        return link._call("transfer", body, max_bytes=1 << 26)
+        return link.transport.request("transfer", body, timeout=30, max_bytes=1 << 26)
 
     budget = Budget(max_questions=200, max_per_class=3, max_total=50)
     with Ledger(tmp_path / "s.db") as led:
@@ -266,7 +266,7 @@ def test_transfers_the_teacher_could_not_take_are_retried_with_backoff(tmp_path)
                          ledger=led, student="s1", retry=RetryPolicy(attempts=4, base_s=1, jitter=0.5),
                          sleep=waits.append)
         rows = led.entries()
-    assert r.ok and r.extra["attempts"] == 3 and len(set(calls)) == 3  # a fresh id per attempt
+    assert r.ok and r.attempts == 3 and len(set(calls)) == 3  # a fresh id per attempt
     assert 0.5 <= waits[0] <= 1.5 and 1.0 <= waits[1] <= 3.0  # doubling, with jitter
     assert [e.error_code for e in rows] == ["mesh.busy", "mesh.busy", None]
     # what the teacher itself refused (a policy, a bad program) is never retried
@@ -274,7 +274,7 @@ def test_transfers_the_teacher_could_not_take_are_retried_with_backoff(tmp_path)
     r = run_transfer(lambda body: (_ for _ in ()).throw(DecodeError("bad")), load_questioner("rr"),
                      budget, teacher="t1", n_inputs=lambda: 100, ledger=None, student="s1",
                      retry=RetryPolicy(), sleep=waits.append)
-    assert not r.ok and r.extra["attempts"] == 1 and waits == []
+    assert not r.ok and r.attempts == 1 and waits == []
 
 
 def test_a_busy_teachers_drain_hint_sets_the_wait():
@@ -292,7 +292,7 @@ def test_a_busy_teachers_drain_hint_sets_the_wait():
                      ledger=None, student="s1",
                      retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5, max_busy_wait_s=8),
                      sleep=waits.append)
-    assert not r.ok and r.extra["attempts"] == 3 and r.extra["retry_after_s"] == 3.0
+    assert not r.ok and r.attempts == 3 and r.retry_after_s == 3.0
     assert len(waits) == 2 and all(3.0 <= w <= 4.5 for w in waits)
     # busy refusals do not use up the attempts: the student keeps coming back as told,
     # until it has waited max_busy_wait_s in all (32 students on one teacher: issue 11)
@@ -301,8 +301,8 @@ def test_a_busy_teachers_drain_hint_sets_the_wait():
                      ledger=None, student="s1",
                      retry=RetryPolicy(attempts=3, base_s=0.1, jitter=0.5, max_busy_wait_s=60),
                      sleep=waits.append)
-    assert not r.ok and r.extra["attempts"] > 3 and sum(waits) <= 60
-    assert r.extra["attempts"] == len(waits) + 1
+    assert not r.ok and r.attempts > 3 and sum(waits) <= 60
+    assert r.attempts == len(waits) + 1
 
 
 def test_unreachable_teachers_still_use_up_the_attempts():
@@ -317,7 +317,7 @@ def test_unreachable_teachers_still_use_up_the_attempts():
     r = run_transfer(send, load_questioner("rr"), Budget(), teacher="t1", n_inputs=lambda: 100,
                      ledger=None, student="s1", retry=RetryPolicy(attempts=3, base_s=0.5, jitter=0),
                      sleep=waits.append)
-    assert not r.ok and r.extra["attempts"] == 3 and waits == [0.5, 1.0]
+    assert not r.ok and r.attempts == 3 and waits == [0.5, 1.0]
 
 
 # -- delivery receipts and deadlines (issue 11.1) -----------------------------------------
@@ -403,8 +403,8 @@ def test_a_local_transfer_is_acknowledged_and_both_ledgers_reconcile(tmp_path):
         link = LocalTeacher("t1", _model(), CAPS, ledger=tl, student_ledger=sl, requester="s1",
                             round_trip=True)
         r = link.transfer(load_questioner("rr"), Budget(max_questions=200, max_per_class=3))
-        assert r.ok and r.extra["receipt"] == "acknowledged"
-        assert sl.entries()[0].reply_sha256 == tl.entries()[0].reply_sha256 == r.extra["reply_sha256"]
+        assert r.ok and r.receipt == "acknowledged"
+        assert sl.entries()[0].reply_sha256 == tl.entries()[0].reply_sha256 == r.reply_sha256
         rec = reconcile(tl, sl)
     assert rec.ok and rec.matched == 1 and rec.unacknowledged == ()
 
