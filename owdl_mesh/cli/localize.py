@@ -142,7 +142,7 @@ def _answers(args: argparse.Namespace, x: np.ndarray, n_inputs: int,
                               f"makes {n_inputs} (pick its world with --world or --embedding)")
         kind = args.kind or "probs"
         return kind, mlp.answer(x, kind), f"model {args.model}"
-    from owdl_mesh.cli.mesh import close_session, open_cli_session
+    from owdl_mesh.cli.peering import close_session, open_cli_session
     from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher
 
     session = open_cli_session(ZenohOptions.from_args(args))

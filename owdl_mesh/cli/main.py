@@ -28,6 +28,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "owdl_mesh.cli.questioner",
     "owdl_mesh.cli.model",
     "owdl_mesh.cli.mesh",
+    "owdl_mesh.cli.fleet",
     "owdl_mesh.cli.localize",
     "owdl_mesh.cli.audit",
     "owdl_mesh.cli.demo",

@@ -81,7 +81,7 @@ def test_a_bad_flag_found_before_work_creates_no_ledger(tmp_path):
 
 
 def test_zenoh_messages_lose_their_rust_source_paths():
-    from owdl_mesh.cli.mesh import zenoh_message
+    from owdl_mesh.cli.peering import zenoh_message
 
     raw = ("cannot open zenoh session: Can not create a new TCP listener bound to tcp/127.0.0.1:7447: "
            "[127.0.0.1:7447: Address already in use (os error 98) at /root/.cargo/git/checkouts/"

@@ -372,7 +372,7 @@ def test_cut_until_the_student_gives_up_then_restored(mesh: Mesh, slack: float, 
           f"the audit labels the cut one {labelled}")
 
     if res.rc == 1 and "ZError: close operation timed out" in res.stderr:
-        pytest.xfail("bug in owdl_mesh/cli/mesh.py cmd_transfer: session.close() in its `finally` raises "
+        pytest.xfail("bug in owdl_mesh/cli/fleet.py cmd_transfer: session.close() in its `finally` raises "
                      "zenoh's ZError 'close operation timed out' when the link is dead but Zenoh's lease "
                      "has not yet expired; the traceback replaces the transfer's error report (exit 1, "
                      "no JSON, no `owdl: error [mesh.timeout]` line)")

@@ -81,9 +81,9 @@ def test_student_views_file_is_checked_before_any_work(tmp_path):
 
 def test_transfer_errors_from_a_teacher_are_printed_with_escapes(capsys):
     """Issue 12.9: a refusal message is remote text; printed raw it can drive the terminal."""
-    from owdl_mesh.cli import mesh
+    from owdl_mesh.cli import peering
 
-    mesh._log("teacher t1: refused \x1b[2J\x1b]52;c;ZXZpbA==\x07 done")
+    peering.say("teacher t1: refused \x1b[2J\x1b]52;c;ZXZpbA==\x07 done")
     err = capsys.readouterr().err
     assert "\x1b" not in err and "\\x1b[2J" in err and "\\x07" in err
 
@@ -124,7 +124,7 @@ def test_every_option_of_every_command_has_help_and_shows_its_default():
 def test_a_session_that_fails_to_close_is_a_warning_not_a_traceback(capsys):
     """Over a dead link zenoh's close raises 'close operation timed out'; raised from a
     command's `finally` it replaced the command's own report (owdl transfer: exit 1)."""
-    from owdl_mesh.cli.mesh import close_session
+    from owdl_mesh.cli.peering import close_session
 
     class DeadLink:
         def close(self):
