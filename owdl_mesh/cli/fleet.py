@@ -207,7 +207,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         summary["out"] = args.out
     if args.format == "json":
         print(json.dumps(summary))
-    elif result.ok:  # the layers are the teacher's words: escaped (issue 20: an OSC 52 write)
+    elif result.ok:  # the layers are the teacher's words: escaped (an OSC 52 write, say)
         print(printable(f"{args.teacher}: {summary['samples']} samples of {len(summary['per_class'])} "
                         f"classes, {summary['questions_used']} questions, {summary['reply_bytes']} "
                         f"bytes (layers: {', '.join(summary['layers'])})"

@@ -305,7 +305,7 @@ class _Serving:
 
     def __init__(self, session: Any, args: argparse.Namespace, ledger: Any,
                  student_metrics: Any = None, server: Any = None) -> None:
-        from owdl_mesh.mesh.teacher import tune_heap
+        from owdl_mesh.mesh.heap import tune_heap
 
         self.session, self.args, self.ledger = session, args, ledger
         self.metrics = None
@@ -316,7 +316,7 @@ class _Serving:
             self.metrics = TeacherMetrics(robot=args.robot, fleet=args.fleet,
                                           per_requester=args.metrics_per_requester,
                                           registry=student_metrics.registry)
-        tune_heap()  # it serves for as long as the student runs (issue 12)
+        tune_heap()  # it serves for as long as the student runs
         self.runner = make_runner(False)
         self.peer: Any = None
         self.served = 0

@@ -141,7 +141,7 @@ def cmd_teacher(args: argparse.Namespace) -> int:
     from owdl_mesh.cli.logs import configure
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy
-    from owdl_mesh.mesh.teacher import tune_heap
+    from owdl_mesh.mesh.heap import tune_heap
     from owdl_mesh.transfer.budget import Budget
     from owdl_mesh.transfer.record import TeacherModel
 
@@ -166,7 +166,7 @@ def cmd_teacher(args: argparse.Namespace) -> int:
                   max_reply_bytes=args.max_reply_bytes, kind=sorted(loc.kinds, key=_rich)[0],
                   wall_time_s=args.wall_time, think_time_s=args.think_time, memory_mb=args.memory_mb)
     policy = BudgetPolicy(load_policy(args.policy) if args.policy else None)
-    tune_heap()  # a long-serving process: keep freed big buffers from piling up (issue 12)
+    tune_heap()  # a long-serving process: keep freed big buffers from piling up
     runner = make_runner(args.unsandboxed, args.sandbox_pool, memory_mb=args.memory_mb)
     stop = stop_event()
     ledger = Ledger(args.ledger or f"{args.robot}.ledger.db")

@@ -143,7 +143,7 @@ def wait_for_teachers(disc: Any, fleet: str, wait: float, robots: list[str] | No
 
     It says at once what it waits for (whose liveliness token, in which fleet, how long,
     which flag changes it) and counts down on stderr while it waits (every 10 s, more often
-    for short waits): a student pinned to a teacher that is not there used to be silent for
+    for short waits): a student pinned to a teacher that is not there is never silent for
     the whole ``--wait``. Raises :class:`~owdl_mesh.errors.PeerUnavailable` at the end,
     naming what is missing, as :meth:`Discovery.wait_for` does.
     """

@@ -1,4 +1,4 @@
-"""The Zenoh mesh (DESIGN.md §6): teacher peers, student clients, discovery.
+"""The Zenoh mesh (docs/design.md §6): teacher peers, student clients, discovery.
 
 Only this subpackage (and the CLI) imports zenoh. A teacher here is Zenoh plumbing around a
 transport-neutral :class:`~owdl_mesh.service.TeacherService` (envelopes, policy, handlers
@@ -15,7 +15,7 @@ from owdl_mesh.mesh.config import ZenohOptions, add_zenoh_arguments, open_sessio
 from owdl_mesh.mesh.student import Discovery, MeshClient, ZenohTeacher, alive_robots
 from owdl_mesh.mesh.teacher import FairQueue, TeacherPeer
 
-# The policy moved to owdl_mesh.service; these names stay importable from the mesh.
+# The policy lives in owdl_mesh.service; the mesh re-exports what a peer's user configures.
 from owdl_mesh.service.policy import BudgetPolicy, Context, PolicyConfig, Reply, RequesterLimits, load_policy
 from owdl_mesh.spec import PROTOCOL_VERSION
 

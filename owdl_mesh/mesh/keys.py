@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the mesh (DESIGN.md §6; normative text in docs/protocol.md).
+"""Zenoh key expressions of the mesh (docs/design.md §6; normative text in docs/protocol.md).
 
 ===========================================  ===============================================
 key                                          what
@@ -86,7 +86,7 @@ def student_key(fleet: str, robot: str, token: str | None = None) -> str:
     ``token`` is the session's own random chunk, named in its transfer requests
     (``student_token``): a teacher stops a transfer only when *that* token goes away, so a
     stranger that declares and withdraws a token with the student's id cancels nothing
-    (issue 20). Without it, the bare key of older students."""
+    (docs/protocol.md §3). Without it, the bare key of older students."""
     base = f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/student"
     return base if token is None else f"{base}/{check_id(token, 'student token')}"
 

@@ -236,7 +236,7 @@ def hold_student_token(session: Any, fleet: str, requester: str) -> str:
     (``student_token``). The token lives as long as the session, so a teacher sees it go
     when the student's session closes or dies, and stops that student's transfers instead
     of finishing them for nobody; a token of another session, even with this student's id,
-    stops nothing (issue 20)."""
+    stops nothing."""
     key = (id(session), fleet, requester)
     with _TOKENS_LOCK:
         for k in [k for k, (s, _, _) in _TOKENS.items() if _closed(s)]:

@@ -337,7 +337,9 @@ def test_a_second_teacher_with_a_live_robot_id_refuses_to_start():
         finally:
             first.close()
         disc.wait_for(["dup"], gone=True, timeout=30)
-        with teacher(b):  # once its token is gone the id is free again
+        with teacher(b), Discovery(a, FLEET) as seen_from_a:  # once its token is gone the id is free again
+            # the token is declared after the queryables: once a sees it, a reaches them
+            seen_from_a.wait_for(["dup"], timeout=20)
             assert ZenohTeacher(a, FLEET, "dup", requester="s", timeout=10).card().robot_id == "dup"
 
 

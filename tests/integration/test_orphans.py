@@ -78,5 +78,4 @@ def test_a_student_that_leaves_mid_transfer_frees_the_worker_and_is_ledgered_can
 
 
 def _running(peer) -> bool:
-    with peer._lock:
-        return bool(peer._inflight)
+    return peer.tokens.tracking()

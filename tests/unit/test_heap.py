@@ -17,7 +17,7 @@ import pytest
 PATTERN = r'''
 import gc, random, sys
 if sys.argv[1] == "1":
-    from owdl_mesh.mesh.teacher import tune_heap
+    from owdl_mesh.mesh.heap import tune_heap
     assert tune_heap()
 def rss():
     for line in open("/proc/self/status"):

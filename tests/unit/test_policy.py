@@ -7,7 +7,7 @@ import pytest
 
 from owdl_mesh import wire
 from owdl_mesh.errors import AccessDenied, ConfigError
-from owdl_mesh.mesh.teacher import FairQueue
+from owdl_mesh.mesh.admission import FairQueue
 from owdl_mesh.service.envelope import decode_request, encode_request
 from owdl_mesh.service.policy import (
     BudgetPolicy,
