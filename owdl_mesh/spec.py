@@ -55,5 +55,5 @@ MAX_QUESTION_ABS = 1e6
 MAX_SOURCE_BYTES = 256 * 1024
 #: The largest parameter map of a transfer, in bytes of its msgpack encoding. The biggest
 #: built-in parameter, lookalike's view prior, is ≈ 6.5 KB; a probe sent a 7.9 MiB "prior"
-#: and every one of 16 queued requests held its copy (issue 20).
+#: and every one of 16 queued requests held its copy.
 MAX_PARAMS_BYTES = 64 * 1024

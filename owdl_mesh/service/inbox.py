@@ -1,8 +1,8 @@
 """A student's inbox: sample sets it received but has not learned from yet.
 
-A student that crashes (or is stopped) after a delivery and before the stage's model is
-saved used to buy the same samples again on restart: the teacher's ledger says delivered,
-and the samples were gone. With an inbox, the link writes every delivered sample set to
+Without it, a student that crashes (or is stopped) after a delivery and before the stage's
+model is saved would buy the same samples again on restart: the teacher's ledger says
+delivered, and the samples are gone. With an inbox, the link writes every delivered sample set to
 disk *before* the student's ledger row and the receipt, and a later transfer of the same
 purchase — same teacher and card, same questioner, budget, parameters and codec; the seed
 aside — is answered from the inbox instead of the network. Once the model that learned from

@@ -373,7 +373,7 @@ class Window:
             carried = request_bytes(body.questioner_source, body.params)
             empty = [name for name, n in left.items() if n is not None and n <= 0]
             if not empty and left["bytes"] is not None and carried >= left["bytes"]:
-                empty = ["bytes"]  # the request alone uses up what is left (issue 20)
+                empty = ["bytes"]  # the request alone uses up what is left
             if empty:
                 return Reply.refuse(BudgetExceeded(
                     f"requester {who!r} has no {empty[0]} left in this {lim.window_s:g} s window"

@@ -34,7 +34,7 @@ __all__ = ["TransferReply", "LocalizeReply"]
 
 _NonNeg = Annotated[int, Field(ge=0)]
 _Secs = Annotated[float, Field(ge=0)]
-# Every field a teacher writes is bounded on receipt (issue 20: an ok reply carrying a 100 KB
+# Every field a teacher writes is bounded on receipt (an ok reply carrying a 100 KB
 # error_message was kept in the inbox): names and codes as long as the ids and codes this
 # code base makes, messages as long as an error frame's, layers a short list of short names.
 _Name = Annotated[str, Field(max_length=64)]

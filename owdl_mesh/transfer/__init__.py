@@ -1,4 +1,4 @@
-"""The network-free heart of a transfer (DESIGN.md §3): budgets, questioners, the record, runners.
+"""The network-free heart of a transfer (docs/design.md §3): budgets, questioners, the record, runners.
 
 A teacher grants a :class:`Budget`; a :class:`QuestionerProgram` runs against its model
 through a :class:`Runner` (:class:`InProcessRunner` here, the sandbox's drop-in in

@@ -1,4 +1,4 @@
-"""The transfer budget, DESIGN.md §3.2.
+"""The transfer budget, docs/design.md §3.2.
 
 A teacher publishes caps (a :class:`Budget` in its card); a student asks for a budget within
 them; the teacher grants ``requested.clamp(caps)`` or refuses. The teacher's side enforces

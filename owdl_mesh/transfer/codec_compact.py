@@ -2,7 +2,7 @@
 
 A plain sample costs ``4·N`` bytes of question plus ``4·C`` bytes of ``probs`` answer
 (805 bytes for N = C = 100). Every question a data-free questioner asks is a k-hot RRF
-vector (DESIGN.md §2.4), which is fully described by its k class ids in rank order, and a
+vector (docs/design.md §2.4), which is fully described by its k class ids in rank order, and a
 teacher's probability map puts almost all of its mass on a few classes. So:
 
 ==============  ==================================================================  =========

@@ -42,7 +42,7 @@ __all__ = ["PROTOCOL_VERSION", "Card", "TeacherLink", "pick_kind", "choose_quest
 
 @dataclass(frozen=True, kw_only=True)
 class Card:
-    """What a teacher offers, published before any transfer (DESIGN.md §6 ``…/card``).
+    """What a teacher offers, published before any transfer (docs/design.md §6 ``…/card``).
 
     ``kinds`` answer kinds offered (richest first); ``caps`` the most it grants per
     transfer; ``replay`` whether it keeps real samples to replay; ``n_inputs`` N,

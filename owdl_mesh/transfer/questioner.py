@@ -1,6 +1,6 @@
 """Questioner programs: what they look like, how they are found, how they are checked.
 
-A questioner is **one Python source file** (DESIGN.md §3.1). It travels as text and runs on
+A questioner is **one Python source file** (docs/design.md §3.1). It travels as text and runs on
 the teacher's side, in-process (trusted) or in the sandbox (foreign). Its shape::
 
     \"\"\"What it does, its parameters (docstring).\"\"\"
