@@ -1,4 +1,4 @@
-"""What a ledger answers beyond its rows: the chain verified, the file checked, a copy,
+"""What a ledger answers beyond its rows: the chain verified, the file checked,
 each transfer's state, and the totals an audit prints.
 
 :class:`LedgerReading` is the reading half of :class:`~owdl_mesh.ledger.Ledger`: it works
@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from owdl_mesh.errors import LedgerCorrupt, LedgerError, LedgerTampered
+from owdl_mesh.errors import LedgerCorrupt, LedgerTampered
 from owdl_mesh.ledger.entry import GENESIS, UNACKNOWLEDGED, LedgerEntry, chain_hash
 
 __all__ = ["LedgerReading"]
@@ -95,31 +95,6 @@ class LedgerReading:
             except sqlite3.Error as exc:
                 return [f"the check itself failed: {exc}"]
         return [] if found == ["ok"] else found
-
-    def export(self, dest: str | Path) -> int:
-        """Copy the ledger to ``dest`` with SQLite's backup API; returns its verified rows.
-
-        Safe while peers append (the backup is one consistent snapshot). The copy is one
-        self-contained file (rollback journal, no ``-wal``), verified after writing.
-        ``dest`` must not exist.
-        """
-        dest = Path(dest)
-        if dest.exists():
-            raise LedgerError(f"export target {dest} already exists (expected a new file)")
-        try:
-            out = sqlite3.connect(dest, isolation_level=None)
-            try:
-                with self._lock:
-                    self._db.backup(out)
-                out.execute("PRAGMA journal_mode=DELETE")
-            finally:
-                out.close()
-        except sqlite3.Error as exc:
-            raise LedgerError(f"cannot export ledger {self.path} to {dest}: {exc}") from None
-        from owdl_mesh.ledger.store import Ledger  # the storage half, to open the copy
-
-        with Ledger(dest, readonly=True) as copy:
-            return copy.verify()
 
     def states(self, role: str | None = None) -> dict[str, LedgerEntry]:
         """The newest row of each transfer (of ``role``, if given), by transfer id.

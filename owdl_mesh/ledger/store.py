@@ -334,3 +334,26 @@ class Ledger(LedgerReading):
         if row is None:
             raise LedgerError(f"ledger {self.path} holds no {name!r} key")
         return bytes.fromhex(row[0])
+
+    def export(self, dest: str | Path) -> int:
+        """Copy the ledger to ``dest`` with SQLite's backup API; returns its verified rows.
+
+        Safe while peers append (the backup is one consistent snapshot). The copy is one
+        self-contained file (rollback journal, no ``-wal``), verified after writing.
+        ``dest`` must not exist.
+        """
+        dest = Path(dest)
+        if dest.exists():
+            raise LedgerError(f"export target {dest} already exists (expected a new file)")
+        try:
+            out = sqlite3.connect(dest, isolation_level=None)
+            try:
+                with self._lock:
+                    self._db.backup(out)
+                out.execute("PRAGMA journal_mode=DELETE")
+            finally:
+                out.close()
+        except sqlite3.Error as exc:
+            raise LedgerError(f"cannot export ledger {self.path} to {dest}: {exc}") from None
+        with Ledger(dest, readonly=True) as copy:
+            return copy.verify()

@@ -59,16 +59,13 @@ negotiated per transfer through the ``codec`` argument of the runners;
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, OversizeError, WireError
-from owdl_mesh.transfer.codec_header import check_header, header
-
-if TYPE_CHECKING:  # for the annotation only: the set to encode is handed in
-    from owdl_mesh.transfer.samples import SampleSet
+from owdl_mesh.transfer.codec_header import EncodableSet, check_header, header
 
 __all__ = ["MAX_DECODED_ELEMENTS", "DEFAULT_TOP_M", "index_dtype", "khot_rankings",
            "encode_compact", "decode_compact_fields", "SampleFields"]
@@ -152,7 +149,7 @@ def _unpack_bits(raw: Any, n: int, field: str) -> np.ndarray:
     return bits[:n].astype(bool)
 
 
-def encode_compact(s: SampleSet, *, codec: str = "compact", top_m: int = DEFAULT_TOP_M) -> bytes:
+def encode_compact(s: EncodableSet, *, codec: str = "compact", top_m: int = DEFAULT_TOP_M) -> bytes:
     """Encode ``s`` with the named compact codec (``compact`` or ``compact8``).
 
     ``top_m`` probabilities are kept per ``probs`` answer (clipped to ``n_classes``).

@@ -16,13 +16,42 @@ codec table in :mod:`~owdl_mesh.transfer.samples` is built without an import cyc
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from owdl_mesh.errors import DecodeError
 from owdl_mesh.transfer.budget import KINDS
 
-if TYPE_CHECKING:  # for the annotation only: a codec is handed the set it encodes
-    from owdl_mesh.transfer.samples import SampleSet
+if TYPE_CHECKING:
+    import numpy as np
+
+
+class EncodableSet(Protocol):
+    """What a codec reads of the set it encodes: a
+    :class:`~owdl_mesh.transfer.samples.SampleSet` has these (so codecs need not import it,
+    and samples.py, which imports the codecs, stays the one place that builds sets)."""
+
+    @property
+    def x(self) -> np.ndarray: ...
+
+    @property
+    def y(self) -> np.ndarray: ...
+
+    @property
+    def cls(self) -> np.ndarray: ...
+
+    @property
+    def source(self) -> np.ndarray: ...
+
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def n_classes(self) -> int: ...
+
+    @property
+    def n_inputs(self) -> int: ...
+
+    def __len__(self) -> int: ...
 
 __all__ = ["SAMPLESET_FORMAT", "header", "check_header"]
 
@@ -30,7 +59,7 @@ __all__ = ["SAMPLESET_FORMAT", "header", "check_header"]
 SAMPLESET_FORMAT = "owdl.sampleset"
 
 
-def header(s: SampleSet, codec: str) -> dict[str, Any]:
+def header(s: EncodableSet, codec: str) -> dict[str, Any]:
     """The common leading fields of ``s`` encoded with the codec named ``codec``."""
     return {"format": SAMPLESET_FORMAT, "codec": codec, "v": 1, "kind": s.kind,
             "n_classes": s.n_classes, "n": len(s)}
