@@ -6,9 +6,14 @@
 #
 #   bash benchmarks/ablation_lookalike.sh [OUT_DIR]        # ≈ 80 min on the 2-core box
 #
-# The own-* rows are the levers tried against the own-class forgetting target (they are
-# off by default: each trades the teachers' classes for the student's own); the last
-# column is the student's own classes at stage 3, T = 10 (stage 0: 86.5 %).
+# The last column is the student's own classes at stage 3, T = 10 (stage 0: 86.5 %).
+#
+# The rows of the levers that were measured, kept off and then taken out of the learner
+# (own views in self-replay, and the own-class levers avoid_own_classes, own_view_anchor,
+# own_class_weight; docs/results.md) run from commit cd1b81e, whose copy of this script
+# still has them (rows look-ownviews and own-*):
+#   git worktree add ../owdl-levers cd1b81e && cd ../owdl-levers && bash setup.sh \
+#     && bash benchmarks/ablation_lookalike.sh
 #
 # Variants that differ only in a questioner parameter are copies of protocols/lookalike.py
 # with that default changed (the experiment passes no per-scheme parameters):
@@ -54,24 +59,12 @@ row look-nocap "\"$V/nocap.py\"" "self_replay_questioner = \"$V/best.py\""
 row look-spread '"lookalike"' "self_replay_questioner = \"$V/best.py\""
 row look-defaults '"lookalike"' ''
 row look-noprior "\"$V/noprior.py\"" "self_replay_questioner = \"$V/noprior.py\""
-row look-ownviews "\"$V/best.py\"" "self_replay_questioner = \"$V/best.py\"
-self_replay_own_views = true"
 row look-sr200 "\"$V/best.py\"" "self_replay_questioner = \"$V/best.py\"
 self_replay_per_class = 200"
 row others-sr-oldlr '"entropy", "replay"' "self_replay_questioner = \"$V/best.py\"
 lr = 0.003
 batch_size = 256"
 row others-defaults '"entropy", "replay"' ''
-row own-avoid '"lookalike", "replay"' 'avoid_own_classes = true'
-row own-anchor-ce1 '"lookalike", "replay"' 'own_view_anchor = "ce"
-own_view_anchor_weight = 1.0'
-row own-anchor-ce02 '"lookalike", "replay"' 'own_view_anchor = "ce"
-own_view_anchor_weight = 0.2'
-row own-anchor-kd1 '"lookalike", "replay"' 'own_view_anchor = "kd"
-own_view_anchor_weight = 1.0'
-row own-anchor-logits '"lookalike", "replay"' 'own_view_anchor = "logits"
-own_view_anchor_weight = 0.25'
-row own-weight2 '"lookalike", "replay"' 'own_class_weight = 2.0'
 
 .venv/bin/python - "$OUT" <<'EOF'
 import json, sys

@@ -1,4 +1,4 @@
-"""Settings of the continual-learning student (DESIGN.md §4), loadable from TOML."""
+"""Settings of the continual-learning student (docs/design.md §4), loadable from TOML."""
 
 from __future__ import annotations
 
@@ -10,10 +10,17 @@ from typing import Any
 from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
 
-__all__ = ["LearningConfig", "ANCHOR_MODES"]
+__all__ = ["LearningConfig", "RETIRED_SETTINGS"]
 
-#: How the student's own views hold a new student (``LearningConfig.own_view_anchor``).
-ANCHOR_MODES = ("none", "ce", "kd", "logits")
+#: Settings that were measured in the ablation of docs/results.md, kept off, and then taken
+#: out of the learner: a config that still sets one is refused with this note, not with a
+#: bare "unknown setting".
+RETIRED_SETTINGS: dict[str, str] = dict.fromkeys(
+    ("self_replay_own_views", "amalgamate", "avoid_own_classes", "own_view_anchor",
+     "own_view_anchor_weight", "own_class_weight"),
+    "an ablation lever, measured and kept off, that is no longer part of the learner "
+    "(its measurements, and the commit that still runs it, are in docs/results.md, "
+    "\"Ablation: what each lever is worth\")")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -49,33 +56,8 @@ class LearningConfig:
         Questioner reference used for self-replay: ``lookalike`` (default) replays the
         previous student through questions shaped like real views, with the student's view
         prior; ``rr`` is the paper's uniformly random rankings (:meth:`paper`).
-    self_replay_own_views:
-        Remember the student's *own* places through its own real views (the previous
-        student's answers on up to ``self_replay_per_class`` of them per class) instead of
-        questions; places learned from teachers are still replayed through questions.
-        Off by default (the paper's students keep no data); the views never leave the student.
-    amalgamate:
-        Merge each bought ``probs`` answer with the previous student's belief about its own
-        places (:meth:`ContinualLearner.amalgamate`); off by default (an experiment on
-        own-class forgetting, docs/results.md).
-    avoid_own_classes:
-        Send the student's own class ids (its stage-0 places) as the ``avoid`` parameter of
-        a questioner that declares one (``lookalike``), to the teachers and to self-replay:
-        questions answered as another place that rank one of them near the top are kept
-        last. Off by default; the ids travel with the request (``params_bytes``).
-    own_view_anchor:
-        Hold each new student to the student's own real views of its own places while it
-        distils (:func:`~owdl_mesh.learning.kd.anchor_loss`): ``ce`` (their true places),
-        ``kd`` (the previous student's soft answers on them, LwF), ``logits`` (L2 to the
-        previous student's logits), or ``none`` (default). Added to, not instead of,
-        self-replay; the views never leave the student.
-    own_view_anchor_weight:
-        Weight λ of that loss (per step: KD loss + λ · anchor loss on 32 own views).
-    own_class_weight:
-        Loss weight of rows whose pseudo label is one of the student's own places (1: the
-        balanced default).
     balance:
-        Oversample rarer classes to the count of the most frequent one (DESIGN §4 step 3).
+        Oversample rarer classes to the count of the most frequent one (docs/design.md §4, step 3).
     max_steps:
         Cap on optimisation steps per distillation (0 = none); keeps the experiment's
         wall time bounded whatever T is.
@@ -93,12 +75,6 @@ class LearningConfig:
     self_replay_per_class: int = 100
     self_replay_question_factor: int = 10
     self_replay_questioner: str = "lookalike"
-    self_replay_own_views: bool = False
-    amalgamate: bool = False
-    avoid_own_classes: bool = False
-    own_view_anchor: str = "none"
-    own_view_anchor_weight: float = 1.0
-    own_class_weight: float = 1.0
     balance: bool = True
     max_steps: int = 0
     seed: int = 0
@@ -122,20 +98,9 @@ class LearningConfig:
         num("alpha", 0.0, 1.0)
         num("lr", 0.0, lo_open=True)
         num("weight_decay", 0.0)
-        num("own_view_anchor_weight", 0.0)
-        num("own_class_weight", 0.0, lo_open=True)
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
                          ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
             integer(name, lo)
-        if not isinstance(self.amalgamate, bool):
-            raise ConfigError(f"amalgamate must be true or false (got {self.amalgamate!r})")
-        if not isinstance(self.self_replay_own_views, bool):
-            raise ConfigError(f"self_replay_own_views must be true or false (got {self.self_replay_own_views!r})")
-        if not isinstance(self.avoid_own_classes, bool):
-            raise ConfigError(f"avoid_own_classes must be true or false (got {self.avoid_own_classes!r})")
-        if self.own_view_anchor not in ANCHOR_MODES:
-            raise ConfigError(f"own_view_anchor must be one of {', '.join(ANCHOR_MODES)} "
-                              f"(got {self.own_view_anchor!r})")
         if not isinstance(self.balance, bool):
             raise ConfigError(f"balance must be true or false (got {self.balance!r})")
         if not isinstance(self.self_replay_questioner, str) or not self.self_replay_questioner:
@@ -143,9 +108,9 @@ class LearningConfig:
 
     @classmethod
     def paper(cls, **changes: Any) -> LearningConfig:
-        """The paper's protocol as this project ran it before issue 9: self-replay through
-        uniformly random RR questions (``rr``) and the earlier distillation settings (Adam
-        lr 3e-3, batch 256) — reproduces the tables made before the defaults changed."""
+        """The paper's protocol as run for docs/results.md's "The run (paper's protocol)":
+        self-replay through uniformly random RR questions (``rr``) and Adam at lr 3e-3,
+        batch 256 — it reproduces those tables."""
         return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256, **changes})
 
     def replace(self, **changes: Any) -> LearningConfig:
@@ -156,7 +121,12 @@ class LearningConfig:
 
     @classmethod
     def from_dict(cls, d: Any) -> LearningConfig:
-        """Build from a map; unknown keys are rejected by name."""
+        """Build from a map; unknown keys are rejected by name, a retired one with why
+        (:data:`RETIRED_SETTINGS`)."""
+        retired = sorted(set(map(str, d)) & set(RETIRED_SETTINGS)) if isinstance(d, dict) else []
+        if retired:
+            raise ConfigError(f"learning setting(s) {', '.join(retired)}: "
+                              f"{RETIRED_SETTINGS[retired[0]]}")
         return cls(**known_fields(cls, d, "learning setting"))
 
     @classmethod

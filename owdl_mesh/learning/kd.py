@@ -1,4 +1,4 @@
-"""Hinton knowledge distillation of a pseudo-dataset into a new student MLP (DESIGN.md §4).
+"""Hinton knowledge distillation of a pseudo-dataset into a new student MLP (docs/design.md §4).
 
 Loss of one sample with soft target ``p`` (teacher probabilities), student logits ``z``
 and pseudo label ``y`` (Hinton, Vinyals, Dean 2015; the paper's step 4)::
@@ -30,12 +30,12 @@ import torch
 from torch import nn
 
 from owdl_mesh.errors import LearningError
-from owdl_mesh.learning.config import ANCHOR_MODES, LearningConfig
+from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.localizers.mlp import MLPLocalizer, seeded_generator
 from owdl_mesh.transfer.samples import SampleSet
 
 __all__ = ["kd_loss", "soft_targets", "PseudoDataset", "ORIGIN_TEACHER", "ORIGIN_SELF",
-           "balance", "distil", "Anchor", "anchor_loss", "ANCHOR_MODES"]
+           "balance", "distil"]
 
 ORIGIN_TEACHER = 0
 ORIGIN_SELF = 1
@@ -63,47 +63,6 @@ def kd_loss(student_logits: torch.Tensor, soft: torch.Tensor, has_soft: torch.Te
     if weight is not None:
         per_row = per_row * weight
     return per_row.mean()
-
-
-@dataclass(frozen=True)
-class Anchor:
-    """Real views the new student is held to while it distils (functional regularisation).
-
-    ``x`` float32 ``(n, N)`` views, ``cls`` int64 ``(n,)`` their true places, ``target``
-    float32 ``(n, C)`` the previous student's logits on them. Every optimisation step adds
-    ``weight · anchor_loss`` on ``batch`` rows drawn uniformly (:func:`anchor_loss`).
-    """
-
-    x: np.ndarray
-    cls: np.ndarray
-    target: np.ndarray
-    mode: str
-    weight: float
-    batch: int = 32
-
-    def __len__(self) -> int:
-        return int(self.x.shape[0])
-
-
-def anchor_loss(student_logits: torch.Tensor, target_logits: torch.Tensor, labels: torch.Tensor,
-                *, mode: str, tau: float) -> torch.Tensor:
-    """Mean loss that holds the student to real views, by ``mode``:
-
-    - ``ce``: ``CE(softmax(z), y)`` with the views' true places ``y``;
-    - ``kd``: ``τ²·KL(softmax(z′/τ) ‖ softmax(z/τ))``, ``z′`` the previous student's logits
-      (LwF, Li & Hoiem 2016);
-    - ``logits``: ``mean_c (z_c − z′_c)²`` (the previous function itself, as in DER).
-    """
-    if mode == "ce":
-        return nn.functional.cross_entropy(student_logits, labels)
-    if mode == "kd":
-        log_q = nn.functional.log_softmax(student_logits / tau, dim=1)
-        log_p = nn.functional.log_softmax(target_logits / tau, dim=1)
-        kl = (log_p.exp() * (log_p - log_q)).sum(dim=1)
-        return tau * tau * kl.mean()
-    if mode == "logits":
-        return ((student_logits - target_logits) ** 2).mean()
-    raise LearningError(f"anchor mode must be one of {', '.join(ANCHOR_MODES[1:])} (got {mode!r})")
 
 
 def soft_targets(samples: SampleSet, tau: float) -> tuple[np.ndarray, np.ndarray]:
@@ -203,16 +162,13 @@ def balance(data: PseudoDataset, rng: np.random.Generator) -> PseudoDataset:
 
 
 def distil(data: PseudoDataset, config: LearningConfig, *, n_inputs: int, n_classes: int,
-           seed: int, class_weight: np.ndarray | None = None,
-           anchor: Anchor | None = None) -> tuple[MLPLocalizer, list[float]]:
+           seed: int) -> tuple[MLPLocalizer, list[float]]:
     """Train a **new** student MLP on ``data`` with :func:`kd_loss`; returns it and epoch losses.
 
     Adam, ``config.epochs`` passes in minibatches of ``config.batch_size`` (at most
     ``config.max_steps`` steps when set). Deterministic for ``seed`` and a fixed thread
-    count. ``meta.classes`` of the result are the classes of ``data``. ``class_weight``
-    ``(C,)``: each row's loss is weighted by its pseudo label's entry (times the row's own
-    ``data.weight``); ``anchor``: every step
-    also adds ``anchor.weight ·`` :func:`anchor_loss` on a minibatch of its views.
+    count. ``meta.classes`` of the result are the classes of ``data``; each row's loss is
+    weighted by ``data.weight`` when it has one.
     """
     if not len(data):
         raise LearningError("the pseudo-dataset is empty: nothing to distil")
@@ -225,17 +181,8 @@ def distil(data: PseudoDataset, config: LearningConfig, *, n_inputs: int, n_clas
     y = torch.from_numpy(np.ascontiguousarray(data.cls, np.int64))
     soft = torch.from_numpy(np.ascontiguousarray(data.soft, np.float32))
     has = torch.from_numpy(np.ascontiguousarray(data.has_soft, bool))
-    w = None if class_weight is None else np.asarray(class_weight, np.float32)[data.cls]
-    if data.weight is not None:
-        w = data.weight.astype(np.float32) if w is None else w * data.weight
-    w_row = None if w is None else torch.from_numpy(np.ascontiguousarray(w, np.float32))
-    if anchor is not None and len(anchor):
-        ax = torch.from_numpy(np.ascontiguousarray(anchor.x, np.float32))
-        ay = torch.from_numpy(np.ascontiguousarray(anchor.cls, np.int64))
-        az = torch.from_numpy(np.ascontiguousarray(anchor.target, np.float32))
-        ga = seeded_generator(seed + 2)
-    else:
-        anchor = None
+    w_row = (None if data.weight is None
+             else torch.from_numpy(np.ascontiguousarray(data.weight, np.float32)))
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     g = seeded_generator(seed + 1)
     n, bs = len(data), config.batch_size
@@ -249,10 +196,6 @@ def distil(data: PseudoDataset, config: LearningConfig, *, n_inputs: int, n_clas
                 b = perm[i:i + bs]
                 loss = kd_loss(net(x[b]), soft[b], has[b], y[b], tau=config.tau, alpha=config.alpha,
                                weight=None if w_row is None else w_row[b])
-                if anchor is not None:
-                    a = torch.randint(len(anchor), (min(anchor.batch, len(anchor)),), generator=ga)
-                    loss = loss + anchor.weight * anchor_loss(net(ax[a]), az[a], ay[a], mode=anchor.mode,
-                                                              tau=config.tau)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

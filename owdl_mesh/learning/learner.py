@@ -1,4 +1,4 @@
-"""The continual-learning student (DESIGN.md §4): one loop, small hooks.
+"""The continual-learning student (docs/design.md §4): one loop, small hooks.
 
 :class:`ContinualLearner` meets teachers one after another. Each stage builds a new student
 from a pseudo-dataset made of what the teacher sold (costly, counted) and what the
@@ -25,7 +25,7 @@ import numpy as np
 
 from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, LedgerError, OwdlError, TeacherRefused
 from owdl_mesh.learning.config import LearningConfig
-from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, Anchor, PseudoDataset, balance, distil
+from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
 from owdl_mesh.learning.prior import ViewPrior
 from owdl_mesh.learning.rejudge import keep_stage
 from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
@@ -169,9 +169,8 @@ class ContinualLearner:
         ``own_views`` when they are given.
     own_views:
         The student's own labelled real views ``(x (n, N), cls (n,))``; used for the
-        default ``prior``, as the reference of the trust checks and, with
-        ``config.self_replay_own_views``, for self-replay of its own places. They never
-        leave the student.
+        default ``prior`` and as the reference of the trust checks. They never leave the
+        student.
     trust:
         Thresholds of the trust checks run on every transfer's samples before they are
         learned (:mod:`owdl_mesh.learning.trust`; default on).
@@ -193,9 +192,6 @@ class ContinualLearner:
         self.student = student
         self.trust = trust or TrustConfig()
         self.ledger = ledger
-        #: The student's own places (its stage-0 classes): ``avoid_own_classes``,
-        #: ``own_view_anchor`` and ``own_class_weight`` are about these.
-        self.own_classes: tuple[int, ...] = tuple(int(c) for c in student.meta.classes)
         refs = [questioner] if isinstance(questioner, (str, QuestionerProgram)) else list(questioner)
         if not refs:
             raise LearningError("the learner needs at least one questioner")
@@ -229,15 +225,12 @@ class ContinualLearner:
 
     def params_for(self, program: QuestionerProgram, given: dict[str, Any] | None = None) -> dict[str, Any]:
         """The parameters sent with ``program``: ``given``, plus the encoded view prior when
-        the program declares a ``prior`` parameter that ``given`` leaves unset, and (with
-        ``config.avoid_own_classes``) the student's own class ids as ``avoid``."""
+        the program declares a ``prior`` parameter that ``given`` leaves unset."""
         out = dict(given or {})
         if self.prior is not None and "prior" in program.params and "prior" not in out:
             if self._prior_text is None:
                 self._prior_text = self.prior.encode()
             out["prior"] = self._prior_text
-        if self.config.avoid_own_classes and "avoid" in program.params and "avoid" not in out:
-            out["avoid"] = ",".join(str(c) for c in self.own_classes)
         return out
 
     def _emit(self, name: str, stage: int, **data: Any) -> None:
@@ -262,8 +255,7 @@ class ContinualLearner:
             ├── self_replay(previous, classes, seed)  → SampleSet       (free: rr on the old student)
             ├── PseudoDataset.from_samples ×2 → concat
             ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
-            ├── anchor(previous, classes)             → Anchor | None   (own views; off by default)
-            ├── distil(data, seed, anchor)            → new MLPLocalizer (Hinton KD)
+            ├── distil(data, seed)                    → new MLPLocalizer (Hinton KD)
             ├── evaluate(student)                     → Evaluation
             └── checkpoint(student, i)                → path            (atomic)
 
@@ -396,15 +388,13 @@ class ContinualLearner:
         keep = [c for c in self.student.meta.classes if c not in covered]
         remembered = self.self_replay(self.student, keep, seed=s_self)
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
-        if self.config.amalgamate and bought.kind == "probs" and keep:
-            bought = self.amalgamate(self.student, bought, keep)
         parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER, verdict.weight),
                  PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)
         if self.config.balance:
             data = self.balance(data, seed=s_balance)
         self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
-        new, losses = self.distil(data, seed=s_distil, anchor=self.anchor(self.student, keep))
+        new, losses = self.distil(data, seed=s_distil)
         new.meta = self.record_stage(new.meta, stage, teacher, plan, result, verdict)
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)
@@ -531,68 +521,16 @@ class ContinualLearner:
             return refusal(program, budget, exc)
 
     def self_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
-        """Cost-free samples of ``classes`` from the previous student (DESIGN §4 step 2).
+        """Cost-free samples of ``classes`` from the previous student (docs/design.md §4, step 2).
 
-        Runs the self-replay questioner (default ``rr``) in-process on ``previous``
-        through a :class:`LocalTeacher`, asking ``factor × per_class × |classes|``
-        questions and keeping up to ``self_replay_per_class`` answers per predicted class;
-        rows predicted outside ``classes`` are dropped. Answers are ``probs``. With
-        ``config.self_replay_own_views`` the student's own places among ``classes`` are
-        remembered through its own views instead (:meth:`own_view_replay`).
+        Runs the self-replay questioner (``config.self_replay_questioner``) in-process on
+        ``previous`` through a :class:`LocalTeacher`, asking ``factor × per_class ×
+        |classes|`` questions and keeping up to ``self_replay_per_class`` answers per
+        predicted class; rows predicted outside ``classes`` are dropped. Answers are ``probs``.
         """
         per = self.config.self_replay_per_class
-        empty = SampleSet.empty("probs", previous.n_inputs, previous.n_classes, previous.rank_depth)
         if not classes or per == 0:
-            return empty
-        parts = []
-        if self.config.self_replay_own_views and self.own_views is not None:
-            mine = self.own_view_replay(previous, classes, seed=seed)
-            parts.append(mine)
-            classes = [c for c in classes if c not in set(mine.cls.tolist())]
-        if classes:
-            parts.append(self._question_replay(previous, classes, seed=seed))
-        parts = [p for p in parts if len(p)]
-        return SampleSet.concat(parts) if parts else empty
-
-    def amalgamate(self, previous: MLPLocalizer, bought: SampleSet, keep: Sequence[int]) -> SampleSet:
-        """Bought ``probs`` answers merged with what the previous student knows of them.
-
-        The teacher knows nothing of the places in ``keep`` (the student's, not covered
-        by the teacher), so its answer puts no mass on them even for a question that looks
-        like one. With ``p_T`` the teacher's answer and ``p_S`` the previous student's
-        restricted to ``keep`` (renormalised), each weighted by its expert's confidence
-        ``w = max p``: ``p = (w_T·p_T + w_S·p_S) / (w_T + w_S)``; the pseudo label stays the
-        teacher's. Local and free; the bought samples themselves are unchanged.
-        """
-        pt = np.asarray(bought.y, np.float64)
-        ps = np.asarray(previous.answer(bought.x, "probs"), np.float64)
-        mask = np.zeros(ps.shape[1], bool)
-        mask[np.asarray(list(keep), np.int64)] = True
-        ps = np.where(mask[None, :], ps, 0.0)
-        mass = ps.sum(axis=1, keepdims=True)
-        ps = np.where(mass > 0, ps / np.where(mass > 0, mass, 1.0), 0.0)
-        w_s = (mass[:, 0] * ps.max(axis=1))[:, None]      # sure of one of its own places
-        w_t = pt.max(axis=1, keepdims=True)
-        y = (w_t * pt + w_s * ps) / (w_t + w_s)
-        return SampleSet(bought.x, y.astype(np.float32), bought.cls, bought.source, "probs",
-                         bought.n_classes)
-
-    def own_view_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
-        """The previous student's answers on up to ``self_replay_per_class`` own views of each
-        of ``classes`` that the student has views of (labels: the views' own places)."""
-        assert self.own_views is not None
-        x, c = self.own_views
-        rng = np.random.default_rng(seed)
-        rows = [rng.permutation(np.flatnonzero(c == k))[:self.config.self_replay_per_class]
-                for k in classes]
-        idx = np.sort(np.concatenate(rows)) if rows else np.zeros(0, np.int64)
-        if idx.size == 0:
             return SampleSet.empty("probs", previous.n_inputs, previous.n_classes, previous.rank_depth)
-        y = np.asarray(previous.answer(x[idx], "probs"), np.float32)
-        return SampleSet(x[idx], y, c[idx], np.ones(idx.size, np.uint8), "probs", previous.n_classes)
-
-    def _question_replay(self, previous: MLPLocalizer, classes: Sequence[int], *, seed: int) -> SampleSet:
-        per = self.config.self_replay_per_class
         q = self.config.self_replay_question_factor * per * len(classes)
         caps = Budget(max_questions=q, max_per_class=per, max_total=per * previous.n_classes,
                       kind="probs", wall_time_s=600.0, think_time_s=600.0)
@@ -609,34 +547,10 @@ class ContinualLearner:
         """Class-balanced oversampling (:func:`owdl_mesh.learning.kd.balance`)."""
         return balance(data, np.random.default_rng(seed))
 
-    def anchor(self, previous: MLPLocalizer, classes: Sequence[int]) -> Anchor | None:
-        """The student's own views of its own places among ``classes`` (up to
-        ``self_replay_per_class`` each) with ``previous``'s logits on them, as the
-        :class:`~owdl_mesh.learning.kd.Anchor` of ``config.own_view_anchor`` (None: off,
-        or no such views)."""
-        if self.config.own_view_anchor == "none" or self.own_views is None:
-            return None
-        x, c = self.own_views
-        mine = [k for k in classes if k in set(self.own_classes)]
-        per = self.config.self_replay_per_class
-        rows = [np.flatnonzero(c == k)[:per] for k in mine]
-        idx = np.concatenate(rows) if rows else np.zeros(0, np.int64)
-        if idx.size == 0:
-            return None
-        return Anchor(x[idx], c[idx], np.asarray(previous.logits(x[idx]), np.float32),
-                      self.config.own_view_anchor, self.config.own_view_anchor_weight)
-
-    def distil(self, data: PseudoDataset, *, seed: int,
-               anchor: Anchor | None = None) -> tuple[MLPLocalizer, list[float]]:
-        """A new student distilled from ``data`` (:func:`owdl_mesh.learning.kd.distil`),
-        the student's own places weighted by ``config.own_class_weight``, held to ``anchor``."""
-        weight = None
-        if self.config.own_class_weight != 1.0:
-            weight = np.ones(self.student.n_classes, np.float32)
-            weight[np.asarray(self.own_classes, np.int64)] = self.config.own_class_weight
+    def distil(self, data: PseudoDataset, *, seed: int) -> tuple[MLPLocalizer, list[float]]:
+        """A new student distilled from ``data`` (:func:`owdl_mesh.learning.kd.distil`)."""
         new, losses = distil(data, self.config, n_inputs=self.student.n_inputs,
-                             n_classes=self.student.n_classes, seed=seed, class_weight=weight,
-                             anchor=anchor)
+                             n_classes=self.student.n_classes, seed=seed)
         new.meta = dataclasses.replace(new.meta, session=self.student.meta.session,
                                        lineage=self.student.meta.lineage + new.meta.lineage,
                                        feature_space=self.student.meta.feature_space)

@@ -66,25 +66,6 @@ def test_balance_oversamples_to_the_largest_class_and_keeps_every_row():
     assert math.isclose(len(out), 15)
 
 
-def test_anchor_loss_golden_values():
-    from owdl_mesh.learning.kd import anchor_loss
-
-    z = torch.tensor([[1.0, 0.0, -1.0]])
-    zp = torch.tensor([[0.0, 0.0, 0.0]])
-    y = torch.tensor([0])
-    # ce: ln(e + 1 + 1/e) − 1
-    assert anchor_loss(z, zp, y, mode="ce", tau=2.0).item() == pytest.approx(0.407606, abs=1e-6)
-    # logits: mean of (1, 0, 1) = 2/3
-    assert anchor_loss(z, zp, y, mode="logits", tau=2.0).item() == pytest.approx(2 / 3, abs=1e-6)
-    # kd: τ²·KL(uniform ‖ softmax(z/2)) = 4·(−ln 3 − mean log q), log q = [.5, 0, −.5] − ln(e^.5 + 1 + e^−.5)
-    lse = math.log(math.exp(0.5) + 1 + math.exp(-0.5))
-    want = 4 * (-math.log(3) + lse)
-    assert anchor_loss(z, zp, y, mode="kd", tau=2.0).item() == pytest.approx(want, abs=1e-5)
-    assert anchor_loss(zp, zp, y, mode="kd", tau=2.0).item() == pytest.approx(0.0, abs=1e-6)
-    with pytest.raises(Exception, match="anchor mode"):
-        anchor_loss(z, zp, y, mode="none", tau=2.0)
-
-
 def test_kd_loss_row_weights():
     z = torch.tensor([[1.0, 0.0, -1.0], [0.5, 0.5, 0.0]])
     p = torch.zeros(2, 3)
@@ -96,9 +77,9 @@ def test_kd_loss_row_weights():
     assert got == pytest.approx(float((3 * ce[0] + ce[1]) / 2), rel=1e-6)
 
 
-def test_distil_with_an_anchor_and_class_weights_holds_the_anchored_places():
+def test_distil_weighs_each_row_by_the_pseudo_datasets_weight():
     from owdl_mesh.learning.config import LearningConfig
-    from owdl_mesh.learning.kd import Anchor, distil
+    from owdl_mesh.learning.kd import distil
 
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
@@ -114,14 +95,8 @@ def test_distil_with_an_anchor_and_class_weights_holds_the_anchored_places():
 
     plain, _ = distil(data, cfg, n_inputs=8, n_classes=3, seed=0)
     assert share0(plain) < 0.5
-    # class 0 weighted up 5× wins the region
-    weighted, _ = distil(data, cfg, n_inputs=8, n_classes=3, seed=0,
-                         class_weight=np.array([5.0, 1.0, 1.0]))
-    assert share0(weighted) > 0.5
-    # real views of the region, held at place 0 (their true place), win it too
-    av = (0.5 + 0.05 * rng.random((20, 8))).astype(np.float32)
-    target = np.tile(np.array([[5.0, -5.0, -5.0]], np.float32), (20, 1))
-    for mode in ("ce", "kd", "logits"):
-        held, _ = distil(data, cfg, n_inputs=8, n_classes=3, seed=0,
-                         anchor=Anchor(av, np.zeros(20, np.int64), target, mode, 3.0, batch=16))
-        assert share0(held) > 0.5, mode
+    # the rows labelled 1 weighted down to a fifth: class 0 wins the region
+    weighted = PseudoDataset(data.x, data.cls, data.soft, data.has_soft, data.origin,
+                             np.where(cls == 1, 0.2, 1.0).astype(np.float32))
+    held, _ = distil(weighted, cfg, n_inputs=8, n_classes=3, seed=0)
+    assert share0(held) > 0.5

@@ -207,81 +207,22 @@ def test_view_prior_travels_only_to_questioners_that_declare_it():
     assert spy3.sent[0]["prior"] == ""
 
 
-def test_own_view_replay_remembers_own_places_through_their_views():
-    student, teachers, test = _world()
+def test_own_views_must_fit_the_student():
+    student, _, _ = _world()
     x0, c0 = _own_views()
-    cfg = CFG.replace(self_replay_own_views=True, self_replay_questioner="lookalike")
-    learner = ContinualLearner(student, "lookalike", Budget(max_questions=600, max_per_class=2, max_total=500),
-                               cfg, own_views=(x0, c0))
-    s = learner.self_replay(student, [0, 1, 2, 3], seed=1)
-    # every own class comes from its own views (20 per class, all of them), answered by the student
-    assert sorted(s.per_class_counts().items()) == [(0, 20), (1, 20), (2, 20), (3, 20)]
-    assert {tuple(r) for r in s.x.round(5).tolist()} <= {tuple(r) for r in x0.round(5).tolist()}
-    np.testing.assert_allclose(s.y, student.answer(s.x, "probs"), rtol=1e-5)
-    # without the option the same classes are replayed through questions
-    plain = ContinualLearner(student, "lookalike", Budget(max_questions=600, max_per_class=2, max_total=500),
-                             CFG.replace(self_replay_questioner="lookalike"), own_views=(x0, c0))
-    q = plain.self_replay(student, [0, 1, 2, 3], seed=1)
-    assert not ({tuple(r) for r in q.x.round(5).tolist()} & {tuple(r) for r in x0.round(5).tolist()})
     with pytest.raises(Exception, match="own_views"):
         ContinualLearner(student, "rr", Budget(), CFG, own_views=(x0[:, :50], c0))
 
 
-def test_amalgamate_gives_own_places_back_the_mass_the_teacher_cannot_know():
-    from owdl_mesh.transfer.samples import SampleSet
+@pytest.mark.parametrize("name", ["amalgamate", "avoid_own_classes", "own_view_anchor",
+                                  "own_view_anchor_weight", "own_class_weight",
+                                  "self_replay_own_views"])
+def test_a_retired_learning_setting_is_refused_with_where_its_numbers_are(tmp_path, name):
+    from owdl_mesh.experiment.config import ExperimentConfig
 
-    x0, c0 = _own_views()
-    student = MLPLocalizer(hidden=64, seed=0)
-    student.train_supervised(x0, c0, SupervisedConfig(epochs=150, batch_size=16, lr=3e-3), session="s0")
-    learner = ContinualLearner(student, "lookalike", Budget(), CFG.replace(amalgamate=True))
-    # the teacher answers a view of the student's place 0 as its own place 5, fully sure
-    y = np.zeros((4, 100), np.float32)
-    y[:, 5] = 1.0
-    bought = SampleSet(x0[:4], y, np.full(4, 5), np.zeros(4, np.uint8), "probs", 100)
-    out = learner.amalgamate(student, bought, [0, 1, 2, 3])
-    np.testing.assert_allclose(out.y.sum(axis=1), 1.0, rtol=1e-5)
-    assert (out.y[:, 0] > 0.2).all() and (out.y[:, 5] >= 0.4).all()
-    assert (out.cls == 5).all() and (out.x == bought.x).all()
-    # places outside `keep` get nothing from the student
-    assert out.y[:, 6:].sum() < 1e-6
-
-
-def test_avoid_own_classes_sends_the_students_places_to_teacher_and_self_replay():
-    student, teachers, test = _world()
-    x0, c0 = _own_views()
-    budget = Budget(max_questions=600, max_per_class=2, max_total=500)
-    spy = _Spy(teachers[0])
-    learner = ContinualLearner(student, "lookalike", budget, CFG.replace(avoid_own_classes=True),
-                               own_views=(x0, c0))
-    assert learner.own_classes == (0, 1, 2, 3)
-    learner.run([spy])
-    assert spy.sent[0]["avoid"] == "0,1,2,3"
-    assert learner.params_for(learner.self_replay_program)["avoid"] == "0,1,2,3"
-    # off by default, and never sent to a questioner that does not declare it
-    spy2 = _Spy(teachers[0])
-    ContinualLearner(student, "lookalike", budget, CFG, own_views=(x0, c0)).run([spy2])
-    assert "avoid" not in spy2.sent[0]
-    spy3 = _Spy(teachers[0])
-    ContinualLearner(student, "entropy", budget, CFG.replace(avoid_own_classes=True)).run([spy3])
-    assert "avoid" not in spy3.sent[0]
-
-
-def test_own_view_anchor_holds_the_new_student_to_its_own_views_of_kept_places():
-    student, teachers, test = _world()
-    x0, c0 = _own_views()
-    budget = Budget(max_questions=600, max_per_class=2, max_total=500)
-    off = ContinualLearner(student, "lookalike", budget, CFG, own_views=(x0, c0))
-    assert off.anchor(student, [0, 1, 2, 3]) is None
-    learner = ContinualLearner(student, "lookalike", budget,
-                               CFG.replace(own_view_anchor="kd", own_view_anchor_weight=0.5),
-                               own_views=(x0, c0))
-    a = learner.anchor(student, [1, 3, 5])  # 5 is not the student's own place
-    assert a is not None and a.mode == "kd" and a.weight == 0.5
-    assert sorted(set(a.cls.tolist())) == [1, 3] and len(a) == 40
-    np.testing.assert_allclose(a.target, student.logits(a.x), rtol=1e-5)
-    reports = learner.run(teachers)
-    assert [r.ok for r in reports] == [True, True]
-    with pytest.raises(ConfigError, match="own_view_anchor"):
-        LearningConfig(own_view_anchor="l1")
-    with pytest.raises(ConfigError, match="own_class_weight"):
-        LearningConfig(own_class_weight=0.0)
+    with pytest.raises(ConfigError, match=f"{name}: an ablation lever.*docs/results.md"):
+        LearningConfig.from_dict({"tau": 2.0, name: True})
+    path = tmp_path / "old.toml"
+    path.write_text(f"[experiment]\nt_values = [1]\n[experiment.learning]\n{name} = true\n")
+    with pytest.raises(ConfigError, match=f"{name}: an ablation lever"):
+        ExperimentConfig.from_toml(path)
