@@ -40,8 +40,13 @@ Tree (code in brackets)::
     │   ├── PeerUnavailable           [mesh.unavailable]  no reply / dead peer / empty reply list
     │   ├── MeshTimeout               [mesh.timeout]      no end marker before the deadline
     │   ├── Busy                      [mesh.busy]         the teacher's work pool is full
+    │   ├── DuplicateRobot            [mesh.duplicate]    two peers answered as one robot id
+    │   ├── Cancelled                 [mesh.cancelled]    the requester left; its transfer was stopped
     │   ├── AccessDenied              [mesh.denied]       requester not allowed
     │   └── RemoteError               [remote]            an error reply; ``code`` is the remote code
+    ├── ReceiptError                  [receipt]           a delivery receipt the teacher cannot record
+    │   ├── ReceiptUnknown            [receipt.unknown]   no served transfer of that id waits for one
+    │   └── ReceiptMismatch           [receipt.mismatch]  its sha256 is not the reply's
     ├── LedgerError                   [ledger]
     │   ├── LedgerTampered            [ledger.tampered]   hash chain does not verify
     │   └── LedgerCorrupt             [ledger.corrupt]    SQLite's integrity check fails (an index)
@@ -65,7 +70,8 @@ __all__ = [
     "SelectionError", "QuestionerCrashed",
     "SandboxError", "SandboxUnavailable", "SandboxViolation", "SandboxTimeout",
     "SandboxMemory", "SandboxProtocolError",
-    "MeshError", "PeerUnavailable", "MeshTimeout", "Busy", "AccessDenied", "RemoteError",
+    "MeshError", "PeerUnavailable", "MeshTimeout", "Busy", "DuplicateRobot", "Cancelled",
+    "AccessDenied", "RemoteError", "ReceiptError", "ReceiptUnknown", "ReceiptMismatch",
     "LedgerError", "LedgerTampered", "LedgerCorrupt", "InboxError", "LearningError",
     "TrustError", "FeatureSpaceMismatch", "TeacherRefused",
     "error_for_code",
@@ -249,7 +255,7 @@ class RemoteError(MeshError):
 
 
 class ReceiptError(OwdlError):
-    """A delivery receipt the teacher cannot record (docs/protocol.md §4.5)."""
+    """A delivery receipt the teacher cannot record (docs/protocol.md §4.6)."""
 
     code = "receipt"
 

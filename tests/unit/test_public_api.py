@@ -141,7 +141,8 @@ def test_moved_names_keep_their_old_import_paths():
 
 
 #: Modules whose names are a contract of their own: qkit for questioner authors (it runs
-#: inside the sandbox too), spec for anyone speaking the wire.
+#: inside the sandbox too), spec for anyone speaking the wire, errors for anyone catching
+#: what the package raises (the codes travel too: tests/unit/test_error_codes.py).
 PINNED_MODULES: dict[str, list[str]] = {
     "owdl_mesh.qkit": [
         "DEFAULT_RANK_PRIOR", "Teacher", "ask_in_batches", "balanced_take", "best_per_class",
@@ -151,7 +152,20 @@ PINNED_MODULES: dict[str, list[str]] = {
     ],
     "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES", "MAX_QUESTION_ABS",
                        "MAX_SOURCE_BYTES",
-                       "OPS", "PROTO", "PROTOCOL_VERSION", "is_id"],
+                       "OPS", "PROTO", "PROTOCOL_VERSION", "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K",
+                       "is_id"],
+    "owdl_mesh.errors": [
+        "AccessDenied", "BudgetError", "BudgetExceeded", "BudgetRefused", "Busy", "Cancelled",
+        "ConfigError", "DataError", "DecodeError", "DuplicateRobot", "FeatureSpaceMismatch",
+        "ImageError", "InboxError", "KindUnavailable", "LabelMapError", "LearningError",
+        "LedgerCorrupt", "LedgerError", "LedgerTampered", "MeshError", "MeshTimeout",
+        "ModelError", "NCLTError", "OversizeError", "OwdlError", "PeerUnavailable",
+        "QuestionerCheckError", "QuestionerCrashed", "QuestionerError", "QuestionerLoadError",
+        "ReceiptError", "ReceiptMismatch", "ReceiptUnknown", "RemoteError", "SandboxError",
+        "SandboxMemory", "SandboxProtocolError", "SandboxTimeout", "SandboxUnavailable",
+        "SandboxViolation", "SegmenterError", "SelectionError", "TeacherRefused", "TrustError",
+        "VersionError", "WireError", "WorldError", "error_for_code",
+    ],
 }
 
 
