@@ -26,8 +26,8 @@ import numpy as np
 from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, LedgerError, OwdlError, TeacherRefused
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
+from owdl_mesh.learning.kept import keep_stage
 from owdl_mesh.learning.prior import ViewPrior
-from owdl_mesh.learning.rejudge import keep_stage
 from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
 from owdl_mesh.ledger import Ledger, LedgerEntry
 from owdl_mesh.localizers.mlp import MLPLocalizer
@@ -290,7 +290,7 @@ class ContinualLearner:
         verdict = self.judge(teacher, result)
         self._emit("judge", stage, teacher=teacher.robot_id, **verdict.to_dict())
         self._record_verdict(result, verdict)
-        if self.checkpoint_dir is not None:  # kept for re-judging (owdl_mesh.learning.rejudge)
+        if self.checkpoint_dir is not None:  # kept for re-judging (owdl_mesh.learning.kept)
             try:
                 keep_stage(self.checkpoint_dir, stage, teacher.card(), result, verdict.verdict)
             except OSError as exc:  # the stage still counts; only its re-judging is lost

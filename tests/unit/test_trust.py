@@ -256,7 +256,8 @@ def test_a_teacher_of_another_feature_space_is_refused_before_any_question(tmp_p
 # -- re-judging ----------------------------------------------------------------------------
 def test_rejudging_undoes_a_teacher_and_relearns_later_stages_without_buying(tmp_path):
     from owdl_mesh.errors import LearningError
-    from owdl_mesh.learning.rejudge import kept_stages, rejudge
+    from owdl_mesh.learning.kept import kept_stages
+    from owdl_mesh.learning.rejudge import rejudge
 
     rng = np.random.default_rng(5)
     student, own = _model(range(0, 6), 0, rng)
