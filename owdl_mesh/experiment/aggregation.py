@@ -1,6 +1,6 @@
 """Aggregation of an experiment's rows: mean ± std over students, references, forgetting.
 
-Every function takes an :class:`~owdl_mesh.experiment.results.ExperimentResults` and
+Every function takes an :class:`~owdl_mesh.experiment.record.RunRecord` and
 returns plain data; :mod:`.report` and :mod:`.plots` draw on them. Means and standard
 deviations are over students, population std (ddof = 0); ``None``/NaN values are left out.
 
@@ -22,12 +22,11 @@ Holds
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
-    from owdl_mesh.experiment.results import ExperimentResults
+from owdl_mesh.experiment.record import RunRecord
 
 __all__ = ["mean_std", "main_rows", "class_groups", "summary", "final_stage", "reference", "routes",
            "forgetting_t", "drops", "forgetting", "group_drift"]
@@ -44,7 +43,7 @@ def mean_std(values: list[float | None]) -> tuple[float | None, float | None, in
     return float(np.mean(v)), float(np.std(v)), len(v)
 
 
-def main_rows(res: ExperimentResults) -> list[dict[str, Any]]:
+def main_rows(res: RunRecord) -> list[dict[str, Any]]:
     """The rows the main tables are made of: with ``liar`` set, those of its ``honest``
     mode when it ran, else of its first mode (the trust table shows every mode)."""
     modes = [m.strip() for m in str(res.config.get("liar") or "").partition("@")[0].split(",")
@@ -55,12 +54,12 @@ def main_rows(res: ExperimentResults) -> list[dict[str, Any]]:
     return [r for r in res.rows if r.get("liar", mode) == mode]
 
 
-def class_groups(res: ExperimentResults) -> list[str]:
+def class_groups(res: RunRecord) -> list[str]:
     """``["acc_s0", …, "acc_s<stages>"]``: accuracy on the classes first brought at stage g."""
     return [f"acc_s{g}" for g in range(res.stages + 1)]
 
 
-def summary(res: ExperimentResults) -> list[dict[str, Any]]:
+def summary(res: RunRecord) -> list[dict[str, Any]]:
     """Mean/std over students per (scheme, T, stage), in config order."""
     out = []
     for scheme in res.config["schemes"]:
@@ -84,12 +83,12 @@ def summary(res: ExperimentResults) -> list[dict[str, Any]]:
     return out
 
 
-def final_stage(res: ExperimentResults) -> dict[tuple[str, int], dict[str, Any]]:
+def final_stage(res: RunRecord) -> dict[tuple[str, int], dict[str, Any]]:
     """The :func:`summary` rows of the final stage, keyed by ``(scheme, T)``."""
     return {(r["scheme"], r["T"]): r for r in summary(res) if r["stage"] == res.stages}
 
 
-def reference(res: ExperimentResults, which: str) -> dict[str, Any]:
+def reference(res: RunRecord, which: str) -> dict[str, Any]:
     """Mean/std over students of the stage-0 ``floor`` or the supervised ``upper`` bound."""
     sel = [p[which] for p in res.prepared if which in p]
     m, s, n = mean_std([r["top1"] for r in sel])
@@ -99,7 +98,7 @@ def reference(res: ExperimentResults, which: str) -> dict[str, Any]:
     return out
 
 
-def routes(res: ExperimentResults) -> dict[str, dict[str, Any]] | None:
+def routes(res: RunRecord) -> dict[str, dict[str, Any]] | None:
     """Stage-0 top-1 of both initial-model routes (when ``compare_routes`` was set)."""
     sel = [p["routes"] for p in res.prepared if "routes" in p]
     if not sel:
@@ -107,14 +106,14 @@ def routes(res: ExperimentResults) -> dict[str, dict[str, Any]] | None:
     return {k: dict(zip(("top1_mean", "top1_std", "n"), mean_std([r[k] for r in sel]))) for k in sel[0]}
 
 
-def forgetting_t(res: ExperimentResults) -> int:
+def forgetting_t(res: RunRecord) -> int:
     """The T of the sweep nearest the config's ``forgetting_t`` (default 10; ties: the smaller)."""
     ts: list[int] = res.config["t_values"]
     want = int(res.config.get("forgetting_t", 10))
     return min(ts, key=lambda t: (abs(t - want), t))
 
 
-def drops(res: ExperimentResults, scheme: str, t: int) -> list[tuple[int, float]]:
+def drops(res: RunRecord, scheme: str, t: int) -> list[tuple[int, float]]:
     """``(g, acc_g right after stage g − acc_g at the final stage)`` per student and group
     g < stages; group 0 (the student's own) is measured from the stage-0 floor."""
     last = res.stages
@@ -132,7 +131,7 @@ def drops(res: ExperimentResults, scheme: str, t: int) -> list[tuple[int, float]
     return out
 
 
-def forgetting(res: ExperimentResults, scheme: str, t: int) -> float | None:
+def forgetting(res: RunRecord, scheme: str, t: int) -> float | None:
     """Mean over groups g < stages of acc_g(stage g) − acc_g(final stage), over students.
 
     Group g holds the classes first brought at stage g; group 0 (the student's own) is
@@ -143,7 +142,7 @@ def forgetting(res: ExperimentResults, scheme: str, t: int) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def group_drift(res: ExperimentResults, scheme: str, t: int) -> dict[int, float] | None:
+def group_drift(res: RunRecord, scheme: str, t: int) -> dict[int, float] | None:
     """Per class group g < stages: acc_g right after stage g − acc_g at the final stage
     (mean over students; group 0 from the stage-0 floor), in accuracy units."""
     out: dict[int, list[float]] = {}

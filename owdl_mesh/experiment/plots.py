@@ -1,7 +1,7 @@
 """The experiment's figures (matplotlib, Agg backend; imported only when plotting).
 
 :func:`plot` draws three PNGs from an
-:class:`~owdl_mesh.experiment.results.ExperimentResults`, all on the final stage's
+:class:`~owdl_mesh.experiment.record.RunRecord`, all on the final stage's
 numbers from :mod:`.aggregation` (mean ± std over students):
 
 ``top1_vs_T.png``
@@ -17,19 +17,17 @@ numbers from :mod:`.aggregation` (mean ± std over students):
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from owdl_mesh.experiment.aggregation import class_groups, forgetting_t, reference, summary
-
-if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
-    from owdl_mesh.experiment.results import ExperimentResults
+from owdl_mesh.experiment.record import RunRecord
 
 __all__ = ["plot", "forgetting_figure", "top1_vs_bytes_figure"]
 
 
-def plot(res: ExperimentResults, out_dir: str | Path) -> list[Path]:
+def plot(res: RunRecord, out_dir: str | Path) -> list[Path]:
     """Draw ``top1_vs_T.png``, ``forgetting.png`` and ``top1_vs_bytes.png`` into ``out_dir``."""
     import matplotlib
 
@@ -43,7 +41,7 @@ def plot(res: ExperimentResults, out_dir: str | Path) -> list[Path]:
             _top1_vs_bytes(res, summ, out / "top1_vs_bytes.png")]
 
 
-def _top1_vs_t(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+def _top1_vs_t(res: RunRecord, summ: list[dict[str, Any]], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     last = res.stages
@@ -68,12 +66,12 @@ def _top1_vs_t(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -
     return _finish(fig, ax, path)
 
 
-def _forgetting(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+def _forgetting(res: RunRecord, summ: list[dict[str, Any]], path: Path) -> Path:
     fig, ax = forgetting_figure(res, summ)
     return _finish(fig, ax, path, grid_axis="y", legend=False)
 
 
-def forgetting_figure(res: ExperimentResults, summ: list[dict[str, Any]]) -> tuple[Any, Any]:
+def forgetting_figure(res: RunRecord, summ: list[dict[str, Any]]) -> tuple[Any, Any]:
     """``forgetting.png``'s figure and axes, not yet saved.
 
     Every bar carries its value above it, so a class group a scheme forgot entirely (0 %)
@@ -110,12 +108,12 @@ def forgetting_figure(res: ExperimentResults, summ: list[dict[str, Any]]) -> tup
     return fig, ax
 
 
-def _top1_vs_bytes(res: ExperimentResults, summ: list[dict[str, Any]], path: Path) -> Path:
+def _top1_vs_bytes(res: RunRecord, summ: list[dict[str, Any]], path: Path) -> Path:
     fig, ax = top1_vs_bytes_figure(res, summ)
     return _finish(fig, ax, path)
 
 
-def top1_vs_bytes_figure(res: ExperimentResults, summ: list[dict[str, Any]]) -> tuple[Any, Any]:
+def top1_vs_bytes_figure(res: RunRecord, summ: list[dict[str, Any]]) -> tuple[Any, Any]:
     """``top1_vs_bytes.png``'s figure and axes, not yet saved: top-1 mean ± std over the
     students (error bars) against the mean reply bytes, each point labelled with its T."""
     import matplotlib.pyplot as plt

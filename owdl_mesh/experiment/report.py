@@ -1,6 +1,6 @@
 """The experiment's text report: the printed tables, the paper's claims, the quality targets.
 
-Every function takes an :class:`~owdl_mesh.experiment.results.ExperimentResults` and reads
+Every function takes an :class:`~owdl_mesh.experiment.record.RunRecord` and reads
 its numbers through :mod:`.aggregation`. Percentages are top-1 accuracy × 100, shown as
 ``mean ± std`` over students.
 
@@ -19,7 +19,7 @@ Holds
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -34,15 +34,13 @@ from owdl_mesh.experiment.aggregation import (
     routes,
     summary,
 )
-
-if TYPE_CHECKING:  # the results hand themselves in; only their type is needed here
-    from owdl_mesh.experiment.results import ExperimentResults
+from owdl_mesh.experiment.record import RunRecord
 
 __all__ = ["TARGET_SCHEMES", "fmt_pct", "table", "forgetting_table", "trust_table", "claims",
            "claims_text", "smoke_run", "targets", "targets_text"]
 
 #: Data-free schemes the quality targets are judged for (issue 9), when run.
-TARGET_SCHEMES = ("lookalike",)
+TARGET_SCHEMES: tuple[str, ...] = ("lookalike",)
 #: The schemes of the paper's ordering claim, best first.
 _ORDER = ("replay", "mixup", "entropy", "rr")
 
@@ -53,7 +51,7 @@ def fmt_pct(m: float | None, s: float | None) -> str:
 
 
 # -- tables ---------------------------------------------------------------------------------
-def table(res: ExperimentResults) -> str:
+def table(res: RunRecord) -> str:
     """The printed table: top-1 (%) mean ± std over students per scheme × T × stage."""
     stages = range(1, res.stages + 1)
     head = ["scheme", "T"] + [f"stage {i} top-1 %" for i in stages] + ["bytes/transfer", "failed"]
@@ -100,7 +98,7 @@ def table(res: ExperimentResults) -> str:
     return "\n".join(out)
 
 
-def smoke_run(res: ExperimentResults) -> str | None:
+def smoke_run(res: RunRecord) -> str | None:
     """How this run is smaller than the full ``owdl experiment`` the claims are judged on
     (another world, fewer students: ``--quick`` is both), or ``None`` when it is not."""
     from owdl_mesh.experiment.config import ExperimentConfig
@@ -116,7 +114,7 @@ def smoke_run(res: ExperimentResults) -> str | None:
     return f"a smoke run ({', '.join(why)})" if why else None
 
 
-def _references_text(res: ExperimentResults) -> list[str]:
+def _references_text(res: RunRecord) -> list[str]:
     """The lines under the table: the floor, the upper bound and the routes (when run)."""
     fl, ub = reference(res, "floor"), reference(res, "upper")
     out = [f"stage-0 floor (student's own data): {fmt_pct(fl['top1_mean'], fl['top1_std'])} % "
@@ -130,7 +128,7 @@ def _references_text(res: ExperimentResults) -> list[str]:
     return out
 
 
-def forgetting_table(res: ExperimentResults) -> str:
+def forgetting_table(res: RunRecord) -> str:
     """Stage-final top-1 (%) per scheme on the classes first learned at each stage g."""
     t = forgetting_t(res)
     summ = {(r["scheme"], r["T"], r["stage"]): r for r in summary(res)}
@@ -145,7 +143,7 @@ def forgetting_table(res: ExperimentResults) -> str:
     return "\n".join(lines)
 
 
-def trust_table(res: ExperimentResults) -> str:
+def trust_table(res: RunRecord) -> str:
     """The students' trust verdicts per scheme × T (and liar mode): with ``liar`` set, the
     final top-1 (%) on the honest robots' classes (the student's and the other teachers')
     and overall, and the verdicts at the liar's stage; else the verdicts of every stage."""
@@ -179,7 +177,7 @@ def trust_table(res: ExperimentResults) -> str:
 
 
 # -- the paper's claims ---------------------------------------------------------------------
-def claims(res: ExperimentResults) -> list[dict[str, Any]]:
+def claims(res: RunRecord) -> list[dict[str, Any]]:
     """The paper's claims, each judged on this run by a rule fixed before looking (see docs/results.md).
 
     All on the final stage's top-1 (mean over students). Returns ``[{claim, rule, holds,
@@ -227,7 +225,7 @@ def _claims_entropy_vs_rr(top1: dict[tuple[str, int], float], ts: list[int]) -> 
                          "gap large T (points)": round(100 * large, 1)}}]
 
 
-def _claim_random_fails(res: ExperimentResults, top1: dict[tuple[str, int], float],
+def _claim_random_fails(res: RunRecord, top1: dict[tuple[str, int], float],
                         ts: list[int]) -> dict[str, Any]:
     """random's best final top-1 over T is within 2 points of the stage-0 floor."""
     floor = reference(res, "floor")["top1_mean"]
@@ -238,7 +236,7 @@ def _claim_random_fails(res: ExperimentResults, top1: dict[tuple[str, int], floa
             "numbers": {"random best": round(100 * best, 1), "floor": round(100 * floor, 1)}}
 
 
-def _claims_forgetting(res: ExperimentResults, have: set[str]) -> list[dict[str, Any]]:
+def _claims_forgetting(res: RunRecord, have: set[str]) -> list[dict[str, Any]]:
     """replay barely forgets; mixup forgets least of the non-replay schemes that were run."""
     last = res.stages
     t = forgetting_t(res)
@@ -263,7 +261,7 @@ def _claims_forgetting(res: ExperimentResults, have: set[str]) -> list[dict[str,
     return out
 
 
-def claims_text(res: ExperimentResults) -> str:
+def claims_text(res: RunRecord) -> str:
     """One line per claim: holds / does not hold / n/a, its numbers and its rule."""
     lines = []
     for c in claims(res):
@@ -274,7 +272,7 @@ def claims_text(res: ExperimentResults) -> str:
 
 
 # -- the quality targets --------------------------------------------------------------------
-def targets(res: ExperimentResults) -> list[dict[str, Any]]:
+def targets(res: RunRecord) -> list[dict[str, Any]]:
     """The quality targets of a data-free scheme (issue 9), by rules fixed before the final run.
 
     On the final stage's top-1, mean over students: (1) ≥ 0.75 × the upper bound at
@@ -314,7 +312,7 @@ def targets(res: ExperimentResults) -> list[dict[str, Any]]:
     return out
 
 
-def targets_text(res: ExperimentResults) -> str:
+def targets_text(res: RunRecord) -> str:
     """One line per target: met / missed and its numbers."""
     lines = []
     for c in targets(res):
