@@ -1,4 +1,4 @@
-"""The questioner sandbox (DESIGN.md §7): run a stranger's questioner against your model.
+"""The questioner sandbox (docs/design.md §7): run a stranger's questioner against your model.
 
 Public API::
 
@@ -10,7 +10,9 @@ Public API::
     LAYERS                                                       every layer name
 
 Modules: :mod:`.runner` (the host's conversation with a child), :mod:`.process` (one
-child process, host side), :mod:`.pool` (children started ahead of time), :mod:`.reaper`
+child process, host side), with :mod:`.pipes` (its frames and event loop),
+:mod:`.watchdog` (its think time) and :mod:`.kernel_view` (what the kernel confirms of
+it), :mod:`.pool` (children started ahead of time), :mod:`.reaper`
 (reaping killed children off the transfer's path), :mod:`.config` (the sandbox's limits),
 :mod:`.child` (the program the child runs), :mod:`.lockdown` and :mod:`.seccomp` (what the
 child installs on itself), :mod:`.trap` (the SIGSYS report that names a forbidden call) and

@@ -6,28 +6,24 @@ Zenoh session must not fork), an empty environment but for thread counts
 (:data:`CHILD_ENV`), ``close_fds``, its own session, and three pipes: requests (its fd 0),
 frames (its fd 1), stderr (its fd 2).
 
-Every wait is one ``epoll`` over the child's frame pipe, its stderr pipe and its
-**pidfd** (readable when it dies), bounded by the wall deadline and by the questioner's
-think-time watchdog, so a child that blocks, sleeps, spins or dies is noticed without
-polling. Frame lengths are checked against the cap before the payload buffer exists.
-stderr is kept as a bounded tail.
-
-Also here: :func:`child_paths` (the ``sys.path`` the child is given) and
-:class:`ChildDied` (the host saw the child die while waiting on it). Killed children that
-need not be waited for go to :data:`owdl_mesh.sandbox.reaper.REAPER`; the pool that starts
-children ahead of time is :mod:`owdl_mesh.sandbox.pool`.
+Its parts, one module each: the frames and the event loop over the pipes and the pidfd
+(:mod:`.pipes`, which also defines :class:`~owdl_mesh.sandbox.pipes.ChildDied`), the
+think-time watchdog (:mod:`.watchdog`), what the kernel confirms of the child's report
+(:mod:`.kernel_view`). This module starts the child, checks its ``ready`` frame, lowers its
+limits per transfer and ends it. Also here: :func:`child_paths` (the ``sys.path`` the child
+is given). Killed children that need not be waited for go to
+:data:`owdl_mesh.sandbox.reaper.REAPER`; the pool that starts children ahead of time is
+:mod:`owdl_mesh.sandbox.pool`.
 """
 
 from __future__ import annotations
 
 import errno
-import fcntl
 import json
 import logging
 import math
 import os
 import resource
-import selectors
 import signal
 import subprocess
 import sys
@@ -35,21 +31,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from owdl_mesh import wire
-from owdl_mesh.errors import (
-    DecodeError,
-    OversizeError,
-    SandboxError,
-    SandboxProtocolError,
-    SandboxTimeout,
-    SandboxUnavailable,
-)
-from owdl_mesh.sandbox import frames, seccomp, trap
+from owdl_mesh.errors import SandboxProtocolError, SandboxTimeout, SandboxUnavailable
+from owdl_mesh.sandbox import seccomp, trap
 from owdl_mesh.sandbox.config import SandboxConfig
+from owdl_mesh.sandbox.kernel_view import kernel_view, parent_pid
 from owdl_mesh.sandbox.lockdown import vm_size
+from owdl_mesh.sandbox.pipes import ChildDied, ChildPipes
 from owdl_mesh.sandbox.reaper import REAPER
+from owdl_mesh.sandbox.watchdog import ThinkWatch
 
-__all__ = ["ChildProcess", "ChildDied", "child_paths", "CHILD_ENV", "CHILD_SCRIPT"]
+__all__ = ["ChildProcess", "child_paths", "CHILD_ENV", "CHILD_SCRIPT"]
 
 log = logging.getLogger("owdl_mesh.sandbox")
 
@@ -65,8 +56,6 @@ CHILD_ENV: dict[str, str] = {
     # pre-faults before lockdown serve the questioner's arrays without page faults.
     "GLIBC_TUNABLES": "glibc.malloc.mmap_threshold=67108864:glibc.malloc.trim_threshold=1073741824",
 }
-_F_SETPIPE_SZ = 1031
-_PIPE_BYTES = 1 << 20
 
 
 def child_paths() -> list[str]:
@@ -87,22 +76,6 @@ def child_paths() -> list[str]:
         if p not in out:
             out.append(p)
     return out
-
-
-class ChildDied(SandboxError):
-    """Internal: the child died while the host was waiting on it (mapped by the runner)."""
-
-    def __init__(self, returncode: int, stage: str) -> None:
-        self.returncode = returncode
-        self.stage = stage
-        sig = -returncode if returncode < 0 else 0
-        what = f"signal {signal.Signals(sig).name}" if sig and sig in signal.Signals._value2member_map_ \
-            else f"exit status {returncode}"
-        super().__init__(f"questioner child died ({what}) while {stage}")
-
-    @property
-    def signal(self) -> int:
-        return -self.returncode if self.returncode < 0 else 0
 
 
 class ChildProcess:
@@ -133,36 +106,33 @@ class ChildProcess:
         self.pid = self.proc.pid
         self.pidfd = os.pidfd_open(self.pid)  # the started process (the keeper, with pidns)
         self._qpidfd = -1  # the questioner's own process, once adopted (pidns)
-        assert self.proc.stdin is not None and self.proc.stdout is not None and self.proc.stderr is not None
-        self._in = self.proc.stdin.fileno()  # all three are PIPEs, so never None
-        self._out = self.proc.stdout.fileno()
-        self._err = self.proc.stderr.fileno()
-        for fd in (self._in, self._out, self._err):
-            os.set_blocking(fd, False)
-        for fd in (self._in, self._out):
-            try:  # bigger pipes: a 1024 × 100 float32 ask fits in one write
-                fcntl.fcntl(fd, _F_SETPIPE_SZ, _PIPE_BYTES)
-            except OSError:
-                pass
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(self.pidfd, selectors.EVENT_READ, "pid")
-        self._sel.register(self._err, selectors.EVENT_READ, "err")
-        self._out_registered = False
-        self._stat_fd: int | None = None
-        self.stderr_tail = bytearray()
-        self.stderr_total = 0
+        self.watch = ThinkWatch(self.pid)
+        self.pipes = ChildPipes(self.proc, self.pidfd, self.watch,
+                                frame_cap=config.max_frame_bytes, stderr_bytes=config.stderr_bytes)
         self.layers: tuple[str, ...] = ()
         self.notes: dict[str, str] = {}
         self.ready_s = 0.0
-        self.returncode: int | None = None
         self.killed_by_host = False
         self._state = "live"  # live → (reaping →) closed
-        self.frame_cap = config.max_frame_bytes
-        # think-time watchdog state (see recv)
-        self.think_limit: float | None = None
-        self.think_time_s = 0.0
-        self._cpu_last = 0.0
-        self._cpu_at = 0.0
+
+    @property
+    def returncode(self) -> int | None:
+        """The started process's exit status once it has been reaped (else None)."""
+        return self.proc.returncode
+
+    @property
+    def frame_cap(self) -> int:
+        """The largest frame the host accepts from this child, bytes."""
+        return self.pipes.frame_cap
+
+    @frame_cap.setter
+    def frame_cap(self, value: int) -> None:
+        self.pipes.frame_cap = value
+
+    @property
+    def stderr_total(self) -> int:
+        """Bytes the child wrote to stderr in all (the tail keeps the last ones)."""
+        return self.pipes.stderr_total
 
     # -- start-up ----------------------------------------------------------------------
     def wait_ready(self, allow_unconfined: bool) -> None:
@@ -188,7 +158,7 @@ class ChildProcess:
         claimed = set(layers)
         if "pidns" in claimed:
             self._adopt(msg.get("host_pid"))
-        seen = self._kernel_view()
+        seen = kernel_view(self.pid)
         if "pidns" in claimed and seen.get("pidns") is False:
             raise SandboxUnavailable("the kernel's view of the child's PID namespace contradicts its report")
         if seen.get("seccomp") is not None and seen["seccomp"] != ("seccomp" in claimed):
@@ -222,38 +192,14 @@ class ChildProcess:
             fd = os.pidfd_open(host_pid)
         except OSError as exc:
             raise SandboxUnavailable(f"questioner process {host_pid} is gone: {exc}") from None
-        ppid = None
-        try:
-            with open(f"/proc/{host_pid}/status", "rb") as f:
-                for line in f:
-                    if line.startswith(b"PPid:"):
-                        ppid = int(line.split()[1])
-        except (OSError, ValueError):
-            pass
+        ppid = parent_pid(host_pid)
         if ppid != self.proc.pid:
             os.close(fd)
             raise SandboxUnavailable(f"process {host_pid} is not the questioner child's "
                                      f"(its parent is {ppid}, not {self.proc.pid})")
         self._qpidfd = fd
         self.pid = host_pid
-
-    def _kernel_view(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        try:
-            with open(f"/proc/{self.pid}/status", "rb") as f:
-                text = f.read().decode("ascii", "replace")
-        except OSError:
-            return out
-        for line in text.splitlines():
-            key, _, val = line.partition(":")
-            if key == "Seccomp":
-                out["seccomp"] = val.strip() == "2"
-            elif key == "NoNewPrivs":
-                out["no_new_privs"] = val.strip() == "1"
-            elif key == "NSpid":  # host pid … pid inside: pid 1 of a nested namespace
-                ids = val.split()
-                out["pidns"] = len(ids) > 1 and ids[-1] == "1"
-        return out
+        self.watch.follow(host_pid)
 
     def lower_limits(self, *, memory_mb: int, think_time_s: float) -> dict[str, Any]:
         """Try to lower the address-space and CPU rlimits of a child for one transfer.
@@ -293,178 +239,30 @@ class ChildProcess:
         audit_arch = seccomp.ARCHES.get(seccomp.machine(), (0, {}))[0]
         return trap.read_report(self._trap_fd, audit_arch)
 
-    # -- measurements ------------------------------------------------------------------
+    # -- talking to it (owdl_mesh.sandbox.pipes, owdl_mesh.sandbox.watchdog) ---------------
     def cpu_s(self) -> float:
-        """CPU time the child has used (s), from ``/proc/<pid>/schedstat`` (ns resolution).
-
-        The child is single-threaded (it cannot clone), so its main task is all of it.
-        The model's answer time is spent in the host and never shows up here.
-        """
-        try:
-            if self._stat_fd is None:
-                self._stat_fd = os.open(f"/proc/{self.pid}/schedstat", os.O_RDONLY)
-            return int(os.pread(self._stat_fd, 128, 0).split()[0]) / 1e9
-        except (OSError, ValueError, IndexError):
-            try:
-                with open(f"/proc/{self.pid}/stat", "rb") as f:
-                    fields = f.read().rsplit(b")", 1)[1].split()
-                return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-            except (OSError, ValueError, IndexError):
-                return self._cpu_last  # the process is gone; the pidfd tells the rest
+        """CPU time the questioner has used (s); the model's answer time is spent in the
+        host and never shows up here."""
+        return self.watch.cpu_s()
 
     def start_watch(self, think_time_s: float) -> float:
         """Arm the think-time watchdog from now; returns the CPU baseline (s)."""
-        c0 = self.cpu_s()
-        self._cpu_last, self._cpu_at = c0, time.monotonic()
-        self.think_limit = c0 + think_time_s
-        self.think_time_s = think_time_s
-        return c0
-
-    def _think_timeout(self, now: float) -> float | None:
-        """Seconds until the watchdog could possibly fire (CPU time ≤ wall time)."""
-        if self.think_limit is None:
-            return None
-        bound = self.think_limit - self._cpu_last - (now - self._cpu_at)
-        if bound <= 0:
-            self._cpu_last, self._cpu_at = self.cpu_s(), now
-            if self._cpu_last > self.think_limit:
-                raise SandboxTimeout(
-                    f"questioner used more than think_time_s={self.think_time_s:g} s of CPU "
-                    f"time ({self._cpu_last - self.think_limit + self.think_time_s:.2f} s)")
-            bound = self.think_limit - self._cpu_last
-        return max(bound, 0.0005)
-
-    # -- the event loop ----------------------------------------------------------------
-    def _wait(self, deadline: float, stage: str) -> list[str]:
-        now = time.monotonic()
-        left = deadline - now
-        if left <= 0:
-            raise SandboxTimeout(f"wall time ran out while {stage}")
-        think = self._think_timeout(now)
-        timeout = left if think is None else min(left, think)
-        events = self._sel.select(timeout)
-        tags = [key.data for key, _ in events]
-        if "err" in tags:
-            self._drain_stderr()
-        if "pid" in tags:
-            self._drain_stderr()
-            self.returncode = self.proc.wait()
-            raise ChildDied(self.returncode, stage)
-        return tags
-
-    def _drain_stderr(self) -> None:
-        while True:
-            try:
-                chunk = os.read(self._err, 65536)
-            except BlockingIOError:
-                return
-            except OSError:
-                chunk = b""
-            if not chunk:
-                try:
-                    self._sel.unregister(self._err)
-                except (KeyError, ValueError):
-                    pass
-                return
-            self.stderr_total += len(chunk)
-            self.stderr_tail += chunk
-            if len(self.stderr_tail) > self.config.stderr_bytes:
-                del self.stderr_tail[: len(self.stderr_tail) - self.config.stderr_bytes]
-
-    def _want_out(self, on: bool) -> None:
-        if on and not self._out_registered:
-            self._sel.register(self._out, selectors.EVENT_READ, "out")
-        elif not on and self._out_registered:
-            self._sel.unregister(self._out)
-        self._out_registered = on
-
-    def _read_into(self, buf: memoryview, deadline: float, stage: str) -> None:
-        pos = 0
-        while pos < len(buf):
-            try:
-                n = os.readv(self._out, [buf[pos:]])
-            except BlockingIOError:
-                self._want_out(True)
-                self._wait(deadline, stage)
-                continue
-            if n == 0:  # EOF on the frame pipe: the child is dying; let the pidfd say how
-                self._want_out(False)
-                while True:
-                    self._wait(deadline, stage)
-            pos += n
+        return self.watch.start(think_time_s)
 
     def recv(self, deadline: float, *, stage: str = "waiting for the questioner") -> dict[str, Any]:
-        """The next frame from the child, decoded (a dict with a string ``t``).
-
-        Raises SandboxProtocolError (oversize/garbage), SandboxTimeout (wall/think),
-        ChildDied.
-        """
-        # the clocks are checked per frame too, not only when the host has to wait: a
-        # child that streams frames back to back must not outrun its limits
-        now = time.monotonic()
-        if now > deadline:
-            raise SandboxTimeout(f"wall time ran out while {stage}")
-        self._think_timeout(now)
-        header = bytearray(frames.HEADER.size)
-        self._read_into(memoryview(header), deadline, stage)
-        n = frames.payload_length(header)
-        if n > self.frame_cap:
-            raise SandboxProtocolError(f"child announced a frame of {n} bytes, more than the cap "
-                                       f"of {self.frame_cap} bytes")
-        payload = bytearray(n)
-        self._read_into(memoryview(payload), deadline, stage)
-        try:
-            obj = wire.unpackb(payload, max_bytes=self.frame_cap, what="child frame",
-                               **frames.CHILD_LIMITS)
-        except (DecodeError, OversizeError) as exc:
-            raise SandboxProtocolError(f"garbage frame from the child: {exc}") from None
-        if not isinstance(obj, dict) or not isinstance(obj.get("t"), str):
-            raise SandboxProtocolError("child frame is not a map with a string 't' field")
-        return obj
+        """The next frame from the child (:meth:`ChildPipes.recv`)."""
+        return self.pipes.recv(deadline, stage=stage)
 
     def send(self, obj: dict[str, Any], deadline: float, *, stage: str = "answering") -> None:
-        """Write one frame to the child without ever blocking past the deadline.
-
-        Header and body go out with one ``writev`` (no 400 KB concatenation per answer).
-        """
-        body = wire.packb(obj)
-        bufs = [memoryview(frames.HEADER.pack(len(body))), memoryview(body)]
-        registered = False
-        try:
-            while bufs:
-                try:
-                    n = os.writev(self._in, bufs)
-                except BlockingIOError:
-                    if not registered:
-                        self._sel.register(self._in, selectors.EVENT_WRITE, "in")
-                        registered = True
-                    self._wait(deadline, stage)
-                    continue
-                except BrokenPipeError:
-                    # the child is gone or closed its end; its death (pidfd) says why
-                    bufs = []
-                    self._want_out(False)
-                    while True:
-                        self._wait(deadline, stage)
-                while n and bufs:
-                    if n >= len(bufs[0]):
-                        n -= len(bufs[0])
-                        bufs.pop(0)
-                    else:
-                        bufs[0] = bufs[0][n:]
-                        n = 0
-        finally:
-            if registered:
-                self._sel.unregister(self._in)
+        """One frame to the child, never blocking past ``deadline`` (:meth:`ChildPipes.send`)."""
+        self.pipes.send(obj, deadline, stage=stage)
 
     def stderr_text(self) -> str:
-        return self.stderr_tail.decode("utf-8", "replace")
+        return self.pipes.stderr_text()
 
     def alive(self) -> bool:
         """False once the child has died (checks the pidfd without blocking)."""
-        if self.returncode is not None:
-            return False
-        return not any(key.data == "pid" for key, _ in self._sel.select(0))
+        return self.returncode is None and not self.pipes.dead()
 
     # -- the end -----------------------------------------------------------------------
     def kill(self, *, wait: bool = True) -> int | None:
@@ -481,14 +279,14 @@ class ChildProcess:
             self.send_kill()
             if not wait:
                 try:
-                    self._drain_stderr()
+                    self.pipes.drain_stderr()
                 except (OSError, ValueError):
                     pass
                 self._state = "reaping"
                 REAPER.add(self)
                 return None
-            self.returncode = self.wait_keeper()
-        self._close()
+            self.wait_keeper()
+        self.close_handles()
         return self.returncode
 
     def send_kill(self) -> None:
@@ -520,23 +318,16 @@ class ChildProcess:
                 pass
             return self.proc.wait()
 
-    def _close(self, drain: bool = True) -> None:
-        if drain:  # the reaper does not: the runner may be reading the tail right now
+    def close_handles(self, drain: bool = True) -> None:
+        """Close the pipes and every descriptor of a reaped child; ``drain`` reads the
+        stderr tail first (the reaper does not: the runner may be reading it right now)."""
+        if drain:
             try:
-                self._drain_stderr()
+                self.pipes.drain_stderr()
             except (OSError, ValueError):
                 pass
-        self._sel.close()
-        for f in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
-            if f is None:  # never: all three are PIPEs
-                continue
-            try:
-                f.close()
-            except OSError:
-                pass
-        if self._stat_fd is not None:
-            os.close(self._stat_fd)
-            self._stat_fd = None
+        self.pipes.close()
+        self.watch.close()
         if self.pidfd >= 0:
             os.close(self.pidfd)
             self.pidfd = -1

@@ -10,12 +10,21 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import Protocol
 
-if TYPE_CHECKING:  # the child process hands itself over; the reaper only needs its type
-    from owdl_mesh.sandbox.process import ChildProcess
+__all__ = ["REAPER", "Reapable"]
 
-__all__ = ["REAPER"]
+
+class Reapable(Protocol):
+    """What the reaper needs of a killed child (:class:`~owdl_mesh.sandbox.process.ChildProcess`)."""
+
+    def wait_keeper(self, timeout: float = 10.0) -> int:
+        """Reap the started process; its exit status."""
+        ...
+
+    def close_handles(self, drain: bool = True) -> None:
+        """Close the reaped child's pipes and descriptors."""
+        ...
 
 
 class _Reaper:
@@ -23,11 +32,11 @@ class _Reaper:
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
-        self._queue: list[ChildProcess] = []
+        self._queue: list[Reapable] = []
         self._busy = 0
         self._thread: threading.Thread | None = None
 
-    def add(self, child: ChildProcess) -> None:
+    def add(self, child: Reapable) -> None:
         with self._cond:
             self._queue.append(child)
             self._busy += 1
@@ -44,8 +53,8 @@ class _Reaper:
                     self._cond.wait()
                 child = self._queue.pop(0)
             try:
-                child.returncode = child.wait_keeper()
-                child._close(drain=False)
+                child.wait_keeper()
+                child.close_handles(drain=False)
             finally:
                 with self._cond:
                     self._busy -= 1

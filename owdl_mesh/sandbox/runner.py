@@ -83,8 +83,9 @@ from owdl_mesh.errors import (
 )
 from owdl_mesh.sandbox import seccomp, syscalls
 from owdl_mesh.sandbox.config import SandboxConfig
+from owdl_mesh.sandbox.pipes import ChildDied
 from owdl_mesh.sandbox.pool import SandboxPool
-from owdl_mesh.sandbox.process import CHILD_ENV, ChildDied, ChildProcess, child_paths
+from owdl_mesh.sandbox.process import CHILD_ENV, ChildProcess, child_paths
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram, parse_source
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
