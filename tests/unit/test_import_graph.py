@@ -147,3 +147,9 @@ def test_no_module_of_owdl_mesh_imports_itself_in_a_circle(graph):
         edges.get(importer, set()).discard(imported)
     cycle = find_cycle(edges)
     assert cycle is None, f"import circle ({graph}): " + " → ".join(cycle or ())
+
+
+def test_every_allowed_edge_still_exists():
+    # an entry whose import is gone must leave the allow-list with it
+    edges = import_graph(ANNOTATIONS)
+    assert {(a, b) for a, b in ALLOWED_EDGES if b not in edges.get(a, set())} == set()
