@@ -81,7 +81,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--T", type=int, default=10, dest="T", help="samples per class bought (KT cost)")
     p.add_argument("--questions", type=int, default=10_000, help="T′: questions per transfer")
     p.add_argument("--teachers", type=int, default=3,
-                   help="teacher peers (teacher i trains on session (6i+s) mod 25, DESIGN.md §5)")
+                   help="teacher peers (teacher i trains on session (6i+s) mod 25, docs/design.md §5)")
     p.add_argument("--classes", type=int, default=10, help="classes-in-charge per robot")
     p.add_argument("--student-session", type=int, default=0, help="s, the student's session index")
     p.add_argument("--hidden", type=int, default=1024,

@@ -1,4 +1,4 @@
-"""``owdl experiment``: the paper's recursive teacher-to-student scenario (DESIGN.md §5).
+"""``owdl experiment``: the paper's recursive teacher-to-student scenario (docs/design.md §5).
 
 Prints the table (mean ± std over students), writes ``results.json``, ``results.csv`` and
 the plots under ``--out``; ``--format json`` prints the JSON document instead of the table.

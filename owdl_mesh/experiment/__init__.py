@@ -1,4 +1,4 @@
-"""The paper's experiment (DESIGN.md §5): students, teachers, schemes, a T sweep, results.
+"""The paper's experiment (docs/design.md §5): students, teachers, schemes, a T sweep, results.
 
 ``run_experiment(ExperimentConfig) -> ExperimentResults``; ``owdl experiment`` wraps it.
 """

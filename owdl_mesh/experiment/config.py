@@ -1,4 +1,4 @@
-"""Settings of the paper's experiment (DESIGN.md §5), loadable from TOML."""
+"""Settings of the paper's experiment (docs/design.md §5), loadable from TOML."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The robots of the paper's scenario and their initial models (DESIGN.md §5).
+"""The robots of the paper's scenario and their initial models (docs/design.md §5).
 
 Student ``s`` trains on training session ``s``; its teacher ``i`` (i = 1..stages) on
 session ``(6i + s) mod 25`` (mod the number of training sessions present). Every robot

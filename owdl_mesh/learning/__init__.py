@@ -1,4 +1,4 @@
-"""The continual-learning student (DESIGN.md §4): KD losses, pseudo-datasets, the learner loop.
+"""The continual-learning student (docs/design.md §4): KD losses, pseudo-datasets, the learner loop.
 
 Network-free: teachers are :class:`~owdl_mesh.transfer.link.TeacherLink` objects.
 """

@@ -1,7 +1,7 @@
 """The view prior: what a real question looks like, learned from the student's own views.
 
 A real view's k-hot RRF ranks its own place near the top, among the places that look like
-it (DESIGN.md §2.4). The student owns real, labelled views of its own places, so it can
+it (docs/design.md §2.4). The student owns real, labelled views of its own places, so it can
 measure both without any foreign data:
 
 - ``rank_prior`` ``(k,)``: how often the view's own place sits at rank 1, 2, …, k (views

@@ -1,4 +1,4 @@
-"""Localizers (DESIGN.md §2.5): what a teacher can be.
+"""Localizers (docs/design.md §2.5): what a teacher can be.
 
 Import-light: :mod:`~owdl_mesh.localizers.base`, ``prototype`` and ``retrieval`` are numpy
 only; the torch-backed :class:`~owdl_mesh.localizers.mlp.MLPLocalizer` (and the model file

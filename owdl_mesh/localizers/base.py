@@ -1,4 +1,4 @@
-"""What a teacher can be: the :class:`Localizer` protocol, DESIGN.md §2.5.
+"""What a teacher can be: the :class:`Localizer` protocol, docs/design.md §2.5.
 
 Every localizer answers a batch of RRF vectors ``x`` (float32, shape ``(n, n_inputs)``) in
 one of the answer kinds it offers:
@@ -160,7 +160,7 @@ def validate_answers(y: object, kind: str, n: int, n_classes: int, rank_depth: i
 
 @dataclass(frozen=True)
 class ReplayBuffer:
-    """R real training samples per class kept beside a model (non-data-free, DESIGN §2.5).
+    """R real training samples per class kept beside a model (non-data-free, docs/design.md §2.5).
 
     ``x`` float32 ``(m, n_inputs)``, ``cls`` int64 ``(m,)`` true classes. Entry ids are row
     indices. Build one with :meth:`from_samples`.

@@ -1,4 +1,4 @@
-"""The MLP localizer (DESIGN.md §2.5): ``N → hidden → C``, ReLU, over the global class space.
+"""The MLP localizer (docs/design.md §2.5): ``N → hidden → C``, ReLU, over the global class space.
 
 A robot's model in the paper: a two-layer perceptron on k-hot RRF inputs (``N = 100``)
 with ``hidden = 4096`` units and one output per *global* place class (``C = 100``), so

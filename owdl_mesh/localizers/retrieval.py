@@ -1,4 +1,4 @@
-"""An image-retrieval teacher (DESIGN.md §2.5): nearest stored RRF descriptors, ranks only.
+"""An image-retrieval teacher (docs/design.md §2.5): nearest stored RRF descriptors, ranks only.
 
 It stores the RRF descriptors of its training views with their classes and answers a
 question ``x`` with the classes ranked by their best cosine similarity to ``x``:

@@ -1,4 +1,4 @@
-"""Perception (DESIGN.md §2.2–§2.4): camera images → label maps → scene graphs → GCN → RRF.
+"""Perception (docs/design.md §2.2–§2.4): camera images → label maps → scene graphs → GCN → RRF.
 
 Import-light on purpose: sandboxed questioners import :mod:`owdl_mesh.perception.rrf`, so
 this package imports nothing at import time (its exports resolve lazily); torch is imported

@@ -1,4 +1,4 @@
-"""The GCN embedding, DESIGN.md §2.3, in plain PyTorch.
+"""The GCN embedding, docs/design.md §2.3, in plain PyTorch.
 
 Per layer ``l = 1..L``: every node sums its neighbours' features (SUM aggregation over the
 undirected scene-graph edges, ``index_add_``), then one fully connected layer and ReLU::

@@ -1,4 +1,4 @@
-"""Cityscapes trainIds and the scene-graph categories of DESIGN.md §2.2.
+"""Cityscapes trainIds and the scene-graph categories of docs/design.md §2.2.
 
 A semantic label map is a 2-D (or, for batches, 3-D ``(B, H, W)``) integer array of
 Cityscapes trainIds 0..18, with 255 meaning void. :func:`check_label_map` enforces that.

@@ -1,4 +1,4 @@
-"""Reciprocal-rank features (RRF), DESIGN.md §2.4.
+"""Reciprocal-rank features (RRF), docs/design.md §2.4.
 
 From a class probability map ``p`` over ``N`` classes, rank the classes by ``p`` (rank 1 =
 most likely) and set ``RRF_c = 1 / rank(c)``. The k-hot RRF keeps ranks ``<= k`` and zeroes

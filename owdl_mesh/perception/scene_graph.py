@@ -1,4 +1,4 @@
-"""Scene graphs from semantic label maps, DESIGN.md §2.2 (the paper's recipe).
+"""Scene graphs from semantic label maps, docs/design.md §2.2 (the paper's recipe).
 
 Recipe, for a label map of ``H × W`` pixels with Cityscapes trainIds:
 

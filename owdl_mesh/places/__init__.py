@@ -1,4 +1,4 @@
-"""Places (DESIGN.md §2.1): the grid of place classes and classes-in-charge.
+"""Places (docs/design.md §2.1): the grid of place classes and classes-in-charge.
 
 Import-light (numpy only).
 """

@@ -1,4 +1,4 @@
-"""The place grid, DESIGN.md §2.1.
+"""The place grid, docs/design.md §2.1.
 
 The workspace, in bird's-eye coordinates (metres), is cut into ``rows × cols`` equal cells;
 each cell is one place class. Class ids run row-major from the cell at the minimum corner:
@@ -123,7 +123,7 @@ def draw_classes_in_charge(populated_classes: np.ndarray | list[int], n: int = 1
                            seed: int | np.random.SeedSequence = 0) -> np.ndarray:
     """A robot's classes-in-charge: ``n`` distinct classes drawn uniformly (seeded).
 
-    Robots draw independently, so their sets may overlap (DESIGN.md §2.1).
+    Robots draw independently, so their sets may overlap (docs/design.md §2.1).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Worlds (DESIGN.md §2, §5): the synthetic campus and NCLT-format data, as per-session datasets.
+"""Worlds (docs/design.md §2, §5): the synthetic campus and NCLT-format data, as per-session datasets.
 
 ``load_world(config)`` gives a :class:`World` whose ``features(session)`` is a
 :class:`FeatureSet` (k-hot RRF ``x``, GCN ``probs``, class, pose). Import-light: torch is

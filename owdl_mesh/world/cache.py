@@ -172,8 +172,8 @@ class World:
     config: the :class:`WorldConfig` (or NCLT settings) it was built from.
     grid: the :class:`~owdl_mesh.places.PlaceGrid`.
     sessions: all session names, date order.
-    test_session, embedding_session: DESIGN.md §5.
-    training_sessions: the training sessions in DESIGN.md §5 order (present ones).
+    test_session, embedding_session: docs/design.md §5.
+    training_sessions: the training sessions in docs/design.md §5 order (present ones).
     gcn_accuracy: top-1 accuracy of the embedding GCN per session.
     path: the cache directory it reads from.
     """

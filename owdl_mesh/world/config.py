@@ -47,7 +47,7 @@ class WorldConfig:
         trained on the embedding session reaches 40–80 % top-1 on the test session.
     resolution:
         ``(width, height)`` of the label maps, pixels. The scene-graph thresholds scale with
-        the pixel count (DESIGN.md §2.2).
+        the pixel count (docs/design.md §2.2).
     k:
         ``k`` of the k-hot RRF features.
     cell_size:
@@ -57,7 +57,7 @@ class WorldConfig:
     sessions:
         Session names to build (default: all 27). Must contain the embedding session.
     gcn_*:
-        Embedding GCN settings (DESIGN.md §2.3) and its training epochs and seed.
+        Embedding GCN settings (docs/design.md §2.3) and its training epochs and seed.
     """
 
     seed: int = 0
@@ -111,7 +111,7 @@ class WorldConfig:
         need(self.gcn_lr > 0, f"gcn_lr must be > 0 (got {self.gcn_lr})")
         sessions = tuple(self.sessions)
         unknown = sorted(set(sessions) - set(ALL_SESSIONS))
-        need(not unknown, f"unknown sessions {unknown} (expected NCLT dates of DESIGN.md §5)")
+        need(not unknown, f"unknown sessions {unknown} (expected NCLT dates of docs/design.md §5)")
         need(len(set(sessions)) == len(sessions), "sessions must not repeat")
         from owdl_mesh.world.sessions import EMBEDDING_SESSION
         need(EMBEDDING_SESSION in sessions,

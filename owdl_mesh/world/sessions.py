@@ -1,6 +1,6 @@
 """The 27 sessions (NCLT's dates) and what each date does to the synthetic campus.
 
-DESIGN.md §5: test session ``2012-08-04``, embedding (GCN) session ``2012-04-29`` and the 25
+docs/design.md §5: test session ``2012-08-04``, embedding (GCN) session ``2012-04-29`` and the 25
 training sessions in the paper's order. The appearance factors below are properties of the
 *synthetic* world (loosely after Ann Arbor's seasons), not measurements of NCLT.
 """

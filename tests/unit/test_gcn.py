@@ -1,4 +1,4 @@
-"""The GCN embedding (DESIGN.md §2.3): sum aggregation, batching, determinism, learning."""
+"""The GCN embedding (docs/design.md §2.3): sum aggregation, batching, determinism, learning."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""PlaceGrid and classes-in-charge (DESIGN.md §2.1)."""
+"""PlaceGrid and classes-in-charge (docs/design.md §2.1)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""RRF, k-hot RRF and random RR questions (DESIGN.md §2.4)."""
+"""RRF, k-hot RRF and random RR questions (docs/design.md §2.4)."""
 
 import numpy as np
 

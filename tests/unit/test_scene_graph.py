@@ -1,4 +1,4 @@
-"""Scene graphs per DESIGN.md §2.2, on hand-drawn label maps whose graphs are known exactly."""
+"""Scene graphs per docs/design.md §2.2, on hand-drawn label maps whose graphs are known exactly."""
 
 import numpy as np
 import pytest

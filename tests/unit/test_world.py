@@ -23,7 +23,7 @@ from owdl_mesh.world import (
 )
 from owdl_mesh.world.synthetic import Campus, render_view
 
-DESIGN_TRAINING_ORDER = [
+PAPER_TRAINING_ORDER = [
     "2012-03-25", "2012-03-31", "2013-04-05", "2012-05-11", "2012-05-26", "2012-06-15",
     "2012-08-20", "2012-09-28", "2012-10-28", "2012-11-04", "2012-11-16", "2012-11-17",
     "2012-12-01", "2012-01-08", "2013-01-10", "2012-01-15", "2012-01-22", "2012-02-02",
@@ -107,7 +107,7 @@ def test_world_interface(world):
     cfg = WorldConfig.tiny()
     assert world.sessions == sorted(ALL_SESSIONS) and len(world.sessions) == 27
     assert world.test_session == "2012-08-04" and world.embedding_session == "2012-04-29"
-    assert world.training_sessions == DESIGN_TRAINING_ORDER == list(TRAINING_SESSIONS)
+    assert world.training_sessions == PAPER_TRAINING_ORDER == list(TRAINING_SESSIONS)
     assert world.n_classes == 16 and world.grid.n_classes == 16
     assert set(world.gcn_accuracy) == set(world.sessions)
     # Far above chance (1/16) on the test session, even for the tiny world.
