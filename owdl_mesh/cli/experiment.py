@@ -67,8 +67,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--world-seed", type=int, default=None,
                    help="seed of the synthetic world (a different campus; built and cached on first use)")
     p.add_argument("--paper-protocol", action="store_true",
-                   help="self-replay through random RR questions with the earlier distillation "
-                        "settings (LearningConfig.paper), as the paper's protocol ran before issue 9")
+                   help="self-replay through random RR questions and Adam at lr 3e-3, batch 256 "
+                        "(LearningConfig.paper): the run of docs/results.md's \"The run (paper's protocol)\"")
     p.add_argument("--liar", metavar="MODE@STAGE", default=None,
                    help="teacher STAGE of every student lies: shuffle, noise, poison, partial, "
                         "adaptive, lazy (trained on one view per class) or absent (never met, the "

@@ -14,7 +14,7 @@ Holds
 :func:`claims`, :func:`claims_text`
     The paper's claims, each judged by a rule fixed before looking (docs/results.md).
 :func:`targets`, :func:`targets_text`
-    The quality targets of the data-free schemes in :data:`TARGET_SCHEMES` (issue 9).
+    The quality targets of the data-free schemes in :data:`TARGET_SCHEMES` (docs/results.md).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from owdl_mesh.experiment.record import RunRecord
 __all__ = ["TARGET_SCHEMES", "fmt_pct", "table", "forgetting_table", "trust_table", "claims",
            "claims_text", "smoke_run", "targets", "targets_text"]
 
-#: Data-free schemes the quality targets are judged for (issue 9), when run.
+#: Data-free schemes the quality targets (docs/results.md) are judged for, when run.
 TARGET_SCHEMES: tuple[str, ...] = ("lookalike",)
 #: The schemes of the paper's ordering claim, best first.
 _ORDER = ("replay", "mixup", "entropy", "rr")
@@ -273,7 +273,7 @@ def claims_text(res: RunRecord) -> str:
 
 # -- the quality targets --------------------------------------------------------------------
 def targets(res: RunRecord) -> list[dict[str, Any]]:
-    """The quality targets of a data-free scheme (issue 9), by rules fixed before the final run.
+    """The quality targets of a data-free scheme (docs/results.md), by rules fixed before the final run.
 
     On the final stage's top-1, mean over students: (1) ≥ 0.75 × the upper bound at
     T = 1; (2) ≥ 0.95 × the upper bound at T = 10; (3) ≥ replay at every T ≥ 2 of the

@@ -41,7 +41,7 @@ class ExperimentResults:
     rows: list[dict[str, Any]]
     wall_s: float
 
-    #: Data-free schemes the quality targets are judged for (issue 9), when run.
+    #: Data-free schemes the quality targets (docs/results.md) are judged for, when run.
     TARGET_SCHEMES = report.TARGET_SCHEMES
 
     @property

@@ -1,4 +1,4 @@
-"""Which teachers a student meets, and in what order, read off their cards (issue 13).
+"""Which teachers a student meets, and in what order, read off their cards.
 
 With many teachers alive a student should not meet them all in name order: a teacher whose
 places it already knows costs a transfer and teaches nothing. :func:`choose_teachers`
@@ -12,7 +12,7 @@ every card, chosen or not::
 
 Ties go to the richer answer kind, then the larger per-class cap (more samples for the same
 transfer), then the lighter load the teacher announced beside its card (transfers queued and
-running per worker, then transfers started in the last minute; issue 20), then an order of
+running per worker, then transfers started in the last minute), then an order of
 the teachers that is each student's own — drawn at random per student (``tie_break``), or
 without one a hash of the student's and the teacher's ids: students that know the same
 places spread over equal teachers instead of all queueing at the one whose id sorts first,

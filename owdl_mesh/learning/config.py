@@ -12,9 +12,8 @@ from owdl_mesh.errors import ConfigError
 
 __all__ = ["LearningConfig", "RETIRED_SETTINGS"]
 
-#: Settings that were measured in the ablation of docs/results.md, kept off, and then taken
-#: out of the learner: a config that still sets one is refused with this note, not with a
-#: bare "unknown setting".
+#: Ablation levers the learner does not have (measured and kept off, docs/results.md): a
+#: config that sets one is refused with this note, not with a bare "unknown setting".
 RETIRED_SETTINGS: dict[str, str] = dict.fromkeys(
     ("self_replay_own_views", "amalgamate", "avoid_own_classes", "own_view_anchor",
      "own_view_anchor_weight", "own_class_weight"),

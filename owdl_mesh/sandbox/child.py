@@ -211,7 +211,7 @@ class ChildTeacher(qkit.TeacherBase):
 
     @questions_left.setter
     def questions_left(self, value: int) -> None:
-        # Settable, as it always was here: a questioner that raises its own count only skips
+        # Settable on purpose: a questioner that raises its own count only skips
         # the early check above; the host counts for itself (tests/attacks: tamper-handle).
         self._questions_left = value
 

@@ -161,7 +161,7 @@ class SandboxRunner:
     # -- one transfer ------------------------------------------------------------------
     def _acquire(self, budget: Budget) -> tuple[ChildProcess, bool, dict[str, Any]]:
         """A child whose limits are the budget's: warm when the host can lower a pool child's
-        to them, else a cold one that locks down with them (issue 12.4).
+        to them, else a cold one that locks down with them.
 
         A host without CAP_SYS_RESOURCE (root in most containers) cannot ``prlimit`` a child
         that already dropped to nobody; a warm child would then keep the pool's larger

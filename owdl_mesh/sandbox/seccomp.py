@@ -118,7 +118,7 @@ def machine() -> str:
 
     Read with ``os.uname()``, never ``platform``: ``platform.machine()`` keeps the whole
     ``uname`` (the kernel release and build among it) in ``platform._uname_cache``, where a
-    sandboxed questioner read it back after lockdown and sent it out in an error (issue 20).
+    sandboxed questioner can read it back after lockdown and send it out in an error.
     """
     m = os.uname().machine.lower()
     return {"amd64": "x86_64", "arm64": "aarch64"}.get(m, m)

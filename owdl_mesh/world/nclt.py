@@ -243,7 +243,7 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
         raise NCLTError(f"the embedding session {cfg.embedding_session} is not among {sessions}")
     blob: dict[str, Any] = {"format": FORMAT_VERSION, "nclt": cfg.to_dict(), "root": str(rt.resolve()),
                             "files": _fingerprint(rt, sessions, cfg.camera, labels)}
-    if labels_dir is not None:  # keys of worlds read from root/labels stay what they were
+    if labels_dir is not None:  # only a labels dir elsewhere than root/labels enters the key
         blob["labels"] = str(labels.resolve())
     key_blob = json.dumps(blob, sort_keys=True)
     key = hashlib.sha256(key_blob.encode()).hexdigest()[:16]
