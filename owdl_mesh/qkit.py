@@ -45,6 +45,7 @@ import numpy as np
 
 from owdl_mesh.perception.rrf import khot_from_ranking as _khot_from_ranking
 from owdl_mesh.perception.rrf import random_rr as _random_rr
+from owdl_mesh.spec import RRF_K
 
 if TYPE_CHECKING:  # for annotations only: neither is loaded into the sandbox through qkit
     from numpy.typing import ArrayLike
@@ -310,7 +311,7 @@ def ask_in_batches(teacher: Teacher, questions: ArrayLike | Callable[[int], Arra
 
 # -- questions ------------------------------------------------------------------------------
 
-def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = 10) -> np.ndarray:
+def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = RRF_K) -> np.ndarray:
     """Random k-hot reciprocal-rank questions: ``k`` distinct ids in random order.
 
     Row ``j`` is the k-hot RRF of a uniformly random ranking: ``x[j, c] = 1/p`` for the id

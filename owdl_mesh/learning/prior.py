@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from owdl_mesh.errors import LearningError
+from owdl_mesh.spec import RRF_K
 
 __all__ = ["ViewPrior"]
 
@@ -38,7 +39,7 @@ class ViewPrior:
     affinity: np.ndarray
 
     @classmethod
-    def from_views(cls, x: np.ndarray, classes: np.ndarray, k: int = 10) -> ViewPrior:
+    def from_views(cls, x: np.ndarray, classes: np.ndarray, k: int = RRF_K) -> ViewPrior:
         """Measure the prior on labelled k-hot RRF views ``x`` ``(n, C)``, ``classes`` ``(n,)``."""
         x = np.asarray(x, np.float64)
         c = np.asarray(classes, np.int64).reshape(-1)

@@ -56,6 +56,7 @@ import numpy as np
 
 from owdl_mesh.config import known_fields
 from owdl_mesh.errors import ConfigError
+from owdl_mesh.spec import RRF_K
 from owdl_mesh.transfer.samples import SampleSet
 
 __all__ = ["TrustConfig", "Verdict", "judge", "label_in_question", "ACCEPT", "DOWN_WEIGHT",
@@ -169,7 +170,7 @@ def upper_bound(share: float, n: int, z: float = 1.645) -> float:
 
 def judge(samples: SampleSet, *, card_classes: Sequence[int] | None,
           own_views: tuple[np.ndarray, np.ndarray] | None, previous: Any | None,
-          known: Sequence[int], k: int = 10, reference: SampleSet | None = None,
+          known: Sequence[int], k: int = RRF_K, reference: SampleSet | None = None,
           config: TrustConfig | None = None) -> Verdict:
     """The verdict on ``samples`` bought from a teacher whose card claims ``card_classes``.
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from owdl_mesh import qkit
 from owdl_mesh.errors import DataError, KindUnavailable
-from owdl_mesh.spec import KINDS, MAX_QUESTION_ABS
+from owdl_mesh.spec import KINDS, MAX_QUESTION_ABS, RANK_DEPTH
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -37,7 +37,9 @@ __all__ = [
     "top1", "validate_questions", "validate_answers", "ReplayBuffer",
 ]
 
-DEFAULT_RANK_DEPTH = 10
+#: How many places a ``ranks`` answer lists unless a localizer is made otherwise
+#: (:data:`owdl_mesh.spec.RANK_DEPTH`, the protocol's value).
+DEFAULT_RANK_DEPTH = RANK_DEPTH
 
 
 @runtime_checkable

@@ -33,6 +33,7 @@ import numpy as np
 
 from owdl_mesh.errors import ConfigError
 from owdl_mesh.localizers.base import Localizer, answers_from_probs
+from owdl_mesh.spec import RANK_DEPTH
 
 __all__ = ["LIE_MODES", "LyingLocalizer"]
 
@@ -86,7 +87,7 @@ class LyingLocalizer:
         self.mode = mode
         self.n_inputs = int(inner.n_inputs)
         self.n_classes = int(inner.n_classes)
-        self.rank_depth = int(getattr(inner, "rank_depth", 10))
+        self.rank_depth = int(getattr(inner, "rank_depth", RANK_DEPTH))
         self.kinds = frozenset(inner.kinds)
         self.meta = getattr(inner, "meta", None)
         self.seed = int(seed)

@@ -28,6 +28,7 @@ import torch
 
 from owdl_mesh.config import known_fields
 from owdl_mesh.errors import ModelError
+from owdl_mesh.spec import RANK_DEPTH
 
 __all__ = ["ModelMeta", "MODEL_FORMAT", "save_model_file", "load_model_file", "atomic_write"]
 
@@ -54,7 +55,7 @@ class ModelMeta:
     n_classes: int
     kinds: tuple[str, ...]
     hidden: int = 0
-    rank_depth: int = 10
+    rank_depth: int = RANK_DEPTH
     classes: tuple[int, ...] = ()
     session: str | None = None
     lineage: tuple[str, ...] = ()

@@ -10,7 +10,7 @@ import numpy as np
 
 from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, softmax, validate_questions
 from owdl_mesh.perception.rrf import random_rr
-from owdl_mesh.spec import KINDS
+from owdl_mesh.spec import KINDS, RRF_K
 
 __all__ = ["PrototypeLocalizer"]
 
@@ -39,7 +39,7 @@ class PrototypeLocalizer:
         self.rank_depth = int(rank_depth)
 
     @classmethod
-    def random(cls, classes: np.ndarray, n_classes: int = 100, n_inputs: int = 100, k: int = 10,
+    def random(cls, classes: np.ndarray, n_classes: int = 100, n_inputs: int = 100, k: int = RRF_K,
                seed: int = 0, *, temperature: float = 0.5, kinds: frozenset[str] = frozenset(KINDS),
                rank_depth: int = DEFAULT_RANK_DEPTH) -> PrototypeLocalizer:
         """Prototypes that are random k-hot RR vectors (seeded); the rest as in the constructor."""

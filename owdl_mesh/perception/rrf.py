@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from owdl_mesh.spec import RRF_K
+
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
@@ -70,13 +72,13 @@ def rrf(p: np.ndarray) -> np.ndarray:
     return khot_from_ranking(ranking_of(a), a.shape[1])
 
 
-def khot_rrf(p: np.ndarray, k: int = 10) -> np.ndarray:
+def khot_rrf(p: np.ndarray, k: int = RRF_K) -> np.ndarray:
     """k-hot RRF: ``1/rank`` for the top ``k`` classes, 0 elsewhere; shape ``(n, N)`` float32."""
     a = _check_2d(p, "p")
     return khot_from_ranking(ranking_of(a, k), a.shape[1])
 
 
-def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = 10) -> np.ndarray:
+def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = RRF_K) -> np.ndarray:
     """``n`` random k-hot RR questions: the k-hot RRF of the ranking of uniform noise.
 
     Equivalent to choosing ``k`` distinct classes uniformly at random, in random order.

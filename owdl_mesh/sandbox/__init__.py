@@ -3,7 +3,7 @@
 Public API::
 
     SandboxRunner(*, pool_size=0, pool=None, config=None, allow_unconfined=False)
-        .run(program, teacher, budget, *, seed=0, params=None, k=10, codec="plain")
+        .run(program, teacher, budget, *, seed=0, params=None, k=RRF_K, codec="plain")
             -> TransferResult          (drop-in for transfer.runner.InProcessRunner)
     SandboxPool(size, *, config=None, allow_unconfined=False)   pre-started children
     SandboxConfig(memory_mb=1024, cpu_s=600, start_timeout_s=30, stderr_bytes=8192, …)

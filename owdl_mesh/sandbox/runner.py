@@ -86,6 +86,7 @@ from owdl_mesh.sandbox.config import SandboxConfig
 from owdl_mesh.sandbox.pipes import ChildDied
 from owdl_mesh.sandbox.pool import SandboxPool
 from owdl_mesh.sandbox.process import CHILD_ENV, ChildProcess, child_paths
+from owdl_mesh.spec import RRF_K
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram, parse_source
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
@@ -178,7 +179,7 @@ class SandboxRunner:
         return child, warm, limits
 
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
-            seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
+            seed: int = 0, params: dict[str, Any] | None = None, k: int = RRF_K,
             codec: str = "plain", cancel: threading.Event | None = None) -> TransferResult:
         """Run ``program`` in a sandbox child. ``cancel``: when set (the requester left), the
         child is killed at once and the result fails with ``mesh.cancelled``."""

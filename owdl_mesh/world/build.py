@@ -38,6 +38,7 @@ from owdl_mesh.errors import WorldError
 from owdl_mesh.perception.scene_graph import PackedGraphs
 from owdl_mesh.world.cache import write_world
 from owdl_mesh.world.config import WorldConfig
+from owdl_mesh.world.gcn_settings import GCNSettings
 from owdl_mesh.world.sessions import EMBEDDING_SESSION, TEST_SESSION, TRAINING_SESSIONS
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -178,7 +179,7 @@ def build_world_dir(config: WorldConfig, out: Path, *, progress: bool = True,
                 extra={"workers": n_workers}, t0=t0)
 
 
-def train_embedding(config: Any, graphs: PackedGraphs, cls: np.ndarray, n_classes: int,
+def train_embedding(config: GCNSettings, graphs: PackedGraphs, cls: np.ndarray, n_classes: int,
                     progress: bool = False) -> GCN:
     """Train the embedding GCN with the ``gcn_*`` settings of a world or NCLT config.
 
@@ -193,11 +194,7 @@ def train_embedding(config: Any, graphs: PackedGraphs, cls: np.ndarray, n_classe
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return train_gcn(graphs, cls, n_classes, epochs=config.gcn_epochs,
-                         width=config.gcn_width, layers=config.gcn_layers,
-                         self_loops=config.gcn_self_loops, lr=config.gcn_lr,
-                         batch_size=config.gcn_batch_size, seed=config.gcn_seed,
-                         progress=progress)
+        return train_gcn(graphs, cls, n_classes, **config.gcn_training(), progress=progress)
     finally:
         torch.set_num_threads(threads)
 

@@ -17,6 +17,8 @@ from typing import Any
 
 from owdl_mesh.config import known_fields, read_toml
 from owdl_mesh.errors import ConfigError
+from owdl_mesh.spec import RRF_K
+from owdl_mesh.world.gcn_settings import GCNSettings
 from owdl_mesh.world.sessions import ALL_SESSIONS
 
 __all__ = ["WorldConfig", "FORMAT_VERSION"]
@@ -26,7 +28,7 @@ FORMAT_VERSION = 1
 
 
 @dataclass(frozen=True, kw_only=True)
-class WorldConfig:
+class WorldConfig(GCNSettings):
     """Settings of the synthetic campus world and its embedding.
 
     Parameters
@@ -57,7 +59,7 @@ class WorldConfig:
     sessions:
         Session names to build (default: all 27). Must contain the embedding session.
     gcn_*:
-        Embedding GCN settings (docs/design.md §2.3) and its training epochs and seed.
+        Embedding GCN settings and its training epochs and seed (:class:`GCNSettings`).
     """
 
     seed: int = 0
@@ -67,31 +69,23 @@ class WorldConfig:
     embedding_views_per_class: int | None = None
     difficulty: float = 0.25
     resolution: tuple[int, int] = (64, 48)
-    k: int = 10
+    k: int = RRF_K
     cell_size: float = 40.0
     fov_deg: float = 90.0
     sessions: tuple[str, ...] = field(default=ALL_SESSIONS)
-    gcn_layers: int = 2
-    gcn_width: int = 256
-    gcn_self_loops: bool = False
-    gcn_lr: float = 1e-3
-    gcn_batch_size: int = 32
-    gcn_epochs: int = 15
-    gcn_seed: int = 0
 
     def __post_init__(self) -> None:
         def need(cond: bool, msg: str) -> None:
             if not cond:
                 raise ConfigError(msg)
 
-        for name in ("seed", "rows", "cols", "views_per_class", "k", "gcn_layers",
-                     "gcn_width", "gcn_batch_size", "gcn_epochs", "gcn_seed"):
+        for name in ("seed", "rows", "cols", "views_per_class", "k"):
             v = getattr(self, name)
             need(isinstance(v, int) and not isinstance(v, bool),
                  f"{name} must be an integer (got {v!r})")
         need(self.seed >= 0, f"seed must be >= 0 (got {self.seed})")
-        for name in ("rows", "cols", "views_per_class", "gcn_layers", "gcn_width",
-                     "gcn_batch_size", "gcn_epochs"):
+        self.check_gcn_settings()
+        for name in ("rows", "cols", "views_per_class"):
             need(getattr(self, name) >= 1, f"{name} must be >= 1 (got {getattr(self, name)})")
         e = self.embedding_views_per_class
         need(e is None or (isinstance(e, int) and not isinstance(e, bool) and e >= 1),
@@ -108,7 +102,6 @@ class WorldConfig:
         object.__setattr__(self, "resolution", res)
         need(self.cell_size > 0, f"cell_size must be > 0 (got {self.cell_size})")
         need(20.0 <= self.fov_deg <= 150.0, f"fov_deg must be in 20..150 (got {self.fov_deg})")
-        need(self.gcn_lr > 0, f"gcn_lr must be > 0 (got {self.gcn_lr})")
         sessions = tuple(self.sessions)
         unknown = sorted(set(sessions) - set(ALL_SESSIONS))
         need(not unknown, f"unknown sessions {unknown} (expected NCLT dates of docs/design.md §5)")

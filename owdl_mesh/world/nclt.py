@@ -46,7 +46,9 @@ from owdl_mesh.errors import ConfigError, LabelMapError, NCLTError
 from owdl_mesh.perception.labels import check_label_map
 from owdl_mesh.perception.scene_graph import PackedGraphs, build_scene_graphs
 from owdl_mesh.places import PlaceGrid
+from owdl_mesh.spec import RRF_K
 from owdl_mesh.world.config import FORMAT_VERSION
+from owdl_mesh.world.gcn_settings import GCNSettings
 from owdl_mesh.world.sessions import EMBEDDING_SESSION, TEST_SESSION, TRAINING_SESSIONS
 
 if TYPE_CHECKING:
@@ -56,33 +58,28 @@ __all__ = ["NCLTConfig", "load_nclt", "read_groundtruth", "match_utimes", "disco
 
 
 @dataclass(frozen=True, kw_only=True)
-class NCLTConfig:
-    """Settings of the NCLT reader (see the module docstring for the layout)."""
+class NCLTConfig(GCNSettings):
+    """Settings of the NCLT reader (see the module docstring for the layout); the
+    ``gcn_*`` fields are :class:`~owdl_mesh.world.gcn_settings.GCNSettings`."""
 
     camera: str = "Cam1"
     sessions: tuple[str, ...] | None = None
     tolerance_us: int = 100_000
     rows: int = 10
     cols: int = 10
-    k: int = 10
+    k: int = RRF_K
     views_per_class: int | None = None
     seed: int = 0
     embedding_session: str = EMBEDDING_SESSION
     test_session: str = TEST_SESSION
-    gcn_layers: int = 2
-    gcn_width: int = 256
-    gcn_self_loops: bool = False
-    gcn_lr: float = 1e-3
-    gcn_batch_size: int = 32
-    gcn_epochs: int = 15
-    gcn_seed: int = 0
 
     def __post_init__(self) -> None:
         if not self.camera or "/" in self.camera:
             raise ConfigError(f"camera must be a folder name such as 'Cam1' (got {self.camera!r})")
         if self.tolerance_us < 0:
             raise ConfigError(f"tolerance_us must be >= 0 (got {self.tolerance_us})")
-        for name in ("rows", "cols", "k", "gcn_layers", "gcn_width", "gcn_batch_size", "gcn_epochs"):
+        self.check_gcn_settings()
+        for name in ("rows", "cols", "k"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1 (got {getattr(self, name)})")
         if self.views_per_class is not None and self.views_per_class < 1:
