@@ -131,8 +131,8 @@ def test_the_graphs_see_the_package():
     assert "owdl_mesh.localizers.model_file" not in load["owdl_mesh.experiment.results"]
     assert "owdl_mesh.localizers.model_file" in runtime["owdl_mesh.experiment.results"]
     # an annotation-only import is in the last graph alone
-    assert "owdl_mesh.transfer.budget" not in runtime["owdl_mesh.qkit"]
-    assert "owdl_mesh.transfer.budget" in annotations["owdl_mesh.qkit"]
+    assert "owdl_mesh.transfer.budget" not in runtime["owdl_mesh.qkit.teacher"]
+    assert "owdl_mesh.transfer.budget" in annotations["owdl_mesh.qkit.teacher"]
 
 
 def test_the_cycle_finder_finds_a_circle_and_names_it():

@@ -59,6 +59,12 @@ PINNED: dict[str, list[str]] = {
     "owdl_mesh.places": [
         'PlaceGrid', 'draw_classes_in_charge',
     ],
+    "owdl_mesh.qkit": [  # the questioner authors' contract (it runs in the sandbox too)
+        "DEFAULT_RANK_PRIOR", "Teacher", "ask_in_batches", "balanced_take", "best_per_class",
+        "consistency", "decode_view_prior", "diverse_best_per_class", "empty_answers", "entropy",
+        "khot_from_ranking", "local_moves", "lookalike_rankings", "promote", "question_rankings",
+        "random_rr", "rank_in_class", "round_robin", "top1",
+    ],
     "owdl_mesh.sandbox": [
         'LAYERS', 'SandboxConfig', 'SandboxPool', 'SandboxRunner',
     ],
@@ -140,16 +146,11 @@ def test_moved_names_keep_their_old_import_paths():
     assert A is BudgetPolicy and B is LocalTeacher
 
 
-#: Modules whose names are a contract of their own: qkit for questioner authors (it runs
-#: inside the sandbox too), spec for anyone speaking the wire, errors for anyone catching
-#: what the package raises (the codes travel too: tests/unit/test_error_codes.py).
+#: Modules whose names are a contract of their own: spec for anyone speaking the wire,
+#: errors for anyone catching what the package raises (the codes travel too:
+#: tests/unit/test_error_codes.py). qkit, the questioner authors' contract, is a package
+#: and pinned above.
 PINNED_MODULES: dict[str, list[str]] = {
-    "owdl_mesh.qkit": [
-        "DEFAULT_RANK_PRIOR", "Teacher", "ask_in_batches", "balanced_take", "best_per_class",
-        "consistency", "decode_view_prior", "diverse_best_per_class", "empty_answers", "entropy",
-        "khot_from_ranking", "local_moves", "lookalike_rankings", "promote", "question_rankings",
-        "random_rr", "rank_in_class", "round_robin", "top1",
-    ],
     "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES", "MAX_QUESTION_ABS",
                        "MAX_SOURCE_BYTES",
                        "OPS", "PROTO", "PROTOCOL_VERSION", "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K",
