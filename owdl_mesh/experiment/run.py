@@ -62,7 +62,7 @@ def _model_path(workdir: str, student: int, name: str) -> Path:
 
 
 def _prepare(config: ExperimentConfig, student: int, workdir: str) -> dict[str, Any]:
-    from owdl_mesh.learning.learner import evaluate
+    from owdl_mesh.learning.reports import evaluate
     from owdl_mesh.localizers.mlp import MLPLocalizer
 
     t0 = time.monotonic()

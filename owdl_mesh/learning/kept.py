@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,9 @@ from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.runner import TransferResult
 from owdl_mesh.transfer.samples import SampleSet
 
-__all__ = ["KeptStage", "KeptTeacher", "keep_stage", "kept_stages"]
+__all__ = ["KeptStage", "KeptTeacher", "keep_stage", "keep_for_rejudging", "kept_stages"]
+
+log = logging.getLogger("owdl_mesh.learning")
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,17 @@ def keep_stage(directory: Path, stage: int, card: Card, result: TransferResult,
               "samples_sha256": hashlib.sha256(blob).hexdigest()}
     text = json.dumps(record, indent=1).encode()
     return atomic_write(directory / f"stage-{stage}.kept.json", lambda f: f.write(text))
+
+
+def keep_for_rejudging(directory: Path, stage: int, card: Card, result: TransferResult,
+                       verdict: str | None) -> None:
+    """:func:`keep_stage`, where a failure only loses the stage's re-judging: it is logged,
+    and the stage still counts."""
+    try:
+        keep_stage(directory, stage, card, result, verdict)
+    except OSError as exc:
+        log.warning("stage %d (%s): its samples could not be kept in %s for re-judging: %s",
+                    stage, card.robot_id, directory, exc)
 
 
 def kept_stages(directory: Path) -> list[KeptStage]:

@@ -8,6 +8,24 @@ ever seeing real data of a foreign place. The learner only knows teachers as
 
 Every hook takes arguments and returns values; none mutate shared state except
 :meth:`ContinualLearner.run`/``stage``, which replace ``self.student`` on success only.
+Call tree of one stage (:meth:`ContinualLearner.stage`)::
+
+    stage(teacher, i)
+    ├── plan(card)                            → Plan            (feature space, questioner, kind, codec)
+    ├── transfer_from(teacher, seed, plan)    → TransferResult  (T per class, counted)
+    │     └── on failure: evaluate, keep the student, report ok=False, next stage
+    ├── judge(teacher, result)                → Verdict         (trust checks; ledgered)
+    │     └── refuse: paid for, not learned: keep the student, report ok=False
+    ├── self_replay(previous, classes, seed)  → SampleSet       (free: the old student asked)
+    ├── PseudoDataset.from_samples ×2 → concat
+    ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
+    ├── distil(data, seed)                    → new MLPLocalizer (Hinton KD)
+    ├── evaluate(student)                     → Evaluation
+    └── checkpoint(student, i)                → path            (atomic)
+
+The parts each stage uses live beside it: :mod:`.plan` (questioner, kind, codec),
+:mod:`.trust` (the verdict), :mod:`.kd` (distillation), :mod:`.stage_records` (ledger rows
+and lineage), :mod:`.kept` (what re-judging needs), :mod:`.reports` (events and reports).
 """
 
 from __future__ import annotations
@@ -16,119 +34,40 @@ import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
 
-from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, LedgerError, OwdlError, TeacherRefused
+from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, OwdlError, TeacherRefused
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
-from owdl_mesh.learning.kept import keep_stage
-from owdl_mesh.learning.prior import ViewPrior
+from owdl_mesh.learning.kept import keep_for_rejudging
+from owdl_mesh.learning.plan import Plan, check_feature_space, plan_for
+from owdl_mesh.learning.previous import reference_samples, self_replay_samples
+from owdl_mesh.learning.prior import ViewPrior, checked_views
+from owdl_mesh.learning.reports import Evaluation, LearnerEvent, StageReport, evaluate
+from owdl_mesh.learning.stage_records import ledger_refusal, ledger_verdict, with_stage
 from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
-from owdl_mesh.ledger import Ledger, LedgerEntry
+from owdl_mesh.ledger import Ledger
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.localizers.model_file import ModelMeta
-from owdl_mesh.service.client import new_transfer_id
-from owdl_mesh.service.local import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
-from owdl_mesh.transfer.link import Card, TeacherLink, choose_questioner, pick_kind, refusal
+from owdl_mesh.transfer.link import Card, TeacherLink, refusal
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
-from owdl_mesh.transfer.record import TeacherModel
 from owdl_mesh.transfer.runner import TransferResult
 from owdl_mesh.transfer.samples import SampleSet
 
 log = logging.getLogger("owdl_mesh.learning")
 
-__all__ = ["ContinualLearner", "LearnerEvent", "StageReport", "Evaluation", "Plan", "EVENTS"]
-
-#: Event names emitted by :class:`ContinualLearner`, in loop order.
-EVENTS: tuple[str, ...] = ("stage_start", "plan", "transfer", "judge", "self_replay", "balance",
-                           "distil", "evaluate", "checkpoint", "stage_end")
+__all__ = ["ContinualLearner"]
 
 
-@dataclass(frozen=True)
-class Plan:
-    """How the learner will meet one teacher: the questioner, its answer kind, the codec."""
-
-    program: QuestionerProgram
-    kind: str
-    codec: str
-
-
-
-@dataclass(frozen=True)
-class LearnerEvent:
-    """A progress event: ``name`` (one of :data:`EVENTS` or ``transfer_failed``), the stage, details."""
-
-    name: str
-    stage: int
-    data: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class Evaluation:
-    """Top-1 accuracy on a labelled set, with per-class counts for any class grouping."""
-
-    top1: float
-    n: int
-    correct: dict[int, int]
-    total: dict[int, int]
-
-    def accuracy_on(self, classes: Sequence[int]) -> float | None:
-        """Sample-weighted accuracy over the test rows of ``classes`` (None if it has none)."""
-        tot = sum(self.total.get(int(c), 0) for c in classes)
-        if tot == 0:
-            return None
-        return sum(self.correct.get(int(c), 0) for c in classes) / tot
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"top1": self.top1, "n": self.n,
-                "per_class": {str(c): [self.correct[c], self.total[c]] for c in sorted(self.total)}}
-
-
-@dataclass
-class StageReport:
-    """What one stage did. ``ok`` false: the transfer failed and the student was kept."""
-
-    stage: int
-    teacher: str
-    ok: bool
-    transfer: dict[str, Any]
-    error_code: str | None = None
-    error_message: str | None = None
-    bought: int = 0
-    self_replay: int = 0
-    train_size: int = 0
-    classes: tuple[int, ...] = ()
-    evaluation: Evaluation | None = None
-    checkpoint: str | None = None
-    losses: list[float] = field(default_factory=list)
-    wall_s: float = 0.0
-    #: Size of the questioner parameters sent with the request (msgpack, as on the wire;
-    #: the view prior of ``lookalike`` is most of it), bytes.
-    params_bytes: int = 0
-    #: The questioner and codec :meth:`ContinualLearner.plan` chose for this teacher
-    #: (``None`` when no questioner fitted its card).
-    questioner: str | None = None
-    codec: str | None = None
-    #: Why the student's ledger has no row for this stage's transfer (``None``: recorded);
-    #: see :func:`owdl_mesh.service.client.run_transfer`.
-    ledger_error: str | None = None
-    #: The trust checks' verdict on the bought samples (:meth:`Verdict.to_dict`; ``None``:
-    #: nothing was bought, so nothing was judged).
-    verdict: dict[str, Any] | None = None
-
-    @property
-    def reply_bytes(self) -> int:
-        return int(self.transfer.get("reply_bytes", 0))
-
-    @property
-    def questions_used(self) -> int:
-        return int(self.transfer.get("questions_used", 0))
+def stage_seeds(seed: int, stage: int) -> list[int]:
+    """The four seeds of one stage (transfer, self-replay, balance, distillation), derived
+    from the learner's ``seed`` and the stage number."""
+    return [int(s) for s in np.random.SeedSequence([seed, stage]).generate_state(4)]
 
 
 class ContinualLearner:
@@ -201,18 +140,9 @@ class ContinualLearner:
         if not self.codecs:
             raise LearningError("the learner needs at least one codec")
         self.codec = self.codecs[0]
-        if own_views is not None:
-            ox = np.ascontiguousarray(own_views[0], np.float32)
-            oc = np.asarray(own_views[1], np.int64).reshape(-1)
-            if ox.ndim != 2 or ox.shape != (oc.size, student.n_inputs):
-                raise LearningError(f"own_views must be (n, {student.n_inputs}) views and n labels "
-                                    f"(got {ox.shape} and {oc.shape})")
-            own_views = (ox, oc)
-            if prior is None:  # k of the k-hot views, read off the views themselves
-                k = max(1, int(np.count_nonzero(ox, axis=1).max())) if ox.size else 1
-                prior = ViewPrior.from_views(ox, oc, k)
-        self.own_views = own_views
-        self.prior = prior
+        self.own_views = None if own_views is None else checked_views(own_views, student.n_inputs)
+        self.prior = prior if prior is not None or self.own_views is None \
+            else ViewPrior.from_khot_views(*self.own_views)
         self.budget = budget
         self.config = config or LearningConfig()
         self.params = dict(params or {})
@@ -221,55 +151,34 @@ class ContinualLearner:
         self.on_event = on_event
         self.self_replay_program = load_questioner(self.config.self_replay_questioner)
         self.reports: list[StageReport] = []
-        self._prior_text: str | None = None
+        #: The view prior as the ``prior`` parameter's text (what travels with a request).
+        self.prior_text = None if self.prior is None else self.prior.encode()
 
     def params_for(self, program: QuestionerProgram, given: dict[str, Any] | None = None) -> dict[str, Any]:
         """The parameters sent with ``program``: ``given``, plus the encoded view prior when
         the program declares a ``prior`` parameter that ``given`` leaves unset."""
         out = dict(given or {})
-        if self.prior is not None and "prior" in program.params and "prior" not in out:
-            if self._prior_text is None:
-                self._prior_text = self.prior.encode()
-            out["prior"] = self._prior_text
+        if self.prior_text is not None and "prior" in program.params and "prior" not in out:
+            out["prior"] = self.prior_text
         return out
 
     def _emit(self, name: str, stage: int, **data: Any) -> None:
         if self.on_event is not None:
             self.on_event(LearnerEvent(name, stage, data))
 
-    def _seeds(self, stage: int) -> list[int]:
-        return [int(s) for s in np.random.SeedSequence([self.config.seed, stage]).generate_state(4)]
-
     # -- the loop ---------------------------------------------------------------------------
     def run(self, teachers: Sequence[TeacherLink]) -> list[StageReport]:
-        """Meet ``teachers`` in order (stage i = 1, 2, … meets ``teachers[i-1]``).
-
-        Call tree of one stage (:meth:`stage`)::
-
-            stage(teacher, i)
-            ├── plan(card)                            → Plan            (feature space, questioner, kind, codec)
-            ├── transfer_from(teacher, seed, plan)    → TransferResult  (T per class, counted)
-            │     └── on failure: evaluate, keep the student, report ok=False, next stage
-            ├── judge(teacher, result)                → Verdict         (trust checks; ledgered)
-            │     └── refuse: paid for, not learned: keep the student, report ok=False
-            ├── self_replay(previous, classes, seed)  → SampleSet       (free: rr on the old student)
-            ├── PseudoDataset.from_samples ×2 → concat
-            ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
-            ├── distil(data, seed)                    → new MLPLocalizer (Hinton KD)
-            ├── evaluate(student)                     → Evaluation
-            └── checkpoint(student, i)                → path            (atomic)
+        """Meet ``teachers`` in order (stage i = 1, 2, … meets ``teachers[i-1]``); the module
+        docstring draws one stage.
 
         Returns one :class:`StageReport` per teacher (also kept in ``self.reports``).
         """
-        out = []
-        for i, teacher in enumerate(teachers, start=1):
-            out.append(self.stage(teacher, i))
-        return out
+        return [self.stage(teacher, i) for i, teacher in enumerate(teachers, start=1)]
 
     def stage(self, teacher: TeacherLink, stage: int) -> StageReport:
         """One stage against one teacher (see :meth:`run`)."""
         t0 = time.monotonic()
-        s_transfer, s_self, s_balance, s_distil = self._seeds(stage)
+        s_transfer, s_self, s_balance, s_distil = stage_seeds(self.config.seed, stage)
         self._emit("stage_start", stage, teacher=teacher.robot_id)
         try:
             plan = self.plan(teacher.card())
@@ -277,28 +186,21 @@ class ContinualLearner:
             result = refusal(self.program, self.budget, exc)
             self._emit("transfer", stage, **result.summary(), transfer_id=result.extra.get("transfer_id"))
             if isinstance(exc, FeatureSpaceMismatch):
-                self._record_refusal(teacher, result, exc)
+                ledger_refusal(self.ledger, teacher, result, exc, self.budget)
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
         self._emit("plan", stage, teacher=teacher.robot_id, questioner=plan.program.name,
                    kind=plan.kind, codec=plan.codec)
         result = self.transfer_from(teacher, seed=s_transfer, plan=plan)
         self._emit("transfer", stage, **result.summary(), transfer_id=result.extra.get("transfer_id"))
         if not result.ok or result.samples is None:
-            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0,
-                                plan)
-        bought = result.samples
+            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0, plan)
         verdict = self.judge(teacher, result)
         self._emit("judge", stage, teacher=teacher.robot_id, **verdict.to_dict())
-        self._record_verdict(result, verdict)
+        ledger_verdict(self.ledger, result, verdict)
         if self.checkpoint_dir is not None:  # kept for re-judging (owdl_mesh.learning.kept)
-            try:
-                keep_stage(self.checkpoint_dir, stage, teacher.card(), result, verdict.verdict)
-            except OSError as exc:  # the stage still counts; only its re-judging is lost
-                log.warning("stage %d (%s): its samples could not be kept in %s for re-judging: "
-                            "%s", stage, teacher.robot_id, self.checkpoint_dir, exc)
+            keep_for_rejudging(self.checkpoint_dir, stage, teacher.card(), result, verdict.verdict)
         if verdict.refused:
-            self.student.meta = self.record_stage(self.student.meta, stage, teacher, plan, result,
-                                              verdict)
+            self.student.meta = self.record_stage(self.student.meta, stage, teacher, plan, result, verdict)
             return self._failed(stage, teacher, result, TeacherRefused.code,
                                 f"teacher {teacher.robot_id} refused by the trust checks: "
                                 f"{verdict.reason}", t0, plan, verdict)
@@ -308,67 +210,22 @@ class ContinualLearner:
         except LearningError as exc:  # nothing to distil / diverged: keep the student
             return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan, verdict)
         self.student = new
-        report = StageReport(stage, teacher.robot_id, True, result.summary(), bought=len(bought),
-                             self_replay=len(remembered), train_size=len(data), classes=data.classes,
-                             evaluation=ev, checkpoint=None if path is None else str(path),
-                             losses=losses, wall_s=time.monotonic() - t0,
-                             params_bytes=int(result.extra.get("params_bytes", 0)),
-                             questioner=plan.program.name, codec=plan.codec,
-                             ledger_error=result.extra.get("ledger_error"),
-                             verdict=verdict.to_dict())
+        report = StageReport.learned(stage, teacher.robot_id, result, plan, verdict,
+                                     self_replay=len(remembered), data=data, evaluation=ev,
+                                     checkpoint=path, losses=losses, wall_s=time.monotonic() - t0)
         self.reports.append(report)
         self._emit("stage_end", stage, ok=True, verdict=verdict.verdict)
         return report
-
-    def _record_refusal(self, teacher: TeacherLink, result: TransferResult,
-                        exc: FeatureSpaceMismatch) -> None:
-        """A student-only error row for a teacher refused before any question (its id is
-        fresh: the teacher never saw a request)."""
-        if self.ledger is None:
-            return
-        tid = new_transfer_id()
-        result.extra["transfer_id"] = tid
-        client = getattr(teacher, "client", None)  # a Zenoh link's client knows the requester
-        me = (getattr(teacher, "requester", None) or getattr(client, "requester", None)
-              or self.ledger.robot_id or "student")
-        try:
-            self.ledger.append(LedgerEntry.from_result(
-                result, role="student", transfer_id=tid, robot_id=me, teacher_id=teacher.robot_id,
-                student_id=me, requested=self.budget, feature_space=exc.detail.get("teacher")))
-        except LedgerError as err:
-            result.extra["ledger_error"] = str(err)
-
-    def _record_verdict(self, result: TransferResult, verdict: Verdict) -> None:
-        """Append the verdict to the student's ledger as a follow-up of its delivered row."""
-        tid = result.extra.get("transfer_id")
-        if self.ledger is None or not isinstance(tid, str):
-            return
-        try:
-            row = self.ledger.state(tid, "student")
-            if row is None or not row.delivered:
-                result.extra.setdefault("ledger_error", f"no delivered row of transfer {tid} "
-                                                        f"to judge")
-                return
-            self.ledger.append(row.judged(verdict.verdict, {**verdict.evidence,
-                                                            "weight": round(verdict.weight, 4),
-                                                            "reason": verdict.reason}))
-        except LedgerError as exc:  # the verdict still holds; the caller reports the ledger
-            result.extra.setdefault("ledger_error", str(exc))
 
     def _failed(self, stage: int, teacher: TeacherLink, result: TransferResult, code: str | None,
                 message: str | None, t0: float, plan: Plan | None = None,
                 verdict: Verdict | None = None) -> StageReport:
         """Report a stage that changed nothing: the previous student stays and is evaluated."""
         self._emit("transfer_failed", stage, code=code, message=message)
-        report = StageReport(stage, teacher.robot_id, False, result.summary(), error_code=code,
-                             error_message=message,
-                             bought=len(result.samples) if result.samples is not None else 0,
-                             classes=tuple(self.student.meta.classes), evaluation=self.evaluate(self.student),
-                             wall_s=time.monotonic() - t0,
-                             questioner=None if plan is None else plan.program.name,
-                             codec=None if plan is None else plan.codec,
-                             ledger_error=result.extra.get("ledger_error"),
-                             verdict=None if verdict is None else verdict.to_dict())
+        report = StageReport.unchanged(stage, teacher.robot_id, result, code, message,
+                                       classes=tuple(self.student.meta.classes),
+                                       evaluation=self.evaluate(self.student),
+                                       wall_s=time.monotonic() - t0, plan=plan, verdict=verdict)
         self.reports.append(report)
         self._emit("stage_end", stage, ok=False,
                    verdict=None if verdict is None else verdict.verdict)
@@ -405,59 +262,23 @@ class ContinualLearner:
 
     def record_stage(self, meta: ModelMeta, stage: int, teacher: TeacherLink, plan: Plan,
                      result: TransferResult, verdict: Verdict) -> ModelMeta:
-        """``meta`` with this stage in its lineage: a step name (ending in the verdict), and
-        in ``extra["stages"]`` the record of what was bought from whom (teacher, questioner,
-        budget, bytes) and what the student judged of it. A refused stage is recorded too
-        (its samples were paid for, not learned), so the student's own students see whom it
-        did not trust."""
-        record = {"stage": stage, "teacher": teacher.robot_id, "questioner": plan.program.name,
-                  "questioner_sha256": plan.program.sha256, "kind": plan.kind, "codec": plan.codec,
-                  "T": result.budget.max_per_class, "T_prime": result.budget.max_questions,
-                  "samples": len(result.samples) if result.samples is not None else 0,
-                  "questions_used": result.questions_used, "reply_bytes": result.reply_bytes,
-                  "transfer_id": result.extra.get("transfer_id"),
-                  "card_sha256": teacher.card().digest(), "verdict": verdict.verdict,
-                  "weight": round(verdict.weight, 4), "feature_space": teacher.card().feature_space}
-        stages = [*self.student.meta.extra.get("stages", []), record]
-        meta = meta.evolve(step=f"stage{stage}:{plan.program.name}@{teacher.robot_id}"
-                                f":{verdict.verdict}")
-        return dataclasses.replace(meta, extra={**meta.extra, "stages": stages})
+        """``meta`` with this stage in its lineage, after the current student's stages
+        (:func:`~owdl_mesh.learning.stage_records.with_stage`)."""
+        return with_stage(meta, self.student.meta.extra.get("stages", []), stage, teacher, plan,
+                          result, verdict)
 
     # -- hooks ------------------------------------------------------------------------------
     def plan(self, card: Card) -> Plan:
-        """The questioner, answer kind and codec for the teacher of ``card``.
-
-        The first of :attr:`questioners` the card can serve (its best kind both support)
-        and the first of :attr:`codecs` the card offers (else ``plain``). Raises
-        :class:`~owdl_mesh.errors.KindUnavailable` when no questioner fits, naming why.
-        """
+        """The questioner, answer kind and codec for the teacher of ``card``
+        (:func:`~owdl_mesh.learning.plan.plan_for` over :attr:`questioners` and
+        :attr:`codecs`), once :meth:`check_feature_space` accepts it."""
         self.check_feature_space(card)
-        if len(self.questioners) == 1:
-            program, kind = self.program, pick_kind(card, self.program)
-        else:
-            program, kind = choose_questioner(card, self.questioners)
-        codec = next((c for c in self.codecs if c in card.codecs),
-                     "plain" if "plain" in card.codecs else self.codecs[0])
-        return Plan(program, kind, codec)
+        return plan_for(card, self.questioners, self.codecs)
 
     def check_feature_space(self, card: Card) -> None:
-        """Refuse a teacher whose card declares another feature space than the student's.
-
-        Runs before a single question is asked. A student whose model records no feature
-        space (a model file made before digests, or from a user's own features without
-        one) cannot check and accepts any card. Raises
-        :class:`~owdl_mesh.errors.FeatureSpaceMismatch` (``trust.feature_space``) naming
-        both digests.
-        """
-        mine = self.student.meta.feature_space
-        if mine is None or card.feature_space == mine:
-            return
-        theirs = card.feature_space or "none declared"
-        raise FeatureSpaceMismatch(
-            f"teacher {card.robot_id} answers in feature space {theirs}, the student reads "
-            f"{mine}: its answers would name other places for the same vectors; refused "
-            f"before asking any question", detail={"teacher": card.feature_space,
-                                                    "student": mine})
+        """Refuse a teacher of another feature space than the student's
+        (:func:`~owdl_mesh.learning.plan.check_feature_space`)."""
+        check_feature_space(card, self.student.meta.feature_space)
 
     def judge(self, teacher: TeacherLink, result: TransferResult) -> Verdict:
         """The trust checks' verdict on ``result``'s samples (:func:`~owdl_mesh.learning.trust.judge`).
@@ -484,15 +305,9 @@ class ContinualLearner:
                         if q.sha256 == result.questioner_sha256), None)
         if program is None or program.uses_replay:
             return None
-        prev = self.student
-        b = result.budget
-        caps = Budget(max_questions=max(1, min(b.max_questions, self.trust.reference_questions)),
-                      max_per_class=b.max_per_class, max_total=b.max_per_class * prev.n_classes,
-                      kind=b.kind, wall_time_s=600.0, think_time_s=600.0)
-        link = LocalTeacher("previous-student", TeacherModel(prev), caps)
-        params = self.params_for(program, self.params)
-        ref = link.transfer(program, caps, seed=0, params=params or None)
-        return ref.samples if ref.ok else None
+        return reference_samples(self.student, program, result.budget,
+                                 max_questions=self.trust.reference_questions,
+                                 params=self.params_for(program, self.params))
 
     def transfer_from(self, teacher: TeacherLink, *, seed: int, plan: Plan | None = None) -> TransferResult:
         """Ask ``teacher`` for samples under this learner's budget, as ``plan`` says.
@@ -504,11 +319,7 @@ class ContinualLearner:
         try:
             plan = plan or self.plan(teacher.card())
             program = plan.program
-            budget = self.budget.replace(kind=plan.kind)
-            if program.uses_replay and budget.max_replay_per_class == 0:
-                budget = budget.replace(max_replay_per_class=budget.max_per_class)
-            if not program.uses_replay and budget.max_replay_per_class:
-                budget = budget.replace(max_replay_per_class=0)
+            budget = plan.budget_for(self.budget)
         except OwdlError as exc:
             return refusal(program, self.budget, exc)
         try:
@@ -524,24 +335,14 @@ class ContinualLearner:
         """Cost-free samples of ``classes`` from the previous student (docs/design.md §4, step 2).
 
         Runs the self-replay questioner (``config.self_replay_questioner``) in-process on
-        ``previous`` through a :class:`LocalTeacher`, asking ``factor × per_class ×
-        |classes|`` questions and keeping up to ``self_replay_per_class`` answers per
-        predicted class; rows predicted outside ``classes`` are dropped. Answers are ``probs``.
+        ``previous`` (:func:`~owdl_mesh.learning.previous.self_replay_samples`): up to
+        ``self_replay_per_class`` ``probs`` answers per class out of ``factor × per_class ×
+        |classes|`` questions.
         """
-        per = self.config.self_replay_per_class
-        if not classes or per == 0:
-            return SampleSet.empty("probs", previous.n_inputs, previous.n_classes, previous.rank_depth)
-        q = self.config.self_replay_question_factor * per * len(classes)
-        caps = Budget(max_questions=q, max_per_class=per, max_total=per * previous.n_classes,
-                      kind="probs", wall_time_s=600.0, think_time_s=600.0)
-        link = LocalTeacher("previous-student", TeacherModel(previous), caps)
-        params = self.params_for(self.self_replay_program)
-        result = link.transfer(self.self_replay_program, caps, seed=seed, params=params or None)
-        if not result.ok or result.samples is None:
-            raise LearningError(f"self-replay on the previous student failed "
-                                f"[{result.error_code}]: {result.error_message}")
-        s = result.samples
-        return s.select(np.flatnonzero(np.isin(s.cls, np.asarray(list(classes), np.int64))))
+        return self_replay_samples(previous, self.self_replay_program, classes,
+                                   per_class=self.config.self_replay_per_class,
+                                   question_factor=self.config.self_replay_question_factor,
+                                   seed=seed, params=self.params_for(self.self_replay_program))
 
     def balance(self, data: PseudoDataset, *, seed: int) -> PseudoDataset:
         """Class-balanced oversampling (:func:`owdl_mesh.learning.kd.balance`)."""
@@ -569,17 +370,3 @@ class ContinualLearner:
         path = self.checkpoint_dir / f"stage-{stage}.pt"
         student.save(path)
         return path
-
-
-def evaluate(model: Any, x: np.ndarray, cls: np.ndarray) -> Evaluation:
-    """Top-1 accuracy of ``model`` (anything with ``answer(x, 'label')``) on ``(x, cls)``."""
-    c = np.asarray(cls, np.int64)
-    if len(c) == 0:
-        return Evaluation(0.0, 0, {}, {})
-    pred = np.asarray(model.answer(np.asarray(x, np.float32), "label"), np.int64)
-    hit = pred == c
-    u, inv = np.unique(c, return_inverse=True)
-    tot = np.bincount(inv)
-    cor = np.bincount(inv, weights=hit.astype(np.float64)).astype(np.int64)
-    return Evaluation(float(hit.mean()), int(c.size), {int(a): int(b) for a, b in zip(u, cor)},
-                      {int(a): int(b) for a, b in zip(u, tot)})

@@ -28,7 +28,7 @@ import numpy as np
 from owdl_mesh.errors import LearningError
 from owdl_mesh.spec import RRF_K
 
-__all__ = ["ViewPrior"]
+__all__ = ["ViewPrior", "checked_views"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,13 @@ class ViewPrior:
 
     rank_prior: np.ndarray
     affinity: np.ndarray
+
+    @classmethod
+    def from_khot_views(cls, x: np.ndarray, classes: np.ndarray) -> ViewPrior:
+        """:meth:`from_views` with k read off the k-hot views themselves (their most
+        non-zero entries in a row; 1 when there are none)."""
+        k = max(1, int(np.count_nonzero(x, axis=1).max())) if np.size(x) else 1
+        return cls.from_views(x, classes, k)
 
     @classmethod
     def from_views(cls, x: np.ndarray, classes: np.ndarray, k: int = RRF_K) -> ViewPrior:
@@ -86,3 +93,15 @@ class ViewPrior:
         table = np.stack([ids, q], axis=1).astype(np.uint8)  # (C, 2, m)
         rank = ",".join(f"{v:.4f}" for v in self.rank_prior)
         return f"v1;{rank};{m};{table.tobytes().hex()}"
+
+
+def checked_views(views: tuple[np.ndarray, np.ndarray], n_inputs: int) -> tuple[np.ndarray, np.ndarray]:
+    """A student's own labelled views ``(x, cls)`` as float32 ``(n, n_inputs)`` and int64
+    ``(n,)``; raises :class:`~owdl_mesh.errors.LearningError` (naming ``own_views``) when
+    they do not fit a student of ``n_inputs`` inputs."""
+    x = np.ascontiguousarray(views[0], np.float32)
+    cls = np.asarray(views[1], np.int64).reshape(-1)
+    if x.ndim != 2 or x.shape != (cls.size, n_inputs):
+        raise LearningError(f"own_views must be (n, {n_inputs}) views and n labels "
+                            f"(got {x.shape} and {cls.shape})")
+    return x, cls

@@ -17,7 +17,8 @@ from owdl_mesh.errors import LearningError, LedgerError
 from owdl_mesh.learning.kept import KeptTeacher, kept_stages
 
 if TYPE_CHECKING:
-    from owdl_mesh.learning.learner import ContinualLearner, StageReport
+    from owdl_mesh.learning.learner import ContinualLearner
+    from owdl_mesh.learning.reports import StageReport
     from owdl_mesh.localizers.mlp import MLPLocalizer
 
 __all__ = ["rejudge"]
