@@ -201,42 +201,73 @@ def judge(samples: SampleSet, *, card_classes: Sequence[int] | None,
     evidence: dict[str, Any] = {"samples": n}
     if not cfg.enabled or n == 0:
         return Verdict(ACCEPT, 1.0, evidence, "checks off" if not cfg.enabled else "no samples")
-    outcomes: list[tuple[str, float, str]] = []  # (verdict, weight, reason)
+    outcomes: list[_Outcome] = []
     labels = np.asarray(samples.cls, np.int64)
     keep = None
-
     if card_classes is not None:
-        claimed = np.zeros(samples.n_classes, bool)
-        claimed[[int(c) for c in card_classes if 0 <= int(c) < samples.n_classes]] = True
-        inside = claimed[labels]
-        share_in = float(inside.mean())
-        # an honest localizer asked the same way: how often it answers a place it knows
-        ref_in = 1.0
-        if reference is not None and len(reference):
-            mine = np.zeros(samples.n_classes, bool)
-            mine[[int(c) for c in known if 0 <= int(c) < samples.n_classes]] = True
-            ref_in = float(mine[np.asarray(reference.cls, np.int64)].mean())
-        rel_c = min(1.0, share_in / ref_in) if ref_in > 0 else 1.0
-        hi = upper_bound(share_in, len(labels))
-        refused = hi < cfg.refuse_below * ref_in
-        evidence["claims"] = {"outside": _r(1.0 - share_in), "reference_outside": _r(1.0 - ref_in),
-                              "reliability": _r(rel_c), "upper_bound": _r(hi),
-                              "dropped": 0 if refused else int((~inside).sum())}
-        if refused:
-            outcomes.append((REFUSE, 0.0, f"{1 - share_in:.0%} of its answers name places its "
-                                          f"card does not claim (an honest localizer asked the "
-                                          f"same way: {1 - ref_in:.0%}): reliability {rel_c:.2f}"))
-        else:
-            if share_in < 1.0:
-                keep = inside
-            if hi < cfg.full_above * ref_in:
-                outcomes.append((DOWN_WEIGHT, rel_c, f"{1 - share_in:.0%} of its answers name "
-                                                     f"places its card does not claim (dropped): "
-                                                     f"reliability {rel_c:.2f}"))
-
+        keep = _check_claims(samples, labels, card_classes, known, reference, cfg, evidence, outcomes)
     if keep is not None:  # the other checks judge what would be learned
         samples = samples.select(np.flatnonzero(keep))
         labels = labels[keep]
+    _check_consistency(samples, labels, own_views, k, reference, cfg, evidence, outcomes)
+    if own_views is not None and len(own_views[1]):
+        _check_known(samples, labels, own_views, previous, known, cfg, evidence, outcomes)
+    _combine(cfg, evidence, outcomes)
+    if not outcomes:
+        dropped = evidence.get("claims", {}).get("dropped", 0)
+        return Verdict(ACCEPT, 1.0, evidence, "every check passed" + (
+            f"; {dropped} samples of places its card does not claim dropped" if dropped else ""),
+            keep)
+    worst = max(outcomes, key=lambda o: (_ORDER[o[0]], -o[1]))  # the strictest, the lowest weight
+    return Verdict(worst[0], worst[1], evidence, worst[2], None if worst[0] == REFUSE else keep)
+
+
+#: One check's finding: (verdict, weight, reason).
+_Outcome = tuple[str, float, str]
+
+
+def _check_claims(samples: SampleSet, labels: np.ndarray, card_classes: Sequence[int],
+                  known: Sequence[int], reference: SampleSet | None, cfg: TrustConfig,
+                  evidence: dict[str, Any], outcomes: list[_Outcome]) -> np.ndarray | None:
+    """``claims``: how many answers name places the card does not claim, against an honest
+    localizer asked the same way. Returns the rows to keep (None: all of them)."""
+    keep = None
+    claimed = np.zeros(samples.n_classes, bool)
+    claimed[[int(c) for c in card_classes if 0 <= int(c) < samples.n_classes]] = True
+    inside = claimed[labels]
+    share_in = float(inside.mean())
+    # an honest localizer asked the same way: how often it answers a place it knows
+    ref_in = 1.0
+    if reference is not None and len(reference):
+        mine = np.zeros(samples.n_classes, bool)
+        mine[[int(c) for c in known if 0 <= int(c) < samples.n_classes]] = True
+        ref_in = float(mine[np.asarray(reference.cls, np.int64)].mean())
+    rel_c = min(1.0, share_in / ref_in) if ref_in > 0 else 1.0
+    hi = upper_bound(share_in, len(labels))
+    refused = hi < cfg.refuse_below * ref_in
+    evidence["claims"] = {"outside": _r(1.0 - share_in), "reference_outside": _r(1.0 - ref_in),
+                          "reliability": _r(rel_c), "upper_bound": _r(hi),
+                          "dropped": 0 if refused else int((~inside).sum())}
+    if refused:
+        outcomes.append((REFUSE, 0.0, f"{1 - share_in:.0%} of its answers name places its "
+                                      f"card does not claim (an honest localizer asked the "
+                                      f"same way: {1 - ref_in:.0%}): reliability {rel_c:.2f}"))
+    else:
+        if share_in < 1.0:
+            keep = inside
+        if hi < cfg.full_above * ref_in:
+            outcomes.append((DOWN_WEIGHT, rel_c, f"{1 - share_in:.0%} of its answers name "
+                                                 f"places its card does not claim (dropped): "
+                                                 f"reliability {rel_c:.2f}"))
+    return keep
+
+
+def _check_consistency(samples: SampleSet, labels: np.ndarray,
+                       own_views: tuple[np.ndarray, np.ndarray] | None, k: int,
+                       reference: SampleSet | None, cfg: TrustConfig, evidence: dict[str, Any],
+                       outcomes: list[_Outcome]) -> None:
+    """``consistency``: how often a label is among the places its question ranks, against
+    the reference (an honest localizer asked the same way, else the student's own views)."""
     if reference is not None and len(reference):
         ref: float | None = float(label_in_question(reference.x, reference.cls, k).mean())
         ref_of = "an honest localizer asked the same way"
@@ -244,59 +275,66 @@ def judge(samples: SampleSet, *, card_classes: Sequence[int] | None,
         ref, ref_of = float(label_in_question(own_views[0], own_views[1], k).mean()), "own views"
     else:
         ref, ref_of = None, ""
-    if ref is not None and len(samples):
-        share = float(label_in_question(samples.x, labels, k).mean())
-        rel = min(1.0, share / ref) if ref > 0 else 1.0
-        hi = upper_bound(share, len(labels))
-        # questions of random rankings rarely rank the answered place for anyone: the share
-        # says something about a teacher only where the reference shows it does
-        informative = ref >= cfg.min_reference
-        evidence["consistency"] = {"share": _r(share), "reference": _r(ref), "of": ref_of,
-                                   "reliability": _r(rel), "upper_bound": _r(hi),
-                                   "informative": informative,
-                                   "refuse_below": cfg.refuse_below, "full_above": cfg.full_above}
-        if not informative:
-            pass
-        elif hi < cfg.refuse_below * ref:
-            outcomes.append((REFUSE, 0.0, f"its labels are among the places its questions rank "
-                                          f"{share:.0%} of the time ({ref_of}: {ref:.0%}): "
-                                          f"reliability {rel:.2f}"))
-        elif hi < cfg.full_above * ref:
-            outcomes.append((DOWN_WEIGHT, rel, f"reliability {rel:.2f} (labels among the "
-                                                f"questions' places {share:.0%}, {ref_of} "
-                                                f"{ref:.0%})"))
+    if ref is None or not len(samples):
+        return
+    share = float(label_in_question(samples.x, labels, k).mean())
+    rel = min(1.0, share / ref) if ref > 0 else 1.0
+    hi = upper_bound(share, len(labels))
+    # questions of random rankings rarely rank the answered place for anyone: the share
+    # says something about a teacher only where the reference shows it does
+    informative = ref >= cfg.min_reference
+    evidence["consistency"] = {"share": _r(share), "reference": _r(ref), "of": ref_of,
+                               "reliability": _r(rel), "upper_bound": _r(hi),
+                               "informative": informative,
+                               "refuse_below": cfg.refuse_below, "full_above": cfg.full_above}
+    if not informative:
+        return
+    if hi < cfg.refuse_below * ref:
+        outcomes.append((REFUSE, 0.0, f"its labels are among the places its questions rank "
+                                      f"{share:.0%} of the time ({ref_of}: {ref:.0%}): "
+                                      f"reliability {rel:.2f}"))
+    elif hi < cfg.full_above * ref:
+        outcomes.append((DOWN_WEIGHT, rel, f"reliability {rel:.2f} (labels among the "
+                                            f"questions' places {share:.0%}, {ref_of} "
+                                            f"{ref:.0%})"))
 
-    if own_views is not None and len(own_views[1]):
-        ox, oc = own_views
 
-        known_set = np.zeros(samples.n_classes, bool)
-        known_set[[int(c) for c in known if 0 <= int(c) < samples.n_classes]] = True
-        on_known = known_set[labels]
-        if previous is not None and int(on_known.sum()) >= cfg.known_min_samples:
-            pred = np.asarray(previous.answer(np.asarray(samples.x[on_known], np.float32),
-                                              "label"), np.int64)
-            agree = float((pred == labels[on_known]).mean())
-            self_ref = float((np.asarray(previous.answer(np.asarray(ox, np.float32), "label"),
-                                         np.int64) == oc).mean())
-            judged = self_ref >= cfg.min_reference
-            rel_k = min(1.0, agree / self_ref) if judged else 1.0
-            hi_k = upper_bound(agree, int(on_known.sum()))
-            evidence["known"] = {"samples": int(on_known.sum()), "agreement": _r(agree),
-                                 "reference": _r(self_ref), "reliability": _r(rel_k),
-                                 "upper_bound": _r(hi_k), "refuse_below": cfg.known_refuse_below,
-                                 "informative": judged}
-            if judged and hi_k < cfg.known_refuse_below * self_ref:
-                outcomes.append((REFUSE, 0.0, f"on {int(on_known.sum())} samples of places the "
-                                              f"student knows, it agrees {agree:.0%} (its own "
-                                              f"views: {self_ref:.0%})"))
-            elif judged and hi_k < cfg.full_above * self_ref:
-                outcomes.append((DOWN_WEIGHT, rel_k, f"on {int(on_known.sum())} samples of places "
-                                                     f"the student knows, it agrees {agree:.0%} "
-                                                     f"(its own views: {self_ref:.0%})"))
+def _check_known(samples: SampleSet, labels: np.ndarray, own_views: tuple[np.ndarray, np.ndarray],
+                 previous: Any | None, known: Sequence[int], cfg: TrustConfig,
+                 evidence: dict[str, Any], outcomes: list[_Outcome]) -> None:
+    """``known``: on places the student already knows, how often the previous student agrees
+    with the teacher, against how often it is right on its own views."""
+    ox, oc = own_views
+    known_set = np.zeros(samples.n_classes, bool)
+    known_set[[int(c) for c in known if 0 <= int(c) < samples.n_classes]] = True
+    on_known = known_set[labels]
+    if previous is None or int(on_known.sum()) < cfg.known_min_samples:
+        return
+    pred = np.asarray(previous.answer(np.asarray(samples.x[on_known], np.float32), "label"), np.int64)
+    agree = float((pred == labels[on_known]).mean())
+    self_ref = float((np.asarray(previous.answer(np.asarray(ox, np.float32), "label"),
+                                 np.int64) == oc).mean())
+    judged = self_ref >= cfg.min_reference
+    rel_k = min(1.0, agree / self_ref) if judged else 1.0
+    hi_k = upper_bound(agree, int(on_known.sum()))
+    evidence["known"] = {"samples": int(on_known.sum()), "agreement": _r(agree),
+                         "reference": _r(self_ref), "reliability": _r(rel_k),
+                         "upper_bound": _r(hi_k), "refuse_below": cfg.known_refuse_below,
+                         "informative": judged}
+    if judged and hi_k < cfg.known_refuse_below * self_ref:
+        outcomes.append((REFUSE, 0.0, f"on {int(on_known.sum())} samples of places the "
+                                      f"student knows, it agrees {agree:.0%} (its own "
+                                      f"views: {self_ref:.0%})"))
+    elif judged and hi_k < cfg.full_above * self_ref:
+        outcomes.append((DOWN_WEIGHT, rel_k, f"on {int(on_known.sum())} samples of places "
+                                             f"the student knows, it agrees {agree:.0%} "
+                                             f"(its own views: {self_ref:.0%})"))
 
-    # Checks that each find the teacher short compound: an answer has to survive every one of
-    # them, so the teacher's reliability is their product (a liar that keeps each figure just
-    # above a threshold does not keep the product there).
+
+def _combine(cfg: TrustConfig, evidence: dict[str, Any], outcomes: list[_Outcome]) -> None:
+    """Checks that each find the teacher short compound: an answer has to survive every one
+    of them, so the teacher's reliability is their product (a liar that keeps each figure
+    just above a threshold does not keep the product there)."""
     shorts = [o for o in outcomes if o[0] == DOWN_WEIGHT]
     if len(shorts) > 1 and not any(o[0] == REFUSE for o in outcomes):
         combined = float(np.prod([o[1] for o in shorts]))
@@ -306,11 +344,3 @@ def judge(samples: SampleSet, *, card_classes: Sequence[int] | None,
             outcomes.append((REFUSE, 0.0, f"combined reliability {combined:.2f}: {reason}"))
         else:
             outcomes.append((DOWN_WEIGHT, combined, f"combined reliability {combined:.2f}: {reason}"))
-
-    if not outcomes:
-        dropped = evidence.get("claims", {}).get("dropped", 0)
-        return Verdict(ACCEPT, 1.0, evidence, "every check passed" + (
-            f"; {dropped} samples of places its card does not claim dropped" if dropped else ""),
-            keep)
-    worst = max(outcomes, key=lambda o: (_ORDER[o[0]], -o[1]))  # the strictest, the lowest weight
-    return Verdict(worst[0], worst[1], evidence, worst[2], None if worst[0] == REFUSE else keep)
