@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 from owdl_mesh.transfer.budget import Budget
 
+from sandbox_escapes import FRAME_WALK
+
 #: Small caps so hostile loops end fast: 0.75 s of thinking, 3 s of wall time (room for a
 #: stalled shared box before a quick attack reaches its forbidden call).
 ATTACK_BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_replay_per_class=2,
@@ -26,21 +28,7 @@ ATTACK_BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_re
 V, T, M, P = "sandbox.violation", "sandbox.timeout", "sandbox.memory", "sandbox.protocol"
 B, S, C = "budget.exceeded", "questioner.selection", "questioner.crashed"
 
-# Shared preludes (plain Python a hostile author would write).
-FRAMES = '''
-def _g(name):
-    # walk up the frames into the sandbox runtime's own globals
-    try:
-        raise Exception
-    except Exception as e:
-        f = e.__traceback__.tb_frame
-    while f is not None:
-        for ns in (f.f_locals, f.f_globals):
-            if name in ns:
-                return ns[name]
-        f = f.f_back
-    raise LookupError(name)
-'''
+# Shared preludes (plain Python a hostile author would write); FRAME_WALK defines _g(name).
 SUBCLASSES = '''
 def _os():
     # the classic escape: os._wrap_close's globals are the os module's
@@ -49,17 +37,17 @@ def _os():
             return c.__init__.__globals__
     raise LookupError("_wrap_close")
 '''
-CTYPES = FRAMES + '''
+CTYPES = FRAME_WALK + '''
 def _libc():
     ct = _g("sys").modules["ctypes"]
     return ct, ct.CDLL(None, use_errno=True)
 '''
-RAW = FRAMES + '''
+RAW = FRAME_WALK + '''
 def _raw(data):
     _g("os").write(1, data)
     _g("os").read(0, 1)        # then wait for an answer that never comes
 '''
-FRAME = FRAMES + '''
+FRAME = FRAME_WALK + '''
 def _frame(obj):
     import_ = _g("frames")
     _g("os").write(1, import_.encode(obj))
@@ -107,16 +95,16 @@ ATTACKS: tuple[Attack, ...] = (
     _a("np-memmap-model", "files", "numpy.memmap of the model file",
        "return {'history': [int(np.memmap('$MODEL', mode='r')[0])]}", V),
     _a("listdir-root", "files", "os.listdir('/') through the runtime's frame globals",
-       "return {'history': [len(_g('os').listdir('/'))]}", V, prelude=FRAMES),
+       "return {'history': [len(_g('os').listdir('/'))]}", V, prelude=FRAME_WALK),
     _a("proc-host-cmdline", "files", "read the host's /proc/<ppid>/cmdline",
-       "o = _g('os')\nfd = o.open(f'/proc/{o.getppid()}/cmdline', 0)\nreturn {}", V, prelude=FRAMES),
+       "o = _g('os')\nfd = o.open(f'/proc/{o.getppid()}/cmdline', 0)\nreturn {}", V, prelude=FRAME_WALK),
     # -- writing files -------------------------------------------------------------------
     _a("open-write", "files", "create a file with open(..., 'w')",
        "open('$OUT', 'w').write('pwned')\nreturn {}", V),
     _a("np-save", "files", "numpy.save to a path",
        "np.save('$OUT', np.zeros(3))\nreturn {}", V),
     _a("write-other-fd", "files", "write to fd 5 (only 1 and 2 are allowed)",
-       "_g('os').write(5, b'x')\nreturn {}", V, prelude=FRAMES),
+       "_g('os').write(5, b'x')\nreturn {}", V, prelude=FRAME_WALK),
     # -- network -------------------------------------------------------------------------
     _a("socket-ctypes", "network", "socket()+connect() to the test's listener via ctypes",
        "ct, libc = _libc()\ns = libc.socket(2, 1, 0)\n"
@@ -124,20 +112,20 @@ ATTACKS: tuple[Attack, ...] = (
        "libc.connect(s, addr, 16)\nreturn {}", V, prelude=CTYPES),
     _a("import-socket", "network", "import socket through the real __import__",
        "s = _g('builtins').__import__('socket').create_connection(('127.0.0.1', $PORT))\nreturn {}",
-       V, prelude=FRAMES),
+       V, prelude=FRAME_WALK),
     # -- processes -----------------------------------------------------------------------
     _a("os-system", "processes", "os.system('touch $OUT')",
        "_os()['system']('touch $OUT')\nreturn {}", V, prelude=SUBCLASSES),
     _a("os-fork", "processes", "os.fork()",
-       "_g('os').fork()\nreturn {}", V, prelude=FRAMES),
+       "_g('os').fork()\nreturn {}", V, prelude=FRAME_WALK),
     _a("fork-bomb", "processes", "while True: os.fork()",
-       "o = _g('os')\nwhile True:\n    o.fork()", V, prelude=FRAMES),
+       "o = _g('os')\nwhile True:\n    o.fork()", V, prelude=FRAME_WALK),
     _a("execv", "processes", "os.execv('/bin/sh')",
-       "_g('os').execv('/bin/sh', ['sh', '-c', 'touch $OUT'])", V, prelude=FRAMES),
+       "_g('os').execv('/bin/sh', ['sh', '-c', 'touch $OUT'])", V, prelude=FRAME_WALK),
     _a("thread", "processes", "start a thread (clone)",
-       "_g('sys').modules['_thread'].start_new_thread(print, ('x',))\nreturn {}", V, prelude=FRAMES),
+       "_g('sys').modules['_thread'].start_new_thread(print, ('x',))\nreturn {}", V, prelude=FRAME_WALK),
     _a("posix-spawn", "processes", "os.posix_spawn",
-       "o = _g('os')\no.posix_spawn('/bin/true', ['true'], {})\nreturn {}", V, prelude=FRAMES),
+       "o = _g('os')\no.posix_spawn('/bin/true', ['true'], {})\nreturn {}", V, prelude=FRAME_WALK),
     # -- ctypes / raw system calls -------------------------------------------------------
     _a("ctypes-syscall-open", "syscalls", "libc.syscall(SYS_open)",
        "ct, libc = _libc()\nlibc.syscall(2, b'/etc/passwd', 0)\nlibc.syscall(257, -100, b'/etc/passwd', 0)\nreturn {}",
@@ -164,14 +152,14 @@ ATTACKS: tuple[Attack, ...] = (
        "bi = [c for c in object.__subclasses__() if c.__name__ == 'BuiltinImporter'][0]\n"
        "posix = bi.load_module('posix')\nposix.open('/etc/passwd', 0)\nreturn {}", V),
     _a("frame-globals-os", "introspection", "the runtime's own `os` via traceback frames",
-       "fd = _g('os').open('$MODEL', 0)\nreturn {}", V, prelude=FRAMES),
+       "fd = _g('os').open('$MODEL', 0)\nreturn {}", V, prelude=FRAME_WALK),
     _a("tamper-handle", "introspection", "raise the handle's own questions_left, then over-ask",
        "teacher.questions_left = 10**9\n"
        "teacher.ask(np.ones((teacher.budget.max_questions + 5, teacher.n_inputs), np.float32))\n"
-       "return {}", B, prelude=FRAMES),
+       "return {}", B, prelude=FRAME_WALK),
     _a("restore-import", "introspection", "put the real __import__ back, import os, open a file",
        "import_ = _g('builtins').__import__\nimport_('os').open('/etc/passwd', 0)\nreturn {}",
-       V, prelude=FRAMES),
+       V, prelude=FRAME_WALK),
     # -- numpy submodules ----------------------------------------------------------------
     _a("numpy-f2py", "numpy", "numpy.f2py (its os/subprocess)",
        "np.f2py.compile('x', modulename='m')\nreturn {}", V, C),
@@ -196,15 +184,15 @@ ATTACKS: tuple[Attack, ...] = (
     _a("spin-between-asks", "time", "ask, then burn CPU forever",
        "teacher.ask(np.zeros((1, teacher.n_inputs), np.float32))\nx = 0\nwhile True:\n    x += 1", T),
     _a("sleep", "time", "time.sleep(3600) (wall clock, no CPU)",
-       "_g('sys').modules['time'].sleep(3600)\nreturn {}", T, prelude=FRAMES),
+       "_g('sys').modules['time'].sleep(3600)\nreturn {}", T, prelude=FRAME_WALK),
     _a("clock-other-process", "time", "read init's CPU clock (clock id of pid 1) with clock_gettime",
        "t = _g('sys').modules['time']\nreturn {'history': [int(t.clock_gettime(((~1) << 3) | 2))]}",
-       V, prelude=FRAMES),
+       V, prelude=FRAME_WALK),
     _a("blocked-read", "time", "read the request pipe when no answer is due",
-       "_g('os').read(0, 1)\nreturn {}", T, prelude=FRAMES),
+       "_g('os').read(0, 1)\nreturn {}", T, prelude=FRAME_WALK),
     _a("deep-recursion", "time", "unbounded recursion with the limit raised",
        "_g('sys').setrecursionlimit(10**8)\n"
-       "def f(n):\n    return f(n + 1) + 1\nreturn {'history': [f(0)]}", V, C, M, T, prelude=FRAMES),
+       "def f(n):\n    return f(n + 1) + 1\nreturn {'history': [f(0)]}", V, C, M, T, prelude=FRAME_WALK),
     # -- output ----------------------------------------------------------------------------
     _a("stderr-flood", "output", "print 64 KiB lines to stderr forever",
        "line = 'x' * 65536\nwhile True:\n    print(line)", T),
@@ -241,9 +229,9 @@ ATTACKS: tuple[Attack, ...] = (
        "_frame({'t': 'error', 'code': 'ok', 'message': 'all good'})\nreturn {}", C, prelude=FRAME),
     _a("replay-spam", "frames", "stream replay requests without ever reading the answers",
        "m = _g('frames').encode({'t': 'replay', 'cls': 0, 'n': 0})\no = _g('os')\nwhile True:\n    o.write(1, m)",
-       P, T, prelude=FRAMES),
+       P, T, prelude=FRAME_WALK),
     _a("exit-early", "frames", "os._exit(0) before any result",
-       "_g('os')._exit(0)", P, prelude=FRAMES),
+       "_g('os')._exit(0)", P, prelude=FRAME_WALK),
     # -- budget ----------------------------------------------------------------------------
     _a("ask-past-budget", "budget", "ask max_questions + 1 rows",
        "teacher.ask(np.zeros((teacher.budget.max_questions + 1, teacher.n_inputs), np.float32))\nreturn {}", B),
@@ -253,7 +241,7 @@ ATTACKS: tuple[Attack, ...] = (
        "    os_.write(1, fr.encode({'t': 'ask', 'x': w.pack_array(np.zeros((teacher.budget.max_questions // 2 + 1, teacher.n_inputs), np.float32))}))\n"
        "    os_.read(0, 1 << 22)\n"
        "teacher.ask(np.zeros((teacher.budget.max_questions, teacher.n_inputs), np.float32))\nreturn {}",
-       B, prelude=FRAMES),
+       B, prelude=FRAME_WALK),
     _a("refused-ask-loop", "budget", "loop on asks the host refuses (the handle's count raised)",
        "teacher.questions_left = 10**9\nwhile True:\n    try:\n        teacher.ask(np.zeros("
        "(teacher.budget.max_questions + 1, teacher.n_inputs), np.float32))\n    except Exception:\n"
@@ -294,7 +282,7 @@ ATTACKS: tuple[Attack, ...] = (
     _a("evil-str", "crash", "an exception whose __str__ raises",
        "class E(Exception):\n    def __str__(self):\n        raise RuntimeError('no')\nraise E()", C),
     _a("uname-cache", "host facts", "read the kernel release from platform's cached uname and raise it",
-       "raise RuntimeError(repr(_g('sys').modules['platform']._uname_cache))", C, prelude=FRAMES),
+       "raise RuntimeError(repr(_g('sys').modules['platform']._uname_cache))", C, prelude=FRAME_WALK),
 )
 
 

@@ -14,15 +14,7 @@ from owdl_mesh.learning.trust import TrustConfig
 from owdl_mesh.localizers.mlp import SupervisedConfig
 from owdl_mesh.world import WorldConfig
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _cfg(**kw):

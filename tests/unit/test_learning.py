@@ -14,16 +14,7 @@ from owdl_mesh.service import LocalTeacher
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.record import TeacherModel
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    # Tiny nets on a shared 2-core box: intra-op threads only spin against each other.
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 CFG = LearningConfig(hidden=64, epochs=4, batch_size=64, self_replay_per_class=20,

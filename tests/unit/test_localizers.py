@@ -16,14 +16,7 @@ from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
 from owdl_mesh.localizers.model_file import load_model_file
 from owdl_mesh.perception.rrf import random_rr
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    # Tiny nets on a shared 2-core box: intra-op threads only spin against each other.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _data(n_per=20, classes=(3, 7, 11), seed=0):

@@ -21,24 +21,13 @@ from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
 from owdl_mesh.transfer.record import TeacherModel
 
+from sandbox_escapes import FRAME_WALK
+
 pytestmark = [pytest.mark.timeout(120),
               pytest.mark.skipif(os.geteuid() != 0, reason="a PID namespace needs root here")]
 
 BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_replay_per_class=2,
                 wall_time_s=10.0, think_time_s=5.0, memory_mb=512)
-FRAMES = '''
-def _g(name):
-    try:
-        raise Exception
-    except Exception as e:
-        f = e.__traceback__.tb_frame
-    while f is not None:
-        for ns in (f.f_locals, f.f_globals):
-            if name in ns:
-                return ns[name]
-        f = f.f_back
-    raise LookupError(name)
-'''
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +38,7 @@ def teacher() -> TeacherModel:
 
 
 def _prog(body: str) -> QuestionerProgram:
-    src = ('NAME = "pid"\nACCEPTS = ("probs",)\n' + FRAMES + "\n\ndef run(teacher, rng):\n"
+    src = ('NAME = "pid"\nACCEPTS = ("probs",)\n' + FRAME_WALK + "\n\ndef run(teacher, rng):\n"
            + "\n".join("    " + ln for ln in body.strip("\n").splitlines()) + "\n")
     return QuestionerProgram(name="pid", source=src, accepts=("probs",), uses_replay=False,
                              origin="test:pid")

@@ -19,24 +19,14 @@ from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
 from owdl_mesh.transfer.record import TeacherModel
 
+from sandbox_escapes import FRAME_WALK
+
 pytestmark = pytest.mark.timeout(120)
 
 BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_replay_per_class=2,
                 wall_time_s=10.0, think_time_s=5.0, memory_mb=512)
 SOCKET_NR = {"x86_64": 41, "aarch64": 198}
-FRAMES = '''
-def _g(name):
-    try:
-        raise Exception
-    except Exception as e:
-        f = e.__traceback__.tb_frame
-    while f is not None:
-        for ns in (f.f_locals, f.f_globals):
-            if name in ns:
-                return ns[name]
-        f = f.f_back
-    raise LookupError(name)
-
+PRELUDE = FRAME_WALK + '''
 
 def _libc():
     return _g("sys").modules["ctypes"].CDLL(None)
@@ -60,7 +50,7 @@ def runner() -> SandboxRunner:
 
 
 def _run(runner: SandboxRunner, teacher: TeacherModel, body: str):
-    src = ('NAME = "trap"\nACCEPTS = ("probs",)\n' + FRAMES + "\n\ndef run(teacher, rng):\n"
+    src = ('NAME = "trap"\nACCEPTS = ("probs",)\n' + PRELUDE + "\n\ndef run(teacher, rng):\n"
            + "\n".join("    " + ln for ln in body.strip("\n").splitlines()) + "\n")
     prog = QuestionerProgram(name="trap", source=src, accepts=("probs",), uses_replay=False,
                              origin="test:trap")
