@@ -1,6 +1,7 @@
-"""Fixtures of the attack suite: one warm-pool sandbox, a known teacher, the bait.
+"""Fixtures of the attack suite: one warm-pool sandbox and the bait (the known teacher is
+tests/conftest.py's).
 
-The runner is shared by the whole module (a pool of 2 pre-started children) so the suite
+The runner is shared by the whole session (a pool of 2 pre-started children) so the suite
 pays for few cold starts; every attack still gets a fresh child.
 """
 
@@ -9,14 +10,9 @@ from __future__ import annotations
 import os
 import socket
 
-import numpy as np
 import pytest
 
-from owdl_mesh.localizers.base import ReplayBuffer
-from owdl_mesh.localizers.prototype import PrototypeLocalizer
-from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import SandboxConfig, SandboxRunner
-from owdl_mesh.transfer.record import TeacherModel
 
 
 @pytest.fixture(scope="session")
@@ -26,13 +22,6 @@ def sandbox() -> SandboxRunner:
         yield runner
     finally:
         runner.close()
-
-
-@pytest.fixture(scope="session")
-def teacher() -> TeacherModel:
-    loc = PrototypeLocalizer.random(np.arange(10), n_classes=100, n_inputs=100, k=10, seed=11)
-    x = random_rr(np.random.default_rng(3), 200, 100, 10)
-    return TeacherModel(loc, ReplayBuffer.from_samples(x, loc.answer(x, "label"), 3))
 
 
 @pytest.fixture()

@@ -39,15 +39,6 @@ def teacher() -> TeacherModel:
     return TeacherModel(loc, ReplayBuffer.from_samples(x, loc.answer(x, "label"), 3))
 
 
-@pytest.fixture(scope="module")
-def runner() -> SandboxRunner:
-    r = SandboxRunner(pool_size=1)
-    try:
-        yield r
-    finally:
-        r.close()
-
-
 def _program(body: str, name: str = "t") -> QuestionerProgram:
     src = (f'"""test questioner"""\nimport numpy as np\nfrom owdl_mesh import qkit\n\nNAME = "{name}"\n'
            f'ACCEPTS = ("probs", "ranks", "label")\n\n\ndef run(teacher, rng):\n'

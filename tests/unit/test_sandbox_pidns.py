@@ -9,17 +9,12 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 import pytest
 
-from owdl_mesh.localizers.base import ReplayBuffer
-from owdl_mesh.localizers.prototype import PrototypeLocalizer
-from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import LAYERS, SandboxConfig, SandboxPool, SandboxRunner
 from owdl_mesh.sandbox.reaper import REAPER
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
-from owdl_mesh.transfer.record import TeacherModel
 
 from sandbox_escapes import FRAME_WALK
 
@@ -28,13 +23,6 @@ pytestmark = [pytest.mark.timeout(120),
 
 BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_replay_per_class=2,
                 wall_time_s=10.0, think_time_s=5.0, memory_mb=512)
-
-
-@pytest.fixture(scope="module")
-def teacher() -> TeacherModel:
-    loc = PrototypeLocalizer.random(np.arange(10), n_classes=100, n_inputs=100, k=10, seed=11)
-    x = random_rr(np.random.default_rng(3), 200, 100, 10)
-    return TeacherModel(loc, ReplayBuffer.from_samples(x, loc.answer(x, "label"), 3))
 
 
 def _prog(body: str) -> QuestionerProgram:

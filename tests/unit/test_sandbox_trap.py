@@ -8,12 +8,8 @@ from __future__ import annotations
 
 import re
 
-import numpy as np
 import pytest
 
-from owdl_mesh.localizers.base import ReplayBuffer
-from owdl_mesh.localizers.prototype import PrototypeLocalizer
-from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import SandboxRunner, seccomp, syscalls
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram
@@ -31,22 +27,6 @@ PRELUDE = FRAME_WALK + '''
 def _libc():
     return _g("sys").modules["ctypes"].CDLL(None)
 '''
-
-
-@pytest.fixture(scope="module")
-def teacher() -> TeacherModel:
-    loc = PrototypeLocalizer.random(np.arange(10), n_classes=100, n_inputs=100, k=10, seed=11)
-    x = random_rr(np.random.default_rng(3), 200, 100, 10)
-    return TeacherModel(loc, ReplayBuffer.from_samples(x, loc.answer(x, "label"), 3))
-
-
-@pytest.fixture(scope="module")
-def runner() -> SandboxRunner:
-    r = SandboxRunner(pool_size=1)
-    try:
-        yield r
-    finally:
-        r.close()
 
 
 def _run(runner: SandboxRunner, teacher: TeacherModel, body: str):
