@@ -53,7 +53,7 @@ import signal
 import struct
 import sys
 import time
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from owdl_mesh.sandbox import seccomp, trap
 
@@ -194,6 +194,20 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
         except OSError as exc:
             notes["sigsys_report"] = f"not armed ({exc}); forbidden calls kill unnamed"
     _close_other_fds()
+    _enter_namespaces(libc, skip, active, notes)
+    _adopt_pid_namespace(libc, pidns, active, notes)
+    _set_rlimits(memory_mb, cpu_s, skip, active, notes)
+    _drop_uid(uid, gid, skip, active, notes)
+    _check_keeper(last=True)  # after the uid drop, which cleared the death signal
+    _no_new_privs(libc, skip, active, notes)
+    _install_seccomp(armed, skip, active, notes)
+    return active, notes
+
+
+# Each layer below appends its name to ``active`` when it took, or says in ``notes`` why not.
+
+def _enter_namespaces(libc: Any, skip: tuple[str, ...], active: list[str], notes: dict[str, str]) -> None:
+    """The network, IPC, mount and UTS namespaces (hostname :data:`HOSTNAME` in the last)."""
     for name, flag in _CLONE.items():
         if name in skip:
             notes[name] = "skipped on request"
@@ -202,36 +216,51 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
             active.append(name)
         else:
             notes[name] = os.strerror(ctypes.get_errno())
-    if pidns is None:
-        active.append("pidns")
-        if "mountns" in active:  # /proc of this namespace only (private first: no propagation)
-            if libc.mount(None, b"/", None, _MS_REC | _MS_PRIVATE, None) == 0 and libc.mount(
-                    b"proc", b"/proc", b"proc", _MS_NOSUID | _MS_NODEV | _MS_NOEXEC, None) == 0:
-                notes["proc"] = "remounted for the PID namespace"
-            else:
-                notes["proc"] = f"host /proc kept ({os.strerror(ctypes.get_errno())})"
-    else:
+
+
+def _adopt_pid_namespace(libc: Any, pidns: str | None, active: list[str], notes: dict[str, str]) -> None:
+    """Report the PID namespace :func:`enter_pid_namespace` entered (``pidns`` None), and
+    with a mount namespace remount ``/proc`` to show only it."""
+    if pidns is not None:
         notes["pidns"] = pidns
+        return
+    active.append("pidns")
+    if "mountns" in active:  # /proc of this namespace only (private first: no propagation)
+        if libc.mount(None, b"/", None, _MS_REC | _MS_PRIVATE, None) == 0 and libc.mount(
+                b"proc", b"/proc", b"proc", _MS_NOSUID | _MS_NODEV | _MS_NOEXEC, None) == 0:
+            notes["proc"] = "remounted for the PID namespace"
+        else:
+            notes["proc"] = f"host /proc kept ({os.strerror(ctypes.get_errno())})"
+
+
+def _set_rlimits(memory_mb: int, cpu_s: int, skip: tuple[str, ...], active: list[str],
+                 notes: dict[str, str]) -> None:
+    """CPU time, address space (the runtime's own mappings + ``memory_mb``), 3 fds, no
+    processes, no file writes, no core dumps."""
     if "rlimits" in skip:
         notes["rlimits"] = "skipped on request"
-    else:
-        try:
-            used = time.process_time()
-            soft = max(1, int(used + cpu_s + 0.999))
-            resource.setrlimit(resource.RLIMIT_CPU, (soft, soft + 1))
-            # memory_mb is the questioner's own allowance, on top of what the runtime has
-            # mapped by now (interpreter, numpy, BLAS buffers, the pre-faulted heap)
-            base = vm_size()
-            mem = base + int(memory_mb) * 1024 * 1024
-            resource.setrlimit(resource.RLIMIT_AS, (mem, mem))
-            notes["rlimit_as"] = f"{mem >> 20} MiB = runtime {base >> 20} + {memory_mb}"
-            resource.setrlimit(resource.RLIMIT_NOFILE, (3, 3))
-            resource.setrlimit(resource.RLIMIT_NPROC, (0, 0))
-            resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
-            resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-            active.append("rlimits")
-        except (OSError, ValueError) as exc:
-            notes["rlimits"] = str(exc)
+        return
+    try:
+        used = time.process_time()
+        soft = max(1, int(used + cpu_s + 0.999))
+        resource.setrlimit(resource.RLIMIT_CPU, (soft, soft + 1))
+        # memory_mb is the questioner's own allowance, on top of what the runtime has
+        # mapped by now (interpreter, numpy, BLAS buffers, the pre-faulted heap)
+        base = vm_size()
+        mem = base + int(memory_mb) * 1024 * 1024
+        resource.setrlimit(resource.RLIMIT_AS, (mem, mem))
+        notes["rlimit_as"] = f"{mem >> 20} MiB = runtime {base >> 20} + {memory_mb}"
+        resource.setrlimit(resource.RLIMIT_NOFILE, (3, 3))
+        resource.setrlimit(resource.RLIMIT_NPROC, (0, 0))
+        resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
+        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+        active.append("rlimits")
+    except (OSError, ValueError) as exc:
+        notes["rlimits"] = str(exc)
+
+
+def _drop_uid(uid: int, gid: int, skip: tuple[str, ...], active: list[str], notes: dict[str, str]) -> None:
+    """No groups, and ``uid``/``gid`` for every id, when running as root."""
     if "uid" in skip:
         notes["uid"] = "skipped on request"
     elif os.geteuid() == 0:
@@ -244,14 +273,22 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
             notes["uid"] = exc.strerror or str(exc)
     else:
         notes["uid"] = f"not root (running as uid {os.geteuid()}); kept"
-    _check_keeper(last=True)  # after the uid drop, which cleared the death signal
+
+
+def _no_new_privs(libc: Any, skip: tuple[str, ...], active: list[str], notes: dict[str, str]) -> None:
+    """``PR_SET_NO_NEW_PRIVS``, and not dumpable (no ptrace or /proc access by same-uid peers)."""
     if "no_new_privs" in skip:
         notes["no_new_privs"] = "skipped on request"
     elif libc.prctl(_PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) == 0:
-        libc.prctl(_PR_SET_DUMPABLE, 0, 0, 0, 0)  # no ptrace/proc access by same-uid peers
+        libc.prctl(_PR_SET_DUMPABLE, 0, 0, 0, 0)
         active.append("no_new_privs")
     else:
         notes["no_new_privs"] = os.strerror(ctypes.get_errno())
+
+
+def _install_seccomp(armed: bool, skip: tuple[str, ...], active: list[str], notes: dict[str, str]) -> None:
+    """The filter of :mod:`owdl_mesh.sandbox.seccomp`, last (it needs ``no_new_privs``);
+    ``armed``: forbidden calls trap and are named instead of killing unnamed."""
     if "seccomp" in skip:
         notes["seccomp"] = "skipped on request"
     elif "no_new_privs" not in active:
@@ -263,7 +300,6 @@ def lock_down(*, memory_mb: int, cpu_s: int, uid: int = 65534, gid: int = 65534,
             active.append("seccomp")
         except OSError as exc:
             notes["seccomp"] = str(exc)
-    return active, notes
 
 
 def _forget_host_facts() -> None:
