@@ -122,63 +122,35 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
     from owdl_mesh.learning.learner import ContinualLearner
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
-    from owdl_mesh.service import BudgetPolicy
-    from owdl_mesh.service.local import LocalTeacher
-    from owdl_mesh.transfer.budget import KINDS, Budget
-    from owdl_mesh.transfer.record import TeacherModel
+    from owdl_mesh.transfer.budget import Budget
 
     world = _world(config)
     robots = scenario.robots_of(world, config, student)
     xt, ct = scenario.test_set(world, robots, scenario.eval_session(world, config))
     groups = scenario.stage_groups(robots)
-    n_cls = world.n_classes
-    t_max = max(config.t_values)
     # every chain keeps both sides' ledgers, as robots on the mesh would, and audits them
     ledger_dir = Path(workdir) / "ledgers" / f"student-{student}" / (
         f"{scheme}-T{t}" + (f"-{lie}" if lie else ""))
     shutil.rmtree(ledger_dir, ignore_errors=True)
     stack = contextlib.ExitStack()
     student_ledger = stack.enter_context(Ledger(ledger_dir / f"{robots[0].name}.db"))
-    teachers, met = [], []
-    lie_stage = config.liar_spec()[1] if lie and lie != "honest" else 0
-    for j, r in enumerate(robots[1:], start=1):
-        if j == lie_stage and lie == "absent":
-            continue  # the reference run: this student never meets that teacher
-        mlp = MLPLocalizer.load(_model_path(workdir, student, f"teacher-{j}"))
-        if j == lie_stage and lie == "lazy":
-            mlp = scenario.lazy_teacher(world, config, r)
-        loc, replay = scenario.teacher_localizer(mlp, world, config, r)
-        claims = r.classes
-        if j == lie_stage and lie not in ("lazy", "absent"):
-            loc = scenario.lying_teacher(loc, config, robots, j, student, lie)
-            if lie == "adaptive":  # it knows the checks: its card claims what it answers
-                claims = tuple(sorted(set(r.classes) | set(scenario.liar_targets(robots, j))))
-        met.append(j)
-        richest = next(k for k in KINDS if k in loc.kinds)
-        caps = Budget(max_questions=config.questions, max_per_class=t_max, max_total=t_max * n_cls,
-                      max_replay_per_class=config.replay_per_class if replay is not None else 0,
-                      kind=richest, wall_time_s=3600.0, think_time_s=3600.0,
-                      max_reply_bytes=1 << 30)
-        teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
-                                     classes=claims, codecs=(config.codec,),
-                                     mods=[BudgetPolicy()],
-                                     ledger=stack.enter_context(Ledger(ledger_dir / f"{r.name}.db")),
-                                     requester=robots[0].name, student_ledger=student_ledger))
+    teachers, met = _teacher_links(config, world, robots, student, workdir, lie, stack, ledger_dir,
+                                   student_ledger)
     seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
     learner = ContinualLearner(
         MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
-        Budget(max_questions=config.questions, max_per_class=t, max_total=t * n_cls,
+        Budget(max_questions=config.questions, max_per_class=t, max_total=t * world.n_classes,
                wall_time_s=3600.0, think_time_s=3600.0, max_reply_bytes=1 << 30),
         config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct),
         own_views=scenario.own_views(world, robots[0]), trust=config.trust, ledger=student_ledger)
     # the honest robots' classes: the student's and every teacher's but the liar's stage
     liar_stage = config.liar_spec()[1] if lie else 0
     honest = sorted({c for j, r in enumerate(robots) if j != liar_stage for c in r.classes})
-    rows = []
     with stack:
         reports = learner.run(teachers)
         for link in teachers:
             _audit(link, student_ledger)
+    rows = []
     for rep in reports:
         # (rows keep the teacher's own stage number when the liar's stage is absent)
         row = {"student": student, "scheme": scheme, "T": t, "stage": met[rep.stage - 1],
@@ -198,6 +170,49 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
             row["acc_honest"] = rep.evaluation.accuracy_on(honest)
         rows.append(row)
     return rows
+
+
+def _teacher_links(config: ExperimentConfig, world: Any, robots: list[Any], student: int,
+                   workdir: str, lie: str, stack: contextlib.ExitStack[Any], ledger_dir: Path,
+                   student_ledger: Any) -> tuple[list[Any], list[int]]:
+    """The in-memory teachers the student meets, each with its own ledger (entered on
+    ``stack``), and the stage numbers they keep: the liar's stage made a liar (or a lazy
+    teacher, or left out for ``absent``)."""
+    from owdl_mesh.ledger import Ledger
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.service import BudgetPolicy
+    from owdl_mesh.service.local import LocalTeacher
+    from owdl_mesh.transfer.budget import KINDS, Budget
+    from owdl_mesh.transfer.record import TeacherModel
+
+    t_max = max(config.t_values)
+    teachers, met = [], []
+    lie_stage = config.liar_spec()[1] if lie and lie != "honest" else 0
+    for j, r in enumerate(robots[1:], start=1):
+        if j == lie_stage and lie == "absent":
+            continue  # the reference run: this student never meets that teacher
+        mlp = MLPLocalizer.load(_model_path(workdir, student, f"teacher-{j}"))
+        if j == lie_stage and lie == "lazy":
+            mlp = scenario.lazy_teacher(world, config, r)
+        loc, replay = scenario.teacher_localizer(mlp, world, config, r)
+        claims = r.classes
+        if j == lie_stage and lie not in ("lazy", "absent"):
+            loc = scenario.lying_teacher(loc, config, robots, j, student, lie)
+            if lie == "adaptive":  # it knows the checks: its card claims what it answers
+                claims = tuple(sorted(set(r.classes) | set(scenario.liar_targets(robots, j))))
+        met.append(j)
+        richest = next(k for k in KINDS if k in loc.kinds)
+        caps = Budget(max_questions=config.questions, max_per_class=t_max,
+                      max_total=t_max * world.n_classes,
+                      max_replay_per_class=config.replay_per_class if replay is not None else 0,
+                      kind=richest, wall_time_s=3600.0, think_time_s=3600.0,
+                      max_reply_bytes=1 << 30)
+        teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
+                                     classes=claims, codecs=(config.codec,),
+                                     mods=[BudgetPolicy()],
+                                     ledger=stack.enter_context(Ledger(ledger_dir / f"{r.name}.db")),
+                                     requester=robots[0].name, student_ledger=student_ledger))
+    return teachers, met
 
 
 def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = None,

@@ -346,9 +346,8 @@ def render_views(campus: Campus, scene: SessionScene, poses: np.ndarray, pitch: 
 
 def _render_chunk(campus: Campus, scene: SessionScene, poses: np.ndarray, pitch: np.ndarray,
                   rngs: list[np.random.Generator]) -> np.ndarray:
-    cfg, kn = campus.config, campus.knobs
+    cfg = campus.config
     w, h = cfg.resolution
-    n = len(poses)
     f = (w / 2) / math.tan(math.radians(cfg.fov_deg) / 2)
     a = np.arctan((np.arange(w) + 0.5 - w / 2) / f)            # (W,) right of centre > 0
     theta = poses[:, 2:3] - a[None, :]                           # (n, W)
@@ -371,9 +370,17 @@ def _render_chunk(campus: Campus, scene: SessionScene, poses: np.ndarray, pitch:
     img: np.ndarray = scene.ground[iy, ix]
     img[np.broadcast_to((below <= 0)[:, :, None], img.shape)] = SKY
 
+    _draw_boxes(img, scene.boxes, poses, dx, dy, cos_a, horizon, rows, f)
+    _segmentation_noise(img, campus, scene, rngs)
+    return img
+
+
+def _draw_boxes(img: np.ndarray, b: np.ndarray, poses: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+                cos_a: np.ndarray, horizon: np.ndarray, rows: np.ndarray, f: float) -> None:
+    """Paint the scene's boxes into ``img`` ``(n, H, W)``, far to near, per column ray
+    (``dx``, ``dy`` ``(n, W)``) of each camera of the chunk."""
     # Ray-box slab test, keep the nearest LAYERS hits per column. Boxes entirely behind
     # every camera of the chunk, or out of range of all of them, cannot be hit: drop them.
-    b = scene.boxes
     if len(b):
         cx, cy = poses[:, 0], poses[:, 1]
         near_any = ((b[:, 2][:, None] > cx.min() - MAX_RANGE) & (b[:, 0][:, None] < cx.max() + MAX_RANGE)
@@ -419,6 +426,14 @@ def _render_chunk(campus: Campus, scene: SessionScene, poses: np.ndarray, pitch:
                      & (rows[None, :, None] <= y_bot.astype(np.float32)[:, None, :]))
             np.copyto(img, bj[:, None, :, 6].astype(np.uint8), where=cover)
 
+
+
+def _segmentation_noise(img: np.ndarray, campus: Campus, scene: SessionScene,
+                        rngs: list[np.random.Generator]) -> None:
+    """Confuse and void blocks of ``img`` in place, as a segmenter's errors would (one
+    ``rng`` per view)."""
+    n, h, w = img.shape
+    kn = campus.knobs
     # Segmentation-like noise: confused and voided blocks (8 × 8 px at 64 × 48, scaled).
     bs = max(2, int(round(w / 8)))
     p_noise = min(0.6, kn.noise_p * (1.0 + 2.0 * scene.appearance.darkness))
@@ -435,7 +450,6 @@ def _render_chunk(campus: Campus, scene: SessionScene, poses: np.ndarray, pitch:
     bm = blocks[np.arange(n)[:, None, None], yy[:, :, None], xx[:, None, :]]
     np.copyto(img, _CONFUSE[img], where=bm == 1)
     img[bm == 2] = VOID
-    return img
 
 
 def render_view(config: WorldConfig, session: str, c: int, view: int,
