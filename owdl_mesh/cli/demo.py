@@ -233,7 +233,6 @@ def _require_sandbox() -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from owdl_mesh.cli.audit import audit
 
     unsandboxed = args.unsandboxed
     check_args(args)
@@ -255,12 +254,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     student_out: dict[str, Any] | None = None
     try:
         for n in teachers:
-            cmd = [*py, "peer", "teacher", "--robot", n, "--fleet", FLEET,
-                   "--model", plan["robots"][n]["model"], "--ledger", str(work / f"{n}.db"),
-                   "--max-questions", str(max(args.questions, 1)), "--max-per-class", str(args.T),
-                   "--max-total", str(args.T * 100), "-l", f"tcp/127.0.0.1:{ports[n]}",
-                   "--no-multicast-scouting"] + (["--unsandboxed"] if unsandboxed else [])
-            children.append(_Child(n, cmd, work / f"{n}.log"))
+            children.append(_Child(n, _teacher_cmd(py, n, args, plan, work, ports[n]), work / f"{n}.log"))
         t_mesh = time.monotonic()
         _log(f"      waiting for {len(children)} teachers to import torch, load their models and "
              f"start their sandboxes (a few seconds each on a busy machine)")
@@ -270,19 +264,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                  f"{','.join(info['kinds'])}; questioner runs under {'+'.join(info['layers']) or '?'})")
         _log(f"[4/5] learn: student peer meets {', '.join(teachers)} in turn "
              f"({args.questioner}, T={args.T}, T′={args.questions})")
-        cmd = [*py, "peer", "student", "--robot", "student", "--fleet", FLEET,
-               "--model", plan["robots"]["student"]["model"], "--teachers", ",".join(teachers),
-               "--questioner", args.questioner, "--codec", args.codec,
-               "--max-per-class", str(args.T),
-               "--max-questions", str(args.questions), "--test", str(work / "test.npz"),
-               "--views", str(work / "student-views.npz"),
-               "--checkpoints", str(work / "checkpoints"), "--out", str(work / "student.latest.pt"),
-               "--ledger", str(work / "student.db"),
-               "--epochs", str(args.kd_epochs), "--hidden", str(args.hidden), "--format", "json",
-               "--no-multicast-scouting"]
-        for n in teachers:
-            cmd += ["-e", f"tcp/127.0.0.1:{ports[n]}"]
-        student = _Child("student", cmd, work / "student.log")
+        student = _Child("student", _student_cmd(py, args, plan, work, ports), work / "student.log")
         children.append(student)
         assert student.proc.stdout is not None
         _log("      starting the student peer (imports torch, loads its model, dials the teachers)")
@@ -304,16 +286,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 c.stop()
             _log(f"      peers stopped after {time.monotonic() - t_stop:.1f} s")
     _log("[5/5] audit: verifying ledger chains and reconciling each teacher with the student")
-    audits = {n: audit(str(work / f"{n}.db"), str(work / "student.db")) for n in teachers}
-    s_audit = audit(str(work / "student.db"))
     report = {"world": args.world, "questioner": args.questioner, "codec": args.codec, "T": args.T,
               "sandboxed": not unsandboxed, "plan": plan, "student": student_out,
-              "audit": {n: {"verified": a["verified"], "rows": a["rows"],
-                            "reconciled": a["reconciliation"]["ok"],
-                            **a["per_peer"].get("student", {"transfers": 0, "failed": 0, "samples": 0,
-                                                             "bytes": 0, "questions": 0})}
-                        for n, a in audits.items()},
-              "student_ledger_rows": s_audit["rows"], "wall_s": round(time.monotonic() - t_start, 1),
+              **_audits(work, teachers), "wall_s": round(time.monotonic() - t_start, 1),
               "workdir": str(work)}
     if args.format == "json":
         print(json.dumps(report))
@@ -323,6 +298,48 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if bad:
         raise ConfigError(f"ledgers of {', '.join(bad)} do not reconcile with the student's")
     return 0
+
+
+def _teacher_cmd(py: list[str], name: str, args: argparse.Namespace, plan: dict[str, Any],
+                 work: Path, port: int) -> list[str]:
+    """The ``owdl peer teacher`` command of teacher ``name``, listening on ``port``."""
+    return [*py, "peer", "teacher", "--robot", name, "--fleet", FLEET,
+            "--model", plan["robots"][name]["model"], "--ledger", str(work / f"{name}.db"),
+            "--max-questions", str(max(args.questions, 1)), "--max-per-class", str(args.T),
+            "--max-total", str(args.T * 100), "-l", f"tcp/127.0.0.1:{port}",
+            "--no-multicast-scouting"] + (["--unsandboxed"] if args.unsandboxed else [])
+
+
+def _student_cmd(py: list[str], args: argparse.Namespace, plan: dict[str, Any], work: Path,
+                 ports: dict[str, int]) -> list[str]:
+    """The ``owdl peer student`` command that meets the teachers of ``ports`` in turn."""
+    cmd = [*py, "peer", "student", "--robot", "student", "--fleet", FLEET,
+           "--model", plan["robots"]["student"]["model"], "--teachers", ",".join(ports),
+           "--questioner", args.questioner, "--codec", args.codec,
+           "--max-per-class", str(args.T),
+           "--max-questions", str(args.questions), "--test", str(work / "test.npz"),
+           "--views", str(work / "student-views.npz"),
+           "--checkpoints", str(work / "checkpoints"), "--out", str(work / "student.latest.pt"),
+           "--ledger", str(work / "student.db"),
+           "--epochs", str(args.kd_epochs), "--hidden", str(args.hidden), "--format", "json",
+           "--no-multicast-scouting"]
+    for port in ports.values():
+        cmd += ["-e", f"tcp/127.0.0.1:{port}"]
+    return cmd
+
+
+def _audits(work: Path, teachers: list[str]) -> dict[str, Any]:
+    """The report's ``audit`` (each teacher's chain, reconciled with the student's) and
+    ``student_ledger_rows``."""
+    from owdl_mesh.cli.audit import audit
+
+    audits = {n: audit(str(work / f"{n}.db"), str(work / "student.db")) for n in teachers}
+    return {"audit": {n: {"verified": a["verified"], "rows": a["rows"],
+                          "reconciled": a["reconciliation"]["ok"],
+                          **a["per_peer"].get("student", {"transfers": 0, "failed": 0, "samples": 0,
+                                                           "bytes": 0, "questions": 0})}
+                      for n, a in audits.items()},
+            "student_ledger_rows": audit(str(work / "student.db"))["rows"]}
 
 
 def _print_report(r: dict[str, Any]) -> None:
