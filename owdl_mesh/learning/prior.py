@@ -1,7 +1,7 @@
 """The view prior: what a real question looks like, learned from the student's own views.
 
 A real view's k-hot RRF ranks its own place near the top, among the places that look like
-it (DESIGN.md §2.4). The student owns real, labelled views of its own places, so it can
+it (docs/design.md §2.4). The student owns real, labelled views of its own places, so it can
 measure both without any foreign data:
 
 - ``rank_prior`` ``(k,)``: how often the view's own place sits at rank 1, 2, …, k (views
@@ -26,8 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from owdl_mesh.errors import LearningError
+from owdl_mesh.spec import RRF_K
 
-__all__ = ["ViewPrior"]
+__all__ = ["ViewPrior", "checked_views"]
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,14 @@ class ViewPrior:
     affinity: np.ndarray
 
     @classmethod
-    def from_views(cls, x: np.ndarray, classes: np.ndarray, k: int = 10) -> ViewPrior:
+    def from_khot_views(cls, x: np.ndarray, classes: np.ndarray) -> ViewPrior:
+        """:meth:`from_views` with k read off the k-hot views themselves (their most
+        non-zero entries in a row; 1 when there are none)."""
+        k = max(1, int(np.count_nonzero(x, axis=1).max())) if np.size(x) else 1
+        return cls.from_views(x, classes, k)
+
+    @classmethod
+    def from_views(cls, x: np.ndarray, classes: np.ndarray, k: int = RRF_K) -> ViewPrior:
         """Measure the prior on labelled k-hot RRF views ``x`` ``(n, C)``, ``classes`` ``(n,)``."""
         x = np.asarray(x, np.float64)
         c = np.asarray(classes, np.int64).reshape(-1)
@@ -85,3 +93,15 @@ class ViewPrior:
         table = np.stack([ids, q], axis=1).astype(np.uint8)  # (C, 2, m)
         rank = ",".join(f"{v:.4f}" for v in self.rank_prior)
         return f"v1;{rank};{m};{table.tobytes().hex()}"
+
+
+def checked_views(views: tuple[np.ndarray, np.ndarray], n_inputs: int) -> tuple[np.ndarray, np.ndarray]:
+    """A student's own labelled views ``(x, cls)`` as float32 ``(n, n_inputs)`` and int64
+    ``(n,)``; raises :class:`~owdl_mesh.errors.LearningError` (naming ``own_views``) when
+    they do not fit a student of ``n_inputs`` inputs."""
+    x = np.ascontiguousarray(views[0], np.float32)
+    cls = np.asarray(views[1], np.int64).reshape(-1)
+    if x.ndim != 2 or x.shape != (cls.size, n_inputs):
+        raise LearningError(f"own_views must be (n, {n_inputs}) views and n labels "
+                            f"(got {x.shape} and {cls.shape})")
+    return x, cls

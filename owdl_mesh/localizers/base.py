@@ -1,4 +1,4 @@
-"""What a teacher can be: the :class:`Localizer` protocol, DESIGN.md §2.5.
+"""What a teacher can be: the :class:`Localizer` protocol, docs/design.md §2.5.
 
 Every localizer answers a batch of RRF vectors ``x`` (float32, shape ``(n, n_inputs)``) in
 one of the answer kinds it offers:
@@ -27,7 +27,7 @@ import numpy as np
 
 from owdl_mesh import qkit
 from owdl_mesh.errors import DataError, KindUnavailable
-from owdl_mesh.spec import KINDS, MAX_QUESTION_ABS
+from owdl_mesh.spec import KINDS, MAX_QUESTION_ABS, RANK_DEPTH
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -37,7 +37,9 @@ __all__ = [
     "top1", "validate_questions", "validate_answers", "ReplayBuffer",
 ]
 
-DEFAULT_RANK_DEPTH = 10
+#: How many places a ``ranks`` answer lists unless a localizer is made otherwise
+#: (:data:`owdl_mesh.spec.RANK_DEPTH`, the protocol's value).
+DEFAULT_RANK_DEPTH = RANK_DEPTH
 
 
 @runtime_checkable
@@ -160,7 +162,7 @@ def validate_answers(y: object, kind: str, n: int, n_classes: int, rank_depth: i
 
 @dataclass(frozen=True)
 class ReplayBuffer:
-    """R real training samples per class kept beside a model (non-data-free, DESIGN §2.5).
+    """R real training samples per class kept beside a model (non-data-free, docs/design.md §2.5).
 
     ``x`` float32 ``(m, n_inputs)``, ``cls`` int64 ``(m,)`` true classes. Entry ids are row
     indices. Build one with :meth:`from_samples`.

@@ -1,4 +1,4 @@
-"""Reciprocal-rank features (RRF), DESIGN.md §2.4.
+"""Reciprocal-rank features (RRF), docs/design.md §2.4.
 
 From a class probability map ``p`` over ``N`` classes, rank the classes by ``p`` (rank 1 =
 most likely) and set ``RRF_c = 1 / rank(c)``. The k-hot RRF keeps ranks ``<= k`` and zeroes
@@ -15,6 +15,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from owdl_mesh.spec import RRF_K
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -70,13 +72,13 @@ def rrf(p: np.ndarray) -> np.ndarray:
     return khot_from_ranking(ranking_of(a), a.shape[1])
 
 
-def khot_rrf(p: np.ndarray, k: int = 10) -> np.ndarray:
+def khot_rrf(p: np.ndarray, k: int = RRF_K) -> np.ndarray:
     """k-hot RRF: ``1/rank`` for the top ``k`` classes, 0 elsewhere; shape ``(n, N)`` float32."""
     a = _check_2d(p, "p")
     return khot_from_ranking(ranking_of(a, k), a.shape[1])
 
 
-def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = 10) -> np.ndarray:
+def random_rr(rng: np.random.Generator, n: int, n_classes: int = 100, k: int = RRF_K) -> np.ndarray:
     """``n`` random k-hot RR questions: the k-hot RRF of the ranking of uniform noise.
 
     Equivalent to choosing ``k`` distinct classes uniformly at random, in random order.

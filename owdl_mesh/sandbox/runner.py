@@ -84,8 +84,10 @@ from owdl_mesh.errors import (
 )
 from owdl_mesh.sandbox import seccomp, syscalls
 from owdl_mesh.sandbox.config import SandboxConfig
+from owdl_mesh.sandbox.pipes import ChildDied
 from owdl_mesh.sandbox.pool import SandboxPool
-from owdl_mesh.sandbox.process import CHILD_ENV, ChildDied, ChildProcess, child_paths
+from owdl_mesh.sandbox.process import CHILD_ENV, ChildProcess, child_paths
+from owdl_mesh.spec import RRF_K
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import ALLOWED_IMPORTS, QuestionerProgram, parse_source
 from owdl_mesh.transfer.record import QuestionRecord, TeacherModel
@@ -161,7 +163,7 @@ class SandboxRunner:
     # -- one transfer ------------------------------------------------------------------
     def _acquire(self, budget: Budget) -> tuple[ChildProcess, bool, dict[str, Any]]:
         """A child whose limits are the budget's: warm when the host can lower a pool child's
-        to them, else a cold one that locks down with them (issue 12.4).
+        to them, else a cold one that locks down with them.
 
         A host without CAP_SYS_RESOURCE (root in most containers) cannot ``prlimit`` a child
         that already dropped to nobody; a warm child would then keep the pool's larger
@@ -178,7 +180,7 @@ class SandboxRunner:
         return child, warm, limits
 
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
-            seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
+            seed: int = 0, params: dict[str, Any] | None = None, k: int = RRF_K,
             codec: str = "plain", cancel: threading.Event | None = None) -> TransferResult:
         """Run ``program`` in a sandbox child. ``cancel``: when set (the requester left), the
         child is killed at once and the result fails with ``mesh.cancelled``."""

@@ -16,14 +16,7 @@ from owdl_mesh.localizers.mlp import MLPLocalizer, SupervisedConfig
 from owdl_mesh.localizers.model_file import load_model_file
 from owdl_mesh.perception.rrf import random_rr
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    # Tiny nets on a shared 2-core box: intra-op threads only spin against each other.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _data(n_per=20, classes=(3, 7, 11), seed=0):
@@ -79,7 +72,10 @@ def test_mlp_answer_is_safe_from_threads(trained):
         t.start()
     for t in ts:
         t.join()
-    assert not errors and all(np.array_equal(g, want) for g in got)
+    # equal up to float rounding: a new thread may run torch's kernels with another number
+    # of intra-op threads (OpenMP's setting is per thread), which reorders the sums
+    assert not errors and len(got) == 4
+    assert all(np.allclose(g, want, rtol=1e-5, atol=1e-7) for g in got)
 
 
 def test_model_file_round_trip_keeps_weights_and_metadata(trained, tmp_path):

@@ -59,6 +59,12 @@ PINNED: dict[str, list[str]] = {
     "owdl_mesh.places": [
         'PlaceGrid', 'draw_classes_in_charge',
     ],
+    "owdl_mesh.qkit": [  # the questioner authors' contract (it runs in the sandbox too)
+        "DEFAULT_RANK_PRIOR", "Teacher", "ask_in_batches", "balanced_take", "best_per_class",
+        "consistency", "decode_view_prior", "diverse_best_per_class", "empty_answers", "entropy",
+        "khot_from_ranking", "local_moves", "lookalike_rankings", "promote", "question_rankings",
+        "random_rr", "rank_in_class", "round_robin", "top1",
+    ],
     "owdl_mesh.sandbox": [
         'LAYERS', 'SandboxConfig', 'SandboxPool', 'SandboxRunner',
     ],
@@ -138,18 +144,27 @@ def test_the_mesh_reexports_the_services_policy():
     assert A is BudgetPolicy
 
 
-#: Modules whose names are a contract of their own: qkit for questioner authors (it runs
-#: inside the sandbox too), spec for anyone speaking the wire.
+#: Modules whose names are a contract of their own: spec for anyone speaking the wire,
+#: errors for anyone catching what the package raises (the codes travel too:
+#: tests/unit/test_error_codes.py). qkit, the questioner authors' contract, is a package
+#: and pinned above.
 PINNED_MODULES: dict[str, list[str]] = {
-    "owdl_mesh.qkit": [
-        "DEFAULT_RANK_PRIOR", "Teacher", "ask_in_batches", "balanced_take", "best_per_class",
-        "consistency", "decode_view_prior", "diverse_best_per_class", "empty_answers", "entropy",
-        "khot_from_ranking", "local_moves", "lookalike_rankings", "promote", "question_rankings",
-        "random_rr", "rank_in_class", "round_robin", "top1",
+    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES", "MAX_QUESTION_ABS",
+                       "MAX_SOURCE_BYTES",
+                       "OPS", "PROTO", "PROTOCOL_VERSION", "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K",
+                       "is_id"],
+    "owdl_mesh.errors": [
+        "AccessDenied", "BudgetError", "BudgetExceeded", "BudgetRefused", "Busy", "Cancelled",
+        "ConfigError", "DataError", "DecodeError", "DuplicateRobot", "FeatureSpaceMismatch",
+        "ImageError", "InboxError", "KindUnavailable", "LabelMapError", "LearningError",
+        "LedgerCorrupt", "LedgerError", "LedgerTampered", "MeshError", "MeshTimeout",
+        "ModelError", "NCLTError", "OversizeError", "OwdlError", "PeerUnavailable",
+        "QuestionerCheckError", "QuestionerCrashed", "QuestionerError", "QuestionerLoadError",
+        "ReceiptError", "ReceiptMismatch", "ReceiptUnknown", "RemoteError", "SandboxError",
+        "SandboxMemory", "SandboxProtocolError", "SandboxTimeout", "SandboxUnavailable",
+        "SandboxViolation", "SegmenterError", "SelectionError", "TeacherRefused", "TrustError",
+        "VersionError", "WireError", "WorldError", "error_for_code",
     ],
-    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES",
-                       "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "OPS", "PROTO", "PROTOCOL_VERSION",
-                       "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K", "is_id"],
 }
 
 

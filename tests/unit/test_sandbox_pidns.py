@@ -9,47 +9,24 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 import pytest
 
-from owdl_mesh.localizers.base import ReplayBuffer
-from owdl_mesh.localizers.prototype import PrototypeLocalizer
-from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.sandbox import LAYERS, SandboxConfig, SandboxPool, SandboxRunner
 from owdl_mesh.sandbox.reaper import REAPER
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
-from owdl_mesh.transfer.record import TeacherModel
+
+from sandbox_escapes import FRAME_WALK
 
 pytestmark = [pytest.mark.timeout(120),
               pytest.mark.skipif(os.geteuid() != 0, reason="a PID namespace needs root here")]
 
 BUDGET = Budget(max_questions=300, max_per_class=3, max_total=100, max_replay_per_class=2,
                 wall_time_s=10.0, think_time_s=5.0, memory_mb=512)
-FRAMES = '''
-def _g(name):
-    try:
-        raise Exception
-    except Exception as e:
-        f = e.__traceback__.tb_frame
-    while f is not None:
-        for ns in (f.f_locals, f.f_globals):
-            if name in ns:
-                return ns[name]
-        f = f.f_back
-    raise LookupError(name)
-'''
-
-
-@pytest.fixture(scope="module")
-def teacher() -> TeacherModel:
-    loc = PrototypeLocalizer.random(np.arange(10), n_classes=100, n_inputs=100, k=10, seed=11)
-    x = random_rr(np.random.default_rng(3), 200, 100, 10)
-    return TeacherModel(loc, ReplayBuffer.from_samples(x, loc.answer(x, "label"), 3))
 
 
 def _prog(body: str) -> QuestionerProgram:
-    src = ('NAME = "pid"\nACCEPTS = ("probs",)\n' + FRAMES + "\n\ndef run(teacher, rng):\n"
+    src = ('NAME = "pid"\nACCEPTS = ("probs",)\n' + FRAME_WALK + "\n\ndef run(teacher, rng):\n"
            + "\n".join("    " + ln for ln in body.strip("\n").splitlines()) + "\n")
     return QuestionerProgram(name="pid", source=src, accepts=("probs",), uses_replay=False,
                              origin="test:pid")
