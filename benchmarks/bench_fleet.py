@@ -38,6 +38,7 @@ Run: ``.venv/bin/python benchmarks/bench_fleet.py [--robots 10,25,50]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -71,7 +72,7 @@ def _port() -> int:
 
 
 def _cpu_s(pid: int) -> float:
-    """utime + stime of a live process, seconds (fields 14, 15 of /proc/<pid>/stat)."""
+    """User plus system CPU time (utime + stime) of a live process, seconds (fields 14, 15 of /proc/<pid>/stat)."""
     stat = Path(f"/proc/{pid}/stat").read_text()
     fields = stat.rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / TICK
@@ -145,10 +146,8 @@ class _Proc:
         return json.loads(line)
 
     def sample_hwm(self) -> None:
-        try:
+        with contextlib.suppress(FileNotFoundError, ProcessLookupError):  # it has exited
             self.hwm = max(self.hwm, _hwm_mb(self.p.pid))
-        except (FileNotFoundError, ProcessLookupError):
-            pass
 
     def stop(self) -> None:
         if self.p.poll() is None:

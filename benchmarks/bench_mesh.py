@@ -326,7 +326,7 @@ def main() -> None:
                 t.join()
             dt = time.perf_counter() - t0
             total = sum(counts) * 1024 / dt
-            fair = min(counts) / max(max(counts), 1)
+            fair = min(counts) / max(*counts, 1)
             # the reference right after, so both see the same background load
             ref1 = _rate(lambda: model.answer(xb, "probs"), 1024, a.seconds)
             rows.append((f"students x{k}", "vectors/s", total, ref1,

@@ -284,7 +284,7 @@ def _raw_get(session, key: str, payload: bytes) -> str:
 
 def _fuzzer(session, opts: ZenohOptions, stop: threading.Event, tally: Tally,
             session_every: int) -> None:
-    rng = random.Random(12)
+    rng = random.Random(12)  # noqa: S311 - a replayable fuzz sequence, not a secret
     n = 0
     while not stop.is_set():
         name, key, payload = _fuzz_case(rng, n)
@@ -376,7 +376,7 @@ def main() -> None:
            "--fleet", FLEET, "--model", a.model, "--ledger", str(tmp / "teacher.db"),
            "-l", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--sandbox-pool", "2",
            "--transfer-workers", "2", "--localize-workers", "2"]
-    stderr = open(tmp / "teacher.stderr", "w+b")
+    stderr = open(tmp / "teacher.stderr", "w+b")  # noqa: SIM115 - open while the teacher runs; read and closed after it stops
     teacher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True,
                                env={**os.environ, "OMP_NUM_THREADS": "1"})
     sessions: list = []

@@ -86,10 +86,10 @@ def unpack_array(
                           f"(got {reprlib.repr(shp)})")  # bounded: a stranger's value, maybe deep
     if ndim is not None and len(shp) != ndim:
         raise DecodeError(f"{field}: expected {ndim} dimensions (got shape {tuple(shp)})")
-    if shape is not None:
-        if len(shp) != len(shape) or any(w is not None and w != d for w, d in zip(shape, shp)):
-            want = tuple("*" if w is None else w for w in shape)
-            raise DecodeError(f"{field}: expected shape {want} (got {tuple(shp)})")
+    if shape is not None and (len(shp) != len(shape)
+                              or any(w is not None and w != d for w, d in zip(shape, shp))):
+        want = tuple("*" if w is None else w for w in shape)
+        raise DecodeError(f"{field}: expected shape {want} (got {tuple(shp)})")
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise DecodeError(f"{field}: data must be raw bytes (got {type(data).__name__})")
     n = math.prod(shp)

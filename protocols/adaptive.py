@@ -149,7 +149,7 @@ class _State:
         return h
 
 
-def _coverage(state, rng, budget, per_class, p, n_in, k):
+def _coverage(state, rng, budget, per_class, p, *, n_in, k):
     counts = np.bincount(state.cls, minlength=state.n_classes)
     goal = max(1, int(math.ceil(p["cover"] * per_class)))
     hint = state.hint()
@@ -179,7 +179,7 @@ def _coverage(state, rng, budget, per_class, p, n_in, k):
     return out, np.full(out.shape[0], -1)
 
 
-def _refinement(state, rng, budget, per_class, p, n_in, k):
+def _refinement(state, rng, budget, per_class, p, *, n_in, k):
     elite = int(p["elite"]) or per_class
     score = state.score()
     if budget <= 0 or state.cls.size == 0:
@@ -248,8 +248,8 @@ def run(teacher, rng):
             break
         budget = left if r == rounds - 1 else min(left, int(math.ceil(left / (rounds - r))))
         n_cov = int(round(budget * p["explore"]))
-        rc, pc = _coverage(state, rng, n_cov, per_class, p, n_in, k)
-        rr_, pr = _refinement(state, rng, budget - rc.shape[0], per_class, p, n_in, k)
+        rc, pc = _coverage(state, rng, n_cov, per_class, p, n_in=n_in, k=k)
+        rr_, pr = _refinement(state, rng, budget - rc.shape[0], per_class, p, n_in=n_in, k=k)
         rankings = np.concatenate([rc, rr_])
         parents = np.concatenate([pc, pr])
         if rankings.shape[0] == 0:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from owdl_mesh.cli.peer_teacher import make_runner
 from owdl_mesh.cli.peering import (
@@ -29,6 +29,10 @@ from owdl_mesh.cli.peering import (
 from owdl_mesh.cli.questioner import load_named
 from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import ConfigError
+
+if TYPE_CHECKING:  # zenoh stays out of `owdl --help`
+    from owdl_mesh.mesh import Discovery
+    from owdl_mesh.mesh.student_peer import StudentPeer
 
 __all__ = ["add_parser", "cmd_student", "say_event"]
 
@@ -253,15 +257,7 @@ def cmd_student(args: argparse.Namespace) -> int:
                            max_teachers=args.max_teachers, say=say)
         with Discovery(session, args.fleet) as disc:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
-            if args.teachers:
-                order = [t for t in args.teachers.split(",") if t]
-                wait_for_teachers(disc, args.fleet, args.wait, order)
-                say(f"owdl: student {args.robot} meets the pinned teachers {', '.join(order)}")
-            else:
-                alive = sorted((wait_for_teachers(disc, args.fleet, args.wait, count=args.discover)
-                                if args.discover > 0 else disc.alive) - excluded)
-                order = peer.choose(alive, follow=args.follow)
-            links = peer.links(order)
+            links = peer.links(_meeting_order(args, disc, peer, excluded))
             stage0 = learner.evaluate(student)
             if stop is None:
                 reports = peer.meet(links)
@@ -278,7 +274,7 @@ def cmd_student(args: argparse.Namespace) -> int:
                     serving.serve(learner.student)
 
                     def on_learned() -> None:
-                        assert serving is not None
+                        assert serving is not None  # noqa: S101 - narrows for mypy; set just above
                         serving.serve(learner.student)
 
                 reports = peer.follow(links, disc, excluded, stop, on_learned=on_learned)
@@ -290,6 +286,21 @@ def cmd_student(args: argparse.Namespace) -> int:
         close_session(session)
         ledger.close()
     return _report_student(args, stage0, reports, peer.saved, peer.unsaved)
+
+
+def _meeting_order(args: argparse.Namespace, disc: Discovery, peer: StudentPeer,
+                   excluded: set[str]) -> list[str]:
+    """The teachers to meet, in order: ``--teachers`` as pinned (waiting up to ``--wait``
+    for each), else the ones alive now (or the first ``--discover`` seen) minus
+    ``excluded``, in the order :meth:`StudentPeer.choose` gives."""
+    if args.teachers:
+        order = [t for t in args.teachers.split(",") if t]
+        wait_for_teachers(disc, args.fleet, args.wait, order)
+        say(f"owdl: student {args.robot} meets the pinned teachers {', '.join(order)}")
+        return order
+    alive = sorted((wait_for_teachers(disc, args.fleet, args.wait, count=args.discover)
+                    if args.discover > 0 else disc.alive) - excluded)
+    return peer.choose(alive, follow=args.follow)
 
 
 class _Serving:

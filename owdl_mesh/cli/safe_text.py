@@ -25,7 +25,7 @@ def _escape(c: str) -> str:
 
 
 def printable(text: object) -> str:
-    """``str(text)`` with every control and format character escaped (``\\x1b``, ``\\u202e``).
+    r"""``str(text)`` with every control and format character escaped (``\\x1b``, ``\\u202e``).
 
     Newlines and tabs are kept, so multi-line messages stay readable; everything else of
     Unicode category Cc (controls: ESC, CR, BEL, …) or Cf (format: bidi overrides,

@@ -132,7 +132,7 @@ def reconcile(teacher: Ledger, student: Ledger, *, teacher_id: str | None = None
         a, b = t_map.get(tid), s_map.get(tid)
         if a is None or b is None:
             e = a or b
-            assert e is not None
+            assert e is not None  # noqa: S101 - narrows for mypy; one of a, b is set here
             side = "teacher" if a is not None else "student"
             if e.delivered:
                 out[f"only_{side}"].append(tid)

@@ -56,11 +56,12 @@ CREATE TABLE IF NOT EXISTS transfers (
 );
 CREATE INDEX IF NOT EXISTS transfers_tid ON transfers (transfer_id);
 INSERT OR IGNORE INTO meta (key, value) VALUES ('schema_version', '{LEDGER_SCHEMA_VERSION}');
-"""
+"""  # noqa: S608 - built once from this package's constants (OUTCOMES, the version), never input
 # Schema 1 → 2: the outcome CHECK gains the receipt states and the table gains reply_sha256.
 # SQLite cannot alter a CHECK, so the table is rebuilt in one transaction; every row keeps
-# its seq, columns and hash (reply_sha256 NULL is outside the canonical JSON).
-MIGRATE_1_2 = SCHEMA.split("CREATE INDEX")[0].replace(
+# its seq, columns and hash (reply_sha256 NULL is outside the canonical JSON). S608: SCHEMA
+# and COLUMNS are this package's constants, no input reaches this SQL.
+MIGRATE_1_2 = SCHEMA.split("CREATE INDEX", 1)[0].replace(  # noqa: S608
     "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);", "").replace(
     "CREATE TABLE IF NOT EXISTS transfers", "CREATE TABLE transfers_v2") + f"""
 INSERT INTO transfers_v2 (seq, {", ".join(c for c in COLUMNS if c not in OPTIONAL_COLUMNS)}, hash)
@@ -69,8 +70,9 @@ DROP TABLE transfers;
 ALTER TABLE transfers_v2 RENAME TO transfers;
 CREATE INDEX IF NOT EXISTS transfers_tid ON transfers (transfer_id);
 UPDATE meta SET value = '3' WHERE key = 'schema_version';
-"""
+"""  # noqa: S608
 # Schema 2 → 3: four NULL-able columns (feature space, request bytes, the student's verdict
 # and its evidence); no CHECK changes, so ALTER TABLE suffices and every row keeps its hash.
-MIGRATE_2_3 = "".join(f"ALTER TABLE transfers ADD COLUMN {c} {t};\n" for c, t in ADDED_3.items()
+# S608: ADDED_3 is this package's constant.
+MIGRATE_2_3 = "".join(f"ALTER TABLE transfers ADD COLUMN {c} {t};\n" for c, t in ADDED_3.items()  # noqa: S608
                        ) + "UPDATE meta SET value = '3' WHERE key = 'schema_version';\n"

@@ -155,7 +155,8 @@ class Ledger(LedgerReading):
         missing = set(OPTIONAL_COLUMNS) if self.schema_version == 1 else (
             set(ADDED_3) if self.schema_version == 2 else set())
         cols = [f"NULL AS {c}" if c in missing else c for c in COLUMNS]
-        return f"SELECT seq, {', '.join(cols)}, hash FROM transfers {where} ORDER BY seq"
+        # the column names are our constants and `where` a literal of this class (values bound)
+        return f"SELECT seq, {', '.join(cols)}, hash FROM transfers {where} ORDER BY seq"  # noqa: S608
 
     def _has_meta(self) -> bool:
         return self._db.execute("SELECT 1 FROM sqlite_master WHERE type='table' "
@@ -206,8 +207,8 @@ class Ledger(LedgerReading):
                     values = [json.dumps(row[c], sort_keys=True, separators=(",", ":"))
                               if c in JSON_COLUMNS and c in row else row.get(c)
                               for c in COLUMNS]
-                    cur = self._db.execute(
-                        f"INSERT INTO transfers ({', '.join(COLUMNS)}, hash) "
+                    cur = self._db.execute(  # our column names; the values are bound, never spliced
+                        f"INSERT INTO transfers ({', '.join(COLUMNS)}, hash) "  # noqa: S608
                         f"VALUES ({', '.join('?' * (len(COLUMNS) + 1))})", [*values, h])
                     seq = cur.lastrowid
                     self._db.execute("INSERT OR IGNORE INTO meta (key, value) "
@@ -304,7 +305,8 @@ class Ledger(LedgerReading):
 
     def has_transfer(self, transfer_id: str, role: str | None = None) -> bool:
         """Whether a row with ``transfer_id`` (and ``role``, if given) exists (indexed)."""
-        q = "SELECT 1 FROM transfers WHERE transfer_id = ?" + (" AND role = ?" if role else "")
+        # two literals joined; transfer_id and role are bound parameters
+        q = "SELECT 1 FROM transfers WHERE transfer_id = ?" + (" AND role = ?" if role else "")  # noqa: S608
         with self._lock:
             try:
                 row = self._db.execute(q + " LIMIT 1", (transfer_id, role) if role else (transfer_id,)).fetchone()

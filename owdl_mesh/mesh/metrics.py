@@ -284,7 +284,7 @@ class TeacherMetrics:
                 self.verify_failures.inc()
             with self._lock:
                 self._verified = (now, ok)
-        assert self._verified is not None
+        assert self._verified is not None  # noqa: S101 - narrows for mypy; set just above
         yield GaugeMetricFamily("owdl_ledger_verify_ok",
                                 "1 when the ledger's hash chain verified at the last check, else 0.",
                                 value=1 if self._verified[1] else 0)

@@ -32,7 +32,7 @@ __all__ = ["StudentPeer", "learned_transfer_ids"]
 
 #: This student process's own order of equal teachers, drawn once from the OS's entropy:
 #: students alike in everything else spread over equal teachers.
-_TIE_BREAK = random.Random()
+_TIE_BREAK = random.Random()  # noqa: S311 - an order of equal teachers, not a secret
 
 #: Verdicts that end a card for this student: it is not bought again (its lineage says why).
 _JUDGED = ("trust.refused", "trust.feature_space")

@@ -28,6 +28,7 @@ service; requests that cannot even be decoded are not (they have no transfer id)
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import dataclasses
@@ -252,7 +253,8 @@ class TeacherPeer:
     Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
     """
 
-    def __init__(self, session: Any, *, fleet: str, robot_id: str, model: TeacherModel | None = None,
+    # keyword-only, each one a documented setting of the peer with a default
+    def __init__(self, session: Any, *, fleet: str, robot_id: str, model: TeacherModel | None = None,  # noqa: PLR0913
                  caps: Budget | None = None, runner: Runner | None = None, k: int = 10,
                  classes: Sequence[int] | None = None, middlewares: Sequence[Mod] = (),
                  ledger: Ledger | None = None, service: TeacherService | None = None,
@@ -550,13 +552,13 @@ class TeacherPeer:
         if not answer:
             query.drop()
             return
-        try:  # the same refusal the service would give, without queueing or a ledger read
+        # the same refusal the service would give, without queueing or a ledger read; an
+        # exception is a gone querier: nothing to answer
+        with contextlib.suppress(Exception):
             self._send_error(query, request_id, ReceiptUnknown(
                 f"teacher {self.robot_id!r} is not waiting for a receipt for transfer "
                 f"{transfer_id!r} from {requester!r} (never served to it, or acknowledged "
                 f"long ago)"))
-        except Exception:  # a gone querier: nothing to answer
-            pass
 
     @staticmethod
     def _answers_wildcard(key: str, op: str) -> bool:

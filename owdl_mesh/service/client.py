@@ -183,7 +183,8 @@ class RetryPolicy:
 NO_RETRY = RetryPolicy(attempts=1)
 
 
-def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
+# keyword-only after `requested`: the settings of one transfer, each documented below
+def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,  # noqa: PLR0913
                  requested: Budget, *, seed: int = 0, params: dict[str, Any] | None = None,
                  codec: str = "plain", teacher: str, n_inputs: Callable[[], int],
                  ledger: Ledger | None, student: str, retry: RetryPolicy = NO_RETRY,
@@ -222,7 +223,7 @@ def run_transfer(send: Callable[[dict[str, Any]], Any], program: QuestionerProgr
     ``rng`` draws the retry jitter (a fresh unseeded one by default; seed it to replay the
     same waits).
     """
-    rng = rng if rng is not None else random.Random()
+    rng = rng if rng is not None else random.Random()  # noqa: S311 - retry jitter, not a secret
     attempt = failures = busy = 0
     busy_waited = 0.0
     while True:
@@ -278,7 +279,8 @@ def _acknowledge(result: TransferResult, receipt: SendReceipt, *, teacher: str,
     faults.point("student.after_receipt")
 
 
-def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,
+# run_transfer's settings, passed on by keyword
+def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram,  # noqa: PLR0913
              requested: Budget, *, seed: int, params: dict[str, Any] | None, codec: str,
              teacher: str, n_inputs: Callable[[], int], ledger: Ledger | None,
              student: str, deadline_s: float | None,

@@ -79,7 +79,8 @@ _Id = Annotated[str, Field(pattern=ID_PATTERN)]
 _Proto = Literal["owdl"]
 _V = Literal[1]
 _Op = Literal["localize", "transfer", "card", "receipt"]
-assert get_args(_Proto) == (PROTO,) and get_args(_V) == (PROTOCOL_VERSION,) and get_args(_Op) == OPS
+if not (get_args(_Proto) == (PROTO,) and get_args(_V) == (PROTOCOL_VERSION,) and get_args(_Op) == OPS):
+    raise AssertionError("envelope literals out of step with owdl_mesh.spec")  # checked under -O too
 _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, arbitrary_types_allowed=True)
 
 
@@ -344,15 +345,13 @@ def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | None:
     """The data/end hot path (two per reply): exact fields and types skip pydantic's
     validator; anything else returns ``None`` and meets the full schema."""
     kind = obj.get("type")
-    if kind == "data":
-        if (obj.keys() == _DATA_KEYS and is_id(obj["request_id"]) and type(obj["seq"]) is int
-                and obj["seq"] >= 0 and type(obj["data"]) is bytes):
-            return DataFrame.model_construct(**obj)
-    elif kind == "end":
-        if (obj.keys() == _END_KEYS and is_id(obj["request_id"]) and type(obj["parts"]) is int
-                and obj["parts"] >= 0 and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
-                and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
-            return EndFrame.model_construct(**obj)
+    if (kind == "data" and obj.keys() == _DATA_KEYS and is_id(obj["request_id"])
+            and type(obj["seq"]) is int and obj["seq"] >= 0 and type(obj["data"]) is bytes):
+        return DataFrame.model_construct(**obj)
+    if (kind == "end" and obj.keys() == _END_KEYS and is_id(obj["request_id"])
+            and type(obj["parts"]) is int and obj["parts"] >= 0 and type(obj["nbytes"]) is int
+            and obj["nbytes"] >= 0 and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
+        return EndFrame.model_construct(**obj)
     return None
 
 

@@ -39,6 +39,7 @@ lists the receipts a student killed before sending them still owes a teacher;
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -147,10 +148,10 @@ class Inbox:
             for suffix in (".json", ".owdl"):  # the record first: a half-removed entry is gone
                 (self.path / f"{tid}{suffix}").unlink(missing_ok=True)
             n += existed
-        try:  # nothing left to learn: no empty OUT.inbox/ stays beside the model
+        # nothing left to learn: no empty OUT.inbox/ stays beside the model; OSError: not
+        # there, or still holds entries (or a file we did not write)
+        with contextlib.suppress(OSError):
             self.path.rmdir()
-        except OSError:  # not there, or still holds entries (or a file we did not write)
-            pass
         return n
 
     # -- reading ---------------------------------------------------------------------

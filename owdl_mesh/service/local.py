@@ -50,7 +50,8 @@ class LocalTeacher(StudentClient):
     Use :meth:`serving` to put a link in front of an existing service.
     """
 
-    def __init__(self, robot_id: str, model: TeacherModel, caps: Budget,
+    # TeacherService's positional order, so a LocalTeacher is built like the service it wraps
+    def __init__(self, robot_id: str, model: TeacherModel, caps: Budget,  # noqa: PLR0917
                  runner: Runner | None = None, k: int = RRF_K, classes: Sequence[int] | None = None,
                  codecs: Sequence[str] | None = None, *, mods: Sequence[Mod] = (),
                  ledger: Ledger | None = None, requester: str = "student",

@@ -203,6 +203,9 @@ class PolicyConfig(BaseModel):
         max_per_class = 20
         [policy.requesters.student-b]
         samples_per_window = 100
+
+    A requester named under ``requesters`` gets its own table instead of ``default``, whole
+    (see :meth:`limits_for`).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -212,6 +215,8 @@ class PolicyConfig(BaseModel):
     requesters: dict[str, RequesterLimits] = {}
 
     def limits_for(self, requester: str) -> RequesterLimits:
+        """``requesters[requester]`` when it is named there (whole, not merged with
+        ``default``), else ``default``."""
         return self.requesters.get(requester, self.default)
 
 

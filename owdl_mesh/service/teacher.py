@@ -179,7 +179,7 @@ class TeacherService:
 
     def _localize(self, request: Request, ctx: Context) -> Reply:
         body = request.body
-        assert isinstance(body, LocalizeBody)
+        assert isinstance(body, LocalizeBody)  # noqa: S101 - narrows for mypy; dispatch by op guarantees it
         loc = self.model.localizer
         x = wire.unpack_array(body.x, "x", dtypes={"<f4"}, shape=(None, self.card.n_inputs),
                               finite=True, max_elements=self.max_request_bytes // 4)
@@ -202,7 +202,7 @@ class TeacherService:
 
     def _transfer(self, request: Request, ctx: Context) -> Reply:
         body = request.body
-        assert isinstance(body, TransferBody)
+        assert isinstance(body, TransferBody)  # noqa: S101 - narrows for mypy; dispatch by op guarantees it
         if self.ledger is not None and self.ledger.has_transfer(body.transfer_id, "teacher"):
             # ids are the join key of reconciliation: a reused one would blur two transfers
             raise DecodeError(f"transfer_id {body.transfer_id!r} is already in this teacher's "
@@ -284,7 +284,7 @@ class TeacherService:
 
     def _receipt(self, request: Request, ctx: Context) -> Reply:
         body = request.body
-        assert isinstance(body, ReceiptBody)
+        assert isinstance(body, ReceiptBody)  # noqa: S101 - narrows for mypy; dispatch by op guarantees it
         tid = body.transfer_id
         if self.ledger is None:  # nothing is recorded, so there is nothing to confirm
             return Reply(doc={"transfer_id": tid, "state": "delivered"})
@@ -364,7 +364,7 @@ class TeacherService:
             return len(self._pending)
 
     def _append_quietly(self, row: LedgerEntry) -> None:
-        assert self.ledger is not None
+        assert self.ledger is not None  # noqa: S101 - narrows for mypy; callers check it first
         try:
             self.ledger.append(row)
         except OwdlError:

@@ -1,4 +1,4 @@
-"""A user-space link emulator: delay, loss and cuts between two network namespaces, at the IP level.
+r"""A user-space link emulator: delay, loss and cuts between two network namespaces, at the IP level.
 
 For kernels without ``sch_netem`` (``tc qdisc … netem`` fails), where a deployment still has to
 be rehearsed over a slow, lossy or broken link. Linux only, as root.
@@ -30,7 +30,7 @@ socket (:func:`serve_control` / :func:`control`; one JSON object per line each w
 
 Command line::
 
-    python -m owdl_mesh.testing.netem link --a stu:10.99.0.2 --b :10.99.0.1 --delay-ms 50 \\
+    python -m owdl_mesh.testing.netem link --a stu:10.99.0.2 --b :10.99.0.1 --delay-ms 50 \
         --loss 0.05 --control /tmp/netem.sock       # runs until SIGTERM/SIGINT
     python -m owdl_mesh.testing.netem set --control /tmp/netem.sock --cut
     python -m owdl_mesh.testing.netem set --control /tmp/netem.sock --restore --loss 0
@@ -46,6 +46,7 @@ Errors: bad settings raise :class:`~owdl_mesh.errors.ConfigError`; a link that c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fcntl
 import heapq
 import json
@@ -151,7 +152,9 @@ class _Direction:
 
 
 def _ip(*args: str) -> None:
-    done = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
+    # `ip` from PATH as root's shell would find it; the arguments are ours, never a peer's
+    done = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30,  # noqa: S603, S607
+                          check=False)  # the returncode is read just below, into a clear error
     if done.returncode != 0:
         raise LinkUnavailable(f"`ip {' '.join(args)}` failed: {done.stderr.strip() or done.returncode}")
 
@@ -209,7 +212,7 @@ class TunLink:
         self.a, self.b = a, b
         self.mtu, self.queue_limit = mtu, queue_limit
         self._impairment = impairment or Impairment()
-        self._rng = random.Random(seed)
+        self._rng = random.Random(seed)  # noqa: S311 - simulated loss, replayable by seed
         self._lock = threading.Lock()
         self._fds: list[int] = []
         self._dirs: dict[str, _Direction] = {}
@@ -292,10 +295,8 @@ class TunLink:
 
     def _wake(self) -> None:
         if self._wake_w >= 0:
-            try:
+            with contextlib.suppress(OSError):  # a full pipe (BlockingIOError) wakes the loop as well
                 os.write(self._wake_w, b"\0")
-            except (BlockingIOError, OSError):
-                pass  # a full pipe wakes the loop as well
 
     # -- the forwarding loop --------------------------------------------------------------
     def _forward(self) -> None:
@@ -306,10 +307,8 @@ class TunLink:
             wait = max(0.0, min(dues) - time.monotonic()) if dues else None
             ready, _, _ = select.select([*by_src, self._wake_r], [], [], wait)
             if self._wake_r in ready:
-                try:
+                with contextlib.suppress(BlockingIOError):
                     os.read(self._wake_r, 4096)
-                except BlockingIOError:
-                    pass
             now = time.monotonic()
             for fd in ready:
                 if fd in by_src and not self._take(by_src[fd], now):
@@ -407,10 +406,8 @@ def serve_control(link: TunLink, path: str) -> threading.Thread:
                         reply = {"error": e.code, "message": e.message}
                     except (ValueError, OSError) as e:
                         reply = {"error": "config", "message": f"bad control request: {e}"}
-                    try:
+                    with contextlib.suppress(OSError):  # the client left
                         conn.sendall(json.dumps(reply).encode() + b"\n")
-                    except OSError:
-                        pass  # the client left
         finally:
             srv.close()
             if os.path.exists(path):

@@ -169,11 +169,9 @@ def encode_compact(s: SampleSet, *, codec: str = "compact", top_m: int = DEFAULT
         m = min(top_m, nc)
         idx = np.argsort(-s.y, axis=1, kind="stable")[:, :m]
         p = np.take_along_axis(s.y, idx, axis=1)
-        if vdt == "<f2":
-            # float16 overflows above 65504 and a probability never should; clip keeps it finite
-            val = np.clip(p, 0, 65504).astype("<f2")
-        else:
-            val = np.rint(np.clip(p, 0, 1) * 255).astype(np.uint8)
+        # float16 overflows above 65504 and a probability never should; clip keeps it finite
+        val = (np.clip(p, 0, 65504).astype("<f2") if vdt == "<f2"
+               else np.rint(np.clip(p, 0, 1) * 255).astype(np.uint8))
         obj["y"] = {"m": m, "idx": wire.pack_array(idx.astype(cdt)), "val": wire.pack_array(val)}
     else:
         obj["y"] = wire.pack_array(s.y.astype(cdt))

@@ -143,24 +143,7 @@ def check_source(source: str, origin: str = "<memory>") -> dict[str, Any]:
     if len(source.encode("utf-8")) > MAX_SOURCE_BYTES:
         raise QuestionerCheckError(f"{origin}: source is larger than {MAX_SOURCE_BYTES} bytes")
     tree = parse_source(source, origin)
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            for alias in node.names:
-                if alias.name not in ALLOWED_IMPORTS:
-                    raise QuestionerCheckError(
-                        f"{origin}:{node.lineno}: import of {alias.name!r} is not allowed "
-                        f"(allowed: {', '.join(sorted(ALLOWED_IMPORTS))})")
-        elif isinstance(node, ast.ImportFrom):
-            mod = node.module or ""
-            if node.level:
-                raise QuestionerCheckError(f"{origin}:{node.lineno}: relative imports are not allowed")
-            names = [f"{mod}.{a.name}" for a in node.names]
-            if any(a.name == "*" for a in node.names):
-                raise QuestionerCheckError(f"{origin}:{node.lineno}: star imports are not allowed")
-            if mod not in ALLOWED_IMPORTS and not all(n in ALLOWED_IMPORTS for n in names):
-                raise QuestionerCheckError(
-                    f"{origin}:{node.lineno}: import from {mod!r} is not allowed "
-                    f"(allowed: {', '.join(sorted(ALLOWED_IMPORTS))})")
+    _check_imports(tree, origin)
     meta: dict[str, Any] = {}
     run_def = None
     for node in tree.body:
@@ -191,6 +174,29 @@ def check_source(source: str, origin: str = "<memory>") -> dict[str, Any]:
             isinstance(k, str) and isinstance(v, _PARAM_TYPES) for k, v in params.items()):
         raise QuestionerCheckError(f"{origin}: PARAMS must map names to scalar defaults")
     return {"name": name, "accepts": tuple(accepts), "uses_replay": uses_replay, "params": params}
+
+
+def _check_imports(tree: ast.Module, origin: str) -> None:
+    """Raise :class:`QuestionerCheckError` at the first import, anywhere in ``tree``, that is
+    relative, a star, or of a module (or name) outside :data:`ALLOWED_IMPORTS`."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name not in ALLOWED_IMPORTS:
+                    raise QuestionerCheckError(
+                        f"{origin}:{node.lineno}: import of {alias.name!r} is not allowed "
+                        f"(allowed: {', '.join(sorted(ALLOWED_IMPORTS))})")
+        elif isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:
+                raise QuestionerCheckError(f"{origin}:{node.lineno}: relative imports are not allowed")
+            names = [f"{mod}.{a.name}" for a in node.names]
+            if any(a.name == "*" for a in node.names):
+                raise QuestionerCheckError(f"{origin}:{node.lineno}: star imports are not allowed")
+            if mod not in ALLOWED_IMPORTS and not all(n in ALLOWED_IMPORTS for n in names):
+                raise QuestionerCheckError(
+                    f"{origin}:{node.lineno}: import from {mod!r} is not allowed "
+                    f"(allowed: {', '.join(sorted(ALLOWED_IMPORTS))})")
 
 
 def builtin_questioners() -> dict[str, Path]:

@@ -275,7 +275,7 @@ class InProcessRunner:
             code = self._compile(program)
             rng = np.random.default_rng(seed)
             try:
-                exec(code, namespace)  # trusted code by contract
+                exec(code, namespace)  # noqa: S102 - InProcessRunner runs trusted questioners only, by contract
                 selection = namespace["run"](handle, rng)
             except OwdlError:
                 raise
