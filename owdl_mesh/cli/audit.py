@@ -141,6 +141,13 @@ def _sides(led: Any, roles: set[str], other: Any) -> tuple[Any, Any]:
 
 
 def cmd_audit(args: argparse.Namespace) -> int:
+    """``owdl audit``: verify a ledger's hash chain and print its per-peer totals, verdicts and,
+    with ``--against``, its reconciliation with the other side's ledger (``--transfers``,
+    ``--since``, ``--peer`` or ``--format csv`` list the transfers instead).
+
+    Returns 0; raises :class:`~owdl_mesh.errors.LedgerTampered` for a broken chain and
+    :class:`~owdl_mesh.errors.LedgerError` when the two ledgers disagree (the CLI exits 2).
+    """
     from owdl_mesh.errors import LedgerError
 
     if args.transfers or args.since is not None or args.peer is not None or args.format == "csv":

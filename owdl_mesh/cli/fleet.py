@@ -81,6 +81,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
+    """``owdl router``: a Zenoh router (mode ``router`` unless ``--mode`` says otherwise) for
+    the fleet, with ``--metrics`` served beside it, until SIGINT/SIGTERM; returns 0.
+    """
     from owdl_mesh.mesh import ZenohOptions
 
     opts = ZenohOptions.from_args(args)
@@ -112,6 +115,10 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_peers(args: argparse.Namespace) -> int:
+    """``owdl peers``: every teacher alive in the fleet with its card and load (a row with the
+    error for one that does not answer), as text, JSON or Prometheus HTTP service-discovery
+    targets; returns 0, also when none is alive.
+    """
     from owdl_mesh.errors import OwdlError
     from owdl_mesh.mesh import ZenohOptions, ZenohTeacher, alive_robots
 
@@ -168,6 +175,12 @@ def prometheus_targets(fleet: str, rows: list[dict[str, Any]]) -> list[dict[str,
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
+    """``owdl transfer``: one transfer from ``--teacher`` with ``--questioner`` under the
+    requested budget, recorded in this robot's ledger; the samples go to ``--out``.
+
+    Returns 0, or 2 when the transfer failed or was received but could not be recorded
+    (both said on stderr as ``owdl: error [code]: …``).
+    """
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher
     from owdl_mesh.transfer.budget import Budget

@@ -174,6 +174,10 @@ def _top_places(kind: str, answers: np.ndarray, top: int) -> list[list[tuple[int
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
+    """``owdl localize``: the ``--top`` places a model gives for images (through the front end)
+    or feature rows, printed one line each or as JSON; returns 0. Bad flags raise
+    :class:`~owdl_mesh.errors.ConfigError`.
+    """
     import numpy as np
 
     from owdl_mesh.perception.frontend import FrontEnd

@@ -49,6 +49,9 @@ class JsonFormatter(logging.Formatter):
         self.robot, self.fleet = robot, fleet
 
     def format(self, record: logging.LogRecord) -> str:
+        """One JSON object per record: ``ts`` (UTC, ms), ``level``, ``robot``, ``fleet``,
+        ``event`` and ``message``, plus every field of :data:`FIELDS` the record carries.
+        """
         ts = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
         out: dict[str, Any] = {"ts": f"{ts}.{int(record.msecs):03d}Z",
                                "level": record.levelname.lower(), "robot": self.robot,
@@ -70,6 +73,9 @@ class TextFormatter(logging.Formatter):
         super().__init__(f"owdl[{robot}] %(levelname)s %(message)s")
 
     def format(self, record: logging.LogRecord) -> str:
+        """The CLI logger's messages as they are, others in the usual format; either with every
+        control character escaped (:func:`~owdl_mesh.cli.safe_text.printable`).
+        """
         text = record.getMessage() if record.name == CLI_LOGGER else super().format(record)
         return printable(text)
 

@@ -63,6 +63,9 @@ class OwdlParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``owdl`` parser: ``--version`` and one subcommand per module of
+    :data:`COMMAND_MODULES`, each added by that module's ``add_parser``.
+    """
     parser = OwdlParser(
         prog="owdl",
         description="Teach robots unfamiliar places through other robots "
@@ -77,6 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``owdl`` on ``argv`` (default ``sys.argv[1:]``) and return its exit status.
+
+    The command's own status, 0 when it returns None; 2 for no command (help on stderr) and
+    for an :class:`~owdl_mesh.errors.OwdlError`, logged as ``owdl: error [code]: message``;
+    130 on Ctrl-C; 0 when stdout's reader went away (``owdl audit … | head``).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)

@@ -224,6 +224,13 @@ def _learner(args: argparse.Namespace, student: Any, candidates: list[Any], ledg
 
 
 def cmd_student(args: argparse.Namespace) -> int:
+    """``owdl peer student``: learn from the fleet's teachers, one stage per teacher met
+    (pinned by ``--teachers`` or chosen by their cards), saving the model after each stage;
+    with ``--follow`` keep meeting teachers until SIGINT/SIGTERM, with ``--serve`` teach what
+    it has learnt as a teacher itself.
+
+    Returns the status of the final report (0 when every stage was saved).
+    """
     from owdl_mesh.cli.logs import configure
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.mesh import Discovery, ZenohOptions

@@ -138,6 +138,10 @@ def _rich(kind: str) -> int:
 
 
 def cmd_teacher(args: argparse.Namespace) -> int:
+    """``owdl peer teacher``: serve ``--model`` to the fleet (card, localize, transfer,
+    receipts) under the budget caps and ``--policy``, every transfer in ``--ledger``, until
+    SIGINT/SIGTERM; returns 0. Bad flags raise :class:`~owdl_mesh.errors.ConfigError`.
+    """
     from owdl_mesh.cli.logs import configure
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.mesh import BudgetPolicy, TeacherPeer, ZenohOptions, load_policy

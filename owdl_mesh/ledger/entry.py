@@ -211,6 +211,9 @@ class LedgerEntry:
         return row
 
     def to_dict(self) -> dict[str, Any]:
+        """The entry as JSON-ready values: ``per_class`` keyed by the class id as a string (sorted),
+        ``layers`` a list; every other field as stored.
+        """
         d = dataclasses.asdict(self)
         d["per_class"] = {str(k): v for k, v in sorted(self.per_class.items())}
         d["layers"] = list(self.layers)

@@ -34,6 +34,7 @@ class LedgerReading:
         raise NotImplementedError
 
     def entries(self) -> list[LedgerEntry]:
+        """Every row in ``seq`` order, its hash and chain not checked (:meth:`verify` does that)."""
         raise NotImplementedError
 
     def verify(self) -> int:

@@ -61,9 +61,14 @@ class Reconciliation:
 
     @property
     def ok(self) -> bool:
+        """True when the two ledgers agree: no delivery only one side acknowledges and no
+        transfer whose rows differ (unacknowledged, lost-receipt and failed-only rows are not
+        discrepancies).
+        """
         return not (self.only_teacher or self.only_student or self.mismatches)
 
     def to_dict(self) -> dict[str, Any]:
+        """The reconciliation as JSON-ready values: ``ok`` and every field, lists of transfer ids."""
         return {"ok": self.ok, "teacher_id": self.teacher_id, "student_id": self.student_id,
                 "matched": self.matched, "only_teacher": list(self.only_teacher),
                 "only_student": list(self.only_student), "mismatches": list(self.mismatches),

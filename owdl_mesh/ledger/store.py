@@ -177,6 +177,7 @@ class Ledger(LedgerReading):
 
     # -- lifecycle -------------------------------------------------------------------
     def close(self) -> None:
+        """Close the database; the ledger cannot be used afterwards."""
         with self._lock:
             self._db.close()
 

@@ -59,6 +59,7 @@ class ZenohOptions:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> ZenohOptions:
+        """The options given on a command line made by :func:`add_zenoh_arguments`."""
         return cls(mode=args.mode, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                    config_file=args.config, cfg=tuple(args.cfg or ()),
                    multicast_scouting=not args.no_multicast_scouting,

@@ -36,6 +36,10 @@ def check_id(value: str, what: str) -> str:
 
 
 def op_key(fleet: str, robot: str, op: str, requester: str | None = None) -> str:
+    """The key of ``op`` on ``robot``: ``owdl/<fleet>/<robot>/<op>``, with ``/<requester>``
+    when ``requester`` is given. Raises :class:`~owdl_mesh.errors.ConfigError` for an
+    invalid id.
+    """
     base = f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/{op}"
     return base if requester is None else f"{base}/{check_id(requester, 'requester id')}"
 
@@ -46,14 +50,17 @@ def queryable_key(fleet: str, robot: str, op: str) -> str:
 
 
 def alive_key(fleet: str, robot: str) -> str:
+    """The liveliness token a serving teacher holds: ``owdl/<fleet>/<robot>/alive``."""
     return f"{ROOT}/{check_id(fleet, 'fleet')}/{check_id(robot, 'robot id')}/alive"
 
 
 def alive_pattern(fleet: str) -> str:
+    """Every teacher's liveliness token in ``fleet``: ``owdl/<fleet>/*/alive``."""
     return f"{ROOT}/{check_id(fleet, 'fleet')}/*/alive"
 
 
 def robot_of_alive(key: str) -> str | None:
+    """The robot of a teacher's liveliness key, or None for any other key."""
     return _robot_of(key, "alive")
 
 
@@ -97,4 +104,5 @@ def student_pattern(fleet: str) -> str:
 
 
 def robot_of_student(key: str) -> str | None:
+    """The robot of a student's liveliness key (bare ``…/student`` only), or None otherwise."""
     return _robot_of(key, "student")

@@ -115,6 +115,7 @@ class MetricsServer:
         self.address = f"{host}:{self.port}"
 
     def close(self) -> None:
+        """Stop serving and join the server's thread (up to 5 s)."""
         self._server.shutdown()
         self._server.server_close()
         self._thread.join(timeout=5)
@@ -195,10 +196,12 @@ class TeacherMetrics:
 
     # -- the observer a TeacherPeer calls ----------------------------------------------
     def request(self, op: str, nbytes: int) -> None:
+        """One request of ``op`` decoded, ``nbytes`` of payload."""
         self.requests.labels(op).inc()
         self.request_bytes.inc(nbytes)
 
     def refused_busy(self, op: str) -> None:
+        """One request of ``op`` refused ``mesh.busy`` (its queue was full)."""
         self.busy.labels(op).inc()
 
     def served(self, op: str, seconds: float, reply: Any, requester: str) -> None:

@@ -91,6 +91,7 @@ class Discovery:
 
     @property
     def alive(self) -> frozenset[str]:
+        """The teachers whose liveliness token is seen now (a snapshot)."""
         with self._cv:
             return frozenset(self._alive)
 
@@ -124,6 +125,7 @@ class Discovery:
             return frozenset(self._alive)
 
     def close(self) -> None:
+        """Stop watching liveliness (undeclare the subscriber)."""
         self._sub.undeclare()
 
     def __enter__(self) -> Discovery:

@@ -146,6 +146,7 @@ class FairQueue:
         self._cv = threading.Condition()
 
     def put(self, requester: str, item: Any) -> bool:
+        """:meth:`offer` without the waiting line's answer: whether ``item`` was queued."""
         return self.offer(requester, item)[0]
 
     def offer(self, requester: str, item: Any, *,
@@ -309,14 +310,17 @@ class TeacherPeer:
 
     @property
     def card(self) -> Card:
+        """The card the service publishes (it changes with the model)."""
         return self.service.card
 
     @property
     def model(self) -> TeacherModel:
+        """The model the service answers with now."""
         return self.service.model
 
     @property
     def ledger(self) -> Ledger | None:
+        """The service's audit ledger, or None when it keeps none."""
         return self.service.ledger
 
     # -- lifecycle -------------------------------------------------------------------
