@@ -72,33 +72,34 @@ PARAMS = {"init_frac": 0.4, "rounds": 20, "explore": 0.3, "cover": 2.0, "seed_fr
           "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 1}
 
 
-def _agreement(kind, y_child, y_parent, c_parent):
+def _agreement(kind: str, y_child: np.ndarray, y_parent: np.ndarray, c_parent: np.ndarray) -> np.ndarray:
     same = (qkit.top1(y_child, kind) == c_parent).astype(np.float64)
     if kind == "ranks":
         m = min(3, y_child.shape[1])
         a, b = y_child[:, :m], y_parent[:, :m]
         overlap = (a[:, :, None] == b[:, None, :]).any(axis=2).sum(axis=1) / m
-        return 0.75 * same + 0.25 * overlap
+        return np.asarray(0.75 * same + 0.25 * overlap)
     if kind == "probs":
-        return y_child[np.arange(len(c_parent)), c_parent].astype(np.float64)
-    return same
+        return np.asarray(y_child[np.arange(len(c_parent)), c_parent], np.float64)
+    return np.asarray(same)
 
 
 class _State:
     """The history as arrays, plus per-question stability statistics (ranks/label)."""
 
-    def __init__(self, kind, n_classes, k, aligned=False, w_consistency=0.0):
+    def __init__(self, kind: str, n_classes: int, k: int, aligned: bool = False,
+                 w_consistency: float = 0.0) -> None:
         self.kind, self.n_classes, self.k = kind, n_classes, k
         self.aligned, self.w_consistency = aligned, w_consistency
         self.cons = np.zeros(0)                # qkit.consistency of each question
         self.R = np.zeros((0, k), np.int64)   # question rankings
-        self.Y = None                          # answers
+        self.Y: np.ndarray | None = None       # answers (None until the first add)
         self.cls = np.zeros(0, np.int64)
         self.agree = np.zeros(0)               # Σ agreement of children
         self.trials = np.zeros(0)              # number of children asked
         self.inherit = np.zeros(0)             # prior from the parent (ranks/label)
 
-    def add(self, rankings, y, parents=None):
+    def add(self, rankings: np.ndarray, y: np.ndarray, parents: np.ndarray | None = None) -> None:
         n = rankings.shape[0]
         c = qkit.top1(y, self.kind)
         inherit = np.full(n, 0.5)
@@ -106,7 +107,7 @@ class _State:
             has = parents >= 0
             if has.any():
                 pp = parents[has]
-                a = _agreement(self.kind, y[has], self.Y[pp], self.cls[pp])
+                a = _agreement(self.kind, y[has], self.answers()[pp], self.cls[pp])
                 np.add.at(self.agree, pp, a)
                 np.add.at(self.trials, pp, 1.0)
                 same = c[has] == self.cls[pp]
@@ -122,34 +123,42 @@ class _State:
         self.trials = np.concatenate([self.trials, np.zeros(n)])
         self.inherit = np.concatenate([self.inherit, inherit])
 
-    def stability(self):
+    def answers(self) -> np.ndarray:
+        """The answers so far (``ValueError`` before the first :meth:`add`)."""
+        if self.Y is None:
+            raise ValueError("no answers yet")
+        return self.Y
+
+    def stability(self) -> np.ndarray:
         probed = (self.agree + 1.0) / (self.trials + 2.0)
         return np.where(self.trials > 0, probed, self.inherit)
 
-    def score(self):
+    def score(self) -> np.ndarray:
         """Higher is better."""
         if self.kind == "probs":
-            return -qkit.entropy(self.Y)
+            return -qkit.entropy(self.answers())
         s = self.stability()
         if self.aligned and self.w_consistency:
             s = s + self.w_consistency * self.cons
         return s
 
-    def hint(self):
+    def hint(self) -> np.ndarray:
         """(n, C) evidence that question i is near class t; higher is nearer, 0 = none."""
         n, C = len(self.cls), self.n_classes
         if self.kind == "probs":
-            return self.Y.astype(np.float64)
+            return self.answers().astype(np.float64)
         h = np.zeros((n, C))
         if self.kind == "ranks":
-            r = self.Y.shape[1]
-            np.put_along_axis(h, self.Y.astype(np.int64), 1.0 / np.arange(1, r + 1)[None, :], axis=1)
+            y = self.answers()
+            r = y.shape[1]
+            np.put_along_axis(h, y.astype(np.int64), 1.0 / np.arange(1, r + 1)[None, :], axis=1)
         else:
             h[np.arange(n), self.cls] = 1.0
         return h
 
 
-def _coverage(state, rng, budget, per_class, p, *, n_in, k):
+def _coverage(state: _State, rng: np.random.Generator, budget: int, per_class: int,
+              p: dict[str, float], *, n_in: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     counts = np.bincount(state.cls, minlength=state.n_classes)
     goal = max(1, int(math.ceil(p["cover"] * per_class)))
     hint = state.hint()
@@ -179,7 +188,8 @@ def _coverage(state, rng, budget, per_class, p, *, n_in, k):
     return out, np.full(out.shape[0], -1)
 
 
-def _refinement(state, rng, budget, per_class, p, *, n_in, k):
+def _refinement(state: _State, rng: np.random.Generator, budget: int, per_class: int,
+                p: dict[str, float], *, n_in: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     elite = int(p["elite"]) or per_class
     score = state.score()
     if budget <= 0 or state.cls.size == 0:
@@ -222,7 +232,10 @@ def _refinement(state, rng, budget, per_class, p, *, n_in, k):
     return moved, parents
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """Search in rounds (coverage of rare classes, refinement of each class's best) steered
+    by the history, and keep the best per class: the kept question ids (at most
+    ``max_total``)."""
     p = teacher.params
     kind, per_class = teacher.kind, teacher.budget.max_per_class
     k, n_in, n_cls = teacher.k, teacher.n_inputs, teacher.n_classes

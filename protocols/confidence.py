@@ -62,19 +62,22 @@ PARAMS = {"probe_frac": 0.5, "shortlist": 3, "probes": 4, "max_probes": 16, "mov
           "consistency": 1.0, "swap_prob": 0.5, "tail_from": 0.5, "max_shared": 8}
 
 
-def _agreement(kind, y_probe, y_base, c_base):
+def _agreement(kind: str, y_probe: np.ndarray, y_base: np.ndarray, c_base: np.ndarray) -> np.ndarray:
     """Per-probe agreement with the base answer, in [0, 1]."""
     if kind == "probs":
-        return y_probe[np.arange(len(c_base)), c_base].astype(np.float64)
+        return np.asarray(y_probe[np.arange(len(c_base)), c_base], np.float64)
     if kind == "ranks":
         # reciprocal rank of the base class in the probe's ranking (1 = still first, 0 = gone)
         hit = y_probe == c_base[:, None]
         pos = np.argmax(hit, axis=1)
         return np.where(hit.any(axis=1), 1.0 / (pos + 1.0), 0.0)
-    return (qkit.top1(y_probe, kind) == c_base).astype(np.float64)
+    return np.asarray(qkit.top1(y_probe, kind) == c_base, np.float64)
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """Ask base questions, probe the shortlisted ones with small moves, and keep per class
+    the most stable (then most confident), topped up with probes that landed in short
+    classes: the kept question ids (at most ``max_total``)."""
     p = teacher.params
     b = teacher.budget
     kind = teacher.kind

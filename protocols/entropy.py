@@ -19,6 +19,8 @@ Needs ``probs`` answers (entropy is undefined on a ranking or a label).
 Budget use: exactly ``candidates`` questions, in batches of ``batch`` rows.
 """
 
+import numpy as np
+
 from owdl_mesh import qkit
 
 NAME = "entropy"
@@ -27,7 +29,9 @@ USES_REPLAY = False
 PARAMS = {"candidates": 0, "batch": 4096}
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """Ask the random k-hot RRF candidates and keep, per predicted class, the T of lowest
+    entropy (at most ``max_total`` in all): the ids of the kept questions."""
     b = teacher.budget
     p = qkit.ask_in_batches(teacher, lambda m: qkit.random_rr(rng, m, teacher.n_inputs, teacher.k),
                             n=teacher.params["candidates"], batch=teacher.params["batch"])

@@ -52,7 +52,7 @@ PARAMS = {"prior": "", "sweep": 0.2, "mix": 0.1, "sharpness": 1.0, "min_hits": 1
           "avoid": "", "avoid_rank": 2}
 
 
-def _avoided(text, rankings, cls, n_cls, depth):
+def _avoided(text: str, rankings: np.ndarray, cls: np.ndarray, n_cls: int, depth: int) -> np.ndarray:
     """Questions answered as a class outside ``text`` (comma-separated class ids) that rank
     one of those classes in their first ``depth`` places."""
     ids = [int(v) for v in str(text).split(",") if v.strip()]
@@ -60,10 +60,11 @@ def _avoided(text, rankings, cls, n_cls, depth):
         return np.zeros(cls.size, bool)
     mine = np.zeros(n_cls, bool)
     mine[[i for i in ids if 0 <= i < n_cls]] = True
-    return ~mine[cls] & mine[rankings[:, :depth]].any(axis=1)
+    return np.asarray(~mine[cls] & mine[rankings[:, :depth]].any(axis=1))
 
 
-def _spread(cls, score, per_class, frac, pool_per_sample):
+def _spread(cls: np.ndarray, score: np.ndarray, per_class: int, frac: float,
+            pool_per_sample: int) -> np.ndarray:
     """Per class, ``per_class`` ids evenly spaced over its best ``frac`` share by score
     (at most ``pool_per_sample·per_class`` rows when > 0; the best first): the typical
     questions of a class rather than only its extremes."""
@@ -82,7 +83,10 @@ def _spread(cls, score, per_class, frac, pool_per_sample):
     return np.sort(np.concatenate(out)) if out else np.zeros(0, np.int64)
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """Ask view-like questions (a sweep over the places, then more around the places it
+    found) and keep the most confident, spread or diverse per class: the kept question ids
+    (at most ``max_total``)."""
     p = teacher.params
     kind, k, n_cls, n_in = teacher.kind, teacher.k, teacher.n_classes, teacher.n_inputs
     total = teacher.questions_left
@@ -94,7 +98,7 @@ def run(teacher, rng):
     else:
         rank_prior, affinity = qkit.decode_view_prior(str(p["prior"]), n_cls, k)
 
-        def draw(a):
+        def draw(a: np.ndarray) -> np.ndarray:
             return qkit.lookalike_rankings(rng, a, rank_prior, affinity, k, float(p["mix"]),
                                            float(p["sharpness"]))
 

@@ -23,10 +23,13 @@ USES_REPLAY = True
 PARAMS = {"replay_per_class": 1, "candidates": 0, "batch": 4096}
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """R replay ids per class, then the lowest-entropy candidates filling each class up to
+    T (at most ``max_total`` in all): the question ids and the replay ids."""
     b = teacher.budget
     r_want = min(int(teacher.params["replay_per_class"]), b.max_replay_per_class, b.max_per_class)
-    replay_ids, replay_count = [], np.zeros(teacher.n_classes, np.int64)
+    replay_ids: list[int] = []
+    replay_count = np.zeros(teacher.n_classes, np.int64)
     if r_want > 0:
         for c in range(teacher.n_classes):
             ids, _, _ = teacher.replay(c, r_want)

@@ -21,7 +21,9 @@ USES_REPLAY = False
 PARAMS = {"candidates": 0, "batch": 4096}
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """Ask the uniform-noise questions and keep the first T answers per predicted class
+    (at most ``max_total`` in all, classes taking turns): the ids of the kept questions."""
     b = teacher.budget
     y = qkit.ask_in_batches(teacher, lambda m: rng.random((m, teacher.n_inputs)).astype(np.float32),
                             n=teacher.params["candidates"], batch=teacher.params["batch"])

@@ -17,19 +17,22 @@ from owdl_mesh import qkit
 NAME = "replay"
 ACCEPTS = ("probs", "ranks", "label")
 USES_REPLAY = True
-PARAMS = {}
+PARAMS = {}  # type: ignore[var-annotated]  # the static check reads only a plain assignment
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """Read up to T stored samples of every class and return their ids (at most
+    ``max_total``, classes taking turns); no question is asked."""
     b = teacher.budget
     per = min(b.max_per_class, b.max_replay_per_class)
-    ids, cls = [], []
+    got_ids: list[int] = []
+    got_cls: list[int] = []
     for c in range(teacher.n_classes):
         got, _, _ = teacher.replay(c, per)
-        ids.extend(int(i) for i in got)
-        cls.extend([c] * len(got))
-    ids = np.asarray(ids, dtype=np.int64)
+        got_ids.extend(int(i) for i in got)
+        got_cls.extend([c] * len(got))
+    ids = np.asarray(got_ids, dtype=np.int64)
     if ids.size > b.max_total:
-        cls = np.asarray(cls, dtype=np.int64)
+        cls = np.asarray(got_cls, dtype=np.int64)
         ids = ids[qkit.round_robin(cls, np.arange(ids.size), b.max_total)]
     return {"replay": ids.tolist()}

@@ -22,7 +22,9 @@ USES_REPLAY = False
 PARAMS = {"candidates": 0, "batch": 4096}
 
 
-def run(teacher, rng):
+def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]:
+    """Ask the random k-hot RRF questions and keep the first T answers per predicted class
+    (at most ``max_total`` in all, classes taking turns): the ids of the kept questions."""
     b = teacher.budget
     y = qkit.ask_in_batches(teacher, lambda m: qkit.random_rr(rng, m, teacher.n_inputs, teacher.k),
                             n=teacher.params["candidates"], batch=teacher.params["batch"])

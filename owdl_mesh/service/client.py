@@ -344,15 +344,20 @@ class Transport(Protocol):
     """
 
     @property
-    def teacher(self) -> str: ...
+    def teacher(self) -> str:
+        """The robot id of the teacher the requests go to."""
 
     @property
-    def requester(self) -> str: ...
+    def requester(self) -> str:
+        """The id the requests are sent as."""
 
     def request(self, op: str, body: dict[str, Any], *, timeout: float,
-                max_bytes: int = MAX_SMALL_RESULT) -> Any: ...
+                max_bytes: int = MAX_SMALL_RESULT) -> Any:
+        """Send ``op`` with ``body`` and return the decoded result document, at most
+        ``max_bytes`` of it within ``timeout`` s; refusals and failures raise (see above)."""
 
-    def student_token(self) -> str | None: ...
+    def student_token(self) -> str | None:
+        """The token chunk named in transfer requests, or None."""
 
 
 class StudentClient:
@@ -402,10 +407,12 @@ class StudentClient:
 
     @property
     def robot_id(self) -> str:
+        """The teacher's robot id (the transport's)."""
         return self.transport.teacher
 
     @property
     def requester(self) -> str:
+        """The id this student asks as (the transport's)."""
         return self.transport.requester
 
     def card(self, *, refresh: bool = False) -> Card:

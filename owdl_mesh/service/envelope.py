@@ -142,6 +142,8 @@ class TransferBody(BaseModel):
 
 
 class CardBody(BaseModel):
+    """The body of a ``card`` request: empty (any field is rejected)."""
+
     model_config = _STRICT
 
 
@@ -170,6 +172,9 @@ class Request(BaseModel):
     body: LocalizeBody | TransferBody | CardBody | ReceiptBody
 
     def body_dict(self) -> dict[str, Any]:
+        """The body as the handlers' plain map: its fields, the budget of a transfer as
+        :meth:`Budget.to_dict <owdl_mesh.transfer.budget.Budget.to_dict>` gives it.
+        """
         d = self.body.model_dump()
         if isinstance(self.body, TransferBody):
             d["budget"] = self.body.budget.to_dict()
@@ -293,6 +298,8 @@ def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, 
 # -- reply frames -----------------------------------------------------------------------
 
 class DataFrame(BaseModel):
+    """Reply frame ``data``: chunk ``seq`` (from 0) of the result document's bytes."""
+
     model_config = _STRICT
     proto: _Proto
     v: _V
@@ -303,6 +310,10 @@ class DataFrame(BaseModel):
 
 
 class EndFrame(BaseModel):
+    """Reply frame ``end``: the stream had ``parts`` data frames of ``nbytes`` bytes in all,
+    whose concatenation has sha256 ``sha256`` (lowercase hex).
+    """
+
     model_config = _STRICT
     proto: _Proto
     v: _V
@@ -314,6 +325,11 @@ class EndFrame(BaseModel):
 
 
 class ErrorFrame(BaseModel):
+    """Reply frame ``error``: the request failed with stable ``code`` and ``message``; it ends
+    the stream. ``request_id`` is not checked against the id pattern, so a refusal of a
+    malformed request can still name what it got.
+    """
+
     model_config = _STRICT
     proto: _Proto
     v: _V
@@ -409,6 +425,13 @@ class Assembler:
         self.frames = 0
 
     def add(self, frame: DataFrame | EndFrame | ErrorFrame) -> None:
+        """Take the next frame of the stream (data frames in any order).
+
+        Raises :class:`~owdl_mesh.errors.DecodeError` for a frame of another request (an error
+        frame is taken whatever its id), a frame after ``end`` or ``error``, or a data frame
+        repeated, and :class:`~owdl_mesh.errors.OversizeError` once the data exceed
+        ``max_bytes``.
+        """
         self.frames += 1
         if frame.request_id != self.request_id and not isinstance(frame, ErrorFrame):
             raise DecodeError(f"frame for request {frame.request_id!r} in the stream of "

@@ -90,14 +90,17 @@ class LocalTeacher(StudentClient):
 
     @property
     def model(self) -> TeacherModel:
+        """The model the wrapped service answers with."""
         return self.service.model
 
     @property
     def caps(self) -> Budget:
+        """The wrapped service's budget caps (what its card offers)."""
         return self.service.caps
 
     @property
     def runner(self) -> Runner:
+        """The runner the wrapped service runs questioners with."""
         return self.service.runner
 
 

@@ -104,10 +104,12 @@ class Reply:
 
     @property
     def ok(self) -> bool:
+        """True when the handler answered (no refusal)."""
         return self.error is None
 
     @classmethod
     def refuse(cls, exc: OwdlError, detail: dict[str, Any] | None = None) -> Reply:
+        """A refusal with ``exc`` (its code travels) and optional ``detail`` for the error frame."""
         return cls(error=exc, detail=detail or {})
 
     def document(self) -> Any:
@@ -181,6 +183,7 @@ class RequesterLimits(BaseModel):
     per_transfer: TransferCaps | None = None
 
     def transfer_caps(self) -> TransferCaps | None:
+        """The caps clamped into each of this requester's transfers, or None for none."""
         return self.per_transfer
 
     @property
@@ -243,6 +246,7 @@ class AllowList:
     config: PolicyConfig
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
+        """The mod: refuse a requester outside the allow list, else hand the request on."""
         allow = self.config.allow
         if allow is not None and ctx.requester not in allow:
             return Reply.refuse(AccessDenied(f"requester {ctx.requester!r} is not allowed by "
@@ -257,6 +261,7 @@ class RequireBound:
     config: PolicyConfig
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
+        """The mod: refuse a request on the bare key when ``require_bound`` is set, else hand it on."""
         if self.config.require_bound and not ctx.bound:
             return Reply.refuse(AccessDenied(
                 f"teacher {ctx.teacher_id!r} requires the requester id in the key "
@@ -271,6 +276,9 @@ class LocalizeRows:
     config: PolicyConfig
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
+        """The mod: refuse a localize batch of more rows than the requester's
+        ``max_localize_rows``; other ops pass untouched.
+        """
         body = request.body
         if isinstance(body, LocalizeBody):
             cap = self.config.limits_for(ctx.requester).max_localize_rows
@@ -288,6 +296,7 @@ class PerTransfer:
     config: PolicyConfig
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
+        """The mod: hand a transfer on with its budget lowered to the requester's caps."""
         body = request.body
         caps = self.config.limits_for(ctx.requester).per_transfer
         if isinstance(body, TransferBody) and caps is not None:
@@ -336,6 +345,10 @@ class Window:
         return total, n
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
+        """The mod: refuse a request the requester's window allowance cannot hold, else reserve
+        its most usage, hand it on, and settle the reservation to what the reply used (a refused
+        transfer still counts its request bytes). ``card`` and ``receipt`` are never charged.
+        """
         lim = self.config.limits_for(ctx.requester)
         if request.op in ("card", "receipt") or not lim.has_window_limit:
             return call_next(request, ctx)
@@ -452,6 +465,7 @@ class BudgetPolicy:
                                       self.window)
 
     def limits_for(self, requester: str) -> RequesterLimits:
+        """The limits that apply to ``requester`` (see :meth:`PolicyConfig.limits_for`)."""
         return self.config.limits_for(requester)
 
     def used(self, requester: str) -> tuple[Usage, int]:
@@ -459,6 +473,7 @@ class BudgetPolicy:
         return self.window.used(requester)
 
     def __call__(self, request: Request, ctx: Context, call_next: CallNext) -> Reply:
+        """The mod: the request through every mod of the policy in order, then ``call_next``."""
         return compose(call_next, self.mods)(request, ctx)
 
 

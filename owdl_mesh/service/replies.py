@@ -187,6 +187,7 @@ class LocalizeReply:
     y: np.ndarray
 
     def to_doc(self) -> dict[str, Any]:
+        """The msgpack-able document: ``kind`` and ``y`` packed as an array map."""
         return {"kind": self.kind, "y": wire.pack_array(self.y)}
 
     @classmethod

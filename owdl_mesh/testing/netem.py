@@ -268,6 +268,7 @@ class TunLink:
     # -- control --------------------------------------------------------------------------
     @property
     def impairment(self) -> Impairment:
+        """The impairment in effect now."""
         with self._lock:
             return self._impairment
 

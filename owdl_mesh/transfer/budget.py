@@ -105,6 +105,7 @@ class Budget:
 
     # -- wire ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
+        """The budget as a plain map, one key per field (what travels in a request)."""
         return dataclasses.asdict(self)
 
     @classmethod

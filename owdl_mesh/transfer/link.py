@@ -145,6 +145,9 @@ class Card:
                    max_source_bytes=max_source_bytes, max_params_bytes=max_params_bytes)
 
     def to_dict(self) -> dict[str, Any]:
+        """The card as a plain map (what travels): caps as a map, sequences as lists,
+        ``lineage`` left out when the teacher was never a student.
+        """
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["caps"] = self.caps.to_dict()
         d["kinds"], d["codecs"] = list(self.kinds), list(self.codecs)
@@ -210,12 +213,16 @@ class TeacherLink(Protocol):
     """A teacher as a student sees it: a card and a transfer call (network or memory)."""
 
     @property
-    def robot_id(self) -> str: ...
+    def robot_id(self) -> str:
+        """The teacher's robot id."""
 
-    def card(self) -> Card: ...
+    def card(self) -> Card:
+        """What the teacher offers (its caps, kinds, codecs, classes)."""
 
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
-                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult: ...
+                 params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
+        """Run ``program`` on the teacher under ``budget`` (clamped to its caps) and return
+        the result; a refusal or failure is ``ok=False`` with its code, not raised."""
 
 
 def pick_kind(card: Card, program: QuestionerProgram) -> str:

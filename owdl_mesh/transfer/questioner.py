@@ -75,6 +75,7 @@ class QuestionerProgram:
 
     @property
     def sha256(self) -> str:
+        """The sha256 of the source's UTF-8 bytes (lowercase hex): what ledgers record."""
         return hashlib.sha256(self.source.encode("utf-8")).hexdigest()
 
     @classmethod

@@ -63,6 +63,7 @@ class QuestionRecord:
     # -- what a questioner may do -------------------------------------------------------
     @property
     def questions_left(self) -> int:
+        """Questions the budget still allows (``max_questions`` less those asked)."""
         return self.budget.max_questions - self.questions_used
 
     def ask(self, x: Any) -> np.ndarray:

@@ -58,18 +58,29 @@ class TeacherHandle(TeacherBase):
             raise SandboxTimeout(f"transfer exceeded wall_time_s={self.budget.wall_time_s}")
 
     def ask(self, x: ArrayLike) -> np.ndarray:
+        """:meth:`qkit.Teacher.ask <owdl_mesh.qkit.Teacher.ask>`; raises
+        :class:`~owdl_mesh.errors.SandboxTimeout` past the deadline and ``mesh.cancelled`` once
+        cancelled.
+        """
         self._check_clock()
         return self._record.ask(x)
 
     def history(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`qkit.Teacher.history <owdl_mesh.qkit.Teacher.history>`: the questions asked so
+        far and their answers.
+        """
         return self._record.history()
 
     def replay(self, cls: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`qkit.Teacher.replay <owdl_mesh.qkit.Teacher.replay>`; deadline and cancel
+        checked as for :meth:`ask`.
+        """
         self._check_clock()
         return self._record.replay(cls, n)
 
     @property
     def questions_left(self) -> int:
+        """Questions the budget still allows."""
         return self._record.questions_left
 
 
@@ -233,6 +244,10 @@ class Runner(Protocol):
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
             seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
             codec: str = "plain") -> TransferResult:
+        """Run ``program`` against ``teacher`` under ``budget`` (already granted) and return its
+        result: ``ok`` with the samples, or ``ok=False`` with the error code and message. The
+        questioner's failures are in the result, not raised.
+        """
         ...
 
 
@@ -260,6 +275,7 @@ class InProcessRunner:
     def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
             seed: int = 0, params: dict[str, Any] | None = None, k: int = 10,
             codec: str = "plain", cancel: threading.Event | None = None) -> TransferResult:
+        """:meth:`Runner.run` in this thread; ``cancel`` is checked at every ask and replay."""
         t0 = time.monotonic()
         c0 = time.thread_time()
         result = TransferResult(ok=False, questioner=program.name,

@@ -87,6 +87,7 @@ class SampleSet:
 
     @property
     def n_inputs(self) -> int:
+        """Columns of ``x``: the feature dimension of the questions."""
         return int(self.x.shape[1])
 
     def per_class_counts(self) -> dict[int, int]:
@@ -96,6 +97,9 @@ class SampleSet:
 
     @classmethod
     def empty(cls, kind: str, n_inputs: int, n_classes: int, rank_depth: int = 10) -> SampleSet:
+        """A set of no samples of ``kind``, shaped for ``n_inputs`` features and
+        ``n_classes`` classes (``rank_depth`` columns for ranks).
+        """
         yshape = {"probs": (0, n_classes), "ranks": (0, rank_depth), "label": (0,)}[kind]
         ydt = np.float32 if kind == "probs" else np.int32
         return cls(np.zeros((0, n_inputs), np.float32), np.zeros(yshape, ydt),
@@ -103,6 +107,10 @@ class SampleSet:
 
     @classmethod
     def concat(cls, parts: list[SampleSet]) -> SampleSet:
+        """The sets of ``parts`` one after another (kind and class count of the first).
+
+        Raises :class:`~owdl_mesh.errors.DecodeError` for no parts or parts of different kinds.
+        """
         if not parts:
             raise DecodeError("cannot concatenate zero sample sets")
         kinds = {p.kind for p in parts}
@@ -113,6 +121,7 @@ class SampleSet:
                    parts[0].kind, parts[0].n_classes)
 
     def select(self, index: np.ndarray) -> SampleSet:
+        """The samples at ``index`` (an index array or boolean mask over the rows), a new set."""
         return SampleSet(self.x[index], self.y[index], self.cls[index], self.source[index],
                          self.kind, self.n_classes)
 

@@ -31,6 +31,8 @@ def _top1(y, kind):
 
 
 def run(teacher, rng):
+    """Ask the candidates, then per predicted class keep up to T far-apart questions
+    (farthest-point, from the class's first): the kept question ids, at most ``max_total``."""
     b = teacher.budget
     want = teacher.params["candidates"] or teacher.questions_left
     want = min(want, teacher.questions_left)
