@@ -63,6 +63,7 @@ class FairQueue:
         self._cv = threading.Condition()
 
     def put(self, requester: str, item: Any) -> bool:
+        """:meth:`offer` without the waiting line's answer: whether ``item`` was queued."""
         return self.offer(requester, item)[0]
 
     def offer(self, requester: str, item: Any, *,

@@ -108,7 +108,8 @@ class TeacherPeer:
     Use as a context manager, or call :meth:`start` then :meth:`close` in a ``finally``.
     """
 
-    def __init__(self, session: Any, *, fleet: str, robot_id: str, model: TeacherModel | None = None,
+    # keyword-only, each one a documented setting of the peer with a default
+    def __init__(self, session: Any, *, fleet: str, robot_id: str, model: TeacherModel | None = None,  # noqa: PLR0913
                  caps: Budget | None = None, runner: Runner | None = None, k: int = RRF_K,
                  classes: Sequence[int] | None = None, middlewares: Sequence[Mod] = (),
                  ledger: Ledger | None = None, service: TeacherService | None = None,
@@ -150,14 +151,17 @@ class TeacherPeer:
 
     @property
     def card(self) -> Card:
+        """The card the service publishes (it changes with the model)."""
         return self.service.card
 
     @property
     def model(self) -> TeacherModel:
+        """The model the service answers with now."""
         return self.service.model
 
     @property
     def ledger(self) -> Ledger | None:
+        """The service's audit ledger, or None when it keeps none."""
         return self.service.ledger
 
     @property

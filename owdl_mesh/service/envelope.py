@@ -79,7 +79,8 @@ _Id = Annotated[str, Field(pattern=ID_PATTERN)]
 _Proto = Literal["owdl"]
 _V = Literal[1]
 _Op = Literal["localize", "transfer", "card", "receipt"]
-assert get_args(_Proto) == (PROTO,) and get_args(_V) == (PROTOCOL_VERSION,) and get_args(_Op) == OPS
+if not (get_args(_Proto) == (PROTO,) and get_args(_V) == (PROTOCOL_VERSION,) and get_args(_Op) == OPS):
+    raise AssertionError("envelope literals out of step with owdl_mesh.spec")  # checked under -O too
 _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, arbitrary_types_allowed=True)
 
 
@@ -141,6 +142,8 @@ class TransferBody(BaseModel):
 
 
 class CardBody(BaseModel):
+    """The body of a ``card`` request: empty (any field is rejected)."""
+
     model_config = _STRICT
 
 
@@ -169,6 +172,9 @@ class Request(BaseModel):
     body: LocalizeBody | TransferBody | CardBody | ReceiptBody
 
     def body_dict(self) -> dict[str, Any]:
+        """The body as the handlers' plain map: its fields, the budget of a transfer as
+        :meth:`Budget.to_dict <owdl_mesh.transfer.budget.Budget.to_dict>` gives it.
+        """
         d = self.body.model_dump()
         if isinstance(self.body, TransferBody):
             d["budget"] = self.body.budget.to_dict()
@@ -292,6 +298,8 @@ def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, 
 # -- reply frames -----------------------------------------------------------------------
 
 class DataFrame(BaseModel):
+    """Reply frame ``data``: chunk ``seq`` (from 0) of the result document's bytes."""
+
     model_config = _STRICT
     proto: _Proto
     v: _V
@@ -302,6 +310,10 @@ class DataFrame(BaseModel):
 
 
 class EndFrame(BaseModel):
+    """Reply frame ``end``: the stream had ``parts`` data frames of ``nbytes`` bytes in all,
+    whose concatenation has sha256 ``sha256`` (lowercase hex).
+    """
+
     model_config = _STRICT
     proto: _Proto
     v: _V
@@ -313,6 +325,11 @@ class EndFrame(BaseModel):
 
 
 class ErrorFrame(BaseModel):
+    """Reply frame ``error``: the request failed with stable ``code`` and ``message``; it ends
+    the stream. ``request_id`` is not checked against the id pattern, so a refusal of a
+    malformed request can still name what it got.
+    """
+
     model_config = _STRICT
     proto: _Proto
     v: _V
@@ -344,15 +361,13 @@ def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | None:
     """The data/end hot path (two per reply): exact fields and types skip pydantic's
     validator; anything else returns ``None`` and meets the full schema."""
     kind = obj.get("type")
-    if kind == "data":
-        if (obj.keys() == _DATA_KEYS and is_id(obj["request_id"]) and type(obj["seq"]) is int
-                and obj["seq"] >= 0 and type(obj["data"]) is bytes):
-            return DataFrame.model_construct(**obj)
-    elif kind == "end":
-        if (obj.keys() == _END_KEYS and is_id(obj["request_id"]) and type(obj["parts"]) is int
-                and obj["parts"] >= 0 and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
-                and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
-            return EndFrame.model_construct(**obj)
+    if (kind == "data" and obj.keys() == _DATA_KEYS and is_id(obj["request_id"])
+            and type(obj["seq"]) is int and obj["seq"] >= 0 and type(obj["data"]) is bytes):
+        return DataFrame.model_construct(**obj)
+    if (kind == "end" and obj.keys() == _END_KEYS and is_id(obj["request_id"])
+            and type(obj["parts"]) is int and obj["parts"] >= 0 and type(obj["nbytes"]) is int
+            and obj["nbytes"] >= 0 and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
+        return EndFrame.model_construct(**obj)
     return None
 
 
@@ -410,6 +425,13 @@ class Assembler:
         self.frames = 0
 
     def add(self, frame: DataFrame | EndFrame | ErrorFrame) -> None:
+        """Take the next frame of the stream (data frames in any order).
+
+        Raises :class:`~owdl_mesh.errors.DecodeError` for a frame of another request (an error
+        frame is taken whatever its id), a frame after ``end`` or ``error``, or a data frame
+        repeated, and :class:`~owdl_mesh.errors.OversizeError` once the data exceed
+        ``max_bytes``.
+        """
         self.frames += 1
         if frame.request_id != self.request_id and not isinstance(frame, ErrorFrame):
             raise DecodeError(f"frame for request {frame.request_id!r} in the stream of "
