@@ -141,6 +141,15 @@ def say_event(ev: Any, T: int) -> None:
             stage=ev.stage)
 
 
+def _student_metrics(args: argparse.Namespace) -> Any:
+    """The student's Prometheus metrics with ``--metrics`` (``None`` without)."""
+    if not args.metrics:
+        return None
+    from owdl_mesh.mesh.metrics import StudentMetrics
+
+    return StudentMetrics(robot=args.robot, fleet=args.fleet)
+
+
 def _student_model(args: argparse.Namespace) -> tuple[Any, Path | None]:
     """The model to start from (``--model``, or after a restart with ``--follow`` what
     ``--out`` holds) and where it is saved."""
@@ -185,26 +194,30 @@ def _open_inbox(out_path: Path | None, ledger: Any, student: Any) -> Any:
 
 
 def _learner(args: argparse.Namespace, student: Any, candidates: list[Any], ledger: Any,
-             metrics: Any) -> Any:
-    """The continual-learning manager ``args`` describe (budget, config, test set, views)."""
+             metrics: Any) -> tuple[Any, list[str]]:
+    """The continual-learning manager ``args`` describe (budget, config, test set, views),
+    and the lines that tell the operator what it learns with (said once the teachers are
+    known, after the waiting lines)."""
     import numpy as np
 
     from owdl_mesh.cli.model import load_views
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.transfer.budget import Budget
 
+    notes: list[str] = []
     evaluation = None
     if args.test:
         with np.load(args.test) as z:
             evaluation = (z["x"].astype(np.float32), z["cls"].astype(np.int64))
     else:
-        say("owdl: no --test set: stages are not evaluated (give --test FILE.npz with x, cls)")
+        notes.append("owdl: no --test set: stages are not evaluated (give --test FILE.npz "
+                     "with x, cls)")
     own_views = load_views(args.views, student.n_inputs) if args.views else None
     if any("prior" in c.params for c in candidates):
-        say(f"owdl: view prior from {len(own_views[1])} own views in {args.views}"
-            if own_views is not None else
-            "owdl: no --views: questioners that take a view prior (lookalike) use the "
-            "built-in rank prior and a uniform place affinity")
+        notes.insert(0, f"owdl: view prior from {len(own_views[1])} own views in {args.views}"
+                     if own_views is not None else
+                     "owdl: no --views: questioners that take a view prior (lookalike) use the "
+                     "built-in rank prior and a uniform place affinity")
     overrides: dict[str, Any] = {"hidden": args.hidden if args.hidden is not None else student.hidden}
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
@@ -217,10 +230,11 @@ def _learner(args: argparse.Namespace, student: Any, candidates: list[Any], ledg
             metrics.on_event(ev)
         say_event(ev, args.max_per_class)
 
-    return ContinualLearner(student, candidates, budget, LearningConfig(**overrides),
-                            codec=_codec_preferences(args.codec), evaluation=evaluation,
-                            checkpoint_dir=args.checkpoints, on_event=progress,
-                            own_views=own_views, ledger=ledger)
+    learner = ContinualLearner(student, candidates, budget, LearningConfig(**overrides),
+                               codec=_codec_preferences(args.codec), evaluation=evaluation,
+                               checkpoint_dir=args.checkpoints, on_event=progress,
+                               own_views=own_views, ledger=ledger)
+    return learner, notes
 
 
 def cmd_student(args: argparse.Namespace) -> int:
@@ -241,11 +255,7 @@ def cmd_student(args: argparse.Namespace) -> int:
     if not candidates:
         raise ConfigError("--questioner needs at least one questioner")
     _codec_preferences(args.codec)
-    metrics = None
-    if args.metrics:
-        from owdl_mesh.mesh.metrics import StudentMetrics
-
-        metrics = StudentMetrics(robot=args.robot, fleet=args.fleet)
+    metrics = _student_metrics(args)
     student, out_path = _student_model(args)
     stop = stop_event() if args.follow else None
     serve_stop = stop_event() if args.serve and not args.follow else None
@@ -257,7 +267,7 @@ def cmd_student(args: argparse.Namespace) -> int:
     try:
         if metrics is not None:
             server = metrics_server(args, metrics.registry)
-        learner = _learner(args, student, candidates, ledger, metrics)
+        learner, notes = _learner(args, student, candidates, ledger, metrics)
         peer = StudentPeer(session, args.fleet, args.robot, learner, ledger=ledger,
                            candidates=candidates, inbox=inbox, out=out_path,
                            retry=retry_policy(args), timeout=args.timeout,
@@ -265,6 +275,8 @@ def cmd_student(args: argparse.Namespace) -> int:
         with Discovery(session, args.fleet) as disc:
             excluded = {t for t in (args.exclude or "").split(",") if t} | {args.robot}
             links = peer.links(_meeting_order(args, disc, peer, excluded))
+            for line in notes:
+                say(line)
             stage0 = learner.evaluate(student)
             if stop is None:
                 reports = peer.meet(links)
