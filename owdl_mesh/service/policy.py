@@ -1,4 +1,4 @@
-"""The teacher's policy: small composable mods around its handlers (STYLE.md "mods").
+"""The teacher's policy: small composable mods around its handlers (docs/architecture.md).
 
 A handler answers one decoded request; a mod wraps one::
 
