@@ -77,6 +77,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="turn the students' trust checks off (every transfer is learned)")
     p.add_argument("--seed", type=int, default=None, help="seed of the robots' class draws and training (default 0)")
     p.add_argument("--workers", type=int, default=None, help="processes (default 2)")
+    p.add_argument("--executor", metavar="local|ray[=ADDRESS]", default=None,
+                   help="where the work units run: local (a process pool of --workers, the default), "
+                        "ray (a Ray instance here with --workers CPUs, or the cluster $RAY_ADDRESS "
+                        "names) or ray=ADDRESS (join that cluster: HOST:PORT of its head, auto, or "
+                        "ray://HOST:PORT); needs pip install 'owdl_mesh[cluster]'")
     p.add_argument("--out", type=Path, default=Path("results/experiment"),
                    help="directory for results.json, results.csv and the plots")
     p.add_argument("--no-plots", action="store_true", help="write results.json and results.csv only")
@@ -107,7 +112,8 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
                                                seed=base.seed)
     if args.eval_session is not None:
         changes["eval_session"] = args.eval_session
-    for name in ("schemes", "t_values", "students", "stages", "questions", "codec", "seed", "workers"):
+    for name in ("schemes", "t_values", "students", "stages", "questions", "codec", "seed", "workers",
+                 "executor"):
         v = getattr(args, name)
         if v is not None:
             changes[name] = v

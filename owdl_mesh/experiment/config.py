@@ -74,7 +74,14 @@ class ExperimentConfig:
     seed:
         Seed of every draw (classes-in-charge, subsets, inits, questioners).
     workers:
-        Processes (spawn) over the work units; 1 runs in this process.
+        Processes (spawn) over the work units; 1 runs in this process. With a local Ray
+        instance (``executor = "ray"`` and no cluster to join) the CPUs it is started with.
+    executor:
+        Where the work units run: ``local`` (the spawn process pool of ``workers``), ``ray``
+        (a Ray instance on this machine, or the cluster ``$RAY_ADDRESS`` names), ``ray=ADDRESS``
+        (join that cluster: ``HOST:PORT`` of its head, ``auto``, or a ``ray://HOST:PORT``
+        client address, which may also be given alone). Needs the ``cluster`` extra. Rows do
+        not depend on it (every unit seeds itself), so it is not written into the results.
     learning / supervised:
         KD and supervised training settings.
     trust:
@@ -110,6 +117,7 @@ class ExperimentConfig:
     eval_session: str = "test"
     seed: int = 0
     workers: int = 2
+    executor: str = "local"
     learning: LearningConfig = field(default_factory=LearningConfig)
     supervised: SupervisedConfig = field(default_factory=SupervisedConfig)
     trust: TrustConfig = field(default_factory=TrustConfig)
@@ -137,6 +145,7 @@ class ExperimentConfig:
         if not schemes or not all(isinstance(s, str) and s for s in schemes) or len(set(schemes)) != len(schemes):
             raise ConfigError(f"schemes must be distinct questioner references (got {self.schemes!r})")
         object.__setattr__(self, "schemes", schemes)
+        self.executor_spec()  # raises ConfigError on a malformed value
         if self.teacher_type not in TEACHER_TYPES:
             raise ConfigError(f"teacher_type must be one of {', '.join(TEACHER_TYPES)} (got {self.teacher_type!r})")
         if not isinstance(self.eval_session, str) or not self.eval_session:
@@ -184,8 +193,25 @@ class ExperimentConfig:
             raise ConfigError(f"liar must be MODE[,MODE…]@STAGE, e.g. noise@2 (got {self.liar!r})")
         return tuple(m.strip() for m in modes.split(",") if m.strip()), int(stage)
 
+    def executor_spec(self) -> tuple[str, str | None]:
+        """``(engine, address)`` of :attr:`executor`: ``("local", None)``, ``("ray", None)``
+        (start one here, or join ``$RAY_ADDRESS``) or ``("ray", ADDRESS)``."""
+        v = self.executor
+        if not isinstance(v, str):
+            raise ConfigError(f"executor must be a string (got {type(v).__name__})")
+        if v == "local":
+            return "local", None
+        if v.startswith("ray://"):
+            return "ray", v
+        engine, sep, address = v.partition("=")
+        if engine != "ray" or (sep and not address.strip()):
+            raise ConfigError(f"executor must be local, ray, ray=ADDRESS or ray://HOST:PORT (got {v!r})")
+        return "ray", address.strip() or None
+
     def to_dict(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        # executor is left out: where the units ran changes no row (and a cluster address
+        # is no part of a result)
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "executor"}
         d["world"] = self.world.to_dict()
         d["learning"] = self.learning.to_dict()
         d["supervised"] = dataclasses.asdict(self.supervised)

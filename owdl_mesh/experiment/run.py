@@ -11,6 +11,9 @@ its own from the seed:
 
 Units never share state; each seeds itself from (seed, student, T), so the schemes of one
 (student, T) see the same random draws. Worker processes use one torch thread each.
+
+``executor = "ray"`` runs the same units as Ray tasks instead
+(:mod:`owdl_mesh.experiment.cluster`), on this machine or a cluster; the rows are the same.
 """
 
 from __future__ import annotations
@@ -208,7 +211,12 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
     ``progress``: True for a tqdm bar on stderr, or a callable ``(done, total)``.
     """
     t0 = time.monotonic()
-    _world(config)  # build the world (if needed) once, before any worker starts
+    engine, address = config.executor_spec()
+    if engine == "ray":
+        from owdl_mesh.experiment import cluster
+
+        cluster._ray()  # no Ray: say so before the world is built
+    world = _world(config)  # build the world (if needed) once, before any worker starts
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="owdl-experiment-")
@@ -238,7 +246,9 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
     prepared: dict[int, dict[str, Any]] = {}
     rows: dict[tuple[int, str, int, str], list[dict[str, Any]]] = {}
     try:
-        if config.workers == 1:
+        if engine == "ray":
+            cluster.run_units_on_ray(config, address, world.path, workdir, chains, prepared, rows, tick)
+        elif config.workers == 1:
             for s in config.students:
                 prepared[s] = _prepare(config, s, workdir)
                 tick()
