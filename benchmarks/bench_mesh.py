@@ -133,15 +133,17 @@ def _bare_responder(port: int, model_path: str | None = None) -> None:
         session.close()
 
 
-def _wire_sizes(session, fleet: str, robot: str, requester: str, x: np.ndarray) -> tuple[int, int, int]:
-    """(request bytes, reply bytes in all, reply frames) of one localize, by a plain v1 request.
+def _wire_sizes(session, fleet: str, robot: str, requester: str, x: np.ndarray,
+                v: int = 1) -> tuple[int, int, int]:
+    """(request bytes, reply bytes in all, reply frames) of one localize, by a plain request
+    of envelope version ``v``.
 
     Built from docs/protocol.md rather than from the client's internals, so the floor's sizes
     follow the wire whatever the code around it does.
     """
     import zenoh
 
-    req = wire.packb({"proto": "owdl", "v": 1, "op": "localize", "request_id": uuid.uuid4().hex,
+    req = wire.packb({"proto": "owdl", "v": v, "op": "localize", "request_id": uuid.uuid4().hex,
                       "requester": requester,
                       "body": {"x": wire.pack_array(np.ascontiguousarray(x, np.float32)),
                                "kind": "probs"}})
@@ -218,6 +220,11 @@ def main() -> None:
             d.wait_for(["bench"], timeout=30)
         link = ZenohTeacher(s0, "bench", "bench", requester="student-0", timeout=60)
         link.card()
+        v = link.client.wire.get("bench", 1)  # 2 where the card lists wire2
+        # the same client on wire v1, as an older student asks: measured in the same rounds
+        link_v1 = ZenohTeacher(s0, "bench", "bench", requester="student-0", timeout=60)
+        link_v1.card()
+        link_v1.client.wire["bench"] = 1
         import zenoh
 
         sb = open_session(ZenohOptions.loopback(connect=[f"tcp/127.0.0.1:{bare_port}"]))
@@ -230,7 +237,7 @@ def main() -> None:
         sub.undeclare()
         for n in (1, 1024):
             x = random_rr(rng, n, 100, 10)
-            req_bytes, rep_bytes, frames = _wire_sizes(s0, "bench", "bench", "student-0", x)
+            req_bytes, rep_bytes, frames = _wire_sizes(s0, "bench", "bench", "student-0", x, v)
             bare_payload = bytes(req_bytes)
 
             def bare_get(key=f"{BARE_KEY}/{rep_bytes}", payload=bare_payload) -> None:
@@ -245,9 +252,9 @@ def main() -> None:
                                 consolidation=zenoh.ConsolidationMode.NONE):
                     np.frombuffer(r.ok.payload.to_bytes(), np.float32)
 
-            ours, ref, bare_rate, server_rate = _best_rates(
+            ours, ref, bare_rate, server_rate, ours_v1 = _best_rates(
                 [lambda x=x: link.localize(x, "probs"), lambda x=x: model.answer(x, "probs"),
-                 bare_get, bare_model], 1, a.seconds)
+                 bare_get, bare_model, lambda x=x: link_v1.localize(x, "probs")], 1, a.seconds)
             rows.append((f"localize b{n}", "vectors/s", ours * n, ref * n, "higher is better"))
             t_ours, t_model, t_bare = 1e3 / ours, 1e3 / ref, 1e3 / bare_rate
             floor = t_bare + t_model
@@ -257,12 +264,18 @@ def main() -> None:
             target += ": met" if met else ": missed"
             rows.append((f"  vs floor b{n}", "ms/call", t_ours, floor,
                          f"{extra:+.3f} ms ({target}) over bare get {t_bare:.3f} + model "
-                         f"{t_model:.3f}; {req_bytes} B → {rep_bytes} B in {frames} frames"))
+                         f"{t_model:.3f}; wire v{v}: {req_bytes} B → {rep_bytes} B in {frames} "
+                         f"frame{'s' if frames != 1 else ''}"))
             t_server = 1e3 / server_rate
             rows.append((f"  vs bare server b{n}", "ms/call", t_ours, t_server,
                          f"{t_ours - t_server:+.3f} ms ({(t_ours - t_server) / t_server * 100:+.1f} %): "
                          f"what our envelopes, checks, policy, queue and frames add to a bare "
                          f"Python queryable running the same model"))
+            if v != 1:
+                t_v1 = 1e3 / ours_v1
+                rows.append((f"  wire v1 b{n}", "ms/call", t_v1, t_ours,
+                             f"{t_v1 - t_ours:+.3f} ms: the same call on wire v1 (an older "
+                             f"student's), against wire v{v} above"))
 
         prog = load_questioner("entropy")
         budget = Budget(max_questions=a.questions, max_per_class=a.per_class,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-__all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "FEATURES", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
+__all__ = ["PROTO", "PROTOCOL_VERSION", "WIRE_VERSIONS", "OPS", "FEATURES", "KINDS", "KIND_RICHNESS", "ID_PATTERN",
            "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "MAX_PARAMS_BYTES", "RRF_K", "RANK_DEPTH",
            "RECEIPT_WINDOW_S", "is_id"]
 
@@ -18,13 +18,18 @@ __all__ = ["PROTO", "PROTOCOL_VERSION", "OPS", "FEATURES", "KINDS", "KIND_RICHNE
 PROTO = "owdl"
 #: Version of the wire format and of the transfer protocol (card, budget, selection).
 PROTOCOL_VERSION = 1
+#: The envelope versions (``v``) a peer of this revision reads: 1, and 2 — the same requests
+#: with a reply stream whose last data frame closes it (docs/protocol.md §5.1). A student
+#: sends ``v = 2`` only to a teacher whose card lists ``wire2``.
+WIRE_VERSIONS: tuple[int, ...] = (1, 2)
 #: The requests a teacher answers.
 OPS: tuple[str, ...] = ("localize", "transfer", "card", "receipt")
 #: What a teacher of this revision supports beyond protocol version 1's first form, listed on
 #: its card (``features``): ``receipt`` — it ledgers a reply as ``served`` and expects a
 #: delivery receipt; ``deadline`` — it honours a transfer's ``deadline_s``; ``token`` — a
-#: transfer names its student token (``student_token``), and only that token's end cancels it.
-FEATURES: tuple[str, ...] = ("receipt", "deadline", "token")
+#: transfer names its student token (``student_token``), and only that token's end cancels it;
+#: ``wire2`` — it answers a request of envelope version 2 with a wire v2 reply stream.
+FEATURES: tuple[str, ...] = ("receipt", "deadline", "token", "wire2")
 #: How many top-ranked places a reciprocal-rank question keeps (the k of the k-hot RRF), and
 #: the k a teacher advertises on its card unless it is configured otherwise.
 RRF_K = 10

@@ -155,6 +155,10 @@ class MeshClient:
     timeout: default deadline of one request in seconds.
     bind_requester: put the requester id in the key (``…/<op>/<requester>``) so an ACL on
         the TLS identity can authorise it.
+
+    Requests to a robot go out as envelope version 1 until its card has been read through
+    this client; from then on as version 2 (one reply frame per answer up to 1 MiB) if the
+    card lists ``wire2``, else still 1 (:attr:`wire`, docs/protocol.md §5.1).
     """
 
     def __init__(self, session: Any, fleet: str, requester: str, *, timeout: float = 30.0,
@@ -164,6 +168,8 @@ class MeshClient:
         self.requester = keys.check_id(requester, "requester id")
         self.timeout = float(timeout)
         self.bind_requester = bind_requester
+        #: The envelope version each robot is asked in, learnt from its last card read here.
+        self.wire: dict[str, int] = {}
 
     def request(self, robot: str, op: str, body: dict[str, Any], *, timeout: float | None = None,
                 max_bytes: int = MAX_SMALL_RESULT) -> Any:
@@ -174,10 +180,11 @@ class MeshClient:
             hold_student_token(self.session, self.fleet, self.requester)
 
         rid = new_transfer_id()
-        payload = encode_request(op, request_id=rid, requester=self.requester, body=body)
+        v = self.wire.get(robot, 1)
+        payload = encode_request(op, request_id=rid, requester=self.requester, body=body, v=v)
         key = keys.op_key(self.fleet, robot, op, self.requester if self.bind_requester else None)
         deadline = self.timeout if timeout is None else float(timeout)
-        asm = Assembler(rid, max_bytes=max_bytes)
+        asm = Assembler(rid, max_bytes=max_bytes, v=v)
         timed_out = False
         other: list[str] = []
         frame_cap = max_bytes + REPLY_SLACK
@@ -213,7 +220,11 @@ class MeshClient:
         if asm.error is not None:
             raise asm.error.to_exception(robot)
         if asm.end is not None:
-            return asm.document()
+            doc = asm.document()
+            if op == "card":
+                features = doc.get("features") if isinstance(doc, dict) else None
+                self.wire[robot] = 2 if isinstance(features, list) and "wire2" in features else 1
+            return doc
         waited = time.monotonic() - t0
         if timed_out:
             raise MeshTimeout(f"no end of reply from {key} within {deadline:g} s "

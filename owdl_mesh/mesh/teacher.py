@@ -696,7 +696,7 @@ class TeacherPeer:
             blob = getattr(reply.doc, "samples", None)  # a transfer reply's sample set
             several = isinstance(blob, bytes) and len(blob) > self.chunk_bytes
             for i, frame in enumerate(encode_result(request.request_id, reply.document(),
-                                                    chunk_bytes=self.chunk_bytes)):
+                                                    chunk_bytes=self.chunk_bytes, v=request.v)):
                 if i == 1 and several:  # the first data frame has left, more are to come
                     faults.point("teacher.mid_reply")
                 query.reply(key, frame)

@@ -13,7 +13,9 @@
 * A **reply stream** is a sequence of Zenoh replies, each one msgpack map (a *frame*):
   ``data`` frames carry consecutive slices of one msgpack *result document*; an ``end``
   frame closes a successful stream with the part count, byte count and sha256 of the
-  document; an ``error`` frame (sent with ``reply_err``) closes a failed one with a stable
+  document (wire v1), or, in reply to a ``v = 2`` request (to a teacher whose card lists
+  ``wire2``), a ``last`` frame carries the final slice and those three in one reply, so a
+  document of up to 1 MiB is one frame; an ``error`` frame (sent with ``reply_err``) closes a failed one with a stable
   code from :mod:`owdl_mesh.errors`. A stream with neither is never success: no replies at
   all is :class:`~owdl_mesh.errors.PeerUnavailable`, a stream cut by the deadline is
   :class:`~owdl_mesh.errors.MeshTimeout`.
@@ -52,6 +54,7 @@ from owdl_mesh.spec import (
     OPS,
     PROTO,
     PROTOCOL_VERSION,
+    WIRE_VERSIONS,
     is_id,
 )
 from owdl_mesh.transfer.budget import Budget
@@ -60,7 +63,7 @@ __all__ = [
     "PROTO", "PROTOCOL_VERSION", "OPS", "ID_PATTERN", "MAX_REQUEST_BYTES", "CHUNK_BYTES",
     "MAX_SMALL_RESULT", "REPLY_SLACK", "remote_error", "make_request",
     "LocalizeBody", "TransferBody", "CardBody", "ReceiptBody", "Request", "DataFrame", "EndFrame",
-    "ErrorFrame", "decode_request", "encode_request", "encode_result", "error_frame",
+    "LastFrame", "ErrorFrame", "decode_request", "encode_request", "encode_result", "error_frame",
     "decode_frame", "Assembler", "params_bytes", "request_bytes",
 ]
 
@@ -77,9 +80,10 @@ REPLY_SLACK = 64 * 1024
 _Id = Annotated[str, Field(pattern=ID_PATTERN)]
 # Literal types must be spelled out for type checkers; they are tied to spec here, once.
 _Proto = Literal["owdl"]
-_V = Literal[1]
+_V = Literal[1, 2]
 _Op = Literal["localize", "transfer", "card", "receipt"]
-assert get_args(_Proto) == (PROTO,) and get_args(_V) == (PROTOCOL_VERSION,) and get_args(_Op) == OPS
+assert get_args(_Proto) == (PROTO,) and get_args(_V) == WIRE_VERSIONS and get_args(_Op) == OPS
+assert PROTOCOL_VERSION == WIRE_VERSIONS[0]
 _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, arbitrary_types_allowed=True)
 
 
@@ -190,14 +194,17 @@ def _check_version(obj: Any, what: str) -> dict[str, Any]:
     if obj.get("proto") != PROTO:
         raise DecodeError(f"{what}: proto must be {PROTO!r} (got {_short(obj.get('proto'))})")
     if "v" not in obj:
-        raise DecodeError(f"{what} has no protocol version 'v' (this peer speaks v{PROTOCOL_VERSION})")
+        raise DecodeError(f"{what} has no protocol version 'v' (this peer speaks {_SPOKEN})")
     v = obj["v"]
     if type(v) is not int:  # 1.0 and True are not versions
         raise DecodeError(f"{what}: v must be an integer version (got {_short(v)})")
-    if v != PROTOCOL_VERSION:
+    if v not in WIRE_VERSIONS:
         raise VersionError(f"{what}: protocol version {v} is not supported "
-                           f"(this peer speaks v{PROTOCOL_VERSION})")
+                           f"(this peer speaks {_SPOKEN})")
     return obj
+
+
+_SPOKEN = " and ".join(f"v{v}" for v in WIRE_VERSIONS)
 
 
 def _short(value: Any) -> str:
@@ -282,10 +289,16 @@ def make_request(op: str, *, request_id: str, requester: str, body: dict[str, An
                               "request_id": request_id, "requester": requester, "body": body})
 
 
-def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, Any]) -> bytes:
-    """Build and validate a request payload: a bad request fails here, not remotely."""
+def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, Any],
+                   v: int = 1) -> bytes:
+    """Build and validate a request payload: a bad request fails here, not remotely.
+
+    ``v = 2`` asks for a wire v2 reply stream: only for a teacher whose card lists ``wire2``
+    (an older one refuses it with ``wire.version``)."""
+    if v not in WIRE_VERSIONS:
+        raise ConfigError(f"wire version must be one of {WIRE_VERSIONS} (got {v!r})")
     make_request(op, request_id=request_id, requester=requester, body=body)
-    return wire.packb({"proto": PROTO, "v": PROTOCOL_VERSION, "op": op, "request_id": request_id,
+    return wire.packb({"proto": PROTO, "v": v, "op": op, "request_id": request_id,
                        "requester": requester, "body": body})
 
 
@@ -312,6 +325,21 @@ class EndFrame(BaseModel):
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 
 
+class LastFrame(BaseModel):
+    """Wire v2's closing frame: the document's last slice and its checksum in one reply."""
+
+    model_config = _STRICT
+    proto: _Proto
+    v: Literal[2]
+    request_id: _Id
+    type: Literal["last"]
+    seq: Annotated[int, Field(ge=0)]
+    data: bytes
+    parts: Annotated[int, Field(ge=1)]
+    nbytes: Annotated[int, Field(ge=0)]
+    sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
 class ErrorFrame(BaseModel):
     model_config = _STRICT
     proto: _Proto
@@ -334,32 +362,56 @@ def remote_error(code: str, message: str, detail: dict[str, Any], teacher: str) 
     return exc
 
 
-_FRAMES: dict[str, type[DataFrame] | type[EndFrame] | type[ErrorFrame]] = {
-    "data": DataFrame, "end": EndFrame, "error": ErrorFrame}
+Frame = DataFrame | EndFrame | LastFrame | ErrorFrame
+_FRAMES: dict[str, type[DataFrame] | type[EndFrame] | type[LastFrame] | type[ErrorFrame]] = {
+    "data": DataFrame, "end": EndFrame, "last": LastFrame, "error": ErrorFrame}
 _DATA_KEYS = frozenset(DataFrame.model_fields)
 _END_KEYS = frozenset(EndFrame.model_fields)
+_LAST_KEYS = frozenset(LastFrame.model_fields)
 
 
-def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | None:
-    """The data/end hot path (two per reply): exact fields and types skip pydantic's
-    validator; anything else returns ``None`` and meets the full schema."""
+def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | LastFrame | None:
+    """The data/end/last hot path (one or two per reply): exact fields and types skip
+    pydantic's validator; anything else returns ``None`` and meets the full schema."""
     kind = obj.get("type")
-    if kind == "data":
+    if kind == "last":
+        if (obj.keys() == _LAST_KEYS and obj["v"] == 2 and is_id(obj["request_id"])
+                and type(obj["seq"]) is int and obj["seq"] >= 0 and type(obj["data"]) is bytes
+                and type(obj["parts"]) is int and obj["parts"] == obj["seq"] + 1
+                and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
+                and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
+            return LastFrame.model_construct(**obj)
+    elif kind == "data":
         if (obj.keys() == _DATA_KEYS and is_id(obj["request_id"]) and type(obj["seq"]) is int
                 and obj["seq"] >= 0 and type(obj["data"]) is bytes):
             return DataFrame.model_construct(**obj)
     elif kind == "end":
-        if (obj.keys() == _END_KEYS and is_id(obj["request_id"]) and type(obj["parts"]) is int
+        if (obj.keys() == _END_KEYS and obj["v"] == 1 and is_id(obj["request_id"]) and type(obj["parts"]) is int
                 and obj["parts"] >= 0 and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
                 and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
             return EndFrame.model_construct(**obj)
     return None
 
 
-def encode_result(request_id: str, doc: Any, *, chunk_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
-    """The frames of a successful reply: ``data`` slices of ``packb(doc)``, then ``end``."""
+def encode_result(request_id: str, doc: Any, *, chunk_bytes: int = CHUNK_BYTES,
+                  v: int = 1) -> Iterator[bytes]:
+    """The frames of a successful reply: ``data`` slices of ``packb(doc)``, then ``end`` (v1);
+    or, for ``v = 2``, ``data`` slices but the last, then a ``last`` frame that carries the
+    final slice with the part count, byte count and sha256 (one frame for a document of at
+    most ``chunk_bytes``)."""
     blob = wire.packb(doc)
-    head = {"proto": PROTO, "v": PROTOCOL_VERSION, "request_id": request_id}
+    head = {"proto": PROTO, "v": v, "request_id": request_id}
+    if v == 2:
+        n = max(1, -(-len(blob) // chunk_bytes))
+        for seq in range(n - 1):
+            yield wire.packb({**head, "type": "data", "seq": seq,
+                              "data": blob[seq * chunk_bytes:(seq + 1) * chunk_bytes]})
+        yield wire.packb({**head, "type": "last", "seq": n - 1,
+                          "data": blob[(n - 1) * chunk_bytes:] if n > 1 else blob,
+                          "parts": n, "nbytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()})
+        return
+    if v != 1:
+        raise ConfigError(f"wire version must be one of {WIRE_VERSIONS} (got {v!r})")
     parts = 0
     for off in range(0, len(blob), chunk_bytes):
         yield wire.packb({**head, "type": "data", "seq": parts, "data": blob[off:off + chunk_bytes]})
@@ -375,7 +427,7 @@ def error_frame(request_id: str, exc: OwdlError, detail: dict[str, Any] | None =
                        "detail": detail or {}})
 
 
-def decode_frame(payload: bytes, *, max_bytes: int) -> DataFrame | EndFrame | ErrorFrame:
+def decode_frame(payload: bytes, *, max_bytes: int) -> Frame:
     """Decode one reply frame; raises a :class:`WireError` subclass."""
     obj = _check_version(wire.unpackb(payload, max_bytes=max_bytes, what="reply frame"),
                          "reply frame")
@@ -384,11 +436,16 @@ def decode_frame(payload: bytes, *, max_bytes: int) -> DataFrame | EndFrame | Er
         return fast
     kind = obj.get("type")
     if kind not in _FRAMES:
-        raise DecodeError(f"reply frame type must be data, end or error (got {kind!r})")
+        raise DecodeError(f"reply frame type must be data, end, last or error (got {kind!r})")
+    if kind == "end" and obj["v"] != 1:
+        raise DecodeError("an end frame is wire v1 (a v2 stream closes with its last frame)")
     try:
-        return _FRAMES[kind].model_validate(obj)
+        frame = _FRAMES[kind].model_validate(obj)
     except ValidationError as exc:
         raise DecodeError(_pydantic_message(exc, f"{kind} frame")) from None
+    if isinstance(frame, LastFrame) and frame.parts != frame.seq + 1:
+        raise DecodeError(f"last frame {frame.seq} says the stream has {frame.parts} parts")
+    return frame
 
 
 class Assembler:
@@ -398,24 +455,29 @@ class Assembler:
     ----------
     request_id: the id the frames must carry (frames of other requests are an error).
     max_bytes: cap on the whole result document (checked as data arrives).
+    v: the request's envelope version; data frames must carry it (an ``error`` frame may be
+        of either version: a teacher that could not read the request answers v1).
     """
 
-    def __init__(self, request_id: str, *, max_bytes: int) -> None:
+    def __init__(self, request_id: str, *, max_bytes: int, v: int = 1) -> None:
         self.request_id = request_id
         self.max_bytes = max_bytes
+        self.v = v
         self._parts: dict[int, bytes] = {}
         self._size = 0
-        self.end: EndFrame | None = None
+        self.end: EndFrame | LastFrame | None = None
         self.error: ErrorFrame | None = None
         self.frames = 0
 
-    def add(self, frame: DataFrame | EndFrame | ErrorFrame) -> None:
+    def add(self, frame: Frame) -> None:
         self.frames += 1
         if frame.request_id != self.request_id and not isinstance(frame, ErrorFrame):
             raise DecodeError(f"frame for request {frame.request_id!r} in the stream of "
                               f"{self.request_id!r}")
         if self.end is not None or self.error is not None:
             raise DecodeError("frame after the end of the stream")
+        if not isinstance(frame, ErrorFrame) and frame.v != self.v:
+            raise DecodeError(f"a v{frame.v} {frame.type} frame in the reply to a v{self.v} request")
         if isinstance(frame, ErrorFrame):
             self.error = frame
         elif isinstance(frame, EndFrame):
@@ -427,6 +489,8 @@ class Assembler:
             if self._size > self.max_bytes:
                 raise OversizeError(f"reply exceeds the cap of {self.max_bytes} bytes")
             self._parts[frame.seq] = frame.data
+            if isinstance(frame, LastFrame):
+                self.end = frame
 
     def document(self) -> Any:
         """The decoded result document of a stream closed by ``end`` (checked whole)."""

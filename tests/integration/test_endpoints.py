@@ -101,7 +101,7 @@ BAD_PAYLOADS = {
     "not msgpack": b"\xc1\xc1\xc1",
     "truncated": encode_request("card", request_id="r1", requester="s1", body={})[:-3],
     "not a map": msgpack.packb([1, 2, 3]),
-    "wrong version": msgpack.packb({"proto": "owdl", "v": 2, "op": "card", "request_id": "r",
+    "wrong version": msgpack.packb({"proto": "owdl", "v": 3, "op": "card", "request_id": "r",
                                     "requester": "s1", "body": {}}),
     "unknown field": msgpack.packb({"proto": "owdl", "v": 1, "op": "card", "request_id": "r",
                                     "requester": "s1", "body": {}, "extra": 1}),
@@ -421,3 +421,49 @@ def test_two_teachers_serving_one_id_are_reported_as_such_to_the_student(tmp_pat
                 assert "two processes serve that robot id" in str(exc) and exc.code == "mesh.duplicate"
                 break
             assert __import__("time").monotonic() < deadline, "never saw both teachers"
+
+
+def test_a_student_asks_wire_v2_of_a_wire2_teacher_and_v1_of_an_older_one(mesh):
+    """Issue 24: v2 once the card lists wire2 (answers unchanged); v1 to a teacher without it."""
+    from owdl_mesh.errors import VersionError
+    from owdl_mesh.service.envelope import encode_result, error_frame
+
+    link = ZenohTeacher(mesh["student_session"], FLEET, "t1", requester="s1", timeout=10,
+                        ledger=mesh["student_ledger"])
+    assert "t1" not in link.client.wire  # its first card is asked in v1
+    assert "wire2" in link.card().features and link.client.wire["t1"] == 2
+    for n in (1, 1024):
+        x = random_rr(np.random.default_rng(n), n, 100, 10)
+        np.testing.assert_array_equal(link.localize(x, "probs"), mesh["model"].localizer.answer(x, "probs"))
+    res = link.transfer(load_questioner("rr"), Budget(max_questions=300, max_per_class=3, kind="label"), seed=4)
+    assert res.ok, res.error_message
+    assert reconcile(mesh["teacher_ledger"], mesh["student_ledger"]).ok
+
+    # a teacher from before wire2: its card lists no wire2, and it refuses v = 2 as such
+    # teachers did (wire.version); the student must talk v1 to it
+    card = {**link.card().to_dict(), "robot_id": "old"}
+    card["features"] = [f for f in card["features"] if f != "wire2"]
+    model = mesh["model"].localizer
+    seen_v = []
+
+    def older_teacher(query) -> None:
+        with query:
+            req = msgpack.unpackb(query.payload.to_bytes())
+            seen_v.append(req["v"])
+            if req["v"] != 1:
+                query.reply_err(error_frame(req["request_id"], VersionError("protocol version 2 is not supported")))
+                return
+            doc = card if req["op"] == "card" else {"kind": "probs", "y": wire.pack_array(
+                model.answer(wire.unpack_array(req["body"]["x"], "x"), "probs"))}
+            for frame in encode_result(req["request_id"], doc):
+                query.reply(query.key_expr, frame)
+
+    q = mesh["teacher_session"].declare_queryable(f"owdl/{FLEET}/old/**", older_teacher)
+    try:
+        old = ZenohTeacher(mesh["student_session"], FLEET, "old", requester="s1", timeout=10)
+        assert "wire2" not in old.card().features and old.client.wire["old"] == 1
+        x = random_rr(np.random.default_rng(5), 3, 100, 10)
+        np.testing.assert_array_equal(old.localize(x, "probs"), model.answer(x, "probs"))
+        assert seen_v == [1, 1]
+    finally:
+        q.undeclare()

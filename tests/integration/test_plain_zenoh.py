@@ -75,26 +75,39 @@ def from_array(m: dict) -> np.ndarray:
     return np.frombuffer(m["data"], dtype=dt).reshape(m["shape"])
 
 
-def ask(session, op: str, body: dict, *, me: str = "plain", v: int = 1, timeout: float = 10):
-    """One request; returns ("ok", document) or ("error", frame) exactly as §5 says."""
+def ask(session, op: str, body: dict, *, me: str = "plain", v: int = 1, timeout: float = 10,
+        frames: list | None = None):
+    """One request; returns ("ok", document) or ("error", frame) exactly as §5 (v1) and §5.1
+    (v2) say. ``frames`` collects the type of every reply frame."""
     rid = uuid.uuid4().hex
     req = {"proto": "owdl", "v": v, "op": op, "request_id": rid, "requester": me, "body": body}
     parts, end, err = {}, None, None
+    closing = "end" if v == 1 else "last"
     for r in session.get(f"owdl/lab/t1/{op}/{me}", payload=msgpack.packb(req), timeout=timeout,
                          consolidation=zenoh.ConsolidationMode.NONE):
         if r.ok is not None:
             f = msgpack.unpackb(r.ok.payload.to_bytes())
-            assert f["proto"] == "owdl" and f["v"] == 1 and f["request_id"] == rid
+            assert f["proto"] == "owdl" and f["v"] == v and f["request_id"] == rid
+            assert end is None, "nothing may follow the closing frame"
+            if frames is not None:
+                frames.append(f["type"])
             if f["type"] == "data":
+                assert set(f) == {"proto", "v", "request_id", "type", "seq", "data"}
                 parts[f["seq"]] = f["data"]
             else:
-                assert f["type"] == "end"
+                assert f["type"] == closing
+                if closing == "last":  # §5.1: the last slice travels in the closing frame
+                    assert set(f) == {"proto", "v", "request_id", "type", "seq", "data", "parts",
+                                      "nbytes", "sha256"} and f["parts"] == f["seq"] + 1
+                    parts[f["seq"]] = f["data"]
                 end = f
         else:
             raw = r.err.payload.to_bytes()
             assert raw != b"Timeout", "no end marker before the deadline"
             err = msgpack.unpackb(raw)
-            assert err["type"] == "error"
+            assert err["type"] == "error" and err["v"] in (1, v)
+            if frames is not None:
+                frames.append("error")
     if err is not None:
         return "error", err
     assert end is not None, "a stream without end marker is never success"
@@ -132,8 +145,34 @@ def test_card_localize_transfer_by_the_spec(teacher):
     assert counts == res["per_class"] and max(counts.values()) <= 4
 
 
+def test_wire_v2_by_the_spec(teacher):
+    """§5.1: to a teacher whose card lists wire2, v2 requests; a small answer is one frame."""
+    status, card = ask(teacher, "card", {})
+    assert status == "ok" and "wire2" in card["features"]
+    seen: list = []
+    x = np.zeros((2, card["n_inputs"]), np.float32)
+    x[[0, 1], [1, 4]] = 1.0
+    status, doc = ask(teacher, "localize", {"x": array(x), "kind": "probs"}, v=2, frames=seen)
+    assert status == "ok" and seen == ["last"]
+    y = from_array(doc["y"])
+    assert y.shape == (2, card["n_classes"]) and np.allclose(y.sum(axis=1), 1, atol=1e-5)
+    # the same answer as in v1 (the model is deterministic)
+    status, doc1 = ask(teacher, "localize", {"x": array(x), "kind": "probs"})
+    assert status == "ok" and np.array_equal(from_array(doc1["y"]), y)
+    seen.clear()
+    source = (ROOT / "protocols" / "rr.py").read_text()
+    status, res = ask(teacher, "transfer", {"transfer_id": "plain-v2", "questioner_source": source,
+                                            "budget": {"max_questions": 200, "max_per_class": 2,
+                                                       "kind": "label"}, "seed": 2}, v=2, frames=seen)
+    assert status == "ok" and res["ok"] and seen == ["last"], res.get("error_message")
+    seen.clear()  # an error in a v2 stream: the same error frame
+    status, err = ask(teacher, "localize", {"x": array(np.full((1, 100), np.nan, np.float32)),
+                                            "kind": "probs"}, v=2, frames=seen)
+    assert status == "error" and err["code"] == "wire.decode" and seen == ["error"]
+
+
 def test_error_frames_by_the_spec(teacher):
-    status, err = ask(teacher, "card", {}, v=2)
+    status, err = ask(teacher, "card", {}, v=3)
     assert status == "error" and err["code"] == "wire.version"
     status, err = ask(teacher, "localize", {"x": array(np.full((1, 100), np.nan, np.float32)),
                                             "kind": "probs"})

@@ -149,7 +149,7 @@ PINNED_MODULES: dict[str, list[str]] = {
     ],
     "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES",
                        "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "OPS", "PROTO", "PROTOCOL_VERSION",
-                       "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K", "is_id"],
+                       "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K", "WIRE_VERSIONS", "is_id"],
 }
 
 

@@ -33,7 +33,7 @@ def test_request_round_trip_per_op():
 
 
 @pytest.mark.parametrize("mutate,exc,match", [
-    (lambda o: o.update(v=2), VersionError, "version 2"),
+    (lambda o: o.update(v=3), VersionError, "version 3"),
     (lambda o: o.update(v=True), DecodeError, "v must be an integer"),
     (lambda o: o.update(proto="x"), DecodeError, "proto"),
     (lambda o: o.update(op="delete"), DecodeError, "op must be"),
@@ -108,6 +108,61 @@ def test_tampered_slice_fails_the_checksum():
         asm.document()
 
 
+def _frames_v2(doc, chunk):
+    return [decode_frame(f, max_bytes=1 << 20) for f in encode_result("r1", doc, chunk_bytes=chunk, v=2)]
+
+
+def test_wire_v2_closes_the_stream_with_its_last_slice():
+    """Issue 24: a document of one slice is one frame; more slices end with a ``last`` one."""
+    small = {"y": b"x" * 100}
+    (only,) = _frames_v2(small, 1000)
+    assert only.type == "last" and only.v == 2 and only.seq == 0 and only.parts == 1
+    asm = Assembler("r1", max_bytes=1 << 20, v=2)
+    asm.add(only)
+    assert asm.end is only and asm.document() == small
+    doc = {"blob": bytes(range(256)) * 40}
+    frames = _frames_v2(doc, 1000)
+    assert [f.type for f in frames] == ["data"] * (len(frames) - 1) + ["last"]
+    assert len(frames) == len(_frames(doc, 1000)) - 1  # v1: one frame more, its end frame
+    asm = Assembler("r1", max_bytes=1 << 20, v=2)
+    for f in [*reversed(frames[:-1]), frames[-1]]:
+        asm.add(f)
+    assert asm.document() == doc
+    # an empty-ish document is still one last frame (parts >= 1)
+    (one,) = _frames_v2({}, 1000)
+    assert one.parts == 1 and one.nbytes == 1
+
+
+def test_wire_v2_stream_faults_are_detected():
+    frames = _frames_v2({"blob": b"x" * 5000}, 1000)
+    asm = Assembler("r1", max_bytes=1 << 20, v=2)
+    asm.add(frames[-1])  # the last frame first: its earlier slices are missing
+    with pytest.raises(DecodeError, match="data frames"):
+        asm.document()
+    with pytest.raises(DecodeError, match="after the end"):
+        asm.add(frames[0])
+    with pytest.raises(DecodeError, match="v2 last frame in the reply to a v1 request"):
+        Assembler("r1", max_bytes=1 << 20).add(frames[-1])
+    with pytest.raises(DecodeError, match="v1 end frame in the reply to a v2 request"):
+        Assembler("r1", max_bytes=1 << 20, v=2).add(_frames({"a": 1}, 1000)[-1])
+    bad = frames[-1].model_copy(update={"data": b"y" * len(frames[-1].data)})
+    asm = Assembler("r1", max_bytes=1 << 20, v=2)
+    for f in [*frames[:-1], bad]:
+        asm.add(f)
+    with pytest.raises(DecodeError, match="sha256"):
+        asm.document()
+    last = wire.unpackb(encode_result("r1", {"a": 1}, v=2).__next__())
+    for change, match in [({"parts": 2}, "parts"), ({"v": 1}, "v"), ({"type": "end"}, "end frame is wire v1"),
+                          ({"sha256": "ab"}, "sha256"), ({"extra": 1}, "extra")]:
+        with pytest.raises(DecodeError, match=match):
+            decode_frame(wire.packb({**last, **change}), max_bytes=1 << 20)
+    # error frames of either version close a v2 stream (a teacher that could not read v answers v1)
+    asm = Assembler("r1", max_bytes=1 << 20, v=2)
+    asm.add(decode_frame(error_frame("r1", VersionError("nope")), max_bytes=4096))
+    assert asm.error is not None and asm.error.code == "wire.version"
+    assert decode_request(encode_request("card", request_id="r1", requester="s1", body={}, v=2)).v == 2
+
+
 def test_error_frame_round_trip():
     f = decode_frame(error_frame("r1", VersionError("nope")), max_bytes=4096)
     assert f.type == "error" and f.code == "wire.version" and f.message == "nope"
@@ -139,7 +194,8 @@ def test_hot_paths_build_what_the_schema_builds():
     obj = wire.unpackb(payload)
     slow = env.Request.model_validate({**obj, "body": env.LocalizeBody.model_validate(obj["body"])})
     assert fast == slow and fast.body == slow.body
-    for frame in env.encode_result("r1", {"y": b"x" * 10}):
+    for frame in [*env.encode_result("r1", {"y": b"x" * 10}),
+                  *env.encode_result("r1", {"y": b"x" * 3000}, chunk_bytes=1000, v=2)]:
         got = env.decode_frame(frame, max_bytes=1 << 20)
         assert got == type(got).model_validate(wire.unpackb(frame))
     # near misses go to the schema and get its message
@@ -192,7 +248,7 @@ def test_the_source_limit_is_one_unit_bytes_at_decode_and_at_check():
     ({"op": ["localize"]}, "wire.decode", "op must be one of"),
     ({"v": 1.0}, "wire.decode", "v must be an integer"),
     ({"v": True}, "wire.decode", "v must be an integer"),
-    ({"v": 2}, "wire.version", "version 2 is not supported"),
+    ({"v": 3}, "wire.version", "version 3 is not supported"),
     ({"v": None}, "wire.decode", "v must be an integer"),
 ])
 def test_envelope_field_types_are_exact(change, code, match):
