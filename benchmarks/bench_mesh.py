@@ -16,6 +16,9 @@ Rows:
   time for that batch in-process. The note gives what the serving path adds on top
   (ours − floor; the targets of issue 10: ≤ 0.2 ms at batch 1, ≤ 5 % at batch 1024). The
   three are measured alternately in the same run, best of rounds.
+* ``  wire v1 bN`` — where the teacher's card lists ``wire2`` (the student then asks in wire
+  v2, one reply frame per answer): the same call from a client held on wire v1, as an older
+  student asks, measured in the same rounds; its reference column is the v2 call above.
 * ``transfer`` — one whole transfer (entropy questioner, T′ questions, T per class) in
   seconds; reference: :class:`~owdl_mesh.service.LocalTeacher` with the same runner
   (the sandbox by default, ``--unsandboxed`` for in-process runners on both sides).

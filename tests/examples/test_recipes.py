@@ -145,6 +145,9 @@ NOT_HERE = [
     (r"\bip (-n \S+ )?netns\b|\bowdl_mesh\.testing\.netem\b|&$",
      "the bad-links rehearsal needs root, network namespaces and shell job control; "
      "tests/integration/test_netns.py runs the relay and the namespaces"),
+    (r"\bray (start|stop|status|get-auth-token)\b|--executor ray",
+     "a Ray cluster needs machines of its own, and `ray stop` ends every Ray process of the "
+     "host; tests/unit/test_experiment_ray.py runs the sweep's units on a local Ray instance"),
 ]
 
 

@@ -145,3 +145,11 @@ def test_without_ray_the_error_says_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as if absent (before any world is built)
     with pytest.raises(ConfigError, match=r"owdl_mesh\[cluster\]"):
         run_experiment(_cfg(executor="ray", cache_dir="/nonexistent/never-built"))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_unit_that_raises_stops_the_run_with_its_own_error(local_ray):
+    # raised inside the prepare task (the session is looked up there), not retried
+    with pytest.raises(ConfigError, match="no-such-session"):
+        run_experiment(_cfg(executor="ray", eval_session="no-such-session"))
