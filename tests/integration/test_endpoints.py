@@ -459,11 +459,17 @@ def test_a_student_asks_wire_v2_of_a_wire2_teacher_and_v1_of_an_older_one(mesh):
                 query.reply(query.key_expr, frame)
 
     q = mesh["teacher_session"].declare_queryable(f"owdl/{FLEET}/old/**", older_teacher)
+    # its token after its queryable, as a teacher does: once the student sees the token, the
+    # queryable has reached it too (never sleep)
+    token = mesh["teacher_session"].liveliness().declare_token(f"owdl/{FLEET}/old/alive")
     try:
+        with Discovery(mesh["student_session"], FLEET) as disc:
+            disc.wait_for(["old"], timeout=20)
         old = ZenohTeacher(mesh["student_session"], FLEET, "old", requester="s1", timeout=10)
         assert "wire2" not in old.card().features and old.client.wire["old"] == 1
         x = random_rr(np.random.default_rng(5), 3, 100, 10)
         np.testing.assert_array_equal(old.localize(x, "probs"), model.answer(x, "probs"))
         assert seen_v == [1, 1]
     finally:
+        token.undeclare()
         q.undeclare()
