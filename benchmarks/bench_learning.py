@@ -47,7 +47,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from owdl_mesh.experiment import ExperimentConfig, run_experiment
-    from owdl_mesh.experiment import run as exp_run
+    from owdl_mesh.experiment import units as exp_units
     from owdl_mesh.learning.kd import distil
     from owdl_mesh.localizers.mlp import MLPLocalizer
     from owdl_mesh.perception.rrf import random_rr
@@ -97,12 +97,12 @@ def main() -> None:
     cfg = ExperimentConfig(world=wcfg, workers=1)
     with tempfile.TemporaryDirectory() as wd:
         t0 = time.perf_counter()
-        exp_run._prepare(cfg, 0, wd)
+        exp_units.prepare(cfg, 0, wd)
         t_prep = time.perf_counter() - t0
         chain_t = {}
         for scheme in cfg.schemes:
             t0 = time.perf_counter()
-            out = exp_run._chain(cfg, 0, scheme, 10, wd)
+            out = exp_units.chain(cfg, 0, scheme, 10, wd)
             chain_t[scheme] = time.perf_counter() - t0
         stage_s = np.mean([r["wall_s"] for r in out])
         size = out[-1]["train_size"]

@@ -23,7 +23,7 @@ import torch
 
 
 def _run(cfg, student: int, t: int, wd: str, trust: bool) -> tuple[list[dict], list[float]]:
-    from owdl_mesh.experiment import run as exp_run
+    from owdl_mesh.experiment import units as exp_units
     from owdl_mesh.learning import learner as learner_mod
 
     judge_s: list[float] = []
@@ -39,7 +39,7 @@ def _run(cfg, student: int, t: int, wd: str, trust: bool) -> tuple[list[dict], l
 
     learner_mod.ContinualLearner._emit = timed
     try:
-        rows = exp_run._chain(cfg.replace(trust=cfg.trust.replace(enabled=trust)), student,
+        rows = exp_units.chain(cfg.replace(trust=cfg.trust.replace(enabled=trust)), student,
                               "lookalike", t, wd)
     finally:
         learner_mod.ContinualLearner._emit = orig
@@ -54,7 +54,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from owdl_mesh.experiment import ExperimentConfig
-    from owdl_mesh.experiment import run as exp_run
+    from owdl_mesh.experiment import units as exp_units
     from owdl_mesh.world import WorldConfig
 
     wcfg = WorldConfig.quick() if args.world == "quick" else WorldConfig.default()
@@ -65,7 +65,7 @@ def main() -> None:
             "share of stage", "teacher questions off / on")
     lines = []
     with tempfile.TemporaryDirectory() as wd:
-        exp_run._prepare(cfg, args.student, wd)
+        exp_units.prepare(cfg, args.student, wd)
         for t in cfg.t_values:
             off, _ = _run(cfg, args.student, t, wd, trust=False)
             on, judged = _run(cfg, args.student, t, wd, trust=True)

@@ -11,208 +11,27 @@ its own from the seed:
 
 Units never share state; each seeds itself from (seed, student, T), so the schemes of one
 (student, T) see the same random draws. Worker processes use one torch thread each.
+
+``executor = "ray"`` runs the same units as Ray tasks instead
+(:mod:`owdl_mesh.experiment.cluster`), on this machine or a cluster; the rows are the same.
 """
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing
 import os
-import shutil
 import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-import numpy as np
-
-from owdl_mesh.experiment import scenario
+from owdl_mesh.experiment import units
 from owdl_mesh.experiment.config import ExperimentConfig
 from owdl_mesh.experiment.results import ExperimentResults
 
-if TYPE_CHECKING:
-    from owdl_mesh.learning import Evaluation
-    from owdl_mesh.world import World
-
 __all__ = ["run_experiment"]
-
-_WORLD: dict[str, World] = {}
-
-
-def _world(config: ExperimentConfig) -> World:
-    key = config.world.cache_key() + str(config.cache_dir)
-    if key not in _WORLD:
-        from owdl_mesh.world import load_world
-
-        _WORLD.clear()
-        _WORLD[key] = load_world(config.world, cache_dir=config.cache_dir, progress=False)
-    return _WORLD[key]
-
-
-def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)  # two workers on two cores; more threads only contend
-
-
-def _model_path(workdir: str, student: int, name: str) -> Path:
-    return Path(workdir) / f"student-{student}" / f"{name}.pt"
-
-
-def _prepare(config: ExperimentConfig, student: int, workdir: str) -> dict[str, Any]:
-    from owdl_mesh.learning.reports import evaluate
-    from owdl_mesh.localizers.mlp import MLPLocalizer
-
-    t0 = time.monotonic()
-    world = _world(config)
-    robots = scenario.robots_of(world, config, student)
-    xt, ct = scenario.test_set(world, robots, scenario.eval_session(world, config))
-    groups = scenario.stage_groups(robots)
-    out: dict[str, Any] = {"student": student, "robots": [
-        {"name": r.name, "session": r.session, "classes": list(r.classes)} for r in robots],
-        "test_size": int(len(ct)), "groups": {str(k): list(v) for k, v in groups.items()}}
-    for j, r in enumerate(robots):
-        m = scenario.train_initial(world, config, r, config.init_route)
-        m.save(_model_path(workdir, student, "student" if j == 0 else f"teacher-{j}"))
-        if j == 0:
-            ev = evaluate(m, xt, ct)
-            out["floor"] = _eval_row(ev, groups)
-        else:
-            own = np.isin(ct, r.classes)
-            out.setdefault("teacher_top1_own", []).append(
-                float((m.predict(xt[own]) == ct[own]).mean()) if own.any() else None)
-    if config.compare_routes:
-        other = "gcn" if config.init_route == "supervised" else "supervised"
-        m = scenario.train_initial(world, config, robots[0], other)
-        out["routes"] = {config.init_route: out["floor"]["top1"],
-                         other: float(evaluate(m, xt, ct).top1)}
-    if config.upper_bound:
-        x, c = scenario.all_real_data(world, robots)
-        seed = int(np.random.SeedSequence([config.seed, 4, student]).generate_state(1)[0])
-        ub = MLPLocalizer(x.shape[1], world.n_classes, config.learning.hidden, seed=seed)
-        ub.train_supervised(x, c, config.supervised, seed=seed)
-        out["upper"] = _eval_row(evaluate(ub, xt, ct), groups)
-    out["wall_s"] = time.monotonic() - t0
-    return out
-
-
-def _eval_row(ev: Evaluation, groups: dict[int, tuple[int, ...]]) -> dict[str, Any]:
-    row: dict[str, Any] = {"top1": float(ev.top1)}
-    for g, classes in groups.items():
-        row[f"acc_s{g}"] = ev.accuracy_on(classes)
-    return row
-
-
-def _audit(link: Any, student_ledger: Any) -> None:
-    """Both ledgers of every transfer of a chain agree (what ``owdl audit --against`` checks)."""
-    from owdl_mesh.errors import LedgerError
-    from owdl_mesh.ledger import reconcile
-
-    rec = reconcile(link.service.ledger, student_ledger, teacher_id=link.robot_id,
-                    student_id=link.requester)
-    if not rec.ok:
-        raise LedgerError(f"ledgers of teacher {link.robot_id} and the student disagree: "
-                              f"{rec.to_dict()}")
-
-
-def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str,
-           lie: str = "") -> list[dict[str, Any]]:
-    from owdl_mesh.learning.learner import ContinualLearner
-    from owdl_mesh.ledger import Ledger
-    from owdl_mesh.localizers.mlp import MLPLocalizer
-    from owdl_mesh.transfer.budget import Budget
-
-    world = _world(config)
-    robots = scenario.robots_of(world, config, student)
-    xt, ct = scenario.test_set(world, robots, scenario.eval_session(world, config))
-    groups = scenario.stage_groups(robots)
-    # every chain keeps both sides' ledgers, as robots on the mesh would, and audits them
-    ledger_dir = Path(workdir) / "ledgers" / f"student-{student}" / (
-        f"{scheme}-T{t}" + (f"-{lie}" if lie else ""))
-    shutil.rmtree(ledger_dir, ignore_errors=True)
-    stack = contextlib.ExitStack()
-    student_ledger = stack.enter_context(Ledger(ledger_dir / f"{robots[0].name}.db"))
-    teachers, met = _teacher_links(config, world, robots, student, workdir, lie, stack, ledger_dir,
-                                   student_ledger)
-    seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
-    learner = ContinualLearner(
-        MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
-        Budget(max_questions=config.questions, max_per_class=t, max_total=t * world.n_classes,
-               wall_time_s=3600.0, think_time_s=3600.0, max_reply_bytes=1 << 30),
-        config.learning.replace(seed=seed), codec=config.codec, evaluation=(xt, ct),
-        own_views=scenario.own_views(world, robots[0]), trust=config.trust, ledger=student_ledger)
-    # the honest robots' classes: the student's and every teacher's but the liar's stage
-    liar_stage = config.liar_spec()[1] if lie else 0
-    honest = sorted({c for j, r in enumerate(robots) if j != liar_stage for c in r.classes})
-    with stack:
-        reports = learner.run(teachers)
-        for link in teachers:
-            _audit(link, student_ledger)
-    rows = []
-    for rep in reports:
-        # (rows keep the teacher's own stage number when the liar's stage is absent)
-        row = {"student": student, "scheme": scheme, "T": t, "stage": met[rep.stage - 1],
-               "teacher": rep.teacher,
-               "ok": rep.ok, "error_code": rep.error_code, "error_message": rep.error_message,
-               "bought": rep.bought,
-               "self_replay": rep.self_replay, "train_size": rep.train_size,
-               "reply_bytes": rep.reply_bytes, "params_bytes": rep.params_bytes,
-               "questions_used": rep.questions_used,
-               "wall_s": round(rep.wall_s, 3),
-               "verdict": None if rep.verdict is None else rep.verdict["verdict"],
-               "trust_weight": None if rep.verdict is None else rep.verdict["weight"]}
-        assert rep.evaluation is not None  # the learner has evaluation=(xt, ct): every stage is evaluated
-        row.update(_eval_row(rep.evaluation, groups))
-        if lie:
-            row["liar"] = lie
-            row["acc_honest"] = rep.evaluation.accuracy_on(honest)
-        rows.append(row)
-    return rows
-
-
-def _teacher_links(config: ExperimentConfig, world: Any, robots: list[Any], student: int,
-                   workdir: str, lie: str, stack: contextlib.ExitStack[Any], ledger_dir: Path,
-                   student_ledger: Any) -> tuple[list[Any], list[int]]:
-    """The in-memory teachers the student meets, each with its own ledger (entered on
-    ``stack``), and the stage numbers they keep: the liar's stage made a liar (or a lazy
-    teacher, or left out for ``absent``)."""
-    from owdl_mesh.ledger import Ledger
-    from owdl_mesh.localizers.mlp import MLPLocalizer
-    from owdl_mesh.service import BudgetPolicy
-    from owdl_mesh.service.local import LocalTeacher
-    from owdl_mesh.transfer.budget import KINDS, Budget
-    from owdl_mesh.transfer.record import TeacherModel
-
-    t_max = max(config.t_values)
-    teachers, met = [], []
-    lie_stage = config.liar_spec()[1] if lie and lie != "honest" else 0
-    for j, r in enumerate(robots[1:], start=1):
-        if j == lie_stage and lie == "absent":
-            continue  # the reference run: this student never meets that teacher
-        mlp = MLPLocalizer.load(_model_path(workdir, student, f"teacher-{j}"))
-        if j == lie_stage and lie == "lazy":
-            mlp = scenario.lazy_teacher(world, config, r)
-        loc, replay = scenario.teacher_localizer(mlp, world, config, r)
-        claims = r.classes
-        if j == lie_stage and lie not in ("lazy", "absent"):
-            loc = scenario.lying_teacher(loc, config, robots, j, student, lie)
-            if lie == "adaptive":  # it knows the checks: its card claims what it answers
-                claims = tuple(sorted(set(r.classes) | set(scenario.liar_targets(robots, j))))
-        met.append(j)
-        richest = next(k for k in KINDS if k in loc.kinds)
-        caps = Budget(max_questions=config.questions, max_per_class=t_max,
-                      max_total=t_max * world.n_classes,
-                      max_replay_per_class=config.replay_per_class if replay is not None else 0,
-                      kind=richest, wall_time_s=3600.0, think_time_s=3600.0,
-                      max_reply_bytes=1 << 30)
-        teachers.append(LocalTeacher(r.name, TeacherModel(loc, replay), caps, k=world.k,
-                                     classes=claims, codecs=(config.codec,),
-                                     mods=[BudgetPolicy()],
-                                     ledger=stack.enter_context(Ledger(ledger_dir / f"{r.name}.db")),
-                                     requester=robots[0].name, student_ledger=student_ledger))
-    return teachers, met
 
 
 def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = None,
@@ -223,7 +42,12 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
     ``progress``: True for a tqdm bar on stderr, or a callable ``(done, total)``.
     """
     t0 = time.monotonic()
-    _world(config)  # build the world (if needed) once, before any worker starts
+    engine, address = config.executor_spec()
+    if engine == "ray":
+        from owdl_mesh.experiment import cluster
+
+        cluster._ray()  # no Ray: say so before the world is built
+    world = units.world_of(config)  # build the world (if needed) once, before any worker starts
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="owdl-experiment-")
@@ -253,22 +77,24 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
     prepared: dict[int, dict[str, Any]] = {}
     rows: dict[tuple[int, str, int, str], list[dict[str, Any]]] = {}
     try:
-        if config.workers == 1:
+        if engine == "ray":
+            cluster.run_units_on_ray(config, address, world.path, workdir, chains, prepared, rows, tick)
+        elif config.workers == 1:
             for s in config.students:
-                prepared[s] = _prepare(config, s, workdir)
+                prepared[s] = units.prepare(config, s, workdir)
                 tick()
             for s, sc, t, lie in chains:
-                rows[(s, sc, t, lie)] = _chain(config, s, sc, t, workdir, lie)
+                rows[(s, sc, t, lie)] = units.chain(config, s, sc, t, workdir, lie)
                 tick()
         else:
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=config.workers, mp_context=ctx,
-                                     initializer=_init_worker) as pool:
-                futs = {pool.submit(_prepare, config, s, workdir): s for s in config.students}
+                                     initializer=units.init_worker) as pool:
+                futs = {pool.submit(units.prepare, config, s, workdir): s for s in config.students}
                 for f in as_completed(futs):
                     prepared[futs[f]] = f.result()
                     tick()
-                cfuts = {pool.submit(_chain, config, s, sc, t, workdir, lie): (s, sc, t, lie)
+                cfuts = {pool.submit(units.chain, config, s, sc, t, workdir, lie): (s, sc, t, lie)
                          for s, sc, t, lie in chains}
                 for cf in as_completed(cfuts):
                     rows[cfuts[cf]] = cf.result()

@@ -149,10 +149,6 @@ def test_the_mesh_reexports_the_services_policy():
 #: tests/unit/test_error_codes.py). qkit, the questioner authors' contract, is a package
 #: and pinned above.
 PINNED_MODULES: dict[str, list[str]] = {
-    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES", "MAX_QUESTION_ABS",
-                       "MAX_SOURCE_BYTES",
-                       "OPS", "PROTO", "PROTOCOL_VERSION", "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K",
-                       "is_id"],
     "owdl_mesh.errors": [
         "AccessDenied", "BudgetError", "BudgetExceeded", "BudgetRefused", "Busy", "Cancelled",
         "ConfigError", "DataError", "DecodeError", "DuplicateRobot", "FeatureSpaceMismatch",
@@ -165,6 +161,9 @@ PINNED_MODULES: dict[str, list[str]] = {
         "SandboxViolation", "SegmenterError", "SelectionError", "TeacherRefused", "TrustError",
         "VersionError", "WireError", "WorldError", "error_for_code",
     ],
+    "owdl_mesh.spec": ["FEATURES", "ID_PATTERN", "KINDS", "KIND_RICHNESS", "MAX_PARAMS_BYTES",
+                       "MAX_QUESTION_ABS", "MAX_SOURCE_BYTES", "OPS", "PROTO", "PROTOCOL_VERSION",
+                       "RANK_DEPTH", "RECEIPT_WINDOW_S", "RRF_K", "WIRE_VERSIONS", "is_id"],
 }
 
 
