@@ -102,6 +102,7 @@ class OwdlError(Exception):
 
     @property
     def message(self) -> str:
+        """The human-readable message alone (``""`` when raised without one), no code."""
         return str(self.args[0]) if self.args else ""
 
     def __str__(self) -> str:  # keep the message alone; the CLI adds the code
@@ -109,126 +110,188 @@ class OwdlError(Exception):
 
 
 class ConfigError(OwdlError):
+    """Raised for a bad setting: an unknown key, a value out of range, or unreadable TOML."""
+
     code = "config"
 
 
 class DataError(OwdlError):
+    """Raised when input data is not what it must be (base of the data errors)."""
+
     code = "data"
 
 
 class LabelMapError(DataError):
+    """Raised when a label map has the wrong dtype or shape, or holds unknown label ids."""
+
     code = "data.label_map"
 
 
 class WorldError(DataError):
+    """Raised when a world cannot be built, or its cache is missing, stale or unreadable."""
+
     code = "data.world"
 
 
 class NCLTError(DataError):
+    """Raised when a directory or file is not in the NCLT layout the reader expects."""
+
     code = "data.nclt"
 
 
 class ImageError(DataError):
+    """Raised when an image is unreadable or not an RGB uint8 array."""
+
     code = "data.image"
 
 
 class SegmenterError(OwdlError):
+    """Raised when a segmenter cannot be loaded, or returns what breaks its contract."""
+
     code = "segmenter"
 
 
 class ModelError(OwdlError):
+    """Raised when a model file is unreadable, or its shape or metadata do not match."""
+
     code = "model"
 
 
 class WireError(OwdlError):
+    """Raised when a payload from the wire cannot be taken in (base of the wire errors)."""
+
     code = "wire"
 
 
 class DecodeError(WireError):
+    """Raised when msgpack, an envelope or an encoded array is malformed."""
+
     code = "wire.decode"
 
 
 class OversizeError(WireError):
+    """Raised when a payload is larger than its size cap (checked before decoding)."""
+
     code = "wire.oversize"
 
 
 class VersionError(WireError):
+    """Raised when a payload names a protocol version this peer does not speak."""
+
     code = "wire.version"
 
 
 class BudgetError(OwdlError):
+    """Raised when a budget is refused or overrun (base of the budget errors)."""
+
     code = "budget"
 
 
 class BudgetRefused(BudgetError):
+    """Raised when a requested budget cannot be granted at all, before anything runs."""
+
     code = "budget.refused"
 
 
 class BudgetExceeded(BudgetError):
+    """Raised when a running questioner goes past one of its granted caps."""
+
     code = "budget.exceeded"
 
 
 class QuestionerError(OwdlError):
+    """Raised when a questioner program cannot be used (base of the questioner errors)."""
+
     code = "questioner"
 
 
 class QuestionerLoadError(QuestionerError):
+    """Raised when a questioner's source cannot be found, read or compiled."""
+
     code = "questioner.load"
 
 
 class QuestionerCheckError(QuestionerError):
+    """Raised when a questioner fails the static check (a banned import, no entry point)."""
+
     code = "questioner.check"
 
 
 class KindUnavailable(QuestionerError):
+    """Raised when a questioner needs a kind of answer the teacher does not offer."""
+
     code = "questioner.kind"
 
 
 class SelectionError(QuestionerError):
+    """Raised when a questioner returns a selection that is not valid for its pool."""
+
     code = "questioner.selection"
 
 
 class QuestionerCrashed(QuestionerError):
+    """Raised when the questioner program itself raised while running."""
+
     code = "questioner.crashed"
 
 
 class SandboxError(OwdlError):
+    """Raised when the sandbox cannot run or stop a questioner (base of the sandbox errors)."""
+
     code = "sandbox"
 
 
 class SandboxUnavailable(SandboxError):
+    """Raised when a required isolation layer cannot be installed on this host."""
+
     code = "sandbox.unavailable"
 
 
 class SandboxViolation(SandboxError):
+    """Raised when the child was killed by its seccomp filter or an rlimit."""
+
     code = "sandbox.violation"
 
 
 class SandboxTimeout(SandboxError):
+    """Raised when the child overran its thinking time or wall-clock time."""
+
     code = "sandbox.timeout"
 
 
 class SandboxMemory(SandboxError):
+    """Raised when the child hit its memory cap."""
+
     code = "sandbox.memory"
 
 
 class SandboxProtocolError(SandboxError):
+    """Raised when the child sends garbage or oversize frames on its pipe."""
+
     code = "sandbox.protocol"
 
 
 class MeshError(OwdlError):
+    """Raised when talking to another peer fails (base of the mesh errors)."""
+
     code = "mesh"
 
 
 class PeerUnavailable(MeshError):
+    """Raised when a peer does not reply, is dead, or the reply list is empty."""
+
     code = "mesh.unavailable"
 
 
 class MeshTimeout(MeshError):
+    """Raised when no end marker arrives before the request's deadline."""
+
     code = "mesh.timeout"
 
 
 class Busy(MeshError):
+    """Raised when the teacher's work pool is full and it turns a request away."""
+
     code = "mesh.busy"
 
 
@@ -245,6 +308,8 @@ class Cancelled(MeshError):
 
 
 class AccessDenied(MeshError):
+    """Raised when the requester is not allowed to ask this peer."""
+
     code = "mesh.denied"
 
 
@@ -273,10 +338,14 @@ class ReceiptMismatch(ReceiptError):
 
 
 class LedgerError(OwdlError):
+    """Raised when the audit ledger cannot be used (base of the ledger errors)."""
+
     code = "ledger"
 
 
 class LedgerTampered(LedgerError):
+    """Raised when the ledger's hash chain does not verify."""
+
     code = "ledger.tampered"
 
 
@@ -293,6 +362,8 @@ class InboxError(OwdlError):
 
 
 class LearningError(OwdlError):
+    """Raised when distillation cannot run on the samples and model given."""
+
     code = "learning"
 
 
