@@ -193,9 +193,12 @@ class ReplayBuffer:
 
     @property
     def classes(self) -> np.ndarray:
+        """The classes with at least one kept sample, sorted, int64 ``(c,)``; a fresh array."""
         return np.array(sorted(self._by_class), dtype=np.int64)
 
     def ids_of_class(self, c: int) -> np.ndarray:
+        """Entry ids (row indices into ``x``) of class ``c``, ascending, int64; empty when the
+        buffer keeps none of it (never raises for an unknown class)."""
         return self._by_class.get(int(c), np.zeros(0, dtype=np.int64))
 
     def __len__(self) -> int:

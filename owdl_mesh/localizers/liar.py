@@ -140,5 +140,15 @@ class LyingLocalizer:
         return out
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
+        """Answers for questions ``x`` in ``kind``, as :meth:`Localizer.answer`.
+
+        ``probs`` float32 ``(n, n_classes)``; ``ranks`` int32 ``(n, rank_depth)``; ``label``
+        int32 ``(n,)``. Derived from the lying :meth:`probs`, so every kind tells the same lie.
+
+        Raises
+        ------
+        KindUnavailable
+            ``kind`` is not one of ``probs``, ``ranks``, ``label``.
+        """
         out: np.ndarray = answers_from_probs(self.probs(x), kind, self.rank_depth)
         return out

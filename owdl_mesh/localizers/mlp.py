@@ -139,6 +139,16 @@ class MLPLocalizer:
         return p
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
+        """Answers for questions ``x`` in ``kind``, as :meth:`Localizer.answer`.
+
+        ``probs`` float32 ``(n, n_classes)``; ``ranks`` int32 ``(n, rank_depth)``; ``label``
+        int32 ``(n,)``. Derived from :meth:`probs` (ties: lower class id first); takes the model's lock.
+
+        Raises
+        ------
+        KindUnavailable
+            ``kind`` is not in ``self.kinds``.
+        """
         if kind not in self.kinds:
             raise KindUnavailable(f"this localizer offers {sorted(self.kinds)}, not {kind!r}")
         return answers_from_probs(self.probs(x), kind, self.rank_depth)
@@ -192,6 +202,7 @@ class MLPLocalizer:
 
     # -- files ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, torch.Tensor]:
+        """The network's weights, detached clones: changing them leaves the model as it is."""
         return {k: v.detach().clone() for k, v in self.net.state_dict().items()}
 
     def save(self, path: Any) -> None:
@@ -213,6 +224,7 @@ class MLPLocalizer:
         return m
 
     def copy(self) -> MLPLocalizer:
+        """An independent model of the same shape, metadata and weights (a deep copy)."""
         m = MLPLocalizer(self.n_inputs, self.n_classes, self.hidden, meta=self.meta,
                          rank_depth=self.rank_depth)
         m.net.load_state_dict(self.state_dict())

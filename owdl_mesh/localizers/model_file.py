@@ -14,6 +14,7 @@ the new one, never a torn one.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import glob
 import json
@@ -71,12 +72,20 @@ class ModelMeta:
             lineage=self.lineage + ((step,) if step else ()))
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-ready dict (tuples as lists); :meth:`from_dict` inverts it."""
         d = dataclasses.asdict(self)
         d["kinds"], d["classes"], d["lineage"] = list(self.kinds), list(self.classes), list(self.lineage)
         return d
 
     @classmethod
     def from_dict(cls, d: Any) -> ModelMeta:
+        """Metadata from a decoded file header (the inverse of :meth:`to_dict`).
+
+        Raises
+        ------
+        ModelError
+            ``d`` holds a key that is not a field, or lacks a required one.
+        """
         known_fields(cls, d, "model metadata key", error=ModelError)
         try:
             return cls(**{**d, "kinds": tuple(d.get("kinds", ())),
@@ -98,10 +107,8 @@ def atomic_write(path: str | os.PathLike[str], write: Any) -> Path:
             os.fsync(f.fileno())
         os.replace(tmp, target)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
     _sweep_abandoned(target)
     try:  # make the rename itself durable

@@ -49,6 +49,14 @@ class PrototypeLocalizer:
                    rank_depth=rank_depth)
 
     def probs(self, x: np.ndarray) -> np.ndarray:
+        """Softmax over the known classes of -squared distance / ``temperature``, float32
+        ``(n, n_classes)``; classes without a prototype get 0, rows sum to 1.
+
+        Raises
+        ------
+        DataError
+            ``x`` is not a finite numeric ``(n, n_inputs)`` array (see ``validate_questions``).
+        """
         q = validate_questions(x, self.n_inputs)
         with np.errstate(over="ignore"):  # an inf distance is refused by softmax
             d = ((q[:, None, :] - self.prototypes[None, :, :]) ** 2).sum(axis=2)
@@ -59,6 +67,16 @@ class PrototypeLocalizer:
         return p
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
+        """Answers for questions ``x`` in ``kind``, as :meth:`Localizer.answer`.
+
+        ``probs`` float32 ``(n, n_classes)``; ``ranks`` int32 ``(n, rank_depth)``; ``label``
+        int32 ``(n,)``. Derived from :meth:`probs` (ties: lower class id first).
+
+        Raises
+        ------
+        KindUnavailable
+            ``kind`` is not in ``self.kinds``.
+        """
         if kind not in self.kinds:
             from owdl_mesh.errors import KindUnavailable
 

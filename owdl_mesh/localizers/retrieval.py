@@ -71,6 +71,7 @@ class RetrievalLocalizer:
 
     @property
     def classes(self) -> np.ndarray:
+        """The classes with at least one stored descriptor, sorted, int64; a copy."""
         classes: np.ndarray = self._classes.copy()
         return classes
 
@@ -94,6 +95,14 @@ class RetrievalLocalizer:
         return np.argsort(-self.scores(x), axis=1, kind="stable")
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
+        """Answers for questions ``x`` in ``kind`` from :meth:`ranking`: ``ranks`` int32
+        ``(n, rank_depth)`` or ``label`` int32 ``(n,)``; a ranking has no probabilities.
+
+        Raises
+        ------
+        KindUnavailable
+            ``kind`` is not in ``self.kinds`` (``probs`` never is).
+        """
         if kind not in self.kinds:
             raise KindUnavailable(f"a retrieval engine offers {sorted(self.kinds)}, not {kind!r}")
         return answers_from_ranking(self.ranking(x)[:, :self.rank_depth], kind, self.rank_depth)
@@ -114,6 +123,13 @@ class LabelOnlyLocalizer:
         self.meta = getattr(inner, "meta", None)  # its lineage and feature space are the inner's
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
+        """The wrapped localizer's ``label`` answers, int32 ``(n,)``.
+
+        Raises
+        ------
+        KindUnavailable
+            ``kind`` is anything but ``label``.
+        """
         if kind != "label":
             raise KindUnavailable(f"this teacher answers only 'label', not {kind!r}")
         labels: np.ndarray = self.inner.answer(x, "label")
