@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -81,7 +82,7 @@ class LearningConfig:
     def __post_init__(self) -> None:
         def num(name: str, lo: float, hi: float | None = None, *, lo_open: bool = False) -> None:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
                 raise ConfigError(f"{name} must be a number (got {v!r})")
             if (v <= lo if lo_open else v < lo) or (hi is not None and v > hi):
                 rng = f"{'>' if lo_open else '>='} {lo}" + (f" and <= {hi}" if hi is not None else "")
@@ -113,9 +114,19 @@ class LearningConfig:
         return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256, **changes})
 
     def replace(self, **changes: Any) -> LearningConfig:
+        """A copy with ``changes`` applied, validated again as a new LearningConfig.
+
+        Raises
+        ------
+        ConfigError
+            A changed value is out of range or of the wrong type.
+        TypeError
+            ``changes`` names a field the config does not have.
+        """
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
+        """Every field by name, JSON/TOML-ready; ``from_dict`` of it gives an equal config."""
         return dataclasses.asdict(self)
 
     @classmethod

@@ -113,12 +113,24 @@ class PseudoDataset:
     @classmethod
     def from_samples(cls, samples: SampleSet, tau: float, origin: int,
                      weight: float = 1.0) -> PseudoDataset:
+        """Rows for bought or replayed ``samples``: soft targets at temperature ``tau`` where
+        the answers carry probabilities or ranks, every row tagged ``origin``
+        (:data:`ORIGIN_TEACHER` or :data:`ORIGIN_SELF`) and weighted ``weight`` (``None``
+        stored for 1, so an all-honest set costs no weight array)."""
         soft, has = soft_targets(samples, tau)
         w = None if weight == 1.0 else np.full(len(samples), weight, np.float32)
         return cls(samples.x, samples.cls, soft, has, np.full(len(samples), origin, np.uint8), w)
 
     @classmethod
     def concat(cls, parts: list[PseudoDataset]) -> PseudoDataset:
+        """The rows of ``parts`` in order, empty parts skipped; a weight array (1 where a
+        part had none) only if some part is weighted.
+
+        Raises
+        ------
+        LearningError
+            Every part is empty: there is nothing to distil.
+        """
         parts = [p for p in parts if len(p)]
         if not parts:
             raise LearningError("the pseudo-dataset is empty: nothing to distil")
@@ -131,15 +143,18 @@ class PseudoDataset:
         return cls(arrays[0], arrays[1], arrays[2], arrays[3], arrays[4], weight)
 
     def take(self, index: np.ndarray) -> PseudoDataset:
+        """The rows at ``index`` (any numpy index: ints, repeats allowed, or a bool mask)."""
         return PseudoDataset(self.x[index], self.cls[index], self.soft[index], self.has_soft[index],
                              self.origin[index], None if self.weight is None else self.weight[index])
 
     def per_class_counts(self) -> dict[int, int]:
+        """Rows per pseudo-label class, only classes present, ascending."""
         u, c = np.unique(self.cls, return_counts=True)
         return {int(a): int(b) for a, b in zip(u, c)}
 
     @property
     def classes(self) -> tuple[int, ...]:
+        """The pseudo-label classes present, sorted."""
         return tuple(int(c) for c in np.unique(self.cls))
 
 

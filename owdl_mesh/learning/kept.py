@@ -51,7 +51,8 @@ class KeptStage:
 def keep_stage(directory: Path, stage: int, card: Card, result: TransferResult,
                verdict: str | None) -> Path:
     """Write stage ``stage``'s bought samples and its record into ``directory``."""
-    assert result.samples is not None
+    # Narrows the type (not a check): only a transfer that delivered samples is kept.
+    assert result.samples is not None  # noqa: S101
     blob = result.samples.encode("plain")
     samples = directory / f"stage-{stage}.samples.owdl"
     atomic_write(samples, lambda f: f.write(blob))
@@ -110,12 +111,17 @@ class KeptTeacher:
 
     @property
     def robot_id(self) -> str:
+        """The kept teacher's robot id (as recorded when the stage was bought)."""
         return self.kept.teacher
 
     def card(self) -> Card:
+        """The teacher's card as it was when the stage was bought; nothing is asked."""
         return self.kept.card
 
     def transfer(self, program: QuestionerProgram, budget: Budget, *, seed: int = 0,
                  params: dict[str, Any] | None = None, codec: str = "plain") -> TransferResult:
+        """A copy of the kept transfer's result, whatever is asked: ``program``, ``budget``,
+        ``seed``, ``params`` and ``codec`` are accepted for the link's signature and ignored,
+        nothing travels and nothing is written to a ledger."""
         r = self.kept.result
         return dataclasses.replace(r)

@@ -118,7 +118,9 @@ class ContinualLearner:
         as a follow-up of its ``delivered`` row (the row the link wrote).
     """
 
-    def __init__(self, student: MLPLocalizer,
+    # Every collaborator of a run is a parameter (documented above); all but the first four
+    # are keyword-only, so the count is not a call-site hazard.
+    def __init__(self, student: MLPLocalizer,  # noqa: PLR0913
                  questioner: QuestionerProgram | str | Sequence[QuestionerProgram | str],
                  budget: Budget, config: LearningConfig | None = None, *,
                  params: dict[str, Any] | None = None, codec: str | Sequence[str] = "plain",
@@ -193,7 +195,8 @@ class ContinualLearner:
         result = self.transfer_from(teacher, seed=s_transfer, plan=plan)
         self._emit("transfer", stage, **result.summary())
         if not result.ok or result.samples is None:
-            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0, plan)
+            return self._failed(stage, teacher, result, result.error_code, result.error_message, t0,
+                                plan=plan)
         verdict = self.judge(teacher, result)
         self._emit("judge", stage, teacher=teacher.robot_id, **verdict.to_dict())
         ledger_verdict(self.ledger, result, verdict)
@@ -203,12 +206,13 @@ class ContinualLearner:
             self.student.meta = self.record_stage(self.student.meta, stage, teacher, plan, result, verdict)
             return self._failed(stage, teacher, result, TeacherRefused.code,
                                 f"teacher {teacher.robot_id} refused by the trust checks: "
-                                f"{verdict.reason}", t0, plan, verdict)
+                                f"{verdict.reason}", t0, plan=plan, verdict=verdict)
         try:
             new, data, remembered, losses, ev, path = self._learn(
                 teacher, stage, result, (s_self, s_balance, s_distil), plan, verdict)
         except LearningError as exc:  # nothing to distil / diverged: keep the student
-            return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan, verdict)
+            return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan=plan,
+                                verdict=verdict)
         self.student = new
         report = StageReport.learned(stage, teacher.robot_id, result, plan, verdict,
                                      self_replay=len(remembered), data=data, evaluation=ev,
@@ -218,7 +222,7 @@ class ContinualLearner:
         return report
 
     def _failed(self, stage: int, teacher: TeacherLink, result: TransferResult, code: str | None,
-                message: str | None, t0: float, plan: Plan | None = None,
+                message: str | None, t0: float, *, plan: Plan | None = None,
                 verdict: Verdict | None = None) -> StageReport:
         """Report a stage that changed nothing: the previous student stays and is evaluated."""
         self._emit("transfer_failed", stage, code=code, message=message)
@@ -234,7 +238,8 @@ class ContinualLearner:
     def _learn(self, teacher: TeacherLink, stage: int, result: TransferResult,
                seeds: tuple[int, int, int], plan: Plan, verdict: Verdict) -> tuple[Any, ...]:
         s_self, s_balance, s_distil = seeds
-        assert result.samples is not None
+        # Narrows the type (not a check): only a transfer that delivered samples reaches here.
+        assert result.samples is not None  # noqa: S101
         bought = result.samples
         if verdict.keep is not None:  # samples a trust check dropped are not learned
             bought = bought.select(np.flatnonzero(verdict.keep))
@@ -286,7 +291,8 @@ class ContinualLearner:
         Evidence: the card's claimed classes, the student's own views, the previous
         student and the places it knows.
         """
-        assert result.samples is not None
+        # Narrows the type (not a check): judge() is called on delivered transfers only.
+        assert result.samples is not None  # noqa: S101
         card = teacher.card()
         if not self.trust.enabled:
             return judge(result.samples, card_classes=None, own_views=None, previous=None,

@@ -48,6 +48,8 @@ class Evaluation:
         return sum(self.correct.get(int(c), 0) for c in classes) / tot
 
     def to_dict(self) -> dict[str, Any]:
+        """``top1``, ``n`` and ``per_class`` (class id as a string → ``[correct, total]``),
+        JSON-able, as written into the stage report."""
         return {"top1": self.top1, "n": self.n,
                 "per_class": {str(c): [self.correct[c], self.total[c]] for c in sorted(self.total)}}
 
@@ -104,7 +106,8 @@ class StageReport:
                 *, self_replay: int, data: PseudoDataset, evaluation: Evaluation | None,
                 checkpoint: Path | None, losses: list[float], wall_s: float) -> StageReport:
         """A stage that made a new student from ``result``'s samples and ``data``."""
-        assert result.samples is not None
+        # Narrows the type (not a check): a stage learns only from a delivered transfer.
+        assert result.samples is not None  # noqa: S101
         return cls(stage, teacher, True, result.summary(), bought=len(result.samples),
                    self_replay=self_replay, train_size=len(data), classes=data.classes,
                    evaluation=evaluation, checkpoint=None if checkpoint is None else str(checkpoint),
@@ -115,10 +118,12 @@ class StageReport:
 
     @property
     def reply_bytes(self) -> int:
+        """Bytes of the teacher's reply as the transfer summary recorded them (0 if absent)."""
         return int(self.transfer.get("reply_bytes", 0))
 
     @property
     def questions_used(self) -> int:
+        """Questions the teacher answered, from the transfer summary (0 if absent)."""
         return int(self.transfer.get("questions_used", 0))
 
 

@@ -64,7 +64,9 @@ def ledger_verdict(ledger: Ledger | None, result: TransferResult, verdict: Verdi
         result.ledger_error = result.ledger_error or (str(exc))
 
 
-def with_stage(meta: ModelMeta, stages_before: list[dict[str, Any]], stage: int,
+# The record is made of exactly these; the one caller (ContinualLearner.record_stage) passes
+# them in the documented order.
+def with_stage(meta: ModelMeta, stages_before: list[dict[str, Any]], stage: int,  # noqa: PLR0917
                teacher: TeacherLink, plan: Plan, result: TransferResult,
                verdict: Verdict) -> ModelMeta:
     """``meta`` with this stage in its lineage: a step name (ending in the verdict), and in

@@ -99,9 +99,19 @@ class TrustConfig:
                 raise ConfigError(f"trust {name} must be an integer >= 1 (got {v!r})")
 
     def replace(self, **changes: Any) -> TrustConfig:
+        """A copy with ``changes`` applied, validated again as a new TrustConfig.
+
+        Raises
+        ------
+        ConfigError
+            A changed value is out of range or of the wrong type.
+        TypeError
+            ``changes`` names a field the config does not have.
+        """
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
+        """Every field by name, JSON/TOML-ready; ``from_dict`` of it gives an equal config."""
         return dataclasses.asdict(self)
 
     @classmethod
@@ -128,9 +138,12 @@ class Verdict:
 
     @property
     def refused(self) -> bool:
+        """Whether the verdict is ``refuse``: the samples were paid for and none is learned."""
         return self.verdict == REFUSE
 
     def to_dict(self) -> dict[str, Any]:
+        """``verdict``, ``weight`` (4 decimals), ``reason`` and ``evidence``, JSON-able, as
+        written to the ledger and the stage report; ``keep`` is left out (it is per sample)."""
         return {"verdict": self.verdict, "weight": round(self.weight, 4), "reason": self.reason,
                 "evidence": self.evidence}
 
@@ -205,13 +218,16 @@ def judge(samples: SampleSet, *, card_classes: Sequence[int] | None,
     labels = np.asarray(samples.cls, np.int64)
     keep = None
     if card_classes is not None:
-        keep = _check_claims(samples, labels, card_classes, known, reference, cfg, evidence, outcomes)
+        keep = _check_claims(samples, labels, card_classes, known, reference, cfg=cfg, evidence=evidence,
+                             outcomes=outcomes)
     if keep is not None:  # the other checks judge what would be learned
         samples = samples.select(np.flatnonzero(keep))
         labels = labels[keep]
-    _check_consistency(samples, labels, own_views, k, reference, cfg, evidence, outcomes)
+    _check_consistency(samples, labels, own_views, k, reference, cfg=cfg, evidence=evidence,
+                       outcomes=outcomes)
     if own_views is not None and len(own_views[1]):
-        _check_known(samples, labels, own_views, previous, known, cfg, evidence, outcomes)
+        _check_known(samples, labels, own_views, previous, known, cfg=cfg, evidence=evidence,
+                     outcomes=outcomes)
     _combine(cfg, evidence, outcomes)
     if not outcomes:
         dropped = evidence.get("claims", {}).get("dropped", 0)
@@ -227,7 +243,7 @@ _Outcome = tuple[str, float, str]
 
 
 def _check_claims(samples: SampleSet, labels: np.ndarray, card_classes: Sequence[int],
-                  known: Sequence[int], reference: SampleSet | None, cfg: TrustConfig,
+                  known: Sequence[int], reference: SampleSet | None, *, cfg: TrustConfig,
                   evidence: dict[str, Any], outcomes: list[_Outcome]) -> np.ndarray | None:
     """``claims``: how many answers name places the card does not claim, against an honest
     localizer asked the same way. Returns the rows to keep (None: all of them)."""
@@ -264,7 +280,7 @@ def _check_claims(samples: SampleSet, labels: np.ndarray, card_classes: Sequence
 
 def _check_consistency(samples: SampleSet, labels: np.ndarray,
                        own_views: tuple[np.ndarray, np.ndarray] | None, k: int,
-                       reference: SampleSet | None, cfg: TrustConfig, evidence: dict[str, Any],
+                       reference: SampleSet | None, *, cfg: TrustConfig, evidence: dict[str, Any],
                        outcomes: list[_Outcome]) -> None:
     """``consistency``: how often a label is among the places its question ranks, against
     the reference (an honest localizer asked the same way, else the student's own views)."""
@@ -300,7 +316,7 @@ def _check_consistency(samples: SampleSet, labels: np.ndarray,
 
 
 def _check_known(samples: SampleSet, labels: np.ndarray, own_views: tuple[np.ndarray, np.ndarray],
-                 previous: Any | None, known: Sequence[int], cfg: TrustConfig,
+                 previous: Any | None, known: Sequence[int], *, cfg: TrustConfig,
                  evidence: dict[str, Any], outcomes: list[_Outcome]) -> None:
     """``known``: on places the student already knows, how often the previous student agrees
     with the teacher, against how often it is right on its own views."""
