@@ -74,6 +74,7 @@ class FrontEnd:
 
     @property
     def n_classes(self) -> int:
+        """The number of places the GCN tells apart: the RRF's length (``n_inputs``)."""
         return int(self.gcn.n_classes)
 
     def from_label_maps(self, label_maps: np.ndarray,

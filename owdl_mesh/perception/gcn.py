@@ -94,10 +94,15 @@ class GCN(nn.Module):
         self.head = nn.Linear(width, n_classes)
 
     def hparams(self) -> dict[str, Any]:
+        """The constructor's arguments by name: ``GCN(**g.hparams())`` builds the same shape
+        (saved beside the weights so a file can be loaded back)."""
         return {"n_classes": self.n_classes, "width": self.width, "layers": self.n_layers,
                 "self_loops": self.self_loops, "n_codes": self.n_codes}
 
     def forward(self, batch: GraphBatch) -> torch.Tensor:
+        """Class logits ``(batch.n_graphs, n_classes)``, float32: one-hot node codes, message
+        passing over both directions of each edge, mean-pooled per graph (an empty graph
+        pools to zeros) and a linear head."""
         n = batch.codes.shape[0]
         h = torch.zeros(n, self.n_codes)
         if n:
@@ -165,6 +170,14 @@ def train_gcn(graphs: PackedGraphs | Sequence[SceneGraph], cls: np.ndarray, n_cl
 @torch.no_grad()
 def predict_logits(model: GCN, graphs: PackedGraphs | Sequence[SceneGraph],
                    batch_size: int = 4096) -> np.ndarray:
+    """Logits of ``model`` on ``graphs``, float32 ``(len(graphs), n_classes)``, in eval mode
+    and without gradients, ``batch_size`` graphs at a time (memory, not results).
+
+    Raises
+    ------
+    DataError
+        ``graphs`` is a sequence holding something other than :class:`SceneGraph`.
+    """
     pg = _as_packed(graphs)
     model.eval()
     out = np.zeros((len(pg), model.n_classes), dtype=np.float32)

@@ -70,6 +70,7 @@ class SceneGraph:
 
     node_codes: np.ndarray
     edges: np.ndarray
+    __hash__ = None  # type: ignore[assignment]  # what defining __eq__ implies, said out loud
 
     def __post_init__(self) -> None:
         codes = np.asarray(self.node_codes, dtype=np.int64).reshape(-1)
@@ -83,6 +84,7 @@ class SceneGraph:
 
     @property
     def n_nodes(self) -> int:
+        """How many nodes (objects) the graph has; 0 for a scene with none."""
         return int(self.node_codes.shape[0])
 
     def __eq__(self, other: object) -> bool:
@@ -117,18 +119,25 @@ class PackedGraphs:
         return int(self.node_ptr.shape[0] - 1)
 
     def graph(self, i: int) -> SceneGraph:
+        """Graph ``i`` unpacked (int64 codes and local edges, copies); ``IndexError`` past
+        the end."""
         a, b = self.node_ptr[i], self.node_ptr[i + 1]
         e0, e1 = self.edge_ptr[i], self.edge_ptr[i + 1]
         return SceneGraph(self.node_codes[a:b].astype(np.int64), self.edges[e0:e1].astype(np.int64))
 
     def to_list(self) -> list[SceneGraph]:
+        """Every graph unpacked, in order (the inverse of :meth:`from_list`)."""
         return [self.graph(i) for i in range(len(self))]
 
     def select(self, index: np.ndarray) -> PackedGraphs:
+        """The graphs at integer ``index`` (any shape, flattened; repeats allowed), packed
+        anew in that order."""
         return PackedGraphs.from_list([self.graph(int(i)) for i in np.asarray(index).reshape(-1)])
 
     @staticmethod
     def from_list(graphs: list[SceneGraph]) -> PackedGraphs:
+        """Pack ``graphs`` in order (an empty list packs to zero graphs); codes become uint8
+        and edges int32, which the codes' 0..188 and a scene's node count fit."""
         n_nodes = np.array([g.n_nodes for g in graphs], dtype=np.int64)
         n_edges = np.array([len(g.edges) for g in graphs], dtype=np.int64)
         codes = (np.concatenate([g.node_codes for g in graphs]) if graphs else np.zeros(0))
@@ -139,6 +148,8 @@ class PackedGraphs:
 
     @staticmethod
     def concatenate(parts: list[PackedGraphs]) -> PackedGraphs:
+        """The graphs of ``parts`` one after the other, without unpacking them: offsets are
+        shifted, edges stay local to their graph."""
         if not parts:
             return PackedGraphs.from_list([])
         node_off = np.cumsum([0] + [p.node_ptr[-1] for p in parts[:-1]])
@@ -160,7 +171,9 @@ def build_scene_graph(label_map: np.ndarray, thresholds: Thresholds | None = Non
     return build_scene_graphs(lm[None], thresholds, checked=True).graph(0)
 
 
-def build_scene_graphs(label_maps: np.ndarray, thresholds: Thresholds | None = None,
+# One vectorised pass over the whole batch whose steps share the same dozen arrays; split
+# into functions it would pass them all along, and the steps read best in sequence.
+def build_scene_graphs(label_maps: np.ndarray, thresholds: Thresholds | None = None,  # noqa: PLR0915
                        *, checked: bool = False) -> PackedGraphs:
     """Scene graphs of a batch ``(B, H, W)`` of label maps, packed (see module docstring)."""
     lm = label_maps if checked else check_label_map(label_maps, batch=True)

@@ -234,6 +234,8 @@ class PaletteSegmenter:
         self._colours = PALETTE.astype(np.int32)
 
     def __call__(self, images: np.ndarray) -> np.ndarray:
+        """``(B, H, W, 3)`` uint8 RGB -> ``(B, H, W)`` uint8 trainIds: each pixel's nearest
+        palette colour, :data:`VOID` where it is within ``void_radius`` of black."""
         px = images.reshape(-1, 3).astype(np.int32)
         # squared distance to each of the 19 colours, in chunks to bound memory
         out = np.empty(len(px), dtype=np.uint8)
@@ -312,6 +314,9 @@ class TorchSegmenter:
         return out
 
     def __call__(self, images: np.ndarray) -> np.ndarray:
+        """``(B, H, W, 3)`` uint8 RGB -> ``(B, H, W)`` uint8 labels: ``argmax`` of
+        :meth:`logits`, brought to the image's size (bilinear logits or nearest labels, by
+        ``upsample``); torch's thread count is restored afterwards even if it raises."""
         import torch
 
         before = torch.get_num_threads()
