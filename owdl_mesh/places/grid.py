@@ -81,6 +81,8 @@ class PlaceGrid:
     # -- queries --------------------------------------------------------------------
     @property
     def n_classes(self) -> int:
+        """``rows * cols``: class ids are ``0 .. n_classes - 1``, row-major from the cell
+        at ``(x_min, y_min)``."""
         return self.rows * self.cols
 
     @property
@@ -100,6 +102,14 @@ class PlaceGrid:
         return row * self.cols + col
 
     def row_col(self, c: int | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(row, col)`` int64 arrays of class id(s) ``c`` (the inverse of the row-major
+        numbering of :meth:`class_of`), of ``c``'s shape.
+
+        Raises
+        ------
+        DataError
+            An id is outside ``0 .. n_classes - 1``.
+        """
         ca = np.asarray(c, dtype=np.int64)
         if ca.size and (ca.min() < 0 or ca.max() >= self.n_classes):
             raise DataError(f"class ids must be in 0..{self.n_classes - 1} (got {c})")
