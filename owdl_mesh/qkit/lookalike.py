@@ -78,7 +78,9 @@ def decode_view_prior(text: str, n_classes: int, k: int) -> tuple[np.ndarray, np
     return rank / rank.sum(), aff
 
 
-def lookalike_rankings(rng: np.random.Generator, anchors: np.ndarray, rank_prior: np.ndarray,
+# Public qkit API: shipped questioners (protocols/lookalike.py among them) pass mix and
+# sharpness positionally, so making them keyword-only would break programs in the field.
+def lookalike_rankings(rng: np.random.Generator, anchors: np.ndarray, rank_prior: np.ndarray,  # noqa: PLR0917
                        affinity: np.ndarray, k: int, mix: float = 0.1,
                        sharpness: float = 1.0) -> np.ndarray:
     """Rankings that look like real views of the ``anchors``' places.

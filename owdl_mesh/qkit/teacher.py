@@ -126,7 +126,7 @@ class Teacher(Protocol):
     @property
     @abstractmethod
     def k(self) -> int:
-        """k of the k-hot RRF inputs the teacher was trained on."""
+        """The k of the k-hot RRF inputs the teacher was trained on."""
 
     @property
     @abstractmethod
@@ -154,30 +154,38 @@ class TeacherBase(Teacher):
 
     @property
     def budget(self) -> Budget:
+        """The granted budget (the request clamped to the teacher's caps), fixed at the start."""
         return self._budget
 
     @property
     def kind(self) -> str:
+        """The granted answer kind, the budget's: ``"probs"``, ``"ranks"`` or ``"label"``."""
         return self._budget.kind
 
     @property
     def n_inputs(self) -> int:
+        """N, the width of a question, fixed for the transfer."""
         return self._n_inputs
 
     @property
     def n_classes(self) -> int:
+        """C, the size of the class space, fixed for the transfer."""
         return self._n_classes
 
     @property
     def rank_depth(self) -> int:
+        """r, the length of a ``ranks`` answer, fixed for the transfer."""
         return self._rank_depth
 
     @property
     def k(self) -> int:
+        """The k of the k-hot RRF inputs, fixed for the transfer."""
         return self._k
 
     @property
     def params(self) -> dict[str, Any]:
+        """The questioner's parameters, this handle's own copy (taken at the start), so a
+        questioner changing it changes nothing outside the transfer."""
         return self._params
 
 
