@@ -202,6 +202,7 @@ class World:
 
     @property
     def n_classes(self) -> int:
+        """C, the number of places: the grid's ``rows * cols`` (the RRF's length too)."""
         return self.grid.n_classes
 
     def __repr__(self) -> str:
@@ -228,6 +229,14 @@ class World:
         return FeatureSet(a["x"], a["probs"], a["cls"], a["pose"])
 
     def packed_graphs(self, session: str) -> tuple[PackedGraphs, np.ndarray]:
+        """The session's scene graphs as stored (packed, not copied) and their classes,
+        int64 ``(n,)``.
+
+        Raises
+        ------
+        WorldError
+            ``session`` is not one of the world's, or its file cannot be read.
+        """
         a = self._arrays(session)
         return (PackedGraphs(a["node_codes"], a["node_ptr"], a["edges"], a["edge_ptr"]), a["cls"])
 
@@ -323,7 +332,8 @@ class World:
 # ---------------------------------------------------------------------------------------
 # Writing
 # ---------------------------------------------------------------------------------------
-def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.ndarray]],
+# Everything meta.json records is a parameter; all but the first five are keyword-only.
+def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.ndarray]],  # noqa: PLR0913
                 model: GCN, grid: PlaceGrid, k: int, *, source: str, cache_key: str,
                 config: dict[str, Any], test_session: str, embedding_session: str,
                 training_sessions: list[str], timings: dict[str, float],
@@ -342,7 +352,7 @@ def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.nd
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # same numbers whatever the machine's thread count
     try:
-        _predict_all(out, data, model, grid, acc, sizes, populated)
+        _predict_all(out, data, model, grid, acc=acc, sizes=sizes, populated=populated)
     finally:
         torch.set_num_threads(threads)
     times = {key: round(v, 2) for key, v in timings.items()}
@@ -368,7 +378,8 @@ def write_world(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.nd
 
 
 def _predict_all(out: Path, data: dict[str, tuple[PackedGraphs, np.ndarray, np.ndarray]], model: GCN,
-                 grid: PlaceGrid, acc: dict[str, float], sizes: dict[str, int], populated: dict[str, int]) -> None:
+                 grid: PlaceGrid, *, acc: dict[str, float], sizes: dict[str, int],
+                 populated: dict[str, int]) -> None:
     from owdl_mesh.perception.gcn import predict_probs
 
     for s, (pg, pose, cls) in data.items():

@@ -139,6 +139,8 @@ class WorldConfig(GCNSettings):
 
     # -- (de)serialisation ----------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
+        """Every setting by name, TOML/JSON-ready (tuples as lists); ``from_dict`` of it
+        gives an equal config, and :meth:`cache_key` hashes it."""
         d = dataclasses.asdict(self)
         d["resolution"] = list(self.resolution)
         d["sessions"] = list(self.sessions)
@@ -146,6 +148,13 @@ class WorldConfig(GCNSettings):
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> WorldConfig:
+        """A config from a map of settings (lists accepted where a tuple is stored).
+
+        Raises
+        ------
+        ConfigError
+            A key is not a setting (named in the message), or a value is out of range.
+        """
         kw = known_fields(cls, data, "world setting")
         for key in ("resolution", "sessions"):
             if key in kw and isinstance(kw[key], list):
@@ -179,6 +188,7 @@ class WorldConfig(GCNSettings):
 
     @property
     def n_classes(self) -> int:
+        """C, the number of places the world will have: ``rows * cols``."""
         return self.rows * self.cols
 
     def views_in(self, session: str) -> int:

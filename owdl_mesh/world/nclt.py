@@ -88,6 +88,8 @@ class NCLTConfig(GCNSettings):
             object.__setattr__(self, "sessions", tuple(sorted(self.sessions)))
 
     def to_dict(self) -> dict[str, Any]:
+        """Every setting by name, JSON-ready (``sessions`` as a list or None); what the
+        world's cache key and ``meta.json`` record."""
         d = dataclasses.asdict(self)
         if d["sessions"] is not None:
             d["sessions"] = list(d["sessions"])
@@ -115,8 +117,8 @@ def read_groundtruth(path: str | Path) -> tuple[np.ndarray, np.ndarray, dict[str
         raise NCLTError(f"cannot read ground truth {p}: {exc}") from None
     utimes, poses = [], []
     nan_rows = bad_rows = 0
-    for line in text.splitlines():
-        line = line.strip()
+    for raw in text.splitlines():
+        line = raw.strip()
         if not line or line.startswith("#"):
             continue
         fields = line.split(",")
@@ -250,7 +252,7 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
         croot.mkdir(parents=True, exist_ok=True)
         tmp = croot / f".nclt-{key}.tmp-{os.getpid()}-{time.time_ns()}"
         try:
-            _build(rt, cfg, sessions, tmp, key, progress, labels)
+            _build(rt, cfg, sessions, tmp, key, progress=progress, labels=labels)
             publish_dir(tmp, final)
         finally:
             if tmp.exists():
@@ -259,7 +261,7 @@ def load_nclt(root: str | Path, config: NCLTConfig | None = None,
 
 
 def _build(root: Path, cfg: NCLTConfig, sessions: list[str], out: Path, key: str,
-           progress: bool, labels: Path) -> None:
+           *, progress: bool, labels: Path) -> None:
     from tqdm import tqdm
 
     from owdl_mesh.world.build import train_embedding

@@ -61,6 +61,7 @@ class SegmentReport:
 
     @property
     def n_skipped(self) -> int:
+        """Images skipped for any reason (the sum over :data:`SKIP_REASONS`)."""
         return sum(self.skipped.values())
 
     def summary(self) -> str:
@@ -182,7 +183,9 @@ def _common_shape(paths: list[Path]) -> tuple[int, ...]:
         try:
             with Image.open(p) as im:
                 seen[(im.height, im.width, 3)] += 1
-        except Exception:  # corrupt or missing: the reading pass reports it
+        # Only a guess of the common size: a corrupt or missing image is reported, with its
+        # reason, by the reading pass that follows; here it just does not vote.
+        except Exception:  # noqa: S112
             continue
     return seen.most_common(1)[0][0] if seen else (0, 0, 3)
 

@@ -120,9 +120,13 @@ class Campus:
         return 0.0 if row % 2 == 0 else math.pi
 
     def road_y(self, c: int) -> float:
+        """The y (metres) of the road through cell ``c``: its centre line, along x."""
         return self.grid.cell_center(c)[1]
 
-    def _cell(self, c: int) -> tuple[tuple[str, str], np.ndarray, np.ndarray]:
+    # One generator seeded per cell draws every object of it in a fixed order, and the
+    # world's content (its cache key's promise) depends on that order: the styles stay in
+    # one function where the order is visible.
+    def _cell(self, c: int) -> tuple[tuple[str, str], np.ndarray, np.ndarray]:  # noqa: PLR0915
         cfg = self.config
         r = _rng(cfg.seed, TAG_CELL, c)
         x0, y0, x1, y1 = self.grid.cell_bounds(c)
@@ -220,6 +224,7 @@ class Campus:
         return ground
 
     def neighbours(self, c: int) -> list[int]:
+        """Cell ``c`` and the up to 8 cells around it that are inside the grid, ascending."""
         row, col = divmod(c, self.config.cols)
         out = []
         for dr in (-1, 0, 1):
@@ -375,8 +380,10 @@ def _render_chunk(campus: Campus, scene: SessionScene, poses: np.ndarray, pitch:
     return img
 
 
-def _draw_boxes(img: np.ndarray, b: np.ndarray, poses: np.ndarray, dx: np.ndarray, dy: np.ndarray,
-                cos_a: np.ndarray, horizon: np.ndarray, rows: np.ndarray, f: float) -> None:
+# The chunk's per-camera arrays, computed once by the one caller (the renderer) and read here.
+def _draw_boxes(img: np.ndarray, b: np.ndarray, poses: np.ndarray, dx: np.ndarray,  # noqa: PLR0917
+                dy: np.ndarray, cos_a: np.ndarray, horizon: np.ndarray, rows: np.ndarray,
+                f: float) -> None:
     """Paint the scene's boxes into ``img`` ``(n, H, W)``, far to near, per column ray
     (``dx``, ``dy`` ``(n, W)``) of each camera of the chunk."""
     # Ray-box slab test, keep the nearest LAYERS hits per column. Boxes entirely behind
