@@ -173,6 +173,15 @@ class ExperimentConfig:
         return dataclasses.replace(base, **changes)
 
     def replace(self, **changes: Any) -> ExperimentConfig:
+        """A copy with ``changes`` applied, validated again as a new config.
+
+        Raises
+        ------
+        ConfigError
+            A changed value is out of range or of the wrong type.
+        TypeError
+            ``changes`` names a field the config does not have.
+        """
         return dataclasses.replace(self, **changes)
 
     def liar_spec(self) -> tuple[tuple[str, ...], int]:
@@ -185,6 +194,8 @@ class ExperimentConfig:
         return tuple(m.strip() for m in modes.split(",") if m.strip()), int(stage)
 
     def to_dict(self) -> dict[str, Any]:
+        """Every setting by name, JSON/TOML-ready: the nested configs as their own dicts,
+        tuples as lists; ``from_dict`` of it gives an equal config."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["world"] = self.world.to_dict()
         d["learning"] = self.learning.to_dict()

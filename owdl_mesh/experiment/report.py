@@ -198,7 +198,7 @@ def claims(res: RunRecord) -> list[dict[str, Any]]:
 
 
 def _claim_order(top1: dict[tuple[str, int], float], ts: list[int]) -> dict[str, Any]:
-    """replay > mixup > entropy > rr, on the final top-1 averaged over the T sweep."""
+    """``replay`` > ``mixup`` > ``entropy`` > ``rr``, on the final top-1 averaged over the T sweep."""
     means = {s: float(np.mean([top1[(s, t)] for t in ts])) for s in _ORDER}
     per_t = sum(top1[("replay", t)] > top1[("mixup", t)] > top1[("entropy", t)] > top1[("rr", t)]
                 for t in ts)
@@ -210,7 +210,7 @@ def _claim_order(top1: dict[tuple[str, int], float], ts: list[int]) -> dict[str,
 
 
 def _claims_entropy_vs_rr(top1: dict[tuple[str, int], float], ts: list[int]) -> list[dict[str, Any]]:
-    """entropy >= rr at every T, and by much more at small T than at large T."""
+    """``entropy`` >= ``rr`` at every T, and by much more at small T than at large T."""
     gaps = {t: top1[("entropy", t)] - top1[("rr", t)] for t in ts}
     k = max(1, len(ts) // 3)
     small, large = float(np.mean([gaps[t] for t in ts[:k]])), float(np.mean([gaps[t] for t in ts[-k:]]))
@@ -227,7 +227,7 @@ def _claims_entropy_vs_rr(top1: dict[tuple[str, int], float], ts: list[int]) -> 
 
 def _claim_random_fails(res: RunRecord, top1: dict[tuple[str, int], float],
                         ts: list[int]) -> dict[str, Any]:
-    """random's best final top-1 over T is within 2 points of the stage-0 floor."""
+    """``random``'s best final top-1 over T is within 2 points of the stage-0 floor."""
     floor = reference(res, "floor")["top1_mean"]
     best = max(top1[("random", t)] for t in ts)
     return {"claim": "random fails",
@@ -237,7 +237,7 @@ def _claim_random_fails(res: RunRecord, top1: dict[tuple[str, int], float],
 
 
 def _claims_forgetting(res: RunRecord, have: set[str]) -> list[dict[str, Any]]:
-    """replay barely forgets; mixup forgets least of the non-replay schemes that were run."""
+    """``replay`` barely forgets; ``mixup`` forgets least of the non-replay schemes that were run."""
     last = res.stages
     t = forgetting_t(res)
     out: list[dict[str, Any]] = []

@@ -46,6 +46,7 @@ class ExperimentResults:
 
     @property
     def stages(self) -> int:
+        """How many learning stages each student ran (the config's ``stages``)."""
         return int(self.config["stages"])
 
     # -- summaries (owdl_mesh.experiment.aggregation) ---------------------------------------
@@ -79,6 +80,8 @@ class ExperimentResults:
         return report.table(self)
 
     def forgetting_table(self) -> str:
+        """The printed forgetting table: stage-final top-1 (%) per scheme on the classes
+        first learned at each stage g (see :func:`.report.forgetting_table`)."""
         return report.forgetting_table(self)
 
     def claims(self) -> list[dict[str, Any]]:
@@ -87,6 +90,8 @@ class ExperimentResults:
         return report.claims(self)
 
     def claims_text(self) -> str:
+        """:meth:`claims` as text, one line each: holds / does not hold / n/a, its numbers
+        and its rule."""
         return report.claims_text(self)
 
     def targets(self) -> list[dict[str, Any]]:
@@ -94,22 +99,30 @@ class ExperimentResults:
         return report.targets(self)
 
     def targets_text(self) -> str:
+        """:meth:`targets` as text, one line each: met / missed and its numbers."""
         return report.targets_text(self)
 
     # -- files ------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
+        """The whole result as JSON-ready data (format ``owdl.experiment`` version 1): the
+        raw ``config``, ``prepared`` and ``rows`` that :meth:`read_json` reads back, plus the
+        summaries, claims and targets derived from them (recomputed on reading)."""
         return {"format": "owdl.experiment", "version": 1, "config": self.config,
                 "wall_s": self.wall_s, "floor": self.reference("floor"), "upper": self.reference("upper"),
                 "routes": self.routes(), "claims": self.claims(), "targets": self.targets(),
                 "summary": self.summary(), "prepared": self.prepared, "rows": self.rows}
 
     def write_json(self, path: str | Path) -> Path:
+        """Write :meth:`to_dict` to ``path`` atomically (a reader never sees half a file);
+        returns the path written."""
         from owdl_mesh.localizers.model_file import atomic_write
 
         data = json.dumps(self.to_dict(), indent=1, sort_keys=False).encode()
         return atomic_write(path, lambda f: f.write(data))
 
     def write_csv(self, path: str | Path) -> Path:
+        """Write one CSV line per row (student × scheme × T × stage), a column per class
+        group between the fixed ones; parent directories are made; returns the path."""
         fields = _CSV_FIELDS_HEAD + aggregation.class_groups(self) + _CSV_FIELDS_TAIL
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -122,6 +135,13 @@ class ExperimentResults:
 
     @classmethod
     def read_json(cls, path: str | Path) -> ExperimentResults:
+        """Results from a file :meth:`write_json` wrote; only the raw fields are read.
+
+        Raises
+        ------
+        OSError, json.JSONDecodeError, KeyError
+            The file is unreadable, not JSON, or lacks ``config``/``prepared``/``rows``/``wall_s``.
+        """
         d = json.loads(Path(path).read_text())
         return cls(config=d["config"], prepared=d["prepared"], rows=d["rows"], wall_s=d["wall_s"])
 

@@ -134,8 +134,8 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
     shutil.rmtree(ledger_dir, ignore_errors=True)
     stack = contextlib.ExitStack()
     student_ledger = stack.enter_context(Ledger(ledger_dir / f"{robots[0].name}.db"))
-    teachers, met = _teacher_links(config, world, robots, student, workdir, lie, stack, ledger_dir,
-                                   student_ledger)
+    teachers, met = _teacher_links(config, world, robots, student, workdir, lie, stack=stack,
+                                   ledger_dir=ledger_dir, student_ledger=student_ledger)
     seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
     learner = ContinualLearner(
         MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
@@ -163,7 +163,8 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
                "wall_s": round(rep.wall_s, 3),
                "verdict": None if rep.verdict is None else rep.verdict["verdict"],
                "trust_weight": None if rep.verdict is None else rep.verdict["weight"]}
-        assert rep.evaluation is not None  # the learner has evaluation=(xt, ct): every stage is evaluated
+        # Narrows the type (not a check): the learner has evaluation=(xt, ct), so every stage is evaluated.
+        assert rep.evaluation is not None  # noqa: S101
         row.update(_eval_row(rep.evaluation, groups))
         if lie:
             row["liar"] = lie
@@ -173,7 +174,7 @@ def _chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir:
 
 
 def _teacher_links(config: ExperimentConfig, world: Any, robots: list[Any], student: int,
-                   workdir: str, lie: str, stack: contextlib.ExitStack[Any], ledger_dir: Path,
+                   workdir: str, lie: str, *, stack: contextlib.ExitStack[Any], ledger_dir: Path,
                    student_ledger: Any) -> tuple[list[Any], list[int]]:
     """The in-memory teachers the student meets, each with its own ledger (entered on
     ``stack``), and the stage numbers they keep: the liar's stage made a liar (or a lazy
