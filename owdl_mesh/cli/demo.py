@@ -178,13 +178,14 @@ class _Child:
     def __init__(self, name: str, cmd: list[str], log: Path) -> None:
         self.name = name
         self.log = log.open("w")
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # cmd is our own interpreter running `owdl peer ...` with arguments we built (no shell).
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,  # noqa: S603
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self._fwd = threading.Thread(target=self._forward, daemon=True)
         self._fwd.start()
 
     def _forward(self) -> None:
-        assert self.proc.stderr is not None
+        assert self.proc.stderr is not None  # noqa: S101 - narrows for mypy; Popen(stderr=PIPE)
         with self.proc.stderr:
             for line in self.proc.stderr:
                 self.log.write(line)
@@ -193,7 +194,7 @@ class _Child:
                     print(f"      {line.rstrip()}", file=sys.stderr, flush=True)
 
     def ready(self) -> dict[str, Any]:
-        assert self.proc.stdout is not None
+        assert self.proc.stdout is not None  # noqa: S101 - narrows for mypy; Popen(stdout=PIPE)
         line = self.proc.stdout.readline()
         if not line.startswith("{"):
             self.proc.wait(timeout=30)
@@ -233,7 +234,20 @@ def _require_sandbox() -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    """``owdl demo``: the five steps of the module docstring in ``--workdir`` (its old
+    ledgers removed first), the report printed as text or JSON; returns 0.
 
+    Raises
+    ------
+    ConfigError
+        Bad flags, or a teacher's ledger does not reconcile with the student's (after the
+        report is printed).
+    SandboxUnavailable
+        The sandbox cannot run here and ``--unsandboxed`` was not given (checked before
+        anything is written or trained).
+    OwdlError
+        A peer failed to start or the student peer failed; its log in ``--workdir`` says why.
+    """
     unsandboxed = args.unsandboxed
     check_args(args)
     pin_numerics()  # the same figures on every machine (the README's); children inherit it
@@ -266,7 +280,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
              f"({args.questioner}, T={args.T}, T′={args.questions})")
         student = _Child("student", _student_cmd(py, args, plan, work, ports), work / "student.log")
         children.append(student)
-        assert student.proc.stdout is not None
+        assert student.proc.stdout is not None  # noqa: S101 - narrows for mypy; Popen(stdout=PIPE)
         _log("      starting the student peer (imports torch, loads its model, dials the teachers)")
         t_learn = time.monotonic()
         text = student.proc.stdout.read()

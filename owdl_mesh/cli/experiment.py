@@ -87,6 +87,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def build_config(args: argparse.Namespace) -> ExperimentConfig:
+    """The run's config: ``--config`` TOML, else ``--quick`` or the default, with each flag
+    that was given applied on top (a flag left out keeps the base's value).
+
+    Raises
+    ------
+    ConfigError
+        The TOML is unreadable or a resulting setting is out of range.
+    """
     from owdl_mesh.experiment import ExperimentConfig
     from owdl_mesh.world import WorldConfig
 
@@ -127,6 +135,15 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``owdl experiment``: run the config of :func:`build_config`, write results.json,
+    results.csv (and the plots unless ``--no-plots``) under ``--out``, print the table or
+    the JSON document; returns 0.
+
+    Raises
+    ------
+    ConfigError
+        A scheme names no questioner or the codec is unknown, both checked before any work.
+    """
     from owdl_mesh.cli.questioner import load_named
     from owdl_mesh.errors import ConfigError
     from owdl_mesh.experiment import run_experiment

@@ -176,6 +176,15 @@ def _class_list(text: str | None) -> list[int] | None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """``owdl model train``: train a robot's MLP on ``--features`` or a world session's
+    views (of ``--classes`` when given), save it to ``--out`` (and the views to
+    ``--views-out``), print what the file says and the training top-1; returns 0.
+
+    Raises
+    ------
+    ConfigError
+        No views of the classes, an unknown session, or ``--feature-space`` with a world.
+    """
     import numpy as np
 
     classes = _class_list(args.classes)
@@ -217,7 +226,15 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_rejudge(args: argparse.Namespace) -> int:
+    """``owdl model rejudge``: remake a student from its stage-0 ``--model`` and the stages
+    kept in ``--checkpoints``, refusing the teachers of ``--refuse`` (recorded in
+    ``--ledger`` when given); the new student goes to ``--out``; returns 0.
 
+    Raises
+    ------
+    ConfigError
+        The model file or the checkpoints folder does not exist.
+    """
     from owdl_mesh.cli.questioner import load_named
     from owdl_mesh.learning import ContinualLearner, LearningConfig
     from owdl_mesh.learning.rejudge import rejudge
@@ -272,6 +289,16 @@ def cmd_rejudge(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
+    """``owdl model info``: print what a model file says about itself (shape, classes,
+    lineage, feature space, kept stages) as text or JSON; returns 0.
+
+    Raises
+    ------
+    ConfigError
+        The file does not exist.
+    ModelError
+        It is not a model file this version reads.
+    """
     _print(_describe(args.file), args.format)
     return 0
 

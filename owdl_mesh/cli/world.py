@@ -93,10 +93,8 @@ def _selection(p: argparse.ArgumentParser, preset_default: str | None = "default
 def _config(args: argparse.Namespace) -> WorldConfig:
     from owdl_mesh.world import WorldConfig
 
-    if args.config:
-        cfg = WorldConfig.from_toml(args.config)
-    else:
-        cfg = getattr(WorldConfig, args.preset or "default")()
+    cfg = (WorldConfig.from_toml(args.config) if args.config
+           else getattr(WorldConfig, args.preset or "default")())
     changes = {k: v for k, v in (("seed", args.seed), ("difficulty", args.difficulty),
                                  ("views_per_class", args.views_per_class)) if v is not None}
     return dataclasses.replace(cfg, **changes) if changes else cfg

@@ -81,6 +81,8 @@ def _centroids(label_map: np.ndarray) -> list[tuple[float, float]]:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
+    """``owdl world show``: draw the view, its label map and its scene graph into ``--out``
+    (PNG) and print the graph's nodes and edges in one line; returns 0."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -99,7 +101,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         img, truth, title = _synthetic(args)
         seg_name = args.segmenter or ("palette" if args.style == "flat" else "")
     lm = segment(load_segmenter(seg_name), img[None])[0] if seg_name else truth
-    assert lm is not None
+    assert lm is not None  # noqa: S101 - narrows for mypy; no segmenter only for a synthetic view, which has its truth
     source = f"segmented by {seg_name}" if seg_name else "the view's own label map"
     graph = build_scene_graph(lm)
     where = _centroids(lm)
