@@ -132,6 +132,15 @@ class ImportGuard:
 
     def __call__(self, name: str, globals: Any = None, locals: Any = None, fromlist: Any = (),
                  level: int = 0) -> Any:
+        """``__import__``'s contract for allowed, already loaded modules (absolute imports
+        only; ``from owdl_mesh import X`` when every X is allowed).
+
+        Raises
+        ------
+        ImportError
+            Anything else, naming the allow-list: relative imports, modules not allowed, and
+            allowed ones not loaded before lockdown (loading one would open files).
+        """
         ok = level == 0 and (
             name in self.allowed
             # numpy submodules that are already loaded (loading one would open files)
@@ -169,6 +178,18 @@ class ChildTeacher(qkit.TeacherBase):
         return reply
 
     def ask(self, x: ArrayLike) -> np.ndarray:
+        """:meth:`owdl_mesh.qkit.Teacher.ask` as an ``ask`` frame to the host, whose record
+        answers and counts the budget again; the rows and answers join :meth:`history`.
+
+        Raises
+        ------
+        DataError
+            ``x`` is malformed or has no rows (checked here, nothing sent).
+        BudgetExceeded
+            The rows would exceed what is left (checked here, and by the host).
+        OwdlError
+            The host's refusal, rebuilt from its code (:func:`~owdl_mesh.errors.error_for_code`).
+        """
         q = validate_questions(x, self.n_inputs, field_name="questions")
         m = q.shape[0]
         if m == 0:
@@ -188,6 +209,8 @@ class ChildTeacher(qkit.TeacherBase):
         return y
 
     def history(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`owdl_mesh.qkit.Teacher.history` from the child's own copy (no frame):
+        every ``ask`` so far concatenated, empty arrays of the granted kind before any."""
         if not self._x:
             return np.zeros((0, self.n_inputs), np.float32), qkit.empty_answers(self)
         if len(self._x) > 1:
@@ -196,6 +219,16 @@ class ChildTeacher(qkit.TeacherBase):
         return self._x[0], self._y[0]
 
     def replay(self, cls: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`owdl_mesh.qkit.Teacher.replay` as a ``replay`` frame to the host, which
+        enforces ``max_replay_per_class``.
+
+        Raises
+        ------
+        SelectionError
+            ``cls`` or ``n`` is not an integer (bools refused), or ``n < 0``.
+        OwdlError
+            The host's refusal (e.g. ``KindUnavailable`` without replay), rebuilt from its code.
+        """
         if not isinstance(cls, (int, np.integer)) or not isinstance(n, (int, np.integer)) \
                 or isinstance(cls, bool) or isinstance(n, bool) or n < 0:
             raise errors.SelectionError(
@@ -207,6 +240,7 @@ class ChildTeacher(qkit.TeacherBase):
 
     @property
     def questions_left(self) -> int:
+        """Questions left as the host last reported (settable: see the setter's comment)."""
         return self._questions_left
 
     @questions_left.setter
@@ -245,14 +279,16 @@ def describe(exc: BaseException, source: str, origin: str, name: str) -> str:
 # -- the run -------------------------------------------------------------------------------
 
 def _call_questioner(start: dict[str, Any], teacher: ChildTeacher) -> Any:
-    """exec the questioner's source under the import guard and return ``run(teacher, rng)``.
+    """Run (``exec``) the questioner's source under the import guard and return ``run(teacher, rng)``.
 
     Its namespace and rng die with this frame, before the selection is encoded.
     """
     builtins_ns = dict(vars(builtins))
     builtins_ns["__import__"] = ImportGuard(start.get("allowed", ()))
     namespace: dict[str, Any] = {"__name__": f"questioner_{start['name']}", "__builtins__": builtins_ns}
-    exec(compile(start["source"], start["origin"], "exec"), namespace)
+    # Running the questioner is this process's purpose: it is locked down by now (seccomp,
+    # rlimits, no fds but its pipes), the import guard is a courtesy on top.
+    exec(compile(start["source"], start["origin"], "exec"), namespace)  # noqa: S102
     rng = np.random.default_rng(int(start["seed"]))
     return namespace["run"](teacher, rng)
 

@@ -46,6 +46,7 @@ to reap (``clone`` is not in the filter).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import resource
@@ -106,7 +107,9 @@ def enter_pid_namespace(skip: tuple[str, ...] = ()) -> tuple[int | None, str | N
             os._exit(7)  # the keeper died before it told us our pid
         raw += chunk
     os.set_blocking(r, False)
-    global _keeper_pipe
+    # One keeper per questioner process: its pipe is this process's state, read again by
+    # _check_keeper after the uid drop, so it lives at module level.
+    global _keeper_pipe  # noqa: PLW0603
     _keeper_pipe = r
     _check_keeper()
     host_pid: int = struct.unpack("<q", raw)[0]
@@ -122,7 +125,7 @@ def _check_keeper(*, last: bool = False) -> None:
 
     Changing uid clears the death signal, so :func:`lock_down` re-arms it after the drop.
     """
-    global _keeper_pipe
+    global _keeper_pipe  # noqa: PLW0603 - the process's one keeper pipe (see enter_pid_namespace)
     if _keeper_pipe is None:
         return
     ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
@@ -149,10 +152,8 @@ def _keep(pid: int, keep_fd: int) -> NoReturn:
         _, status = os.waitpid(pid, 0)
         if os.WIFSIGNALED(status):
             sig = os.WTERMSIG(status)
-            try:
+            with contextlib.suppress(OSError, ValueError):  # SIGKILL: no handler to reset
                 signal.signal(sig, signal.SIG_DFL)
-            except (OSError, ValueError):
-                pass  # SIGKILL: no handler to reset
             signal.pthread_sigmask(signal.SIG_UNBLOCK, [sig])
             os.kill(os.getpid(), sig)
         os._exit(os.WEXITSTATUS(status) if os.WIFEXITED(status) else 8)
@@ -331,7 +332,5 @@ def _close_other_fds() -> None:
     fds = [int(f) for f in os.listdir("/proc/self/fd")]
     for fd in fds:
         if fd > 2 and fd != _keeper_pipe:
-            try:
+            with contextlib.suppress(OSError):  # the listdir fd itself, already closed
                 os.close(fd)
-            except OSError:
-                pass  # the listdir fd itself, already closed

@@ -10,6 +10,7 @@ against the cap before its payload buffer exists.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import selectors
@@ -42,6 +43,7 @@ class ChildDied(SandboxError):
 
     @property
     def signal(self) -> int:
+        """The signal that killed the child (e.g. ``SIGSYS`` from seccomp), 0 if it exited."""
         return -self.returncode if self.returncode < 0 else 0
 
 
@@ -54,7 +56,8 @@ class ChildPipes:
 
     def __init__(self, proc: subprocess.Popen[bytes], pidfd: int, watch: ThinkWatch, *,
                  frame_cap: int, stderr_bytes: int) -> None:
-        assert proc.stdin is not None and proc.stdout is not None and proc.stderr is not None
+        # Narrows for mypy: the one caller starts the child with all three as PIPEs.
+        assert proc.stdin is not None and proc.stdout is not None and proc.stderr is not None  # noqa: S101
         self.proc = proc
         self.watch = watch
         self.frame_cap = frame_cap
@@ -65,10 +68,9 @@ class ChildPipes:
         for fd in (self._in, self._out, self._err):
             os.set_blocking(fd, False)
         for fd in (self._in, self._out):
-            try:  # bigger pipes: a 1024 × 100 float32 ask fits in one write
+            # bigger pipes: a 1024 × 100 float32 ask fits in one write (best effort)
+            with contextlib.suppress(OSError):
                 fcntl.fcntl(fd, _F_SETPIPE_SZ, _PIPE_BYTES)
-            except OSError:
-                pass
         self._sel = selectors.DefaultSelector()
         self._sel.register(pidfd, selectors.EVENT_READ, "pid")
         self._sel.register(self._err, selectors.EVENT_READ, "err")
@@ -107,10 +109,8 @@ class ChildPipes:
             except OSError:
                 chunk = b""
             if not chunk:
-                try:
+                with contextlib.suppress(KeyError, ValueError):  # already unregistered
                     self._sel.unregister(self._err)
-                except (KeyError, ValueError):
-                    pass
                 return
             self.stderr_total += len(chunk)
             self.stderr_tail += chunk
@@ -118,6 +118,7 @@ class ChildPipes:
                 del self.stderr_tail[: len(self.stderr_tail) - self.stderr_bytes]
 
     def stderr_text(self) -> str:
+        """The bounded stderr tail read so far, decoded as UTF-8 (bad bytes replaced)."""
         return self.stderr_tail.decode("utf-8", "replace")
 
     # -- frames ------------------------------------------------------------------------
@@ -213,7 +214,5 @@ class ChildPipes:
         for f in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
             if f is None:  # never: all three are PIPEs
                 continue
-            try:
+            with contextlib.suppress(OSError):
                 f.close()
-            except OSError:
-                pass

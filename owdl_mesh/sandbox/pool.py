@@ -127,10 +127,13 @@ class SandboxPool:
 
     @property
     def ready(self) -> int:
+        """Warm children waiting to be taken now (a snapshot; another thread may take one)."""
         with self._lock:
             return len(self._ready)
 
     def close(self) -> None:
+        """Stop refilling, kill and reap the idle children, and join the filling thread;
+        children already taken are their owners' to kill. Safe to call twice."""
         with self._lock:
             self._closed = True
             idle, self._ready = self._ready, []

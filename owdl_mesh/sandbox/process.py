@@ -18,6 +18,7 @@ is given). Killed children that need not be waited for go to
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import logging
@@ -71,7 +72,7 @@ def child_paths() -> list[str]:
 
     out: list[str] = []
     for mod in (numpy, msgpack, owdl_mesh):
-        assert mod.__file__ is not None  # regular packages (an __init__.py), never namespace ones
+        assert mod.__file__ is not None  # noqa: S101 - narrows for mypy; regular packages (an __init__.py), never namespace ones
         p = str(Path(mod.__file__).resolve().parent.parent)
         if p not in out:
             out.append(p)
@@ -95,7 +96,9 @@ class ChildProcess:
                "prefault_mb": config.prefault_mb}
         self.started_at = time.monotonic()
         try:
-            self.proc = subprocess.Popen(
+            # Our own interpreter (isolated mode) running our child script with a config we
+            # built; no shell, and the questioner's source goes in later over the pipe.
+            self.proc = subprocess.Popen(  # noqa: S603
                 [sys.executable, "-I", "-S", "-B", str(CHILD_SCRIPT), json.dumps(cfg)],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                 env=dict(CHILD_ENV), close_fds=True, pass_fds=(self._trap_fd,),
@@ -258,6 +261,8 @@ class ChildProcess:
         self.pipes.send(obj, deadline, stage=stage)
 
     def stderr_text(self) -> str:
+        """What the child wrote to stderr so far, the bounded tail, decoded (bad bytes
+        replaced); for error messages, never parsed."""
         return self.pipes.stderr_text()
 
     def alive(self) -> bool:
@@ -278,10 +283,8 @@ class ChildProcess:
         if self.returncode is None:
             self.send_kill()
             if not wait:
-                try:
+                with contextlib.suppress(OSError, ValueError):
                     self.pipes.drain_stderr()
-                except (OSError, ValueError):
-                    pass
                 self._state = "reaping"
                 REAPER.add(self)
                 return None
@@ -312,20 +315,16 @@ class ChildProcess:
         try:
             return self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
-            try:
+            with contextlib.suppress(OSError):
                 signal.pidfd_send_signal(self.pidfd, signal.SIGKILL)
-            except OSError:
-                pass
             return self.proc.wait()
 
     def close_handles(self, drain: bool = True) -> None:
         """Close the pipes and every descriptor of a reaped child; ``drain`` reads the
         stderr tail first (the reaper does not: the runner may be reading it right now)."""
         if drain:
-            try:
+            with contextlib.suppress(OSError, ValueError):
                 self.pipes.drain_stderr()
-            except (OSError, ValueError):
-                pass
         self.pipes.close()
         self.watch.close()
         if self.pidfd >= 0:

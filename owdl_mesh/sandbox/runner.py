@@ -179,7 +179,10 @@ class SandboxRunner:
             limits["cold_because"] = "the host cannot lower a warm child's memory limit"
         return child, warm, limits
 
-    def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,
+    # One transfer's life in one try/finally: what it takes (the child, the cancel watch)
+    # is released by the same finally, whichever step failed; split, the release would
+    # have to follow the pieces around.
+    def run(self, program: QuestionerProgram, teacher: TeacherModel, budget: Budget, *,  # noqa: PLR0915
             seed: int = 0, params: dict[str, Any] | None = None, k: int = RRF_K,
             codec: str = "plain", cancel: threading.Event | None = None) -> TransferResult:
         """Run ``program`` in a sandbox child. ``cancel``: when set (the requester left), the

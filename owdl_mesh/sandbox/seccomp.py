@@ -114,7 +114,7 @@ RET_ERRNO = 0x00050000
 
 
 def machine() -> str:
-    """This machine's architecture name as used in :data:`ARCHES`.
+    """The running machine's architecture name as used in :data:`ARCHES`.
 
     Read with ``os.uname()``, never ``platform``: ``platform.machine()`` keeps the whole
     ``uname`` (the kernel release and build among it) in ``platform._uname_cache``, where a
@@ -224,9 +224,9 @@ def install_filter(arch: str | None = None, *, trap: bool = False) -> str:
         raise OSError(f"no seccomp syscall table for architecture {arch!r}")
     libc = ctypes.CDLL(None, use_errno=True)
     deny = (RET_TRAP | _TRAP_DATA) if trap else None
-    for kill, label in ((RET_KILL_PROCESS, "kill-process"), (RET_KILL_THREAD, "kill-thread")):
+    for kill, action in ((RET_KILL_PROCESS, "kill-process"), (RET_KILL_THREAD, "kill-thread")):
         prog = build_filter(arch, kill=kill, deny=deny)
-        label = f"trap+{label}" if trap else label
+        label = f"trap+{action}" if trap else action
         arr = (_SockFilter * len(prog))(*[_SockFilter(*ins) for ins in prog])
         fprog = _SockFprog(len(prog), ctypes.cast(arr, ctypes.POINTER(_SockFilter)))
         rc = libc.syscall(ctypes.c_long(nrs["seccomp"]), ctypes.c_ulong(_SECCOMP_SET_MODE_FILTER),

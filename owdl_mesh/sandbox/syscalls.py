@@ -9,8 +9,10 @@ from __future__ import annotations
 
 __all__ = ["name"]
 
+# Whitespace-separated names, in number order, read like the kernel's tables and diff
+# cleanly against them; a list literal of 467 quoted names each would not (hence SIM905 off here).
 _TABLES: dict[str, tuple[str, ...]] = {
-    "x86_64": tuple((
+    "x86_64": tuple((  # noqa: SIM905
     "read write open close stat fstat lstat poll lseek mmap mprotect munmap brk rt_sigaction "
     "rt_sigprocmask rt_sigreturn ioctl pread64 pwrite64 readv writev access pipe select "
     "sched_yield mremap msync mincore madvise shmget shmat shmctl dup dup2 pause nanosleep "
@@ -59,7 +61,7 @@ _TABLES: dict[str, tuple[str, ...]] = {
     "futex_requeue statmount listmount lsm_get_self_attr lsm_set_self_attr lsm_list_modules "
     "mseal setxattrat getxattrat listxattrat removexattrat "
     ).split()),
-    "aarch64": tuple((
+    "aarch64": tuple((  # noqa: SIM905
     "io_setup io_destroy io_submit io_cancel io_getevents setxattr lsetxattr fsetxattr getxattr "
     "lgetxattr fgetxattr listxattr llistxattr flistxattr removexattr lremovexattr fremovexattr "
     "getcwd lookup_dcookie eventfd2 epoll_create1 epoll_ctl epoll_pwait dup dup3 fcntl "

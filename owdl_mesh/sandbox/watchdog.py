@@ -77,6 +77,7 @@ class ThinkWatch:
         return max(bound, 0.0005)
 
     def close(self) -> None:
+        """Close the child's ``/proc/<pid>/stat`` descriptor; idempotent."""
         if self._stat_fd is not None:
             os.close(self._stat_fd)
             self._stat_fd = None
