@@ -80,8 +80,8 @@ def blocks(page: str) -> list[str]:
 def commands(block: str) -> list[str]:
     """One string per command: continuation lines joined, comments and blank lines dropped."""
     out = []
-    for line in block.replace("\\\n", " ").splitlines():
-        line = _strip_comment(line).strip()
+    for raw in block.replace("\\\n", " ").splitlines():
+        line = _strip_comment(raw).strip()
         if line:
             out.append(" ".join(line.split()) if "'" not in line else line)
     return out
@@ -157,7 +157,7 @@ def adapt(cmd: str, page: Page) -> str | None:
             return None
     cmd = re.sub(r"^bash setup\.sh && ", "", cmd)
     cmd = re.sub(r":(744[78]|946[4-6])\b", lambda m: ":" + page.port(m[1]), cmd)
-    cmd = cmd.replace("0.0.0.0", "127.0.0.1")
+    cmd = cmd.replace("0.0.0.0", "127.0.0.1")  # noqa: S104 - the opposite: a doc's bind-all made loopback
     cmd = re.sub(r"\btcp/[a-z0-9-]+\.lab\b", "tcp/127.0.0.1", cmd)
     cmd = re.sub(r"\btls/[a-z0-9-]+\.lab\b", "tls/localhost", cmd)
     cmd = cmd.replace("--world quick", "--world tiny").replace("--preset quick", "--preset tiny")

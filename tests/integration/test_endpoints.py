@@ -210,14 +210,15 @@ def test_kind_not_offered(tmp_path):
     port = free_port()
     model = prototype_model()
     model.localizer.kinds = frozenset({"label"})
-    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
-        with TeacherPeer(ts, fleet=FLEET, robot_id="lab", model=model, caps=CAPS.replace(kind="label"),
-                         runner=InProcessRunner()), Discovery(ss, FLEET) as d:
-            d.wait_for(["lab"])
-            link = ZenohTeacher(ss, FLEET, "lab", requester="s1")
-            assert link.card().kinds == ("label",)
-            with pytest.raises(KindUnavailable):
-                link.localize(np.zeros((1, 100), np.float32), "probs")
+    with (session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss,
+          TeacherPeer(ts, fleet=FLEET, robot_id="lab", model=model, caps=CAPS.replace(kind="label"),
+                      runner=InProcessRunner()),
+          Discovery(ss, FLEET) as d):
+        d.wait_for(["lab"])
+        link = ZenohTeacher(ss, FLEET, "lab", requester="s1")
+        assert link.card().kinds == ("label",)
+        with pytest.raises(KindUnavailable):
+            link.localize(np.zeros((1, 100), np.float32), "probs")
 
 
 class _GatedLocalizer:
@@ -287,18 +288,19 @@ def test_sandboxed_transfer_over_the_mesh(tmp_path):
     from owdl_mesh.sandbox import SandboxRunner
 
     port = free_port()
-    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss, \
-            SandboxRunner() as runner, Ledger(tmp_path / "t.db") as tl, Ledger(tmp_path / "s.db") as sl:
-        with TeacherPeer(ts, fleet=FLEET, robot_id="boxed", model=prototype_model(), caps=CAPS,
-                         runner=runner, ledger=tl), Discovery(ss, FLEET) as d:
-            d.wait_for(["boxed"])
-            link = ZenohTeacher(ss, FLEET, "boxed", requester="s1", timeout=30, ledger=sl)
-            res = link.transfer(load_questioner("entropy"),
-                                Budget(max_questions=2000, max_per_class=5, kind="probs"))
-            assert res.ok, res.error_message
-            assert "process" in res.layers and res.questions_used == 2000
-            assert tl.entries()[0].layers == res.layers
-            assert reconcile(tl, sl).ok
+    with (session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss,
+          SandboxRunner() as runner, Ledger(tmp_path / "t.db") as tl, Ledger(tmp_path / "s.db") as sl,
+          TeacherPeer(ts, fleet=FLEET, robot_id="boxed", model=prototype_model(), caps=CAPS,
+                      runner=runner, ledger=tl),
+          Discovery(ss, FLEET) as d):
+        d.wait_for(["boxed"])
+        link = ZenohTeacher(ss, FLEET, "boxed", requester="s1", timeout=30, ledger=sl)
+        res = link.transfer(load_questioner("entropy"),
+                            Budget(max_questions=2000, max_per_class=5, kind="probs"))
+        assert res.ok, res.error_message
+        assert "process" in res.layers and res.questions_used == 2000
+        assert tl.entries()[0].layers == res.layers
+        assert reconcile(tl, sl).ok
 
 
 def test_a_transfer_id_is_served_once(mesh):

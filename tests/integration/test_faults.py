@@ -144,7 +144,8 @@ CASES = [
 
 @pytest.mark.slow
 @pytest.mark.parametrize("fault,who,big,t_state,s_state,label", CASES, ids=[c[0] for c in CASES])
-def test_a_kill_at_each_step_leaves_ledgers_that_tell_the_truth(tmp_path, fault, who, big,
+# pytest hands the parametrized case's fields in as arguments, by name.
+def test_a_kill_at_each_step_leaves_ledgers_that_tell_the_truth(tmp_path, fault, who, big,  # noqa: PLR0917
                                                                 t_state, s_state, label):
     port = free_port()
     teacher = _teacher(tmp_path, port, faults=f"{fault}=kill" if who == "teacher" else "")
@@ -500,7 +501,7 @@ def _edit_record(path: Path, how: str) -> None:
         path.write_text(text.replace('"teacher":', '"teachez":', 1))
     else:  # the granted T raised, 5 → 90 (the probe: 10 → 90)
         doc = json.loads(text)
-        (doc["row"] if "row" in doc else doc)["granted"]["max_per_class"] = 90  # (older records)
+        doc.get("row", doc)["granted"]["max_per_class"] = 90  # (older records have no "row")
         path.write_text(json.dumps(doc, sort_keys=True))
 
 
@@ -611,7 +612,9 @@ def test_a_flipped_byte_in_the_ledger_index_fails_the_audit_and_the_open(tmp_pat
 
 
 @pytest.mark.slow
-def test_a_student_refused_busy_holds_its_place_in_line_against_newcomers(tmp_path):
+# One scenario told from start to end (the load, the refusal, the line, the counts): split,
+# it would read as pieces of a story the reader has to put back together.
+def test_a_student_refused_busy_holds_its_place_in_line_against_newcomers(tmp_path):  # noqa: PLR0915
     """Finding 6: under steady load a refused student's retry raced every other student's
     for the room that freed up, so some got 18 transfers and others 1 in the same minute.
     Now a busy reply gives the refused student a place in line (``position``) that is held

@@ -182,7 +182,9 @@ class Running:
 
 
 @pytest.fixture(scope="module")
-def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mesh]:
+# Builds the namespaces, links and peers and tears them down in the one try/finally, so
+# whatever step fails, everything made so far is removed.
+def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mesh]:  # noqa: PLR0915
     reason = _why_not()
     if reason:
         pytest.skip(reason)
@@ -194,7 +196,7 @@ def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Mesh]:
     m = Mesh(tag, ns, str(work / "netem.sock"), work)
     relay: subprocess.Popen[str] | None = None
     made: list[str] = []
-    logs = {k: open(work / f"{k}.log", "w") for k in ("relay", "router")}  # closed in the finally
+    logs = {k: open(work / f"{k}.log", "w") for k in ("relay", "router")}  # noqa: SIM115 - closed in the finally
     try:
         for name in ns.values():
             done = _ip("netns", "add", name, check=False)

@@ -130,7 +130,7 @@ def test_oversized_params_are_refused_and_request_bytes_are_counted_on_both_side
         with Discovery(ss, FLEET) as d:
             d.wait_for(["t1"], timeout=20)
         client = MeshClient(ss, FLEET, "raw")
-        import owdl_mesh.service.envelope as envelope
+        from owdl_mesh.service import envelope
 
         real = envelope.make_request
         envelope.make_request = lambda *a, **k: None  # a hostile client validates nothing

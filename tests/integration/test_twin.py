@@ -109,11 +109,12 @@ def test_localize_is_the_same_both_ways():
     x = random_rr(__import__("numpy").random.default_rng(0), 16)
     local = LocalTeacher("t1", model, CAPS, round_trip=True).localize(x, "ranks")
     port = free_port()
-    with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
-        with TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
-                         runner=InProcessRunner()), Discovery(ss, FLEET) as disc:
-            disc.wait_for(["t1"], timeout=20)
-            remote = ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20).localize(x, "ranks")
+    with (session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss,
+          TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
+                      runner=InProcessRunner()),
+          Discovery(ss, FLEET) as disc):
+        disc.wait_for(["t1"], timeout=20)
+        remote = ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20).localize(x, "ranks")
     assert (local == remote).all() and local.dtype == remote.dtype
 
 
@@ -172,17 +173,17 @@ def test_the_student_side_is_the_same_both_ways(tmp_path):
     @contextlib.contextmanager
     def zenoh(tled, sled, inbox, waits):
         port = free_port()
-        with session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss:
-            with TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
-                             runner=InProcessRunner(), middlewares=[_BusyFirst(2)], ledger=tled), \
-                    Discovery(ss, FLEET) as disc:
-                disc.wait_for(["t1"], timeout=20)
+        with (session(listen=[endpoint(port)]) as ts, session(connect=[endpoint(port)]) as ss,
+              TeacherPeer(ts, fleet=FLEET, robot_id="t1", model=model, caps=CAPS,
+                          runner=InProcessRunner(), middlewares=[_BusyFirst(2)], ledger=tled),
+              Discovery(ss, FLEET) as disc):
+            disc.wait_for(["t1"], timeout=20)
 
-                def link():
-                    return ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20, ledger=sled,
-                                        retry=retry, inbox=inbox, sleep=waits.append,
-                                        rng=random.Random(3))
-                yield link(), link()
+            def link():
+                return ZenohTeacher(ss, FLEET, "t1", requester="s1", timeout=20, ledger=sled,
+                                    retry=retry, inbox=inbox, sleep=waits.append,
+                                    rng=random.Random(3))
+            yield link(), link()
 
     run("memory", memory)
     run("zenoh", zenoh)

@@ -66,7 +66,8 @@ def test_later_questions_are_steered_by_the_history():
     prog = load_questioner("adaptive")
     rec = QuestionRecord(TeacherModel(loc), Budget(max_questions=1000, max_per_class=2, kind="ranks"))
     ns: dict = {}
-    exec(compile(prog.source, prog.origin, "exec"), ns)
+    # The shipped adaptive questioner, run in-process on purpose: this tests its logic, not the sandbox.
+    exec(compile(prog.source, prog.origin, "exec"), ns)  # noqa: S102
     ns["run"](TeacherHandle(rec, prog.resolve_params({"seed_frac": 0.0}), 10), np.random.default_rng(0))
     x, _ = rec.history()
     head = qkit.question_rankings(x, 10)[:, 0]

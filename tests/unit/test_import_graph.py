@@ -83,8 +83,8 @@ def import_graph(graph: str = LOAD_TIME) -> dict[str, set[str]]:
             edges[name] |= subs
             if len(subs) < len(node.names):  # a name of the package itself
                 edges[name].add(base)
-    for name in edges:
-        edges[name].discard(name)
+    for name, deps in edges.items():
+        deps.discard(name)
     return edges
 
 

@@ -304,7 +304,7 @@ def _v1_ledger(path, entries):
         DROP TABLE transfers;
         ALTER TABLE t1 RENAME TO transfers;
         UPDATE meta SET value = '1' WHERE key = 'schema_version';
-        COMMIT;""")
+        COMMIT;""")  # noqa: S608 - our own constant column list, no input
     db.close()
 
 

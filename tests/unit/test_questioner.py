@@ -47,7 +47,7 @@ def test_loading_by_name_and_file(tmp_path):
     ("    return {'history': [], 'replay': [0]}", "questioner.selection"),
 ])
 def test_runner_turns_questioner_failures_into_results(body, code):
-    src = OK.split("def run")[0] + "def run(teacher, rng):\n" + body + "\n"
+    src = OK.split("def run", 1)[0] + "def run(teacher, rng):\n" + body + "\n"
     r = InProcessRunner().run(QuestionerProgram.from_source(src), TEACHER,
                               Budget(max_questions=10, kind="label"))
     assert not r.ok and r.error_code == code, r.error_message

@@ -135,9 +135,9 @@ def test_fails_closed_without_seccomp(teacher, tmp_path):
 
 
 def test_unconfined_opt_in_is_loud(teacher, caplog):
-    with caplog.at_level(logging.WARNING, logger="owdl_mesh.sandbox"):
-        with SandboxRunner(allow_unconfined=True, _skip_layers=("seccomp",)) as r:
-            res = r.run(load_questioner("rr"), teacher, BUDGET)
+    with (caplog.at_level(logging.WARNING, logger="owdl_mesh.sandbox"),
+          SandboxRunner(allow_unconfined=True, _skip_layers=("seccomp",)) as r):
+        res = r.run(load_questioner("rr"), teacher, BUDGET)
     assert res.ok, (res.error_code, res.error_message)
     assert "seccomp" not in res.layers and "no_new_privs" in res.layers
     assert any("WITHOUT seccomp" in rec.getMessage() for rec in caplog.records)
@@ -286,7 +286,7 @@ def test_child_process_kill_is_idempotent_and_closes_fds(runner):
 
 
 def test_child_imports_stay_light():
-    """qkit (and what it pulls in) is loaded into every child: no torch, zenoh, scipy."""
+    """``qkit`` (and what it pulls in) is loaded into every child: no torch, zenoh, scipy."""
     import subprocess
     import sys
 

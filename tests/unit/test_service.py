@@ -229,7 +229,7 @@ def test_a_ledger_that_cannot_be_written_is_loud_on_both_sides(tmp_path):
 
 @pytest.mark.parametrize("field", ["wall_time_s", "think_time_s"])
 def test_a_budget_time_that_is_not_finite_is_refused_at_decode_and_leaves_the_id_unused(tmp_path, field):
-    """msgpack carries inf; the request never becomes a transfer (protocol.md §4.3), no row."""
+    """``msgpack`` carries inf; the request never becomes a transfer (protocol.md §4.3), no row."""
     rr = load_questioner("rr").source
 
     def request(budget):

@@ -229,7 +229,7 @@ def test_a_deeply_nested_value_is_a_decode_error_not_a_crash():
 
 
 def test_a_map_that_repeats_a_key_is_refused():
-    """msgpack keeps the last of two equal keys silently; two readers could disagree."""
+    """``msgpack`` keeps the last of two equal keys silently; two readers could disagree."""
     repeated = b"\x82\xa1a\x01\xa1a\x02"  # {"a": 1, "a": 2}
     with pytest.raises(DecodeError, match="repeats key 'a'"):
         wire.unpackb(repeated)
