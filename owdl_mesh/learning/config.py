@@ -82,7 +82,8 @@ class LearningConfig:
     def __post_init__(self) -> None:
         def num(name: str, lo: float, hi: float | None = None, *, lo_open: bool = False) -> None:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                    or (isinstance(v, float) and math.isnan(v)):
                 raise ConfigError(f"{name} must be a number (got {v!r})")
             if (v <= lo if lo_open else v < lo) or (hi is not None and v > hi):
                 rng = f"{'>' if lo_open else '>='} {lo}" + (f" and <= {hi}" if hi is not None else "")
