@@ -141,8 +141,10 @@ def run(args: argparse.Namespace) -> int:
 
     Raises
     ------
+    QuestionerLoadError
+        A scheme names no questioner that loads (checked before any work).
     ConfigError
-        A scheme names no questioner or the codec is unknown, both checked before any work.
+        The codec is unknown (checked before any work), or a setting is bad.
     """
     from owdl_mesh.cli.questioner import load_named
     from owdl_mesh.errors import ConfigError
