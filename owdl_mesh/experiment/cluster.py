@@ -113,7 +113,8 @@ def experiment_prepare(config: ExperimentConfig, student: int,
     return out, models
 
 
-def experiment_chain(config: ExperimentConfig, student: int, scheme: str, t: int, lie: str,
+# a Ray task: .remote() hands its arguments on positionally
+def experiment_chain(config: ExperimentConfig, student: int, scheme: str, t: int, lie: str,  # noqa: PLR0917
                      world_box: list[Any], models: dict[str, bytes]) -> list[dict[str, Any]]:
     """Ray task: one chain, run in a scratch directory holding the student's models."""
     from owdl_mesh.experiment import units
@@ -140,7 +141,7 @@ def _connect(config: ExperimentConfig, address: str | None) -> bool:
 
 
 def run_units_on_ray(config: ExperimentConfig, address: str | None, world_path: Path, workdir: str,
-                     chains: list[tuple[int, str, int, str]], prepared: dict[int, dict[str, Any]],
+                     *, chains: list[tuple[int, str, int, str]], prepared: dict[int, dict[str, Any]],
                      rows: dict[tuple[int, str, int, str], list[dict[str, Any]]],
                      tick: Callable[[], None]) -> None:
     """Run every unit of ``config`` as a Ray task; fill ``prepared`` and ``rows`` as they finish.

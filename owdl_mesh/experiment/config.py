@@ -182,6 +182,15 @@ class ExperimentConfig:
         return dataclasses.replace(base, **changes)
 
     def replace(self, **changes: Any) -> ExperimentConfig:
+        """A copy with ``changes`` applied, validated again as a new config.
+
+        Raises
+        ------
+        ConfigError
+            A changed value is out of range or of the wrong type.
+        TypeError
+            ``changes`` names a field the config does not have.
+        """
         return dataclasses.replace(self, **changes)
 
     def liar_spec(self) -> tuple[tuple[str, ...], int]:
@@ -209,8 +218,10 @@ class ExperimentConfig:
         return "ray", address.strip() or None
 
     def to_dict(self) -> dict[str, Any]:
-        # executor is left out: where the units ran changes no row (and a cluster address
-        # is no part of a result)
+        """Every setting by name, JSON/TOML-ready: the nested configs as their own dicts,
+        tuples as lists; ``from_dict`` of it gives an equal config, except ``executor``, which
+        is left out: where the units ran changes no row (and a cluster address is no part of
+        a result)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "executor"}
         d["world"] = self.world.to_dict()
         d["learning"] = self.learning.to_dict()

@@ -78,7 +78,8 @@ def run_experiment(config: ExperimentConfig, *, workdir: str | Path | None = Non
     rows: dict[tuple[int, str, int, str], list[dict[str, Any]]] = {}
     try:
         if engine == "ray":
-            cluster.run_units_on_ray(config, address, world.path, workdir, chains, prepared, rows, tick)
+            cluster.run_units_on_ray(config, address, world.path, workdir, chains=chains,
+                                     prepared=prepared, rows=rows, tick=tick)
         elif config.workers == 1:
             for s in config.students:
                 prepared[s] = units.prepare(config, s, workdir)

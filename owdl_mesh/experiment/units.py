@@ -52,6 +52,10 @@ def _model_path(workdir: str, student: int, name: str) -> Path:
 
 
 def prepare(config: ExperimentConfig, student: int, workdir: str) -> dict[str, Any]:
+    """Train ``student``'s robots (the student and its teachers) once, saving their models
+    under ``workdir``, and, when the config asks, the supervised upper bound; returns the
+    student's prepared record: its robots, test-set size and class groups, the stage-0
+    floor, each teacher's top-1 on its own classes, the upper bound and the wall time."""
     from owdl_mesh.learning.reports import evaluate
     from owdl_mesh.localizers.mlp import MLPLocalizer
 
@@ -108,7 +112,10 @@ def _audit(link: Any, student_ledger: Any) -> None:
 
 
 def chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: str,
-           lie: str = "") -> list[dict[str, Any]]:
+          lie: str = "") -> list[dict[str, Any]]:
+    """Run ``student`` through every stage with ``scheme`` at ``T = t`` (teacher stage of
+    ``lie`` lying, when given) from the models :func:`prepare` left in ``workdir``; returns one
+    result row per stage. Every teacher's ledger is audited against the student's."""
     from owdl_mesh.learning.learner import ContinualLearner
     from owdl_mesh.ledger import Ledger
     from owdl_mesh.localizers.mlp import MLPLocalizer
@@ -124,8 +131,8 @@ def chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: 
     shutil.rmtree(ledger_dir, ignore_errors=True)
     stack = contextlib.ExitStack()
     student_ledger = stack.enter_context(Ledger(ledger_dir / f"{robots[0].name}.db"))
-    teachers, met = _teacher_links(config, world, robots, student, workdir, lie, stack, ledger_dir,
-                                   student_ledger)
+    teachers, met = _teacher_links(config, world, robots, student, workdir, lie, stack=stack,
+                                   ledger_dir=ledger_dir, student_ledger=student_ledger)
     seed = int(np.random.SeedSequence([config.seed, 5, student, t]).generate_state(1)[0]) % (2**31)
     learner = ContinualLearner(
         MLPLocalizer.load(_model_path(workdir, student, "student")), scheme,
@@ -153,7 +160,8 @@ def chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: 
                "wall_s": round(rep.wall_s, 3),
                "verdict": None if rep.verdict is None else rep.verdict["verdict"],
                "trust_weight": None if rep.verdict is None else rep.verdict["weight"]}
-        assert rep.evaluation is not None  # the learner has evaluation=(xt, ct): every stage is evaluated
+        # Narrows the type (not a check): the learner has evaluation=(xt, ct), so every stage is evaluated.
+        assert rep.evaluation is not None  # noqa: S101
         row.update(_eval_row(rep.evaluation, groups))
         if lie:
             row["liar"] = lie
@@ -163,7 +171,7 @@ def chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: 
 
 
 def _teacher_links(config: ExperimentConfig, world: Any, robots: list[Any], student: int,
-                   workdir: str, lie: str, stack: contextlib.ExitStack[Any], ledger_dir: Path,
+                   workdir: str, lie: str, *, stack: contextlib.ExitStack[Any], ledger_dir: Path,
                    student_ledger: Any) -> tuple[list[Any], list[int]]:
     """The in-memory teachers the student meets, each with its own ledger (entered on
     ``stack``), and the stage numbers they keep: the liar's stage made a liar (or a lazy
