@@ -211,9 +211,8 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     finally:
         close_session(session)
         ledger.close()
-    summary = result.summary()
-    summary["transfer_id"] = result.transfer_id
-    summary["ledger_error"] = result.ledger_error
+    summary = result.summary()  # transfer_id included; ledger_error only when set:
+    summary["ledger_error"] = result.ledger_error  # scripts read it always
     if result.ok and args.out and result.samples is not None:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # e.g. runs/two_terminals/
         Path(args.out).write_bytes(result.samples.encode(args.codec))

@@ -296,9 +296,8 @@ def _attempt(send: Callable[[dict[str, Any]], Any], program: QuestionerProgram, 
         result = TransferReply.from_doc(doc, teacher=teacher).to_result(
             program, requested, transfer_id=transfer_id, teacher=teacher, n_inputs=n_inputs())
     except OwdlError as exc:
-        result = TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
-                                budget=requested, granted=False, error_code=exc.code,
-                                error_message=str(exc), wall_s=time.monotonic() - t0)
+        result = TransferResult.failed(program.name, program.sha256, requested, exc,
+                                       wall_s=time.monotonic() - t0)
         hint = exc.detail.get("retry_after_s")
         if isinstance(hint, (int, float)) and not isinstance(hint, bool) and 0 <= hint < 3600:
             result.retry_after_s = float(hint)

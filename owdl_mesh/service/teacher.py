@@ -242,9 +242,8 @@ class TeacherService:
             program = QuestionerProgram.from_source(body.questioner_source,
                                                     origin=f"remote:{ctx.requester}")
         except OwdlError as exc:
-            return TransferResult(ok=False, questioner="?", questioner_sha256=_sha(body.questioner_source),
-                                  budget=body.budget, granted=False, error_code=exc.code,
-                                  error_message=str(exc), layers=("refused",))
+            return TransferResult.failed("?", _sha(body.questioner_source), body.budget, exc,
+                                         layers=("refused",))
         if ctx.gone is not None and ctx.gone.is_set():
             raise Cancelled(f"requester {ctx.requester!r} left before transfer "
                             f"{body.transfer_id} started")

@@ -250,6 +250,4 @@ def choose_questioner(card: Card, candidates: Sequence[QuestionerProgram]) -> tu
 
 def refusal(program: QuestionerProgram, budget: Budget, exc: OwdlError) -> TransferResult:
     """A refused transfer as a result (nothing ran)."""
-    return TransferResult(ok=False, questioner=program.name, questioner_sha256=program.sha256,
-                          budget=budget, granted=False, error_code=exc.code, error_message=str(exc),
-                          layers=("refused",))
+    return TransferResult.failed(program.name, program.sha256, budget, exc, layers=("refused",))
