@@ -28,8 +28,10 @@ OPS: tuple[str, ...] = ("localize", "transfer", "card", "receipt")
 #: its card (``features``): ``receipt`` — it ledgers a reply as ``served`` and expects a
 #: delivery receipt; ``deadline`` — it honours a transfer's ``deadline_s``; ``token`` — a
 #: transfer names its student token (``student_token``), and only that token's end cancels it;
-#: ``wire2`` — it answers a request of envelope version 2 with a wire v2 reply stream.
-FEATURES: tuple[str, ...] = ("receipt", "deadline", "token", "wire2")
+#: ``wire2`` — it answers a request of envelope version 2 with a wire v2 reply stream;
+#: ``params-bin`` — a transfer's ``params`` may hold bytes (msgpack bin), e.g. the
+#: ``lookalike`` questioner's binary view prior.
+FEATURES: tuple[str, ...] = ("receipt", "deadline", "token", "wire2", "params-bin")
 #: How many top-ranked places a reciprocal-rank question keeps (the k of the k-hot RRF), and
 #: the k a teacher advertises on its card unless it is configured otherwise.
 RRF_K = 10

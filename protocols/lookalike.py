@@ -5,7 +5,8 @@ nothing like that: its own place sits at or near rank 1 (58 % at rank 1, 17 % at
 on the synthetic campus) among the places that look like it. This questioner asks
 rankings of that shape and keeps the ones the teacher answers most surely:
 
-1. **Prior.** ``prior`` (text, see ``qkit.decode_view_prior``) carries two statistics the
+1. **Prior.** ``prior`` (text, or bytes for a teacher that takes them: see
+   ``qkit.decode_view_prior``) carries two statistics the
    student measured on its *own* real views: where a view's place sits in its ranking,
    and which places co-rank (``owdl_mesh.learning.prior.ViewPrior``). It is the only
    information about real data that travels, and it is about the student's places, not
@@ -96,7 +97,7 @@ def run(teacher: qkit.Teacher, rng: np.random.Generator) -> dict[str, list[int]]
         rankings = qkit.question_rankings(qkit.random_rr(rng, total, n_in, k), k)
         anchors = np.full(total, -1)
     else:
-        rank_prior, affinity = qkit.decode_view_prior(str(p["prior"]), n_cls, k)
+        rank_prior, affinity = qkit.decode_view_prior(p["prior"], n_cls, k)
 
         def draw(a: np.ndarray) -> np.ndarray:
             return qkit.lookalike_rankings(rng, a, rank_prior, affinity, k, float(p["mix"]),

@@ -48,6 +48,12 @@ class LearningConfig:
     self_replay_per_class:
         T′ of the cost-free self-replay: samples per class the previous student knew and
         the teacher does not cover (paper: 100).
+    self_replay_budget:
+        Cap on the self-replay rows of one stage, all classes together (0 = none): with more
+        classes to remember than ``budget / self_replay_per_class``, each gets
+        ``budget // classes`` (at least 1). It bounds what a stage costs however many places
+        the student knows (docs/results.md, "A long life"); 2,000 leaves the default
+        three-stage run untouched (at most 20 classes to remember there).
     self_replay_question_factor:
         Questions asked of the previous student per sample wanted (the RR questioner keeps
         the first ``self_replay_per_class`` answers per predicted class out of
@@ -73,6 +79,7 @@ class LearningConfig:
     weight_decay: float = 0.0
     hidden: int = 4096
     self_replay_per_class: int = 100
+    self_replay_budget: int = 0
     self_replay_question_factor: int = 10
     self_replay_questioner: str = "lookalike"
     balance: bool = True
@@ -100,7 +107,7 @@ class LearningConfig:
         num("lr", 0.0, lo_open=True)
         num("weight_decay", 0.0)
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
-                         ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
+                         ("self_replay_budget", 0), ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
             integer(name, lo)
         if not isinstance(self.balance, bool):
             raise ConfigError(f"balance must be true or false (got {self.balance!r})")

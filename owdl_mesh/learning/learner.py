@@ -53,6 +53,7 @@ from owdl_mesh.learning.trust import TrustConfig, Verdict, judge
 from owdl_mesh.ledger import Ledger
 from owdl_mesh.localizers.mlp import MLPLocalizer
 from owdl_mesh.localizers.model_file import ModelMeta
+from owdl_mesh.spec import FEATURES
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.link import Card, TeacherLink, refusal
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
@@ -153,15 +154,20 @@ class ContinualLearner:
         self.on_event = on_event
         self.self_replay_program = load_questioner(self.config.self_replay_questioner)
         self.reports: list[StageReport] = []
-        #: The view prior as the ``prior`` parameter's text (what travels with a request).
+        #: The view prior as the ``prior`` parameter: text for every teacher, bytes (half
+        #: the size, the same numbers) for teachers that take binary parameters.
         self.prior_text = None if self.prior is None else self.prior.encode()
+        self.prior_bytes = None if self.prior is None else self.prior.encode_binary()
 
-    def params_for(self, program: QuestionerProgram, given: dict[str, Any] | None = None) -> dict[str, Any]:
+    def params_for(self, program: QuestionerProgram, given: dict[str, Any] | None = None, *,
+                   features: Sequence[str] = FEATURES) -> dict[str, Any]:
         """The parameters sent with ``program``: ``given``, plus the encoded view prior when
-        the program declares a ``prior`` parameter that ``given`` leaves unset."""
+        the program declares a ``prior`` parameter that ``given`` leaves unset — as bytes
+        when ``features`` (the teacher's card; default: this revision's, for the student's
+        own in-process runs) lists ``params-bin``, else as text."""
         out = dict(given or {})
         if self.prior_text is not None and "prior" in program.params and "prior" not in out:
-            out["prior"] = self.prior_text
+            out["prior"] = self.prior_bytes if "params-bin" in features else self.prior_text
         return out
 
     def _emit(self, name: str, stage: int, **data: Any) -> None:
@@ -329,7 +335,7 @@ class ContinualLearner:
         except OwdlError as exc:
             return refusal(program, self.budget, exc)
         try:
-            params = self.params_for(program, self.params)
+            params = self.params_for(program, self.params, features=teacher.card().features)
             result = teacher.transfer(program, budget, seed=seed, params=params or None,
                                       codec=plan.codec)
             result.params_bytes = len(msgpack.packb(params)) if params else 0
@@ -342,13 +348,21 @@ class ContinualLearner:
 
         Runs the self-replay questioner (``config.self_replay_questioner``) in-process on
         ``previous`` (:func:`~owdl_mesh.learning.previous.self_replay_samples`): up to
-        ``self_replay_per_class`` ``probs`` answers per class out of ``factor × per_class ×
-        |classes|`` questions.
+        :meth:`self_replay_per_class` ``probs`` answers per class out of ``factor ×
+        per_class × |classes|`` questions.
         """
         return self_replay_samples(previous, self.self_replay_program, classes,
-                                   per_class=self.config.self_replay_per_class,
+                                   per_class=self.self_replay_per_class(len(classes)),
                                    question_factor=self.config.self_replay_question_factor,
                                    seed=seed, params=self.params_for(self.self_replay_program))
+
+    def self_replay_per_class(self, n_classes: int) -> int:
+        """Self-replay rows per class when ``n_classes`` are remembered: the config's
+        ``self_replay_per_class``, cut so that all of them fit ``self_replay_budget``."""
+        per_class, budget = self.config.self_replay_per_class, self.config.self_replay_budget
+        if budget and n_classes and per_class * n_classes > budget:
+            return max(1, budget // n_classes)
+        return per_class
 
     def balance(self, data: PseudoDataset, *, seed: int) -> PseudoDataset:
         """Class-balanced oversampling (:func:`owdl_mesh.learning.kd.balance`)."""

@@ -14,8 +14,9 @@ measure both without any foreign data:
   really co-rank with it in unseen views (15 % by chance).
 
 :meth:`ViewPrior.encode` packs it for the ``lookalike`` questioner's ``prior`` parameter
-(its ``m`` strongest neighbours per place, quantised to a byte): a few KB that travel with
-the transfer request and are counted in its bytes. Only these statistics of the student's
+(its ``m`` strongest neighbours per place, quantised to a byte): 6.5 KB of text, or 3.2 KB
+as bytes (:meth:`ViewPrior.encode_binary`) for teachers that take binary parameters, that
+travel with the transfer request and are counted in its bytes. Only these statistics of the student's
 own views cross the wire, never a view.
 """
 
@@ -79,9 +80,32 @@ class ViewPrior:
         """The text of the ``lookalike`` questioner's ``prior`` parameter (``qkit.decode_view_prior``).
 
         Per place its ``m`` strongest neighbours (id, weight quantised to 1..255 relative to
-        the row's maximum; absent neighbours weigh 0), ``m`` cut to ``C − 1``. Size
-        ``≈ 4·m·C`` hex characters.
+        the row's maximum; absent neighbours weigh 0), ``m`` cut to ``C − 1``; the rank
+        prior to 4 decimals. Size ``≈ 4·m·C`` hex characters (6.5 KB for C = 100, m = 16).
+        Every teacher reads it; :meth:`encode_binary` is the same numbers in half the bytes.
         """
+        rank, m, table = self._quantised(m)
+        return f"v1;{','.join(f'{v:.4f}' for v in rank)};{m};{table.hex()}"
+
+    def encode_binary(self, m: int = 16) -> bytes:
+        """The same prior as :meth:`encode`, as bytes (``qkit.decode_view_prior`` gives equal
+        arrays for both): ``b"VP2"``, k and m (a byte each), the rank prior as uint16 in
+        units of 1e-4, then the neighbour table. ``5 + 2·k + 2·m·C`` bytes (3.2 KB for
+        C = 100, m = 16, k = 10). Only for teachers whose card lists ``params-bin``: older
+        ones take scalar text, int, float and bool parameters only.
+        """
+        from owdl_mesh.qkit.lookalike import BINARY_PRIOR_MAGIC
+
+        rank, m, table = self._quantised(m)
+        if len(rank) > 255:
+            raise LearningError(f"a binary view prior holds at most 255 rank weights (got {len(rank)})")
+        # the text's 4 decimals, read back exactly: both forms decode to the same floats
+        units = np.asarray([round(float(f"{v:.4f}") * 10_000) for v in rank], "<u2")
+        return BINARY_PRIOR_MAGIC + bytes((len(rank), m)) + units.tobytes() + table
+
+    def _quantised(self, m: int) -> tuple[np.ndarray, int, bytes]:
+        """The rank prior, the neighbour count and the ``(C, 2, m)`` uint8 table of both
+        encodings."""
         n_cls = self.affinity.shape[0]
         if m < 1 or n_cls < 2 or n_cls > 256:
             raise LearningError(f"a view prior needs m >= 1 and 2 <= C <= 256 (got m={m}, C={n_cls})")
@@ -91,9 +115,7 @@ class ViewPrior:
         top = wts.max(axis=1, keepdims=True)
         q = np.where(wts > 0, np.clip(np.rint(255 * wts / np.where(top > 0, top, 1.0)), 1, 255), 0)
         table = np.stack([ids, q], axis=1).astype(np.uint8)  # (C, 2, m)
-        rank = ",".join(f"{v:.4f}" for v in self.rank_prior)
-        return f"v1;{rank};{m};{table.tobytes().hex()}"
-
+        return np.asarray(self.rank_prior, np.float64), m, table.tobytes()
 
 def checked_views(views: tuple[np.ndarray, np.ndarray], n_inputs: int) -> tuple[np.ndarray, np.ndarray]:
     """A student's own labelled views ``(x, cls)`` as float32 ``(n, n_inputs)`` and int64

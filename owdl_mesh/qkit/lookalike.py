@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DEFAULT_RANK_PRIOR", "decode_view_prior", "lookalike_rankings"]
+__all__ = ["DEFAULT_RANK_PRIOR", "BINARY_PRIOR_MAGIC", "decode_view_prior", "lookalike_rankings"]
 
 
 #: Where a real view's own place sits in its k-hot ranking (rank 1, 2, …, k), measured on
@@ -16,16 +16,29 @@ __all__ = ["DEFAULT_RANK_PRIOR", "decode_view_prior", "lookalike_rankings"]
 DEFAULT_RANK_PRIOR = (0.58, 0.17, 0.08, 0.05, 0.03, 0.02, 0.02, 0.01, 0.01, 0.01)
 
 
-def decode_view_prior(text: str, n_classes: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Decode a view prior (``owdl_mesh.learning.prior.ViewPrior.encode``) into arrays.
+#: First bytes of a binary view prior (``ViewPrior.encode_binary``): the format's version.
+BINARY_PRIOR_MAGIC = b"VP2"
 
-    The text is ``"v1;<k rank weights, comma-separated>;<m>;<hex>"`` where the hex holds,
-    per class, ``m`` neighbour ids then ``m`` weights (uint8 each, weight 0 = none). An
-    empty text gives :data:`DEFAULT_RANK_PRIOR` (cut or padded to k) and a uniform affinity.
+
+def decode_view_prior(prior: str | bytes, n_classes: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decode a view prior (``owdl_mesh.learning.prior.ViewPrior``) into arrays.
+
+    Two forms carry the same numbers (they decode to equal arrays):
+
+    - text (``ViewPrior.encode``, what every teacher reads): ``"v1;<k rank weights,
+      comma-separated, 4 decimals>;<m>;<hex>"``, where the hex holds, per class, ``m``
+      neighbour ids then ``m`` weights (uint8 each, weight 0 = none);
+    - bytes (``ViewPrior.encode_binary``, half the size, sent to teachers whose card lists
+      ``params-bin``): :data:`BINARY_PRIOR_MAGIC`, ``k`` and ``m`` (a byte each), the ``k``
+      rank weights as little-endian uint16 in units of 1e-4, then the same ``C × 2 × m``
+      table as raw bytes.
+
+    An empty text (or empty bytes) gives :data:`DEFAULT_RANK_PRIOR` (cut or padded to k) and
+    a uniform affinity.
 
     Parameters
     ----------
-    text : str
+    prior : str or bytes
         The prior, as the student passed it (e.g. ``teacher.params["prior"]``).
     n_classes : int
         C (``teacher.n_classes``).
@@ -44,24 +57,20 @@ def decode_view_prior(text: str, n_classes: int, k: int) -> tuple[np.ndarray, np
     Raises
     ------
     ValueError
-        For a malformed text.
+        For a malformed prior (the message says which part).
     """
     rank = np.zeros(k)
     aff = np.ones((n_classes, n_classes))
-    if not text:
+    if not prior:
         d = np.asarray(DEFAULT_RANK_PRIOR[:k], np.float64)
         rank[:d.size] = d
         rank[d.size:] = d[-1] if d.size else 1.0
     else:
-        parts = text.split(";")
-        if len(parts) != 4 or parts[0] != "v1":
-            raise ValueError("view prior must read 'v1;<rank weights>;<m>;<hex>'")
-        w = np.asarray([float(v) for v in parts[1].split(",")], np.float64)
+        w, m, raw = _binary_prior(prior) if isinstance(prior, (bytes, bytearray, memoryview)) \
+            else _text_prior(str(prior))
         if not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
             raise ValueError("view prior rank weights must be finite, >= 0, not all 0")
         rank[:min(k, w.size)] = w[:k]
-        m = int(parts[2])
-        raw = np.frombuffer(bytes.fromhex(parts[3]), np.uint8)
         if m < 1 or raw.size != n_classes * 2 * m:
             raise ValueError(f"view prior holds {raw.size} bytes, expected {n_classes * 2 * m} "
                              f"for {n_classes} classes and m={m}")
@@ -76,6 +85,33 @@ def decode_view_prior(text: str, n_classes: int, k: int) -> tuple[np.ndarray, np
     if rank.sum() <= 0:
         rank[0] = 1.0
     return rank / rank.sum(), aff
+
+
+def _text_prior(text: str) -> tuple[np.ndarray, int, np.ndarray]:
+    """Rank weights, m and the raw table of a text prior (see :func:`decode_view_prior`)."""
+    parts = text.split(";")
+    if len(parts) != 4 or parts[0] != "v1":
+        raise ValueError("view prior must read 'v1;<rank weights>;<m>;<hex>'")
+    try:
+        w = np.asarray([float(v) for v in parts[1].split(",")], np.float64)
+        return w, int(parts[2]), np.frombuffer(bytes.fromhex(parts[3]), np.uint8)
+    except ValueError:
+        raise ValueError("view prior must read 'v1;<rank weights>;<m>;<hex>' "
+                         "(numbers, an integer and hex digits)") from None
+
+
+def _binary_prior(data: bytes | bytearray | memoryview) -> tuple[np.ndarray, int, np.ndarray]:
+    """Rank weights, m and the raw table of a binary prior (see :func:`decode_view_prior`)."""
+    b = bytes(data)
+    head = len(BINARY_PRIOR_MAGIC)
+    if len(b) < head + 2 or not b.startswith(BINARY_PRIOR_MAGIC):
+        raise ValueError(f"a binary view prior starts with {BINARY_PRIOR_MAGIC!r}, k and m")
+    k, m = b[head], b[head + 1]
+    start = head + 2 + 2 * k
+    if k < 1 or len(b) < start:
+        raise ValueError(f"binary view prior too short for its {k} rank weights")
+    w = np.frombuffer(b[head + 2:start], "<u2").astype(np.float64) / 10_000.0
+    return w, int(m), np.frombuffer(b[start:], np.uint8)
 
 
 # Public qkit API: shipped questioners (protocols/lookalike.py among them) pass mix and

@@ -116,7 +116,7 @@ class TransferBody(BaseModel):
     questioner_source: str
     budget: Budget
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
-    params: Annotated[dict[str, int | float | str | bool], Field(max_length=64)] = {}
+    params: Annotated[dict[str, int | float | str | bool | bytes], Field(max_length=64)] = {}
     codec: Annotated[str, Field(max_length=32)] = "plain"
     #: How long the student waits for the reply, seconds from sending (feature ``deadline``):
     #: a request still queued past it is dropped, and the run gets at most what is left.

@@ -59,7 +59,8 @@ __all__ = [
 ALLOWED_IMPORTS: frozenset[str] = frozenset({"numpy", "math", "owdl_mesh.qkit"})
 ENTRY_POINT_GROUP = "owdl_mesh.questioners"
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_\-]{0,63}$")
-_PARAM_TYPES = (int, float, str, bool)
+#: What a parameter may be: msgpack scalars, bytes (bin) included (card feature ``params-bin``).
+_PARAM_TYPES = (int, float, str, bool, bytes)
 
 
 @dataclass(frozen=True)

@@ -186,7 +186,8 @@ def test_view_prior_travels_only_to_questioners_that_declare_it():
     spy = _Spy(teachers[0])
     ContinualLearner(student, "lookalike", Budget(max_questions=600, max_per_class=2, max_total=500),
                      CFG, own_views=(x0, c0)).run([spy])
-    assert spy.sent[0]["prior"].startswith("v1;")
+    # a teacher of this revision takes binary parameters (params-bin): the half-size form
+    assert spy.sent[0]["prior"].startswith(b"VP2")
     spy2 = _Spy(teachers[0])
     ContinualLearner(student, "entropy", Budget(max_questions=600, max_per_class=2, max_total=500),
                      CFG, own_views=(x0, c0)).run([spy2])

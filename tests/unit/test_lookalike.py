@@ -60,6 +60,71 @@ def test_malformed_prior_text_is_a_clear_error(bad):
         qkit.decode_view_prior(bad, 100, 10)
 
 
+def test_binary_prior_carries_the_same_numbers_in_half_the_bytes():
+    x, c = _views(1)
+    p = ViewPrior.from_views(x, c, k=10)
+    text, data = p.encode(), p.encode_binary()
+    assert isinstance(data, bytes) and data.startswith(b"VP2")
+    assert len(data) == 3 + 2 + 2 * 10 + 2 * 16 * 100 and len(data) < len(text) / 2
+    r_text, a_text = qkit.decode_view_prior(text, 100, 10)
+    r_bin, a_bin = qkit.decode_view_prior(data, 100, 10)
+    # equal, not close: the questions a teacher draws do not depend on the form
+    assert np.array_equal(r_text, r_bin) and np.array_equal(a_text, a_bin)
+    assert np.array_equal(qkit.decode_view_prior(b"", 100, 10)[1], qkit.decode_view_prior("", 100, 10)[1])
+
+
+@pytest.mark.parametrize(("bad", "match"), [
+    (b"VP1\x0a\x10" + b"\x00" * 3220, "starts with"),
+    (b"VP2\x0a", "starts with"),
+    (b"VP2\x0a\x10\x00\x00", "too short"),
+    (b"VP2\x01\x10\x10\x27" + b"\x00" * 10, "holds 10 bytes, expected 3200"),
+    (b"VP2\x01\x01\x10\x27" + b"\xff\x01" * 100, "outside the class space"),
+    (b"VP2\x01\x01\x00\x00" + b"\x00\x01" * 100, "not all 0"),
+])
+def test_malformed_binary_prior_is_a_clear_error(bad, match):
+    with pytest.raises(ValueError, match=match):
+        qkit.decode_view_prior(bad, 100, 10)
+
+
+def test_the_learner_sends_bytes_only_to_teachers_that_take_them():
+    from owdl_mesh.learning.learner import ContinualLearner
+    from owdl_mesh.localizers.mlp import MLPLocalizer
+    from owdl_mesh.transfer.budget import Budget
+
+    x, c = _views(1)
+    learner = ContinualLearner(MLPLocalizer(100, 100, 16, seed=0), "lookalike",
+                               Budget(max_questions=100, max_per_class=1, max_total=100),
+                               own_views=(x, c))
+    program = load_questioner("lookalike")
+    assert learner.params_for(program, features=("receipt", "params-bin"))["prior"] == \
+        learner.prior.encode_binary()
+    assert learner.params_for(program, features=("receipt",))["prior"] == learner.prior.encode()
+    assert learner.params_for(program, {"prior": "mine"})["prior"] == "mine"
+
+
+def test_a_binary_prior_travels_in_a_transfer_request():
+    from owdl_mesh.service.envelope import decode_request, encode_request
+
+    x, c = _views(1)
+    data = ViewPrior.from_views(x, c, 10).encode_binary()
+    payload = encode_request("transfer", request_id="r1", requester="robot-s", body={
+        "transfer_id": "t1", "questioner_source": load_questioner("lookalike").source,
+        "budget": {"max_questions": 10, "max_per_class": 1, "max_total": 10},
+        "params": {"prior": data}})
+    assert decode_request(payload).body.params["prior"] == data
+
+
+def test_a_transfer_with_a_binary_prior_buys_what_the_text_buys():
+    loc = aligned_teacher(3, "probs")
+    x, c = _views(0, classes=tuple(int(v) for v in loc.classes[:4]))
+    p = ViewPrior.from_views(x, c, 10)
+    by_text = transfer("lookalike", loc, "probs", T=2, Tq=2000, params={"prior": p.encode()})
+    by_bytes = transfer("lookalike", loc, "probs", T=2, Tq=2000, params={"prior": p.encode_binary()})
+    assert by_text.ok and by_bytes.ok
+    assert np.array_equal(by_text.samples.x, by_bytes.samples.x)
+    assert np.array_equal(by_text.samples.y, by_bytes.samples.y)
+
+
 def test_prior_needs_rrf_views():
     with pytest.raises(LearningError, match="needs"):
         ViewPrior.from_views(np.zeros((3, 100)), np.zeros(4, int))

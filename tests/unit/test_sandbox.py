@@ -69,14 +69,15 @@ def test_protocol_same_result_as_in_process(name, kind, runner, teacher):
     assert a.reply_bytes == b.reply_bytes
 
 
-@pytest.mark.parametrize("kind", ["probs", "ranks"])
-def test_lookalike_with_a_view_prior_same_result_as_in_process(kind, runner, teacher):
-    # the prior is a few KB of text in the parameters: decoded the same way in the child
+@pytest.mark.parametrize(("kind", "form"), [("probs", "text"), ("ranks", "text"), ("probs", "bytes")])
+def test_lookalike_with_a_view_prior_same_result_as_in_process(kind, form, runner, teacher):
+    # the prior is a few KB of text (or bytes) in the parameters: decoded the same way in the child
     from owdl_mesh.learning.prior import ViewPrior
 
     rng = np.random.default_rng(3)
     x = random_rr(rng, 400, 100, 10)
-    prior = ViewPrior.from_views(x, np.argmax(x, axis=1), 10).encode()
+    vp = ViewPrior.from_views(x, np.argmax(x, axis=1), 10)
+    prior = vp.encode() if form == "text" else vp.encode_binary()
     program = load_questioner("lookalike")
     budget = BUDGET.replace(kind=kind)
     a = runner.run(program, teacher, budget, seed=2, params={"prior": prior})
