@@ -6,7 +6,9 @@ questions_used wall_s``. ``acc_s<g>`` is the stage-g accuracy on the test views 
 classes first brought at stage g (0 = the student's own), the forgetting analysis;
 ``reply_bytes`` is ``SampleSet.count_bytes`` of the reply with the run's codec;
 ``params_bytes`` the questioner parameters sent with the request (the ``lookalike`` view
-prior), msgpack-encoded as on the wire. Standard
+prior), msgpack-encoded as on the wire; ``transfer_s judge_s self_replay_s distil_s`` where
+the stage's ``wall_s`` went (:attr:`StageReport.timings`; a stage that learned nothing has
+the first two). Standard
 deviations are population std (ddof = 0) over students.
 
 This module holds the data and its files (JSON, CSV); the methods that summarise, report
@@ -24,12 +26,16 @@ from typing import Any
 
 from owdl_mesh.experiment import aggregation, plots, report
 
-__all__ = ["ExperimentResults"]
+__all__ = ["ExperimentResults", "TIMING_FIELDS"]
+
+#: The row and prepared-unit fields that are measured times, seconds: everything else in a
+#: row depends only on the config and its seeds (not on the executor, the load or the box).
+TIMING_FIELDS = ("wall_s", "transfer_s", "judge_s", "self_replay_s", "distil_s")
 
 _CSV_FIELDS_HEAD = ["student", "scheme", "T", "stage", "teacher", "ok", "error_code", "top1"]
 _CSV_FIELDS_TAIL = ["liar", "acc_honest", "verdict", "trust_weight", "bought", "self_replay", "train_size",
                     "reply_bytes", "params_bytes",
-                    "questions_used", "wall_s"]
+                    "questions_used", *TIMING_FIELDS]
 
 
 @dataclass

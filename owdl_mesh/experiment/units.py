@@ -158,6 +158,7 @@ def chain(config: ExperimentConfig, student: int, scheme: str, t: int, workdir: 
                "reply_bytes": rep.reply_bytes, "params_bytes": rep.params_bytes,
                "questions_used": rep.questions_used,
                "wall_s": round(rep.wall_s, 3),
+               **{f"{k}_s": round(v, 3) for k, v in rep.timings.items()},
                "verdict": None if rep.verdict is None else rep.verdict["verdict"],
                "trust_weight": None if rep.verdict is None else rep.verdict["weight"]}
         # Narrows the type (not a check): the learner has evaluation=(xt, ct), so every stage is evaluated.

@@ -198,12 +198,17 @@ class ContinualLearner:
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0)
         self._emit("plan", stage, teacher=teacher.robot_id, questioner=plan.program.name,
                    kind=plan.kind, codec=plan.codec)
+        timings: dict[str, float] = {}
+        t = time.monotonic()
         result = self.transfer_from(teacher, seed=s_transfer, plan=plan)
+        timings["transfer"] = time.monotonic() - t
         self._emit("transfer", stage, **result.summary())
         if not result.ok or result.samples is None:
             return self._failed(stage, teacher, result, result.error_code, result.error_message, t0,
-                                plan=plan)
+                                plan=plan, timings=timings)
+        t = time.monotonic()
         verdict = self.judge(teacher, result)
+        timings["judge"] = time.monotonic() - t
         self._emit("judge", stage, teacher=teacher.robot_id, **verdict.to_dict())
         ledger_verdict(self.ledger, result, verdict)
         if self.checkpoint_dir is not None:  # kept for re-judging (owdl_mesh.learning.kept)
@@ -212,37 +217,40 @@ class ContinualLearner:
             self.student.meta = self.record_stage(self.student.meta, stage, teacher, plan, result, verdict)
             return self._failed(stage, teacher, result, TeacherRefused.code,
                                 f"teacher {teacher.robot_id} refused by the trust checks: "
-                                f"{verdict.reason}", t0, plan=plan, verdict=verdict)
+                                f"{verdict.reason}", t0, plan=plan, verdict=verdict, timings=timings)
         try:
             new, data, remembered, losses, ev, path = self._learn(
-                teacher, stage, result, (s_self, s_balance, s_distil), plan, verdict)
+                teacher, stage, result, (s_self, s_balance, s_distil), plan, verdict, timings)
         except LearningError as exc:  # nothing to distil / diverged: keep the student
             return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan=plan,
-                                verdict=verdict)
+                                verdict=verdict, timings=timings)
         self.student = new
         report = StageReport.learned(stage, teacher.robot_id, result, plan, verdict,
                                      self_replay=len(remembered), data=data, evaluation=ev,
-                                     checkpoint=path, losses=losses, wall_s=time.monotonic() - t0)
+                                     checkpoint=path, losses=losses, wall_s=time.monotonic() - t0,
+                                     timings=timings)
         self.reports.append(report)
         self._emit("stage_end", stage, ok=True, verdict=verdict.verdict)
         return report
 
     def _failed(self, stage: int, teacher: TeacherLink, result: TransferResult, code: str | None,
                 message: str | None, t0: float, *, plan: Plan | None = None,
-                verdict: Verdict | None = None) -> StageReport:
+                verdict: Verdict | None = None, timings: dict[str, float] | None = None) -> StageReport:
         """Report a stage that changed nothing: the previous student stays and is evaluated."""
         self._emit("transfer_failed", stage, code=code, message=message)
         report = StageReport.unchanged(stage, teacher.robot_id, result, code, message,
                                        classes=tuple(self.student.meta.classes),
                                        evaluation=self.evaluate(self.student),
-                                       wall_s=time.monotonic() - t0, plan=plan, verdict=verdict)
+                                       wall_s=time.monotonic() - t0, plan=plan, verdict=verdict,
+                                       timings=timings)
         self.reports.append(report)
         self._emit("stage_end", stage, ok=False,
                    verdict=None if verdict is None else verdict.verdict)
         return report
 
     def _learn(self, teacher: TeacherLink, stage: int, result: TransferResult,
-               seeds: tuple[int, int, int], plan: Plan, verdict: Verdict) -> tuple[Any, ...]:
+               seeds: tuple[int, int, int], plan: Plan, verdict: Verdict,
+               timings: dict[str, float]) -> tuple[Any, ...]:
         s_self, s_balance, s_distil = seeds
         # Narrows the type (not a check): only a transfer that delivered samples reaches here.
         assert result.samples is not None  # noqa: S101
@@ -254,7 +262,9 @@ class ContinualLearner:
         if card_classes is not None:
             covered |= set(card_classes)
         keep = [c for c in self.student.meta.classes if c not in covered]
+        t = time.monotonic()
         remembered = self.self_replay(self.student, keep, seed=s_self)
+        timings["self_replay"] = time.monotonic() - t
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
         parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER, verdict.weight),
                  PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
@@ -262,7 +272,9 @@ class ContinualLearner:
         if self.config.balance:
             data = self.balance(data, seed=s_balance)
         self._emit("balance", stage, size=len(data), per_class=data.per_class_counts())
+        t = time.monotonic()
         new, losses = self.distil(data, seed=s_distil)
+        timings["distil"] = time.monotonic() - t
         new.meta = self.record_stage(new.meta, stage, teacher, plan, result, verdict)
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)

@@ -85,12 +85,17 @@ class StageReport:
     #: The trust checks' verdict on the bought samples (:meth:`Verdict.to_dict`; ``None``:
     #: nothing was bought, so nothing was judged).
     verdict: dict[str, Any] | None = None
+    #: Where the stage's wall time went, seconds: ``transfer`` (buying from the teacher),
+    #: ``judge`` (the trust checks), ``self_replay`` (asking the previous student),
+    #: ``distil`` (training the new student); a stage that learned nothing has the first two.
+    timings: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def unchanged(cls, stage: int, teacher: str, result: TransferResult, code: str | None,
                   message: str | None, *, classes: tuple[int, ...], evaluation: Evaluation | None,
                   wall_s: float, plan: Plan | None = None,
-                  verdict: Verdict | None = None) -> StageReport:
+                  verdict: Verdict | None = None,
+                  timings: dict[str, float] | None = None) -> StageReport:
         """A stage that changed nothing (``ok`` false): the failed or refused ``result``, the
         kept student's ``classes`` and ``evaluation``."""
         return cls(stage, teacher, False, result.summary(), error_code=code, error_message=message,
@@ -99,12 +104,14 @@ class StageReport:
                    questioner=None if plan is None else plan.program.name,
                    codec=None if plan is None else plan.codec,
                    ledger_error=result.ledger_error,
-                   verdict=None if verdict is None else verdict.to_dict())
+                   verdict=None if verdict is None else verdict.to_dict(),
+                   timings=dict(timings or {}))
 
     @classmethod
     def learned(cls, stage: int, teacher: str, result: TransferResult, plan: Plan, verdict: Verdict,
                 *, self_replay: int, data: PseudoDataset, evaluation: Evaluation | None,
-                checkpoint: Path | None, losses: list[float], wall_s: float) -> StageReport:
+                checkpoint: Path | None, losses: list[float], wall_s: float,
+                timings: dict[str, float] | None = None) -> StageReport:
         """A stage that made a new student from ``result``'s samples and ``data``."""
         # Narrows the type (not a check): a stage learns only from a delivered transfer.
         assert result.samples is not None  # noqa: S101
@@ -114,7 +121,8 @@ class StageReport:
                    losses=losses, wall_s=wall_s,
                    params_bytes=int(result.params_bytes),
                    questioner=plan.program.name, codec=plan.codec,
-                   ledger_error=result.ledger_error, verdict=verdict.to_dict())
+                   ledger_error=result.ledger_error, verdict=verdict.to_dict(),
+                   timings=dict(timings or {}))
 
     @property
     def reply_bytes(self) -> int:

@@ -40,9 +40,11 @@ def _cfg(**kw):
 
 
 def _same(results):
-    """What must not depend on the executor: every row and prepared unit but its wall time."""
+    """What must not depend on the executor: every row and prepared unit but its times."""
+    from owdl_mesh.experiment.results import TIMING_FIELDS
+
     def strip(d):
-        return {k: v for k, v in d.items() if k != "wall_s"}
+        return {k: v for k, v in d.items() if k not in TIMING_FIELDS}
     return [strip(r) for r in results.rows], [strip(p) for p in results.prepared], results.config
 
 

@@ -66,6 +66,30 @@ def test_every_hook_of_the_loop_fires_in_order(tmp_path):
     assert evaluate(learner.student, *test).top1 == reports[1].evaluation.top1
 
 
+def test_a_stage_says_where_its_time_went():
+    student, teachers, test = _world()
+    learner = ContinualLearner(student, "entropy", Budget(max_questions=1000, max_per_class=5, max_total=500),
+                               CFG, evaluation=test)
+    rep = learner.stage(teachers[0], 1)
+    assert rep.ok and set(rep.timings) == {"transfer", "judge", "self_replay", "distil"}
+    assert all(v > 0 for v in rep.timings.values()) and sum(rep.timings.values()) <= rep.wall_s
+
+
+def test_a_self_replay_budget_caps_the_rows_of_a_stage():
+    student, teachers, test = _world()
+    budget = Budget(max_questions=1000, max_per_class=5, max_total=500)
+    free = ContinualLearner(student, "entropy", budget, CFG)
+    capped = ContinualLearner(student, "entropy", budget, CFG.replace(self_replay_budget=30))
+    assert [free.self_replay_per_class(n) for n in (1, 4, 8)] == [20, 20, 20]
+    # 30 rows for 4 classes: 7 each; never below 1
+    assert [capped.self_replay_per_class(n) for n in (1, 4, 40)] == [20, 7, 1]
+    rep_free, rep_capped = free.stage(teachers[0], 1), capped.stage(teachers[0], 1)
+    assert rep_capped.self_replay <= 4 * 7 < rep_free.self_replay <= 4 * 20
+    assert LearningConfig.from_dict(CFG.replace(self_replay_budget=30).to_dict()).self_replay_budget == 30
+    with pytest.raises(ConfigError, match="self_replay_budget"):
+        CFG.replace(self_replay_budget=-1)
+
+
 def test_a_failed_transfer_keeps_the_previous_student(tmp_path):
     student, teachers, test = _world()
     events = []
