@@ -220,7 +220,7 @@ class ContinualLearner:
                                 f"{verdict.reason}", t0, plan=plan, verdict=verdict, timings=timings)
         try:
             new, data, remembered, losses, ev, path = self._learn(
-                teacher, stage, result, (s_self, s_balance, s_distil), plan, verdict, timings)
+                teacher, stage, result, (s_self, s_balance, s_distil), plan, verdict, timings=timings)
         except LearningError as exc:  # nothing to distil / diverged: keep the student
             return self._failed(stage, teacher, result, exc.code, str(exc), t0, plan=plan,
                                 verdict=verdict, timings=timings)
@@ -249,7 +249,7 @@ class ContinualLearner:
         return report
 
     def _learn(self, teacher: TeacherLink, stage: int, result: TransferResult,
-               seeds: tuple[int, int, int], plan: Plan, verdict: Verdict,
+               seeds: tuple[int, int, int], plan: Plan, verdict: Verdict, *,
                timings: dict[str, float]) -> tuple[Any, ...]:
         s_self, s_balance, s_distil = seeds
         # Narrows the type (not a check): only a transfer that delivered samples reaches here.
