@@ -12,6 +12,9 @@ numbers from :mod:`.aggregation` (mean ± std over students):
 ``top1_vs_bytes.png``
     top-1 (mean ± std) against the reply bytes per transfer (log axis) with the run's codec,
     each point labelled with its T.
+``top1_vs_stage.png``
+    top-1 (mean ± std) after every stage, one line per scheme and T, from the stage-0 floor;
+    the life-long view of a run of many stages.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ __all__ = ["plot", "forgetting_figure", "top1_vs_bytes_figure"]
 
 
 def plot(res: RunRecord, out_dir: str | Path) -> list[Path]:
-    """Draw ``top1_vs_T.png``, ``forgetting.png`` and ``top1_vs_bytes.png`` into ``out_dir``."""
+    """Draw ``top1_vs_T.png``, ``forgetting.png``, ``top1_vs_bytes.png`` and
+    ``top1_vs_stage.png`` into ``out_dir``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -38,7 +42,34 @@ def plot(res: RunRecord, out_dir: str | Path) -> list[Path]:
     summ = summary(res)
     return [_top1_vs_t(res, summ, out / "top1_vs_T.png"),
             _forgetting(res, summ, out / "forgetting.png"),
-            _top1_vs_bytes(res, summ, out / "top1_vs_bytes.png")]
+            _top1_vs_bytes(res, summ, out / "top1_vs_bytes.png"),
+            _top1_vs_stage(res, summ, out / "top1_vs_stage.png")]
+
+
+def _top1_vs_stage(res: RunRecord, summ: list[dict[str, Any]], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fl, ub = reference(res, "floor"), reference(res, "upper")
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for scheme in res.config["schemes"]:
+        for t in res.config["t_values"]:
+            rs = sorted((r for r in summ if r["scheme"] == scheme and r["T"] == t
+                         and r["top1_mean"] is not None), key=lambda r: r["stage"])
+            if not rs:
+                continue
+            xs, ys = [r["stage"] for r in rs], [100 * r["top1_mean"] for r in rs]
+            es = [100 * r["top1_std"] for r in rs]
+            if fl["top1_mean"] is not None:  # every line starts from the student's own model
+                xs, ys, es = [0, *xs], [100 * fl["top1_mean"], *ys], [100 * fl["top1_std"], *es]
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=f"{scheme}, T = {t}")
+    if ub["top1_mean"] is not None:
+        ax.axhline(100 * ub["top1_mean"], color="black", ls="--",
+                   label="upper bound (all the robots' real views)")
+    ax.set_xticks(range(res.stages + 1))
+    ax.set_xlabel("stage (teachers met)")
+    ax.set_ylabel("top-1 % (test views of every place of the run)")
+    ax.set_title(f"top-1 after every stage ({len(res.prepared)} students)")
+    return _finish(fig, ax, path)
 
 
 def _top1_vs_t(res: RunRecord, summ: list[dict[str, Any]], path: Path) -> Path:

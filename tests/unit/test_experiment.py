@@ -69,7 +69,8 @@ def test_table_files_and_plots(results, tmp_path):
     with c.open() as f:
         assert len(list(csv.DictReader(f))) == len(results.rows)
     pngs = results.plot(tmp_path)
-    assert [p.name for p in pngs] == ["top1_vs_T.png", "forgetting.png", "top1_vs_bytes.png"]
+    assert [p.name for p in pngs] == ["top1_vs_T.png", "forgetting.png", "top1_vs_bytes.png",
+                                      "top1_vs_stage.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
 
 
