@@ -10,12 +10,22 @@ Decoding checks sizes *before* allocating: the payload length against a cap, msg
 container limits, then ``prod(shape) * itemsize == len(data)`` before ``np.frombuffer``.
 Every failure is a :class:`~owdl_mesh.errors.DecodeError` or
 :class:`~owdl_mesh.errors.OversizeError` whose message names the field.
+
+Large payloads cross without copies where the caller allows it: :func:`unpackb_views`
+decodes binary values as read-only views of the payload (an array map's ``data`` then
+feeds ``np.frombuffer`` directly), ``pack_array(a, view=True)`` lends the array's memory,
+and :func:`packb_parts` encodes large buffers as chunks of their own, so a frame is joined
+once from the array's memory. A process that pins
+glibc's mmap threshold (:func:`owdl_mesh.mesh.heap.tune_heap`, as the peers do) pays a
+fresh mapping, page faults included, for every buffer over 128 KiB: at 400 KiB that is
+≈ 0.1 ms a copy, not the 10 µs of the copy itself.
 """
 
 from __future__ import annotations
 
 import math
 import reprlib
+import struct
 from collections.abc import Iterable
 from typing import Any
 
@@ -25,8 +35,8 @@ import numpy as np
 from owdl_mesh.errors import DecodeError, OversizeError
 
 __all__ = [
-    "ALLOWED_DTYPES", "DEFAULT_MAX_BYTES", "count_objects", "pack_array", "unpack_array", "packb",
-    "unpackb",
+    "ALLOWED_DTYPES", "DEFAULT_MAX_BYTES", "VIEW_BYTES", "count_objects", "pack_array",
+    "unpack_array", "packb", "packb_parts", "unpackb", "unpackb_views",
 ]
 
 #: dtype strings accepted on the wire (little-endian, fixed size, no objects).
@@ -35,10 +45,20 @@ ALLOWED_DTYPES: frozenset[str] = frozenset(
 )
 #: Default cap on one decoded payload (64 MiB).
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
+#: Buffers at least this large travel as views and chunks of their own
+#: (:func:`pack_array`, :func:`packb_parts`, :func:`unpackb_views`); below it a copy costs
+#: less than the Python that avoids it.
+VIEW_BYTES = 16 * 1024
 
 
-def pack_array(a: np.ndarray) -> dict[str, Any]:
-    """Encode an array as ``{"dtype", "shape", "data"}`` (C order, little-endian)."""
+def pack_array(a: np.ndarray, *, view: bool = False) -> dict[str, Any]:
+    """Encode an array as ``{"dtype", "shape", "data"}`` (C order, little-endian).
+
+    ``data`` is ``bytes``; with ``view``, for an array of at least :data:`VIEW_BYTES`, a
+    read-only byte view of the array's memory instead (no copy; :func:`packb` and
+    :func:`packb_parts` encode it as the same msgpack bin), for a map packed before the
+    array can change.
+    """
     arr = np.ascontiguousarray(a)
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
@@ -46,7 +66,12 @@ def pack_array(a: np.ndarray) -> dict[str, Any]:
     if dt not in ALLOWED_DTYPES:
         raise DecodeError(f"dtype {arr.dtype} cannot travel on the wire (allowed: "
                           f"{', '.join(sorted(ALLOWED_DTYPES))})")
-    return {"dtype": dt, "shape": list(arr.shape), "data": arr.tobytes()}
+    data: bytes | memoryview
+    if view and arr.nbytes >= VIEW_BYTES:
+        data = memoryview(arr).cast("B").toreadonly()
+    else:
+        data = arr.tobytes()
+    return {"dtype": dt, "shape": list(arr.shape), "data": data}
 
 
 def unpack_array(
@@ -100,15 +125,81 @@ def unpack_array(
         raise DecodeError(f"{field}: shape {tuple(shp)} of {dt} needs {n * dtype.itemsize} bytes "
                           f"(got {len(data)})")
     arr = np.frombuffer(data, dtype=dtype).reshape(shp)
-    if finite and dtype.kind == "f" and arr.size and not np.isfinite(arr).all():
+    # min and max propagate NaN and allocate nothing (np.isfinite makes a mask of the array)
+    if finite and dtype.kind == "f" and arr.size and not (
+            math.isfinite(arr.min()) and math.isfinite(arr.max())):
         raise DecodeError(f"{field}: contains NaN or infinite values")
     return arr
 
 
+#: The packer's first buffer. msgpack's own default is 256 KiB: in a process that pins the
+#: mmap threshold (the peers) that is a fresh mapping per call, 12 µs for a 30-byte map
+#: against 0.4 µs from this; a larger encoding grows the buffer as it goes, as before.
+_PACK_BUFFER = 4096
+
+
 def packb(obj: Any) -> bytes:
-    """msgpack-encode ``obj`` (bytes stay bytes; no extension types)."""
-    packed: bytes = msgpack.packb(obj, use_bin_type=True)  # msgpack ships no annotations
+    """msgpack-encode ``obj`` (bytes, bytearrays and byte views are bins; no extension types)."""
+    packed: bytes = msgpack.Packer(use_bin_type=True, buf_size=_PACK_BUFFER).pack(obj)
     return packed
+
+
+def packb_parts(obj: Any) -> list[bytes | memoryview]:
+    """``packb(obj)`` as chunks, each buffer of at least :data:`VIEW_BYTES` a chunk of its own.
+
+    ``b"".join(packb_parts(obj)) == packb(obj)`` byte for byte; the large buffers are not
+    copied, so a caller that frames the encoding (hashes it, joins it into a reply) copies
+    an array once instead of once per layer. Maps, lists and tuples are walked; every other
+    value, and any container without a large buffer inside, is packed by msgpack itself.
+    """
+    parts: list[bytes | memoryview] = []
+    small: list[bytes] = []
+    _pack_into(obj, parts, small)
+    if small:
+        parts.append(b"".join(small))
+    return parts
+
+
+def _has_big_buffer(obj: Any, depth: int = 0) -> bool:
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return len(obj) >= VIEW_BYTES
+    if depth < 8 and isinstance(obj, dict):
+        return any(_has_big_buffer(v, depth + 1) for v in obj.values())
+    if depth < 8 and isinstance(obj, (list, tuple)):
+        return any(_has_big_buffer(v, depth + 1) for v in obj)
+    return False
+
+
+def _head(n: int, fix: int, w16: int) -> bytes:
+    """A msgpack length header: ``fix | n`` below 16 entries (maps, lists), else 16 or 32 bits."""
+    if fix and n < 16:
+        return bytes((fix | n,))
+    if n < 0x10000:
+        return bytes((w16,)) + n.to_bytes(2, "big")
+    return bytes((w16 + 1,)) + n.to_bytes(4, "big")
+
+
+def _pack_into(obj: Any, parts: list[bytes | memoryview], small: list[bytes]) -> None:
+    """Append ``obj``'s encoding: small pieces gather in ``small`` until a large buffer
+    flushes them into ``parts`` and follows as a part of its own."""
+    if isinstance(obj, (bytes, bytearray, memoryview)) and len(obj) >= VIEW_BYTES:
+        buf = obj.cast("B") if isinstance(obj, memoryview) and obj.format != "B" else obj
+        n = buf.nbytes if isinstance(buf, memoryview) else len(buf)
+        small.append(bytes((0xc4, n)) if n < 0x100 else _head(n, 0, 0xc5))
+        parts.append(b"".join(small))
+        small.clear()
+        parts.append(buf)
+    elif not _has_big_buffer(obj):
+        small.append(packb(obj))
+    elif isinstance(obj, dict):
+        small.append(_head(len(obj), 0x80, 0xde))
+        for k, v in obj.items():
+            small.append(packb(k))
+            _pack_into(v, parts, small)
+    else:  # a list or tuple holding a large buffer
+        small.append(_head(len(obj), 0x90, 0xdc))
+        for v in obj:
+            _pack_into(v, parts, small)
 
 
 def _map_without_repeats(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
@@ -160,6 +251,121 @@ def unpackb(buf: bytes | bytearray | memoryview, *, max_bytes: int = DEFAULT_MAX
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
             TypeError) as exc:
         raise DecodeError(f"{what} is not valid msgpack ({type(exc).__name__}: {exc})") from None
+
+
+def unpackb_views(buf: bytes | memoryview, *, max_bytes: int = DEFAULT_MAX_BYTES,
+                  what: str = "payload") -> Any:
+    """:func:`unpackb`, but a payload of at least :data:`VIEW_BYTES` decodes its binary
+    values as read-only views of ``buf`` instead of copies.
+
+    The result compares equal to :func:`unpackb`'s (a view equals the bytes it shows) and
+    keeps ``buf`` alive while any view of it does. Only plain payloads are read here (maps
+    with string keys, lists, strings, bins, ints, floats, nil, booleans, at most 16 deep);
+    anything else, malformed or not, is decoded again by :func:`unpackb`, so every refusal
+    is :func:`unpackb`'s, with its message. Below :data:`VIEW_BYTES` it *is* :func:`unpackb`
+    (msgpack's C decoder is faster there than any copy it makes).
+    """
+    size = len(buf)
+    if size > max_bytes:
+        raise OversizeError(f"{what} of {size} bytes exceeds the cap of {max_bytes} bytes")
+    if size >= VIEW_BYTES:
+        mv = memoryview(buf)
+        if mv.format == "B" and mv.ndim == 1 and mv.contiguous:
+            try:
+                obj, end = _view(mv.toreadonly(), 0, 0)
+                if end == size:
+                    return obj
+            except (_NotPlain, IndexError, UnicodeDecodeError, struct.error):
+                pass
+    return unpackb(buf, max_bytes=max_bytes, what=what)
+
+
+class _NotPlain(Exception):
+    """A payload :func:`unpackb_views` leaves to :func:`unpackb` (never escapes this module)."""
+
+
+_F32 = struct.Struct(">f")
+_F64 = struct.Struct(">d")
+#: Fixed-width ints from 0xcc: (bytes, signed).
+_INTS = {0xcc: (1, False), 0xcd: (2, False), 0xce: (4, False), 0xcf: (8, False),
+         0xd0: (1, True), 0xd1: (2, True), 0xd2: (4, True), 0xd3: (8, True)}
+#: Length-prefixed heads: (bytes of the length, kind) with kind s(tr), b(in), a(rray), m(ap).
+_SIZED = {0xc4: (1, "b"), 0xc5: (2, "b"), 0xc6: (4, "b"), 0xd9: (1, "s"), 0xda: (2, "s"),
+          0xdb: (4, "s"), 0xdc: (2, "a"), 0xdd: (4, "a"), 0xde: (2, "m"), 0xdf: (4, "m")}
+
+
+def _view(mv: memoryview, pos: int, depth: int) -> tuple[Any, int]:
+    """The value at ``pos`` and the position after it; bins are slices of ``mv``.
+
+    Raises :class:`_NotPlain` (or ``IndexError``/``struct.error`` past the end,
+    ``UnicodeDecodeError``) for
+    anything :func:`unpackb` must judge: the caller then hands the payload to it.
+    """
+    b = mv[pos]
+    pos += 1
+    if b < 0x80:
+        return b, pos
+    if b >= 0xe0:
+        return b - 0x100, pos
+    if b < 0x90:
+        return _view_map(mv, pos, b & 0x0f, depth)
+    if b < 0xa0:
+        return _view_list(mv, pos, b & 0x0f, depth)
+    if b < 0xc0:
+        n = b & 0x1f
+        if pos + n > len(mv):
+            raise _NotPlain
+        return str(mv[pos:pos + n], "utf-8"), pos + n
+    if b in _SIZED:
+        w, kind = _SIZED[b]
+        if pos + w > len(mv):
+            raise _NotPlain
+        n = int.from_bytes(mv[pos:pos + w], "big")
+        pos += w
+        if kind == "m":
+            return _view_map(mv, pos, n, depth)
+        if kind == "a":
+            return _view_list(mv, pos, n, depth)
+        if pos + n > len(mv):
+            raise _NotPlain
+        chunk = mv[pos:pos + n]
+        return (chunk if kind == "b" else str(chunk, "utf-8")), pos + n
+    if b in _INTS:
+        w, signed = _INTS[b]
+        if pos + w > len(mv):
+            raise _NotPlain
+        return int.from_bytes(mv[pos:pos + w], "big", signed=signed), pos + w
+    if b == 0xc0:
+        return None, pos
+    if b == 0xc2 or b == 0xc3:
+        return b == 0xc3, pos
+    if b == 0xca:
+        return _F32.unpack_from(mv, pos)[0], pos + 4
+    if b == 0xcb:
+        return _F64.unpack_from(mv, pos)[0], pos + 8
+    raise _NotPlain  # 0xc1 (never used) and the extension types
+
+
+def _view_map(mv: memoryview, pos: int, n: int, depth: int) -> tuple[dict[str, Any], int]:
+    if depth >= 16 or n > len(mv) - pos:
+        raise _NotPlain
+    out: dict[str, Any] = {}
+    for _ in range(n):
+        key, pos = _view(mv, pos, depth + 1)
+        if type(key) is not str or key in out:  # bytes keys and repeats: unpackb's to judge
+            raise _NotPlain
+        out[key], pos = _view(mv, pos, depth + 1)
+    return out, pos
+
+
+def _view_list(mv: memoryview, pos: int, n: int, depth: int) -> tuple[list[Any], int]:
+    if depth >= 16 or n > len(mv) - pos:
+        raise _NotPlain
+    out = []
+    for _ in range(n):
+        value, pos = _view(mv, pos, depth + 1)
+        out.append(value)
+    return out, pos
 
 
 #: msgpack's type bytes from 0xc0: (bytes of a length field, fixed payload bytes, kind)

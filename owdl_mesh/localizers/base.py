@@ -20,6 +20,7 @@ This module is numpy-only; torch lives in the concrete localizers.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol, cast, runtime_checkable
 
@@ -77,7 +78,8 @@ def validate_questions(x: object, n_inputs: int, *, field_name: str = "x",
         raise DataError(f"{field_name} has {a.shape[0]} rows, more than the cap of {max_rows}")
     with np.errstate(over="ignore"):  # a float64 beyond float32 becomes inf, refused below
         a = np.ascontiguousarray(a, dtype=np.float32)
-    if a.size and not float(np.abs(a).max()) <= MAX_QUESTION_ABS:  # one pass; NaN fails too
+    # two passes that allocate nothing (np.abs would make a copy of the batch); NaN fails too
+    if a.size and not (float(a.max()) <= MAX_QUESTION_ABS and float(a.min()) >= -MAX_QUESTION_ABS):
         bad_rows = ~np.isfinite(a).all(axis=1)
         if bad_rows.any():
             raise DataError(f"{field_name} contains NaN or infinite values ({int(bad_rows.sum())} row(s))")
@@ -143,7 +145,8 @@ def validate_answers(y: object, kind: str, n: int, n_classes: int, rank_depth: i
     if kind == "probs":
         if a.shape != (n, n_classes) or not np.issubdtype(a.dtype, np.floating):
             raise DataError(f"probs answers must be float ({n}, {n_classes}) (got {a.dtype} {a.shape})")
-        if not np.isfinite(a).all() or (a < 0).any():
+        # min/max allocate nothing and propagate NaN: a NaN, a negative or an inf fails
+        if a.size and not (float(a.min()) >= 0 and float(a.max()) < math.inf):
             raise DataError("probs answers must be finite and non-negative")
         return np.ascontiguousarray(a, dtype=np.float32)
     if kind == "ranks":

@@ -222,7 +222,7 @@ class MeshClient:
         if asm.error is not None:
             raise asm.error.to_exception(robot)
         if asm.end is not None:
-            doc = asm.document()
+            doc = asm.document(views=op == "localize")  # an answer's array: a view, not a copy
             if op == "card":
                 features = doc.get("features") if isinstance(doc, dict) else None
                 self.wire[robot] = 2 if isinstance(features, list) and "wire2" in features else 1

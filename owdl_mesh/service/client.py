@@ -57,7 +57,7 @@ def run_localize(send: Callable[[dict[str, Any]], Any], x: Any, kind: str, *, ca
     q = np.ascontiguousarray(x, dtype=np.float32)
     if q.ndim == 1:
         q = q[None, :]
-    doc = send({"x": wire.pack_array(q), "kind": kind})
+    doc = send({"x": wire.pack_array(q, view=True), "kind": kind})  # packed before q can change
     return LocalizeReply.from_doc(doc, teacher=teacher, kind=kind, n=q.shape[0],
                                   n_classes=card.n_classes, rank_depth=card.rank_depth).y
 

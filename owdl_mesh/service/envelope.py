@@ -21,10 +21,18 @@
   :class:`~owdl_mesh.errors.MeshTimeout`.
 
 Decoding order on both sides: size cap on the raw payload, strict msgpack
-(:func:`owdl_mesh.wire.unpackb`), ``proto``/``v`` (so a newer peer gets
-:class:`~owdl_mesh.errors.VersionError`, not a schema error), then the pydantic schema
-with unknown keys rejected, then arrays (:func:`owdl_mesh.wire.unpack_array`: dtype,
-shape, NaN) by the handler that knows the expected width.
+(:func:`owdl_mesh.wire.unpackb_views`: large bins are views of the payload, not copies),
+``proto``/``v`` (so a newer peer gets :class:`~owdl_mesh.errors.VersionError`, not a
+schema error), then the schema with unknown keys rejected, then arrays
+(:func:`owdl_mesh.wire.unpack_array`: dtype, shape, NaN) by the handler that knows the
+expected width.
+
+The hot path builds no pydantic model: a localize request and a ``data``/``end``/``last``
+frame whose every field is exactly what the schema asks for are checked by plain code
+and become the plain :class:`Request`, :class:`LocalizeBody` and frame dataclasses; a
+near miss meets the pydantic schema, which says what is wrong in the same words as for
+every other request. Transfer, card and receipt bodies (:class:`TransferBody`, ...) and
+error frames stay pydantic models.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import hashlib
 import re
 import reprlib
 from collections.abc import Iterator
+from dataclasses import dataclass, fields
 from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -88,8 +97,17 @@ if not (get_args(_Proto) == (PROTO,) and get_args(_V) == WIRE_VERSIONS and get_a
 _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, arbitrary_types_allowed=True)
 
 
-class LocalizeBody(BaseModel):
-    """``x``: an array map (float32 ``(n, N)``, checked by the handler); ``kind`` to answer in."""
+@dataclass(frozen=True, slots=True)
+class LocalizeBody:
+    """``x``: an array map (float32 ``(n, N)``, checked by the handler: its ``data`` may be
+    a read-only view of the request payload); ``kind`` to answer in (one of ``KINDS``)."""
+
+    x: dict[str, Any]
+    kind: str
+
+
+class _LocalizeSchema(BaseModel):
+    """The schema of a localize body that is not exactly right (its refusal's wording)."""
 
     model_config = _STRICT
     x: dict[str, Any]
@@ -160,12 +178,36 @@ class ReceiptBody(BaseModel):
     reply_sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 
 
-_BODIES: dict[str, type[BaseModel]] = {"localize": LocalizeBody, "transfer": TransferBody,
+_BODIES: dict[str, type[BaseModel]] = {"localize": _LocalizeSchema, "transfer": TransferBody,
                                        "card": CardBody, "receipt": ReceiptBody}
 
 
-class Request(BaseModel):
-    """A decoded, validated request (see the module docstring)."""
+@dataclass(frozen=True, slots=True)
+class Request:
+    """A decoded, validated request (see the module docstring); build one with
+    :func:`decode_request` or :func:`make_request`, which check every field."""
+
+    proto: str
+    v: int
+    op: str
+    request_id: str
+    requester: str
+    body: LocalizeBody | TransferBody | CardBody | ReceiptBody
+
+    def body_dict(self) -> dict[str, Any]:
+        """The body as the handlers' plain map: its fields, the budget of a transfer as
+        :meth:`Budget.to_dict <owdl_mesh.transfer.budget.Budget.to_dict>` gives it.
+        """
+        if isinstance(self.body, LocalizeBody):
+            return {"x": self.body.x, "kind": self.body.kind}
+        d = self.body.model_dump()
+        if isinstance(self.body, TransferBody):
+            d["budget"] = self.body.budget.to_dict()
+        return d
+
+
+class _RequestSchema(BaseModel):
+    """The envelope's schema (the body is checked before, by its op's schema)."""
 
     model_config = _STRICT
     proto: _Proto
@@ -173,16 +215,7 @@ class Request(BaseModel):
     op: _Op
     request_id: _Id
     requester: _Id
-    body: LocalizeBody | TransferBody | CardBody | ReceiptBody
-
-    def body_dict(self) -> dict[str, Any]:
-        """The body as the handlers' plain map: its fields, the budget of a transfer as
-        :meth:`Budget.to_dict <owdl_mesh.transfer.budget.Budget.to_dict>` gives it.
-        """
-        d = self.body.model_dump()
-        if isinstance(self.body, TransferBody):
-            d["budget"] = self.body.budget.to_dict()
-        return d
+    body: Any
 
 
 def _pydantic_message(exc: ValidationError, what: str) -> str:
@@ -223,10 +256,15 @@ _REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 40, 40
 
 
 def decode_request(payload: bytes | None, *, max_bytes: int = MAX_REQUEST_BYTES) -> Request:
-    """Decode and validate a request payload; raises a :class:`WireError` subclass."""
+    """Decode and validate a request payload; raises a :class:`WireError` subclass.
+
+    A large localize batch is not copied: its ``x["data"]`` is a read-only view of
+    ``payload`` (:func:`owdl_mesh.wire.unpackb_views`), which the request keeps alive.
+    """
     if not payload:
         raise DecodeError("request has no payload (expected an owdl request envelope)")
-    obj = _check_version(wire.unpackb(payload, max_bytes=max_bytes, what="request"), "request")
+    obj = _check_version(wire.unpackb_views(payload, max_bytes=max_bytes, what="request"),
+                         "request")
     return _validate_request(obj)
 
 
@@ -264,29 +302,37 @@ def _validate_request(obj: dict[str, Any]) -> Request:
     if fast is not None:
         return fast
     try:
-        body = _BODIES[op].model_validate(obj.get("body", {}))
-        return Request.model_validate({**obj, "body": body})
+        body: Any = _BODIES[op].model_validate(obj.get("body", {}))
+        env = _RequestSchema.model_validate({**obj, "body": body})
     except ValidationError as exc:
         raise DecodeError(_pydantic_message(exc, f"{op} request")) from None
+    if isinstance(body, _LocalizeSchema):
+        body = LocalizeBody(x=body.x, kind=body.kind)
+    return Request(proto=env.proto, v=env.v, op=env.op, request_id=env.request_id,
+                   requester=env.requester, body=body)
 
 
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
-_REQUEST_KEYS = frozenset(Request.model_fields)
+_REQUEST_KEYS = frozenset(f.name for f in fields(Request))
+_LOCALIZE_KEYS = frozenset(f.name for f in fields(LocalizeBody))
 
 
 def _fast_localize(obj: dict[str, Any]) -> Request | None:
     """The localize hot path: a request whose every field is exactly what the schema asks
-    for is built without pydantic's validator (``None``: let the schema judge it).
+    for is checked here, by plain code, and built without pydantic (``None``: let the
+    schema judge it). ``proto`` and ``v`` were checked before (:func:`_check_version`).
 
     Only exact types pass here (``str``, a ``dict`` for ``x``); anything else, however
     close, goes through the full schema and gets its error message from there.
     """
     body = obj.get("body")
-    if (obj.keys() != _REQUEST_KEYS or type(body) is not dict or body.keys() != {"x", "kind"}
-            or type(body["x"]) is not dict or body["kind"] not in KINDS
-            or not is_id(obj["request_id"]) or not is_id(obj["requester"])):
+    if (obj.keys() != _REQUEST_KEYS or type(body) is not dict or body.keys() != _LOCALIZE_KEYS
+            or type(body["x"]) is not dict or type(body["kind"]) is not str
+            or body["kind"] not in KINDS or not is_id(obj["request_id"])
+            or not is_id(obj["requester"])):
         return None
-    return Request.model_construct(**{**obj, "body": LocalizeBody.model_construct(**body)})
+    return Request(proto=PROTO, v=obj["v"], op="localize", request_id=obj["request_id"],
+                   requester=obj["requester"], body=LocalizeBody(x=body["x"], kind=body["kind"]))
 
 
 def make_request(op: str, *, request_id: str, requester: str, body: dict[str, Any]) -> Request:
@@ -304,14 +350,59 @@ def encode_request(op: str, *, request_id: str, requester: str, body: dict[str, 
     if v not in WIRE_VERSIONS:
         raise ConfigError(f"wire version must be one of {WIRE_VERSIONS} (got {v!r})")
     make_request(op, request_id=request_id, requester=requester, body=body)
-    return wire.packb({"proto": PROTO, "v": v, "op": op, "request_id": request_id,
-                       "requester": requester, "body": body})
+    # joined once from its chunks: a localize batch lent by pack_array(view=True) is copied
+    # into the payload and nowhere else
+    return b"".join(wire.packb_parts({"proto": PROTO, "v": v, "op": op, "request_id": request_id,
+                                      "requester": requester, "body": body}))
 
 
 # -- reply frames -----------------------------------------------------------------------
 
-class DataFrame(BaseModel):
-    """Reply frame ``data``: chunk ``seq`` (from 0) of the result document's bytes."""
+@dataclass(frozen=True, slots=True)
+class DataFrame:
+    """Reply frame ``data``: chunk ``seq`` (from 0) of the result document's bytes (a view of
+    the frame's payload when large)."""
+
+    proto: str
+    v: int
+    request_id: str
+    type: Literal["data"]
+    seq: int
+    data: bytes | memoryview
+
+
+@dataclass(frozen=True, slots=True)
+class EndFrame:
+    """Reply frame ``end``: the stream had ``parts`` data frames of ``nbytes`` bytes in all,
+    whose concatenation has sha256 ``sha256`` (lowercase hex).
+    """
+
+    proto: str
+    v: int
+    request_id: str
+    type: Literal["end"]
+    parts: int
+    nbytes: int
+    sha256: str
+
+
+@dataclass(frozen=True, slots=True)
+class LastFrame:
+    """Wire v2's closing frame: the document's last slice and its checksum in one reply."""
+
+    proto: str
+    v: int
+    request_id: str
+    type: Literal["last"]
+    seq: int
+    data: bytes | memoryview
+    parts: int
+    nbytes: int
+    sha256: str
+
+
+class _DataSchema(BaseModel):
+    """The schema of a ``data`` frame that is not exactly right (its refusal's wording)."""
 
     model_config = _STRICT
     proto: _Proto
@@ -322,10 +413,8 @@ class DataFrame(BaseModel):
     data: bytes
 
 
-class EndFrame(BaseModel):
-    """Reply frame ``end``: the stream had ``parts`` data frames of ``nbytes`` bytes in all,
-    whose concatenation has sha256 ``sha256`` (lowercase hex).
-    """
+class _EndSchema(BaseModel):
+    """The schema of an ``end`` frame that is not exactly right."""
 
     model_config = _STRICT
     proto: _Proto
@@ -337,8 +426,8 @@ class EndFrame(BaseModel):
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 
 
-class LastFrame(BaseModel):
-    """Wire v2's closing frame: the document's last slice and its checksum in one reply."""
+class _LastSchema(BaseModel):
+    """The schema of a ``last`` frame that is not exactly right."""
 
     model_config = _STRICT
     proto: _Proto
@@ -380,31 +469,55 @@ def remote_error(code: str, message: str, detail: dict[str, Any], teacher: str) 
 
 
 Frame = DataFrame | EndFrame | LastFrame | ErrorFrame
-_FRAMES: dict[str, type[DataFrame] | type[EndFrame] | type[LastFrame] | type[ErrorFrame]] = {
-    "data": DataFrame, "end": EndFrame, "last": LastFrame, "error": ErrorFrame}
-_DATA_KEYS = frozenset(DataFrame.model_fields)
-_END_KEYS = frozenset(EndFrame.model_fields)
-_LAST_KEYS = frozenset(LastFrame.model_fields)
+_SCHEMAS: dict[str, type[BaseModel]] = {"data": _DataSchema, "end": _EndSchema,
+                                        "last": _LastSchema, "error": ErrorFrame}
+_PLAIN: dict[str, type[DataFrame] | type[EndFrame] | type[LastFrame]] = {
+    "data": DataFrame, "end": EndFrame, "last": LastFrame}
+_DATA_KEYS = frozenset(f.name for f in fields(DataFrame))
+_END_KEYS = frozenset(f.name for f in fields(EndFrame))
+_LAST_KEYS = frozenset(f.name for f in fields(LastFrame))
+_BYTES = (bytes, memoryview)
 
 
 def _fast_frame(obj: dict[str, Any]) -> DataFrame | EndFrame | LastFrame | None:
-    """The data/end/last hot path (one or two per reply): exact fields and types skip
-    pydantic's validator; anything else returns ``None`` and meets the full schema."""
+    """The data/end/last hot path (one or two per reply), plain code: exact fields and types
+    become the frame's dataclass; anything else returns ``None`` and meets the schema.
+    ``proto`` and ``v`` were checked before (:func:`_check_version`)."""
     kind = obj.get("type")
     if (kind == "last" and obj.keys() == _LAST_KEYS and obj["v"] == 2 and is_id(obj["request_id"])
-            and type(obj["seq"]) is int and obj["seq"] >= 0 and type(obj["data"]) is bytes
+            and type(obj["seq"]) is int and obj["seq"] >= 0 and type(obj["data"]) in _BYTES
             and type(obj["parts"]) is int and obj["parts"] == obj["seq"] + 1
             and type(obj["nbytes"]) is int and obj["nbytes"] >= 0
             and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
-        return LastFrame.model_construct(**obj)
+        return LastFrame(**obj)
     if (kind == "data" and obj.keys() == _DATA_KEYS and is_id(obj["request_id"])
-            and type(obj["seq"]) is int and obj["seq"] >= 0 and type(obj["data"]) is bytes):
-        return DataFrame.model_construct(**obj)
+            and type(obj["seq"]) is int and obj["seq"] >= 0 and type(obj["data"]) in _BYTES):
+        return DataFrame(**obj)
     if (kind == "end" and obj.keys() == _END_KEYS and obj["v"] == 1 and is_id(obj["request_id"])
             and type(obj["parts"]) is int and obj["parts"] >= 0 and type(obj["nbytes"]) is int
             and obj["nbytes"] >= 0 and type(obj["sha256"]) is str and _HEX64.fullmatch(obj["sha256"])):
-        return EndFrame.model_construct(**obj)
+        return EndFrame(**obj)
     return None
+
+
+def _framed(head: dict[str, Any], data: list[bytes | memoryview], nbytes: int,
+            tail: dict[str, Any]) -> bytes:
+    """``packb({**head, "data": b"".join(data), **tail})``, joined once: the document's
+    chunks (an answer's array among them) are copied into the frame and nowhere else."""
+    n = len(head) + 1 + len(tail)  # fewer than 16 keys: one-byte fixmap headers throughout
+    pieces: list[bytes | memoryview] = [bytes((0x80 | n,)), wire.packb(head)[1:], b"\xa4data",
+                                        _bin_header(nbytes), *data]
+    if tail:
+        pieces.append(wire.packb(tail)[1:])
+    return b"".join(pieces)
+
+
+def _bin_header(n: int) -> bytes:
+    if n < 0x100:
+        return bytes((0xc4, n))
+    if n < 0x10000:
+        return b"\xc5" + n.to_bytes(2, "big")
+    return b"\xc6" + n.to_bytes(4, "big")
 
 
 def encode_result(request_id: str, doc: Any, *, chunk_bytes: int = CHUNK_BYTES,
@@ -412,26 +525,40 @@ def encode_result(request_id: str, doc: Any, *, chunk_bytes: int = CHUNK_BYTES,
     """The frames of a successful reply: ``data`` slices of ``packb(doc)``, then ``end`` (v1);
     or, for ``v = 2``, ``data`` slices but the last, then a ``last`` frame that carries the
     final slice with the part count, byte count and sha256 (one frame for a document of at
-    most ``chunk_bytes``)."""
-    blob = wire.packb(doc)
-    head = {"proto": PROTO, "v": v, "request_id": request_id}
-    if v == 2:
-        n = max(1, -(-len(blob) // chunk_bytes))
-        for seq in range(n - 1):
-            yield wire.packb({**head, "type": "data", "seq": seq,
-                              "data": blob[seq * chunk_bytes:(seq + 1) * chunk_bytes]})
-        yield wire.packb({**head, "type": "last", "seq": n - 1,
-                          "data": blob[(n - 1) * chunk_bytes:] if n > 1 else blob,
-                          "parts": n, "nbytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()})
-        return
-    if v != 1:
+    most ``chunk_bytes``).
+
+    A document that fits one frame is never joined on its own: its chunks
+    (:func:`owdl_mesh.wire.packb_parts`, large buffers such as ``pack_array(y, view=True)``
+    uncopied) are hashed in place and copied once, into the frame.
+    """
+    if v not in WIRE_VERSIONS:
         raise ConfigError(f"wire version must be one of {WIRE_VERSIONS} (got {v!r})")
-    parts = 0
-    for off in range(0, len(blob), chunk_bytes):
-        yield wire.packb({**head, "type": "data", "seq": parts, "data": blob[off:off + chunk_bytes]})
-        parts += 1
-    yield wire.packb({**head, "type": "end", "parts": parts, "nbytes": len(blob),
-                      "sha256": hashlib.sha256(blob).hexdigest()})
+    chunks = wire.packb_parts(doc)
+    nbytes = sum(len(c) for c in chunks)  # packb_parts' views are of bytes ("B"): len = bytes
+    digest = hashlib.sha256()
+    for c in chunks:
+        digest.update(c)
+    sha = digest.hexdigest()
+    head = {"proto": PROTO, "v": v, "request_id": request_id}
+    if nbytes <= chunk_bytes:  # one data slice: the common case, every localize answer
+        if v == 2:
+            yield _framed({**head, "type": "last", "seq": 0}, chunks, nbytes,
+                          {"parts": 1, "nbytes": nbytes, "sha256": sha})
+        else:
+            yield _framed({**head, "type": "data", "seq": 0}, chunks, nbytes, {})
+            yield wire.packb({**head, "type": "end", "parts": 1, "nbytes": nbytes, "sha256": sha})
+        return
+    blob = memoryview(b"".join(chunks))
+    n = -(-nbytes // chunk_bytes)
+    for seq in range(n):
+        part = blob[seq * chunk_bytes:(seq + 1) * chunk_bytes]
+        if v == 2 and seq == n - 1:
+            yield wire.packb({**head, "type": "last", "seq": seq, "data": part, "parts": n,
+                              "nbytes": nbytes, "sha256": sha})
+        else:
+            yield wire.packb({**head, "type": "data", "seq": seq, "data": part})
+    if v == 1:
+        yield wire.packb({**head, "type": "end", "parts": n, "nbytes": nbytes, "sha256": sha})
 
 
 def error_frame(request_id: str, exc: OwdlError, detail: dict[str, Any] | None = None) -> bytes:
@@ -442,24 +569,31 @@ def error_frame(request_id: str, exc: OwdlError, detail: dict[str, Any] | None =
 
 
 def decode_frame(payload: bytes, *, max_bytes: int) -> Frame:
-    """Decode one reply frame; raises a :class:`WireError` subclass."""
-    obj = _check_version(wire.unpackb(payload, max_bytes=max_bytes, what="reply frame"),
+    """Decode one reply frame; raises a :class:`WireError` subclass.
+
+    A large ``data``/``last`` frame's ``data`` is a read-only view of ``payload``
+    (:func:`owdl_mesh.wire.unpackb_views`), not a copy."""
+    obj = _check_version(wire.unpackb_views(payload, max_bytes=max_bytes, what="reply frame"),
                          "reply frame")
     fast = _fast_frame(obj)
     if fast is not None:
         return fast
     kind = obj.get("type")
-    if kind not in _FRAMES:
+    if kind not in _SCHEMAS:
         raise DecodeError(f"reply frame type must be data, end, last or error (got {kind!r})")
     if kind == "end" and obj["v"] != 1:
         raise DecodeError("an end frame is wire v1 (a v2 stream closes with its last frame)")
+    if kind != "error":  # a near miss: the schema says what is off (it wants bytes, not views)
+        obj = {k: bytes(v) if isinstance(v, memoryview) else v for k, v in obj.items()}
     try:
-        frame = _FRAMES[kind].model_validate(obj)
+        frame = _SCHEMAS[kind].model_validate(obj)
     except ValidationError as exc:
         raise DecodeError(_pydantic_message(exc, f"{kind} frame")) from None
-    if isinstance(frame, LastFrame) and frame.parts != frame.seq + 1:
+    if isinstance(frame, ErrorFrame):
+        return frame
+    if isinstance(frame, _LastSchema) and frame.parts != frame.seq + 1:
         raise DecodeError(f"last frame {frame.seq} says the stream has {frame.parts} parts")
-    return frame
+    return _PLAIN[kind](**obj)
 
 
 class Assembler:
@@ -477,7 +611,7 @@ class Assembler:
         self.request_id = request_id
         self.max_bytes = max_bytes
         self.v = v
-        self._parts: dict[int, bytes] = {}
+        self._parts: dict[int, bytes | memoryview] = {}
         self._size = 0
         self.end: EndFrame | LastFrame | None = None
         self.error: ErrorFrame | None = None
@@ -514,8 +648,13 @@ class Assembler:
             if isinstance(frame, LastFrame):
                 self.end = frame
 
-    def document(self) -> Any:
-        """The decoded result document of a stream closed by ``end`` (checked whole)."""
+    def document(self, *, views: bool = False) -> Any:
+        """The decoded result document of a stream closed by ``end`` (checked whole).
+
+        With ``views``, its large bins are read-only views of the frames' payloads
+        (:func:`owdl_mesh.wire.unpackb_views`: a localize answer's array is never copied);
+        without, ``bytes``, as a schema that wants bytes (a transfer reply) needs.
+        """
         end = self.end
         if end is None:
             raise DecodeError("stream has no end frame")
@@ -526,4 +665,6 @@ class Assembler:
         if len(blob) != end.nbytes or hashlib.sha256(blob).hexdigest() != end.sha256:
             raise DecodeError(f"reassembled reply of {len(blob)} bytes does not match the end "
                               f"frame ({end.nbytes} bytes, sha256 {end.sha256[:12]}…)")
+        if views:
+            return wire.unpackb_views(blob, max_bytes=self.max_bytes, what="result document")
         return wire.unpackb(blob, max_bytes=self.max_bytes, what="result document")

@@ -36,6 +36,7 @@ overrun the window.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
@@ -484,7 +485,7 @@ def _left(cap: int | None, used: int) -> int | None:
 def _with_budget(request: Request, body: TransferBody, budget: Budget) -> Request:
     if budget is body.budget:
         return request
-    return request.model_copy(update={"body": body.model_copy(update={"budget": budget})})
+    return dataclasses.replace(request, body=body.model_copy(update={"budget": budget}))
 
 
 def _rows_of(body: LocalizeBody) -> int:

@@ -187,8 +187,9 @@ class LocalizeReply:
     y: np.ndarray
 
     def to_doc(self) -> dict[str, Any]:
-        """The msgpack-able document: ``kind`` and ``y`` packed as an array map."""
-        return {"kind": self.kind, "y": wire.pack_array(self.y)}
+        """The msgpack-able document: ``kind`` and ``y`` packed as an array map (a large
+        ``y`` lent as a view of its memory, not copied: the document is packed at once)."""
+        return {"kind": self.kind, "y": wire.pack_array(self.y, view=True)}
 
     @classmethod
     def from_doc(cls, doc: Any, *, teacher: str, kind: str, n: int, n_classes: int,

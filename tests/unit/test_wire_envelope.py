@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import msgpack
 import numpy as np
 import pytest
+from pydantic import BaseModel
 
 from owdl_mesh import wire
 from owdl_mesh.errors import DecodeError, OversizeError, VersionError
@@ -100,7 +103,7 @@ def test_stream_faults_are_detected():
 
 def test_tampered_slice_fails_the_checksum():
     frames = _frames({"blob": b"x" * 3000}, 1000)
-    bad = frames[1].model_copy(update={"data": b"y" * 1000})
+    bad = dataclasses.replace(frames[1], data=b"y" * 1000)
     asm = Assembler("r1", max_bytes=1 << 20)
     for f in [frames[0], bad, *frames[2:]]:
         asm.add(f)
@@ -145,7 +148,7 @@ def test_wire_v2_stream_faults_are_detected():
         Assembler("r1", max_bytes=1 << 20).add(frames[-1])
     with pytest.raises(DecodeError, match="v1 end frame in the reply to a v2 request"):
         Assembler("r1", max_bytes=1 << 20, v=2).add(_frames({"a": 1}, 1000)[-1])
-    bad = frames[-1].model_copy(update={"data": b"y" * len(frames[-1].data)})
+    bad = dataclasses.replace(frames[-1], data=b"y" * len(frames[-1].data))
     asm = Assembler("r1", max_bytes=1 << 20, v=2)
     for f in [*frames[:-1], bad]:
         asm.add(f)
@@ -185,19 +188,25 @@ def test_keys():
 
 
 def test_hot_paths_build_what_the_schema_builds():
-    """Localize requests and data/end frames skip pydantic's validator only when exact."""
+    """Localize requests and data/end/last frames are checked by plain code and build no
+    pydantic model when exact; what they build equals what the schema path builds."""
     from owdl_mesh.service import envelope as env
 
     payload = env.encode_request("localize", request_id="r1", requester="s1",
                                  body={"x": wire.pack_array(np.zeros((2, 100), np.float32)), "kind": "ranks"})
     fast = env.decode_request(payload)
     obj = wire.unpackb(payload)
-    slow = env.Request.model_validate({**obj, "body": env.LocalizeBody.model_validate(obj["body"])})
-    assert fast == slow and fast.body == slow.body
+    assert env._fast_localize(obj) is not None  # the payload above takes the hot path
+    schema = env._RequestSchema.model_validate({**obj, "body": env._LocalizeSchema.model_validate(obj["body"])})
+    assert type(fast) is env.Request and type(fast.body) is env.LocalizeBody
+    assert fast == env.Request(**{**schema.model_dump(), "body": env.LocalizeBody(**schema.body.model_dump())})
     for frame in [*env.encode_result("r1", {"y": b"x" * 10}),
-                  *env.encode_result("r1", {"y": b"x" * 3000}, chunk_bytes=1000, v=2)]:
+                  *env.encode_result("r1", {"y": b"x" * 3000}, chunk_bytes=1000, v=2),
+                  *env.encode_result("r1", {"y": b"x" * 40_000}, v=2)]:
         got = env.decode_frame(frame, max_bytes=1 << 20)
-        assert got == type(got).model_validate(wire.unpackb(frame))
+        assert not isinstance(got, BaseModel)
+        schema_frame = env._SCHEMAS[got.type].model_validate(wire.unpackb(frame))
+        assert {f.name: getattr(got, f.name) for f in dataclasses.fields(got)} == schema_frame.model_dump()
     # near misses go to the schema and get its message
     for bad, match in [({"seq": True}, "seq"), ({"seq": -1}, "seq"), ({"request_id": "a/b"}, "request_id"),
                        ({"extra": 1}, "extra")]:
