@@ -26,7 +26,6 @@ import time
 
 import numpy as np
 
-from owdl_mesh import wire
 from owdl_mesh.mesh.heap import tune_heap
 from owdl_mesh.service import envelope as env
 from owdl_mesh.service.client import run_localize
@@ -82,7 +81,7 @@ def _bare(rows: int):
 
     def call() -> None:
         q = np.frombuffer(x.tobytes(), np.float32).reshape(-1, 100)
-        assert q.shape[0] == rows  # noqa: S101 - a benchmark's sanity check
+        assert q.shape[0] == rows
         np.frombuffer(y.tobytes(), np.float32).reshape(-1, 100)
 
     return call

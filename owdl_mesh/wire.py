@@ -66,11 +66,8 @@ def pack_array(a: np.ndarray, *, view: bool = False) -> dict[str, Any]:
     if dt not in ALLOWED_DTYPES:
         raise DecodeError(f"dtype {arr.dtype} cannot travel on the wire (allowed: "
                           f"{', '.join(sorted(ALLOWED_DTYPES))})")
-    data: bytes | memoryview
-    if view and arr.nbytes >= VIEW_BYTES:
-        data = memoryview(arr).cast("B").toreadonly()
-    else:
-        data = arr.tobytes()
+    lend = view and arr.nbytes >= VIEW_BYTES
+    data: bytes | memoryview = arr.data.cast("B").toreadonly() if lend else arr.tobytes()
     return {"dtype": dt, "shape": list(arr.shape), "data": data}
 
 
@@ -183,8 +180,10 @@ def _pack_into(obj: Any, parts: list[bytes | memoryview], small: list[bytes]) ->
     """Append ``obj``'s encoding: small pieces gather in ``small`` until a large buffer
     flushes them into ``parts`` and follows as a part of its own."""
     if isinstance(obj, (bytes, bytearray, memoryview)) and len(obj) >= VIEW_BYTES:
-        buf = obj.cast("B") if isinstance(obj, memoryview) and obj.format != "B" else obj
-        n = buf.nbytes if isinstance(buf, memoryview) else len(buf)
+        buf = memoryview(obj)
+        if buf.format != "B" or buf.ndim != 1:
+            buf = buf.cast("B")
+        n = buf.nbytes
         small.append(bytes((0xc4, n)) if n < 0x100 else _head(n, 0, 0xc5))
         parts.append(b"".join(small))
         small.clear()
@@ -294,7 +293,7 @@ _SIZED = {0xc4: (1, "b"), 0xc5: (2, "b"), 0xc6: (4, "b"), 0xd9: (1, "s"), 0xda: 
           0xdb: (4, "s"), 0xdc: (2, "a"), 0xdd: (4, "a"), 0xde: (2, "m"), 0xdf: (4, "m")}
 
 
-def _view(mv: memoryview, pos: int, depth: int) -> tuple[Any, int]:
+def _view(mv: memoryview, pos: int, depth: int) -> tuple[Any, int]:  # noqa: PLR0911 - one return per msgpack type family
     """The value at ``pos`` and the position after it; bins are slices of ``mv``.
 
     Raises :class:`_NotPlain` (or ``IndexError``/``struct.error`` past the end,
@@ -337,7 +336,7 @@ def _view(mv: memoryview, pos: int, depth: int) -> tuple[Any, int]:
         return int.from_bytes(mv[pos:pos + w], "big", signed=signed), pos + w
     if b == 0xc0:
         return None, pos
-    if b == 0xc2 or b == 0xc3:
+    if b in (0xc2, 0xc3):
         return b == 0xc3, pos
     if b == 0xca:
         return _F32.unpack_from(mv, pos)[0], pos + 4

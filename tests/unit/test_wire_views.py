@@ -147,8 +147,9 @@ def test_the_hot_path_builds_no_pydantic_model(monkeypatch):
         req = env.decode_request(env.encode_request("localize", request_id="r1", requester="s1",
                                                     body={"x": wire.pack_array(x, view=True), "kind": "ranks"}, v=2))
         assert not isinstance(req, BaseModel) and not isinstance(req.body, BaseModel)
+        doc = LocalizeReply("probs", np.ones((rows, 100), np.float32)).to_doc()
         for v in (1, 2):
-            for frame in env.encode_result("r1", LocalizeReply("probs", np.ones((rows, 100), np.float32)).to_doc(), v=v):
+            for frame in env.encode_result("r1", doc, v=v):
                 assert not isinstance(env.decode_frame(frame, max_bytes=1 << 21), BaseModel)
 
 
