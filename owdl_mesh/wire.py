@@ -146,25 +146,35 @@ def packb_parts(obj: Any) -> list[bytes | memoryview]:
 
     ``b"".join(packb_parts(obj)) == packb(obj)`` byte for byte; the large buffers are not
     copied, so a caller that frames the encoding (hashes it, joins it into a reply) copies
-    an array once instead of once per layer. Maps, lists and tuples are walked; every other
-    value, and any container without a large buffer inside, is packed by msgpack itself.
+    an array once instead of once per layer. Maps, lists and tuples that hold a large
+    buffer (at most 8 deep) are walked; every other value is packed by msgpack itself.
     """
+    holders: set[int] = set()
+    if not _find_big(obj, holders, 0):
+        return [packb(obj)]
     parts: list[bytes | memoryview] = []
     small: list[bytes] = []
-    _pack_into(obj, parts, small)
+    _pack_into(obj, parts, small, holders)
     if small:
         parts.append(b"".join(small))
     return parts
 
 
-def _has_big_buffer(obj: Any, depth: int = 0) -> bool:
-    if isinstance(obj, (bytes, bytearray, memoryview)):
+def _find_big(obj: Any, holders: set[int], depth: int) -> bool:
+    """Whether ``obj`` is or holds a large buffer; the ids of the containers that hold one
+    go into ``holders`` (one walk, so the encoding below never walks a subtree twice)."""
+    if isinstance(obj, (bytes, bytearray)):
         return len(obj) >= VIEW_BYTES
-    if depth < 8 and isinstance(obj, dict):
-        return any(_has_big_buffer(v, depth + 1) for v in obj.values())
-    if depth < 8 and isinstance(obj, (list, tuple)):
-        return any(_has_big_buffer(v, depth + 1) for v in obj)
-    return False
+    if isinstance(obj, memoryview):
+        return obj.nbytes >= VIEW_BYTES
+    if depth >= 8 or not isinstance(obj, (dict, list, tuple)):
+        return False
+    found = False
+    for v in (obj.values() if isinstance(obj, dict) else obj):
+        found = _find_big(v, holders, depth + 1) or found  # walk them all: mark every holder
+    if found:
+        holders.add(id(obj))
+    return found
 
 
 def _head(n: int, fix: int, w16: int) -> bytes:
@@ -176,29 +186,32 @@ def _head(n: int, fix: int, w16: int) -> bytes:
     return bytes((w16 + 1,)) + n.to_bytes(4, "big")
 
 
-def _pack_into(obj: Any, parts: list[bytes | memoryview], small: list[bytes]) -> None:
+def _pack_into(obj: Any, parts: list[bytes | memoryview], small: list[bytes],
+               holders: set[int]) -> None:
     """Append ``obj``'s encoding: small pieces gather in ``small`` until a large buffer
     flushes them into ``parts`` and follows as a part of its own."""
-    if isinstance(obj, (bytes, bytearray, memoryview)) and len(obj) >= VIEW_BYTES:
+    if isinstance(obj, (bytes, bytearray, memoryview)):
         buf = memoryview(obj)
+        if buf.nbytes < VIEW_BYTES:
+            small.append(packb(obj))
+            return
         if buf.format != "B" or buf.ndim != 1:
             buf = buf.cast("B")
-        n = buf.nbytes
-        small.append(bytes((0xc4, n)) if n < 0x100 else _head(n, 0, 0xc5))
+        small.append(_head(buf.nbytes, 0, 0xc5))  # bin 16 or bin 32: at least VIEW_BYTES
         parts.append(b"".join(small))
         small.clear()
         parts.append(buf)
-    elif not _has_big_buffer(obj):
+    elif id(obj) not in holders:
         small.append(packb(obj))
     elif isinstance(obj, dict):
         small.append(_head(len(obj), 0x80, 0xde))
         for k, v in obj.items():
             small.append(packb(k))
-            _pack_into(v, parts, small)
+            _pack_into(v, parts, small, holders)
     else:  # a list or tuple holding a large buffer
         small.append(_head(len(obj), 0x90, 0xdc))
         for v in obj:
-            _pack_into(v, parts, small)
+            _pack_into(v, parts, small, holders)
 
 
 def _map_without_repeats(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
