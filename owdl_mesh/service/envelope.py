@@ -1,4 +1,4 @@
-"""The mesh wire format: versioned msgpack envelopes, validated with pydantic.
+"""The mesh wire format: versioned msgpack envelopes, strictly validated (plain code when hot).
 
 ``docs/protocol.md`` is the normative spec; this module is its implementation. In short:
 
