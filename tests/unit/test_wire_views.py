@@ -138,14 +138,16 @@ def test_the_hot_path_builds_no_pydantic_model(monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("a pydantic model was built on the hot path")
 
-    for schema in (env._RequestSchema, env._LocalizeSchema, env._DataSchema, env._EndSchema,
-                   env._LastSchema):
+    models = [c for c in vars(env).values() if isinstance(c, type) and issubclass(c, BaseModel)
+              and c.__module__ == env.__name__ and c is not env.ErrorFrame]
+    assert env._RequestSchema in models and env._LastSchema in models
+    for schema in models:  # every envelope model but the error frame's refuses to be built
         monkeypatch.setattr(schema, "model_validate", refuse)
         monkeypatch.setattr(schema, "model_construct", refuse)
     for rows in (1, 64):
         x = np.zeros((rows, 100), np.float32)
         req = env.decode_request(env.encode_request("localize", request_id="r1", requester="s1",
-                                                    body={"x": wire.pack_array(x, view=True), "kind": "ranks"}, v=2))
+                                                    body={"x": wire.pack_array(x), "kind": "ranks"}, v=2))
         assert not isinstance(req, BaseModel) and not isinstance(req.body, BaseModel)
         doc = LocalizeReply("probs", np.ones((rows, 100), np.float32)).to_doc()
         for v in (1, 2):
