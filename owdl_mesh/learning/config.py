@@ -21,6 +21,10 @@ RETIRED_SETTINGS: dict[str, str] = dict.fromkeys(
     "an ablation lever, measured and kept off, that is no longer part of the learner "
     "(its measurements, and the commit that still runs it, are in docs/results.md, "
     "\"Ablation: what each lever is worth\")")
+RETIRED_SETTINGS["bought_memory"] = (
+    "a life-long lever (replaying every earlier purchase at every later stage), measured on "
+    "the nine-stage run and kept off; its figures, and the commit that still runs it, are in "
+    "docs/results.md, \"A long life: nine teachers\"")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -54,10 +58,6 @@ class LearningConfig:
         ``budget // classes`` (at least 1). It bounds what a stage costs however many places
         the student knows (docs/results.md, "A long life"); 2,000 leaves the default
         three-stage run untouched (at most 20 classes to remember there).
-    bought_memory:
-        Replay every earlier stage's bought samples, with the teacher's own answers, at every
-        later stage (beside the self-replay): a memory of ``T × classes`` rows per teacher
-        that does not drift as the student is distilled again and again.
     self_replay_question_factor:
         Questions asked of the previous student per sample wanted (the RR questioner keeps
         the first ``self_replay_per_class`` answers per predicted class out of
@@ -84,7 +84,6 @@ class LearningConfig:
     hidden: int = 4096
     self_replay_per_class: int = 100
     self_replay_budget: int = 0
-    bought_memory: bool = False
     self_replay_question_factor: int = 10
     self_replay_questioner: str = "lookalike"
     balance: bool = True
@@ -114,9 +113,8 @@ class LearningConfig:
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
                          ("self_replay_budget", 0), ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
             integer(name, lo)
-        for name in ("balance", "bought_memory"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{name} must be true or false (got {getattr(self, name)!r})")
+        if not isinstance(self.balance, bool):
+            raise ConfigError(f"balance must be true or false (got {self.balance!r})")
         if not isinstance(self.self_replay_questioner, str) or not self.self_replay_questioner:
             raise ConfigError("self_replay_questioner must be a questioner reference")
 

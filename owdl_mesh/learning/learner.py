@@ -154,10 +154,6 @@ class ContinualLearner:
         self.on_event = on_event
         self.self_replay_program = load_questioner(self.config.self_replay_questioner)
         self.reports: list[StageReport] = []
-        #: What earlier stages bought and learned (``LearningConfig.bought_memory``): each
-        #: accepted transfer's samples with the teacher's own answers, replayed at every
-        #: later stage.
-        self.memory: list[PseudoDataset] = []
         #: The view prior as the ``prior`` parameter: text for every teacher, bytes (half
         #: the size, the same numbers) for teachers that take binary parameters.
         self.prior_text = None if self.prior is None else self.prior.encode()
@@ -270,10 +266,8 @@ class ContinualLearner:
         remembered = self.self_replay(self.student, keep, seed=s_self)
         timings["self_replay"] = time.monotonic() - t
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
-        new_part = PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER, verdict.weight)
-        memory = self.memory if self.config.bought_memory else []
-        parts = [new_part, PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF),
-                 *memory]
+        parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER, verdict.weight),
+                 PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)
         if self.config.balance:
             data = self.balance(data, seed=s_balance)
@@ -281,8 +275,6 @@ class ContinualLearner:
         t = time.monotonic()
         new, losses = self.distil(data, seed=s_distil)
         timings["distil"] = time.monotonic() - t
-        if self.config.bought_memory:
-            self.memory.append(new_part)
         new.meta = self.record_stage(new.meta, stage, teacher, plan, result, verdict)
         self._emit("distil", stage, losses=losses)
         ev = self.evaluate(new)

@@ -90,23 +90,6 @@ def test_a_self_replay_budget_caps_the_rows_of_a_stage():
         CFG.replace(self_replay_budget=-1)
 
 
-def test_bought_memory_replays_earlier_purchases_with_their_teachers_answers():
-    student, teachers, test = _world()
-    budget = Budget(max_questions=1000, max_per_class=5, max_total=500)
-    cfg = CFG.replace(bought_memory=True, balance=False)
-    learner = ContinualLearner(student, "entropy", budget, cfg, evaluation=test)
-    first = learner.stage(teachers[0], 1)
-    assert len(learner.memory) == 1 and len(learner.memory[0]) == first.bought
-    second = learner.stage(teachers[1], 2)
-    # stage 2 trains on what it bought, its self-replay and stage 1's purchase, unchanged
-    assert second.train_size == second.bought + second.self_replay + first.bought
-    plain = ContinualLearner(student, "entropy", budget, CFG.replace(balance=False), evaluation=test)
-    plain.stage(teachers[0], 1)
-    assert not plain.memory
-    with pytest.raises(ConfigError, match="bought_memory"):
-        CFG.replace(bought_memory=1)
-
-
 def test_a_failed_transfer_keeps_the_previous_student(tmp_path):
     student, teachers, test = _world()
     events = []
@@ -259,3 +242,8 @@ def test_a_retired_learning_setting_is_refused_with_where_its_numbers_are(tmp_pa
     path.write_text(f"[experiment]\nt_values = [1]\n[experiment.learning]\n{name} = true\n")
     with pytest.raises(ConfigError, match=f"{name}: an ablation lever"):
         ExperimentConfig.from_toml(path)
+
+
+def test_the_retired_life_long_lever_points_at_its_figures():
+    with pytest.raises(ConfigError, match="bought_memory: a life-long lever.*A long life"):
+        LearningConfig.from_dict({"bought_memory": True})
