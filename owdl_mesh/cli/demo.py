@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from owdl_mesh.errors import ConfigError, OwdlError, PeerUnavailable, SandboxUnavailable
+from owdl_mesh.transfer.budget import DEFAULT_QUESTIONS
 
 FLEET = "demo"
 #: The sample-set codecs (``owdl_mesh.transfer.samples.CODECS``; a unit test keeps them equal),
@@ -79,7 +80,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--codec", default="plain", choices=CODEC_CHOICES,
                    help="sample-set codec the student asks for (compact: fewer bytes on the wire)")
     p.add_argument("--T", type=int, default=10, dest="T", help="samples per class bought (KT cost)")
-    p.add_argument("--questions", type=int, default=10_000, help="T′: questions per transfer")
+    p.add_argument("--questions", type=int, default=DEFAULT_QUESTIONS,
+                   help=f"T′: questions per transfer (default {DEFAULT_QUESTIONS:,})")
     p.add_argument("--teachers", type=int, default=3,
                    help="teacher peers (teacher i trains on session (6i+s) mod 25, docs/design.md §5)")
     p.add_argument("--classes", type=int, default=10, help="classes-in-charge per robot")

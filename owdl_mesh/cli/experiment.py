@@ -67,8 +67,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--world-seed", type=int, default=None,
                    help="seed of the synthetic world (a different campus; built and cached on first use)")
     p.add_argument("--paper-protocol", action="store_true",
-                   help="self-replay through random RR questions and Adam at lr 3e-3, batch 256 "
-                        "(LearningConfig.paper): the run of docs/results.md's \"The run (paper's protocol)\"")
+                   help="self-replay through random RR questions, Adam at lr 3e-3, batch 256, no "
+                        "self-replay budget (LearningConfig.paper) and T′ = 10,000: the run of "
+                        "docs/results.md's \"The run (paper's protocol)\"")
     p.add_argument("--liar", metavar="MODE@STAGE", default=None,
                    help="teacher STAGE of every student lies: shuffle, noise, poison, partial, "
                         "adaptive, lazy (trained on one view per class) or absent (never met, the "
@@ -118,6 +119,7 @@ def build_config(args: argparse.Namespace) -> ExperimentConfig:
         base = changes.get("learning") or cfg.learning
         changes["learning"] = type(base).paper(hidden=base.hidden, epochs=base.epochs,
                                                seed=base.seed)
+        changes["questions"] = 10_000  # the paper's run asked 10,000 (--questions overrides)
     if args.eval_session is not None:
         changes["eval_session"] = args.eval_session
     for name in ("schemes", "t_values", "students", "stages", "questions", "codec", "seed", "workers",

@@ -29,6 +29,7 @@ from owdl_mesh.cli.peering import (
 from owdl_mesh.cli.questioner import load_named
 from owdl_mesh.cli.safe_text import printable
 from owdl_mesh.errors import ConfigError
+from owdl_mesh.transfer.budget import DEFAULT_QUESTIONS
 
 if TYPE_CHECKING:  # zenoh stays out of `owdl --help`
     from owdl_mesh.mesh import Discovery
@@ -55,7 +56,8 @@ def add_parser(roles: Any) -> None:
                    help="questioners in order of preference (comma-separated built-in names, "
                    "files or module:attr); each teacher gets the first its card can serve")
     s.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")
-    s.add_argument("--max-questions", type=int, default=10_000, help="T′: questions per transfer")
+    s.add_argument("--max-questions", type=int, default=DEFAULT_QUESTIONS,
+                   help=f"T′: questions per transfer (default {DEFAULT_QUESTIONS:,})")
     s.add_argument("--codec", default="plain",
                    help="sample-set codecs in order of preference (comma-separated, e.g. "
                    "compact,plain); each teacher gets the first its card offers")

@@ -12,6 +12,7 @@ from owdl_mesh.errors import ConfigError
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.trust import TrustConfig
 from owdl_mesh.localizers.mlp import SupervisedConfig
+from owdl_mesh.transfer.budget import DEFAULT_QUESTIONS
 from owdl_mesh.world.config import WorldConfig
 
 __all__ = ["ExperimentConfig", "TEACHER_TYPES", "INIT_ROUTES", "PAPER_SCHEMES", "DEFAULT_SCHEMES",
@@ -106,7 +107,7 @@ class ExperimentConfig:
     samples_per_class: int = 100
     schemes: tuple[str, ...] = DEFAULT_SCHEMES
     t_values: tuple[int, ...] = (1, 2, 5, 10, 20, 50, 100)
-    questions: int = 10_000
+    questions: int = DEFAULT_QUESTIONS
     teacher_type: str = "mlp"
     codec: str = "plain"
     replay_per_class: int = 100

@@ -53,11 +53,13 @@ class LearningConfig:
         T′ of the cost-free self-replay: samples per class the previous student knew and
         the teacher does not cover (paper: 100).
     self_replay_budget:
-        Cap on the self-replay rows of one stage, all classes together (0 = none): with more
-        classes to remember than ``budget / self_replay_per_class``, each gets
-        ``budget // classes`` (at least 1). It bounds what a stage costs however many places
-        the student knows (docs/results.md, "A long life"); 2,000 leaves the default
-        three-stage run untouched (at most 20 classes to remember there).
+        Cap on the self-replay rows of one stage, all classes together (0 = none; default
+        2,000): with more classes to remember than ``budget / self_replay_per_class``, each
+        gets ``budget // classes`` (at least 1). It keeps a stage's cost flat however many
+        places the student knows: over nine teachers stage 9 takes 1.7–1.9× stage 1 with it
+        and 4.3× without, at equal or better top-1 (docs/results.md, "A long life: nine
+        teachers"). The default three-stage run remembers up to 27 classes at stage 3, cut
+        to 74 rows each; its stage-3 top-1 did not move (32.2 % either way, validation).
     self_replay_question_factor:
         Questions asked of the previous student per sample wanted (the RR questioner keeps
         the first ``self_replay_per_class`` answers per predicted class out of
@@ -83,7 +85,7 @@ class LearningConfig:
     weight_decay: float = 0.0
     hidden: int = 4096
     self_replay_per_class: int = 100
-    self_replay_budget: int = 0
+    self_replay_budget: int = 2_000
     self_replay_question_factor: int = 10
     self_replay_questioner: str = "lookalike"
     balance: bool = True
@@ -122,8 +124,10 @@ class LearningConfig:
     def paper(cls, **changes: Any) -> LearningConfig:
         """The paper's protocol as run for docs/results.md's "The run (paper's protocol)":
         self-replay through uniformly random RR questions (``rr``) and Adam at lr 3e-3,
-        batch 256 — it reproduces those tables."""
-        return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256, **changes})
+        batch 256, every class remembered with all its self-replay rows (no
+        ``self_replay_budget``) — it reproduces those tables."""
+        return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256,
+                      "self_replay_budget": 0, **changes})
 
     def replace(self, **changes: Any) -> LearningConfig:
         """A copy with ``changes`` applied, validated again as a new LearningConfig.

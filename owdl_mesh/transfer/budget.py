@@ -34,7 +34,14 @@ from owdl_mesh.config import known_fields
 from owdl_mesh.errors import BudgetRefused, ConfigError
 from owdl_mesh.spec import KIND_RICHNESS, KINDS
 
-__all__ = ["KINDS", "KIND_RICHNESS", "Budget"]
+__all__ = ["KINDS", "KIND_RICHNESS", "Budget", "DEFAULT_QUESTIONS"]
+
+#: T′, the questions a student's questioner asks per transfer unless told otherwise
+#: (``owdl experiment``, ``owdl peer student``, ``owdl demo``): the smallest of 500, 1,000,
+#: 2,000, 5,000 and 10,000 that keeps top-1 within a point of 10,000's on the validation
+#: sessions of two worlds (docs/results.md, "A tenth of the questions"). A teacher's cap,
+#: ``Budget.max_questions``, is a different number: what it grants at most.
+DEFAULT_QUESTIONS = 1_000
 
 
 _INT_FIELDS = ("max_questions", "max_per_class", "max_total", "max_replay_per_class",

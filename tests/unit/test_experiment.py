@@ -176,7 +176,16 @@ def test_paper_protocol_preset_keeps_the_old_self_replay():
 
     p = LearningConfig.paper(hidden=64)
     assert (p.self_replay_questioner, p.lr, p.batch_size, p.hidden) == ("rr", 3e-3, 256, 64)
+    assert p.self_replay_budget == 0  # that run remembered every class with all its rows
     assert LearningConfig().self_replay_questioner == "lookalike"
+    # and it asked 10,000 questions per transfer, whatever today's default T′ is
+    from owdl_mesh.cli.experiment import build_config
+    from owdl_mesh.cli.main import build_parser
+
+    args = build_parser().parse_args(["experiment", "--paper-protocol"])
+    assert build_config(args).questions == 10_000
+    args = build_parser().parse_args(["experiment", "--paper-protocol", "--questions", "500"])
+    assert build_config(args).questions == 500
 
 
 def test_targets_are_judged_by_fixed_rules(results):
