@@ -39,9 +39,10 @@ __all__ = ["KINDS", "KIND_RICHNESS", "Budget", "DEFAULT_QUESTIONS"]
 #: T′, the questions a student's questioner asks per transfer unless told otherwise
 #: (``owdl experiment``, ``owdl peer student``, ``owdl demo``): the smallest of 500, 1,000,
 #: 2,000, 5,000 and 10,000 that keeps top-1 within a point of 10,000's on the validation
-#: sessions of two worlds (docs/results.md, "A tenth of the questions"). A teacher's cap,
-#: ``Budget.max_questions``, is a different number: what it grants at most.
-DEFAULT_QUESTIONS = 1_000
+#: sessions of two worlds (1,000 lost 2.0 points at T = 1 on world 1; docs/results.md, "A
+#: tenth of the questions"). A teacher's cap, ``Budget.max_questions``, is a different
+#: number: what it grants at most.
+DEFAULT_QUESTIONS = 2_000
 
 
 _INT_FIELDS = ("max_questions", "max_per_class", "max_total", "max_replay_per_class",
