@@ -63,6 +63,17 @@ class LearningConfig:
         wall time bounded whatever T is.
     seed:
         Base seed; every stage derives its own seeds from it.
+    rank_power:
+        Shape of a ``ranks`` answer's soft target: ``p_c ∝ rank(c)^(−rank_power)`` before
+        τ-softening (1: the normalised reciprocal ranks; :func:`~owdl_mesh.learning.kd.soft_targets`).
+    label_smoothing:
+        ε of a ``label`` answer's soft target, ``(1 − ε)·onehot + ε·`` the question's own
+        RRF weights on its other ranked places (0: hard CE only).
+    augment_per_class:
+        Bought classes with fewer rows get tail-redrawn copies of their questions up to
+        this many (0: off; :func:`~owdl_mesh.learning.augment.perturbed_copies`).
+    augment_redraw:
+        Probability that each place ranked below the answered one is redrawn in a copy.
     """
 
     tau: float = 2.0
@@ -78,6 +89,10 @@ class LearningConfig:
     balance: bool = True
     max_steps: int = 0
     seed: int = 0
+    rank_power: float = 1.0
+    label_smoothing: float = 0.0
+    augment_per_class: int = 0
+    augment_redraw: float = 0.5
 
     def __post_init__(self) -> None:
         def num(name: str, lo: float, hi: float | None = None, *, lo_open: bool = False) -> None:
@@ -99,8 +114,12 @@ class LearningConfig:
         num("alpha", 0.0, 1.0)
         num("lr", 0.0, lo_open=True)
         num("weight_decay", 0.0)
+        num("rank_power", 0.0, lo_open=True)
+        num("label_smoothing", 0.0, 1.0)
+        num("augment_redraw", 0.0, 1.0)
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
-                         ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
+                         ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0),
+                         ("augment_per_class", 0)):
             integer(name, lo)
         if not isinstance(self.balance, bool):
             raise ConfigError(f"balance must be true or false (got {self.balance!r})")

@@ -41,6 +41,7 @@ import msgpack
 import numpy as np
 
 from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, OwdlError, TeacherRefused
+from owdl_mesh.learning.augment import perturbed_copies
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
 from owdl_mesh.learning.kept import keep_for_rejudging
@@ -250,8 +251,12 @@ class ContinualLearner:
         keep = [c for c in self.student.meta.classes if c not in covered]
         remembered = self.self_replay(self.student, keep, seed=s_self)
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
-        parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER, verdict.weight),
-                 PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
+        cfg = self.config
+        taught = PseudoDataset.from_samples(bought, cfg.tau, ORIGIN_TEACHER, verdict.weight,
+                                            rank_power=cfg.rank_power,
+                                            label_smoothing=cfg.label_smoothing)
+        parts = [taught, self.augment(taught, seed=s_balance),
+                 PseudoDataset.from_samples(remembered, cfg.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)
         if self.config.balance:
             data = self.balance(data, seed=s_balance)
@@ -349,6 +354,18 @@ class ContinualLearner:
                                    per_class=self.config.self_replay_per_class,
                                    question_factor=self.config.self_replay_question_factor,
                                    seed=seed, params=self.params_for(self.self_replay_program))
+
+    def augment(self, taught: PseudoDataset, *, seed: int) -> PseudoDataset:
+        """Tail-redrawn copies of the bought questions up to ``config.augment_per_class`` rows
+        per class (:func:`owdl_mesh.learning.augment.perturbed_copies`, drawing by the view
+        prior's affinity); none when that is 0. Its generator is derived from ``seed`` and
+        does not consume the balance's draws."""
+        if self.config.augment_per_class <= 0:
+            return taught.take(np.zeros(0, np.int64))
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 22]))
+        return perturbed_copies(taught, self.config.augment_per_class, rng,
+                                affinity=None if self.prior is None else self.prior.affinity,
+                                redraw=self.config.augment_redraw)
 
     def balance(self, data: PseudoDataset, *, seed: int) -> PseudoDataset:
         """Class-balanced oversampling (:func:`owdl_mesh.learning.kd.balance`)."""

@@ -100,3 +100,59 @@ def test_distil_weighs_each_row_by_the_pseudo_datasets_weight():
                              np.where(cls == 1, 0.2, 1.0).astype(np.float32))
     held, _ = distil(weighted, cfg, n_inputs=8, n_classes=3, seed=0)
     assert share0(held) > 0.5
+
+
+def _ranked_questions(rankings, n_classes):
+    from owdl_mesh.perception.rrf import khot_from_ranking
+
+    return khot_from_ranking(np.asarray(rankings), n_classes)
+
+
+@pytest.mark.parametrize("power", [0.5, 1.0, 2.0, 4.0])
+@pytest.mark.parametrize("tau", [1.0, 2.0, 4.0])
+def test_rank_soft_targets_sum_to_one_fall_with_rank_and_sharpen_with_the_power(power, tau):
+    rng = np.random.default_rng(0)
+    r = np.stack([rng.permutation(12)[:10] for _ in range(5)])
+    s = SampleSet(np.zeros((5, 3), np.float32), r.astype(np.int32), r[:, 0], np.zeros(5, np.uint8),
+                  "ranks", 12)
+    soft, has = soft_targets(s, tau=tau, rank_power=power)
+    assert soft.shape == (5, 12) and has.all() and np.isfinite(soft).all()
+    np.testing.assert_allclose(soft.sum(axis=1), 1.0, rtol=1e-6)
+    by_rank = np.take_along_axis(soft, r, axis=1)
+    assert (np.diff(by_rank, axis=1) < 0).all()  # strictly falling with the rank
+    assert (np.delete(soft, r[0], axis=1)[0] == 0).all()  # unranked classes get nothing
+    # p_c ∝ rank^(−power/τ) after softening
+    want = np.arange(1, 11) ** (-power / tau)
+    np.testing.assert_allclose(by_rank[0], want / want.sum(), rtol=1e-5)
+    sharper, _ = soft_targets(s, tau=tau, rank_power=2 * power)
+    assert (sharper[np.arange(5), r[:, 0]] > soft[np.arange(5), r[:, 0]]).all()
+
+
+def test_rank_power_one_is_the_reciprocal_rank_target():
+    r = np.array([[2, 0, 3]], np.int32)
+    s = SampleSet(np.zeros((1, 3), np.float32), r, np.array([2]), np.zeros(1, np.uint8), "ranks", 4)
+    np.testing.assert_array_equal(soft_targets(s, tau=2.0)[0], soft_targets(s, tau=2.0, rank_power=1.0)[0])
+
+
+def test_label_smoothing_spreads_over_the_questions_own_ranked_places():
+    # question ranks 3, 1, 0 (RRF weights 1, 1/2, 1/3); the label is 1
+    x = _ranked_questions([[3, 1, 0], [2, 1, 0]], 4)
+    s = SampleSet(x, np.array([1, 0], np.int32), np.array([1, 0]), np.zeros(2, np.uint8), "label", 4)
+    soft, has = soft_targets(s, tau=1.0, label_smoothing=0.2)
+    assert has.tolist() == [True, True] and np.isfinite(soft).all()
+    np.testing.assert_allclose(soft.sum(axis=1), 1.0, rtol=1e-6)
+    # row 0: others 3 (w 1) and 0 (w 1/3) share 0.2 as 3:1
+    np.testing.assert_allclose(soft[0], [0.05, 0.8, 0.0, 0.15], rtol=1e-6)
+    assert soft[1].argmax() == 0 and soft[1, 3] == 0  # unranked place 3 gets nothing
+    hard, has = soft_targets(s, tau=2.0)
+    assert not has.any() and not hard.any()  # ε = 0: the hard label alone, as before
+
+
+def test_label_smoothing_keeps_the_hard_label_where_it_cannot_spread():
+    # a question that ranks only the label itself, and questions that are not RRF (N ≠ C)
+    x = _ranked_questions([[1]], 4)
+    s = SampleSet(x, np.array([1], np.int32), np.array([1]), np.zeros(1, np.uint8), "label", 4)
+    soft, has = soft_targets(s, tau=2.0, label_smoothing=0.3)
+    assert has.tolist() == [False] and not soft.any()
+    other = _set("label", np.array([3], np.int32))  # 3 inputs, 4 classes
+    assert not soft_targets(other, tau=2.0, label_smoothing=0.3)[1].any()
