@@ -66,9 +66,6 @@ class LearningConfig:
     rank_power:
         Shape of a ``ranks`` answer's soft target: ``p_c ∝ rank(c)^(−rank_power)`` before
         τ-softening (1: the normalised reciprocal ranks; :func:`~owdl_mesh.learning.kd.soft_targets`).
-    label_smoothing:
-        ε of a ``label`` answer's soft target, ``(1 − ε)·onehot + ε·`` the question's own
-        RRF weights on its other ranked places (0: hard CE only).
     augment_per_class:
         Bought classes with fewer rows get tail-redrawn copies of their questions up to
         this many (0: off; :func:`~owdl_mesh.learning.augment.perturbed_copies`).
@@ -90,7 +87,6 @@ class LearningConfig:
     max_steps: int = 0
     seed: int = 0
     rank_power: float = 1.0
-    label_smoothing: float = 0.0
     augment_per_class: int = 0
     augment_redraw: float = 0.5
 
@@ -115,7 +111,6 @@ class LearningConfig:
         num("lr", 0.0, lo_open=True)
         num("weight_decay", 0.0)
         num("rank_power", 0.0, lo_open=True)
-        num("label_smoothing", 0.0, 1.0)
         num("augment_redraw", 0.0, 1.0)
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
                          ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0),

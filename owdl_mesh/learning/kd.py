@@ -65,29 +65,19 @@ def kd_loss(student_logits: torch.Tensor, soft: torch.Tensor, has_soft: torch.Te
     return per_row.mean()
 
 
-def soft_targets(samples: SampleSet, tau: float, *, rank_power: float = 1.0,
-                 label_smoothing: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def soft_targets(samples: SampleSet, tau: float, *,
+                 rank_power: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Soft targets at temperature τ for a sample set: ``(soft (n, C) float32, has_soft (n,) bool)``.
 
     ``probs`` → ``p^(1/τ)`` normalised; ``ranks`` → ``p_c ∝ rank(c)^(−rank_power)`` over
     the ranked classes, softened likewise (``rank_power`` 1: normalised reciprocal ranks);
-    ``label`` → zeros and ``has_soft`` false, unless ``label_smoothing`` ε > 0 and the
-    questions are RRF (``N = C``): then ``p = (1 − ε)·onehot(label) + ε·w`` softened at τ,
-    ``w`` the question's own RRF weights on its other ranked classes, normalised (rows whose
-    question ranks no other class keep the hard label: ``has_soft`` false). Every row with
-    ``has_soft`` true sums to 1 and is finite (see the module docstring).
+    ``label`` → zeros and ``has_soft`` false (see the module docstring). Every row with
+    ``has_soft`` true sums to 1 and is finite.
     """
     n, c = len(samples), samples.n_classes
     if samples.kind == "label":
-        if label_smoothing <= 0 or samples.x.shape[1] != c:
-            return np.zeros((n, c), np.float32), np.zeros(n, bool)
-        y = np.asarray(samples.y, np.int64).reshape(-1)
-        w = np.clip(np.asarray(samples.x, np.float64), 0.0, None)
-        w[np.arange(n), y] = 0.0
-        tot = w.sum(axis=1, keepdims=True)
-        p = label_smoothing * w / np.where(tot > 0, tot, 1.0)
-        p[np.arange(n), y] = np.where(tot[:, 0] > 0, 1.0 - label_smoothing, 0.0)
-    elif samples.kind == "probs":
+        return np.zeros((n, c), np.float32), np.zeros(n, bool)
+    if samples.kind == "probs":
         p = np.asarray(samples.y, np.float64)
     elif samples.kind == "ranks":
         r = np.asarray(samples.y, np.int64)
@@ -126,16 +116,13 @@ class PseudoDataset:
 
     @classmethod
     def from_samples(cls, samples: SampleSet, tau: float, origin: int,
-                     weight: float = 1.0, *, rank_power: float = 1.0,
-                     label_smoothing: float = 0.0) -> PseudoDataset:
+                     weight: float = 1.0, *, rank_power: float = 1.0) -> PseudoDataset:
         """Rows for bought or replayed ``samples``: soft targets at temperature ``tau`` where
         the answers carry probabilities or ranks, every row tagged ``origin``
         (:data:`ORIGIN_TEACHER` or :data:`ORIGIN_SELF`) and weighted ``weight`` (``None``
-        stored for 1, so an all-honest set costs no weight array); ``rank_power`` and
-        ``label_smoothing`` shape the soft targets of ``ranks`` and ``label`` answers
-        (:func:`soft_targets`)."""
-        soft, has = soft_targets(samples, tau, rank_power=rank_power,
-                                 label_smoothing=label_smoothing)
+        stored for 1, so an all-honest set costs no weight array); ``rank_power`` shapes
+        the soft targets of ``ranks`` answers (:func:`soft_targets`)."""
+        soft, has = soft_targets(samples, tau, rank_power=rank_power)
         w = None if weight == 1.0 else np.full(len(samples), weight, np.float32)
         return cls(samples.x, samples.cls, soft, has, np.full(len(samples), origin, np.uint8), w)
 

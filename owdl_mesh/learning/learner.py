@@ -253,8 +253,7 @@ class ContinualLearner:
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
         cfg = self.config
         taught = PseudoDataset.from_samples(bought, cfg.tau, ORIGIN_TEACHER, verdict.weight,
-                                            rank_power=cfg.rank_power,
-                                            label_smoothing=cfg.label_smoothing)
+                                            rank_power=cfg.rank_power)
         parts = [taught, self.augment(taught, seed=s_balance),
                  PseudoDataset.from_samples(remembered, cfg.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)

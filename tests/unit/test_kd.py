@@ -102,12 +102,6 @@ def test_distil_weighs_each_row_by_the_pseudo_datasets_weight():
     assert share0(held) > 0.5
 
 
-def _ranked_questions(rankings, n_classes):
-    from owdl_mesh.perception.rrf import khot_from_ranking
-
-    return khot_from_ranking(np.asarray(rankings), n_classes)
-
-
 @pytest.mark.parametrize("power", [0.5, 1.0, 2.0, 4.0])
 @pytest.mark.parametrize("tau", [1.0, 2.0, 4.0])
 def test_rank_soft_targets_sum_to_one_fall_with_rank_and_sharpen_with_the_power(power, tau):
@@ -132,27 +126,3 @@ def test_rank_power_one_is_the_reciprocal_rank_target():
     r = np.array([[2, 0, 3]], np.int32)
     s = SampleSet(np.zeros((1, 3), np.float32), r, np.array([2]), np.zeros(1, np.uint8), "ranks", 4)
     np.testing.assert_array_equal(soft_targets(s, tau=2.0)[0], soft_targets(s, tau=2.0, rank_power=1.0)[0])
-
-
-def test_label_smoothing_spreads_over_the_questions_own_ranked_places():
-    # question ranks 3, 1, 0 (RRF weights 1, 1/2, 1/3); the label is 1
-    x = _ranked_questions([[3, 1, 0], [2, 1, 0]], 4)
-    s = SampleSet(x, np.array([1, 0], np.int32), np.array([1, 0]), np.zeros(2, np.uint8), "label", 4)
-    soft, has = soft_targets(s, tau=1.0, label_smoothing=0.2)
-    assert has.tolist() == [True, True] and np.isfinite(soft).all()
-    np.testing.assert_allclose(soft.sum(axis=1), 1.0, rtol=1e-6)
-    # row 0: others 3 (w 1) and 0 (w 1/3) share 0.2 as 3:1
-    np.testing.assert_allclose(soft[0], [0.05, 0.8, 0.0, 0.15], rtol=1e-6)
-    assert soft[1].argmax() == 0 and soft[1, 3] == 0  # unranked place 3 gets nothing
-    hard, has = soft_targets(s, tau=2.0)
-    assert not has.any() and not hard.any()  # ε = 0: the hard label alone, as before
-
-
-def test_label_smoothing_keeps_the_hard_label_where_it_cannot_spread():
-    # a question that ranks only the label itself, and questions that are not RRF (N ≠ C)
-    x = _ranked_questions([[1]], 4)
-    s = SampleSet(x, np.array([1], np.int32), np.array([1]), np.zeros(1, np.uint8), "label", 4)
-    soft, has = soft_targets(s, tau=2.0, label_smoothing=0.3)
-    assert has.tolist() == [False] and not soft.any()
-    other = _set("label", np.array([3], np.int32))  # 3 inputs, 4 classes
-    assert not soft_targets(other, tau=2.0, label_smoothing=0.3)[1].any()
