@@ -217,3 +217,35 @@ def test_a_retired_learning_setting_is_refused_with_where_its_numbers_are(tmp_pa
     path.write_text(f"[experiment]\nt_values = [1]\n[experiment.learning]\n{name} = true\n")
     with pytest.raises(ConfigError, match=f"{name}: an ablation lever"):
         ExperimentConfig.from_toml(path)
+
+
+def test_augment_per_class_fills_each_bought_class_with_copies_of_its_questions():
+    from owdl_mesh.learning.kd import ORIGIN_TEACHER
+    from owdl_mesh.perception.rrf import khot_from_ranking
+
+    class Recording(ContinualLearner):
+        def balance(self, data, *, seed):
+            self.seen = data
+            return super().balance(data, seed=seed)
+
+    # places whose real views rank themselves first, as RRF views do
+    rng = np.random.default_rng(1)
+    protos = khot_from_ranking(np.stack([np.r_[c, rng.permutation(np.delete(np.arange(100), c))[:9]]
+                                         for c in range(12)]), 100)
+    student = MLPLocalizer(hidden=64, seed=0)
+    student.train_supervised(protos[np.repeat(np.arange(4), 5)], np.repeat(np.arange(4), 5),
+                             SupervisedConfig(epochs=5, batch_size=8), session="s0")
+    cl = np.arange(4, 8)
+    teacher = LocalTeacher("t1", TeacherModel(PrototypeLocalizer(protos[cl], cl, 100, temperature=0.3)),
+                           Budget(max_questions=3000, max_per_class=20, max_total=500), classes=cl)
+    counts, distinct = {}, {}
+    for per_class in (0, 12):
+        learner = Recording(student, "lookalike", Budget(max_questions=500, max_per_class=1, max_total=500),
+                            CFG.replace(augment_per_class=per_class))
+        assert learner.stage(teacher, 1).ok
+        bought = learner.seen.take(learner.seen.origin == ORIGIN_TEACHER)
+        counts[per_class] = bought.per_class_counts()
+        distinct[per_class] = {c: len(np.unique(bought.x[bought.cls == c], axis=0)) for c in bought.classes}
+    assert set(counts[0].values()) == {1}  # T = 1: one bought row per class
+    assert counts[12] == dict.fromkeys(counts[0], 12)
+    assert all(n > 1 for n in distinct[12].values())  # the copies are not the question repeated
