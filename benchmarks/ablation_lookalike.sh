@@ -30,6 +30,11 @@ sed 's/"spread": 0.5/"spread": 0.0/; s/^NAME = "lookalike"/NAME = "lookalike-bes
 sed 's/"spread_pool": 40/"spread_pool": 0/; s/^NAME = "lookalike"/NAME = "lookalike-nocap"/' protocols/lookalike.py > "$V/nocap.py"
 sed 's/"prior": ""/"prior_off": ""/; s/str(p\["prior"\])/str(p["prior_off"])/; s/^NAME = "lookalike"/NAME = "lookalike-noprior"/' \
     protocols/lookalike.py > "$V/noprior.py"
+# The rows are issue 9's pipeline: one bought question per class repeated by balance, and
+# reciprocal-rank soft targets (issue 22's copies and sharp rank targets turned off; the
+# "Every teacher kind at T = 1" section of docs/results.md measures those).
+ISSUE9='augment_per_class = 0
+rank_power = 1.0'
 PAPER='self_replay_questioner = "rr"
 lr = 0.003
 batch_size = 256'
@@ -43,6 +48,7 @@ t_values = [1, 2, 5, 10]
 eval_session = "validation"
 upper_bound = false
 [experiment.learning]
+$ISSUE9
 $learning
 EOF
     "$OWDL" experiment --config "$OUT/$name.toml" --no-plots --no-progress --out "$OUT/$name" > "$OUT/$name.log"

@@ -65,12 +65,21 @@ class LearningConfig:
         Base seed; every stage derives its own seeds from it.
     rank_power:
         Shape of a ``ranks`` answer's soft target: ``p_c ∝ rank(c)^(−rank_power)`` before
-        τ-softening (1: the normalised reciprocal ranks; :func:`~owdl_mesh.learning.kd.soft_targets`).
+        τ-softening (:func:`~owdl_mesh.learning.kd.soft_targets`). Default 16: nearly all
+        the mass on the teacher's rank 1 (rank 2 keeps 2^−8 of it at τ = 2). 1 is the
+        normalised reciprocal ranks of issue 9, whose rank 1 kept about a fifth of the mass;
+        measured on the validation session at T = 1 (docs/results.md, "Every teacher kind at
+        T = 1"): sharper is better all the way to 16.
     augment_per_class:
-        Bought classes with fewer rows get tail-redrawn copies of their questions up to
-        this many (0: off; :func:`~owdl_mesh.learning.augment.perturbed_copies`).
+        Every bought class with fewer rows gets tail-redrawn copies of its questions up to
+        this many (:func:`~owdl_mesh.learning.augment.perturbed_copies`; 0: off). Default
+        100, the self-replay's rows per class, so at T = 1 a teacher's place is 100
+        distinct questions like an old place, not one question repeated 100 times by
+        ``balance``: +7.0 points at T = 1 for the probs teacher, +10.5 label-only, +16.5
+        ranks-only (validation, docs/results.md).
     augment_redraw:
-        Probability that each place ranked below the answered one is redrawn in a copy.
+        Probability that each place ranked below the answered one is redrawn in a copy
+        (default 0.5).
     """
 
     tau: float = 2.0
@@ -86,8 +95,8 @@ class LearningConfig:
     balance: bool = True
     max_steps: int = 0
     seed: int = 0
-    rank_power: float = 1.0
-    augment_per_class: int = 0
+    rank_power: float = 16.0
+    augment_per_class: int = 100
     augment_redraw: float = 0.5
 
     def __post_init__(self) -> None:
@@ -124,9 +133,11 @@ class LearningConfig:
     @classmethod
     def paper(cls, **changes: Any) -> LearningConfig:
         """The paper's protocol as run for docs/results.md's "The run (paper's protocol)":
-        self-replay through uniformly random RR questions (``rr``) and Adam at lr 3e-3,
-        batch 256 — it reproduces those tables."""
-        return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256, **changes})
+        self-replay through uniformly random RR questions (``rr``), Adam at lr 3e-3, batch
+        256, and no copies of the bought questions with reciprocal-rank targets (the
+        project's pipeline before issues 9 and 22) — it reproduces those tables."""
+        return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256,
+                      "augment_per_class": 0, "rank_power": 1.0, **changes})
 
     def replace(self, **changes: Any) -> LearningConfig:
         """A copy with ``changes`` applied, validated again as a new LearningConfig.

@@ -12,9 +12,12 @@ and pseudo label ``y`` (Hinton, Vinyals, Dean 2015; the paper's step 4)::
 
 Fallbacks for poorer answer kinds (documented choice, not the paper's):
 
-- ``ranks``: the soft target is the normalised reciprocal-rank vector of the answer,
-  ``p_c ∝ 1/rank(c)`` over the r ranked classes (0 elsewhere), then softened at τ as
-  above — the RRF already is the project's stand-in for a probability map;
+- ``ranks``: the soft target is ``p_c ∝ rank(c)^(−γ)`` over the r ranked classes (0
+  elsewhere), then softened at τ as above; γ is ``LearningConfig.rank_power``, 16 by
+  default: nearly all the mass on the teacher's rank 1. The reciprocal ranks (γ = 1, the
+  RRF's own shape) kept about a fifth of it on rank 1 after softening and cost 14.6
+  points of top-1 with a retrieval teacher at T = 1 (validation; docs/results.md, "Every
+  teacher kind at T = 1");
 - ``label``: no soft target; the row's loss is ``CE(softmax(z), y)`` with weight 1.
 
 The pseudo label ``y`` of every row is the class the sample stands for (``SampleSet.cls``:

@@ -18,13 +18,15 @@ Call tree of one stage (:meth:`ContinualLearner.stage`)::
     │     └── refuse: paid for, not learned: keep the student, report ok=False
     ├── self_replay(previous, classes, seed)  → SampleSet       (free: the old student asked)
     ├── PseudoDataset.from_samples ×2 → concat
+    │     └── augment(taught, seed)           → PseudoDataset   (tail-redrawn copies of rare classes' questions)
     ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
     ├── distil(data, seed)                    → new MLPLocalizer (Hinton KD)
     ├── evaluate(student)                     → Evaluation
     └── checkpoint(student, i)                → path            (atomic)
 
 The parts each stage uses live beside it: :mod:`.plan` (questioner, kind, codec),
-:mod:`.trust` (the verdict), :mod:`.kd` (distillation), :mod:`.stage_records` (ledger rows
+:mod:`.trust` (the verdict), :mod:`.kd` (distillation), :mod:`.augment` (copies of the few
+bought questions), :mod:`.stage_records` (ledger rows
 and lineage), :mod:`.kept` (what re-judging needs), :mod:`.reports` (events and reports).
 """
 
