@@ -75,6 +75,23 @@ class LearningConfig:
         wall time bounded whatever T is.
     seed:
         Base seed; every stage derives its own seeds from it.
+    rank_power:
+        Shape of a ``ranks`` answer's soft target: ``p_c ∝ rank(c)^(−rank_power)`` before
+        τ-softening (:func:`~owdl_mesh.learning.kd.soft_targets`). Default 16: nearly all
+        the mass on the teacher's rank 1 (rank 2 keeps 2^−8 of it at τ = 2). 1 is the
+        normalised reciprocal ranks of issue 9, whose rank 1 kept about a fifth of the mass;
+        measured on the validation session at T = 1 (docs/results.md, "Every teacher kind at
+        T = 1"): sharper is better all the way to 16.
+    augment_per_class:
+        Every bought class with fewer rows gets tail-redrawn copies of its questions up to
+        this many (:func:`~owdl_mesh.learning.augment.perturbed_copies`; 0: off). Default
+        100, the self-replay's rows per class, so at T = 1 a teacher's place is 100
+        distinct questions like an old place, not one question repeated 100 times by
+        ``balance``: +7.0 points at T = 1 for the probs teacher, +10.5 label-only, +16.5
+        ranks-only (validation, docs/results.md).
+    augment_redraw:
+        Probability that each place ranked below the answered one is redrawn in a copy
+        (default 0.5).
     """
 
     tau: float = 2.0
@@ -91,6 +108,9 @@ class LearningConfig:
     balance: bool = True
     max_steps: int = 0
     seed: int = 0
+    rank_power: float = 16.0
+    augment_per_class: int = 100
+    augment_redraw: float = 0.5
 
     def __post_init__(self) -> None:
         def num(name: str, lo: float, hi: float | None = None, *, lo_open: bool = False) -> None:
@@ -112,8 +132,11 @@ class LearningConfig:
         num("alpha", 0.0, 1.0)
         num("lr", 0.0, lo_open=True)
         num("weight_decay", 0.0)
+        num("rank_power", 0.0, lo_open=True)
+        num("augment_redraw", 0.0, 1.0)
         for name, lo in (("epochs", 1), ("batch_size", 1), ("hidden", 1), ("self_replay_per_class", 0),
-                         ("self_replay_budget", 0), ("self_replay_question_factor", 1), ("max_steps", 0), ("seed", 0)):
+                         ("self_replay_budget", 0), ("self_replay_question_factor", 1), ("max_steps", 0),
+                         ("seed", 0), ("augment_per_class", 0)):
             integer(name, lo)
         if not isinstance(self.balance, bool):
             raise ConfigError(f"balance must be true or false (got {self.balance!r})")
@@ -123,11 +146,13 @@ class LearningConfig:
     @classmethod
     def paper(cls, **changes: Any) -> LearningConfig:
         """The paper's protocol as run for docs/results.md's "The run (paper's protocol)":
-        self-replay through uniformly random RR questions (``rr``) and Adam at lr 3e-3,
-        batch 256, every class remembered with all its self-replay rows (no
-        ``self_replay_budget``) — it reproduces those tables."""
+        self-replay through uniformly random RR questions (``rr``), Adam at lr 3e-3, batch
+        256, every class remembered with all its self-replay rows (no
+        ``self_replay_budget``), and no copies of the bought questions with reciprocal-rank
+        targets (the project's pipeline before issues 9 and 22) — it reproduces those tables."""
         return cls(**{"self_replay_questioner": "rr", "lr": 3e-3, "batch_size": 256,
-                      "self_replay_budget": 0, **changes})
+                      "self_replay_budget": 0, "augment_per_class": 0, "rank_power": 1.0,
+                      **changes})
 
     def replace(self, **changes: Any) -> LearningConfig:
         """A copy with ``changes`` applied, validated again as a new LearningConfig.

@@ -12,9 +12,12 @@ and pseudo label ``y`` (Hinton, Vinyals, Dean 2015; the paper's step 4)::
 
 Fallbacks for poorer answer kinds (documented choice, not the paper's):
 
-- ``ranks``: the soft target is the normalised reciprocal-rank vector of the answer,
-  ``p_c ∝ 1/rank(c)`` over the r ranked classes (0 elsewhere), then softened at τ as
-  above — the RRF already is the project's stand-in for a probability map;
+- ``ranks``: the soft target is ``p_c ∝ rank(c)^(−γ)`` over the r ranked classes (0
+  elsewhere), then softened at τ as above; γ is ``LearningConfig.rank_power``, 16 by
+  default: nearly all the mass on the teacher's rank 1. The reciprocal ranks (γ = 1, the
+  RRF's own shape) kept about a fifth of it on rank 1 after softening and cost 14.6
+  points of top-1 with a retrieval teacher at T = 1 (validation; docs/results.md, "Every
+  teacher kind at T = 1");
 - ``label``: no soft target; the row's loss is ``CE(softmax(z), y)`` with weight 1.
 
 The pseudo label ``y`` of every row is the class the sample stands for (``SampleSet.cls``:
@@ -65,11 +68,14 @@ def kd_loss(student_logits: torch.Tensor, soft: torch.Tensor, has_soft: torch.Te
     return per_row.mean()
 
 
-def soft_targets(samples: SampleSet, tau: float) -> tuple[np.ndarray, np.ndarray]:
+def soft_targets(samples: SampleSet, tau: float, *,
+                 rank_power: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Soft targets at temperature τ for a sample set: ``(soft (n, C) float32, has_soft (n,) bool)``.
 
-    ``probs`` → ``p^(1/τ)`` normalised; ``ranks`` → normalised reciprocal ranks, softened;
-    ``label`` → zeros and ``has_soft`` false (see the module docstring).
+    ``probs`` → ``p^(1/τ)`` normalised; ``ranks`` → ``p_c ∝ rank(c)^(−rank_power)`` over
+    the ranked classes, softened likewise (``rank_power`` 1: normalised reciprocal ranks);
+    ``label`` → zeros and ``has_soft`` false (see the module docstring). Every row with
+    ``has_soft`` true sums to 1 and is finite.
     """
     n, c = len(samples), samples.n_classes
     if samples.kind == "label":
@@ -79,7 +85,8 @@ def soft_targets(samples: SampleSet, tau: float) -> tuple[np.ndarray, np.ndarray
     elif samples.kind == "ranks":
         r = np.asarray(samples.y, np.int64)
         p = np.zeros((n, c), np.float64)
-        np.put_along_axis(p, r, 1.0 / np.arange(1, r.shape[1] + 1)[None, :].repeat(n, axis=0), axis=1)
+        w_rank = np.power(np.arange(1, r.shape[1] + 1, dtype=np.float64), -rank_power)
+        np.put_along_axis(p, r, w_rank[None, :].repeat(n, axis=0), axis=1)
     else:  # SampleSet validated the kind already
         raise LearningError(f"unknown answer kind {samples.kind!r}")
     pt = np.power(np.clip(p, 0.0, None), 1.0 / tau)
@@ -112,12 +119,13 @@ class PseudoDataset:
 
     @classmethod
     def from_samples(cls, samples: SampleSet, tau: float, origin: int,
-                     weight: float = 1.0) -> PseudoDataset:
+                     weight: float = 1.0, *, rank_power: float = 1.0) -> PseudoDataset:
         """Rows for bought or replayed ``samples``: soft targets at temperature ``tau`` where
         the answers carry probabilities or ranks, every row tagged ``origin``
         (:data:`ORIGIN_TEACHER` or :data:`ORIGIN_SELF`) and weighted ``weight`` (``None``
-        stored for 1, so an all-honest set costs no weight array)."""
-        soft, has = soft_targets(samples, tau)
+        stored for 1, so an all-honest set costs no weight array); ``rank_power`` shapes
+        the soft targets of ``ranks`` answers (:func:`soft_targets`)."""
+        soft, has = soft_targets(samples, tau, rank_power=rank_power)
         w = None if weight == 1.0 else np.full(len(samples), weight, np.float32)
         return cls(samples.x, samples.cls, soft, has, np.full(len(samples), origin, np.uint8), w)
 

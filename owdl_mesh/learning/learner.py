@@ -18,13 +18,15 @@ Call tree of one stage (:meth:`ContinualLearner.stage`)::
     │     └── refuse: paid for, not learned: keep the student, report ok=False
     ├── self_replay(previous, classes, seed)  → SampleSet       (free: the old student asked)
     ├── PseudoDataset.from_samples ×2 → concat
+    │     └── augment(taught, seed)           → PseudoDataset   (tail-redrawn copies of rare classes' questions)
     ├── balance(data, seed)                   → PseudoDataset   (oversample rare classes)
     ├── distil(data, seed)                    → new MLPLocalizer (Hinton KD)
     ├── evaluate(student)                     → Evaluation
     └── checkpoint(student, i)                → path            (atomic)
 
 The parts each stage uses live beside it: :mod:`.plan` (questioner, kind, codec),
-:mod:`.trust` (the verdict), :mod:`.kd` (distillation), :mod:`.stage_records` (ledger rows
+:mod:`.trust` (the verdict), :mod:`.kd` (distillation), :mod:`.augment` (copies of the few
+bought questions), :mod:`.stage_records` (ledger rows
 and lineage), :mod:`.kept` (what re-judging needs), :mod:`.reports` (events and reports).
 """
 
@@ -41,6 +43,7 @@ import msgpack
 import numpy as np
 
 from owdl_mesh.errors import FeatureSpaceMismatch, LearningError, OwdlError, TeacherRefused
+from owdl_mesh.learning.augment import perturbed_copies
 from owdl_mesh.learning.config import LearningConfig
 from owdl_mesh.learning.kd import ORIGIN_SELF, ORIGIN_TEACHER, PseudoDataset, balance, distil
 from owdl_mesh.learning.kept import keep_for_rejudging
@@ -266,8 +269,11 @@ class ContinualLearner:
         remembered = self.self_replay(self.student, keep, seed=s_self)
         timings["self_replay"] = time.monotonic() - t
         self._emit("self_replay", stage, classes=len(keep), samples=len(remembered))
-        parts = [PseudoDataset.from_samples(bought, self.config.tau, ORIGIN_TEACHER, verdict.weight),
-                 PseudoDataset.from_samples(remembered, self.config.tau, ORIGIN_SELF)]
+        cfg = self.config
+        taught = PseudoDataset.from_samples(bought, cfg.tau, ORIGIN_TEACHER, verdict.weight,
+                                            rank_power=cfg.rank_power)
+        parts = [taught, self.augment(taught, seed=s_balance),
+                 PseudoDataset.from_samples(remembered, cfg.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)
         if self.config.balance:
             data = self.balance(data, seed=s_balance)
@@ -375,6 +381,18 @@ class ContinualLearner:
         if budget and n_classes and per_class * n_classes > budget:
             return max(1, budget // n_classes)
         return per_class
+
+    def augment(self, taught: PseudoDataset, *, seed: int) -> PseudoDataset:
+        """Tail-redrawn copies of the bought questions up to ``config.augment_per_class`` rows
+        per class (:func:`owdl_mesh.learning.augment.perturbed_copies`, drawing by the view
+        prior's affinity); none when that is 0. Its generator is derived from ``seed`` and
+        does not consume the balance's draws."""
+        if self.config.augment_per_class <= 0:
+            return taught.take(np.zeros(0, np.int64))
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 22]))
+        return perturbed_copies(taught, self.config.augment_per_class, rng,
+                                affinity=None if self.prior is None else self.prior.affinity,
+                                redraw=self.config.augment_redraw)
 
     def balance(self, data: PseudoDataset, *, seed: int) -> PseudoDataset:
         """Class-balanced oversampling (:func:`owdl_mesh.learning.kd.balance`)."""

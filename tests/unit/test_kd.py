@@ -100,3 +100,29 @@ def test_distil_weighs_each_row_by_the_pseudo_datasets_weight():
                              np.where(cls == 1, 0.2, 1.0).astype(np.float32))
     held, _ = distil(weighted, cfg, n_inputs=8, n_classes=3, seed=0)
     assert share0(held) > 0.5
+
+
+@pytest.mark.parametrize("power", [0.5, 1.0, 2.0, 4.0])
+@pytest.mark.parametrize("tau", [1.0, 2.0, 4.0])
+def test_rank_soft_targets_sum_to_one_fall_with_rank_and_sharpen_with_the_power(power, tau):
+    rng = np.random.default_rng(0)
+    r = np.stack([rng.permutation(12)[:10] for _ in range(5)])
+    s = SampleSet(np.zeros((5, 3), np.float32), r.astype(np.int32), r[:, 0], np.zeros(5, np.uint8),
+                  "ranks", 12)
+    soft, has = soft_targets(s, tau=tau, rank_power=power)
+    assert soft.shape == (5, 12) and has.all() and np.isfinite(soft).all()
+    np.testing.assert_allclose(soft.sum(axis=1), 1.0, rtol=1e-6)
+    by_rank = np.take_along_axis(soft, r, axis=1)
+    assert (np.diff(by_rank, axis=1) < 0).all()  # strictly falling with the rank
+    assert (np.delete(soft, r[0], axis=1)[0] == 0).all()  # unranked classes get nothing
+    # p_c ∝ rank^(−power/τ) after softening
+    want = np.arange(1, 11) ** (-power / tau)
+    np.testing.assert_allclose(by_rank[0], want / want.sum(), rtol=1e-5)
+    sharper, _ = soft_targets(s, tau=tau, rank_power=2 * power)
+    assert (sharper[np.arange(5), r[:, 0]] > soft[np.arange(5), r[:, 0]]).all()
+
+
+def test_rank_power_one_is_the_reciprocal_rank_target():
+    r = np.array([[2, 0, 3]], np.int32)
+    s = SampleSet(np.zeros((1, 3), np.float32), r, np.array([2]), np.zeros(1, np.uint8), "ranks", 4)
+    np.testing.assert_array_equal(soft_targets(s, tau=2.0)[0], soft_targets(s, tau=2.0, rank_power=1.0)[0])
