@@ -272,7 +272,13 @@ class ContinualLearner:
         cfg = self.config
         taught = PseudoDataset.from_samples(bought, cfg.tau, ORIGIN_TEACHER, verdict.weight,
                                             rank_power=cfg.rank_power)
-        parts = [taught, self.augment(taught, seed=s_balance),
+        # where the self-replay budget cuts the rows of a remembered class, copies fill a
+        # bought class no further: balance evens every class to the fullest, so more would
+        # re-inflate the rows the budget keeps flat over a long life
+        per_remembered = self.self_replay_per_class(len(keep))
+        fill = cfg.augment_per_class if per_remembered >= cfg.self_replay_per_class \
+            else min(cfg.augment_per_class, per_remembered)
+        parts = [taught, self.augment(taught, seed=s_balance, per_class=fill),
                  PseudoDataset.from_samples(remembered, cfg.tau, ORIGIN_SELF)]
         data = PseudoDataset.concat(parts)
         if self.config.balance:
@@ -382,15 +388,16 @@ class ContinualLearner:
             return max(1, budget // n_classes)
         return per_class
 
-    def augment(self, taught: PseudoDataset, *, seed: int) -> PseudoDataset:
-        """Tail-redrawn copies of the bought questions up to ``config.augment_per_class`` rows
-        per class (:func:`owdl_mesh.learning.augment.perturbed_copies`, drawing by the view
-        prior's affinity); none when that is 0. Its generator is derived from ``seed`` and
-        does not consume the balance's draws."""
-        if self.config.augment_per_class <= 0:
+    def augment(self, taught: PseudoDataset, *, seed: int, per_class: int | None = None) -> PseudoDataset:
+        """Tail-redrawn copies of the bought questions up to ``per_class`` rows per class
+        (default ``config.augment_per_class``; :func:`owdl_mesh.learning.augment.perturbed_copies`,
+        drawing by the view prior's affinity); none when that is 0. Its generator is derived
+        from ``seed`` and does not consume the balance's draws."""
+        per_class = self.config.augment_per_class if per_class is None else per_class
+        if per_class <= 0:
             return taught.take(np.zeros(0, np.int64))
         rng = np.random.default_rng(np.random.SeedSequence([seed, 22]))
-        return perturbed_copies(taught, self.config.augment_per_class, rng,
+        return perturbed_copies(taught, per_class, rng,
                                 affinity=None if self.prior is None else self.prior.affinity,
                                 redraw=self.config.augment_redraw)
 
