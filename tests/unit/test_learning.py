@@ -90,6 +90,28 @@ def test_a_self_replay_budget_caps_the_rows_of_a_stage():
         CFG.replace(self_replay_budget=-1)
 
 
+def test_copies_fill_a_bought_class_no_further_than_the_budget_fills_a_remembered_one():
+    student, teachers, test = _world()
+    budget = Budget(max_questions=1000, max_per_class=2, max_total=500)
+    # 4 remembered classes at 20 rows each (no budget bind): copies fill to augment_per_class
+    free = ContinualLearner(student, "entropy", budget, CFG.replace(augment_per_class=30))
+    assert free.stage(teachers[0], 1).ok
+    assert max(_per_class_rows(free, teachers[0])) == 30
+    # a budget of 40 rows for 4 classes cuts each to 10: copies fill bought classes to 10 too
+    capped = ContinualLearner(student, "entropy", budget,
+                              CFG.replace(augment_per_class=30, self_replay_budget=40))
+    assert capped.self_replay_per_class(4) == 10
+    assert max(_per_class_rows(capped, teachers[0])) == 10
+
+
+def _per_class_rows(learner, teacher):
+    """Rows per class of the balanced pseudo-dataset the learner's next stage trains on."""
+    sizes = []
+    learner.on_event = lambda e: sizes.append(e.data["per_class"]) if e.name == "balance" else None
+    learner.stage(teacher, 2)
+    return list(sizes[-1].values())
+
+
 def test_a_failed_transfer_keeps_the_previous_student(tmp_path):
     student, teachers, test = _world()
     events = []
