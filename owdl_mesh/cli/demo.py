@@ -80,8 +80,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--codec", default="plain", choices=CODEC_CHOICES,
                    help="sample-set codec the student asks for (compact: fewer bytes on the wire)")
     p.add_argument("--T", type=int, default=10, dest="T", help="samples per class bought (KT cost)")
-    p.add_argument("--questions", type=int, default=DEFAULT_QUESTIONS,
-                   help=f"T′: questions per transfer (default {DEFAULT_QUESTIONS:,})")
+    p.add_argument("--questions", type=int, default=DEFAULT_QUESTIONS, help="T′: questions per transfer")
     p.add_argument("--teachers", type=int, default=3,
                    help="teacher peers (teacher i trains on session (6i+s) mod 25, docs/design.md §5)")
     p.add_argument("--classes", type=int, default=10, help="classes-in-charge per robot")

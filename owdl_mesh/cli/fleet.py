@@ -61,8 +61,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     x.add_argument("--robot", default="owdl-cli", help="this (requesting) robot's id")
     x.add_argument("--kind", default=None, help="answer kind (default: best both support)")
     x.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")
-    x.add_argument("--max-questions", type=int, default=DEFAULT_QUESTIONS,
-                   help=f"T′: questions asked (default {DEFAULT_QUESTIONS:,})")
+    x.add_argument("--max-questions", type=int, default=DEFAULT_QUESTIONS, help="T′: questions asked")
     x.add_argument("--max-total", type=int, default=1_000, help="cap on samples in all")
     x.add_argument("--replay-per-class", type=int, default=0,
                    help="R: the teacher's real replay samples per class (where its card offers replay)")

@@ -56,8 +56,7 @@ def add_parser(roles: Any) -> None:
                    help="questioners in order of preference (comma-separated built-in names, "
                    "files or module:attr); each teacher gets the first its card can serve")
     s.add_argument("--max-per-class", type=int, default=10, help="T: samples per class")
-    s.add_argument("--max-questions", type=int, default=DEFAULT_QUESTIONS,
-                   help=f"T′: questions per transfer (default {DEFAULT_QUESTIONS:,})")
+    s.add_argument("--max-questions", type=int, default=DEFAULT_QUESTIONS, help="T′: questions per transfer")
     s.add_argument("--codec", default="plain",
                    help="sample-set codecs in order of preference (comma-separated, e.g. "
                    "compact,plain); each teacher gets the first its card offers")

@@ -87,7 +87,7 @@ def test_help_shows_defaults_choices_and_every_flag(capsys):
     for name in builtin_questioners():
         assert name in text
     for flag, default in (("--questioner", "lookalike"), ("--T", "10"), ("--teachers", "3"),
-                          ("--seed", "0"), ("--questions", "10000"), ("--world", "quick"),
+                          ("--seed", "0"), ("--questions", "2000"), ("--world", "quick"),
                           ("--codec", "plain"), ("--workdir", "runs/demo")):
         section = text.split(f" {flag} ", 1)[1]
         assert f"(default: {default})" in section.split(" --", 1)[0] or \

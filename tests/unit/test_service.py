@@ -339,7 +339,7 @@ def _served(svc, tid):
 def test_a_receipt_turns_served_into_delivered_once_and_checks_requester_and_hash(tmp_path):
     with Ledger(tmp_path / "t.db") as led:
         svc = TeacherService("t1", _model(), CAPS, InProcessRunner(), ledger=led)
-        assert set(svc.card.features) == {"receipt", "deadline", "token", "wire2"}
+        assert set(svc.card.features) == {"receipt", "deadline", "token", "wire2", "params-bin"}
         sha = _served(svc, "a")
         assert svc.awaiting_receipt == 1 and led.states()["a"].reply_sha256 == sha
         bad = _send(svc, "receipt", {"transfer_id": "a", "reply_sha256": "0" * 64})
