@@ -89,8 +89,9 @@ def validate_questions(x: object, n_inputs: int, *, field_name: str = "x",
     return a
 
 
-def softmax(z: np.ndarray) -> np.ndarray:
-    """Row softmax ``exp(z - max z) / Σ exp(z - max z)`` of scores ``z`` (float ``(n, c)``).
+def softmax(z: np.ndarray, *, inplace: bool = False) -> np.ndarray:
+    """Row softmax ``exp(z - max z) / Σ exp(z - max z)`` of scores ``z`` (float ``(n, c)``);
+    ``inplace`` computes it in ``z``'s own memory (same bits) and returns ``z``.
 
     Questions in the allowed range can still push a model's scores to ±inf (a small
     temperature, large weights): such rows are a :class:`~owdl_mesh.errors.DataError`
@@ -99,8 +100,13 @@ def softmax(z: np.ndarray) -> np.ndarray:
     teacher's stderr and never yields ranks or labels sorted from NaN.
     """
     with np.errstate(all="ignore"):
-        e = np.exp(z - z.max(axis=1, keepdims=True))
-        p: np.ndarray = e / e.sum(axis=1, keepdims=True)
+        if inplace:
+            p: np.ndarray = np.subtract(z, z.max(axis=1, keepdims=True), out=z)
+            np.exp(p, out=p)
+            np.divide(p, p.sum(axis=1, keepdims=True), out=p)
+        else:
+            e = np.exp(z - z.max(axis=1, keepdims=True))
+            p = e / e.sum(axis=1, keepdims=True)
         bad = ~np.isfinite(p).all(axis=1)
     if bad.any():
         raise DataError(f"the model's scores overflow for {int(bad.sum())} question row(s): "

@@ -13,6 +13,12 @@ Threads: :meth:`answer` takes a lock and runs under ``torch.no_grad`` so a teach
 serve several transfers from worker threads; training must not overlap serving. This
 module never changes ``torch.set_num_threads`` (a process-wide setting): the experiment's
 worker processes set it to 1 so two workers use two cores without oversubscription.
+
+Answering allocates nothing large once warm: the hidden activations and the float64
+scores of the softmax live in one process-wide :class:`Scratch` (up to
+:data:`SCRATCH_BYTES`), borrowed for each call. A serving peer pins glibc's mmap threshold
+(:func:`owdl_mesh.mesh.heap.tune_heap`), and there every fresh 16 MB hidden layer was a new
+mapping faulted in page by page: +45 % on a batch of 1024 (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -30,9 +36,58 @@ from owdl_mesh.localizers.base import DEFAULT_RANK_DEPTH, answers_from_probs, so
 from owdl_mesh.localizers.model_file import ModelMeta, load_model_file, save_model_file
 from owdl_mesh.spec import KINDS
 
-__all__ = ["MLPLocalizer", "seeded_generator"]
+__all__ = ["MLPLocalizer", "SCRATCH_BYTES", "Scratch", "seeded_generator"]
 
 ALL_KINDS = frozenset(KINDS)
+
+#: The most memory the process-wide inference :class:`Scratch` keeps: 8/9 of it for hidden
+#: activations (2,048 rows at the paper's width 4,096), the rest for float64 scores.
+SCRATCH_BYTES = 36 << 20
+
+
+class Scratch:
+    """Buffers for inference that outlive one call, so a warm process allocates nothing big.
+
+    One per process (:data:`SCRATCH`); a call borrows it whole with :meth:`borrow`, which
+    never waits: if another thread holds it, that call works in fresh buffers, as before.
+    Each buffer grows to the largest size asked so far, and :data:`SCRATCH_BYTES` bounds
+    them all together (a larger ask gets a fresh tensor, not kept).
+    """
+
+    def __init__(self, max_bytes: int = SCRATCH_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self._lock = threading.Lock()
+        self._bufs: dict[str, torch.Tensor] = {}
+
+    def borrow(self) -> bool:
+        """Take the scratch if it is free; pair a ``True`` with :meth:`give_back`."""
+        return self._lock.acquire(blocking=False)
+
+    def give_back(self) -> None:
+        """Return the scratch taken by a successful :meth:`borrow`."""
+        self._lock.release()
+
+    def tensor(self, name: str, rows: int, cols: int, dtype: torch.dtype) -> torch.Tensor:
+        """A ``(rows, cols)`` tensor of ``dtype`` from buffer ``name`` (contents undefined);
+        call only while holding the scratch."""
+        n = rows * cols
+        buf = self._bufs.get(name)
+        if buf is None or buf.dtype != dtype or buf.numel() < n:
+            kept = sum(b.numel() * b.element_size() for k, b in self._bufs.items() if k != name)
+            fresh = torch.empty(n, dtype=dtype)
+            if kept + fresh.numel() * fresh.element_size() > self.max_bytes:
+                return fresh.view(rows, cols)  # too big to keep: this call's own
+            self._bufs[name] = buf = fresh
+        return buf[:n].view(rows, cols)
+
+    @property
+    def nbytes(self) -> int:
+        """What the scratch keeps now, in bytes."""
+        return sum(b.numel() * b.element_size() for b in self._bufs.values())
+
+
+#: The process's inference scratch (see :class:`Scratch`).
+SCRATCH = Scratch()
 
 
 def seeded_generator(seed: int) -> torch.Generator:
@@ -121,7 +176,12 @@ class MLPLocalizer:
 
     # -- answering ------------------------------------------------------------------------
     def logits(self, x: Any, batch_size: int = 8192) -> np.ndarray:
-        """Raw logits, float32 ``(n, n_classes)``; ``x`` is validated first."""
+        """Raw logits, float32 ``(n, n_classes)``; ``x`` is validated first.
+
+        Rows go through in chunks of at most ``batch_size`` (fewer where the hidden layer
+        would outgrow the process's :class:`Scratch`), split evenly so no chunk is tiny:
+        the matrix products then give the same bits as one call over all rows.
+        """
         q = validate_questions(x, self.n_inputs)
         if not q.flags.writeable:
             # Questions decoded off the wire are read-only views of the payload; torch
@@ -129,14 +189,54 @@ class MLPLocalizer:
             q = q.copy()
         out = np.empty((q.shape[0], self.n_classes), np.float32)
         with self._lock, torch.no_grad():
-            for i in range(0, q.shape[0], batch_size):
-                out[i:i + batch_size] = self.net(torch.from_numpy(q[i:i + batch_size])).numpy()
+            self._forward(q, out, batch_size)
         return out
 
+    def _forward(self, q: np.ndarray, out: np.ndarray, batch_size: int) -> None:
+        """``out[:] = net(q)``, chunked; the hidden layer in :data:`SCRATCH` when it is free."""
+        n = q.shape[0]
+        layers = list(self.net)
+        pair = None  # the two linear layers, where the net is the plain Linear-ReLU-Linear
+        if (len(layers) == 3 and isinstance(layers[0], nn.Linear)
+                and isinstance(layers[1], nn.ReLU) and isinstance(layers[2], nn.Linear)):
+            pair = (layers[0], layers[2])
+        held = pair is not None and n > 0 and SCRATCH.borrow()
+        try:
+            cap = batch_size
+            if held:
+                cap = max(1, min(cap, SCRATCH.max_bytes * 8 // 9 // (4 * self.hidden)))
+            chunks = max(1, -(-n // cap))
+            step = max(1, -(-n // chunks))
+            for i in range(0, n, step):
+                xi = torch.from_numpy(q[i:i + step])
+                if pair is None or not held:
+                    out[i:i + step] = self.net(xi).numpy()
+                    continue
+                l1, l2 = pair
+                h = SCRATCH.tensor("hidden", xi.shape[0], self.hidden, torch.float32)
+                torch.addmm(l1.bias, xi, l1.weight.t(), out=h)
+                h.relu_()
+                torch.addmm(l2.bias, h, l2.weight.t(), out=torch.from_numpy(out[i:i + step]))
+        finally:
+            if held:
+                SCRATCH.give_back()
+
     def probs(self, x: Any) -> np.ndarray:
-        """Softmax of :meth:`logits`, float32 ``(n, n_classes)``, rows sum to 1."""
-        p: np.ndarray = softmax(self.logits(x).astype(np.float64)).astype(np.float32)
-        return p
+        """Softmax of :meth:`logits`, float32 ``(n, n_classes)``, rows sum to 1 (computed in
+        float64, in the process's :class:`Scratch` when it is free)."""
+        z = self.logits(x)
+        held = z.size > 0 and SCRATCH.borrow()
+        try:
+            if held:
+                z64 = SCRATCH.tensor("scores", z.shape[0], z.shape[1], torch.float64).numpy()
+                np.copyto(z64, z)
+                np.copyto(z, softmax(z64, inplace=True), casting="same_kind")
+                return z
+            p: np.ndarray = softmax(z.astype(np.float64)).astype(np.float32)
+            return p
+        finally:
+            if held:
+                SCRATCH.give_back()
 
     def answer(self, x: np.ndarray, kind: str) -> np.ndarray:
         """Answers for questions ``x`` in ``kind``, as :meth:`Localizer.answer`.
