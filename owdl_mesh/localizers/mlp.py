@@ -44,6 +44,10 @@ ALL_KINDS = frozenset(KINDS)
 #: activations (2,048 rows at the paper's width 4,096), the rest for float64 scores.
 SCRATCH_BYTES = 36 << 20
 
+#: Smaller buffers are allocated afresh (cheaper than borrowing; glibc's pinned mmap
+#: threshold, under which only larger ones become fresh mappings, is 128 KiB).
+SCRATCH_MIN_BYTES = 128 << 10
+
 
 class Scratch:
     """Buffers for inference that outlive one call, so a warm process allocates nothing big.
@@ -51,7 +55,8 @@ class Scratch:
     One per process (:data:`SCRATCH`); a call borrows it whole with :meth:`borrow`, which
     never waits: if another thread holds it, that call works in fresh buffers, as before.
     Each buffer grows to the largest size asked so far, and :data:`SCRATCH_BYTES` bounds
-    them all together (a larger ask gets a fresh tensor, not kept).
+    them all together (a larger ask gets a fresh tensor, not kept). Calls whose buffers are
+    under :data:`SCRATCH_MIN_BYTES` do not borrow it.
     """
 
     def __init__(self, max_bytes: int = SCRATCH_BYTES) -> None:
@@ -200,7 +205,8 @@ class MLPLocalizer:
         if (len(layers) == 3 and isinstance(layers[0], nn.Linear)
                 and isinstance(layers[1], nn.ReLU) and isinstance(layers[2], nn.Linear)):
             pair = (layers[0], layers[2])
-        held = pair is not None and n > 0 and SCRATCH.borrow()
+        held = (pair is not None and n * self.hidden * 4 >= SCRATCH_MIN_BYTES
+                and SCRATCH.borrow())
         try:
             cap = batch_size
             if held:
@@ -225,7 +231,7 @@ class MLPLocalizer:
         """Softmax of :meth:`logits`, float32 ``(n, n_classes)``, rows sum to 1 (computed in
         float64, in the process's :class:`Scratch` when it is free)."""
         z = self.logits(x)
-        held = z.size > 0 and SCRATCH.borrow()
+        held = z.size * 8 >= SCRATCH_MIN_BYTES and SCRATCH.borrow()
         try:
             if held:
                 z64 = SCRATCH.tensor("scores", z.shape[0], z.shape[1], torch.float64).numpy()

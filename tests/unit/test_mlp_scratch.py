@@ -35,8 +35,9 @@ def test_scratch_answers_carry_the_same_bits_as_the_plain_network(rows):
 
 def test_a_busy_scratch_falls_back_to_fresh_buffers_with_the_same_answer():
     model = MLPLocalizer(100, 100, 256, seed=1)
-    x = random_rr(np.random.default_rng(0), 64, 100, 10).astype(np.float32)
+    x = random_rr(np.random.default_rng(0), 512, 100, 10).astype(np.float32)  # 512 KiB hidden
     want = model.probs(x)
+    assert SCRATCH.nbytes >= 512 * 256 * 4  # the scratch path, not the small-batch one
     assert SCRATCH.borrow()  # another thread holds it: this call must not wait
     try:
         got = [None]
