@@ -61,10 +61,11 @@ from owdl_mesh.ledger import Ledger, reconcile
 from owdl_mesh.mesh import Discovery, ZenohOptions, ZenohTeacher, open_session
 from owdl_mesh.perception.rrf import random_rr
 from owdl_mesh.service.client import NO_RETRY
-from owdl_mesh.service.envelope import EndFrame, ErrorFrame, decode_frame, encode_request
+from owdl_mesh.service.envelope import EndFrame, ErrorFrame, LastFrame, decode_frame, encode_request
 from owdl_mesh.transfer.budget import Budget
 from owdl_mesh.transfer.questioner import QuestionerProgram, load_questioner
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # sandbox_escapes.py
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "attacks"))
 from attack_catalogue import ATTACK_BUDGET, ATTACKS
 
@@ -269,7 +270,7 @@ def _raw_get(session, key: str, payload: bytes) -> str:
             continue
         if isinstance(frame, ErrorFrame):
             codes.append(frame.code)
-        elif isinstance(frame, EndFrame):
+        elif isinstance(frame, (EndFrame, LastFrame)):  # v1's end frame, or v2's last data frame
             ended = True
     if garbled:
         return "UNDECODABLE FRAME"
