@@ -29,6 +29,7 @@ from owdl_mesh.experiment.aggregation import (
     forgetting,
     forgetting_t,
     group_drift,
+    main_rows,
     mean_std,
     reference,
     routes,
@@ -36,8 +37,8 @@ from owdl_mesh.experiment.aggregation import (
 )
 from owdl_mesh.experiment.record import RunRecord
 
-__all__ = ["TARGET_SCHEMES", "fmt_pct", "table", "forgetting_table", "trust_table", "claims",
-           "claims_text", "smoke_run", "targets", "targets_text"]
+__all__ = ["TARGET_SCHEMES", "T1_BAR", "T10_BAR", "LONG_LIFE_BAR", "fmt_pct", "table",
+           "forgetting_table", "trust_table", "claims", "claims_text", "smoke_run", "targets", "targets_text"]
 
 #: Data-free schemes the quality targets (docs/results.md) are judged for, when run.
 TARGET_SCHEMES: tuple[str, ...] = ("lookalike",)
@@ -92,7 +93,7 @@ def table(res: RunRecord) -> str:
         out.append(text)
     text = targets_text(res)
     if text:
-        out.append("quality targets (issue 9) on this run:")
+        out.append("quality targets (issue 22) on this run:")
         out.append(text)
     out.append(f"wall time: {res.wall_s:.1f} s")
     return "\n".join(out)
@@ -272,44 +273,86 @@ def claims_text(res: RunRecord) -> str:
 
 
 # -- the quality targets --------------------------------------------------------------------
-def targets(res: RunRecord) -> list[dict[str, Any]]:
-    """The quality targets of a data-free scheme (docs/results.md), by rules fixed before the final run.
+#: Issue 22's bar at T = 1 per teacher type, as a fraction of the supervised upper bound.
+T1_BAR = {"mlp": 0.93, "retrieval": 0.85, "label": 0.85}
+#: The bar at T = 10 for a probs (``mlp``) teacher, and after a long life (more than three
+#: stages) at T = 5.
+T10_BAR, LONG_LIFE_BAR = 0.97, 0.90
 
-    On the final stage's top-1, mean over students: (1) ≥ 0.75 × the upper bound at
-    T = 1; (2) ≥ 0.95 × the upper bound at T = 10; (3) ≥ replay at every T ≥ 2 of the
-    sweep (no tolerance); (4) at T = 10 the student's own classes within 5 points of
-    their stage-0 accuracy and every teacher's classes within 10 points of their
-    accuracy right after the stage that brought them. A rule whose inputs were not run
-    is left out. The schemes judged are ``res.TARGET_SCHEMES`` (default :data:`TARGET_SCHEMES`).
+
+def targets(res: RunRecord) -> list[dict[str, Any]]:
+    """The quality targets of a data-free scheme (issue 22's; docs/results.md), by rules fixed before the final run.
+
+    On the final stage, means over students; UB is the supervised upper bound (and UB on a
+    class group, its accuracy on those classes). Up to three stages: (1) ≥ ``T1_BAR`` of the
+    teacher type × UB at T = 1; (2) a probs teacher ≥ 0.97 × UB at T = 10. More than three
+    stages (a long life): (1′) ≥ 0.90 × UB at T = 5; (2′) the final stage's wall time
+    within 2× stage 1's. Always: (3) ≥ replay at every T of the sweep (no tolerance); (4) at
+    T = 10 (T = 5 in a long life) the student's own classes within 5 points of the upper
+    bound on them, and (5) every teacher's classes within 10 points of their accuracy right
+    after the stage that brought them. A rule whose inputs were not run is left out. The
+    schemes judged are ``res.TARGET_SCHEMES`` (default :data:`TARGET_SCHEMES`).
     """
     summ = final_stage(res)
     ts = list(res.config["t_values"])
-    ub = reference(res, "upper")["top1_mean"]
+    upper = reference(res, "upper")
+    ub = upper["top1_mean"]
+    long_life = res.stages > 3
+    kind = res.config.get("teacher_type", "mlp")
+    bars = [(5, LONG_LIFE_BAR)] if long_life else [(1, T1_BAR.get(kind, 0.85))]
+    if not long_life and kind == "mlp":
+        bars.append((10, T10_BAR))
+    group_t = 5 if long_life else 10
     out: list[dict[str, Any]] = []
     for s in res.TARGET_SCHEMES:
         if s not in res.config["schemes"]:
             continue
-        for t, frac in ((1, 0.75), (10, 0.95)):
+        for t, frac in bars:
             if ub is not None and (s, t) in summ:
                 a = summ[(s, t)]["top1_mean"]
                 out.append({"scheme": s, "target": f">= {frac:.2f} x upper bound at T={t}",
                             "holds": a >= frac * ub,
                             "numbers": {"top-1": round(100 * a, 1), "x UB": round(a / ub, 3),
                                         "needed": round(100 * frac * ub, 1)}})
+        if long_life:
+            ratio = _stage_time_ratio(res, s, group_t)
+            if ratio is not None:
+                out.append({"scheme": s, "target": f"T={group_t}: stage {res.stages} time within 2x stage 1's",
+                            "holds": ratio <= 2.0, "numbers": {"ratio": round(ratio, 2)}})
         if "replay" in res.config["schemes"]:
             gaps = {t: summ[(s, t)]["top1_mean"] - summ[("replay", t)]["top1_mean"]
-                    for t in ts if t >= 2 and (s, t) in summ and ("replay", t) in summ}
+                    for t in ts if (s, t) in summ and ("replay", t) in summ}
             if gaps:
-                out.append({"scheme": s, "target": ">= replay at every T >= 2",
+                out.append({"scheme": s, "target": ">= replay at every T",
                             "holds": all(g >= 0 for g in gaps.values()),
                             "numbers": {f"T={t}": round(100 * g, 1) for t, g in gaps.items()}})
-        drift = group_drift(res, s, 10) if 10 in ts else None
+        if group_t not in ts:
+            continue
+        own, own_ub = summ.get((s, group_t), {}).get("acc_s0_mean"), upper.get("acc_s0_mean")
+        if own is not None and own_ub is not None:
+            out.append({"scheme": s, "target": f"T={group_t}: own classes within 5 points of the upper bound on them",
+                        "holds": own >= own_ub - 0.05,
+                        "numbers": {"own": round(100 * own, 1), "upper bound on them": round(100 * own_ub, 1),
+                                    "gap": round(100 * (own - own_ub), 1)}})
+        drift = {g: d for g, d in (group_drift(res, s, group_t) or {}).items() if g > 0}
         if drift:
-            ok = all(d <= (0.05 if g == 0 else 0.10) for g, d in drift.items())
-            out.append({"scheme": s, "target": "T=10: own classes within 5 points, teachers' within 10",
-                        "holds": ok, "numbers": {f"group {g} drop": round(100 * d, 1)
-                                                 for g, d in drift.items()}})
+            out.append({"scheme": s,
+                        "target": f"T={group_t}: teachers' classes within 10 points of right after their stage",
+                        "holds": all(d <= 0.10 for d in drift.values()),
+                        "numbers": {f"group {g} drop": round(100 * d, 1) for g, d in drift.items()}})
     return out
+
+
+def _stage_time_ratio(res: RunRecord, scheme: str, t: int) -> float | None:
+    """Mean over students of the final stage's ``wall_s`` ÷ stage 1's, at ``T = t``."""
+    ratios = []
+    for p in res.prepared:
+        walls = {r["stage"]: r.get("wall_s") for r in main_rows(res)
+                 if r["student"] == p["student"] and r["scheme"] == scheme and r["T"] == t}
+        first, last = walls.get(1), walls.get(res.stages)
+        if first and last is not None:
+            ratios.append(last / first)
+    return float(np.mean(ratios)) if ratios else None
 
 
 def targets_text(res: RunRecord) -> str:

@@ -197,9 +197,11 @@ def test_targets_are_judged_by_fixed_rules(results):
                                   for r in results.rows if r["scheme"] in ("entropy", "replay")],
                             wall_s=0.0)
     got = {t["target"]: t for t in res.targets()}
-    assert ">= replay at every T >= 2" in got
-    gap = got[">= replay at every T >= 2"]["numbers"]["T=3"]
-    assert got[">= replay at every T >= 2"]["holds"] == (gap >= 0)
+    assert ">= replay at every T" in got
+    gap = got[">= replay at every T"]["numbers"]["T=3"]
+    assert got[">= replay at every T"]["holds"] == (gap >= 0)
+    bar = got[">= 0.93 x upper bound at T=1"]  # issue 22's bar for a probs teacher
+    assert bar["holds"] == (bar["numbers"]["top-1"] >= bar["numbers"]["needed"])
     assert "quality targets" in res.table()
 
 
@@ -246,3 +248,34 @@ def test_a_smoke_run_says_the_claims_are_not_expected_to_hold(results):
     assert smoke_run(full) is None
     quick = ExperimentResults(config=ExperimentConfig.quick().to_dict(), prepared=[], rows=[], wall_s=0.0)
     assert smoke_run(quick) == "a smoke run (a smaller world, 2 of the full run's 6 students)"
+
+
+def _life(wall_last: float, own_last: float, g1_last: float, top1: float):
+    """A synthetic four-stage record (two students, T = 5) for the long-life targets."""
+    from owdl_mesh.experiment.results import ExperimentResults
+
+    groups = {f"acc_s{g}": 0.6 for g in range(5)}
+    prepared = [{"student": s, "floor": {"top1": 0.1, **groups, "acc_s0": 0.9},
+                 "upper": {"top1": 0.6, **groups, "acc_s0": 0.8}} for s in (0, 1)]
+    rows = []
+    for s in (0, 1):
+        for stage in range(1, 5):
+            acc = {f"acc_s{g}": 0.7 for g in range(5)}
+            if stage == 4:
+                acc.update(acc_s0=own_last, acc_s1=g1_last)
+            rows.append({"student": s, "scheme": "lookalike", "T": 5, "stage": stage, "ok": True,
+                         "error_code": None, "reply_bytes": 1, "bought": 5, "top1": top1,
+                         "wall_s": 10.0 if stage == 1 else wall_last, **acc})
+    return ExperimentResults(config={"schemes": ["lookalike"], "t_values": [5], "stages": 4},
+                             prepared=prepared, rows=rows, wall_s=0.0)
+
+
+def test_a_long_life_is_judged_by_its_own_targets():
+    ok = {t["target"]: t for t in _life(wall_last=19.0, own_last=0.76, g1_last=0.61, top1=0.55).targets()}
+    assert set(ok) == {">= 0.90 x upper bound at T=5", "T=5: stage 4 time within 2x stage 1's",
+                       "T=5: own classes within 5 points of the upper bound on them",
+                       "T=5: teachers' classes within 10 points of right after their stage"}
+    assert all(t["holds"] for t in ok.values()), ok
+    assert ok["T=5: stage 4 time within 2x stage 1's"]["numbers"]["ratio"] == 1.9
+    bad = {t["target"]: t["holds"] for t in _life(wall_last=21.0, own_last=0.74, g1_last=0.59, top1=0.53).targets()}
+    assert not any(bad.values()), bad  # 0.88 x UB; 2.1x the time; own 6 under UB; group 1 -11
