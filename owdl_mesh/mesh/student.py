@@ -194,28 +194,24 @@ class MeshClient:
         repliers: set[str] = set()
         for reply in self.session.get(key, payload=payload, timeout=deadline,
                                       consolidation=zenoh.ConsolidationMode.NONE):
-            zid = getattr(reply, "replier_id", None)
-            if zid is not None:
-                repliers.add(str(zid))
-                if len(repliers) > 1:
-                    raise DuplicateRobot(
-                        f"two peers answered one {op} request as robot {robot!r} (Zenoh ids "
-                        f"{', '.join(sorted(repliers))}): two processes serve that robot id; "
-                        f"stop one, or give it another --robot")
             if reply.ok is not None:
+                _one_replier(repliers, reply, op, robot)
                 asm.add(decode_frame(reply.ok.payload.to_bytes(), max_bytes=frame_cap))
                 continue
             raw = reply.err.payload.to_bytes()
             try:
                 frame = decode_frame(raw, max_bytes=frame_cap)
             except WireError:
-                # zenoh's own errors are plain strings; "Timeout" is the deadline
+                # zenoh's own errors are plain strings; "Timeout" is the deadline. They name
+                # the runtime that made them (a router's, this session's), not a robot, so
+                # they never count as a second teacher
                 text = raw.decode("utf-8", "replace")[:200]
                 if text == "Timeout":
                     timed_out = True
                 else:
                     other.append(text)
                 continue
+            _one_replier(repliers, reply, op, robot)
             if not isinstance(frame, ErrorFrame):
                 raise DecodeError(f"a {frame.type} frame came as an error reply from {key}")
             asm.add(frame)
@@ -237,6 +233,21 @@ class MeshClient:
                 f"the query, or the reply was too large{' (' + '; '.join(other) + ')' if other else ''}")
         raise PeerUnavailable(f"reply stream from {key} ended without an end marker "
                               f"({asm.frames} frame(s)); the teacher died mid-reply?")
+
+
+def _one_replier(repliers: set[str], reply: Any, op: str, robot: str) -> None:
+    """Note who sent ``reply`` (a frame of ours); raise :class:`DuplicateRobot` at a second
+    sender. Only replies that carry an owdl frame are counted: Zenoh's own error replies
+    (a timeout) come from the runtime that made them, e.g. a router, with entity id 0."""
+    zid = getattr(reply, "replier_id", None)
+    if zid is None:
+        return
+    repliers.add(str(zid))
+    if len(repliers) > 1:
+        raise DuplicateRobot(
+            f"two peers answered one {op} request as robot {robot!r} (Zenoh ids "
+            f"{', '.join(sorted(repliers))}): two processes serve that robot id; "
+            f"stop one, or give it another --robot")
 
 
 _TOKENS: dict[tuple[int, str, str], tuple[Any, Any, str]] = {}

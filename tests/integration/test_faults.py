@@ -355,7 +355,9 @@ def test_a_fault_while_the_questioner_runs_reconciles_as_cancelled_by_a_fault(tm
     (tmp_path / "slow.py").write_text(SLOW_WORK_QUESTIONER)
     # stopped: a short wall time, so the student gives up (its deadline) while it is stopped.
     # A fleet of its own: a t1 another test left reconnecting to a reused port must not
-    # answer too (the student would see mesh.duplicate, seen once in a whole-suite run)
+    # answer too. (The mesh.duplicate this test saw twice in whole-suite runs was not that:
+    # Zenoh's own timeouts from two runtimes on the stalled path were counted as robots;
+    # tests/unit/test_mesh_repliers.py.)
     fleet = f"faults-{tmp_path.name[-24:]}".replace("_", "-")
     teacher = _teacher(tmp_path, 0, via_router=rport, fleet=fleet,
                        extra=("--wall-time", "3") if fault == "teacher stopped" else ())
