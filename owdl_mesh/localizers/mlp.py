@@ -78,9 +78,9 @@ class Scratch:
         n = rows * cols
         buf = self._bufs.get(name)
         if buf is None or buf.dtype != dtype or buf.numel() < n:
-            kept = sum(b.numel() * b.element_size() for k, b in self._bufs.items() if k != name)
             fresh = torch.empty(n, dtype=dtype)
-            if kept + fresh.numel() * fresh.element_size() > self.max_bytes:
+            others = self.nbytes - (0 if buf is None else buf.numel() * buf.element_size())
+            if others + fresh.numel() * fresh.element_size() > self.max_bytes:
                 return fresh.view(rows, cols)  # too big to keep: this call's own
             self._bufs[name] = buf = fresh
         return buf[:n].view(rows, cols)
