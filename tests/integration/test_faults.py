@@ -178,7 +178,10 @@ def test_a_kill_at_each_step_leaves_ledgers_that_tell_the_truth(tmp_path, fault,
 
 ROUTER_CASES = [
     # (fault point held while the router dies, in which process, big reply, label)
-    ("teacher.before_ledger", "teacher", False, "unacknowledged"),
+    # before its ledger the teacher may first see the student's token go with the router:
+    # then it records the transfer cancelled, not served (labelled either way, never a
+    # disagreement; one whole-suite run in several takes that path)
+    ("teacher.before_ledger", "teacher", False, ("unacknowledged", "cancelled")),
     ("teacher.after_served", "teacher", False, "unacknowledged"),
     ("teacher.mid_reply", "teacher", True, "unacknowledged"),
     ("student.before_receipt", "student", False, "receipt_lost"),
@@ -212,7 +215,8 @@ def test_a_router_killed_at_each_step_is_labelled_and_the_next_transfer_delivers
         router = Proc(router_args, cwd=tmp_path).ready()
         rc, rep, err = _audit(tmp_path)
         assert rc == 0, err
-        assert len(rep["reconciliation"][label]) == 1, json.dumps(rep["reconciliation"])
+        labels = label if isinstance(label, tuple) else (label,)
+        assert sum(len(rep["reconciliation"][x]) for x in labels) == 1, json.dumps(rep["reconciliation"])
         # the same teacher process, reconnected through the restarted router, delivers (the
         # gate stays open: its fault point is armed for the process's life)
         deadline = time.monotonic() + 40
